@@ -1,0 +1,385 @@
+"""The stage framework: keys, config, building lists, store, markers, resume, CLIs, dask.
+
+Uses the test-only stages of tests/framework_stages.py (never the product's stages).
+"""
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import zarr
+
+from v360.pipeline import cli
+from v360.pipeline.config import parse_set, resolve_config
+from v360.pipeline.keys import canonical_json, task_key
+from v360.pipeline.plan import BuildingListError, read_building_list
+from v360.pipeline.stage import ConfigError
+from v360.pipeline.store import Store, StoreError
+
+TESTS = Path(__file__).resolve().parent
+REG = "framework_stages:framework_registry"
+
+
+def env_with_tests(**extra) -> dict:
+    env = dict(os.environ)
+    env["PYTHONPATH"] = os.pathsep.join([str(TESTS), env.get("PYTHONPATH", "")]).rstrip(os.pathsep)
+    env.update(extra)
+    return env
+
+
+def write_list(tmp: Path, *lines: str) -> Path:
+    p = tmp / "buildings.txt"
+    p.write_text("\n".join(lines) + "\n")
+    return p
+
+
+def build(tmp: Path, lst: Path, *extra: str, out: str | None = None) -> int:
+    out = out or str(tmp / "store.zarr")
+    return cli.build_main(["--buildings", str(lst), "--out", out, "--workers", "0", "--quiet",
+                           "--registry", REG, *extra])
+
+
+def stage(tmp: Path, name: str, *extra: str) -> int:
+    return cli.stage_main([name, "--out", str(tmp / "store.zarr"), "--workers", "0", "--quiet",
+                           "--registry", REG, *extra])
+
+
+def arrays(store_path, building="synthetic/t5") -> dict:
+    g = zarr.open_group(str(store_path), mode="r")[building]
+    return {name: np.asarray(a[:]) for name, a in g.arrays()}
+
+
+def shard_file_bytes(store_path: Path, building: str, array: str) -> dict:
+    base = store_path / building / array
+    return {str(p.relative_to(base)): p.read_bytes() for p in sorted(base.rglob("*")) if p.is_file()}
+
+
+# ---------------------------------------------------------------- keys and config
+def test_canonical_json_and_key_are_order_independent():
+    a = canonical_json({"b": 1, "a": [1, 2.5, "x"]})
+    assert a == '{"a":[1,2.5,"x"],"b":1}'
+    k1 = task_key("crf", "1", {"x": 1, "y": 2}, ["u1"], {"shard": 0})
+    k2 = task_key("crf", "1", {"y": 2, "x": 1}, ["u1"], {"shard": 0})
+    assert k1 == k2 and len(k1) == 64
+    assert task_key("crf", "2", {"x": 1, "y": 2}, ["u1"], {"shard": 0}) != k1
+    assert task_key("crf", "1", {"x": 1, "y": 3}, ["u1"], {"shard": 0}) != k1
+    assert task_key("crf", "1", {"x": 1, "y": 2}, ["u2"], {"shard": 0}) != k1
+    with pytest.raises(ValueError):
+        canonical_json({"x": float("nan")})
+
+
+def test_config_overrides_and_errors_name_the_key(tmp_path):
+    from framework_stages import framework_registry
+
+    reg = framework_registry()
+    cfg = resolve_config(reg, [], ["double.factor=3", "render.height=4"])
+    assert cfg.params["double"].factor == 3.0 and cfg.params["render"].height == 4
+    f = tmp_path / "c.toml"
+    f.write_text("[double]\nfactor = 5.5\n[pipeline]\nviews_per_shard = 2\n")
+    cfg = resolve_config(reg, [str(f)], [])
+    assert cfg.params["double"].factor == 5.5 and cfg.pipeline.views_per_shard == 2
+    with pytest.raises(ConfigError, match=r"render\.height"):
+        resolve_config(reg, [], ["render.height=1"])
+    with pytest.raises(ConfigError, match=r"render\.height.*integer"):
+        resolve_config(reg, [], ["render.height=abc"])
+    with pytest.raises(ConfigError, match=r"double\.nope"):
+        resolve_config(reg, [], ["double.nope=1"])
+    f.write_text("[crff]\nx = 1\n")
+    with pytest.raises(ConfigError, match=r"c\.toml.*unknown section \[crff\]"):
+        resolve_config(reg, [str(f)], [])
+    f.write_text("[double\n")
+    with pytest.raises(ConfigError, match=r"c\.toml.*not valid TOML"):
+        resolve_config(reg, [str(f)], [])
+    with pytest.raises(ConfigError, match="missing.toml.*not found"):
+        resolve_config(reg, [str(tmp_path / "missing.toml")], [])
+    assert parse_set("a.b=hello") == ("a", "b", "hello")
+    assert parse_set("a.b=[1, 2]") == ("a", "b", [1, 2])
+    with pytest.raises(ConfigError, match="STAGE.PARAM=VALUE"):
+        parse_set("nodot=1")
+
+
+def test_product_default_config_is_valid():
+    from v360.pipeline.registry import default_registry
+
+    pytest.importorskip("v360.stages.report")
+    cfg = resolve_config(default_registry(), [], [])
+    assert cfg.pipeline.views_per_shard >= 1
+
+
+# ---------------------------------------------------------------- building lists
+def test_building_list_parsing(tmp_path):
+    p = write_list(tmp_path, "# demo", "", "synthetic/box_room  # the golden case", "matterport3d/17DRP5sb8fy",
+                   "stanford2d3d/area_3")
+    names = [e.name for e in read_building_list(p)]
+    assert names == ["synthetic/box_room", "matterport3d/17DRP5sb8fy", "stanford2d3d/area_3"]
+    write_list(tmp_path, "synthetic/a", "synthetic/b", "synthetic/a")
+    with pytest.raises(BuildingListError, match=r"line 3: synthetic/a is a duplicate of line 1"):
+        read_building_list(p)
+    write_list(tmp_path, "synthetic/a", "scannet/x")
+    with pytest.raises(BuildingListError, match=r"line 2: unknown source 'scannet'"):
+        read_building_list(p)
+    write_list(tmp_path, "justaname")
+    with pytest.raises(BuildingListError, match=r"line 1"):
+        read_building_list(p)
+    with pytest.raises(BuildingListError, match="nope.txt: not found"):
+        read_building_list(tmp_path / "nope.txt")
+
+
+def test_cli_errors_before_any_work(tmp_path, capsys):
+    lst = write_list(tmp_path, "matterport3d/17DRP5sb8fy")
+    assert build(tmp_path, lst) == 2
+    assert "no --data-root matterport3d=DIR" in capsys.readouterr().err
+    assert build(tmp_path, lst, "--data-root", f"matterport3d={tmp_path / 'nowhere'}") == 2
+    assert "nowhere is not a directory" in capsys.readouterr().err
+    lst = write_list(tmp_path, "synthetic/t2")
+    assert build(tmp_path, tmp_path / "missing.txt") == 2
+    assert "missing.txt: not found" in capsys.readouterr().err
+    # read-only output location
+    ro = tmp_path / "ro"
+    ro.mkdir()
+    ro.chmod(0o500)
+    try:
+        if os.geteuid() == 0:
+            pytest.skip("root ignores directory permissions")
+        assert build(tmp_path, lst, out=str(ro / "s.zarr")) == 2
+        assert "cannot write there" in capsys.readouterr().err
+    finally:
+        ro.chmod(0o700)
+
+
+def test_unwritable_output_location_is_reported(tmp_path, capsys):
+    lst = write_list(tmp_path, "synthetic/t2")
+    blocker = tmp_path / "file"
+    blocker.write_text("not a dir")
+    assert build(tmp_path, lst, out=str(blocker / "s.zarr")) == 2
+    err = capsys.readouterr().err
+    assert str(blocker) in err and "not a directory" in err
+
+
+# ---------------------------------------------------------------- store
+def test_store_refuses_foreign_and_other_schema(tmp_path):
+    other = tmp_path / "other.zarr"
+    g = zarr.open_group(str(other), mode="w")
+    g.create_array("x", shape=(2,), dtype="f4")
+    with pytest.raises(StoreError, match="not a v360 store"):
+        Store(str(other))
+    s = tmp_path / "s.zarr"
+    Store(str(s))
+    zarr.open_group(str(s), mode="a").attrs["v360_schema"] = 999
+    with pytest.raises(StoreError, match="schema 999"):
+        Store(str(s))
+
+
+def test_torn_marker_never_counts_as_done(tmp_path):
+    lst = write_list(tmp_path, "synthetic/t3")
+    assert build(tmp_path, lst) == 0
+    marker = tmp_path / "store.zarr/_v360/markers/synthetic/t3/double/shard-00000.json"
+    assert json.loads(marker.read_text())["key"]
+    marker.write_text('{"key": "abc')  # torn write
+    (marker.parent / ".shard-00000.json.123.tmp").write_text("{}")  # a leftover temp file
+    trace = tmp_path / "trace.txt"
+    os.environ["V360_TEST_TRACE"] = str(trace)
+    try:
+        assert build(tmp_path, lst) == 0
+    finally:
+        del os.environ["V360_TEST_TRACE"]
+    assert trace.read_text().split("\n")[:1] == ["double t3 0"]
+
+
+# ---------------------------------------------------------------- running and resuming
+def expected_depth(n_views: int, h=8, w=16, scale=1.0):
+    from v360.conventions import rig_positions
+
+    xyz = np.stack([np.arange(n_views) * 0.5, np.zeros(n_views), np.full(n_views, 1.5)], axis=1)
+    cams = rig_positions(xyz)
+    base = np.arange(h * w, dtype=np.float32).reshape(h, w) * scale
+    return (base[None, None] + cams[..., 0, None, None].astype(np.float32) * 100).astype(np.float32)
+
+
+def test_inline_build_values_and_skip_when_done(tmp_path, capsys):
+    lst = write_list(tmp_path, "synthetic/t5", "synthetic/t2")
+    assert build(tmp_path, lst) == 0
+    a = arrays(tmp_path / "store.zarr")
+    assert a["depth"].shape == (5, 4, 8, 16)
+    np.testing.assert_array_equal(a["depth"], expected_depth(5))
+    np.testing.assert_array_equal(a["twice"], 2 * expected_depth(5))
+    summary = json.loads((tmp_path / "report" / "summary.json").read_text())
+    assert set(summary) == {"synthetic/t5", "synthetic/t2"}
+    g = zarr.open_group(str(tmp_path / "store.zarr"), mode="r")["synthetic/t5"]
+    assert g.attrs["scan_names"] == [f"p{i}" for i in range(5)]
+    assert g.attrs["cameras"] == ["center", "down", "up", "right"]
+    assert g["depth"].shards == (4, 4, 8, 16) and g["depth"].chunks == (1, 1, 8, 16)
+    capsys.readouterr()
+    assert cli.build_main(["--buildings", str(lst), "--out", str(tmp_path / "store.zarr"), "--dry-run",
+                           "--registry", REG]) == 0
+    assert "0 task(s) to run" in capsys.readouterr().out
+
+
+def test_param_change_invalidates_only_downstream(tmp_path, capsys):
+    lst = write_list(tmp_path, "synthetic/t5")
+    store = tmp_path / "store.zarr"
+    assert build(tmp_path, lst) == 0
+    render_bytes = shard_file_bytes(store, "synthetic/t5", "depth")
+    capsys.readouterr()
+    assert cli.build_main(["--buildings", str(lst), "--out", str(store), "--dry-run", "--registry", REG,
+                           "--set", "double.factor=3"]) == 0
+    out = capsys.readouterr().out
+    assert "run   double/synthetic/t5/shard-0: stale: param double.factor changed (2.0 -> 3.0)" in out
+    assert "run   summary: stale: upstream double will be recomputed" in out
+    assert "render/" not in out
+    assert build(tmp_path, lst, "--set", "double.factor=3") == 0
+    a = arrays(store)
+    np.testing.assert_array_equal(a["twice"], 3 * expected_depth(5))
+    assert shard_file_bytes(store, "synthetic/t5", "depth") == render_bytes
+    # a non-significant param changes nothing
+    capsys.readouterr()
+    assert cli.build_main(["--buildings", str(lst), "--out", str(store), "--dry-run", "--registry", REG,
+                           "--set", "double.factor=3", "--set", "render.delay=0.5"]) == 0
+    assert "0 task(s) to run" in capsys.readouterr().out
+
+
+def test_stage_rerun_downstream_and_status(tmp_path, capsys):
+    lst = write_list(tmp_path, "synthetic/t5")
+    store = tmp_path / "store.zarr"
+    assert build(tmp_path, lst) == 0
+    render_bytes = shard_file_bytes(store, "synthetic/t5", "depth")
+    markers = store / "_v360/markers/synthetic/t5/double"
+    old = {p.name: json.loads(p.read_text())["output_id"] for p in markers.glob("*.json")}
+    assert stage(tmp_path, "double", "--rerun") == 0
+    new = {p.name: json.loads(p.read_text())["output_id"] for p in markers.glob("*.json")}
+    assert set(old) == set(new) and all(old[k] != new[k] for k in old)
+    assert shard_file_bytes(store, "synthetic/t5", "depth") == render_bytes
+    capsys.readouterr()
+    assert cli.build_main(["--buildings", str(lst), "--out", str(store), "--status", "--registry", REG]) == 0
+    status = capsys.readouterr().out
+    assert "render           done 2" in status and "double           done 2" in status
+    assert "summary          stale 1" in status
+    assert stage(tmp_path, "double", "--rerun", "--downstream") == 0
+    capsys.readouterr()
+    assert cli.build_main(["--buildings", str(lst), "--out", str(store), "--status", "--registry", REG]) == 0
+    assert "summary          done 1" in capsys.readouterr().out
+
+
+def test_stage_refuses_when_upstream_not_done(tmp_path, capsys):
+    lst = write_list(tmp_path, "synthetic/t3")
+    assert stage(tmp_path, "double", "--buildings", str(lst)) == 1
+    err = capsys.readouterr().err
+    assert "cannot run: its upstream is not done" in err and "render/synthetic/t3/shard-0" in err
+    assert not (tmp_path / "store.zarr/_v360/markers/synthetic/t3/double").exists()
+    assert stage(tmp_path, "nosuch", "--buildings", str(lst)) == 2
+    assert "unknown stage 'nosuch'" in capsys.readouterr().err
+
+
+def test_keep_going_skips_only_the_failed_building(tmp_path, capsys):
+    lst = write_list(tmp_path, "synthetic/t3", "synthetic/t6", "synthetic/bad")
+    store = tmp_path / "store.zarr"
+    assert build(tmp_path, lst, "--set", "render.fail_building=t6") == 1
+    err = capsys.readouterr().err
+    assert "nothing was rendered" in err and "synthetic/bad" in err
+    assert not (store / "_v360/markers/synthetic/t3").exists()
+    assert build(tmp_path, lst, "--set", "render.fail_building=t6", "--keep-going") == 1
+    err = capsys.readouterr().err
+    assert "FAILED synthetic/t6 [render]: RuntimeError: injected failure for t6" in err
+    assert "FAILED synthetic/bad [(inspect)]" in err and "bad.house is missing" in err
+    np.testing.assert_array_equal(arrays(store, "synthetic/t3")["twice"], 2 * expected_depth(3))
+    assert not (store / "_v360/markers/synthetic/t6/double").exists()
+    assert json.loads((tmp_path / "report/summary.json").read_text()).keys() == {"synthetic/t3", "synthetic/t6"}
+    assert cli.build_main(["--buildings", str(lst), "--out", str(store), "--status", "--registry", REG,
+                           "--set", "render.fail_building=t6"]) == 0
+    out = capsys.readouterr().out
+    assert "error: RuntimeError: injected failure for t6" in out
+
+
+def _cli_cmd(lst, out, *extra):
+    return [sys.executable, "-c", "import sys; from v360.pipeline.cli import build_main; sys.exit(build_main())",
+            "--buildings", str(lst), "--out", str(out), "--registry", REG, *extra]
+
+
+@pytest.mark.slow
+def test_kill_9_then_resume_equals_uninterrupted(tmp_path):
+    lst = write_list(tmp_path, "synthetic/t9", "synthetic/t7")
+    ref, out = tmp_path / "ref.zarr", tmp_path / "killed.zarr"
+    trace = tmp_path / "trace.txt"
+    env = env_with_tests(V360_TEST_TRACE=str(trace))
+    r = subprocess.run(_cli_cmd(lst, ref, "--workers", "1", "--quiet"), env=env_with_tests(), capture_output=True,
+                       text=True, timeout=300)
+    assert r.returncode == 0, r.stderr
+    proc = subprocess.Popen(_cli_cmd(lst, out, "--workers", "2", "--set", "render.delay=1.0"), env=env,
+                            start_new_session=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    deadline = time.time() + 120
+    while time.time() < deadline:
+        if trace.exists() and len(trace.read_text().splitlines()) >= 2:
+            break
+        time.sleep(0.2)
+    time.sleep(0.5)
+    os.killpg(proc.pid, signal.SIGKILL)  # the whole run: driver, scheduler and workers
+    proc.wait()
+    done_before = {p for p in (out / "_v360/markers").rglob("shard-*.json") if not p.name.endswith("failed.json")}
+    assert done_before, "the kill came before any task finished; the test proves nothing"
+    total = 2 * (3 + 2)  # render + double tasks of 9 and 7 views in shards of 4
+    assert len(done_before) < total, "the run finished before the kill; the test proves nothing"
+    trace.write_text("")
+    r = subprocess.run(_cli_cmd(lst, out, "--workers", "2", "--quiet"), env=env, capture_output=True, text=True,
+                       timeout=300)
+    assert r.returncode == 0, r.stderr
+    rerun = trace.read_text().splitlines()
+    assert len(rerun) == total - len(done_before), (rerun, done_before)
+    for b in ("synthetic/t9", "synthetic/t7"):
+        a, e = arrays(out, b), arrays(ref, b)
+        for name in e:
+            np.testing.assert_array_equal(a[name], e[name], err_msg=f"{b}/{name}")
+
+
+@pytest.mark.slow
+def test_distributed_cluster_matches_local(tmp_path):
+    lst = write_list(tmp_path, "synthetic/t6")
+    sched_file = tmp_path / "scheduler.json"
+    env = env_with_tests()
+    procs = [subprocess.Popen([sys.executable, "-m", "distributed.cli.dask_scheduler", "--host", "127.0.0.1",
+                               "--port", "0", "--dashboard-address", "127.0.0.1:0", "--scheduler-file",
+                               str(sched_file)], env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                              start_new_session=True)]
+    try:
+        deadline = time.time() + 60
+        while not sched_file.exists() and time.time() < deadline:
+            time.sleep(0.2)
+        assert sched_file.exists(), "dask scheduler did not start"
+        time.sleep(0.5)
+        address = json.loads(sched_file.read_text())["address"]
+        assert address.startswith("tcp://127.0.0.1:")
+        for _ in range(2):
+            procs.append(subprocess.Popen([sys.executable, "-m", "distributed.cli.dask_worker", address,
+                                           "--nthreads", "1", "--host", "127.0.0.1", "--no-dashboard"], env=env,
+                                          stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                                          start_new_session=True))
+        from distributed import Client
+
+        with Client(address, timeout="30s") as c:
+            c.wait_for_workers(2, timeout=60)
+            assert len(c.scheduler_info()["workers"]) == 2
+        dist = tmp_path / "dist.zarr"
+        r = subprocess.run(_cli_cmd(lst, dist, "--scheduler", address, "--quiet"), env=env, capture_output=True,
+                           text=True, timeout=300)
+        assert r.returncode == 0, r.stderr
+        hosts = {json.loads(p.read_text())["pid"] for p in (dist / "_v360/markers").rglob("shard-*.json")}
+        assert len(hosts) >= 1
+    finally:
+        for p in procs:
+            try:
+                os.killpg(p.pid, signal.SIGKILL)
+            except ProcessLookupError:
+                pass
+            p.wait()
+    local = tmp_path / "local.zarr"
+    assert build(tmp_path, lst, out=str(local)) == 0
+    a, e = arrays(dist, "synthetic/t6"), arrays(local, "synthetic/t6")
+    assert a.keys() == e.keys()
+    for name in e:
+        np.testing.assert_array_equal(a[name], e[name])

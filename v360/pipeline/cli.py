@@ -1,0 +1,270 @@
+"""`v360-build` (every stage for a list of buildings) and `v360-stage NAME` (one stage)."""
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+from collections import Counter, defaultdict
+from pathlib import Path
+
+from .config import resolve_config
+from .plan import (KNOWN_SOURCES, BuildingEntry, BuildingListError, build_plan, inspect_buildings,
+                   parse_data_roots, prepare_store, read_building_list)
+from .registry import DEFAULT_REGISTRY, load_registry
+from .runner import execute_plan
+from .stage import ConfigError
+from .store import Store, StoreError, check_writable
+
+EXIT_OK, EXIT_FAILED, EXIT_USAGE = 0, 1, 2
+
+
+class _NoStore:
+    """Stands in for a store that does not exist yet (dry runs never create one)."""
+
+    location = "(not created yet)"
+
+    def read_marker(self, *a):
+        return None
+
+    def read_failure(self, *a):
+        return None
+
+
+def _common(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--out", default="./out/360v.zarr", help="output zarr store: a path or fsspec URL "
+                   "(default ./out/360v.zarr)")
+    p.add_argument("--data-root", action="append", default=[], metavar="SOURCE=DIR",
+                   help="where a source's buildings are (matterport3d, stanford2d3d; synthetic: a cache dir)")
+    g = p.add_mutually_exclusive_group()
+    g.add_argument("--workers", type=int, default=None,
+                   help="local dask worker processes (default: number of cores; 0 = run in this process)")
+    g.add_argument("--scheduler", default=None, metavar="ADDR", help="run on an existing dask scheduler, "
+                   "e.g. tcp://10.0.0.5:8786")
+    p.add_argument("--config", action="append", default=[], metavar="FILE", help="TOML config overriding "
+                   "the defaults (may repeat)")
+    p.add_argument("--set", action="append", default=[], metavar="STAGE.PARAM=VALUE",
+                   help="override one parameter, e.g. --set render.samples=64")
+    p.add_argument("--limit", type=int, default=None, metavar="N", help="only the first N buildings of the list")
+    p.add_argument("--keep-going", action="store_true", help="a failed building skips only its own downstream tasks")
+    p.add_argument("--dry-run", action="store_true", help="print the plan and why each task would run")
+    p.add_argument("--status", action="store_true", help="print done/stale/failed/pending per building and stage")
+    p.add_argument("--quiet", action="store_true", help="no progress output")
+    p.add_argument("--report", default=None, metavar="DIR", help="QA report folder (default: report/ beside the store)")
+    p.add_argument("--registry", default=os.environ.get("V360_REGISTRY", DEFAULT_REGISTRY), help=argparse.SUPPRESS)
+
+
+def build_main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="v360-build", description="Build the 360V dataset: every stage for "
+                                "every listed building, skipping what is already done.")
+    p.add_argument("--buildings", required=True, metavar="LIST", help="file of <source>/<building_id> lines")
+    _common(p)
+    args = p.parse_args(argv)
+    return _main(args, stage=None)
+
+
+def stage_main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="v360-stage", description="Run one stage (its upstream must be done).")
+    p.add_argument("name", help="stage name")
+    p.add_argument("--buildings", default=None, metavar="LIST", help="file of <source>/<building_id> lines "
+                   "(default: every building in the store)")
+    p.add_argument("--rerun", action="store_true", help="recompute even where done (downstream becomes stale)")
+    p.add_argument("--downstream", action="store_true", help="also run the stages downstream of it now")
+    _common(p)
+    args = p.parse_args(argv)
+    return _main(args, stage=args.name)
+
+
+def _err(msg: str) -> None:
+    print(f"v360: error: {msg}", file=sys.stderr, flush=True)
+
+
+def _main(args, stage: str | None) -> int:
+    try:
+        return _run(args, stage)
+    except (ConfigError, BuildingListError, StoreError) as e:
+        _err(str(e))
+        return EXIT_USAGE
+    except KeyboardInterrupt:
+        _err("interrupted; finished tasks are kept, run the same command again to resume")
+        return 130
+
+
+def _report_dir(args) -> str:
+    if args.report:
+        return str(Path(args.report).resolve())
+    if "://" in args.out and not args.out.startswith("file://"):
+        return str(Path("report").resolve())
+    return str((Path(args.out.removeprefix("file://")).resolve().parent / "report"))
+
+
+def _run(args, stage: str | None) -> int:
+    registry = load_registry(args.registry)
+    config = resolve_config(registry, args.config, args.set)
+    if stage is not None:
+        registry.get(stage)  # unknown stage: error listing the known ones
+    data_roots = parse_data_roots(args.data_root)
+    out = args.out
+    local_out = "://" not in out or out.startswith("file://")
+    out_path = Path(out.removeprefix("file://")).resolve() if local_out else None
+    store_exists = (out_path.exists() if local_out else True)
+    if args.workers is not None and args.workers < 0:
+        raise ConfigError("--workers must be >= 0")
+
+    # Buildings: from the list, or (v360-stage without --buildings) from the store.
+    if args.buildings:
+        entries = read_building_list(args.buildings)
+    else:
+        if not store_exists:
+            raise StoreError(f"store {out}: does not exist; pass --buildings or run v360-build first")
+        entries = [BuildingEntry(s, b, 0) for s, b in Store(out, create=False).buildings()]
+        if not entries:
+            raise StoreError(f"store {out}: holds no buildings")
+    if args.limit is not None:
+        if args.limit < 1:
+            raise ConfigError("--limit must be >= 1")
+        entries = entries[: args.limit]
+    for src in sorted({e.source for e in entries}):
+        if src == "synthetic":
+            continue
+        root = data_roots.get(src)
+        if root is None:
+            raise ConfigError(f"buildings of source {src!r} are listed but no --data-root {src}=DIR was given")
+        if not Path(root).is_dir():
+            raise ConfigError(f"--data-root {src}={root}: {root} is not a directory")
+
+    read_only = args.dry_run or args.status
+    if not read_only:
+        check_writable(str(out_path) if local_out else out)
+    store = Store(out, create=not read_only) if (store_exists or not read_only) else _NoStore()
+
+    views_per_shard = config.pipeline.views_per_shard
+    src = registry.sources
+    infos = inspect_buildings(entries, data_roots, views_per_shard,
+                              scan_positions=getattr(src, "scan_positions", None),
+                              label_space=getattr(src, "label_space", None))
+    bad = [i for i in infos if i.error]
+    for i in bad:
+        _err(f"{i.name}: {i.error}")
+    if bad and not args.keep_going and not read_only:
+        _err(f"{len(bad)} building(s) cannot be read; nothing was rendered (use --keep-going to build the rest)")
+        return EXIT_FAILED
+
+    dims = registry.dims(config.params)
+    if not read_only:
+        prepare_store(store, registry, infos, dims, views_per_shard)
+    selected = None
+    force: set[str] = set()
+    if stage is not None:
+        selected = [stage] + (registry.downstream(stage) if args.downstream else [])
+        if args.rerun:
+            force = {stage}
+    plan = build_plan(registry, config, infos, store, out if not local_out else str(out_path), args.registry,
+                      stages=selected, force=force, report_dir=_report_dir(args))
+
+    if args.status:
+        _print_status(plan, registry)
+        return EXIT_OK
+    if args.dry_run:
+        _print_plan(plan, selected)
+        return EXIT_OK
+    if stage is not None:
+        blocked = [t for t in plan.blocked() if t.spec.stage == stage]
+        if blocked:
+            for t in blocked[:10]:
+                _err(f"{t.id}: {t.reason}")
+            _err(f"stage {stage!r} cannot run: its upstream is not done for {len(blocked)} task(s); "
+                 f"run v360-build (or v360-stage for the upstream stages) first")
+            return EXIT_FAILED
+
+    to_run = plan.to_run()
+    if not args.quiet:
+        n_done = sum(1 for t in plan.tasks.values() if t.action == "done")
+        print(f"[v360] {len(infos) - len(bad)} building(s), {len(plan.tasks)} tasks: {len(to_run)} to run, "
+              f"{n_done} already done", file=sys.stderr, flush=True)
+    workers = args.workers if args.workers is not None else max(1, min(os.cpu_count() or 1, 8))
+    result = execute_plan(plan, workers=workers, scheduler=args.scheduler, keep_going=args.keep_going,
+                          quiet=args.quiet)
+    return _summary(plan, result, bad, args, out)
+
+
+def _summary(plan, result, bad, args, out) -> int:
+    stream = sys.stderr
+    by_stage = defaultdict(Counter)
+    for tid in result.succeeded:
+        by_stage[plan.tasks[tid].spec.stage]["done"] += 1
+    for tid in result.failed:
+        by_stage[plan.tasks[tid].spec.stage]["failed"] += 1
+    for tid in result.skipped:
+        by_stage[plan.tasks[tid].spec.stage]["skipped"] += 1
+    if not args.quiet or result.failed or bad:
+        print(f"[v360] finished in {result.seconds:.1f} s", file=stream)
+        for name, c in by_stage.items():
+            print(f"  {name:16s} " + ", ".join(f"{k} {v}" for k, v in sorted(c.items())), file=stream)
+    failures = [(i.name, "(inspect)", i.error) for i in bad]
+    failures += [(plan.tasks[t].building or "-", plan.tasks[t].spec.stage, e) for t, e in result.failed.items()]
+    if failures:
+        print(f"[v360] {len(failures)} failure(s):", file=stream)
+        for b, s, e in failures:
+            print(f"  FAILED {b} [{s}]: {e}", file=stream)
+    skipped = [t for t in result.skipped]
+    if skipped and not args.quiet:
+        print(f"[v360] {len(skipped)} task(s) skipped because of failures", file=stream)
+    if not args.quiet:
+        print(f"[v360] store: {out}", file=stream)
+        if any(t.spec.source is None for t in plan.tasks.values()):
+            print(f"[v360] QA report: {os.path.join(_report_dir(args), 'index.html')}", file=stream)
+    stream.flush()
+    return EXIT_OK if (result.ok and not bad) else EXIT_FAILED
+
+
+def _state(t) -> str:
+    if t.action == "done":
+        return "done"
+    if t.reason.startswith("failed before"):
+        return "failed"
+    if t.reason.startswith("stale") or t.reason == "rerun requested":
+        return "stale"
+    return "pending"
+
+
+def _print_status(plan, registry) -> None:
+    rows = defaultdict(lambda: defaultdict(Counter))
+    errors = defaultdict(list)
+    for t in plan.tasks.values():
+        b = t.building or "(dataset)"
+        st = _state(t)
+        rows[b][t.spec.stage][st] += 1
+        if st == "failed":
+            errors[(b, t.spec.stage)].append(t.reason.removeprefix("failed before: "))
+    for info in plan.buildings:
+        if info.error:
+            print(f"{info.name}: cannot be read: {info.error}")
+    for b, stages in rows.items():
+        print(b)
+        for s in registry.names:
+            if s not in stages:
+                continue
+            c = stages[s]
+            line = ", ".join(f"{k} {c[k]}" for k in ("done", "stale", "failed", "pending") if c[k])
+            print(f"  {s:16s} {line}")
+            for e in errors.get((b, s), [])[:3]:
+                print(f"    error: {e}")
+
+
+def _print_plan(plan, selected) -> None:
+    n_run = 0
+    for t in plan.tasks.values():
+        if t.action == "done":
+            continue
+        if t.action == "run":
+            n_run += 1
+            print(f"run   {t.id}: {t.reason}")
+        elif selected is not None and t.spec.stage not in selected:
+            print(f"stale {t.id}: {t.reason} (not selected)")
+        else:
+            print(f"block {t.id}: {t.reason}")
+    print(f"{n_run} task(s) to run, {sum(1 for t in plan.tasks.values() if t.action == 'done')} done")
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(build_main())

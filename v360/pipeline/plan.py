@@ -1,0 +1,292 @@
+"""Planning: building lists, building preparation, the task graph and why each task must run.
+
+The plan is computed from the store alone (markers) plus the resolved config, so any machine can
+decide what is done. A task is done only if its marker exists, holds the task's key, and the
+upstream outputs it consumed are still the current ones.
+"""
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from v360 import conventions
+
+from .config import ResolvedConfig
+from .keys import task_key
+from .registry import Registry
+from .stage import ConfigError
+from .store import Store
+from .tasks import TaskSpec, task_id
+
+KNOWN_SOURCES = ("matterport3d", "stanford2d3d", "synthetic")
+
+
+class BuildingListError(ValueError):
+    """The building list is unreadable or malformed; the message names the file and line."""
+
+
+@dataclass(frozen=True)
+class BuildingEntry:
+    source: str
+    building_id: str
+    line: int
+
+    @property
+    def name(self) -> str:
+        return f"{self.source}/{self.building_id}"
+
+
+def read_building_list(path: str | Path) -> list[BuildingEntry]:
+    """Parse a building list: one `<source>/<building_id>` per line; blank lines and # comments ignored."""
+    p = Path(path)
+    try:
+        text = p.read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise BuildingListError(f"building list {p}: not found") from None
+    except (OSError, UnicodeDecodeError) as e:
+        raise BuildingListError(f"building list {p}: cannot be read ({e})") from None
+    entries: list[BuildingEntry] = []
+    seen: dict[str, int] = {}
+    for no, raw in enumerate(text.splitlines(), start=1):
+        line = raw.split("#", 1)[0].strip()
+        if not line:
+            continue
+        source, slash, bid = line.partition("/")
+        if not slash or not bid or any(c.isspace() for c in line) or bid.startswith("/") or ".." in bid.split("/"):
+            raise BuildingListError(f"building list {p}, line {no}: {line!r} is not <source>/<building_id>")
+        if source not in KNOWN_SOURCES:
+            raise BuildingListError(f"building list {p}, line {no}: unknown source {source!r} "
+                                    f"(known: {', '.join(KNOWN_SOURCES)})")
+        if line in seen:
+            raise BuildingListError(f"building list {p}, line {no}: {line} is a duplicate of line {seen[line]}")
+        seen[line] = no
+        entries.append(BuildingEntry(source, bid, no))
+    if not entries:
+        raise BuildingListError(f"building list {p}: lists no buildings")
+    return entries
+
+
+@dataclass
+class BuildingInfo:
+    """A building as planned: its scan positions and shards, or the error that stops it."""
+
+    entry: BuildingEntry
+    data_root: str | None
+    scan_names: list[str] = field(default_factory=list)
+    scan_xyz: np.ndarray | None = None
+    label_space: str | None = None
+    error: str | None = None
+    shards: list[range] = field(default_factory=list)
+
+    @property
+    def source(self) -> str:
+        return self.entry.source
+
+    @property
+    def building_id(self) -> str:
+        return self.entry.building_id
+
+    @property
+    def name(self) -> str:
+        return self.entry.name
+
+
+def inspect_buildings(entries: list[BuildingEntry], data_roots: dict[str, str], views_per_shard: int,
+                      scan_positions=None, label_space=None) -> list[BuildingInfo]:
+    """Read each building's scan positions (cheap; no mesh) and cut its views into shards."""
+    if scan_positions is None or label_space is None:
+        from v360 import sources
+
+        scan_positions = scan_positions or sources.scan_positions
+        label_space = label_space or sources.label_space
+    out = []
+    for e in entries:
+        info = BuildingInfo(entry=e, data_root=data_roots.get(e.source))
+        try:
+            scans = scan_positions(e.source, e.building_id, info.data_root)
+            info.scan_names = list(scans.names)
+            info.scan_xyz = np.asarray(scans.xyz, dtype=np.float64).reshape(-1, 3)
+            if len(info.scan_names) == 0:
+                raise ValueError("has no scan positions")
+            info.label_space = label_space(e.source, e.building_id)
+        except Exception as ex:  # noqa: BLE001 - reported per building, the run decides what to do
+            msg = str(ex).removeprefix(f"{e.name}: ")
+            info.error = msg if isinstance(ex, (OSError, ValueError)) or type(ex).__name__ == "SourceError" \
+                else f"{type(ex).__name__}: {msg}"
+            out.append(info)
+            continue
+        n = len(info.scan_names)
+        info.shards = [range(a, min(a + views_per_shard, n)) for a in range(0, n, views_per_shard)]
+        out.append(info)
+    return out
+
+
+def building_attrs(info: BuildingInfo, dims: dict, views_per_shard: int) -> dict:
+    baseline = float(dims.get("baseline", conventions.DEFAULT_BASELINE_M))
+    return {
+        "source": info.source, "building_id": info.building_id,
+        "scan_names": info.scan_names, "scan_xyz": np.round(info.scan_xyz, 9).tolist(),
+        "n_views": len(info.scan_names), "cameras": list(conventions.CAMERAS),
+        "baseline_m": baseline, "rig_offsets": conventions.rig_offsets(baseline).tolist(),
+        "height": dims["H"], "width": dims["W"], "views_per_shard": views_per_shard,
+        "label_space": info.label_space,
+    }
+
+
+def prepare_store(store: Store, registry: Registry, buildings: list[BuildingInfo], dims: dict,
+                  views_per_shard: int) -> None:
+    """Create every building group and every shard-scope array before any task fills a region.
+
+    An array re-created with another shape invalidates its stage's markers for that building.
+    """
+    array_dims = {k: v for k, v in dims.items() if k in ("H", "W", "K")}
+    for info in buildings:
+        if info.error:
+            continue
+        store.ensure_building(info.source, info.building_id, building_attrs(info, dims, views_per_shard))
+        for stage in registry.stages:
+            if stage.scope != "shard":
+                continue
+            recreated = [store.ensure_array(info.source, info.building_id, spec, len(info.scan_names),
+                                            array_dims, views_per_shard) for spec in stage.outputs]
+            if any(recreated):
+                store.delete_stage_markers(stage.name, info.source, info.building_id)
+
+
+@dataclass
+class PlannedTask:
+    spec: TaskSpec
+    upstream_ids: list[str]
+    action: str  # "done" | "run" | "blocked"
+    reason: str
+    building: str | None
+
+    @property
+    def id(self) -> str:
+        return self.spec.task_id
+
+
+@dataclass
+class Plan:
+    tasks: dict[str, PlannedTask]  # in topological order
+    buildings: list[BuildingInfo]
+    config: ResolvedConfig
+
+    def to_run(self) -> list[PlannedTask]:
+        return [t for t in self.tasks.values() if t.action == "run"]
+
+    def blocked(self) -> list[PlannedTask]:
+        return [t for t in self.tasks.values() if t.action == "blocked"]
+
+
+def _stale_reason(marker: dict, stage, params_sig: dict) -> str:
+    if marker.get("version") != stage.version:
+        return f"stale: code version of {stage.name} changed ({marker.get('version')} -> {stage.version})"
+    old = marker.get("significant") or {}
+    changed = [k for k in sorted(set(old) | set(params_sig)) if old.get(k) != params_sig.get(k)]
+    if changed:
+        k = changed[0]
+        more = f" (+{len(changed) - 1} more)" if len(changed) > 1 else ""
+        return f"stale: param {stage.name}.{k} changed ({old.get(k)!r} -> {params_sig.get(k)!r}){more}"
+    return "stale: upstream changed"
+
+
+def build_plan(registry: Registry, config: ResolvedConfig, buildings: list[BuildingInfo], store: Store,
+               store_location: str, registry_ref: str, *, stages: list[str] | None = None,
+               force: set[str] = frozenset(), report_dir: str | None = None) -> Plan:
+    """Every task of `stages` (default: all) for every building, with what to do and why.
+
+    force: stage names to recompute even where done (--rerun). Tasks of stages outside `stages`
+    are still planned (so their status is known) but never run: if one is not done, tasks that
+    need it are "blocked".
+    """
+    selected = set(stages) if stages is not None else set(registry.names)
+    all_params = config.params
+    dims = registry.dims(all_params)
+    resolved = {name: p.resolved() for name, p in all_params.items()}
+    tasks: dict[str, PlannedTask] = {}
+    for stage in registry.stages:
+        params_sig = all_params[stage.name].significant()
+        if stage.scope == "shard":
+            units = [(b, k, r) for b in buildings if not b.error for k, r in enumerate(b.shards)]
+        else:
+            units = [(None, None, None)]
+        for b, k, views in units:
+            if b is None:
+                up_ids = [t.id for t in tasks.values() if t.spec.stage in stage.upstream]
+                identity = {"buildings": [x.name for x in buildings if not x.error]}
+                source = bid = None
+            else:
+                up_ids = [task_id(u, b.source, b.building_id, k) for u in stage.upstream]
+                identity = {"source": b.source, "building_id": b.building_id, "shard": k,
+                            "views": [views.start, views.stop],
+                            "scan_names": b.scan_names[views.start:views.stop],
+                            "scan_xyz": np.round(b.scan_xyz[views.start:views.stop], 6).tolist(),
+                            "dims": {d: dims[d] for d in ("H", "W", "K") if d in dims}}
+                source, bid = b.source, b.building_id
+            ups = [tasks[u] for u in up_ids]
+            key = task_key(stage.name, stage.version, params_sig, [u.spec.key for u in ups], identity)
+            spec = TaskSpec(stage=stage.name, source=source, building_id=bid, shard=k,
+                            view_start=views.start if views else 0, view_stop=views.stop if views else 0,
+                            key=key, upstream=tuple((u.id, u.spec.key) for u in ups), store=store_location,
+                            registry=registry_ref, params=resolved, dims=dims,
+                            data_root=b.data_root if b else None, report_dir=report_dir,
+                            buildings=tuple((x.source, x.building_id) for x in buildings if not x.error)
+                            if b is None else ())
+            marker = store.read_marker(stage.name, source, bid, k)
+            upstream_running = [u for u in ups if u.action in ("run", "blocked")]
+            action, reason = "done", "done"
+            if marker is None:
+                failure = store.read_failure(stage.name, source, bid, k)
+                action = "run"
+                reason = "missing"
+                if failure is not None and failure.get("key") == key:
+                    reason = f"failed before: {failure.get('error', '?')}"
+            elif marker.get("key") != key:
+                action, reason = "run", _stale_reason(marker, stage, params_sig)
+                if reason == "stale: upstream changed" and upstream_running:
+                    reason = f"stale: upstream {upstream_running[0].spec.stage} will be recomputed"
+            elif stage.name in force:
+                action, reason = "run", "rerun requested"
+            else:
+                recorded = marker.get("inputs") or {}
+                for u in ups:
+                    um = store.read_marker(*_loc(u.spec))
+                    if recorded.get(u.id, {}).get("output_id") != (um or {}).get("output_id"):
+                        action, reason = "run", f"stale: upstream {u.spec.stage} was recomputed"
+                        break
+            if action == "done" and upstream_running:
+                action, reason = "run", f"stale: upstream {upstream_running[0].spec.stage} will be recomputed"
+            if action == "run" and stage.name not in selected:
+                action = "blocked"
+            elif action == "run" and stage.scope == "shard":
+                blockers = [u for u in ups if u.action == "blocked"]
+                if blockers:
+                    action, reason = "blocked", f"upstream {blockers[0].id} is not done ({blockers[0].reason})"
+            tasks[spec.task_id] = PlannedTask(spec=spec, upstream_ids=up_ids, action=action, reason=reason,
+                                              building=b.name if b else None)
+    return Plan(tasks=tasks, buildings=buildings, config=config)
+
+
+def _loc(spec: TaskSpec):
+    return spec.stage, spec.source, spec.building_id, spec.shard
+
+
+def parse_data_roots(items: list[str]) -> dict[str, str]:
+    """['matterport3d=/data/mp3d', ...] -> {source: dir}; errors name the offending item."""
+    roots: dict[str, str] = {}
+    for item in items:
+        source, eq, path = item.partition("=")
+        if not eq or not path:
+            raise ConfigError(f"--data-root {item!r}: expected SOURCE=DIR")
+        if source not in KNOWN_SOURCES:
+            raise ConfigError(f"--data-root {item!r}: unknown source {source!r} (known: {', '.join(KNOWN_SOURCES)})")
+        roots[source] = path
+    return roots
+
+
+def dataclass_replace(obj, **kw):
+    return dataclasses.replace(obj, **kw)

@@ -1,0 +1,295 @@
+"""The output store: a zarr v3 group holding every array, plus the run state (completion markers).
+
+Layout (see docs/architecture.md):
+    <root>/zarr.json                      attrs: v360_schema, created_by
+    <root>/<source>/<building_id>/<array> arrays with leading axes (view, camera)
+    <root>/_v360/markers/<source>/<building_id>/<stage>/shard-<k>.json     completion markers
+    <root>/_v360/markers/<source>/<building_id>/<stage>/shard-<k>.failed.json  last failure
+    <root>/_v360/markers/_dataset/<stage>.json                               dataset-scope tasks
+
+A marker is written last, atomically (temp file + rename locally; a single PUT on object stores),
+and holds the task key; "done" = marker present and its key (and upstream outputs) match.
+"""
+from __future__ import annotations
+
+import json
+import os
+import uuid
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import zarr
+
+from .stage import ArraySpec
+
+SCHEMA_VERSION = 1
+STATE_DIR = "_v360"
+
+
+class StoreError(Exception):
+    """The output location cannot be used (wrong schema, not writable, ...); names the location."""
+
+
+def _is_url(location: str) -> bool:
+    return "://" in location and not location.startswith("file://")
+
+
+class _Files:
+    """Tiny file API over a local directory or an fsspec URL (for markers and reports)."""
+
+    def __init__(self, root: str):
+        self.root = root
+        self.local = not _is_url(root)
+        if self.local:
+            self.base = Path(root[7:] if root.startswith("file://") else root)
+        else:
+            import fsspec
+
+            self.fs, self.base_path = fsspec.core.url_to_fs(root)
+
+    def _p(self, rel: str):
+        return self.base / rel if self.local else f"{self.base_path.rstrip('/')}/{rel}"
+
+    def read_json(self, rel: str) -> dict | None:
+        try:
+            if self.local:
+                text = self._p(rel).read_text(encoding="utf-8")
+            else:
+                text = self.fs.cat_file(self._p(rel)).decode("utf-8")
+        except (FileNotFoundError, NotADirectoryError):
+            return None
+        try:
+            return json.loads(text)
+        except json.JSONDecodeError:
+            return None  # a torn or foreign file never counts as a marker
+
+    def write_json(self, rel: str, obj: Any) -> None:
+        data = json.dumps(obj, indent=1, sort_keys=True, default=_json_default).encode("utf-8")
+        if self.local:
+            path = self._p(rel)
+            path.parent.mkdir(parents=True, exist_ok=True)
+            tmp = path.with_name(f".{path.name}.{uuid.uuid4().hex}.tmp")
+            with open(tmp, "wb") as f:
+                f.write(data)
+                f.flush()
+                os.fsync(f.fileno())
+            os.replace(tmp, path)
+        else:
+            self.fs.pipe_file(self._p(rel), data)
+
+    def delete(self, rel: str) -> None:
+        try:
+            if self.local:
+                self._p(rel).unlink()
+            else:
+                self.fs.rm_file(self._p(rel))
+        except FileNotFoundError:
+            pass
+
+    def delete_tree(self, rel: str) -> None:
+        if self.local:
+            import shutil
+
+            shutil.rmtree(self._p(rel), ignore_errors=True)
+        else:
+            try:
+                self.fs.rm(self._p(rel), recursive=True)
+            except FileNotFoundError:
+                pass
+
+    def list_json(self, rel: str) -> list[str]:
+        """Names of the *.json files directly under `rel` (no temp files)."""
+        try:
+            if self.local:
+                names = os.listdir(self._p(rel))
+            else:
+                names = [p.rsplit("/", 1)[-1] for p in self.fs.ls(self._p(rel), detail=False)]
+        except (FileNotFoundError, NotADirectoryError):
+            return []
+        return sorted(n for n in names if n.endswith(".json") and not n.startswith("."))
+
+
+def _json_default(o: Any) -> Any:
+    if isinstance(o, (np.integer,)):
+        return int(o)
+    if isinstance(o, (np.floating,)):
+        return float(o)
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    if isinstance(o, (set, tuple)):
+        return list(o)
+    return str(o)
+
+
+def check_writable(location: str) -> None:
+    """Fail early, naming the path, when the output location cannot be written."""
+    if _is_url(location):
+        return  # remote stores are checked when the root group is opened
+    p = Path(location[7:] if location.startswith("file://") else location)
+    probe_dir = p
+    while not probe_dir.exists():
+        probe_dir = probe_dir.parent
+    if not probe_dir.is_dir():
+        raise StoreError(f"output location {p}: {probe_dir} is not a directory")
+    try:
+        probe_dir.mkdir(parents=True, exist_ok=True)
+        tmp = probe_dir / f".v360-write-test-{uuid.uuid4().hex}"
+        with open(tmp, "wb") as f:
+            f.write(b"x" * 4096)
+            f.flush()
+            os.fsync(f.fileno())
+        tmp.unlink()
+    except OSError as e:
+        raise StoreError(f"output location {p}: cannot write there ({e.strerror or e})") from None
+
+
+class Store:
+    """Open (or create) the v360 zarr store at `location` (a local path or an fsspec URL)."""
+
+    def __init__(self, location: str, create: bool = True):
+        self.location = str(location)
+        self.files = _Files(self.location)
+        try:
+            mode = "a" if create else "r+"
+            self.root = zarr.open_group(self.location, mode=mode, zarr_format=3)
+        except FileNotFoundError:
+            raise StoreError(f"store {self.location}: does not exist (run v360-build first)") from None
+        except Exception as e:  # zarr raises several types for foreign/corrupt stores
+            raise StoreError(f"store {self.location}: cannot be opened as a zarr v3 group ({e})") from None
+        schema = self.root.attrs.get("v360_schema")
+        if schema is None:
+            import warnings
+
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")
+                foreign = any(True for _ in self.root.members(max_depth=0))
+            if foreign:
+                raise StoreError(f"store {self.location}: is a zarr group but not a v360 store "
+                                 "(no v360_schema attribute); choose another --out")
+            if not create:
+                raise StoreError(f"store {self.location}: is empty (run v360-build first)")
+            self.root.attrs.update({"v360_schema": SCHEMA_VERSION, "created_by": "v360"})
+        elif schema != SCHEMA_VERSION:
+            raise StoreError(f"store {self.location}: written with v360 schema {schema}, this v360 reads "
+                             f"schema {SCHEMA_VERSION}; use a new --out or the matching v360 version")
+
+    # ---- building groups and arrays -------------------------------------------------------
+    @staticmethod
+    def group_path(source: str, building_id: str) -> str:
+        return f"{source}/{building_id}"
+
+    def building_group(self, source: str, building_id: str):
+        return self.root[self.group_path(source, building_id)]
+
+    def has_building(self, source: str, building_id: str) -> bool:
+        try:
+            self.building_group(source, building_id)
+            return True
+        except KeyError:
+            return False
+
+    def ensure_building(self, source: str, building_id: str, attrs: dict) -> Any:
+        path = self.group_path(source, building_id)
+        try:
+            g = self.root[path]
+        except KeyError:
+            g = self.root.require_group(path)
+        old = dict(g.attrs)
+        if {k: old.get(k) for k in attrs} != json.loads(json.dumps(attrs, default=_json_default)):
+            g.attrs.update(json.loads(json.dumps(attrs, default=_json_default)))
+        return g
+
+    def ensure_array(self, source: str, building_id: str, spec: ArraySpec, n_views: int, dims: dict,
+                     views_per_shard: int) -> bool:
+        """Create the array if missing or of another shape/dtype/sharding. Returns True if (re)created."""
+        g = self.building_group(source, building_id)
+        shape = spec.shape(n_views, dims)
+        lead = 2 if spec.per_camera else 1
+        chunks = (1,) * lead + shape[lead:]
+        shards = (min(views_per_shard, n_views),) + shape[1:lead] + shape[lead:]
+        try:
+            a = g[spec.name]
+            if (a.shape == shape and a.dtype == np.dtype(spec.dtype) and tuple(a.chunks) == chunks
+                    and tuple(a.shards or ()) == shards):
+                return False
+        except KeyError:
+            pass
+        g.create_array(spec.name, shape=shape, dtype=spec.dtype, chunks=chunks, shards=shards,
+                       fill_value=spec.fill, overwrite=True,
+                       dimension_names=(("view", "camera") if spec.per_camera else ("view",))
+                       + tuple(str(t) if isinstance(t, str) else f"c{i}" for i, t in enumerate(spec.tail)),
+                       attributes={"doc": spec.doc})
+        return True
+
+    def array(self, source: str, building_id: str, name: str):
+        try:
+            return self.building_group(source, building_id)[name]
+        except KeyError:
+            raise StoreError(f"store {self.location}: {source}/{building_id} has no array {name!r}") from None
+
+    def read_region(self, source: str, building_id: str, name: str, views: range) -> np.ndarray:
+        return self.array(source, building_id, name)[views.start:views.stop]
+
+    def write_region(self, source: str, building_id: str, name: str, views: range, data: np.ndarray) -> None:
+        a = self.array(source, building_id, name)
+        expect = (len(views),) + tuple(a.shape[1:])
+        if tuple(data.shape) != expect:
+            raise ValueError(f"{source}/{building_id}/{name}: wrote shape {tuple(data.shape)}, "
+                             f"the shard region is {expect}")
+        a[views.start:views.stop] = np.ascontiguousarray(data, dtype=a.dtype)
+
+    # ---- markers ----------------------------------------------------------------------------
+    @staticmethod
+    def marker_rel(stage: str, source: str | None, building_id: str | None, shard: int | None) -> str:
+        if source is None:
+            return f"{STATE_DIR}/markers/_dataset/{stage}.json"
+        return f"{STATE_DIR}/markers/{source}/{building_id}/{stage}/shard-{shard:05d}.json"
+
+    def read_marker(self, stage, source, building_id, shard) -> dict | None:
+        return self.files.read_json(self.marker_rel(stage, source, building_id, shard))
+
+    def write_marker(self, stage, source, building_id, shard, marker: dict) -> None:
+        self.files.write_json(self.marker_rel(stage, source, building_id, shard), marker)
+
+    def delete_marker(self, stage, source, building_id, shard) -> None:
+        self.files.delete(self.marker_rel(stage, source, building_id, shard))
+
+    def failure_rel(self, stage, source, building_id, shard) -> str:
+        return self.marker_rel(stage, source, building_id, shard)[: -len(".json")] + ".failed.json"
+
+    def read_failure(self, stage, source, building_id, shard) -> dict | None:
+        return self.files.read_json(self.failure_rel(stage, source, building_id, shard))
+
+    def write_failure(self, stage, source, building_id, shard, record: dict) -> None:
+        self.files.write_json(self.failure_rel(stage, source, building_id, shard), record)
+
+    def clear_failure(self, stage, source, building_id, shard) -> None:
+        self.files.delete(self.failure_rel(stage, source, building_id, shard))
+
+    def delete_stage_markers(self, stage: str, source: str, building_id: str) -> None:
+        self.files.delete_tree(f"{STATE_DIR}/markers/{source}/{building_id}/{stage}")
+
+    def stage_markers(self, stage: str, source: str, building_id: str) -> list[dict]:
+        """All completion markers (not failures) of one stage of one building."""
+        rel = f"{STATE_DIR}/markers/{source}/{building_id}/{stage}"
+        out = []
+        for name in self.files.list_json(rel):
+            if name.endswith(".failed.json"):
+                continue
+            m = self.files.read_json(f"{rel}/{name}")
+            if m is not None:
+                out.append(m)
+        return out
+
+    def buildings(self) -> list[tuple[str, str]]:
+        """(source, building_id) of every building group in the store."""
+        import warnings
+
+        out = []
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")  # zarr notes our _v360 state folder is not a zarr node
+            for source, g in self.root.groups():
+                for bid, _ in g.groups():
+                    out.append((source, bid))
+        return sorted(out)

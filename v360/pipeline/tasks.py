@@ -1,0 +1,216 @@
+"""Task specs and their execution on a worker (any process that can open the store).
+
+A task = one stage applied to one shard of one building (or, for dataset-scope stages, to the
+whole store). Execution: delete the old marker, run the stage wrapper, then write the marker
+last and atomically. Nothing about run state is kept outside the store.
+"""
+from __future__ import annotations
+
+import os
+import platform
+import socket
+import time
+import traceback
+import uuid
+from dataclasses import dataclass, field
+from functools import lru_cache
+from typing import Any
+
+import numpy as np
+
+from .registry import load_registry
+from .stage import Params
+from .store import Store
+
+
+@dataclass(frozen=True)
+class TaskSpec:
+    """Everything a worker needs to run one task (picklable, small)."""
+
+    stage: str
+    source: str | None
+    building_id: str | None
+    shard: int | None
+    view_start: int
+    view_stop: int
+    key: str
+    upstream: tuple  # ((task_id, key), ...)
+    store: str
+    registry: str
+    params: dict  # stage name -> resolved param dict (every stage; wrappers may read others')
+    dims: dict
+    data_root: str | None = None
+    report_dir: str | None = None
+    buildings: tuple = ()  # dataset-scope: ((source, building_id), ...)
+
+    @property
+    def task_id(self) -> str:
+        return task_id(self.stage, self.source, self.building_id, self.shard)
+
+
+def task_id(stage: str, source: str | None, building_id: str | None, shard: int | None) -> str:
+    if source is None:
+        return stage
+    return f"{stage}/{source}/{building_id}/shard-{shard}"
+
+
+def parse_task_id(tid: str) -> tuple[str, str | None, str | None, int | None]:
+    parts = tid.split("/")
+    if len(parts) == 1:
+        return parts[0], None, None, None
+    stage, source = parts[0], parts[1]
+    shard = int(parts[-1].removeprefix("shard-"))
+    return stage, source, "/".join(parts[2:-1]), shard
+
+
+@lru_cache(maxsize=8)
+def _registry(ref: str):
+    return load_registry(ref)
+
+
+@lru_cache(maxsize=64)
+def _store(location: str) -> Store:
+    return Store(location, create=False)
+
+
+def software_versions() -> dict:
+    import dask
+    import zarr
+
+    import v360
+
+    return {"v360": v360.__version__, "python": platform.python_version(), "numpy": np.__version__,
+            "zarr": zarr.__version__, "dask": dask.__version__}
+
+
+class ShardContext:
+    """TaskContext implementation for one shard of one building (see stage.TaskContext)."""
+
+    def __init__(self, spec: TaskSpec, store: Store, params: Params, all_params: dict):
+        self.spec = spec
+        self.store = store
+        self.source = spec.source
+        self.building_id = spec.building_id
+        self.views = range(spec.view_start, spec.view_stop)
+        self.shard = spec.shard
+        self.params = params
+        self.all_params = all_params
+        self.dims = dict(spec.dims)
+        self.data_root = spec.data_root
+        self.warnings: list[dict] = []
+        self.facts: dict = {}
+        self._attrs: dict | None = None
+
+    def building_attrs(self) -> dict:
+        if self._attrs is None:
+            self._attrs = dict(self.store.building_group(self.source, self.building_id).attrs)
+        return self._attrs
+
+    @property
+    def scan_names(self) -> list[str]:
+        return list(self.building_attrs()["scan_names"])
+
+    @property
+    def scan_xyz(self) -> np.ndarray:
+        return np.asarray(self.building_attrs()["scan_xyz"], dtype=np.float64).reshape(-1, 3)
+
+    @property
+    def rig(self) -> np.ndarray:
+        return np.asarray(self.building_attrs()["rig_offsets"], dtype=np.float64)
+
+    def read(self, name: str) -> np.ndarray:
+        return self.store.read_region(self.source, self.building_id, name, self.views)
+
+    def write(self, name: str, data: np.ndarray) -> None:
+        stage = _registry(self.spec.registry).get(self.spec.stage)
+        if name not in {a.name for a in stage.outputs}:
+            raise ValueError(f"stage {stage.name!r} wrote {name!r}, which is not one of its declared outputs")
+        self.store.write_region(self.source, self.building_id, name, self.views, data)
+
+    def warn(self, message: str, view: int | None = None, camera: int | None = None) -> None:
+        self.warnings.append({"message": str(message), "view": view, "camera": camera})
+
+    def record(self, key: str, value: Any) -> None:
+        """Keep a JSON-able fact in the completion marker (e.g. the Blender version used)."""
+        self.facts[key] = value
+
+    def load_building(self):
+        from v360.sources import load_building
+
+        return load_building(self.source, self.building_id, self.data_root)
+
+
+class DatasetContext:
+    """Context of a dataset-scope task (the report): the whole store, read-only for arrays."""
+
+    def __init__(self, spec: TaskSpec, store: Store, params: Params, all_params: dict, registry):
+        self.spec = spec
+        self.store = store
+        self.params = params
+        self.all_params = all_params
+        self.registry = registry
+        self.buildings = [tuple(b) for b in spec.buildings]
+        self.report_dir = spec.report_dir
+        self.dims = dict(spec.dims)
+        self.warnings: list[dict] = []
+        self.facts: dict = {}
+
+    def warn(self, message: str, view: int | None = None, camera: int | None = None) -> None:
+        self.warnings.append({"message": str(message), "view": view, "camera": camera})
+
+    def record(self, key: str, value: Any) -> None:
+        self.facts[key] = value
+
+
+def execute_task(spec: TaskSpec, *_upstream_results: Any) -> dict:
+    """Run one task on this process. Returns a small summary; raises on failure (after recording it).
+
+    Extra positional arguments are the upstream tasks' results (they only order the dask graph).
+    """
+    registry = _registry(spec.registry)
+    stage = registry.get(spec.stage)
+    all_params = {name: registry.get(name).params(**vals) for name, vals in spec.params.items()
+                  if name in registry.by_name}
+    params = all_params[spec.stage]
+    store = _store(spec.store)
+    loc = (spec.stage, spec.source, spec.building_id, spec.shard)
+
+    inputs = {}
+    for up_id, up_key in spec.upstream:
+        m = store.read_marker(*parse_task_id(up_id))
+        ok = m is not None and m.get("key") == up_key
+        if not ok and spec.source is not None:
+            raise RuntimeError(f"{spec.task_id}: upstream task {up_id} is not done with the expected key")
+        # Dataset-scope tasks (the report) also run over partial results and say what is missing.
+        inputs[up_id] = {"key": up_key if ok else None, "output_id": m.get("output_id") if ok else None}
+
+    # A marker must never vouch for a region this task is about to overwrite.
+    store.delete_marker(*loc)
+    started = time.time()
+    if spec.source is None:
+        ctx: Any = DatasetContext(spec, store, params, all_params, registry)
+    else:
+        ctx = ShardContext(spec, store, params, all_params)
+    try:
+        stage.run(ctx)
+    except BaseException as e:
+        record = {"key": spec.key, "task": spec.task_id, "error": f"{type(e).__name__}: {e}",
+                  "traceback": traceback.format_exc()[-4000:], "time": time.time(), "host": socket.gethostname()}
+        try:
+            store.write_failure(*loc, record)
+        except Exception:  # noqa: BLE001 - never mask the task's own error
+            pass
+        raise
+    finished = time.time()
+    marker = {
+        "key": spec.key, "task": spec.task_id, "stage": stage.name, "version": stage.version,
+        "params": params.resolved(), "significant": params.significant(),
+        "identity": {"source": spec.source, "building_id": spec.building_id, "shard": spec.shard,
+                     "views": [spec.view_start, spec.view_stop]},
+        "inputs": inputs, "output_id": uuid.uuid4().hex, "warnings": ctx.warnings, "facts": ctx.facts,
+        "started": started, "finished": finished, "seconds": finished - started,
+        "host": socket.gethostname(), "pid": os.getpid(), "versions": software_versions(),
+    }
+    store.write_marker(*loc, marker)  # last, atomically: from here the task counts as done
+    store.clear_failure(*loc)
+    return {"task": spec.task_id, "seconds": finished - started, "warnings": len(ctx.warnings)}
