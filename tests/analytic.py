@@ -168,7 +168,7 @@ def _ranks(labels: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
 
 
 def render(scene: Scene, cam: np.ndarray, height: int = 256, ss: int = 4, ranks: int = 6,
-           rows_per_chunk: int = 32) -> dict[str, np.ndarray]:
+           chunk: int = 16384) -> dict[str, np.ndarray]:
     """Render one equirectangular view (camera at `cam`, world frame, not rotated).
 
     Returns depth float32 (H, W) (0 = miss), normal float32 (H, W, 3) (0 = miss), label int32
@@ -184,22 +184,33 @@ def render(scene: Scene, cam: np.ndarray, height: int = 256, ss: int = 4, ranks:
         "normal": normal.reshape(h, w, 3).astype(np.float32),
         "label": np.where(label == MISS, -1, label).reshape(h, w).astype(np.int32),
     }
+    # Sub-rays only where a label edge is near (2 px); elsewhere the pixel is one label, fully covered.
+    lab_c = label.reshape(h, w)
+    edge = np.zeros((h, w), bool)
+    for dv in (-1, 0, 1):
+        for du in (-1, 0, 1):
+            nb = np.roll(lab_c, du, axis=1)
+            nb = np.roll(nb, dv, axis=0)
+            edge |= nb != lab_c
+    grow = edge.copy()
+    for dv in (-1, 0, 1):
+        for du in (-1, 0, 1):
+            grow |= np.roll(np.roll(edge, du, axis=1), dv, axis=0)
     ml = np.full((h, w, ranks), -1, np.int32)
     mc = np.zeros((h, w, ranks), np.float32)
+    whole = lab_c != MISS
+    ml[..., 0] = np.where(whole, lab_c, -1)
+    mc[..., 0] = whole.astype(np.float32)
+    vv, uu = np.nonzero(grow)
     offs = (np.arange(ss) + 0.5) / ss
-    u = np.arange(w)[:, None] + offs[None, :]  # (W, ss) continuous column coordinate
-    lon = 2.0 * np.pi * (u / w - 0.5)
-    for r0 in range(0, h, rows_per_chunk):
-        rows = np.arange(r0, min(h, r0 + rows_per_chunk))
-        y = rows[:, None] + offs[None, :]  # (R, ss)
-        lat = np.pi * (0.5 - y / h)
-        # (R, W, ss_y, ss_x)
-        d = lon_lat_to_direction(lon[None, :, None, :], lat[:, None, :, None]).reshape(-1, 3)
+    for i0 in range(0, vv.size, chunk):
+        v, u = vv[i0:i0 + chunk], uu[i0:i0 + chunk]
+        x = u[:, None, None] + offs[None, None, :]  # (n, ss_y, ss_x)
+        y = v[:, None, None] + offs[None, :, None]
+        d = lon_lat_to_direction(2.0 * np.pi * (x / w - 0.5), np.pi * (0.5 - y / h)).reshape(-1, 3)
         _, _, lab = _shade(scene, o, d)
-        lab = lab.reshape(len(rows) * w, ss * ss)
-        l, c = _ranks(lab, ranks)
-        ml[rows] = l.reshape(len(rows), w, ranks)
-        mc[rows] = c.reshape(len(rows), w, ranks)
+        l, c = _ranks(lab.reshape(v.size, ss * ss), ranks)
+        ml[v, u], mc[v, u] = l, c
     out["matte_label"] = ml
     out["matte_coverage"] = mc
     return out
@@ -264,3 +275,65 @@ def l_room() -> tuple[Scene, np.ndarray]:
         solids=(Box((3.8, 1.1, 0.0), (4.2, 1.5, 2.6), MP3D["column"], structural=True),),
     )
     return scene, np.array([1.8, 2.2, 1.45])
+
+
+# ----------------------------------------------------------------------------- stage harness
+def render_rig(scene: Scene, scan_xyz, baseline: float = 0.26, height: int = 256, ss: int = 4,
+               ranks: int = 6) -> dict[str, np.ndarray]:
+    """Render the 4 rig cameras of one scan position as the render stage would store them:
+    depth (1, 4, H, W), normal (1, 4, H, W, 3), matte_label / matte_coverage (1, 4, H, W, K),
+    plus `label` (1, 4, H, W) (pixel-centre source labels, for checks)."""
+    views = [render(scene, cam, height, ss, ranks) for cam in rig_cameras(scan_xyz, baseline)]
+    return {k: np.stack([v[k] for v in views])[None] for k in views[0]}
+
+
+class StoreContext:
+    """In-memory TaskContext for stage wrappers: one shard holding every view of `arrays`.
+
+    arrays: dict name -> array with leading (views, 4) axes, shared between stages (outputs are
+    written into it, after checking dtype and shape against the stage's ArraySpecs).
+    """
+
+    def __init__(self, stage, arrays: dict, params=None, label_space: str = "mp3d_category"):
+        self.stage = stage
+        self.arrays = arrays
+        self.params = params if params is not None else stage.params()
+        self.all_params = {stage.name: self.params}
+        first = arrays["depth"]
+        self.views = range(first.shape[0])
+        self.dims = {"H": first.shape[2], "W": first.shape[3], "K": arrays["matte_label"].shape[-1]}
+        self.source, self.building_id = "analytic", "test"
+        self.label_space = label_space
+        self.warnings: list[tuple[str, int | None, int | None]] = []
+
+    def read(self, name: str) -> np.ndarray:
+        return self.arrays[name]
+
+    def write(self, name: str, data: np.ndarray) -> None:
+        spec = {s.name: s for s in self.stage.outputs}[name]
+        expect = spec.shape(len(self.views), self.dims)
+        assert data.shape == expect, f"{name}: shape {data.shape} != {expect}"
+        assert data.dtype == np.dtype(spec.dtype), f"{name}: dtype {data.dtype} != {spec.dtype}"
+        self.arrays[name] = data
+
+    def warn(self, message: str, view: int | None = None, camera: int | None = None) -> None:
+        self.warnings.append((message, view, camera))
+
+    def building_attrs(self) -> dict:
+        return {"label_space": self.label_space}
+
+    def load_building(self):
+        raise NotImplementedError
+
+
+def run_layout_stages(arrays: dict, label_space: str = "mp3d_category", params: dict | None = None) -> list:
+    """Run matte_labels ... validity on render-like `arrays` (in place). Returns the warnings."""
+    from v360.stages import bottom_boundary, crf, edge_scan, label_remap, matte_labels, validity
+
+    params = params or {}
+    warnings = []
+    for mod in (matte_labels, label_remap, crf, edge_scan, bottom_boundary, validity):
+        ctx = StoreContext(mod.STAGE, arrays, params.get(mod.STAGE.name), label_space)
+        mod.STAGE.run(ctx)
+        warnings += [(mod.STAGE.name, *w) for w in ctx.warnings]
+    return warnings

@@ -122,25 +122,74 @@ def _ints(blob: bytes) -> np.ndarray:
         return np.fromstring(blob, dtype=np.int64, sep=" ")
 
 
-def _parse_values(path: Path, lines: list[bytes], prefix_len: int, keep: int, allowed: tuple[int, ...],
-                  what: str, first_line: np.ndarray) -> np.ndarray:
-    """Parse `v`/`vt` lines into float64 (n, keep), using the first `keep` values of each line."""
-    n = len(lines)
+class _Lines:
+    """Line index of a normalised OBJ byte string without making one Python object per line."""
+
+    def __init__(self, data: bytes):
+        self.data = data
+        arr = np.frombuffer(data, dtype=np.uint8)
+        nl = np.flatnonzero(arr == 10)
+        self.starts = np.r_[0, nl + 1]
+        self.ends = np.r_[nl, len(data)]
+        pad = np.concatenate([arr, np.zeros(2, dtype=np.uint8)])
+        self.c0 = pad[self.starts]
+        self.c1 = pad[self.starts + 1]
+
+    def select(self, c0: bytes, c1: bytes | None) -> np.ndarray:
+        """Indices (int64) of lines whose first two bytes are c0 c1 (c1=None: any second byte)."""
+        m = self.c0 == ord(c0)
+        if c1 is not None:
+            m &= self.c1 == ord(c1)
+        return np.flatnonzero(m)
+
+    def line(self, i: int) -> bytes:
+        return self.data[int(self.starts[i]):int(self.ends[i])]
+
+    def gather(self, idx: np.ndarray) -> bytes:
+        """The lines `idx` (sorted) joined by newlines; consecutive lines are copied as one slice."""
+        if len(idx) == 0:
+            return b""
+        brk = np.flatnonzero(np.diff(idx) != 1)
+        first = idx[np.r_[0, brk + 1]]
+        last = idx[np.r_[brk, len(idx) - 1]]
+        d, st, en = self.data, self.starts, self.ends
+        return b"\n".join(d[int(st[a]):int(en[b])] for a, b in zip(first.tolist(), last.tolist()))
+
+
+def _tokens_per_line(blob: bytes) -> np.ndarray:
+    """Whitespace-separated token count of each newline-separated line of `blob`, int64 (lines,)."""
+    b = np.frombuffer(blob, dtype=np.uint8)
+    is_nl = b == 10
+    is_sep = is_nl | (b == 32)
+    tok_start = ~is_sep
+    tok_start[1:] &= is_sep[:-1]
+    bounds = np.r_[0, np.flatnonzero(is_nl) + 1, len(b)]  # line i = bytes [bounds[i], bounds[i+1])
+    return np.diff(np.searchsorted(np.flatnonzero(tok_start), bounds))
+
+
+def _parse_values(path: Path, blob: bytes, n: int, strip: bytes, keep: int, allowed: tuple[int, ...],
+                  what: str, line_no: np.ndarray) -> np.ndarray:
+    """Parse n `v`/`vt` lines (joined in `blob`) into float64 (n, keep): the first `keep` values per line.
+
+    strip: the statement letters to delete before number parsing (they never occur in numbers)."""
     if n == 0:
         return np.zeros((0, keep))
-    vals = _floats(b" ".join(ln[prefix_len:] for ln in lines))
-    for k in allowed:
-        if vals.size == n * k:
-            return vals.reshape(n, k)[:, :keep]
+    vals = _floats(blob.translate(None, strip))
+    if vals.size == n * allowed[0]:
+        return vals.reshape(n, allowed[0])[:, :keep]
+    counts = _tokens_per_line(blob) - 1  # minus the statement token
+    k = int(counts[0]) if len(counts) == n else -1
+    if k in allowed and vals.size == n * k and (counts == k).all():
+        return vals.reshape(n, k)[:, :keep]
     out = np.empty((n, keep))
-    for i, ln in enumerate(lines):  # slow path: mixed counts
-        tok = ln[prefix_len:].split()
+    for i, ln in enumerate(blob.split(b"\n")):  # slow path: mixed value counts
+        tok = ln.split()[1:]
         if len(tok) < keep:
-            raise _err(path, f"line {int(first_line[i]) + 1}: {what} needs {keep} values, got {len(tok)}")
+            raise _err(path, f"line {int(line_no[i]) + 1}: {what} needs {keep} values, got {len(tok)}")
         try:
             out[i] = [float(t) for t in tok[:keep]]
         except ValueError:
-            raise _err(path, f"line {int(first_line[i]) + 1}: malformed {what} {ln.decode(errors='replace')!r}") \
+            raise _err(path, f"line {int(line_no[i]) + 1}: malformed {what} {ln.decode(errors='replace')!r}") \
                 from None
     return out
 
@@ -150,7 +199,7 @@ def _parse_faces_slow(path: Path, lines: list[bytes], line_no: np.ndarray):
     vi: list[int] = []
     ti: list[int] = []
     for i, ln in enumerate(lines):
-        tok = ln[1:].split()
+        tok = ln.split()[1:]
         counts[i] = len(tok)
         for t in tok:
             parts = t.split(b"/")
@@ -163,36 +212,30 @@ def _parse_faces_slow(path: Path, lines: list[bytes], line_no: np.ndarray):
     return counts, np.asarray(vi, dtype=np.int64), np.asarray(ti, dtype=np.int64)
 
 
-def _parse_faces(path: Path, lines: list[bytes], line_no: np.ndarray):
-    """Returns (corner count per polygon (P,), vertex index per corner (C,), uv index per corner (C,)).
-
-    Indices are as written (1-based, negative = relative, 0 = absent uv)."""
-    n = len(lines)
-    blob = b"\n".join(lines)
+def _parse_faces(path: Path, blob: bytes, n: int, line_no: np.ndarray):
+    """Parse n `f` lines joined in `blob`. Returns (corner count per polygon (P,), vertex index per
+    corner (C,), uv index per corner (C,)), indices as written (1-based, negative = relative, 0 = no uv)."""
     b = np.frombuffer(blob, dtype=np.uint8)
-    is_nl = b == 10
-    is_sep = is_nl | (b == 32)
-    tok_start = ~is_sep
-    tok_start[1:] &= is_sep[:-1]
-    line_of = np.cumsum(is_nl)
-    counts = np.bincount(line_of[tok_start], minlength=n) - 1  # minus the leading "f" token
-    slashes = np.bincount(line_of[b == 47], minlength=n)
-    k = int(slashes[0] // max(counts[0], 1)) if n else 0
-    if k in (0, 1, 2) and np.array_equal(slashes, counts * k):
-        fast = blob.replace(b"f", b" ")
-        if k == 2:
-            fast = fast.replace(b"//", b"/0/")
-        nums = _ints(fast.replace(b"/", b" "))
-        per = k + 1
-        if nums.size == counts.sum() * per:
-            nums = nums.reshape(-1, per)
-            vi = nums[:, 0]
-            ti = nums[:, 1] if per > 1 else np.zeros(len(nums), dtype=np.int64)
-            return counts, vi, ti
-    return _parse_faces_slow(path, lines, line_no)
+    bounds = np.r_[0, np.flatnonzero(b == 10) + 1, len(b)]  # line i = bytes [bounds[i], bounds[i+1])
+    counts = _tokens_per_line(blob) - 1  # minus the leading "f" token
+    slashes = np.diff(np.searchsorted(np.flatnonzero(b == 47), bounds))
+    if len(counts) == n and n:
+        k = int(slashes[0] // max(int(counts[0]), 1))
+        if k in (0, 1, 2) and np.array_equal(slashes, counts * k):
+            fast = blob.translate(None, b"f")
+            if k == 2:
+                fast = fast.replace(b"//", b"/0/")
+            nums = _ints(fast.replace(b"/", b" "))
+            per = k + 1
+            if nums.size == int(counts.sum()) * per:
+                nums = nums.reshape(-1, per)
+                vi = nums[:, 0]
+                ti = nums[:, 1] if per > 1 else np.zeros(len(nums), dtype=np.int64)
+                return counts, vi, ti
+    return _parse_faces_slow(path, blob.split(b"\n"), line_no)
 
 
-def _resolve(path: Path, idx: np.ndarray, defined_before: np.ndarray, total: int, what: str,
+def _resolve(path: Path, idx: np.ndarray, defined_before, total: int, what: str,
              corner_line: np.ndarray, allow_absent: bool) -> np.ndarray:
     """1-based / negative OBJ indices -> 0-based; absent (0) -> -1 when allowed."""
     out = np.where(idx > 0, idx - 1, defined_before + idx)
@@ -205,7 +248,7 @@ def _resolve(path: Path, idx: np.ndarray, defined_before: np.ndarray, total: int
     if bad.any():
         i = int(np.flatnonzero(bad)[0])
         raise _err(path, f"line {int(corner_line[i]) + 1}: face {what} index {int(idx[i])} out of range "
-                         f"({total} {what}s in the file)")
+                         f"({total} {what}s defined before it)")
     return out
 
 
@@ -220,43 +263,35 @@ def read_obj(path: os.PathLike | str, *, up: str = "z") -> ObjMesh:
         raise ValueError(f"up must be 'z' or 'y', got {up!r}")
     path = Path(path)
     data = _normalise(_read_bytes(path))
-    lines = data.split(b"\n")
-    if re.search(rb"(^|\n) +\S", data):
-        lines = [ln.lstrip() for ln in lines]
-    keys = np.array([ln[:2] for ln in lines], dtype="S2")
-    v_idx = np.flatnonzero(keys == b"v ")
-    vt_idx = np.flatnonzero(keys == b"vt")
-    f_idx = np.flatnonzero(keys == b"f ")
-    um_idx = np.flatnonzero(keys == b"us")
-    ml_idx = np.flatnonzero(keys == b"mt")
+    if data.startswith(b" ") or b"\n " in data:  # indented lines: strip them (rare, slower)
+        data = b"\n".join(ln.lstrip() for ln in data.split(b"\n"))
+    L = _Lines(data)
+    v_idx = L.select(b"v", b" ")
+    vt_idx = L.select(b"v", b"t")
+    f_idx = L.select(b"f", b" ")
+    um_idx = L.select(b"u", None)
+    ml_idx = L.select(b"m", None)
 
-    v_lines = [lines[i] for i in v_idx.tolist()]
-    verts = _parse_values(path, v_lines, 1, 3, (3, 4, 6, 7), "vertex", v_idx)
-    del v_lines
+    verts = _parse_values(path, L.gather(v_idx), len(v_idx), b"v", 3, (3, 4, 6, 7), "vertex", v_idx)
     if len(verts) and not np.isfinite(verts).all():
         bad = np.flatnonzero(~np.isfinite(verts).all(axis=1))
         raise _err(path, f"non-finite vertex coordinates: {bad.size} of {len(verts)} vertices "
                          f"(first at line {int(v_idx[bad[0]]) + 1})")
-    vt_lines = [lines[i] for i in vt_idx.tolist() if lines[i].startswith(b"vt ")]
-    vt_idx = np.asarray([i for i in vt_idx.tolist() if lines[i].startswith(b"vt ")], dtype=np.int64)
-    uv = _parse_values(path, vt_lines, 2, 2, (2, 3), "texture coordinate", vt_idx).astype(np.float32)
-    del vt_lines
-
-    f_lines = [lines[i] for i in f_idx.tolist()]
-    if not f_lines:
+    uv = _parse_values(path, L.gather(vt_idx), len(vt_idx), b"vt", 2, (2, 3), "texture coordinate",
+                       vt_idx).astype(np.float32)
+    if len(f_idx) == 0:
         raise _err(path, "no faces (no 'f' lines)")
-    counts, vi, ti = _parse_faces(path, f_lines, f_idx)
-    del f_lines
+    counts, vi, ti = _parse_faces(path, L.gather(f_idx), len(f_idx), f_idx)
     if (counts < 3).any():
         i = int(np.flatnonzero(counts < 3)[0])
         raise _err(path, f"line {int(f_idx[i]) + 1}: face with {int(counts[i])} vertices (need >= 3)")
     corner_poly = np.repeat(np.arange(len(counts)), counts)
     corner_line = f_idx[corner_poly]
-    v_before = np.searchsorted(v_idx, corner_line)
-    vi = _resolve(path, vi, v_before, len(verts), "vertex", corner_line, allow_absent=False)
+    before = np.searchsorted(v_idx, corner_line) if (vi < 0).any() else 0
+    vi = _resolve(path, vi, before, len(verts), "vertex", corner_line, allow_absent=False)
     if uv.shape[0] or (ti != 0).any():
-        t_before = np.searchsorted(vt_idx, corner_line)
-        ti = _resolve(path, ti, t_before, len(uv), "texture coordinate", corner_line, allow_absent=True)
+        before = np.searchsorted(vt_idx, corner_line) if (ti < 0).any() else 0
+        ti = _resolve(path, ti, before, len(uv), "texture coordinate", corner_line, allow_absent=True)
     else:
         ti = np.full(len(ti), -1, dtype=np.int64)
 
@@ -277,8 +312,8 @@ def read_obj(path: os.PathLike | str, *, up: str = "z") -> ObjMesh:
     n_use = 0
     use_lines = []
     for i in um_idx.tolist():
-        ln = lines[i]
-        if not ln.startswith(b"usemtl"):
+        ln = L.line(i)
+        if not ln.startswith(b"usemtl "):
             continue
         parts = ln.split(None, 1)
         name = parts[1].strip().decode("utf-8", errors="replace") if len(parts) > 1 else ""
@@ -295,8 +330,8 @@ def read_obj(path: os.PathLike | str, *, up: str = "z") -> ObjMesh:
         poly_mat[use_pos >= 0] = use_mat[use_pos[use_pos >= 0]]
     mtllibs = []
     for i in ml_idx.tolist():
-        ln = lines[i]
-        if ln.startswith(b"mtllib"):
+        ln = L.line(i)
+        if ln.startswith(b"mtllib "):
             parts = ln.split(None, 1)
             if len(parts) > 1:
                 mtllibs.append(parts[1].strip().decode("utf-8", errors="replace"))
@@ -369,7 +404,7 @@ def read_mtl(path: os.PathLike | str) -> dict[str, MtlMaterial]:
         elif key == "map_Kd":
             name = _map_filename(rest.split()).replace("\\", "/")
             if name:
-                cur.map_kd = str((path.parent / name).resolve()) if not os.path.isabs(name) else name
+                cur.map_kd = os.path.normpath(os.path.join(os.path.abspath(path.parent), name))
         else:
             cur.extra[key] = rest
     return mats

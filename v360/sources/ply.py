@@ -150,12 +150,16 @@ def _check_props(path: Path, element: str, props: list[tuple], required: dict[st
         if name not in seen:
             raise _err(path, f"bad PLY header: element {element!r} lacks required property {name!r}")
         if seen[name] != dt:
-            raise _err(path, f"bad PLY header: property {element}.{name} has type {seen[name]}, expected "
+            raise _err(path, f"bad PLY header: property {element}.{name} has type {_type_name(seen[name])}, expected "
                              f"{_type_name(dt)}")
 
 
+_TYPE_NAMES = {"<i1": "char", "<u1": "uchar", "<i2": "short", "<u2": "ushort", "<i4": "int", "<u4": "uint",
+               "<f4": "float", "<f8": "double"}
+
+
 def _type_name(dt: str) -> str:
-    return {"<f4": "float", "<u1": "uchar", "<i4": "int"}.get(dt, dt)
+    return _TYPE_NAMES.get(dt, dt)
 
 
 def read_house_ply(path: os.PathLike | str) -> PlyMesh:

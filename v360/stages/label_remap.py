@@ -14,7 +14,7 @@ Label tables (all TSV with a header row, in the `v360.manifests` package, loaded
   of most rows of its mpcat40 class (39 objects). Any other empty nyu40id is an error.
 - `nyu40_classes.tsv`: NYU40 ids 0-40 and names.
 - `s2d3d_classes_map.tsv` (ours): Stanford2D3D class id (0 <UNK>, 1 ceiling ... 13 clutter, the
-  source adapter's ids) -> structural class name and NYU40 id.
+  source adapter's ids, checked against its `s2d3d_classes.tsv`) -> structural class and NYU40 id.
 
 Source label -1 (unlabelled faces, `v360.sources.building.UNLABELLED`) is void (0) in both
 outputs. A source label the tables do not know also becomes 0 and is counted (the wrapper warns).
@@ -274,6 +274,10 @@ def build_mp3d_tables(texts: dict[str, str]) -> tuple[np.ndarray, np.ndarray, np
 def build_s2d3d_tables(texts: dict[str, str]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Stanford2D3D LUTs (see build_mp3d_tables), indexed by class id + 1."""
     nyu = _names(texts["nyu40_classes.tsv"], "nyu40_classes.tsv", "nyu40id", "nyu40class", range(41))
+    ids = _names(texts["s2d3d_classes.tsv"], "s2d3d_classes.tsv", "id", "name", range(len(S2D3D_CLASSES)))
+    for i, nm in ids.items():  # the source adapter's ids (s2d3d_classes.tsv) must be ours
+        if nm != S2D3D_CLASSES[i]:
+            raise LabelTableError(f"s2d3d_classes.tsv: class {i} is {nm!r}, the remap expects {S2D3D_CLASSES[i]!r}")
     name = "s2d3d_classes_map.tsv"
     rows = read_tsv(texts[name], name, ("id", "class", "structural", "nyu40id", "nyu40class"))
     table = _id_table(rows, "id", "class", range(len(S2D3D_CLASSES)))
@@ -295,7 +299,7 @@ def build_s2d3d_tables(texts: dict[str, str]) -> tuple[np.ndarray, np.ndarray, n
 TABLE_FILES = {
     "mp3d_category": ("structural_classes.tsv", "nyu40_classes.tsv", "mp3d_mpcat40.tsv", "mpcat40_structural.tsv",
                       "mp3d_category_mapping.tsv", "mp3d_nyu40_fill.tsv"),
-    "s2d3d_class": ("structural_classes.tsv", "nyu40_classes.tsv", "s2d3d_classes_map.tsv"),
+    "s2d3d_class": ("structural_classes.tsv", "nyu40_classes.tsv", "s2d3d_classes.tsv", "s2d3d_classes_map.tsv"),
 }
 
 
@@ -315,6 +319,17 @@ def load_label_tables(label_space: str) -> LabelTables:
     if label_space not in TABLE_FILES:
         raise LabelTableError(f"unknown label space {label_space!r} (one of {LABEL_SPACES})")
     return build_label_tables(label_space, {f: _resource(f) for f in TABLE_FILES[label_space]})
+
+
+def tables_for(ctx) -> LabelTables:
+    """The label tables of a task's building: `ctx.building_attrs()["label_space"]`, else the
+    loaded building's `label_space`."""
+    space = ctx.building_attrs().get("label_space")
+    if space is None:
+        space = getattr(ctx.load_building(), "label_space", None)
+    if space is None:
+        raise LabelTableError(f"building {ctx.building_id!r}: no label_space in its attrs")
+    return load_label_tables(space)
 
 
 # ----------------------------------------------------------------------------- pure functions
@@ -353,8 +368,8 @@ class LabelRemapParams(Params):
 
 def run(ctx: TaskContext) -> None:
     """Reads matte_labels.source_label (V, 4, H, W); writes semantic, nyu40 uint8 (V, 4, H, W)."""
-    space = ctx.building_attrs()["label_space"]
-    tables = load_label_tables(space)
+    tables = tables_for(ctx)
+    space = tables.label_space
     src = ctx.read("source_label")
     sem = np.zeros(src.shape, np.uint8)
     nyu = np.zeros(src.shape, np.uint8)

@@ -1,10 +1,13 @@
-"""Helpers shared by the adapters: face-label transfer between meshes and scan-position checks."""
+"""Helpers shared by the adapters: OBJ -> RenderMesh, face-label transfer between meshes, scan-position checks."""
 from __future__ import annotations
+
+from pathlib import Path
 
 import numpy as np
 from scipy.spatial import cKDTree
 
-from .building import UNLABELLED
+from .building import UNLABELLED, Material, RenderMesh, SourceError
+from .obj import lookup_material, read_mtl, read_obj
 
 DEFAULT_LABEL_TOLERANCE_M = 0.05
 DEFAULT_SCAN_MARGIN_M = 0.25
@@ -56,3 +59,43 @@ def flag_scans_outside(names: list[str], xyz: np.ndarray, vertices: np.ndarray,
             f" x [{lo[2] + margin:.3f}, {hi[2] - margin:.3f}] (margin {margin} m); view flagged"
             for i in flagged]
     return flagged, msgs
+
+
+def materials_from_obj(obj_path: Path, mtllibs: list[str], raw_names: list[str], warnings: list[str]) -> list[Material]:
+    """Materials for the OBJ's usemtl names (same order), from its mtllib files. Raises SourceError for a
+    missing .mtl or a missing texture; a usemtl name with no MTL entry gets a grey material + warning."""
+    mats = {}
+    for lib in mtllibs:
+        mats.update(read_mtl(obj_path.parent / lib.replace("\\", "/")))
+    out = []
+    for name in raw_names:
+        m = lookup_material(mats, name)
+        if m is None:
+            warnings.append(f"{obj_path}: material {name!r} is not defined in {mtllibs or 'any .mtl'}; using grey")
+            out.append(Material(name=name))
+            continue
+        if m.map_kd is not None and not Path(m.map_kd).is_file():
+            raise SourceError(f"{m.map_kd}: texture of material {name!r} ({obj_path}) not found")
+        kd = tuple(float(np.clip(c, 0.0, 1.0)) for c in m.kd)
+        out.append(Material(name=name, texture=m.map_kd, color=kd))  # type: ignore[arg-type]
+    return out
+
+
+def render_mesh_from_obj(obj_path: Path, up: str, warnings: list[str]):
+    """Read a textured OBJ into a RenderMesh (face_label all UNLABELLED; the caller fills it in).
+    Returns (RenderMesh, ObjMesh)."""
+    obj = read_obj(obj_path, up=up)
+    materials = materials_from_obj(obj_path, obj.mtllibs, obj.raw_material_names, warnings)
+    face_material = obj.face_material.copy()
+    if (face_material < 0).any():
+        face_material[face_material < 0] = len(materials)
+        materials.append(Material(name="__default__"))
+    face_uv = None
+    if obj.uv.shape[0]:
+        fu = obj.face_uv
+        face_uv = obj.uv[np.clip(fu, 0, None)].astype(np.float32)
+        face_uv[fu < 0] = 0.0
+    mesh = RenderMesh(vertices=obj.vertices, faces=obj.faces, face_material=face_material.astype(np.int32),
+                      materials=materials, face_label=np.full(len(obj.faces), UNLABELLED, dtype=np.int32),
+                      face_uv=face_uv, color_source="texture")
+    return mesh, obj

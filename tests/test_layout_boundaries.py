@@ -1,0 +1,250 @@
+"""Unit and property tests of edge_scan, bottom_boundary and validity on small arrays."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from hypothesis.extra import numpy as hnp
+
+from v360.conventions import pixel_lon_lat, row_to_theta
+from v360.pipeline.stage import ConfigError
+from v360.stages.bottom_boundary import BottomBoundaryParams, pole_height, reconstruct_bottom
+from v360.stages.edge_scan import (EdgeScanParams, circular_median, edge_scan, reject_outliers,
+                                   scan_boundaries)
+from v360.stages.validity import ValidityParams, boundary_validity, depth_validity
+
+H, W = 16, 8
+
+
+def column_map(tops, bottoms, h=H):
+    """Ceiling rows [0, top), floor rows [bottom, h), wall between; per column."""
+    v = np.arange(h)[:, None]
+    lay = np.full((h, len(tops)), 2, np.uint8)
+    lay[v < np.asarray(tops)[None]] = 1
+    lay[v >= np.asarray(bottoms)[None]] = 3
+    return lay
+
+
+def fractions_from_edges(e_top, e_bot, h):
+    """Exact per-pixel ceiling / floor coverage for continuous edges -> (hard layout, fractions (h, w, 5))."""
+    v = np.arange(h)[:, None].astype(np.float64)
+    fc = np.clip(np.asarray(e_top)[None] - v, 0, 1)
+    ff = np.clip(v + 1 - np.asarray(e_bot)[None], 0, 1)
+    frac = np.zeros((h, len(e_top), 5), np.float32)
+    frac[..., 1] = fc
+    frac[..., 3] = ff
+    frac[..., 2] = 1 - fc - ff
+    lay = np.where(fc > 0.5, 1, np.where(ff > 0.5, 3, 2)).astype(np.uint8)
+    return lay, frac
+
+
+# ----------------------------------------------------------------------------- edge scan
+def test_row_edge_transitions():
+    lay = column_map([4, 4, 5, 3, 4, 4, 4, 4], [12, 11, 12, 12, 13, 12, 12, 12])
+    yt, yb = scan_boundaries(lay)
+    assert yt.tolist() == [4, 4, 5, 3, 4, 4, 4, 4]
+    assert yb.tolist() == [12, 11, 12, 12, 13, 12, 12, 12]
+    out = edge_scan(lay)
+    assert all(v.dtype == np.float32 and v.shape == (W,) for v in out.values())
+    np.testing.assert_allclose(out["boundary_top_raw"], row_to_theta(yt, H), rtol=1e-6)
+    np.testing.assert_allclose(out["boundary_top"], out["boundary_top_raw"])
+
+
+def test_empty_columns_are_nan():
+    lay = column_map([4] * W, [12] * W)
+    lay[:, 0] = 2  # all wall: no ceiling, no floor
+    lay[:, 1] = 0  # no surface at all
+    lay[:, 2] = np.where(np.arange(H) < 8, 1, 3)  # ceiling straight onto floor: no wall
+    lay[6, 3] = 0  # a hole between ceiling and wall is no transition either
+    lay[:4, 3] = 1
+    lay[4, 3] = 0
+    yt, yb = scan_boundaries(lay)
+    assert np.isnan(yt[:4]).all() and np.isnan(yb[:3]).all()
+    assert yb[3] == 12 and np.isfinite(yt[4:]).all()
+    out = edge_scan(lay)
+    assert np.isnan(out["boundary_top"][:4]).all()
+
+
+def test_first_transition_wins_and_evidence():
+    lay = column_map([4] * W, [12] * W)
+    lay[7:9, 0] = 1  # a second ceiling run lower down (e.g. a soffit)
+    unfilled = lay.copy()
+    unfilled[:4, 1] = 4  # ceiling of column 1 was filled by the CRF only
+    unfilled[:3, 2] = 4  # column 2 keeps one labelled ceiling pixel
+    unfilled[12:, 3] = 4  # floor of column 3 filled only
+    yt, yb = scan_boundaries(lay, unfilled)
+    assert yt[0] == 4
+    assert np.isnan(yt[1]) and yt[2] == 4 and np.isnan(yb[3])
+    yt0, _ = scan_boundaries(lay, unfilled, params=EdgeScanParams(min_evidence_px=0))
+    assert yt0[1] == 4
+
+
+def test_subpixel_from_coverage_and_fallback():
+    e_top = np.array([4.3, 4.5, 4.7, 5.0, 3.62, 4.01, 4.99, 4.5])
+    e_bot = np.array([11.2, 12.0, 11.9, 12.4, 12.5, 11.51, 12.3, 12.0])
+    lay, frac = fractions_from_edges(e_top, e_bot, H)
+    yt, yb = scan_boundaries(lay, None, frac)
+    np.testing.assert_allclose(yt, e_top, atol=1e-5)
+    np.testing.assert_allclose(yb, e_bot, atol=1e-5)
+    # an unclean window (an object next to the edge) falls back to the row edge
+    frac2 = frac.copy()
+    frac2[2, 0, 1], frac2[2, 0, 4] = 0.0, 1.0
+    yt2, _ = scan_boundaries(lay, None, frac2)
+    assert yt2[0] == 4.0 and np.allclose(yt2[1:], e_top[1:], atol=1e-5)
+    # near the image border the window does not fit: row edge
+    lay3, frac3 = fractions_from_edges(np.full(W, 1.4), np.full(W, 15.3), H)
+    yt3, yb3 = scan_boundaries(lay3, None, frac3)
+    assert np.all(yt3 == 1.0) and np.all(yb3 == 15.0)
+    # refinement off
+    yt4, _ = scan_boundaries(lay, None, frac, EdgeScanParams(subpixel=False))
+    assert np.all(yt4 == np.ceil(e_top - 0.5))
+
+
+def test_mad_rejects_spikes_keeps_steps_and_never_replaces():
+    w = 64
+    y = 40 + 3 * np.sin(np.linspace(0, 2 * np.pi, w, endpoint=False))
+    y[20:30] += 8.0  # a genuine step (an occluding wall), wider than the median window
+    y[5] += 6.0  # a spike
+    y[0] -= 6.0  # a spike at the seam
+    y[40] = np.nan  # no transition
+    kept, rejected = reject_outliers(y)
+    assert rejected.tolist().count(True) == 2 and rejected[5] and rejected[0]
+    assert np.isnan(kept[[0, 5, 40]]).all()
+    ok = ~np.isnan(kept)
+    assert np.array_equal(kept[ok], y[ok])  # accepted columns keep their own value
+
+
+def test_circular_median_wraps():
+    x = np.arange(10, dtype=float)
+    m = circular_median(x, 3)
+    assert m[0] == 1.0 and m[9] == 8.0  # window at 0 is {9, 0, 1}; at 9 {8, 9, 0}
+    assert np.isnan(circular_median(np.full(5, np.nan), 3)).all()
+    assert np.array_equal(circular_median(x, 1), x)
+
+
+def test_edge_scan_params_checked():
+    with pytest.raises(ConfigError, match="median_window"):
+        EdgeScanParams(median_window=4)
+    with pytest.raises(ConfigError, match="edge_scan.mad_threshold"):
+        EdgeScanParams(mad_threshold=0)
+
+
+@settings(max_examples=60, deadline=None)
+@given(st.integers(2, 24).flatmap(lambda w: st.tuples(
+    hnp.arrays(np.float64, w, elements=st.floats(4.6, 27.4)),
+    hnp.arrays(np.float64, w, elements=st.floats(36.6, 59.4)),
+    st.integers(0, w - 1))))
+def test_scan_properties(data):
+    e_top, e_bot, shift = data
+    h = 64
+    lay, frac = fractions_from_edges(e_top, e_bot, h)
+    # exact sub-pixel edges where the coverage is clean
+    yt, yb = scan_boundaries(lay, lay, frac)
+    np.testing.assert_allclose(yt, e_top, atol=1e-4)
+    np.testing.assert_allclose(yb, e_bot, atol=1e-4)
+    # hard edges: integer row edges within half a pixel
+    ht, hb = scan_boundaries(lay)
+    assert np.all(np.abs(ht - e_top) <= 0.5 + 1e-9) and np.all(np.abs(hb - e_bot) <= 0.5 + 1e-9)
+    assert np.all(ht == np.round(ht))
+    # rolling the columns commutes with the scan and the circular filter
+    rt, rb = scan_boundaries(np.roll(lay, shift, 1), None, np.roll(frac, shift, 1))
+    np.testing.assert_allclose(rt, np.roll(yt, shift), atol=1e-6)
+    k1, _ = reject_outliers(yt)
+    k2, _ = reject_outliers(np.roll(yt, shift))
+    np.testing.assert_array_equal(np.isnan(k2), np.isnan(np.roll(k1, shift)))
+    # upside down with ceiling and floor swapped: top and bottom swap
+    flipped = np.where(lay == 1, 3, np.where(lay == 3, 1, lay))[::-1].astype(np.uint8)
+    ff = frac[::-1][..., [0, 3, 2, 1, 4]]
+    ft, fb = scan_boundaries(flipped, None, ff)
+    np.testing.assert_allclose(ft, h - yb, atol=1e-6)
+    np.testing.assert_allclose(fb, h - yt, atol=1e-6)
+    # the filter only removes: every kept value is the raw value
+    ok = np.isfinite(k1)
+    assert np.array_equal(k1[ok], yt[ok])
+
+
+@settings(max_examples=40, deadline=None)
+@given(hnp.arrays(np.uint8, (12, 6), elements=st.sampled_from([0, 1, 2, 3])))
+def test_scan_any_map(lay):
+    yt, yb = scan_boundaries(lay)
+    for u in range(lay.shape[1]):
+        col = lay[:, u]
+        pairs = [v for v in range(11) if col[v] == 1 and col[v + 1] == 2]
+        assert (np.isnan(yt[u]) and not pairs) or yt[u] == pairs[0] + 1
+        pairs = [v for v in range(11, 0, -1) if col[v] == 3 and col[v - 1] == 2]
+        assert (np.isnan(yb[u]) and not pairs) or yb[u] == pairs[0]
+
+
+# ----------------------------------------------------------------------------- bottom boundary
+@settings(max_examples=100, deadline=None)
+@given(st.floats(0.2, 5.0), st.floats(0.2, 5.0), hnp.arrays(np.float64, 7, elements=st.floats(0.05, 40.0)))
+def test_reconstruction_exact(hc, hf, r):
+    top = np.arctan2(r, hc)
+    bottom = reconstruct_bottom(top, hc, hf)
+    np.testing.assert_allclose(bottom, np.pi - np.arctan2(r, hf), rtol=0, atol=1e-12)
+
+
+def test_reconstruction_invalid_inputs():
+    t = np.array([0.5, np.nan, 0.0, np.pi / 2, 2.0])
+    b = reconstruct_bottom(t, 1.2, 1.4)
+    assert np.isfinite(b[0]) and np.isnan(b[1:]).all()
+    assert np.isnan(reconstruct_bottom(t, np.nan, 1.4)).all()
+    assert np.isnan(reconstruct_bottom(t, 1.2, 0.0)).all()
+
+
+def pole_scene(h=32, w=64, hc=1.3, hf=1.5):
+    """Depth of an infinite floor / ceiling pair, with layout and normals."""
+    _, lat = pixel_lon_lat(h, w)
+    s = np.sin(lat)[:, None] * np.ones((1, w))
+    depth = np.where(s > 0, hc / np.where(s > 0, s, 1), hf / np.where(s < 0, -s, 1)).astype(np.float32)
+    layout = np.where(s > 0, 1, 3).astype(np.uint8)
+    normal = np.zeros((h, w, 3), np.float32)
+    normal[..., 2] = np.where(s > 0, -1, 1)
+    return depth, layout, normal
+
+
+def test_pole_heights_robust_to_holes():
+    depth, layout, normal = pole_scene()
+    assert pole_height(depth, layout, normal, True) == pytest.approx(1.3, abs=1e-6)
+    assert pole_height(depth, layout, normal, False) == pytest.approx(1.5, abs=1e-6)
+    d = depth.copy()
+    d[-3:, :20] = 0.0  # 30 % hole
+    d[-3:, 20:25] = np.nan
+    d[0, :10] = 9.0  # a few bad values (an object hanging down): the median ignores them
+    assert pole_height(d, layout, normal, False) == pytest.approx(1.5, abs=1e-6)
+    assert pole_height(d, layout, normal, True) == pytest.approx(1.3, abs=1e-6)
+    d[-3:, :40] = np.nan  # more than half missing
+    assert np.isnan(pole_height(d, layout, normal, False))
+    lay = layout.copy()
+    lay[:3] = 2  # ceiling not visible at the zenith (labels)
+    assert np.isnan(pole_height(depth, lay, normal, True))
+    n = normal.copy()
+    n[:3] = (1, 0, 0)  # geometry says vertical surface
+    assert np.isnan(pole_height(depth, layout, n, True))
+    assert pole_height(depth, layout, n, True, BottomBoundaryParams(min_normal_z=0.0)) == pytest.approx(1.3, abs=1e-6)
+    assert pole_height(depth, layout, None, True) == pytest.approx(1.3, abs=1e-6)
+
+
+# ----------------------------------------------------------------------------- validity
+def test_depth_validity():
+    d = np.array([[np.nan, np.inf, -1.0, 0.0], [0.05, 0.1, 49.0, 60.0]], np.float32)
+    assert depth_validity(d).tolist() == [[False] * 4, [False, True, True, False]]
+    assert depth_validity(d, ValidityParams(min_depth_m=0.0, max_depth_m=100.0)).tolist()[1] == [True] * 4
+    with pytest.raises(ConfigError, match="validity.max_depth_m"):
+        ValidityParams(min_depth_m=5.0, max_depth_m=1.0)
+
+
+def test_boundary_validity_and_summary():
+    top = np.array([0.8, 0.9, np.nan, 1.0, 1.7, 0.7], np.float32)
+    bot = np.array([2.3, np.nan, 2.2, 1.2, 2.0, 2.4], np.float32)
+    v = boundary_validity(top, bot)
+    assert v["boundary_top_valid"].tolist() == [True, True, False, True, False, True]
+    assert v["boundary_bottom_valid"].tolist() == [True, False, False, False, False, True]
+    assert v["valid_top_fraction"].dtype == np.float32 and v["valid_top_fraction"] == pytest.approx(4 / 6)
+    assert v["valid_bottom_fraction"] == pytest.approx(2 / 6)
+    assert not v["layout_usable"]
+    assert boundary_validity(top, bot, ValidityParams(min_valid_fraction=0.3))["layout_usable"]
+    none = boundary_validity(np.full(4, np.nan, np.float32), np.full(4, np.nan, np.float32),
+                             ValidityParams(min_valid_fraction=0.0))
+    assert not none["layout_usable"] and none["valid_top_fraction"] == 0

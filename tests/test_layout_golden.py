@@ -1,0 +1,216 @@
+"""Golden tests of the six label/layout stages against analytic truth (issue 4).
+
+Analytic Manhattan rooms (tests/analytic.py) are rendered for the 4 rig cameras and pushed
+through the stage wrappers (matte_labels -> label_remap -> crf -> edge_scan -> bottom_boundary
+-> validity) with an in-memory TaskContext. Boundaries are compared in rows of the 256-row
+panorama against the exact floor-plan boundaries.
+"""
+from __future__ import annotations
+
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from analytic import (MP3D, S2D3D, Box, analytic_boundaries, box_room, furniture_room, l_room, render,
+                      render_rig, rig_cameras, run_layout_stages)
+from v360.conventions import CAMERAS, theta_to_row
+from v360.stages.bottom_boundary import bottom_boundary
+from v360.stages.crf import CrfParams, normal_layout_class
+
+H = 256
+FURNITURE = (MP3D["cabinet"], MP3D["table"], MP3D["couch"])
+DECALS = (MP3D["picture"], MP3D["window"], MP3D["light"])
+
+
+def rmse_px(theta, truth):
+    d = theta_to_row(np.asarray(theta, np.float64), H) - theta_to_row(truth, H)
+    return float(np.sqrt(np.nanmean(d ** 2)))
+
+
+def truth_layout(label, scene):
+    """Pixel-centre source labels of a structure-only render -> layout ids."""
+    return np.select([label == scene.ceiling_label, label == scene.wall_label, label == scene.floor_label,
+                      label == MP3D["column"]], [1, 2, 3, 2], 0).astype(np.uint8)
+
+
+def truths(scene, scan):
+    return [analytic_boundaries(scene, cam, 2 * H) for cam in rig_cameras(scan)]
+
+
+@pytest.fixture(scope="module")
+def box():
+    scene, scan = box_room()
+    arrays = render_rig(scene, scan)
+    warnings = run_layout_stages(arrays)
+    return scene, scan, arrays, warnings
+
+
+@pytest.fixture(scope="module")
+def furniture():
+    scene, scan = furniture_room()
+    arrays = render_rig(scene, scan)
+    warnings = run_layout_stages(arrays)
+    plain = render_rig(scene.structure_only(), scan)["label"]
+    return scene, scan, arrays, warnings, plain
+
+
+REPORT: dict[str, float] = {}
+
+
+def test_box_room_semantic_exact_away_from_edges(box):
+    scene, _, a, _ = box
+    label = a["label"]  # pixel-centre analytic labels
+    expect = np.select([label == scene.wall_label, label == scene.floor_label, label == scene.ceiling_label], [1, 2, 3], 0)
+    edge = np.zeros(label.shape, bool)
+    for du in (-1, 0, 1):
+        for dv in (-1, 0, 1):
+            edge |= np.roll(np.roll(label, du, axis=-1), dv, axis=-2) != label
+    assert np.array_equal(a["semantic"][~edge], expect[~edge])
+    assert (a["semantic"] == expect).mean() > 0.995
+    assert np.array_equal(a["nyu40"][~edge], np.select([expect == 1, expect == 2, expect == 3], [1, 2, 22], 0)[~edge])
+    assert np.all(a["matte_confidence"][~edge] == 1.0)
+
+
+def test_box_room_crf_leaves_clean_room_unchanged(box):
+    _, _, a, _ = box
+    assert np.array_equal(a["layout"], a["layout_unfilled"])
+    assert set(np.unique(a["layout"])) == {1, 2, 3}
+    # even when the CRF may relabel known pixels, a clean room stays as it is
+    from v360.stages.crf import fill_layout
+    for c in range(4):
+        out = fill_layout(a["layout_unfilled"][0, c], a["normal"][0, c], CrfParams(keep_known=False))
+        changed = (out != a["layout_unfilled"][0, c]).mean()
+        assert changed < 0.002, changed
+
+
+def test_box_room_boundaries_all_cameras(box):
+    scene, scan, a, warnings = box
+    for c, (tt, tb) in enumerate(truths(scene, scan)):
+        top = rmse_px(a["boundary_top"][0, c], tt)
+        bot = rmse_px(a["boundary_bottom"][0, c], tb)
+        REPORT[f"box {CAMERAS[c]} top"], REPORT[f"box {CAMERAS[c]} bottom"] = top, bot
+        assert top <= 0.35, (CAMERAS[c], top)
+        assert bot <= 0.5, (CAMERAS[c], bot)
+        assert rmse_px(a["boundary_bottom_raw"][0, c], tb) <= 0.35
+    assert a["boundary_top_valid"].all() and a["boundary_bottom_valid"].all()
+    assert a["layout_usable"].all()
+    assert np.all(a["valid_top_fraction"] == 1.0) and np.all(a["valid_bottom_fraction"] == 1.0)
+    assert a["depth_valid"].all()
+    assert warnings == []
+
+
+def test_reconstruction_exact_for_all_rig_heights(box):
+    """Analytic top boundary + analytic depth -> analytic floor boundary within 0.01 px."""
+    scene, scan, a, _ = box
+    for c, (tt, tb) in enumerate(truths(scene, scan)):
+        bb, hc, hf = bottom_boundary(tt, a["depth"][0, c], a["layout"][0, c], a["normal"][0, c])
+        cam = rig_cameras(scan)[c]
+        assert abs(hc - (scene.ceiling_z - cam[2])) < 1e-5 and abs(hf - (cam[2] - scene.floor_z)) < 1e-5
+        err = np.abs(theta_to_row(bb, H) - theta_to_row(tb, H))
+        assert np.all(np.isfinite(err)) and err.max() < 0.01, (CAMERAS[c], err.max())
+
+
+def test_furniture_room(furniture):
+    scene, scan, a, warnings, plain = furniture
+    for c, (tt, tb) in enumerate(truths(scene, scan)):
+        lab = a["label"][0, c]
+        layout = a["layout"][0, c]
+        truth = truth_layout(plain[0, c], scene)
+        # furniture hides at least half of the floor-wall boundary
+        row = np.clip(np.floor(theta_to_row(tb, H) - 0.5).astype(int), 0, H - 1)
+        cols = np.arange(2 * H)
+        hidden = np.isin(lab[row, cols], FURNITURE) | np.isin(lab[np.minimum(row + 1, H - 1), cols], FURNITURE)
+        assert hidden.mean() >= 0.5
+        decal = np.isin(lab, DECALS)
+        filled = (layout[decal] == truth[decal]).mean()
+        furn = np.isin(lab, FURNITURE)
+        consistent = (layout[furn] == normal_layout_class(a["normal"][0, c])[furn]).mean()
+        top = rmse_px(a["boundary_top"][0, c], tt)
+        bot = rmse_px(a["boundary_bottom"][0, c], tb)
+        raw = rmse_px(a["boundary_bottom_raw"][0, c], tb)
+        acc = (layout == truth).mean()
+        name = CAMERAS[c]
+        REPORT.update({f"furniture {name} decals filled": filled, f"furniture {name} furniture~normal": consistent,
+                       f"furniture {name} top": top, f"furniture {name} bottom": bot,
+                       f"furniture {name} raw bottom": raw, f"furniture {name} layout acc vs plain": acc,
+                       f"furniture {name} hidden floor boundary": hidden.mean()})
+        assert filled >= 0.99, (name, filled)
+        assert consistent >= 0.95, (name, consistent)
+        assert top <= 0.5, (name, top)
+        assert bot <= 1.0, (name, bot)
+        assert raw > 10 * bot and raw > 5.0, (name, raw, bot)
+        assert a["boundary_bottom_valid"][0, c].mean() > 0.95
+        assert acc < 0.99  # furniture fronts look like walls: the layout map cannot match the plain room
+    assert a["layout_usable"].all()
+    assert set(np.unique(a["layout"])) <= {1, 2, 3}
+
+
+def test_l_room_follows_non_cuboid_layout():
+    scene, scan = l_room()
+    a = render_rig(scene, scan)
+    run_layout_stages(a)
+    for c, (tt, tb) in enumerate(truths(scene, scan)):
+        valid = a["boundary_top_valid"][0, c]
+        assert valid.mean() > 0.98
+        top = rmse_px(a["boundary_top"][0, c], tt)
+        bot = rmse_px(a["boundary_bottom"][0, c], tb)
+        REPORT[f"L {CAMERAS[c]} top"], REPORT[f"L {CAMERAS[c]} bottom"] = top, bot
+        assert top <= 0.35 and bot <= 0.5, (CAMERAS[c], top, bot)
+        # the layout really is non-cuboid: a cuboid fit (4 walls) would be far off somewhere
+        r = np.tan(tt)
+        assert np.ptp(r) > 0 and np.max(np.abs(np.diff(theta_to_row(tt, H)))) > 3.0  # occlusion jumps
+    # the column is labelled wall and its top edge is part of the boundary
+    assert (a["semantic"][a["label"] == MP3D["column"]] == 6).mean() > 0.99
+
+
+def test_missing_ceiling_labels_invalidates_boundaries():
+    scene, scan = box_room()
+    a = render_rig(replace(scene, ceiling_label=-1), scan)
+    warnings = run_layout_stages(a)
+    assert not a["boundary_top_valid"].any()
+    assert not a["boundary_bottom_valid"].any()
+    assert not a["layout_usable"].any()
+    assert np.all(np.isnan(a["boundary_top"])) and np.all(np.isnan(a["boundary_bottom"]))
+    assert set(np.unique(a["layout"])) <= {1, 2, 3}
+    assert any(stage == "edge_scan" for stage, *_ in warnings)
+
+
+@pytest.mark.parametrize("kind", ["mesh_hole", "depth_zero", "depth_nan"])
+def test_nadir_depth_hole_invalidates_bottom(kind):
+    scene, scan = box_room()
+    if kind == "mesh_hole":  # no surface under the rig (e.g. the tripod area was never scanned)
+        hole = Box((scan[0] - 0.8, scan[1] - 0.8, -0.001), (scan[0] + 0.8, scan[1] + 0.8, 0.001), None)
+        a = render_rig(replace(scene, patches=(hole,)), scan)
+    else:  # labels present but the depth pass has a hole at the nadir
+        a = render_rig(scene, scan)
+        a["depth"][..., -12:, :] = 0.0 if kind == "depth_zero" else np.nan
+    run_layout_stages(a)
+    assert not a["depth_valid"][..., -12:, :].any()
+    assert not a["boundary_bottom_valid"].any()
+    assert a["boundary_top_valid"].all()  # the top boundary does not need the nadir
+    assert not a["layout_usable"].any()
+    assert np.all(a["valid_top_fraction"] == 1.0) and np.all(a["valid_bottom_fraction"] == 0.0)
+
+
+def test_s2d3d_label_space_box_room():
+    scene, scan = box_room()
+    scene = replace(scene, wall_label=S2D3D["wall"], floor_label=S2D3D["floor"], ceiling_label=S2D3D["ceiling"],
+                    patches=(Box((4.999, 1.0, 1.0), (5.001, 2.0, 2.0), S2D3D["board"]),))
+    a = {k: v[:, :1] for k, v in render_rig(scene, scan).items()}  # center camera only
+    a = {k: np.concatenate([v] * 4, axis=1) for k, v in a.items()}
+    run_layout_stages(a, label_space="s2d3d_class")
+    tt, tb = analytic_boundaries(scene, rig_cameras(scan)[0], 2 * H)
+    assert rmse_px(a["boundary_top"][0, 0], tt) <= 0.35
+    assert rmse_px(a["boundary_bottom"][0, 0], tb) <= 0.5
+    board = a["label"][0, 0] == S2D3D["board"]
+    for du in (-1, 1):  # away from its edges
+        board &= np.roll(board, du, axis=0) & np.roll(board, du, axis=1)
+    assert board.any() and np.all(a["semantic"][0, 0][board] == 11) and np.all(a["layout"][0, 0][board] == 2)
+
+
+def test_zz_report(capsys):
+    """Print the measured numbers (run with -s to see them)."""
+    with capsys.disabled():
+        for k, v in REPORT.items():
+            print(f"  {k}: {v:.4f}")

@@ -1,0 +1,423 @@
+"""Read a built 360V store: buildings, views, per-panorama samples, splits, and convention helpers.
+
+No Blender, no dask: numpy + zarr only (PyTorch optional, for `TorchDataset`).
+
+    from v360.reader import open_dataset
+    ds = open_dataset("out/360v.zarr")            # a path or an fsspec URL
+    s = ds.sample(ds.buildings[0], view=0, camera="center")
+    s["depth"], s["camera_center"], s["validity"]
+    for s in ds.samples(split="train", layout_valid=True): ...
+
+A sample holds the per-view arrays of the output contract (conventions.md): color uint8 (H, W, 3),
+depth float32 (H, W) (0 = no surface), normal float32 (H, W, 3), semantic / nyu40 / layout uint8
+(H, W), boundary_top / boundary_bottom float32 (W,) (theta from the zenith, radians),
+boundary_top_valid / boundary_bottom_valid bool (W,), depth_valid bool (H, W); plus metadata:
+building, source, building_id, split, view, scan_name, camera, camera_index, position (scan
+position, float64 (3,)), camera_center (float64 (3,)), rig_offsets (float64 (4, 3)), baseline_m,
+height, width and validity {layout_usable, valid_top_fraction, valid_bottom_fraction,
+depth_valid_fraction}. All positions are in the building's world frame (metres, z up).
+"""
+from __future__ import annotations
+
+import functools
+import importlib.resources
+import re
+import warnings
+from dataclasses import dataclass
+from typing import Iterator
+
+import numpy as np
+
+from v360 import conventions
+from v360.conventions import CAMERAS, depth_to_points, direction_to_pixel, theta_to_row
+
+__all__ = ["open_dataset", "V360Dataset", "split_of", "pixel_to_direction", "direction_to_pixel",
+           "depth_to_point_cloud", "sample_point_cloud", "boundary_rows", "theta_to_row", "TorchDataset",
+           "CONTRACT_ARRAYS", "ARRAY_STAGE"]
+
+# The arrays of the output contract (conventions.md), returned by default.
+CONTRACT_ARRAYS: tuple[str, ...] = ("color", "depth", "normal", "semantic", "nyu40", "layout", "boundary_top",
+                                    "boundary_bottom", "boundary_top_valid", "boundary_bottom_valid", "depth_valid")
+# Which stage writes each array (docs/dev-interfaces.md); a view counts as done for an array when
+# that stage's completion marker for the view's shard exists.
+ARRAY_STAGE: dict[str, str] = {
+    "color": "render", "depth": "render", "normal": "render", "matte_label": "render", "matte_coverage": "render",
+    "source_label": "matte_labels", "matte_confidence": "matte_labels", "semantic": "label_remap",
+    "nyu40": "label_remap", "layout": "crf", "layout_unfilled": "crf", "boundary_top": "edge_scan",
+    "boundary_top_raw": "edge_scan", "boundary_bottom_raw": "edge_scan", "boundary_bottom": "bottom_boundary",
+    "depth_valid": "validity", "boundary_top_valid": "validity", "boundary_bottom_valid": "validity",
+    "valid_top_fraction": "validity", "valid_bottom_fraction": "validity", "layout_usable": "validity",
+}
+_VALIDITY = ("layout_usable", "valid_top_fraction", "valid_bottom_fraction")
+
+SPLITS = ("train", "val", "test", "demo", "unknown")
+# Stanford2D3D fold 1 (the standard one): areas 1, 2, 3, 4, 6 train; area 5 (5a + 5b) test.
+S2D3D_FOLD1_TRAIN = ("1", "2", "3", "4", "6")
+S2D3D_FOLD1_TEST = ("5", "5a", "5b")
+
+
+# ============================================================================ splits
+
+
+@functools.lru_cache(maxsize=1)
+def _mp3d_splits() -> dict[str, str]:
+    out = {}
+    for split in ("train", "val", "test"):
+        try:
+            text = (importlib.resources.files("v360.manifests") / f"mp3d_scenes_{split}.txt").read_text(encoding="utf-8")
+        except (FileNotFoundError, OSError):
+            continue
+        for line in text.splitlines():
+            name = line.split("#", 1)[0].strip()
+            if name:
+                out[name] = split
+    return out
+
+
+def split_of(source: str, building_id: str) -> str:
+    """The split of a building: Matterport3D official scene splits (train / val / test),
+    Stanford2D3D fold 1 (areas 1-4, 6 train; 5a, 5b test), synthetic -> "demo"; else "unknown"."""
+    if source == "synthetic":
+        return "demo"
+    if source == "matterport3d":
+        return _mp3d_splits().get(building_id, "unknown")
+    if source == "stanford2d3d":
+        m = re.fullmatch(r"area_?(\d[ab]?)", building_id.strip().lower())
+        if m:
+            if m.group(1) in S2D3D_FOLD1_TRAIN:
+                return "train"
+            if m.group(1) in S2D3D_FOLD1_TEST:
+                return "test"
+    return "unknown"
+
+
+# ============================================================================ convention helpers
+
+
+@functools.lru_cache(maxsize=8)
+def _directions(height: int, width: int) -> np.ndarray:
+    d = conventions.pixel_directions(height, width)
+    d.setflags(write=False)
+    return d
+
+
+def pixel_to_direction(u, v, height: int, width: int | None = None) -> np.ndarray:
+    """Unit world-frame ray direction(s) float64 (..., 3) of integer pixel column(s) u and row(s) v
+    (pixel centres), per conventions.pixel_directions. Inverse: `direction_to_pixel`."""
+    width = 2 * height if width is None else width
+    return _directions(int(height), int(width))[np.asarray(v, np.intp), np.asarray(u, np.intp)]
+
+
+def depth_to_point_cloud(depth: np.ndarray, camera_center, valid: np.ndarray | None = None,
+                         color: np.ndarray | None = None):
+    """Points float64 (N, 3) in the building frame of the pixels with valid depth (default depth > 0),
+    row-major; with `color` also their colours uint8 (N, 3)."""
+    pts = depth_to_points(np.asarray(depth), np.asarray(camera_center, np.float64))
+    mask = np.asarray(depth) > 0
+    if valid is not None:
+        mask &= np.asarray(valid, bool)
+    if color is None:
+        return pts[mask]
+    return pts[mask], np.asarray(color)[mask]
+
+
+def sample_point_cloud(sample: dict, with_color: bool = False):
+    """The point cloud of one sample (depth_valid pixels, or depth > 0 without the mask)."""
+    return depth_to_point_cloud(sample["depth"], sample["camera_center"], sample.get("depth_valid"),
+                                sample.get("color") if with_color else None)
+
+
+def boundary_rows(theta: np.ndarray, height: int, valid: np.ndarray | None = None) -> np.ndarray:
+    """Boundary theta (W,) -> continuous row coordinate float64 (W,) (0 = top edge of row 0), NaN where
+    invalid; see conventions.theta_to_row."""
+    y = theta_to_row(theta, height)
+    if valid is not None:
+        y = np.where(np.asarray(valid, bool), y, np.nan)
+    return y
+
+
+# ============================================================================ the dataset
+
+
+class ReaderError(Exception):
+    """The store cannot be read as a v360 store, or a requested item does not exist."""
+
+
+@dataclass(frozen=True)
+class BuildingMeta:
+    source: str
+    building_id: str
+    n_views: int
+    scan_names: tuple
+    scan_xyz: np.ndarray  # float64 (V, 3)
+    rig_offsets: np.ndarray  # float64 (4, 3)
+    baseline_m: float
+    height: int
+    width: int
+    views_per_shard: int
+    cameras: tuple
+    label_space: str | None
+    attrs: dict
+
+    @property
+    def name(self) -> str:
+        return f"{self.source}/{self.building_id}"
+
+    @property
+    def split(self) -> str:
+        return split_of(self.source, self.building_id)
+
+
+class V360Dataset:
+    """A read-only view of a v360 store (see the module docstring)."""
+
+    def __init__(self, location):
+        import zarr
+
+        from v360.pipeline.store import SCHEMA_VERSION, Store, _Files
+
+        if isinstance(location, Store):
+            self.location = location.location
+            self.root = location.root
+            self.files = location.files
+        else:
+            self.location = str(location)
+            try:
+                self.root = zarr.open_group(self.location, mode="r", zarr_format=3)
+            except Exception as e:  # noqa: BLE001 - zarr raises several types
+                raise ReaderError(f"store {self.location}: cannot be opened as a zarr v3 group ({e})") from None
+            self.files = _Files(self.location)
+        schema = self.root.attrs.get("v360_schema")
+        if schema != SCHEMA_VERSION:
+            raise ReaderError(f"store {self.location}: not a v360 store of schema {SCHEMA_VERSION} "
+                              f"(v360_schema = {schema!r})")
+        self._meta: dict[str, BuildingMeta] = {}
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            for source, g in sorted(self.root.groups()):
+                for bid, bg in sorted(g.groups()):
+                    self._meta[f"{source}/{bid}"] = self._read_meta(source, bid, bg)
+        self._done_cache: dict = {}
+
+    # ---- what is in the store
+    @property
+    def buildings(self) -> list[str]:
+        """Building names "<source>/<building_id>", sorted."""
+        return list(self._meta)
+
+    @property
+    def views(self) -> dict[str, int]:
+        """Number of views (scan positions) per building."""
+        return {k: m.n_views for k, m in self._meta.items()}
+
+    @property
+    def cameras(self) -> tuple[str, ...]:
+        return CAMERAS
+
+    def building(self, building) -> BuildingMeta:
+        name = self._name(building)
+        return self._meta[name]
+
+    def __len__(self) -> int:
+        """Panoramas in the store (views x cameras), built or not."""
+        return sum(m.n_views * len(m.cameras) for m in self._meta.values())
+
+    def __repr__(self) -> str:
+        return (f"<V360Dataset {self.location}: {len(self._meta)} buildings, "
+                f"{sum(self.views.values())} views x {len(self.cameras)} cameras>")
+
+    # ---- one sample
+    def sample(self, building, view: int, camera=0, arrays=None) -> dict:
+        """Arrays and metadata of one panorama. camera: index or name. arrays: names to read
+        (default: the contract arrays present in the store; "all": every per-view array)."""
+        meta = self.building(building)
+        view = int(view)
+        if not 0 <= view < meta.n_views:
+            raise ReaderError(f"{meta.name}: view {view} out of range (0..{meta.n_views - 1})")
+        c = self._camera_index(meta, camera)
+        g = self._group(meta)
+        names = self._array_names(g, arrays)
+        out: dict = {}
+        for name in names:
+            out[name] = np.asarray(g[name][view, c])
+        out.update(self._metadata(meta, g, view, c))
+        return out
+
+    def samples(self, *, source: str | None = None, split: str | None = None, layout_valid: bool = False,
+                buildings=None, cameras=None, arrays=None, done_only: bool = True) -> Iterator[dict]:
+        """Iterate samples in store order (building, view, camera), optionally filtered:
+        source ("matterport3d", ...), split ("train", "val", "test", "demo"), layout_valid (only
+        panoramas with layout_usable), buildings (names), cameras (names or indices), done_only
+        (only views whose stages have completion markers, so no unwritten fill values)."""
+        for name, view, c in self.index(source=source, split=split, layout_valid=layout_valid, buildings=buildings,
+                                        cameras=cameras, arrays=arrays, done_only=done_only):
+            yield self.sample(name, view, c, arrays=arrays)
+
+    __iter__ = samples
+
+    def index(self, *, source=None, split=None, layout_valid=False, buildings=None, cameras=None, arrays=None,
+              done_only=True) -> list[tuple[str, int, int]]:
+        """(building, view, camera index) of every sample the filters select."""
+        if split is not None and split not in SPLITS:
+            raise ReaderError(f"unknown split {split!r} (splits: {', '.join(SPLITS)})")
+        wanted = None if buildings is None else {self._name(b) for b in buildings}
+        out = []
+        for name, meta in self._meta.items():
+            if source is not None and meta.source != source:
+                continue
+            if split is not None and meta.split != split:
+                continue
+            if wanted is not None and name not in wanted:
+                continue
+            cams = [self._camera_index(meta, c) for c in (cameras if cameras is not None else range(len(meta.cameras)))]
+            g = self._group(meta)
+            need = set(self._array_names(g, arrays))
+            if layout_valid:
+                need.add("layout_usable")
+            done = self._done_views(meta, need) if done_only else np.ones(meta.n_views, bool)
+            usable = None
+            if layout_valid:
+                if "layout_usable" not in self._arrays(g):
+                    continue
+                usable = np.asarray(g["layout_usable"][:], bool)
+            for v in range(meta.n_views):
+                if not done[v]:
+                    continue
+                for c in cams:
+                    if usable is not None and not usable[v, c]:
+                        continue
+                    out.append((name, v, c))
+        return out
+
+    def torch_dataset(self, **filters) -> "TorchDataset":
+        """A torch.utils.data.Dataset over the selected samples (needs PyTorch)."""
+        return TorchDataset(self, **filters)
+
+    # ---- internals
+    def _name(self, building) -> str:
+        name = "/".join(building) if isinstance(building, (tuple, list)) else str(building)
+        if name not in self._meta:
+            raise ReaderError(f"store {self.location}: no building {name!r}")
+        return name
+
+    def _group(self, meta: BuildingMeta):
+        return self.root[f"{meta.source}/{meta.building_id}"]
+
+    @staticmethod
+    def _arrays(g) -> set:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            return {n for n, _ in g.arrays()}
+
+    def _array_names(self, g, arrays) -> list[str]:
+        present = self._arrays(g)
+        if arrays is None:
+            return [n for n in CONTRACT_ARRAYS if n in present]
+        if arrays == "all":
+            return sorted(present)
+        names = [arrays] if isinstance(arrays, str) else list(arrays)
+        missing = [n for n in names if n not in present]
+        if missing:
+            raise ReaderError(f"store {self.location}: no array {missing[0]!r} (arrays: {', '.join(sorted(present))})")
+        return names
+
+    @staticmethod
+    def _camera_index(meta: BuildingMeta, camera) -> int:
+        if isinstance(camera, (int, np.integer)):
+            if not 0 <= int(camera) < len(meta.cameras):
+                raise ReaderError(f"camera {camera} out of range (0..{len(meta.cameras) - 1})")
+            return int(camera)
+        if camera not in meta.cameras:
+            raise ReaderError(f"unknown camera {camera!r} (cameras: {', '.join(meta.cameras)})")
+        return list(meta.cameras).index(camera)
+
+    @staticmethod
+    def _read_meta(source: str, bid: str, g) -> BuildingMeta:
+        a = dict(g.attrs)
+        xyz = np.asarray(a.get("scan_xyz") or np.zeros((0, 3)), np.float64).reshape(-1, 3)
+        n = int(a.get("n_views", len(xyz)))
+        baseline = float(a.get("baseline_m", conventions.DEFAULT_BASELINE_M))
+        rig = np.asarray(a.get("rig_offsets") or conventions.rig_offsets(baseline), np.float64).reshape(-1, 3)
+        h = int(a.get("height", 0))
+        return BuildingMeta(source=source, building_id=bid, n_views=n,
+                            scan_names=tuple(a.get("scan_names") or (f"view {i}" for i in range(n))),
+                            scan_xyz=xyz, rig_offsets=rig, baseline_m=baseline, height=h,
+                            width=int(a.get("width", 2 * h)), views_per_shard=max(1, int(a.get("views_per_shard", n or 1))),
+                            cameras=tuple(a.get("cameras") or CAMERAS), label_space=a.get("label_space"), attrs=a)
+
+    def _done_views(self, meta: BuildingMeta, arrays: set) -> np.ndarray:
+        """bool (V,): views whose shard has a completion marker for every stage writing `arrays`."""
+        done = np.ones(meta.n_views, bool)
+        for stage in sorted({ARRAY_STAGE[a] for a in arrays if a in ARRAY_STAGE}):
+            key = (meta.name, stage)
+            if key not in self._done_cache:
+                shards = set()
+                for fname in self.files.list_json(f"_v360/markers/{meta.source}/{meta.building_id}/{stage}"):
+                    m = re.fullmatch(r"shard-(\d+)\.json", fname)
+                    if m:
+                        shards.add(int(m.group(1)))
+                self._done_cache[key] = shards
+            shards = self._done_cache[key]
+            shard_of = np.arange(meta.n_views) // meta.views_per_shard
+            done &= np.isin(shard_of, sorted(shards))
+        return done
+
+    def _metadata(self, meta: BuildingMeta, g, view: int, c: int) -> dict:
+        present = self._arrays(g)
+        position = meta.scan_xyz[view].copy() if view < len(meta.scan_xyz) else np.full(3, np.nan)
+        validity = {}
+        for name in _VALIDITY:
+            if name in present:
+                val = np.asarray(g[name][view, c]).item()
+                validity[name] = bool(val) if name == "layout_usable" else float(val)
+        if "depth_valid" in present:
+            validity["depth_valid_fraction"] = float(np.mean(np.asarray(g["depth_valid"][view, c])))
+        return {
+            "building": meta.name, "source": meta.source, "building_id": meta.building_id, "split": meta.split,
+            "view": view, "scan_name": str(meta.scan_names[view]) if view < len(meta.scan_names) else str(view),
+            "camera": meta.cameras[c], "camera_index": c, "position": position,
+            "camera_center": position + meta.rig_offsets[c], "rig_offsets": meta.rig_offsets.copy(),
+            "baseline_m": meta.baseline_m, "height": meta.height, "width": meta.width, "validity": validity,
+        }
+
+
+def open_dataset(store) -> V360Dataset:
+    """Open a v360 store (a path, an fsspec URL, or a v360.pipeline.store.Store) for reading."""
+    return V360Dataset(store)
+
+
+# ============================================================================ PyTorch adapter
+
+try:  # PyTorch is optional: the adapter exists only where it is installed
+    from torch.utils.data import Dataset as _TorchBase  # type: ignore
+
+    _HAVE_TORCH = True
+except Exception:  # noqa: BLE001 - ImportError, or a broken torch install
+    _TorchBase = object
+    _HAVE_TORCH = False
+
+
+class TorchDataset(_TorchBase):  # type: ignore[misc, valid-type]
+    """torch.utils.data.Dataset over a V360Dataset's selected samples (filters as V360Dataset.samples).
+
+    Items are dicts: arrays as torch tensors (colour stays uint8 HWC, as stored), metadata as given
+    by `sample` (numpy vectors as float64 tensors; strings and numbers as they are).
+    """
+
+    def __init__(self, dataset: V360Dataset, **filters):
+        if not _HAVE_TORCH:
+            raise ImportError("TorchDataset needs PyTorch (pip install torch); the rest of v360.reader does not")
+        self.dataset = dataset
+        self.arrays = filters.get("arrays")
+        self.items = dataset.index(**filters)
+
+    def __len__(self) -> int:
+        return len(self.items)
+
+    def __getitem__(self, i: int) -> dict:
+        import torch
+
+        b, v, c = self.items[i]
+        s = self.dataset.sample(b, v, c, arrays=self.arrays)
+        return {k: torch.from_numpy(np.ascontiguousarray(x)) if isinstance(x, np.ndarray) else x
+                for k, x in s.items()}

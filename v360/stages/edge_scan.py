@@ -1,0 +1,214 @@
+"""edge_scan: ceiling-wall and floor-wall boundaries per column, at sub-pixel precision.
+
+Per column of the filled layout map (crf.layout):
+- top: the first ceiling -> wall transition scanning top-down (ceiling at row v, wall at v + 1);
+- raw bottom: the first floor -> wall transition scanning bottom-up (floor at v, wall at v - 1).
+The hard transition lies on the row edge between the two row centres (y = v + 1 for the top,
+y = v for the bottom; y is the continuous row coordinate, 0 at the top edge of row 0, and
+theta = pi * y / H, conventions.row_to_theta).
+
+Sub-pixel refinement: the render's anti-aliased matte coverage gives, per pixel, the fraction
+of the pixel covered by ceiling (floor) surfaces (matte labels mapped through the label tables
+to layout classes). Over a window of 2 * `refine_half_window` rows straddling the hard
+transition, if the window is clean (first row all ceiling, last row none, the fraction never
+increasing downwards), the boundary is y = first row + sum of the ceiling fractions (the area
+of the pixel column above the boundary). Otherwise the hard row edge is kept.
+
+Evidence: a transition only counts if the ceiling (floor) run it ends contains at least
+`min_evidence_px` pixels that were labelled ceiling (floor) *before* the CRF fill
+(crf.layout_unfilled), so a boundary cannot be invented by the fill alone (e.g. a view whose
+ceiling is unlabelled).
+
+Filtering (top only): a circular median filter along the columns (`median_window`), then the
+median absolute deviation of the residuals; columns deviating by more than `mad_threshold`
+scaled MADs (1.4826 MAD, and never less than `min_deviation_px`) are rejected. Rejected
+columns become NaN in `boundary_top`; accepted columns keep their own (raw) value: nothing is
+silently replaced by the median. `boundary_top_raw` / `boundary_bottom_raw` keep the scans.
+"""
+from __future__ import annotations
+
+import warnings
+from dataclasses import dataclass
+from typing import ClassVar
+
+import numpy as np
+
+from v360.conventions import LAYOUT_CEILING, LAYOUT_FLOOR, LAYOUT_WALL, row_to_theta
+from v360.pipeline.stage import ArraySpec, ConfigError, Params, Stage, TaskContext, param
+
+MAD_SCALE = 1.4826  # MAD -> standard deviation for Gaussian noise
+
+
+@dataclass(frozen=True)
+class EdgeScanParams(Params):
+    stage_name: ClassVar[str] = "edge_scan"
+    subpixel: bool = param(True, doc="refine transitions with the matte coverage")
+    refine_half_window: int = param(3, ge=1, le=16, doc="rows each side of the hard transition used for refinement")
+    clean_tol: float = param(0.02, ge=0.0, lt=0.5, doc="coverage tolerance of the 'clean window' test")
+    min_evidence_px: int = param(1, ge=0, doc="pre-fill ceiling (floor) pixels required in the run above (below) a transition")
+    median_window: int = param(7, ge=1, doc="circular median filter width along columns (odd)")
+    mad_threshold: float = param(3.5, gt=0.0, doc="reject columns deviating more than this many scaled MADs")
+    min_deviation_px: float = param(1.0, ge=0.0, doc="deviations below this (rows) are never rejected")
+
+    def check(self) -> None:
+        if self.median_window % 2 != 1:
+            raise ConfigError(f"edge_scan.median_window = {self.median_window}: must be odd")
+
+
+def layout_fractions(matte_label: np.ndarray, matte_coverage: np.ndarray, tables) -> np.ndarray:
+    """Per-pixel coverage fraction of each layout class from the matte ranks.
+
+    matte_label int32 (H, W, K), matte_coverage float32 (H, W, K), tables: label_remap.LabelTables
+    -> float32 (H, W, 5): fraction of the covered area that is [unused 0, ceiling, wall, floor,
+    other] (sums to 1 where there is coverage, 0 where none). Unknown and unlabelled source
+    labels count as other.
+    """
+    lut = tables.source_layout()
+    idx, unknown = tables.index(matte_label)
+    cls = np.where(unknown, 4, lut[idx])
+    cov = np.asarray(matte_coverage, np.float64)
+    cov = np.where(np.isfinite(cov) & (cov > 0), cov, 0.0)
+    total = cov.sum(axis=-1)
+    out = np.zeros(cov.shape[:-1] + (5,), np.float64)
+    for c in range(1, 5):
+        out[..., c] = np.where(cls == c, cov, 0.0).sum(axis=-1)
+    out /= np.where(total > 0, total, 1.0)[..., None]
+    return out.astype(np.float32)
+
+
+def _scan_down(layout: np.ndarray, unfilled: np.ndarray | None, frac: np.ndarray | None,
+               upper: int, lower: int, params: EdgeScanParams) -> np.ndarray:
+    """First upper -> lower transition scanning top-down. -> y float64 (W,), NaN = none."""
+    h, w = layout.shape
+    if h < 2:
+        return np.full(w, np.nan)
+    up = layout == upper
+    trans = up[:-1] & (layout[1:] == lower)
+    has = trans.any(axis=0)
+    v = np.argmax(trans, axis=0)  # last row of the upper run
+    cols = np.arange(w)
+    y = (v + 1).astype(np.float64)
+    if unfilled is not None and params.min_evidence_px > 0:
+        rows = np.arange(h)[:, None]
+        last_non = np.maximum.accumulate(np.where(~up, rows, -1), axis=0)
+        start = last_non[v, cols] + 1
+        ev = np.cumsum(unfilled == upper, axis=0)
+        count = ev[v, cols] - np.where(start > 0, ev[np.maximum(start - 1, 0), cols], 0)
+        has &= count >= params.min_evidence_px
+    if frac is not None and params.subpixel:
+        r = params.refine_half_window
+        a = v + 1 - r
+        rows = a[None, :] + np.arange(2 * r)[:, None]  # (2r, W)
+        inside = (a >= 0) & (v + r < h)
+        f = frac[np.clip(rows, 0, h - 1), cols[None, :]].astype(np.float64)
+        tol = params.clean_tol
+        clean = inside & (f[0] >= 1 - tol) & (f[-1] <= tol) & np.all(np.diff(f, axis=0) <= tol, axis=0)
+        ys = a + np.clip(f, 0.0, 1.0).sum(axis=0)
+        clean &= np.abs(ys - y) <= 1.0
+        y = np.where(clean, ys, y)
+    return np.where(has, y, np.nan)
+
+
+def scan_boundaries(layout: np.ndarray, layout_unfilled: np.ndarray | None = None,
+                    fractions: np.ndarray | None = None,
+                    params: EdgeScanParams = EdgeScanParams()) -> tuple[np.ndarray, np.ndarray]:
+    """Raw boundary scans in rows.
+
+    layout uint8 (H, W) (1 ceiling, 2 wall, 3 floor, 0 none); layout_unfilled uint8 (H, W) (the
+    pre-fill map, for the evidence test; None = no test); fractions float32 (H, W, 5) from
+    layout_fractions (None = no sub-pixel refinement).
+    Returns y_top, y_bottom float64 (W,): continuous row coordinate of the first ceiling -> wall
+    transition top-down and of the first floor -> wall transition bottom-up (NaN = none).
+    """
+    lay = np.asarray(layout)
+    h, _ = lay.shape
+    unf = None if layout_unfilled is None else np.asarray(layout_unfilled)
+    fc = None if fractions is None else fractions[..., LAYOUT_CEILING]
+    ff = None if fractions is None else fractions[..., LAYOUT_FLOOR]
+    y_top = _scan_down(lay, unf, fc, LAYOUT_CEILING, LAYOUT_WALL, params)
+    y_b = _scan_down(lay[::-1], None if unf is None else unf[::-1], None if ff is None else ff[::-1],
+                     LAYOUT_FLOOR, LAYOUT_WALL, params)
+    return y_top, h - y_b
+
+
+def circular_median(x: np.ndarray, window: int) -> np.ndarray:
+    """Median over a circular window of `window` (odd) columns, ignoring NaN. float64 (W,) -> (W,)."""
+    x = np.asarray(x, np.float64)
+    k = window // 2
+    if k == 0:
+        return x.copy()
+    stack = np.stack([np.roll(x, s) for s in range(-k, k + 1)])
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)  # all-NaN windows -> NaN
+        return np.nanmedian(stack, axis=0)
+
+
+def reject_outliers(y: np.ndarray, params: EdgeScanParams = EdgeScanParams()) -> tuple[np.ndarray, np.ndarray]:
+    """MAD outlier rejection against a circular median filter.
+
+    y float64 (W,) rows (NaN = none) -> (y_kept float64 (W,) with rejected columns NaN,
+    rejected bool (W,)).
+    """
+    y = np.asarray(y, np.float64)
+    med = circular_median(y, params.median_window)
+    res = y - med
+    ok = np.isfinite(res)
+    rejected = np.zeros(y.shape, bool)
+    if ok.any():
+        mad = float(np.median(np.abs(res[ok])))
+        thr = max(params.mad_threshold * MAD_SCALE * mad, params.min_deviation_px)
+        rejected = ok & (np.abs(res) > thr)
+    return np.where(rejected, np.nan, y), rejected
+
+
+def edge_scan(layout: np.ndarray, layout_unfilled: np.ndarray | None = None, fractions: np.ndarray | None = None,
+              params: EdgeScanParams = EdgeScanParams()) -> dict[str, np.ndarray]:
+    """Boundaries of one panorama (inputs as in scan_boundaries).
+
+    Returns float32 (W,) arrays of theta (radians from the zenith): boundary_top (filtered, NaN
+    where none or rejected), boundary_top_raw, boundary_bottom_raw (NaN where none).
+    """
+    h = np.asarray(layout).shape[0]
+    y_top, y_bot = scan_boundaries(layout, layout_unfilled, fractions, params)
+    kept, _ = reject_outliers(y_top, params)
+    f32 = lambda y: row_to_theta(y, h).astype(np.float32)  # noqa: E731
+    return {"boundary_top": f32(kept), "boundary_top_raw": f32(y_top), "boundary_bottom_raw": f32(y_bot)}
+
+
+def run(ctx: TaskContext) -> None:
+    """Reads crf.layout / layout_unfilled (V, 4, H, W), render.matte_label / matte_coverage
+    (V, 4, H, W, K); writes boundary_top, boundary_top_raw, boundary_bottom_raw float32 (V, 4, W)."""
+    from v360.stages.label_remap import tables_for
+
+    tables = tables_for(ctx)
+    layout = ctx.read("layout")
+    unfilled = ctx.read("layout_unfilled")
+    ml = ctx.read("matte_label") if ctx.params.subpixel else None
+    mc = ctx.read("matte_coverage") if ctx.params.subpixel else None
+    n, cams, _, w = layout.shape
+    out = {k: np.full((n, cams, w), np.nan, np.float32) for k in ("boundary_top", "boundary_top_raw", "boundary_bottom_raw")}
+    for i in range(n):
+        for c in range(cams):
+            frac = layout_fractions(ml[i, c], mc[i, c], tables) if ml is not None else None
+            res = edge_scan(layout[i, c], unfilled[i, c], frac, ctx.params)
+            for k, v in res.items():
+                out[k][i, c] = v
+            if not np.isfinite(res["boundary_top_raw"]).any():
+                ctx.warn("edge_scan: no ceiling-wall transition in any column", view=ctx.views[i], camera=c)
+    for k, v in out.items():
+        ctx.write(k, v)
+
+
+STAGE = Stage(
+    name="edge_scan",
+    upstream=("crf", "render"),
+    outputs=(
+        ArraySpec("boundary_top", "float32", ("W",), fill=np.nan, doc="ceiling-wall boundary theta (rad from zenith); NaN = none or rejected"),
+        ArraySpec("boundary_top_raw", "float32", ("W",), fill=np.nan, doc="top scan before outlier rejection; NaN = no transition"),
+        ArraySpec("boundary_bottom_raw", "float32", ("W",), fill=np.nan, doc="floor-wall scan (not used for training); NaN = no transition"),
+    ),
+    params=EdgeScanParams,
+    version="1",
+    run=run,
+    doc="per-column boundary scan with sub-pixel matte refinement, circular median + MAD rejection",
+)

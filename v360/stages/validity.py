@@ -1,0 +1,99 @@
+"""validity: per-pixel depth validity, per-column boundary validity and a per-view summary.
+
+- depth_valid: depth finite, > 0 and within [min_depth_m, max_depth_m].
+- boundary_top_valid: the top boundary exists (a ceiling -> wall transition backed by ceiling
+  labels), survived the MAD rejection (both encoded as NaN by edge_scan) and lies above the
+  horizon (0 < theta < pi/2).
+- boundary_bottom_valid: the reconstructed floor boundary exists (NaN from bottom_boundary where
+  the top is invalid, or the ceiling / floor was not visible at the poles, or the pole depth had
+  holes), its column's top is valid, and it lies below the horizon (pi/2 < theta < pi).
+- valid_top_fraction / valid_bottom_fraction: fraction of valid columns; layout_usable: both
+  fractions at least `min_valid_fraction`.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import ClassVar
+
+import numpy as np
+
+from v360.pipeline.stage import ArraySpec, ConfigError, Params, Stage, TaskContext, param
+
+
+@dataclass(frozen=True)
+class ValidityParams(Params):
+    stage_name: ClassVar[str] = "validity"
+    min_depth_m: float = param(0.1, ge=0.0, doc="depths below this are not valid measurements (metres)")
+    max_depth_m: float = param(50.0, gt=0.0, doc="depths above this are not valid measurements (metres)")
+    min_valid_fraction: float = param(0.5, ge=0.0, le=1.0,
+                                      doc="a view is usable for layout when both boundaries are valid in this fraction of columns")
+
+    def check(self) -> None:
+        if self.max_depth_m <= self.min_depth_m:
+            raise ConfigError(f"validity.max_depth_m = {self.max_depth_m}: must exceed min_depth_m = {self.min_depth_m}")
+
+
+def depth_validity(depth: np.ndarray, params: ValidityParams = ValidityParams()) -> np.ndarray:
+    """depth float32 (H, W) -> bool (H, W): finite, > 0, within [min_depth_m, max_depth_m]."""
+    d = np.asarray(depth, np.float64)
+    with np.errstate(invalid="ignore"):
+        return np.isfinite(d) & (d > 0) & (d >= params.min_depth_m) & (d <= params.max_depth_m)
+
+
+def boundary_validity(boundary_top: np.ndarray, boundary_bottom: np.ndarray,
+                      params: ValidityParams = ValidityParams()) -> dict[str, np.ndarray]:
+    """boundary_top, boundary_bottom float32 (W,) theta -> boundary_top_valid, boundary_bottom_valid
+    bool (W,); valid_top_fraction, valid_bottom_fraction float32 (); layout_usable bool ()."""
+    t = np.asarray(boundary_top, np.float64)
+    b = np.asarray(boundary_bottom, np.float64)
+    with np.errstate(invalid="ignore"):
+        top = np.isfinite(t) & (t > 0) & (t < np.pi / 2)
+        bot = np.isfinite(b) & (b > np.pi / 2) & (b < np.pi) & top
+    ft = np.float32(top.mean()) if top.size else np.float32(0)
+    fb = np.float32(bot.mean()) if bot.size else np.float32(0)
+    usable = bool(ft >= params.min_valid_fraction and fb >= params.min_valid_fraction and top.any() and bot.any())
+    return {"boundary_top_valid": top, "boundary_bottom_valid": bot, "valid_top_fraction": ft,
+            "valid_bottom_fraction": fb, "layout_usable": np.bool_(usable)}
+
+
+def run(ctx: TaskContext) -> None:
+    """Reads render.depth (V, 4, H, W), edge_scan.boundary_top and bottom_boundary.boundary_bottom
+    (V, 4, W); writes depth_valid bool (V, 4, H, W), boundary_top_valid / boundary_bottom_valid bool
+    (V, 4, W), valid_top_fraction / valid_bottom_fraction float32 (V, 4), layout_usable bool (V, 4)."""
+    depth = ctx.read("depth")
+    top = ctx.read("boundary_top")
+    bot = ctx.read("boundary_bottom")
+    n, cams = top.shape[:2]
+    out = {
+        "depth_valid": np.zeros(depth.shape, bool),
+        "boundary_top_valid": np.zeros(top.shape, bool),
+        "boundary_bottom_valid": np.zeros(bot.shape, bool),
+        "valid_top_fraction": np.zeros((n, cams), np.float32),
+        "valid_bottom_fraction": np.zeros((n, cams), np.float32),
+        "layout_usable": np.zeros((n, cams), bool),
+    }
+    for i in range(n):
+        for c in range(cams):
+            out["depth_valid"][i, c] = depth_validity(depth[i, c], ctx.params)
+            for k, v in boundary_validity(top[i, c], bot[i, c], ctx.params).items():
+                out[k][i, c] = v
+    for k, v in out.items():
+        ctx.write(k, v)
+
+
+STAGE = Stage(
+    name="validity",
+    upstream=("render", "edge_scan", "bottom_boundary"),
+    outputs=(
+        ArraySpec("depth_valid", "bool", ("H", "W"), fill=False, doc="depth is a real, in-range measurement"),
+        ArraySpec("boundary_top_valid", "bool", ("W",), fill=False, doc="ceiling-wall boundary usable at this column"),
+        ArraySpec("boundary_bottom_valid", "bool", ("W",), fill=False, doc="reconstructed floor-wall boundary usable at this column"),
+        ArraySpec("valid_top_fraction", "float32", (), fill=0.0, doc="fraction of columns with a valid top boundary"),
+        ArraySpec("valid_bottom_fraction", "float32", (), fill=0.0, doc="fraction of columns with a valid bottom boundary"),
+        ArraySpec("layout_usable", "bool", (), fill=False, doc="both boundaries valid in at least min_valid_fraction of columns"),
+    ),
+    params=ValidityParams,
+    version="1",
+    run=run,
+    doc="depth, boundary and per-view layout validity masks",
+)
