@@ -16,7 +16,7 @@ Source labels are Matterport3D category indices by default (MP3D below); any int
 """
 from __future__ import annotations
 
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -301,7 +301,8 @@ class StoreContext:
         self.all_params = {stage.name: self.params}
         first = arrays["depth"]
         self.views = range(first.shape[0])
-        self.dims = {"H": first.shape[2], "W": first.shape[3], "K": arrays["matte_label"].shape[-1]}
+        k = arrays["matte_label"].shape[-1] if "matte_label" in arrays else 6
+        self.dims = {"H": first.shape[2], "W": first.shape[3], "K": k}
         self.source, self.building_id = "analytic", "test"
         self.label_space = label_space
         self.warnings: list[tuple[str, int | None, int | None]] = []

@@ -2,12 +2,12 @@
 stages, run through the real pipeline (store, markers, CLI). Never used by the product."""
 from __future__ import annotations
 
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 from typing import ClassVar
 
 import numpy as np
 
-from analytic import MP3D, Box, box_room, furniture_room, render
+from analytic import box_room, furniture_room, render
 from v360.pipeline.registry import Registry
 from v360.pipeline.stage import Params, Stage, param
 from v360.sources.building import ScanPositions

@@ -197,8 +197,8 @@ def test_s2d3d_label_space_box_room():
     scene, scan = box_room()
     scene = replace(scene, wall_label=S2D3D["wall"], floor_label=S2D3D["floor"], ceiling_label=S2D3D["ceiling"],
                     patches=(Box((4.999, 1.0, 1.0), (5.001, 2.0, 2.0), S2D3D["board"]),))
-    a = {k: v[:, :1] for k, v in render_rig(scene, scan).items()}  # center camera only
-    a = {k: np.concatenate([v] * 4, axis=1) for k, v in a.items()}
+    one = render(scene, rig_cameras(scan)[0])  # the center camera, stored as all four
+    a = {k: np.stack([v] * 4)[None] for k, v in one.items()}
     run_layout_stages(a, label_space="s2d3d_class")
     tt, tb = analytic_boundaries(scene, rig_cameras(scan)[0], 2 * H)
     assert rmse_px(a["boundary_top"][0, 0], tt) <= 0.35

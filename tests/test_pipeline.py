@@ -105,12 +105,26 @@ def test_config_overrides_and_errors_name_the_key(tmp_path):
         parse_set("nodot=1")
 
 
-def test_product_default_config_is_valid():
+def test_product_default_config_lists_every_param_with_its_default():
+    import dataclasses
+    import tomllib
+
+    from v360.pipeline.config import PipelineParams, default_config_text
     from v360.pipeline.registry import default_registry
 
-    pytest.importorskip("v360.stages.report")
-    cfg = resolve_config(default_registry(), [], [])
-    assert cfg.pipeline.views_per_shard >= 1
+    reg = default_registry()
+    shipped = tomllib.loads(default_config_text())
+    for cls in [PipelineParams] + [s.params for s in reg.stages]:
+        section = shipped[cls.stage_name]
+        for f in dataclasses.fields(cls):
+            if f.default is None:
+                assert f.name not in section  # TOML has no null: unset means the default
+                continue
+            value = section[f.name]
+            assert cls(**{f.name: value}).resolved()[f.name] == cls().resolved()[f.name], f"{cls.stage_name}.{f.name}"
+        assert set(section) <= {f.name for f in dataclasses.fields(cls)}
+    cfg = resolve_config(reg, [], [])
+    assert cfg.params["render"].samples == 512 and cfg.params["crf"].iterations == 5
 
 
 # ---------------------------------------------------------------- building lists

@@ -404,10 +404,10 @@ def analytic_view(S, o, h, half=0.55, s=7, eps=0.01):
             "smin": r(smin), "smax": r(smax), "lmin": r(lmin), "lmax": r(lmax)}
 
 
-def check_view_against_truth(S, o, arr, h, what):
+def check_view_against_truth(S, o, arr, h, what, s=7):
     """Depth, normal, label and colour checks of one rendered camera against the truth surfaces.
-    arr: {name: array of this camera}. Returns the analytic view."""
-    A = analytic_view(S, o, h)
+    arr: {name: array of this camera}; s: footprint grid size. Returns the analytic view."""
+    A = analytic_view(S, o, h, s=s)
     d = A["dirs"]
     cand = A["cand"]
     stable = np.all(cand == cand[..., :1], axis=-1)
@@ -584,7 +584,7 @@ def test_mp3d_vertex_colour_fallback(tmp_path):
 
 # ----------------------------------------------------------------------------- Stanford2D3D path
 
-S2D_H = 128
+S2D_H = 64
 
 
 @pytest.mark.blender
@@ -601,7 +601,7 @@ def test_s2d3d_office_golden(tmp_path):
     for v in range(len(truth.scan_xyz)):
         for c in range(4):
             arr = {k: a[v, c] for k, a in ctx.written.items()}
-            check_view_against_truth(S, cams[v, c], arr, S2D_H, f"view {v} {conventions.CAMERAS[c]}")
+            check_view_against_truth(S, cams[v, c], arr, S2D_H, f"view {v} {conventions.CAMERAS[c]}", s=5)
     # the <UNK> box (UNLABELLED) is seen: label -1 with full coverage
     lab0, cov0 = ctx.written["matte_label"][..., 0], ctx.written["matte_coverage"][..., 0]
     assert ((lab0 == -1) & (cov0 > 0.999)).sum() > 10

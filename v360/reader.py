@@ -198,6 +198,7 @@ class V360Dataset:
                 for bid, bg in sorted(g.groups()):
                     self._meta[f"{source}/{bid}"] = self._read_meta(source, bid, bg)
         self._done_cache: dict = {}
+        self._array_cache: dict = {}  # building -> {name: zarr.Array}
 
     # ---- what is in the store
     @property
@@ -235,12 +236,11 @@ class V360Dataset:
         if not 0 <= view < meta.n_views:
             raise ReaderError(f"{meta.name}: view {view} out of range (0..{meta.n_views - 1})")
         c = self._camera_index(meta, camera)
-        g = self._group(meta)
-        names = self._array_names(g, arrays)
+        arrs = self._handles(meta)
         out: dict = {}
-        for name in names:
-            out[name] = np.asarray(g[name][view, c])
-        out.update(self._metadata(meta, g, view, c))
+        for name in self._array_names(arrs, arrays):
+            out[name] = np.asarray(arrs[name][view, c])
+        out.update(self._metadata(meta, arrs, view, c, out))
         return out
 
     def samples(self, *, source: str | None = None, split: str | None = None, layout_valid: bool = False,
@@ -270,16 +270,16 @@ class V360Dataset:
             if wanted is not None and name not in wanted:
                 continue
             cams = [self._camera_index(meta, c) for c in (cameras if cameras is not None else range(len(meta.cameras)))]
-            g = self._group(meta)
-            need = set(self._array_names(g, arrays))
+            arrs = self._handles(meta)
+            need = set(self._array_names(arrs, arrays))
             if layout_valid:
                 need.add("layout_usable")
             done = self._done_views(meta, need) if done_only else np.ones(meta.n_views, bool)
             usable = None
             if layout_valid:
-                if "layout_usable" not in self._arrays(g):
+                if "layout_usable" not in arrs:
                     continue
-                usable = np.asarray(g["layout_usable"][:], bool)
+                usable = np.asarray(arrs["layout_usable"][:], bool)
             for v in range(meta.n_views):
                 if not done[v]:
                     continue
@@ -300,17 +300,16 @@ class V360Dataset:
             raise ReaderError(f"store {self.location}: no building {name!r}")
         return name
 
-    def _group(self, meta: BuildingMeta):
-        return self.root[f"{meta.source}/{meta.building_id}"]
+    def _handles(self, meta: BuildingMeta) -> dict:
+        """The building's arrays {name: zarr.Array}, opened once (metadata is read once per array)."""
+        if meta.name not in self._array_cache:
+            g = self.root[f"{meta.source}/{meta.building_id}"]
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")
+                self._array_cache[meta.name] = dict(g.arrays())
+        return self._array_cache[meta.name]
 
-    @staticmethod
-    def _arrays(g) -> set:
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore")
-            return {n for n, _ in g.arrays()}
-
-    def _array_names(self, g, arrays) -> list[str]:
-        present = self._arrays(g)
+    def _array_names(self, present: dict, arrays) -> list[str]:
         if arrays is None:
             return [n for n in CONTRACT_ARRAYS if n in present]
         if arrays == "all":
@@ -362,16 +361,16 @@ class V360Dataset:
             done &= np.isin(shard_of, sorted(shards))
         return done
 
-    def _metadata(self, meta: BuildingMeta, g, view: int, c: int) -> dict:
-        present = self._arrays(g)
+    def _metadata(self, meta: BuildingMeta, present: dict, view: int, c: int, read: dict) -> dict:
         position = meta.scan_xyz[view].copy() if view < len(meta.scan_xyz) else np.full(3, np.nan)
         validity = {}
         for name in _VALIDITY:
             if name in present:
-                val = np.asarray(g[name][view, c]).item()
+                val = np.asarray(read[name] if name in read else present[name][view, c]).item()
                 validity[name] = bool(val) if name == "layout_usable" else float(val)
         if "depth_valid" in present:
-            validity["depth_valid_fraction"] = float(np.mean(np.asarray(g["depth_valid"][view, c])))
+            dv = read["depth_valid"] if "depth_valid" in read else present["depth_valid"][view, c]
+            validity["depth_valid_fraction"] = float(np.mean(np.asarray(dv)))
         return {
             "building": meta.name, "source": meta.source, "building_id": meta.building_id, "split": meta.split,
             "view": view, "scan_name": str(meta.scan_names[view]) if view < len(meta.scan_names) else str(view),

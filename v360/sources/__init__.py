@@ -61,8 +61,7 @@ def label_space(source: str, building_id: str) -> str:
     category_mapping `index`) or "s2d3d_class" (manifests/s2d3d_classes.tsv). Reads no files."""
     _check_source(source)
     if source == "synthetic":
-        return _FILE_ADAPTERS[synthetic.FORMATS[building_id]].LABEL_SPACE if building_id in synthetic.FORMATS \
-            else _synthetic_adapter(building_id).LABEL_SPACE
+        return _synthetic_adapter(building_id).LABEL_SPACE
     return _FILE_ADAPTERS[source].LABEL_SPACE
 
 

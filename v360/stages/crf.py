@@ -28,7 +28,6 @@ or not finite) are 0.
 """
 from __future__ import annotations
 
-import time
 from dataclasses import dataclass
 from typing import ClassVar
 

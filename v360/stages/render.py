@@ -34,8 +34,9 @@ Outputs per camera (shapes for one camera; H = params.height, W = 2H, K = params
   `samples`), optionally raised to 1/gamma (see RenderParams.gamma), 0 where nothing is hit.
 - depth float32 (H, W): Cycles' Z pass, which for a panoramic camera is the Euclidean distance
   along the ray and comes from sample 0 only; 0 where the pixel-centre ray hits nothing (Cycles
-  writes 1e10 there). Measured: Cycles' sample 0 sits about 5e-4 pixel from the exact pixel centre,
-  i.e. relative depth errors of ~2e-5 at H = 256 on walls seen at grazing angles.
+  writes 1e10 there). Cycles' sample 0 lands ~5e-4 px from the pixel centre (its filter-table
+  centre); that offset is measured once per process and cancelled with the camera shift (see
+  `_BlenderScene._calibrate_centre_offset`), so the rays of sample 0 are the pixel-centre rays.
 - normal float32 (H, W, 3): unit world-frame normal of the surface hit by the pixel-centre ray,
   oriented towards the camera (n . d < 0), 0 where nothing is hit. Cycles' Normal pass is averaged
   over the samples (and not renormalised), so it is taken from a second, 1-sample render of each
@@ -317,16 +318,17 @@ class _BlenderScene:
         bpy.ops.wm.read_factory_settings(use_empty=True)
         scene = bpy.context.scene
         self.scene = scene
-        self._setup_render(scene, params)
+        self._setup_render(scene, params, self.exr_path)
         groups, self.groups = face_material_groups(mesh)
         self.name_to_label = {}
         obj = self._build_mesh(mesh, groups, warnings)
         scene.collection.objects.link(obj)
         self._build_world(scene)
         self.camera = self._build_camera(scene)
+        self.centre_offset_px = self._calibrate_centre_offset(warnings)
 
     # -- scene setup ---------------------------------------------------------------------------
-    def _setup_render(self, scene: Any, p: RenderParams) -> None:
+    def _setup_render(self, scene: Any, p: RenderParams, exr_path: str, persistent: bool = True) -> None:
         r = scene.render
         r.engine = "CYCLES"
         r.resolution_x = p.width
@@ -334,7 +336,7 @@ class _BlenderScene:
         r.resolution_percentage = 100
         r.pixel_aspect_x = r.pixel_aspect_y = 1.0
         r.film_transparent = False
-        r.use_persistent_data = True
+        r.use_persistent_data = persistent
         r.use_compositing = False
         r.use_sequencer = False
         r.dither_intensity = 0.0
@@ -342,7 +344,7 @@ class _BlenderScene:
         if p.threads > 0:
             r.threads = p.threads
         r.use_file_extension = False
-        r.filepath = self.exr_path
+        r.filepath = exr_path
         ims = r.image_settings
         ims.media_type = "MULTI_LAYER_IMAGE"
         ims.color_depth = "32"  # Cryptomatte ids need full floats
@@ -491,6 +493,76 @@ class _BlenderScene:
         obj = bpy.data.objects.new("v360_building", me)
         return obj
 
+    def _calibrate_centre_offset(self, warnings: list[str]) -> tuple[float, float]:
+        """Measure where Cycles' sample 0 lands in its pixel and shift the camera to cancel it.
+
+        Cycles sends sample 0 through the filter table's centre, which is not exactly the pixel
+        centre: measured +4.9e-4 px in u and -4.9e-4 px in v (row direction) for the box filter
+        (5.3e-4 for Blackman-Harris 1.5), independent of resolution, seed and sample count. At
+        grazing incidence that is a 3e-4 relative depth error at H = 128. This renders a cube
+        around a camera at the origin in a throw-away scene with the same film settings (1 sample,
+        Position pass), measures the offset of the sample-0 rays from the pixel-centre directions
+        of `conventions.pixel_directions`, and sets the building camera's shift so that sample 0
+        is the pixel-centre ray (residual ~1e-6 px). Returns the measured offset (du, dv) in pixels.
+        """
+        import OpenEXR
+
+        bpy = self.bpy
+        p = self.params
+        main = self.scene
+        cal = bpy.data.scenes.new("v360_calibrate")
+        try:
+            self._setup_render(cal, p, self.exr_path.replace("render.exr", "calibrate.exr"),
+                               persistent=False)
+            cal.cycles.samples = 1
+            vl = cal.view_layers[0]
+            vl.use_pass_cryptomatte_material = False
+            vl.use_pass_normal = False
+            vl.use_pass_position = True
+            cal.world = main.world
+            me = bpy.data.meshes.new("v360_calibrate_cube")
+            corners = np.array([[x, y, z] for z in (-1.0, 1.3) for y in (-1.1, 1.2) for x in (-1.2, 1.1)])
+            quads = [(0, 1, 3, 2), (4, 6, 7, 5), (0, 4, 5, 1), (2, 3, 7, 6), (0, 2, 6, 4), (1, 5, 7, 3)]
+            me.from_pydata(corners.tolist(), [], quads)
+            me.update()
+            cube = bpy.data.objects.new("v360_calibrate_cube", me)
+            cal.collection.objects.link(cube)
+            cam = bpy.data.objects.new("v360_calibrate_cam", self.camera.data.copy())
+            cam.rotation_mode = "XYZ"
+            cam.rotation_euler = (math.pi / 2, 0.0, 0.0)
+            cam.location = (0.0, 0.0, 0.0)
+            cal.collection.objects.link(cam)
+            cal.camera = cam
+            bpy.ops.render.render(write_still=True, scene=cal.name)
+            with OpenEXR.File(cal.render.filepath, separate_channels=True) as f:
+                ch = {k: np.array(c.pixels, dtype=np.float64) for part in f.parts for k, c in part.channels.items()}
+            os.remove(cal.render.filepath)
+            pos = np.stack([ch[f"{_LAYER}.Position.{c}"] for c in "XYZ"], axis=-1)
+            h, w = p.height, p.width
+            u, v = conventions.direction_to_pixel(pos, h, w)
+            du = u - np.arange(w)[None, :]
+            du = (du + w / 2) % w - w / 2
+            dv = v - np.arange(h)[:, None]
+            band = np.abs(np.arange(h) + 0.5 - h / 2) < h / 3
+            off_u = float(np.median(du[band]))
+            off_v = float(np.median(dv[band]))
+        finally:
+            for ob in list(cal.collection.objects):
+                data = ob.data
+                bpy.data.objects.remove(ob)
+                if isinstance(data, bpy.types.Mesh):
+                    bpy.data.meshes.remove(data)
+                elif isinstance(data, bpy.types.Camera):
+                    bpy.data.cameras.remove(data)
+            bpy.data.scenes.remove(cal)
+        if not (abs(off_u) < 0.05 and abs(off_v) < 0.05):
+            warnings.append(f"sample-0 offset calibration gave ({off_u:.4g}, {off_v:.4g}) px; not compensated")
+            return (off_u, off_v)
+        # shift_x moves the rays by shift_x * W pixels in u, shift_y by -shift_y * H in v (measured)
+        self.camera.data.shift_x = -off_u / w
+        self.camera.data.shift_y = off_v / h
+        return (off_u, off_v)
+
     # -- rendering -----------------------------------------------------------------------------
     def set_samples(self, samples: int) -> None:
         """Change the sample count. A persistent Cycles session keeps the sample count it was
@@ -587,6 +659,7 @@ def render_building_views(building: Building, camera_xyz: np.ndarray, params: Re
         timings["scene_s"] = time.perf_counter() - t0
         timings["faces"] = int(len(building.mesh.faces))
         timings["materials"] = len(scene.groups)
+        timings["centre_offset_px"] = list(scene.centre_offset_px)
         id_table = None
         levels = scene.crypto_depth // 2
         for i, xyz in enumerate(flat):

@@ -306,12 +306,13 @@ def slug_for(source: str, building_id: str) -> str:
     return f"{base}-{hashlib.sha1(f'{source}/{building_id}'.encode()).hexdigest()[:8]}"
 
 
-def _arrays_in(group) -> set:
+def _arrays_in(group) -> dict:
+    """{name: zarr.Array} of a building group (each array's metadata read once)."""
     import warnings
 
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        return {name for name, _ in group.arrays()}
+        return dict(group.arrays())
 
 
 def collect_building(store, registry, params: ReportParams, all_params: dict, source: str, building_id: str,
@@ -326,12 +327,10 @@ def collect_building(store, registry, params: ReportParams, all_params: dict, so
     res.depth_hist = np.zeros(params.hist_bins + 1, np.int64)
     res.depth_scale_m = params.depth_max_m
     group = store.building_group(source, building_id) if present else None
-    names = _arrays_in(group) if present else set()
+    names = _arrays_in(group) if present else {}
     n_views = int(attrs.get("n_views") or 0)
-    if not n_views and present:
-        for nm in sorted(names):
-            n_views = int(group[nm].shape[0])
-            break
+    if not n_views and names:
+        n_views = int(next(iter(names.values())).shape[0])
     vps = max(1, int(attrs.get("views_per_shard") or max(1, n_views)))
     n_shards = -(-n_views // vps) if n_views else 0
     if not present:  # no group (never prepared): its markers / failure records may still exist
@@ -365,7 +364,7 @@ def collect_building(store, registry, params: ReportParams, all_params: dict, so
 
     for k in range(n_shards):
         v0, v1 = k * vps, min(n_views, (k + 1) * vps)
-        arr = {nm: np.asarray(group[nm][v0:v1]) for nm in (
+        arr = {nm: np.asarray(names[nm][v0:v1]) for nm in (
             "color", "depth", "normal", "matte_confidence", "semantic", "layout", "boundary_top",
             "boundary_bottom", "boundary_bottom_raw", "boundary_top_valid", "boundary_bottom_valid",
             "depth_valid", "valid_top_fraction", "valid_bottom_fraction", "layout_usable") if available(nm, k)}
