@@ -95,4 +95,4 @@ def framework_registry() -> Registry:
         Stage("double", ("render",), (ArraySpec("twice", "float32", ("H", "W")),
                                       ArraySpec("colsum", "float32", ("W",))), DoubleParams, "1", _double),
         Stage("summary", ("double",), (), SummaryParams, "1", _summary, scope="dataset"),
-    ], sources=FakeSources())
+    ], sources=FakeSources(), default_config="")

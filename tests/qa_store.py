@@ -1,25 +1,24 @@
 """Test-only v360 stores for the report and reader tests, written directly (no Blender, no stages).
 
 A box room rendered analytically per camera (depth, normals, labels, layout, boundaries), written
-through `Store.ensure_building` / `ensure_array` / `write_region`, plus completion markers and
-failure records shaped like the framework's. `qa_registry()` is a registry with stub stages that
-declare the product's arrays (docs/dev-interfaces.md) and the real report stage, so the CLI can
-run `v360-stage report` on these stores (hidden --registry qa_store:qa_registry).
+through `Store.ensure_building` / `ensure_array` / `write_region` with the product stages' array
+specs, plus completion markers and failure records shaped like the framework's. `qa_registry()` is
+the product registry whose shard stages never run (the report is the real one) and whose buildings
+come from DEMO, so the CLI can run `v360-stage report` on these stores (hidden --registry
+qa_store:qa_registry, with --set RENDER_SETS).
 """
 from __future__ import annotations
 
 import dataclasses
 import time
 import uuid
-from dataclasses import dataclass
-from typing import ClassVar
 
 import numpy as np
 
 from v360 import conventions
 from v360.conventions import pixel_directions, pixel_lon_lat
 from v360.pipeline.registry import Registry
-from v360.pipeline.stage import ArraySpec, Params, Stage, param
+from v360.pipeline.stage import Params
 from v360.pipeline.store import Store
 from v360.pipeline.tasks import software_versions, task_id
 from v360.sources.building import ScanPositions
@@ -128,48 +127,28 @@ def render_view(cam: np.ndarray, h: int = H) -> dict:
     }
 
 
-# ---------------------------------------------------------------------------- stub stages
-@dataclass(frozen=True)
-class QARenderParams(Params):
-    stage_name: ClassVar[str] = "render"
-    height: int = param(H, ge=4)
-    matte_ranks: int = param(K, ge=1)
-    baseline: float = param(0.26, gt=0)
-    samples: int = param(16, ge=1)
-
-
-def _stub_params(name: str) -> type[Params]:
-    cls = dataclasses.make_dataclass(f"QA{name.title()}Params", [("strength", float, param(1.0))],
-                                     bases=(Params,), frozen=True, namespace={"stage_name": name})
-    return cls
-
-
+# ---------------------------------------------------------------------------- registry
 def _not_run(ctx):
-    raise RuntimeError("qa_store stub stages never run; the test writes their arrays directly")
+    raise RuntimeError("qa_store stages never run; the test writes their arrays directly")
 
 
-SPECS = {
-    "render": [ArraySpec("color", "uint8", ("H", "W", 3)), ArraySpec("depth", "float32", ("H", "W")),
-               ArraySpec("normal", "float32", ("H", "W", 3)), ArraySpec("matte_label", "int32", ("H", "W", "K"), fill=-1),
-               ArraySpec("matte_coverage", "float32", ("H", "W", "K"))],
-    "matte_labels": [ArraySpec("source_label", "int32", ("H", "W"), fill=-1),
-                     ArraySpec("matte_confidence", "float32", ("H", "W"))],
-    "label_remap": [ArraySpec("semantic", "uint8", ("H", "W")), ArraySpec("nyu40", "uint8", ("H", "W"))],
-    "crf": [ArraySpec("layout", "uint8", ("H", "W")), ArraySpec("layout_unfilled", "uint8", ("H", "W"))],
-    "edge_scan": [ArraySpec("boundary_top", "float32", ("W",), fill=np.nan),
-                  ArraySpec("boundary_top_raw", "float32", ("W",), fill=np.nan),
-                  ArraySpec("boundary_bottom_raw", "float32", ("W",), fill=np.nan)],
-    "bottom_boundary": [ArraySpec("boundary_bottom", "float32", ("W",), fill=np.nan)],
-    "validity": [ArraySpec("depth_valid", "bool", ("H", "W"), fill=False),
-                 ArraySpec("boundary_top_valid", "bool", ("W",), fill=False),
-                 ArraySpec("boundary_bottom_valid", "bool", ("W",), fill=False),
-                 ArraySpec("valid_top_fraction", "float32", ()), ArraySpec("valid_bottom_fraction", "float32", ()),
-                 ArraySpec("layout_usable", "bool", (), fill=False)],
-}
-UPSTREAM = {"render": (), "matte_labels": ("render",), "label_remap": ("matte_labels",),
-            "crf": ("label_remap", "render"), "edge_scan": ("crf", "render"),
-            "bottom_boundary": ("edge_scan", "crf", "render"), "validity": ("render", "edge_scan", "bottom_boundary")}
-_PARAMS = {name: (QARenderParams if name == "render" else _stub_params(name)) for name in SPECS}
+def _product_stages():
+    """The product's stages (their real params and array specs), with runs that never render."""
+    from v360.pipeline.registry import default_registry
+
+    return [s if s.scope != "shard" else dataclasses.replace(s, run=_not_run) for s in default_registry().stages]
+
+
+_STAGES = {s.name: s for s in _product_stages()}
+SPECS = {name: list(s.outputs) for name, s in _STAGES.items() if s.scope == "shard"}
+UPSTREAM = {name: s.upstream for name, s in _STAGES.items()}
+# Render params of these stores (the CLI needs the same: --set render.height=32 --set render.matte_ranks=2).
+RENDER_SETS = (f"render.height={H}", f"render.matte_ranks={K}")
+
+
+def stage_params(name: str) -> Params:
+    cls = _STAGES[name].params
+    return cls(height=H, matte_ranks=K) if name == "render" else cls()
 
 
 class QASources:
@@ -186,26 +165,24 @@ class QASources:
 
 
 def qa_registry() -> Registry:
-    from v360.stages import report
-
-    stages = [Stage(name, UPSTREAM[name], tuple(SPECS[name]), _PARAMS[name], "1", _not_run) for name in SPECS]
-    return Registry(stages + [report.STAGE], sources=QASources())
+    return Registry(_product_stages(), sources=QASources(), default_config="")
 
 
 def all_params(**report_overrides) -> dict:
-    reg = qa_registry()
-    out = {s.name: s.params() for s in reg.stages}
+    """{stage: Params} as these stores were 'built' with (the report's all_params)."""
+    out = {name: stage_params(name) for name in _STAGES}
     if report_overrides:
-        out["report"] = reg.get("report").params(**report_overrides)
+        out["report"] = _STAGES["report"].params(**report_overrides)
     return out
 
 
 # ---------------------------------------------------------------------------- writing a store
 def _marker(stage: str, source: str, bid: str, k: int, views: range, ups: dict, warnings=(), facts=None) -> dict:
-    p = _PARAMS[stage]()
+    p = stage_params(stage)
     now = time.time()
     return {
-        "key": uuid.uuid4().hex, "task": task_id(stage, source, bid, k), "stage": stage, "version": "1",
+        "key": uuid.uuid4().hex, "task": task_id(stage, source, bid, k), "stage": stage,
+        "version": _STAGES[stage].version,
         "params": p.resolved(), "significant": p.significant(),
         "identity": {"source": source, "building_id": bid, "shard": k, "views": [views.start, views.stop]},
         "inputs": {task_id(u, source, bid, k): {"key": "x", "output_id": ups[u]} for u in UPSTREAM[stage]},

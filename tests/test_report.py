@@ -130,6 +130,9 @@ def test_image_helpers():
     pal = np.array([[0, 0, 0], [10, 20, 30]], np.uint8)
     assert tuple(qa.palette_image(np.array([[1, 7]]), pal)[0, 1]) == (10, 20, 30)
     assert qa.downscale(np.arange(16, dtype=np.uint8).reshape(4, 4), 2, "nearest").shape == (2, 2)
+    for f in (2, 3, 5):  # nearest and mean agree on the size (the depth colour bar relies on it)
+        img = np.zeros((256, 512, 3), np.uint8)
+        assert qa.downscale(img, f, "nearest").shape == qa.downscale(img, f).shape == (256 // f, 512 // f, 3)
     assert qa.downscale_factor(512, 256) == 2 and qa.downscale_factor(512, 200) == 3 and qa.downscale_factor(64, 512) == 1
 
 
@@ -188,7 +191,7 @@ def test_shard_states_done_stale_failed_missing(tmp_path):
     st = report.shard_states(store, reg, params, "synthetic", "box_room", 2)
     assert st["render"][0].state == "done" and "recomputed" in st["matte_labels"][0].reason
     other = qa_store.all_params()
-    other["render"] = type(other["render"])(samples=99)
+    other["render"] = type(other["render"])(height=qa_store.H, matte_ranks=qa_store.K, samples=99)
     st = report.shard_states(store, reg, other, "synthetic", "box_room", 2)
     assert st["render"][1].state == "stale" and "render.samples" in st["render"][1].reason
     st = report.shard_states(store, reg, params, "synthetic", "broken", 1)
@@ -294,7 +297,7 @@ def test_report_stage_through_the_cli(demo_store, tmp_path, capsys):
     rep = tmp_path / "report"
     argv = ["report", "--rerun", "--out", str(store), "--workers", "0", "--quiet", "--registry", REG,
             "--report", str(rep), "--data-root", f"matterport3d={roots}", "--data-root", f"stanford2d3d={roots}",
-            "--keep-going"]
+            "--keep-going"] + [a for kv in qa_store.RENDER_SETS for a in ("--set", kv)]
     assert cli.stage_main(argv) == 0, capsys.readouterr().err
     assert (rep / "index.html").is_file()
     marker = json.loads((store / "_v360/markers/_dataset/report.json").read_text())

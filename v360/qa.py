@@ -156,9 +156,9 @@ def downscale(img: np.ndarray, f: int, mode: str = "mean") -> np.ndarray:
     """Shrink (H, W[, C]) by an integer factor: box mean (images) or nearest (label maps)."""
     if f <= 1:
         return img
+    h, w = (img.shape[0] // f) * f, (img.shape[1] // f) * f  # the result is exactly (H // f, W // f)
     if mode == "nearest":
-        return img[f // 2::f, f // 2::f]
-    h, w = (img.shape[0] // f) * f, (img.shape[1] // f) * f
+        return img[:h, :w][f // 2::f, f // 2::f]
     a = img[:h, :w].astype(np.float32)
     a = a.reshape(h // f, f, w // f, f, *img.shape[2:]).mean(axis=(1, 3))
     return np.clip(np.rint(a), 0, 255).astype(np.uint8) if img.dtype == np.uint8 else a.astype(img.dtype)

@@ -138,10 +138,7 @@ def _run(args, stage: str | None) -> int:
     store = Store(out, create=not read_only) if (store_exists or not read_only) else _NoStore()
 
     views_per_shard = config.pipeline.views_per_shard
-    src = registry.sources
-    infos = inspect_buildings(entries, data_roots, views_per_shard,
-                              scan_positions=getattr(src, "scan_positions", None),
-                              label_space=getattr(src, "label_space", None))
+    infos = inspect_buildings(entries, data_roots, views_per_shard, sources=registry.sources)
     bad = [i for i in infos if i.error]
     for i in bad:
         _err(f"{i.name}: {i.error}")

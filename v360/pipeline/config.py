@@ -73,7 +73,10 @@ def parse_set(item: str) -> tuple[str, str, object]:
 def resolve_config(registry: Registry, config_files: list[str] | tuple = (), sets: list[str] | tuple = (),
                    base: dict | None = None) -> ResolvedConfig:
     """Merge default config, files and --set overrides into validated Params for every stage."""
-    layers: list[tuple[str, dict]] = [("default config", tomllib.loads(default_config_text()) if base is None else base)]
+    if base is None:
+        text = registry.default_config if registry.default_config is not None else default_config_text()
+        base = tomllib.loads(text)
+    layers: list[tuple[str, dict]] = [("default config", base)]
     layers += [(f"config file {f}", _read_toml(f)) for f in config_files]
     overrides: dict[str, dict] = {}
     for item in sets:
@@ -87,8 +90,6 @@ def resolve_config(registry: Registry, config_files: list[str] | tuple = (), set
     for origin, layer in layers:
         for section, values in layer.items():
             if section not in classes:
-                if origin == "default config" and base is None:
-                    continue  # the shipped config may describe stages a test registry leaves out
                 raise ConfigError(f"{origin}: unknown section [{section}]; known: {', '.join(classes)}")
             if not isinstance(values, dict):
                 raise ConfigError(f"{origin}: [{section}] must be a table of parameters")

@@ -80,6 +80,7 @@ class BuildingInfo:
     label_space: str | None = None
     error: str | None = None
     shards: list[range] = field(default_factory=list)
+    fingerprint: dict | None = None  # input files' names and sizes (enters the keys of source stages)
 
     @property
     def source(self) -> str:
@@ -95,13 +96,15 @@ class BuildingInfo:
 
 
 def inspect_buildings(entries: list[BuildingEntry], data_roots: dict[str, str], views_per_shard: int,
-                      scan_positions=None, label_space=None) -> list[BuildingInfo]:
-    """Read each building's scan positions (cheap; no mesh) and cut its views into shards."""
-    if scan_positions is None or label_space is None:
-        from v360 import sources
+                      sources=None) -> list[BuildingInfo]:
+    """Read each building's scan positions (cheap; no mesh) and cut its views into shards.
 
-        scan_positions = scan_positions or sources.scan_positions
-        label_space = label_space or sources.label_space
+    sources: object with scan_positions, label_space and (optional) input_fingerprint; default v360.sources.
+    """
+    if sources is None:
+        from v360 import sources
+    scan_positions, label_space = sources.scan_positions, sources.label_space
+    fingerprint = getattr(sources, "input_fingerprint", None)
     out = []
     for e in entries:
         info = BuildingInfo(entry=e, data_root=data_roots.get(e.source))
@@ -112,6 +115,7 @@ def inspect_buildings(entries: list[BuildingEntry], data_roots: dict[str, str], 
             if len(info.scan_names) == 0:
                 raise ValueError("has no scan positions")
             info.label_space = label_space(e.source, e.building_id)
+            info.fingerprint = fingerprint(e.source, e.building_id, info.data_root) if fingerprint else None
         except Exception as ex:  # noqa: BLE001 - reported per building, the run decides what to do
             msg = str(ex).removeprefix(f"{e.name}: ")
             info.error = msg if isinstance(ex, (OSError, ValueError)) or type(ex).__name__ == "SourceError" \
@@ -226,6 +230,8 @@ def build_plan(registry: Registry, config: ResolvedConfig, buildings: list[Build
                             "scan_names": b.scan_names[views.start:views.stop],
                             "scan_xyz": np.round(b.scan_xyz[views.start:views.stop], 6).tolist(),
                             "dims": {d: dims[d] for d in ("H", "W", "K") if d in dims}}
+                if not stage.upstream:
+                    identity["input"] = b.fingerprint
                 source, bid = b.source, b.building_id
             ups = [tasks[u] for u in up_ids]
             key = task_key(stage.name, stage.version, params_sig, [u.spec.key for u in ups], identity)

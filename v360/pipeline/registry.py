@@ -12,13 +12,15 @@ DEFAULT_REGISTRY = "v360.pipeline.registry:default_registry"
 class Registry:
     """An ordered, validated list of stages (every upstream must come earlier; names unique)."""
 
-    def __init__(self, stages: Iterable[Stage], dims=None, sources=None):
+    def __init__(self, stages: Iterable[Stage], dims=None, sources=None, default_config: str | None = None):
         """dims: function {stage: Params} -> {"H", "W", "K", "baseline"}; default reads the render stage.
         sources: object with scan_positions(source, id, root) and label_space(source, id); default
-        v360.sources (tests plug in their own buildings here)."""
+        v360.sources (tests plug in their own buildings here). default_config: TOML text of the
+        defaults; None = manifests/default_config.toml."""
         self.stages: tuple[Stage, ...] = tuple(stages)
         self.dims = dims or render_dims
         self.sources = sources
+        self.default_config = default_config
         self.by_name: dict[str, Stage] = {}
         outputs: dict[str, str] = {}
         for s in self.stages:

@@ -107,3 +107,21 @@ def load_building(source: str, building_id: str, data_root: os.PathLike | str | 
     if data_root is None:
         raise SourceError(f"no data root given for source {source!r} (use --data-root {source}=DIR)")
     return _FILE_ADAPTERS[source].load_building(building_id, data_root, **options)
+
+
+def input_fingerprint(source: str, building_id: str, data_root: os.PathLike | str | None) -> dict:
+    """A cheap fingerprint of a building's input files (names and sizes; the synthetic generator's
+    version), so that changed inputs make the render tasks stale. Reads no file contents."""
+    _check_source(source)
+    if source == "synthetic":
+        return {"generator": synthetic.GENERATOR_VERSION}
+    if source == "matterport3d":
+        d = matterport3d.find_house_dir(building_id, data_root)
+        files = [d / "house_segmentations" / f"{building_id}.house", d / "house_segmentations" / f"{building_id}.ply"]
+        mesh = d / "matterport_mesh"
+        if mesh.is_dir():
+            files += sorted(p for p in mesh.rglob("*") if p.suffix.lower() in (".obj", ".mtl"))
+    else:
+        d = stanford2d3d.area_dir(building_id, data_root)
+        files = [d / "3d" / "rgb.obj", d / "3d" / "semantic.obj", d / "3d" / "rgb.mtl", d / "3d" / "semantic.mtl"]
+    return {str(p.relative_to(d)): (p.stat().st_size if p.is_file() else None) for p in files}

@@ -35,6 +35,7 @@ import json
 import math
 import os
 import shutil
+import time
 import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -46,7 +47,7 @@ from .obj import write_mtl, write_obj, z_up_to_y_up
 from .ply import write_house_ply
 from .tables import mp3d_categories, mp3d_category_index_by_raw, s2d3d_classes
 
-GENERATOR_VERSION = "1"
+GENERATOR_VERSION = "2"
 BUILDINGS: tuple[str, ...] = ("box_room", "cluttered_room", "l_room", "two_rooms", "s2d3d_office", "s2d3d_box_room",
                                "large_room")
 DEMO_BUILDINGS: tuple[str, ...] = ("box_room", "cluttered_room", "l_room", "two_rooms", "s2d3d_office")
@@ -382,7 +383,10 @@ def _cluttered_room(cell: float) -> _Scene:
         ("table", m.box("table_0", "table", (170, 120, 60), (0.5, 0.2, 0.0), (1.3, 2.2, 0.75), skip=("-z", "-x"))),
         ("cabinet", m.box("cabinet_1", "cabinet", (110, 90, 70), (5.9, 0.0, 0.0), (6.5, 2.2, 1.0), skip=("-z", "+x"))),
         ("chair", m.box("chair_0", "chair", (140, 40, 40), (2.5, 1.5, 0.0), (3.0, 2.0, 0.5))),
-        ("light", m.box("lamp_0", "light", (250, 250, 200), (3.3, 1.3, 2.65), (3.7, 1.7, 2.8), skip=("+z",))),
+        # a flush ceiling light: only its down-facing panel, 1.5 mm below the ceiling (a ceiling object
+        # the CRF must fill with ceiling, as pictures and windows are filled with wall)
+        ("light", m.box("lamp_0", "light", (250, 250, 200), (3.3, 1.3, 2.7985), (3.7, 1.7, 2.8),
+                        skip=("+z", "+x", "-x", "+y", "-y"))),
         ("unlabelled", m.box("misc_0", None, (90, 90, 160), (1.2, -0.9, 0.9), (1.5, -0.6, 1.1))),
     ]
     m.decal("door_0", "door", (150, 100, 60), *e["+x"], 2.6, 3.5, 0.0, 2.1)
@@ -833,8 +837,20 @@ def ensure_generated(name: str, root: os.PathLike | str | None = None) -> Path:
         raise ValueError(f"unknown synthetic building {name!r}; known: {', '.join(BUILDINGS)}")
     root = Path(root) if root is not None else default_cache_dir()
     final = root / name
+    stamp = final / "v360_synthetic.json"
     if final.is_dir():
-        return root
+        try:
+            if json.loads(stamp.read_text()).get("generator") == GENERATOR_VERSION:
+                return root
+        except (OSError, ValueError):
+            pass
+        # written by another generator version (or torn): move it aside, then regenerate
+        old = root / f".{name}.old-{os.getpid()}-{time.time_ns()}"
+        try:
+            os.rename(final, old)
+        except OSError:
+            pass
+        shutil.rmtree(old, ignore_errors=True)
     root.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=f".{name}.tmp-", dir=root))
     try:

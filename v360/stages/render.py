@@ -380,7 +380,7 @@ class _BlenderScene:
         vl.name = _LAYER
         vl.use_pass_combined = True
         vl.use_pass_z = True
-        vl.use_pass_normal = True
+        vl.use_pass_normal = False           # see set_phase: only in the 1-sample renders
         vl.use_pass_cryptomatte_material = True
         vl.use_pass_cryptomatte_object = False
         vl.use_pass_cryptomatte_asset = False
@@ -564,12 +564,16 @@ class _BlenderScene:
         return (off_u, off_v)
 
     # -- rendering -----------------------------------------------------------------------------
-    def set_samples(self, samples: int) -> None:
-        """Change the sample count. A persistent Cycles session keeps the sample count it was
-        created with (measured, bpy 5.0.1), so toggling persistent data off and on makes the next
-        render start a new session (one scene sync)."""
+    def set_phase(self, samples: int, *, normal: bool, matte: bool) -> None:
+        """Set the sample count and the passes of the next renders. A persistent Cycles session
+        keeps the sample count it was created with (measured, bpy 5.0.1: later changes of
+        `cycles.samples` or of the sample subset are ignored), so this toggles persistent data off
+        and on, which makes the next render start a new session (one scene sync)."""
         r = self.scene.render
         self.scene.cycles.samples = int(samples)
+        vl = self.scene.view_layers[0]
+        vl.use_pass_normal = normal
+        vl.use_pass_cryptomatte_material = matte
         r.use_persistent_data = False
         r.use_persistent_data = True
 
@@ -685,7 +689,7 @@ def render_building_views(building: Building, camera_xyz: np.ndarray, params: Re
             timings["full_s"].append(time.perf_counter() - t0)
         # Pixel-centre normals: one 1-sample render per camera, after all full renders (one
         # persistent-session reset for the sample-count change, not one per camera).
-        scene.set_samples(1)
+        scene.set_phase(1, normal=True, matte=False)
         for i, xyz in enumerate(flat):
             t0 = time.perf_counter()
             ch = scene.render(xyz)

@@ -635,7 +635,7 @@ def build_index(run: RunInfo, blds: list[BuildingResult], params: ReportParams, 
         usable = 100.0 * u / n if n else math.nan
         st = b.status()
         cls = {"complete": "ok", "failed": "bad", "no data": "bad", "stale": "warn"}.get(st, "muted")
-        color_src = ", ".join(sorted(b.facts.get("render.color_source", {}))) or "–"
+        color_src = ", ".join(sorted(b.facts.get("render.color_source", {}))) or str(b.attrs.get("color_source", "–"))
         thumb = _img(b.thumbnail, "", f"{b.name} centre camera") if b.thumbnail else \
             '<div class="ph" style="width:96px;height:48px">no image</div>'
         brows.append([

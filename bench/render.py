@@ -1,0 +1,303 @@
+"""Render-stage benchmark: our unlit Cycles route vs Blender's default path tracing vs raw Embree rays.
+
+    .venv/bin/python bench/render.py                       # 512 spp, 512x256, demo + ~1M-face building
+    .venv/bin/python bench/render.py --samples 64 --default-samples 64 --faces 1000000   # quicker
+
+For each building (a demo building and a generated ~1M-face building, both read back through the
+real source adapters) and the 4 rig cameras of its first scan position, it measures in one command:
+
+  ours     the render stage's own path: one fresh Blender subprocess (`render_in_subprocess`, as
+           `run(ctx)` does) rendering all modalities (colour, depth, normals, Cryptomatte labels) at
+           `--samples`. Reported per camera (the full render + the 1-sample normal render) and per
+           rig, plus the per-shard fixed costs (process start, building load, scene build).
+  (a)      Blender's default path tracing of the same scene, passes and samples: Principled BSDF
+           materials fed by the same textures, the default grey world as the light, factory light
+           paths (12 bounces, caustics, light tree), emission sampling and persistent data at their
+           defaults. Adaptive sampling and denoising stay off so both do the same number of samples.
+           Slow (~216 s per camera at 512 spp on 1M faces), so only `--default-cameras` cameras are
+           rendered and the rig time is extrapolated (marked "est").
+  (b)      raw primary-ray casting of the same number of rays (W x H x samples per camera, jittered
+           inside each pixel) with Embree through `embreex` (bench-only dependency:
+           `.venv/bin/pip install embreex`), in `--threads` processes; only the ray casts are timed.
+
+Targets at 512 spp on the 1M-face building: ours >= 10x faster than (a), and within 2.5x of (b).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import multiprocessing as mp
+import os
+import pickle
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from v360 import conventions  # noqa: E402
+from v360.stages import render as R  # noqa: E402
+
+
+# ----------------------------------------------------------------------------- buildings
+
+def prepare_buildings(args) -> list[tuple[str, str, str, str]]:
+    """-> [(label, source, building_id, data_root)] generated/cached under args.work."""
+    from v360.sources import synthetic
+
+    work = Path(args.work)
+    out = []
+    if args.demo:
+        root = work / "demo"
+        synthetic.ensure_generated(args.demo, root)
+        src = "stanford2d3d" if synthetic.FORMATS[args.demo] == "stanford2d3d" else "matterport3d"
+        out.append((f"demo {args.demo}", src, args.demo, str(root)))
+    if args.faces > 0:
+        name = f"large_{args.faces}"
+        root = work / "large"
+        if not (root / name).is_dir():
+            t0 = time.perf_counter()
+            synthetic.generate_large(root, args.faces, name=name)
+            print(f"# generated {name} in {time.perf_counter() - t0:.1f} s", flush=True)
+        out.append((f"large ~{args.faces} faces", "matterport3d", name, str(root)))
+    return out
+
+
+# ----------------------------------------------------------------------------- (a) default path tracing
+
+def _to_default_path_tracing(scene_obj) -> None:
+    """Turn our unlit scene into Blender's default path-tracing setup (same mesh, textures, passes)."""
+    bpy = scene_obj.bpy
+    sc = scene_obj.scene
+    c = sc.cycles
+    c.max_bounces = 12
+    c.diffuse_bounces = 4
+    c.glossy_bounces = 4
+    c.transmission_bounces = 12
+    c.volume_bounces = 0
+    c.transparent_max_bounces = 8
+    c.caustics_reflective = True
+    c.caustics_refractive = True
+    c.use_light_tree = True
+    sc.render.use_persistent_data = False
+    world = sc.world
+    nt = world.node_tree
+    nt.nodes.clear()
+    bg = nt.nodes.new("ShaderNodeBackground")
+    bg.inputs["Color"].default_value = (0.0508, 0.0508, 0.0508, 1.0)  # Blender's default world
+    bg.inputs["Strength"].default_value = 1.0
+    wo = nt.nodes.new("ShaderNodeOutputWorld")
+    nt.links.new(bg.outputs["Background"], wo.inputs["Surface"])
+    for mat in bpy.data.materials:
+        if not mat.name.startswith("v360_"):
+            continue
+        mat.cycles.emission_sampling = "AUTO"
+        mnt = mat.node_tree
+        emit = next(n for n in mnt.nodes if n.bl_idname == "ShaderNodeEmission")
+        out = next(n for n in mnt.nodes if n.bl_idname == "ShaderNodeOutputMaterial")
+        bsdf = mnt.nodes.new("ShaderNodeBsdfPrincipled")
+        links = [l for l in mnt.links if l.to_node == emit and l.to_socket.name == "Color"]
+        if links:
+            mnt.links.new(links[0].from_socket, bsdf.inputs["Base Color"])
+        else:
+            bsdf.inputs["Base Color"].default_value = emit.inputs["Color"].default_value
+        mnt.nodes.remove(emit)
+        mnt.links.new(bsdf.outputs["BSDF"], out.inputs["Surface"])
+
+
+def default_worker(job_path: str, out_path: str) -> None:
+    """Subprocess: build the scene as the stage does, switch to default path tracing, time renders."""
+    with open(job_path) as fh:
+        job = json.load(fh)
+    params = R.RenderParams(**job["params"])
+    from v360.sources import load_building
+
+    building = load_building(job["source"], job["building_id"], job["data_root"])
+    work = tempfile.mkdtemp(prefix="v360-bench-default-")
+    warnings: list[str] = []
+    scene = R._BlenderScene(building.mesh, params, work, warnings)
+    _to_default_path_tracing(scene)
+    times = []
+    for xyz in job["camera_xyz"]:
+        t0 = time.perf_counter()
+        scene.render(np.asarray(xyz))
+        times.append(time.perf_counter() - t0)
+    with open(out_path, "w") as fh:
+        json.dump({"times": times}, fh)
+
+
+def run_default(job: dict, cameras: np.ndarray) -> list[float]:
+    with tempfile.TemporaryDirectory(prefix="v360-bench-") as tmp:
+        jp, op = os.path.join(tmp, "job.json"), os.path.join(tmp, "out.json")
+        with open(jp, "w") as fh:
+            json.dump(dict(job, camera_xyz=np.asarray(cameras).tolist()), fh)
+        log = os.path.join(tmp, "log")
+        with open(log, "wb") as lf:
+            rc = subprocess.call([sys.executable, __file__, "--default-worker", jp, op], stdout=lf,
+                                 stderr=subprocess.STDOUT)
+        if rc != 0:
+            raise RuntimeError(f"default path tracing worker failed:\n{R._log_tail(log)}")
+        with open(op) as fh:
+            return json.load(fh)["times"]
+
+
+# ----------------------------------------------------------------------------- (b) Embree
+
+_EMB: dict = {}
+
+
+def _embree_worker(rank, n_workers, barrier, queue, cams, h, spp, jitter_sets):
+    from embreex import rtcore_scene
+    from embreex.mesh_construction import TriangleMesh
+
+    scene = rtcore_scene.EmbreeScene()
+    TriangleMesh(scene, _EMB["vertices"], _EMB["faces"])
+    w = 2 * h
+    rng = np.random.default_rng(1234 + rank)
+    dirs = []
+    u = np.arange(w)[None, :] + 0.0
+    v = np.arange(h)[:, None] + 0.0
+    for _ in range(jitter_sets):  # pre-generated jittered pixel rays (box filter), reused cyclically
+        ju = rng.random((h, w))
+        jv = rng.random((h, w))
+        lon = 2 * np.pi * ((u + ju) / w - 0.5)
+        lat = np.pi * (0.5 - (v + jv) / h)
+        dirs.append(conventions.lon_lat_to_direction(lon, lat).reshape(-1, 3).astype(np.float32))
+    origins = [np.broadcast_to(np.asarray(c, np.float32), (h * w, 3)).copy() for c in cams]
+    scene.run(origins[0][:1024], dirs[0][:1024])  # warm up
+    barrier.wait()
+    t0 = time.monotonic()
+    hits = 0
+    per_cam = []
+    for ci in range(len(cams)):
+        tc = time.monotonic()
+        for s in range(rank, spp, n_workers):
+            prim = scene.run(origins[ci], dirs[s % jitter_sets])
+            hits += int((prim >= 0).sum()) if s == rank else 0
+        per_cam.append(time.monotonic() - tc)
+    queue.put((rank, t0, time.monotonic(), per_cam, hits))
+
+
+def run_embree(vertices, faces, cams, h, spp, workers, jitter_sets=4):
+    """Cast W*H*spp jittered primary rays per camera with Embree in `workers` processes.
+    Returns (wall seconds for all cameras, [per-camera wall seconds])."""
+    _EMB["vertices"] = np.ascontiguousarray(vertices, np.float32)
+    _EMB["faces"] = np.ascontiguousarray(faces, np.int32)
+    ctx = mp.get_context("fork")
+    barrier = ctx.Barrier(workers)
+    queue = ctx.Queue()
+    procs = [ctx.Process(target=_embree_worker, args=(r, workers, barrier, queue, cams, h, spp, jitter_sets))
+             for r in range(workers)]
+    for p in procs:
+        p.start()
+    res = [queue.get() for _ in procs]
+    for p in procs:
+        p.join()
+    start = min(r[1] for r in res)
+    end = max(r[2] for r in res)
+    per_cam = np.max(np.array([r[3] for r in res]), axis=0).tolist()
+    return end - start, per_cam
+
+
+# ----------------------------------------------------------------------------- main
+
+def fmt_rate(x: float) -> str:
+    return f"{x / 1e6:.2f} M/s"
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--height", type=int, default=256)
+    ap.add_argument("--samples", type=int, default=512, help="samples per pixel of ours and of (a)")
+    ap.add_argument("--faces", type=int, default=1_000_000, help="large building size (0 = skip)")
+    ap.add_argument("--demo", default="cluttered_room", help="synthetic demo building ('' = skip)")
+    ap.add_argument("--default-cameras", type=int, default=1,
+                    help="cameras rendered with (a) per building (rig time extrapolated); 0 = skip (a)")
+    ap.add_argument("--skip-embree", action="store_true")
+    ap.add_argument("--threads", type=int, default=0, help="render threads / Embree processes (0 = all cores)")
+    ap.add_argument("--work", default=os.path.join(tempfile.gettempdir(), "v360-bench"))
+    ap.add_argument("--default-worker", nargs=2, help=argparse.SUPPRESS)
+    args = ap.parse_args(argv)
+    if args.default_worker:
+        default_worker(*args.default_worker)
+        return 0
+
+    cores = args.threads or os.cpu_count() or 1
+    h, w, spp = args.height, 2 * args.height, args.samples
+    params = R.RenderParams(height=h, samples=spp, threads=args.threads)
+    print(f"# v360 render bench: {w}x{h}, {spp} spp, {cores} cores, load avg {os.getloadavg()[0]:.2f}", flush=True)
+    summary = []
+    for label, source, bid, root in prepare_buildings(args):
+        from v360.sources import load_building, scan_positions
+
+        scans = scan_positions(source, bid, root)
+        cams = conventions.rig_positions(scans.xyz[:1], params.baseline)[0]  # (4, 3)
+        t0 = time.perf_counter()
+        b = load_building(source, bid, root)
+        load_s = time.perf_counter() - t0
+        n_faces = len(b.mesh.faces)
+        print(f"\n## {label}: {source}/{bid}, {n_faces} faces, {len(b.mesh.materials)} colour materials "
+              f"(adapter load {load_s:.1f} s)", flush=True)
+        job = {"source": source, "building_id": bid, "data_root": root, "camera_xyz": cams[None].tolist(),
+               "params": params.resolved()}
+        # ours
+        t0 = time.perf_counter()
+        arrays, meta = R.render_in_subprocess(job)
+        wall = time.perf_counter() - t0
+        tm = meta["timings"]
+        per_cam = [f + c for f, c in zip(tm["full_s"], tm["centre_s"])]
+        rig = sum(per_cam)
+        rays = w * h * spp
+        print(f"ours: process {wall:.2f} s = start+load {wall - tm['scene_s'] - rig:.2f} s (load {tm['load_s']:.2f}) "
+              f"+ scene build {tm['scene_s']:.2f} s + rig {rig:.2f} s; sample-0 offset cancelled "
+              f"{tm['centre_offset_px']}")
+        for i, name in enumerate(conventions.CAMERAS):
+            print(f"  {name:6s}: {per_cam[i]:7.2f} s (full {tm['full_s'][i]:.2f} + 1-spp normals "
+                  f"{tm['centre_s'][i]:.2f}) {fmt_rate(rays / per_cam[i])} samples")
+        steady = float(np.mean(per_cam[1:]))
+        print(f"  rig   : {rig:7.2f} s  {fmt_rate(4 * rays / rig)} samples; with per-shard fixed costs "
+              f"{wall:.2f} s")
+        print(f"  steady-state camera (mean of down/up/right; the first camera also pays the BVH build and "
+              f"the 1-spp session reset): {steady:.2f} s {fmt_rate(rays / steady)} samples")
+        hit_frac = float((arrays["depth"] > 0).mean())
+        row = {"building": label, "faces": n_faces, "ours_cam": steady, "ours_cams": per_cam, "ours_rig": rig,
+               "ours_process": wall, "hit_fraction": hit_frac, "height": h, "samples": spp}
+        # (a)
+        if args.default_cameras > 0:
+            ncam = min(args.default_cameras, 4)
+            times = run_default(job, cams[:ncam])
+            a_cam = float(np.mean(times))
+            a_rig = a_cam * 4 if ncam < 4 else float(sum(times))
+            est = " (est, 4 x mean)" if ncam < 4 else ""
+            print(f"(a) default path tracing, {ncam} camera(s): " +
+                  ", ".join(f"{conventions.CAMERAS[i]} {t:.2f} s" for i, t in enumerate(times)) +
+                  f"; per camera {a_cam:.2f} s {fmt_rate(rays / a_cam)} samples; rig {a_rig:.2f} s{est}")
+            print(f"    ours is {a_cam / steady:.1f}x faster per camera (steady state), {a_rig / rig:.1f}x per rig "
+                  f"(target >= 10x)")
+            row.update(a_cam=a_cam, a_rig=a_rig)
+        # (b)
+        if not args.skip_embree:
+            try:
+                b_rig, b_cams = run_embree(b.mesh.vertices, b.mesh.faces, cams, h, spp, cores)
+            except ImportError:
+                print("(b) embreex not installed: .venv/bin/pip install embreex")
+            else:
+                print(f"(b) Embree primary rays ({cores} processes): " +
+                      ", ".join(f"{conventions.CAMERAS[i]} {t:.2f} s" for i, t in enumerate(b_cams)) +
+                      f"; rig {b_rig:.2f} s {fmt_rate(4 * rays / b_rig)} rays")
+                print(f"    ours / Embree = {steady / np.mean(b_cams):.2f}x per camera (steady state), "
+                      f"{rig / b_rig:.2f}x per rig (target <= 2.5x)")
+                row.update(b_cam=float(np.mean(b_cams)), b_rig=b_rig)
+        summary.append(row)
+    print("\n# summary (JSON)")
+    print(json.dumps(summary, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
