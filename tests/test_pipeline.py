@@ -397,3 +397,28 @@ def test_distributed_cluster_matches_local(tmp_path):
     assert a.keys() == e.keys()
     for name in e:
         np.testing.assert_array_equal(a[name], e[name])
+
+
+def test_progress_lines_when_not_a_terminal_and_quiet_silences(tmp_path):
+    import io
+
+    from v360.pipeline.runner import Progress
+
+    buf = io.StringIO()
+    p = Progress(3, stream=buf, interval=0.05)
+    time.sleep(0.2)  # nothing finished yet: the heartbeat still reports
+    p.update(done=1, running=1, last="render/x")
+    time.sleep(0.1)
+    p.update(failed=1, running=0)
+    p.update(done=1)
+    p.close()
+    lines = buf.getvalue().splitlines()
+    assert lines and lines[0].startswith("[v360] 0/3 tasks done")
+    assert lines[-1].startswith("[v360] 2/3 tasks done, 0 running, 1 failed")
+    assert "ETA" in lines[-1]
+    quiet = io.StringIO()
+    q = Progress(3, quiet=True, stream=quiet, interval=0.01)
+    q.update(done=3)
+    time.sleep(0.05)
+    q.close()
+    assert quiet.getvalue() == ""

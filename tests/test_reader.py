@@ -44,6 +44,8 @@ def test_open_lists_buildings_views_cameras(ds, store_path):
     assert ds.cameras == ("center", "down", "up", "right")
     assert len(ds) == 4 * sum(n for _, _, n, _ in qa_store.DEMO)
     assert "6 buildings" in repr(ds)
+    by_url = open_dataset(store_path.as_uri())  # URLs go through fsspec (file:// here)
+    assert by_url.buildings == ds.buildings and by_url.index() == ds.index()
     with pytest.raises(ReaderError, match="not a v360 store"):
         import zarr
 

@@ -263,7 +263,7 @@ def test_building_pages_show_views_numbers_warnings(demo_report):
     broken = (out / "b" / f"{report.slug_for('synthetic', 'broken')}.html").read_text()
     assert "Failures (1)" in broken and "&lt;b&gt;boom&lt;/b&gt;" in broken and "not computed" in broken
     half = (out / "b" / f"{report.slug_for('synthetic', 'half_done')}.html").read_text()
-    assert "not run 1" in half or "missing 1" in half
+    assert "not run 1" in half
     assert "incomplete" in half
     # views 2, 3 have no validity: their numbers are '–', their images still show what exists
     row = re.search(r'<tr><td data-v="2\.0">.*?</tr>', half).group(0)
@@ -287,6 +287,19 @@ def test_report_pages_split_and_rewrite(demo_store, tmp_path):
     report.build_report(store, reg, qa_store.all_params(), [("synthetic", "box_room")], out, report.ReportParams())
     assert sorted(p.name for p in (out / "b").iterdir()) == [f"{slug}.html"]
     assert (out / "keep.txt").read_text() == "a user's file"
+
+
+def test_report_lists_a_building_without_data(tmp_path):
+    store = qa_store.make_store(tmp_path / "s.zarr", buildings=(("synthetic", "box_room", 2, None),))
+    store.write_failure("render", "synthetic", "ghost", 0, {"key": "k", "task": "render/synthetic/ghost/shard-0",
+                                                            "error": "SourceError: mesh <ghost.obj> missing"})
+    out = tmp_path / "r"
+    res = report.build_report(store, qa_store.qa_registry(), qa_store.all_params(),
+                              [("synthetic", "box_room"), ("synthetic", "ghost")], out)
+    index = (out / "index.html").read_text()
+    assert res.failures == 1 and "no data" in index and "mesh &lt;ghost.obj&gt; missing" in index
+    ghost = (out / "b" / f"{report.slug_for('synthetic', 'ghost')}.html").read_text()
+    assert "no building group in the store" in ghost and "Failures (1)" in ghost
 
 
 def test_report_stage_through_the_cli(demo_store, tmp_path, capsys):
@@ -377,3 +390,36 @@ def test_report_in_headless_chromium(chromium_exe, demo_report, tmp_path):
         browser.screenshot(tmp_path / "building.png")
     assert shot.stat().st_size > 10_000 and shot.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     print(f"screenshots: {tmp_path / 'index.png'}, {tmp_path / 'building.png'}")
+
+
+@pytest.mark.slow
+def test_demo_build_report_in_headless_chromium(chromium_exe, tmp_path):
+    """The real chain on the demo buildings (reduced size and samples to stay near a minute on two
+    cores), then its report in Chromium: every section filled from real stage outputs."""
+    import subprocess
+
+    import chromium
+
+    root = Path(__file__).resolve().parents[1]
+    out = tmp_path / "out"
+    cmd = [sys.executable, "-m", "v360.pipeline.cli", "--buildings", str(root / "manifests/demo.txt"),
+           "--config", str(root / "manifests/demo_config.toml"), "--out", str(out / "360v.zarr"),
+           "--set", "render.height=64", "--set", "render.samples=8", "--workers", "2", "--quiet"]
+    r = subprocess.run(cmd, capture_output=True, text=True, timeout=900, cwd=tmp_path)
+    assert r.returncode == 0, r.stderr[-3000:]
+    index = out / "report" / "index.html"
+    demo = [ln.split("#")[0].strip() for ln in (root / "manifests/demo.txt").read_text().splitlines()]
+    demo = [d.split("/", 1) for d in demo if d]
+    text = index.read_text()
+    assert "No failures." in text and "Failures (0)" in text
+    with chromium.Browser(chromium_exe, tmp_path / "profile", timeout=60) as browser:
+        res = browser.open(index.as_uri())
+        browser.screenshot(tmp_path / "demo-index.png")
+        assert res["errors"] == [] and res["broken"] == [] and res["images"] == len(demo)
+        for source, bid in demo:
+            assert bid in res["text"]
+            page = browser.open((out / "report" / "b" / f"{report.slug_for(source, bid)}.html").as_uri())
+            assert page["errors"] == [] and page["broken"] == [] and page["images"] > 0, (bid, page["errors"])
+    for needle in ("r(L*, 1/depth) = <b>", "layout-usable", "Depth histogram", "v360"):
+        assert needle in text, needle
+    print(f"screenshot: {tmp_path / 'demo-index.png'}")

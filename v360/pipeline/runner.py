@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import os
 import sys
+import threading
 import time
 import uuid
 from contextlib import contextmanager
@@ -45,6 +46,21 @@ class Progress:
             from tqdm import tqdm
 
             self._bar = tqdm(total=total, file=self.stream, unit="task", dynamic_ncols=True)
+        self._lock = threading.Lock()
+        self._stop = threading.Event()
+        self._beat = None
+        if not quiet and total:
+            # long tasks (renders) must not leave the log silent: a heartbeat repeats the state
+            self._beat = threading.Thread(target=self._heartbeat, daemon=True)
+            self._beat.start()
+
+    def _heartbeat(self) -> None:
+        while not self._stop.wait(self.interval if self._bar is None else 1.0):
+            with self._lock:
+                if self._bar is not None:
+                    self._bar.refresh()
+                elif time.time() - self._last >= self.interval:
+                    self._line("")
 
     def eta(self) -> str:
         finished = self.done + self.failed
@@ -62,16 +78,22 @@ class Progress:
         if self.quiet:
             return
         if self._bar is not None:
-            self._bar.update(done + failed)
-            self._bar.set_postfix_str(f"running {self.running}, failed {self.failed}", refresh=True)
+            with self._lock:
+                self._bar.update(done + failed)
+                self._bar.set_postfix_str(f"running {self.running}, failed {self.failed}", refresh=True)
             return
-        now = time.time()
-        if now - self._last >= self.interval or self.done + self.failed == self.total:
-            self._last = now
-            print(f"[v360] {self.done}/{self.total} tasks done, {self.running} running, {self.failed} failed, "
-                  f"ETA {self.eta()}" + (f" (last: {last})" if last else ""), file=self.stream, flush=True)
+        with self._lock:
+            if time.time() - self._last >= self.interval or self.done + self.failed == self.total:
+                self._line(last)
+
+    def _line(self, last: str) -> None:
+        self._last = time.time()
+        print(f"[v360] {self.done}/{self.total} tasks done, {self.running} running, {self.failed} failed, "
+              f"elapsed {int(self._last - self.start)} s, ETA {self.eta()}" + (f" (last: {last})" if last else ""),
+              file=self.stream, flush=True)
 
     def close(self) -> None:
+        self._stop.set()
         if self._bar is not None:
             self._bar.close()
 
@@ -207,8 +229,12 @@ def _run_dask(client, todo, result, progress, keep_going) -> None:
                 submitted[tid] = fut
                 futures.add(fut)
 
+    try:
+        slots = sum(w.get("nthreads", 1) for w in client.scheduler_info()["workers"].values()) or 1
+    except Exception:  # noqa: BLE001 - only used for the progress display
+        slots = 1
     submit_ready()
-    progress.update(running=len(submitted))
+    progress.update(running=min(slots, len(submitted)))
     by_key = {}
     while True:
         by_key.update({f.key: tid for tid, f in submitted.items()})
@@ -235,8 +261,8 @@ def _run_dask(client, todo, result, progress, keep_going) -> None:
                 stop = True
         fut.release()
         submit_ready()
-        running = sum(1 for t, f in submitted.items() if t not in result.succeeded and t not in result.failed)
-        progress.update(done=done, failed=failed, running=running, last=tid)
+        queued = sum(1 for t in submitted if t not in result.succeeded and t not in result.failed)
+        progress.update(done=done, failed=failed, running=min(slots, queued), last=tid)
     for tid in todo:
         if tid not in submitted and tid not in result.skipped:
             result.skipped[tid] = ("run stopped after a failure (use --keep-going to continue)" if stop

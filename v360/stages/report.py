@@ -28,7 +28,7 @@ import time
 from collections import Counter, defaultdict
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, ClassVar
+from typing import ClassVar
 
 import numpy as np
 
@@ -144,14 +144,15 @@ def load_class_table() -> ClassTable:
     return parse_class_table(text)
 
 
-def layout_palette(classes: ClassTable) -> np.ndarray:
-    by_name = {n: classes.colors.get(i) for i, n in classes.names.items()}
+def layout_palette(classes: ClassTable | None = None) -> np.ndarray:
+    """Layout class colours (own, strongly distinct: the structural wall and ceiling colours are too
+    alike for a 3-class map): 0 none black, 1 ceiling, 2 wall, 3 floor, 4 other (unfilled)."""
     pal = np.zeros((256, 3), np.uint8)
     pal[:] = (255, 0, 255)
     pal[0] = (0, 0, 0)
-    pal[1] = by_name.get("ceiling") or (156, 158, 222)
-    pal[2] = by_name.get("wall") or (174, 199, 232)
-    pal[3] = by_name.get("floor") or (112, 128, 144)
+    pal[1] = (242, 193, 78)
+    pal[2] = (91, 143, 209)
+    pal[3] = (106, 168, 79)
     pal[4] = (255, 140, 0)
     return pal
 
@@ -264,7 +265,6 @@ class BuildingResult:
     facts: dict = field(default_factory=dict)  # "stage.key" -> Counter of values
     thumbnail: str | None = None
     error: str | None = None
-    depth_scale_m: float = 10.0
 
     @property
     def name(self) -> str:
@@ -325,7 +325,6 @@ def collect_building(store, registry, params: ReportParams, all_params: dict, so
     attrs = dict(store.building_group(source, building_id).attrs) if present else {}
     res = BuildingResult(source, building_id, slug, split_of(source, building_id), attrs, present)
     res.depth_hist = np.zeros(params.hist_bins + 1, np.int64)
-    res.depth_scale_m = params.depth_max_m
     group = store.building_group(source, building_id) if present else None
     names = _arrays_in(group) if present else {}
     n_views = int(attrs.get("n_views") or 0)
@@ -547,7 +546,7 @@ def _state_cell(counts: Counter) -> str:
     parts = []
     for k, cls in (("done", "ok"), ("stale", "warn"), ("failed", "bad"), ("missing", "muted")):
         if counts.get(k):
-            parts.append(f'<span class="{cls}">{k} {counts[k]}</span>')
+            parts.append(f'<span class="{cls}">{"not run" if k == "missing" else k} {counts[k]}</span>')
     return ", ".join(parts) or "–"
 
 
@@ -581,7 +580,7 @@ def build_index(run: RunInfo, blds: list[BuildingResult], params: ReportParams, 
     n_views = sum(b.n_views for b in blds)
     cams = max((b.n_cameras for b in blds), default=4)
     n_pan = sum(b.n_views * b.n_cameras for b in blds)
-    parts = [f"<h1>360V dataset QA report</h1>",
+    parts = ["<h1>360V dataset QA report</h1>",
              f'<p class="muted">store <code>{esc(run.store)}</code> · generated '
              f"{esc(time.strftime('%Y-%m-%d %H:%M:%S', time.localtime(run.generated)))}</p>"]
     # ---- run summary
