@@ -122,13 +122,14 @@ def default_worker(job_path: str, out_path: str) -> None:
     warnings: list[str] = []
     scene = R._BlenderScene(building.mesh, params, work, warnings)
     _to_default_path_tracing(scene)
-    times = []
+    times, cpu = [], []
     for xyz in job["camera_xyz"]:
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         scene.render(np.asarray(xyz))
         times.append(time.perf_counter() - t0)
+        cpu.append(time.process_time() - c0)
     with open(out_path, "w") as fh:
-        json.dump({"times": times}, fh)
+        json.dump({"times": times, "cpu": cpu}, fh)
 
 
 def run_default(job: dict, cameras: np.ndarray) -> list[float]:
@@ -143,7 +144,8 @@ def run_default(job: dict, cameras: np.ndarray) -> list[float]:
         if rc != 0:
             raise RuntimeError(f"default path tracing worker failed:\n{R._log_tail(log)}")
         with open(op) as fh:
-            return json.load(fh)["times"]
+            r = json.load(fh)
+            return r["times"], r["cpu"]
 
 
 # ----------------------------------------------------------------------------- (b) Embree
@@ -172,6 +174,7 @@ def _embree_worker(rank, n_workers, barrier, queue, cams, h, spp, jitter_sets):
     scene.run(origins[0][:1024], dirs[0][:1024])  # warm up
     barrier.wait()
     t0 = time.monotonic()
+    c0 = time.process_time()
     hits = 0
     per_cam = []
     for ci in range(len(cams)):
@@ -180,12 +183,12 @@ def _embree_worker(rank, n_workers, barrier, queue, cams, h, spp, jitter_sets):
             prim = scene.run(origins[ci], dirs[s % jitter_sets])
             hits += int((prim >= 0).sum()) if s == rank else 0
         per_cam.append(time.monotonic() - tc)
-    queue.put((rank, t0, time.monotonic(), per_cam, hits))
+    queue.put((rank, t0, time.monotonic(), per_cam, hits, time.process_time() - c0))
 
 
 def run_embree(vertices, faces, cams, h, spp, workers, jitter_sets=4):
     """Cast W*H*spp jittered primary rays per camera with Embree in `workers` processes.
-    Returns (wall seconds for all cameras, [per-camera wall seconds])."""
+    Returns (wall seconds for all cameras, [per-camera wall seconds], CPU seconds of all workers)."""
     _EMB["vertices"] = np.ascontiguousarray(vertices, np.float32)
     _EMB["faces"] = np.ascontiguousarray(faces, np.int32)
     ctx = mp.get_context("fork")
@@ -201,7 +204,7 @@ def run_embree(vertices, faces, cams, h, spp, workers, jitter_sets=4):
     start = min(r[1] for r in res)
     end = max(r[2] for r in res)
     per_cam = np.max(np.array([r[3] for r in res]), axis=0).tolist()
-    return end - start, per_cam
+    return end - start, per_cam, float(sum(r[5] for r in res))
 
 
 # ----------------------------------------------------------------------------- main
@@ -251,48 +254,53 @@ def main(argv=None) -> int:
         wall = time.perf_counter() - t0
         tm = meta["timings"]
         per_cam = [f + c for f, c in zip(tm["full_s"], tm["centre_s"])]
-        rig = sum(per_cam)
+        per_cpu = [f + c for f, c in zip(tm["full_cpu_s"], tm["centre_cpu_s"])]
+        rig, rig_cpu = sum(per_cam), sum(per_cpu)
         rays = w * h * spp
-        print(f"ours: process {wall:.2f} s = start+load {wall - tm['scene_s'] - rig:.2f} s (load {tm['load_s']:.2f}) "
-              f"+ scene build {tm['scene_s']:.2f} s + rig {rig:.2f} s; sample-0 offset cancelled "
-              f"{tm['centre_offset_px']}")
+        print(f"ours: subprocess {wall:.2f} s = Blender start + adapter load {wall - tm['scene_s'] - rig:.2f} s "
+              f"(load {tm['load_s']:.2f}) + scene build {tm['scene_s']:.2f} s + rig {rig:.2f} s; "
+              f"sample-0 offset cancelled ({tm['centre_offset_px'][0]:+.6f}, {tm['centre_offset_px'][1]:+.6f}) px")
         for i, name in enumerate(conventions.CAMERAS):
-            print(f"  {name:6s}: {per_cam[i]:7.2f} s (full {tm['full_s'][i]:.2f} + 1-spp normals "
-                  f"{tm['centre_s'][i]:.2f}) {fmt_rate(rays / per_cam[i])} samples")
-        steady = float(np.mean(per_cam[1:]))
-        print(f"  rig   : {rig:7.2f} s  {fmt_rate(4 * rays / rig)} samples; with per-shard fixed costs "
-              f"{wall:.2f} s")
-        print(f"  steady-state camera (mean of down/up/right; the first camera also pays the BVH build and "
-              f"the 1-spp session reset): {steady:.2f} s {fmt_rate(rays / steady)} samples")
-        hit_frac = float((arrays["depth"] > 0).mean())
-        row = {"building": label, "faces": n_faces, "ours_cam": steady, "ours_cams": per_cam, "ours_rig": rig,
-               "ours_process": wall, "hit_fraction": hit_frac, "height": h, "samples": spp}
+            print(f"  {name:6s}: wall {per_cam[i]:7.2f} s (full {tm['full_s'][i]:.2f} + 1-spp normals "
+                  f"{tm['centre_s'][i]:.2f}), cpu {per_cpu[i]:7.2f} s, {fmt_rate(rays / per_cam[i])} samples")
+        steady, steady_cpu = float(np.mean(per_cam[1:])), float(np.mean(per_cpu[1:]))
+        print(f"  rig   : wall {rig:7.2f} s, cpu {rig_cpu:7.2f} s, {fmt_rate(4 * rays / rig)} samples "
+              f"(subprocess incl. fixed costs {wall:.2f} s)")
+        print(f"  steady-state camera (mean of down/up/right; the first also pays the BVH build and the "
+              f"1-spp session reset): wall {steady:.2f} s, cpu {steady_cpu:.2f} s, {fmt_rate(rays / steady)} samples")
+        row = {"building": label, "faces": n_faces, "height": h, "samples": spp,
+               "ours_cam_s": steady, "ours_cam_cpu_s": steady_cpu, "ours_rig_s": rig, "ours_rig_cpu_s": rig_cpu,
+               "ours_cams_s": per_cam, "ours_subprocess_s": wall,
+               "hit_fraction": float((arrays["depth"] > 0).mean())}
         # (a)
         if args.default_cameras > 0:
             ncam = min(args.default_cameras, 4)
-            times = run_default(job, cams[:ncam])
-            a_cam = float(np.mean(times))
-            a_rig = a_cam * 4 if ncam < 4 else float(sum(times))
-            est = " (est, 4 x mean)" if ncam < 4 else ""
+            times, cpus = run_default(job, cams[:ncam])
+            a_cam, a_cpu = float(np.mean(times)), float(np.mean(cpus))
+            a_rig, a_rig_cpu = (4 * a_cam, 4 * a_cpu) if ncam < 4 else (float(sum(times)), float(sum(cpus)))
+            est = " (est: 4 x mean)" if ncam < 4 else ""
             print(f"(a) default path tracing, {ncam} camera(s): " +
-                  ", ".join(f"{conventions.CAMERAS[i]} {t:.2f} s" for i, t in enumerate(times)) +
-                  f"; per camera {a_cam:.2f} s {fmt_rate(rays / a_cam)} samples; rig {a_rig:.2f} s{est}")
-            print(f"    ours is {a_cam / steady:.1f}x faster per camera (steady state), {a_rig / rig:.1f}x per rig "
-                  f"(target >= 10x)")
-            row.update(a_cam=a_cam, a_rig=a_rig)
+                  ", ".join(f"{conventions.CAMERAS[i]} wall {t:.2f} s cpu {c:.2f} s"
+                            for i, (t, c) in enumerate(zip(times, cpus))) +
+                  f"; {fmt_rate(rays / a_cam)} samples; rig wall {a_rig:.2f} s cpu {a_rig_cpu:.2f} s{est}")
+            print(f"    (a) / ours: per camera {a_cam / steady:.1f}x wall, {a_cpu / steady_cpu:.1f}x cpu; "
+                  f"per rig {a_rig / rig:.1f}x wall, {a_rig_cpu / rig_cpu:.1f}x cpu   (target >= 10x)")
+            row.update(a_cam_s=a_cam, a_cam_cpu_s=a_cpu, a_rig_s=a_rig, a_rig_cpu_s=a_rig_cpu, a_cameras=ncam)
         # (b)
         if not args.skip_embree:
             try:
-                b_rig, b_cams = run_embree(b.mesh.vertices, b.mesh.faces, cams, h, spp, cores)
+                b_rig, b_cams, b_cpu = run_embree(b.mesh.vertices, b.mesh.faces, cams, h, spp, cores)
             except ImportError:
                 print("(b) embreex not installed: .venv/bin/pip install embreex")
             else:
                 print(f"(b) Embree primary rays ({cores} processes): " +
                       ", ".join(f"{conventions.CAMERAS[i]} {t:.2f} s" for i, t in enumerate(b_cams)) +
-                      f"; rig {b_rig:.2f} s {fmt_rate(4 * rays / b_rig)} rays")
-                print(f"    ours / Embree = {steady / np.mean(b_cams):.2f}x per camera (steady state), "
-                      f"{rig / b_rig:.2f}x per rig (target <= 2.5x)")
-                row.update(b_cam=float(np.mean(b_cams)), b_rig=b_rig)
+                      f"; rig wall {b_rig:.2f} s cpu {b_cpu:.2f} s, {fmt_rate(4 * rays / b_rig)} rays")
+                b_cam = float(np.mean(b_cams))
+                print(f"    ours / (b): per camera {steady / b_cam:.2f}x wall, {steady_cpu / (b_cpu / 4):.2f}x cpu; "
+                      f"per rig {rig / b_rig:.2f}x wall, {rig_cpu / b_cpu:.2f}x cpu   (target <= 2.5x)")
+                row.update(b_cam_s=b_cam, b_rig_s=b_rig, b_rig_cpu_s=b_cpu)
+        print(f"    load avg now {os.getloadavg()[0]:.2f}", flush=True)
         summary.append(row)
     print("\n# summary (JSON)")
     print(json.dumps(summary, indent=1))

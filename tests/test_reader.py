@@ -226,12 +226,12 @@ def test_reader_never_imports_blender(store_path):
 
 
 def test_docs_snippet_runs_on_a_store(store_path, tmp_path, monkeypatch, capsys):
-    text = (ROOT / "docs" / "reader.md").read_text(encoding="utf-8")
+    text = (ROOT / "README.md").read_text(encoding="utf-8")
     snippet = re.search(r"```python\n(.*?)```", text, re.S).group(1)
     assert len(snippet.strip().splitlines()) == 5
     (tmp_path / "out").mkdir()
     os.symlink(store_path, tmp_path / "out" / "360v.zarr")
     monkeypatch.chdir(tmp_path)
-    exec(compile(snippet, "docs/reader.md", "exec"), {})
+    exec(compile(snippet, "README.md", "exec"), {})
     out = capsys.readouterr().out
     assert "matterport3d/17DRP5sb8fy" in out and "(32, 64, 3)" in out and "layout_usable" in out

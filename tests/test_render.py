@@ -90,6 +90,30 @@ def test_encode_color_and_depth_cleanup():
     np.testing.assert_array_equal(R.clean_depth(np.array([1e10, 2.5, 0.0])), [0.0, 2.5, 0.0])
 
 
+def _tiny_mesh(**kw):
+    base = dict(vertices=np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0.0]]), faces=np.array([[0, 1, 2]]),
+                face_material=np.array([0], np.int32), materials=[Material("a")], face_label=np.array([1], np.int32))
+    base.update(kw)
+    return RenderMesh(**base)
+
+
+@pytest.mark.parametrize("kw, match", [
+    (dict(faces=np.zeros((0, 3), np.int64), face_material=np.zeros(0, np.int32), face_label=np.zeros(0, np.int32)),
+     "no faces"),
+    (dict(vertices=np.array([[0, 0, 0], [1, 0, np.nan], [0, 1, 0.0]])), "non-finite"),
+    (dict(faces=np.array([[0, 1, 3]])), "out of range"),
+    (dict(face_material=np.array([1], np.int32)), "face_material index"),
+    (dict(face_label=np.array([1, 2], np.int32)), "one entry per face"),
+    (dict(color_source="vertex_color"), "vertex_colors"),
+    (dict(face_uv=np.zeros((1, 2, 2), np.float32)), "face_uv"),
+])
+def test_bad_render_mesh_is_a_source_error(kw, match):
+    from v360.sources.building import SourceError
+
+    with pytest.raises(SourceError, match=match):
+        R._check_mesh(_tiny_mesh(**kw))
+
+
 # ----------------------------------------------------------------------------- mesh-level box room
 # Built here as a RenderMesh: each face a grid of triangles with randomly flipped winding (normals
 # must still face the camera), textured walls with markers, a flat-Kd ceiling (no texture), and a
@@ -333,6 +357,25 @@ def test_box_flat_colour_is_texel_value(box_render):
             assert np.abs(img[sel] - expect).max() <= 1, (c, face, np.abs(img[sel] - expect).max())
 
 
+@pytest.mark.blender
+def test_no_temporary_files_left(tmp_path, monkeypatch):
+    import tempfile
+
+    work = tmp_path / "tmp"
+    work.mkdir()
+    building = box_room_building(tmp_path)
+    with open(tmp_path / "b.pkl", "wb") as fh:
+        pickle.dump(building, fh)
+    monkeypatch.setenv("TMPDIR", str(work))
+    monkeypatch.setattr(tempfile, "tempdir", str(work))
+    params = R.RenderParams(height=16, samples=1, threads=1)
+    job = {"source": "test", "building_id": "box_room", "data_root": None, "camera_xyz": SCAN.tolist(),
+           "params": params.resolved(), "building_pickle": str(tmp_path / "b.pkl")}
+    arrays, _ = R.render_in_subprocess(job)
+    assert arrays["depth"].shape == (16, 32)
+    assert list(work.iterdir()) == []
+
+
 # ----------------------------------------------------------------------------- analytic helpers
 
 
@@ -465,6 +508,10 @@ class FakeCtx:
         self.dims = {"H": params.height, "W": params.width, "K": params.matte_ranks}
         self.written: dict[str, np.ndarray] = {}
         self.warnings: list[str] = []
+        self.facts: dict = {}
+
+    def record(self, key, value):
+        self.facts[key] = value
 
     def write(self, name, data):
         self.written[name] = np.asarray(data)
@@ -507,6 +554,9 @@ def test_mp3d_box_room_golden(mp3d_box):
     assert ctx.written["color"].shape == (len(truth.scan_xyz), 4, MP3D_H, 2 * MP3D_H, 3)
     assert ctx.written["matte_label"].shape == (len(truth.scan_xyz), 4, MP3D_H, 2 * MP3D_H, 6)
     assert ctx.warnings == []
+    fact = ctx.facts["render"]
+    assert fact["blender"].startswith("5.") and len(fact["camera_s"]) == 4 * len(truth.scan_xyz)
+    assert all(abs(x) < 2e-3 for x in fact["centre_offset_px"])
     cams = conventions.rig_positions(truth.scan_xyz, 0.26)
     for v in range(len(truth.scan_xyz)):
         for c in range(4):

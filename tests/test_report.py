@@ -346,7 +346,7 @@ def chromium_exe():
     exe, why = chromium.find_or_install_chromium(timeout_s=900)
     if exe is None:
         msg = f"headless Chromium browser test not run: {why}"
-        if os.environ.get("V360_REQUIRE_BROWSER"):
+        if os.environ.get("V360_REQUIRE_BROWSER") or os.environ.get("CI"):
             pytest.fail(msg)
         print(msg, file=sys.stderr)
         warnings.warn(msg)

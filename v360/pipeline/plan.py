@@ -241,7 +241,8 @@ def build_plan(registry: Registry, config: ResolvedConfig, buildings: list[Build
                             registry=registry_ref, params=resolved, dims=dims,
                             data_root=b.data_root if b else None, report_dir=report_dir,
                             buildings=tuple((x.source, x.building_id) for x in buildings if not x.error)
-                            if b is None else ())
+                            if b is None else (),
+                            unreadable=tuple((x.name, x.error) for x in buildings if x.error) if b is None else ())
             marker = store.read_marker(stage.name, source, bid, k)
             upstream_running = [u for u in ups if u.action in ("run", "blocked")]
             action, reason = "done", "done"

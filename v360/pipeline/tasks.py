@@ -42,6 +42,7 @@ class TaskSpec:
     data_root: str | None = None
     report_dir: str | None = None
     buildings: tuple = ()  # dataset-scope: ((source, building_id), ...)
+    unreadable: tuple = ()  # dataset-scope: ((building name, error), ...) of buildings that failed inspection
 
     @property
     def task_id(self) -> str:
@@ -150,6 +151,7 @@ class DatasetContext:
         self.all_params = all_params
         self.registry = registry
         self.buildings = [tuple(b) for b in spec.buildings]
+        self.unreadable = [tuple(u) for u in spec.unreadable]
         self.report_dir = spec.report_dir
         self.dims = dict(spec.dims)
         self.warnings: list[dict] = []

@@ -105,7 +105,8 @@ class RenderParams(Params):
     filter_width: float = param(1.0, ge=0.01, le=10.0, doc="Cycles pixel filter width in pixels")
     seed: int = param(0, ge=0, le=2**31 - 1, doc="Cycles sampling seed (fixed: renders are deterministic)")
     threads: int = param(0, ge=0, significant=False,
-                         doc="Blender render threads; 0 = one per core")
+                         doc="Blender render threads; 0 = $V360_THREADS_PER_WORKER (set by the pipeline's "
+                             "local cluster) or else one per core")
     timeout_s: float = param(0.0, ge=0.0, significant=False,
                              doc="kill a render subprocess after this many seconds (0 = no limit)")
 
@@ -305,6 +306,17 @@ def _check_mesh(mesh: RenderMesh) -> None:
 # Blender (everything below that touches bpy runs only in a Blender worker process)
 # --------------------------------------------------------------------------------------------
 
+def _render_threads(p: RenderParams) -> int:
+    """Blender render threads: params.threads, else the pipeline's V360_THREADS_PER_WORKER, else 0
+    (Blender's automatic choice: one per core)."""
+    if p.threads > 0:
+        return p.threads
+    try:
+        return max(0, int(os.environ.get("V360_THREADS_PER_WORKER", "0")))
+    except ValueError:
+        return 0
+
+
 class _BlenderScene:
     """The scene of one building in the current Blender process; renders one camera at a time."""
 
@@ -340,9 +352,10 @@ class _BlenderScene:
         r.use_compositing = False
         r.use_sequencer = False
         r.dither_intensity = 0.0
-        r.threads_mode = "FIXED" if p.threads > 0 else "AUTO"
-        if p.threads > 0:
-            r.threads = p.threads
+        threads = _render_threads(p)
+        r.threads_mode = "FIXED" if threads > 0 else "AUTO"
+        if threads > 0:
+            r.threads = threads
         r.use_file_extension = False
         r.filepath = exr_path
         ims = r.image_settings
@@ -632,8 +645,10 @@ def render_building_views(building: Building, camera_xyz: np.ndarray, params: Re
     Returns {"color": uint8 (..., H, W, 3), "depth": float32 (..., H, W),
       "normal": float32 (..., H, W, 3), "matte_label": int32 (..., H, W, K),
       "matte_coverage": float32 (..., H, W, K)} with the leading axes of camera_xyz.
-    warnings: list that receives human-readable warnings. timings: dict that receives
-      "scene_s" (scene build), "full_s" (list, per camera) and "centre_s" (list, per camera).
+    warnings: list that receives human-readable warnings. timings: dict that receives wall
+      seconds "scene_s" (scene build), "full_s" and "centre_s" (lists, per camera: the full render
+      and the 1-sample normal render), the same as process CPU seconds ("*_cpu_s"), and
+      "centre_offset_px" (the cancelled sample-0 offset).
     """
     warnings = [] if warnings is None else warnings
     timings = {} if timings is None else timings
@@ -653,21 +668,22 @@ def render_building_views(building: Building, camera_xyz: np.ndarray, params: Re
         "matte_coverage": np.zeros((n, h, w, k), np.float32),
     }
     directions = conventions.pixel_directions(h, w)
-    timings.setdefault("full_s", [])
-    timings.setdefault("centre_s", [])
+    for key in ("full_s", "centre_s", "full_cpu_s", "centre_cpu_s"):
+        timings.setdefault(key, [])
     workdir = tempfile.mkdtemp(prefix="v360-render-")
     scene = None
     try:
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         scene = _BlenderScene(building.mesh, params, workdir, warnings)
         timings["scene_s"] = time.perf_counter() - t0
+        timings["scene_cpu_s"] = time.process_time() - c0
         timings["faces"] = int(len(building.mesh.faces))
         timings["materials"] = len(scene.groups)
         timings["centre_offset_px"] = list(scene.centre_offset_px)
         id_table = None
         levels = scene.crypto_depth // 2
         for i, xyz in enumerate(flat):
-            t0 = time.perf_counter()
+            t0, c0 = time.perf_counter(), time.process_time()
             ch = scene.render(xyz)
             rgb = np.stack([_channel(ch, f"Combined.{c}") for c in "RGB"], axis=-1)
             depth = clean_depth(_channel(ch, "Depth.Z"))
@@ -681,17 +697,17 @@ def render_building_views(building: Building, camera_xyz: np.ndarray, params: Re
                 ids += [_channel(ch, f"{base}.r"), _channel(ch, f"{base}.b")]
                 cov += [_channel(ch, f"{base}.g"), _channel(ch, f"{base}.a")]
             labels, coverage = decode_cryptomatte(np.stack(ids, -1), np.stack(cov, -1), id_table, k)
-            hit = depth > 0
             out["color"][i] = encode_color(rgb, params.gamma)
             out["depth"][i] = depth
             out["matte_label"][i] = labels
             out["matte_coverage"][i] = coverage
             timings["full_s"].append(time.perf_counter() - t0)
+            timings["full_cpu_s"].append(time.process_time() - c0)
         # Pixel-centre normals: one 1-sample render per camera, after all full renders (one
         # persistent-session reset for the sample-count change, not one per camera).
         scene.set_phase(1, normal=True, matte=False)
         for i, xyz in enumerate(flat):
-            t0 = time.perf_counter()
+            t0, c0 = time.perf_counter(), time.process_time()
             ch = scene.render(xyz)
             normal = np.stack([_channel(ch, f"Normal.{c}") for c in "XYZ"], axis=-1)
             centre_depth = clean_depth(_channel(ch, "Depth.Z"))
@@ -705,6 +721,7 @@ def render_building_views(building: Building, camera_xyz: np.ndarray, params: Re
                                 f"1-sample render at {int(np.sum(hit != (centre_depth > 0)))} pixels")
             out["normal"][i] = orient_normals(normal, hit, directions)
             timings["centre_s"].append(time.perf_counter() - t0)
+            timings["centre_cpu_s"].append(time.process_time() - c0)
     finally:
         if scene is not None:
             scene.close()
@@ -752,7 +769,10 @@ def worker_main(argv: list[str]) -> int:
         timings: dict = {"load_s": load_s}
         out = render_building_views(building, np.asarray(job["camera_xyz"], dtype=np.float64), params,
                                     warnings=warnings, timings=timings)
-        meta = json.dumps({"warnings": warnings, "timings": timings})
+        import bpy
+
+        meta = json.dumps({"warnings": warnings, "timings": timings,
+                           "blender": bpy.app.version_string, "threads": _render_threads(params)})
         tmp = out_path + ".part"
         with open(tmp, "wb") as fh:
             np.savez(fh, __meta__=np.array(meta), **out)
@@ -838,6 +858,13 @@ def run(ctx: Any) -> None:
         ctx.write(name, arrays[name])
     for message in meta.get("warnings", []):
         ctx.warn(f"render: {message}")
+    record = getattr(ctx, "record", None)
+    if callable(record):
+        tm = meta.get("timings", {})
+        record("render", {"blender": meta.get("blender"), "threads": meta.get("threads"),
+                          "scene_s": tm.get("scene_s"), "load_s": tm.get("load_s"),
+                          "camera_s": [round(a + b, 3) for a, b in zip(tm.get("full_s", []), tm.get("centre_s", []))],
+                          "centre_offset_px": tm.get("centre_offset_px")})
 
 
 STAGE = Stage(

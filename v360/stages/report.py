@@ -940,8 +940,11 @@ class ReportResult:
 
 
 def build_report(store, registry, all_params: dict, buildings: list[tuple[str, str]], report_dir: str | Path,
-                 params: ReportParams | None = None) -> ReportResult:
-    """Write the whole report folder for `buildings` of `store` into `report_dir`."""
+                 params: ReportParams | None = None, unreadable: list | tuple = ()) -> ReportResult:
+    """Write the whole report folder for `buildings` of `store` into `report_dir`.
+
+    unreadable: (building name, error) of listed buildings whose files could not even be inspected
+    (they have no group in the store); they are listed among the failures."""
     params = params or all_params.get("report") or ReportParams()
     out = Path(report_dir)
     out.mkdir(parents=True, exist_ok=True)
@@ -955,6 +958,7 @@ def build_report(store, registry, all_params: dict, buildings: list[tuple[str, s
     nonce = secrets.token_hex(12)
     blds = [collect_building(store, registry, params, all_params, s, b, out, classes) for s, b in buildings]
     run = collect_run_info(store, registry, all_params, blds)
+    run.dataset_failures.extend((f"inspect {name}", str(err), "") for name, err in unreadable)
     pages = []
     for b in blds:
         for name, text in build_building_pages(b, params, classes, nonce):
@@ -976,7 +980,8 @@ def run(ctx) -> None:
     """Stage wrapper (dataset scope): the report of every building of this build."""
     if not ctx.report_dir:
         raise ValueError("report: no report folder was given (--report DIR)")
-    res = build_report(ctx.store, ctx.registry, ctx.all_params, list(ctx.buildings), ctx.report_dir, ctx.params)
+    res = build_report(ctx.store, ctx.registry, ctx.all_params, list(ctx.buildings), ctx.report_dir, ctx.params,
+                       unreadable=getattr(ctx, "unreadable", ()))
     ctx.record("index", str(res.index))
     ctx.record("images", res.images)
     ctx.record("lighting_r", None if not math.isfinite(res.overall_r) else round(res.overall_r, 4))
