@@ -28,7 +28,7 @@ import argparse
 import json
 import multiprocessing as mp
 import os
-import pickle
+import shutil
 import subprocess
 import sys
 import tempfile
@@ -120,14 +120,17 @@ def default_worker(job_path: str, out_path: str) -> None:
     building = load_building(job["source"], job["building_id"], job["data_root"])
     work = tempfile.mkdtemp(prefix="v360-bench-default-")
     warnings: list[str] = []
-    scene = R._BlenderScene(building.mesh, params, work, warnings)
-    _to_default_path_tracing(scene)
     times, cpu = [], []
-    for xyz in job["camera_xyz"]:
-        t0, c0 = time.perf_counter(), time.process_time()
-        scene.render(np.asarray(xyz))
-        times.append(time.perf_counter() - t0)
-        cpu.append(time.process_time() - c0)
+    try:
+        scene = R._BlenderScene(building.mesh, params, work, warnings)
+        _to_default_path_tracing(scene)
+        for xyz in job["camera_xyz"]:
+            t0, c0 = time.perf_counter(), time.process_time()
+            scene.render(np.asarray(xyz))
+            times.append(time.perf_counter() - t0)
+            cpu.append(time.process_time() - c0)
+    finally:
+        shutil.rmtree(work, ignore_errors=True)
     with open(out_path, "w") as fh:
         json.dump({"times": times, "cpu": cpu}, fh)
 

@@ -123,3 +123,30 @@ def test_stage_crf_rerun_leaves_render_outputs_byte_identical(built):
     r = _cli("--buildings", "list.txt", "--status", *common, cwd=built)
     assert "stale" not in r.stdout and "pending" not in r.stdout, r.stdout
     assert _shard_bytes(store, "synthetic/box_room") == before
+
+
+def test_matterport_house_without_textured_mesh_falls_back_to_vertex_colours(tmp_path):
+    """A real-format house (written by the generator) with matterport_mesh/ removed: the build says so
+    in the building's attrs, the render marker and the QA report."""
+    import json
+    import shutil
+
+    synthetic.generate("box_room", tmp_path / "mp3d")
+    house = next((tmp_path / "mp3d").iterdir())
+    mesh_dirs = list(house.rglob("matterport_mesh"))
+    assert mesh_dirs
+    for d in mesh_dirs:
+        shutil.rmtree(d)
+    (tmp_path / "list.txt").write_text(f"matterport3d/{house.name}\n")
+    r = _cli("--buildings", "list.txt", "--out", "out/360v.zarr", "--set", "render.samples=4",
+             "--set", "render.height=64", "--workers", "0", "--quiet",
+             "--data-root", f"matterport3d={tmp_path / 'mp3d'}", cwd=tmp_path)
+    assert r.returncode == 0, r.stderr[-3000:]
+    g = zarr.open_group(str(tmp_path / "out/360v.zarr"), mode="r")[f"matterport3d/{house.name}"]
+    assert g.attrs["color_source"] == "vertex_color"
+    marker = json.loads(next((tmp_path / "out/360v.zarr/_v360/markers").rglob("render/shard-00000.json")).read_text())
+    assert marker["facts"]["color_source"] == "vertex_color"
+    assert any("vertex colour" in w["message"] or "vertex color" in w["message"] for w in marker["warnings"])
+    assert g["color"][:].any()
+    index = (tmp_path / "out/report/index.html").read_text()
+    assert "vertex_color" in index

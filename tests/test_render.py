@@ -358,7 +358,7 @@ def test_box_flat_colour_is_texel_value(box_render):
 
 
 @pytest.mark.blender
-def test_no_temporary_files_left(tmp_path, monkeypatch):
+def test_no_temporary_files_left_and_deterministic(tmp_path, monkeypatch):
     import tempfile
 
     work = tmp_path / "tmp"
@@ -368,12 +368,14 @@ def test_no_temporary_files_left(tmp_path, monkeypatch):
         pickle.dump(building, fh)
     monkeypatch.setenv("TMPDIR", str(work))
     monkeypatch.setattr(tempfile, "tempdir", str(work))
-    params = R.RenderParams(height=16, samples=1, threads=1)
-    job = {"source": "test", "building_id": "box_room", "data_root": None, "camera_xyz": SCAN.tolist(),
+    params = R.RenderParams(height=16, samples=4, threads=1)
+    job = {"source": "test", "building_id": "box_room", "data_root": None, "camera_xyz": [SCAN.tolist()] * 2,
            "params": params.resolved(), "building_pickle": str(tmp_path / "b.pkl")}
     arrays, _ = R.render_in_subprocess(job)
-    assert arrays["depth"].shape == (16, 32)
+    assert arrays["depth"].shape == (2, 16, 32)
     assert list(work.iterdir()) == []
+    for name, a in arrays.items():  # deterministic: the same camera twice gives the same arrays
+        np.testing.assert_array_equal(a[0], a[1], err_msg=name)
 
 
 # ----------------------------------------------------------------------------- analytic helpers
@@ -599,6 +601,20 @@ def test_mp3d_box_room_markers_not_mirrored(mp3d_box):
         truth_mask = idx == surf
         iou = (seen & truth_mask).sum() / (seen | truth_mask).sum()
         assert iou > 0.9, (key, iou)
+
+
+@pytest.mark.blender
+def test_run_renders_only_its_shard(tmp_path):
+    from v360.sources import synthetic
+
+    truth = synthetic.generate("box_room", tmp_path)
+    params = R.RenderParams(height=16, samples=1, threads=1)
+    ctx = FakeCtx("matterport3d", "box_room", str(tmp_path), truth.scan_xyz, params, views=range(1, 2))
+    R.run(ctx)
+    assert ctx.written["depth"].shape == (1, 4, 16, 32)
+    S = surface_arrays(truth.surfaces)
+    _, t = cast_surfaces(S, truth.scan_xyz[1] + conventions.rig_offsets(0.26)[2], _dirs(16).reshape(-1, 3))
+    assert np.abs(ctx.written["depth"][0, 2].reshape(-1) / t - 1).max() < 1e-4
 
 
 @pytest.mark.blender

@@ -81,6 +81,7 @@ class BuildingInfo:
     error: str | None = None
     shards: list[range] = field(default_factory=list)
     fingerprint: dict | None = None  # input files' names and sizes (enters the keys of source stages)
+    color_source: str | None = None  # "texture" or "vertex_color" (Matterport3D without textured mesh)
 
     @property
     def source(self) -> str:
@@ -116,6 +117,8 @@ def inspect_buildings(entries: list[BuildingEntry], data_roots: dict[str, str], 
                 raise ValueError("has no scan positions")
             info.label_space = label_space(e.source, e.building_id)
             info.fingerprint = fingerprint(e.source, e.building_id, info.data_root) if fingerprint else None
+            colour = getattr(sources, "color_source", None)
+            info.color_source = colour(e.source, e.building_id, info.data_root) if colour else None
         except Exception as ex:  # noqa: BLE001 - reported per building, the run decides what to do
             msg = str(ex).removeprefix(f"{e.name}: ")
             info.error = msg if isinstance(ex, (OSError, ValueError)) or type(ex).__name__ == "SourceError" \
@@ -136,7 +139,7 @@ def building_attrs(info: BuildingInfo, dims: dict, views_per_shard: int) -> dict
         "n_views": len(info.scan_names), "cameras": list(conventions.CAMERAS),
         "baseline_m": baseline, "rig_offsets": conventions.rig_offsets(baseline).tolist(),
         "height": dims["H"], "width": dims["W"], "views_per_shard": views_per_shard,
-        "label_space": info.label_space,
+        "label_space": info.label_space, "color_source": info.color_source,
     }
 
 

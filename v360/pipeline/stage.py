@@ -163,6 +163,10 @@ class TaskContext(Protocol):
     params: Params
     all_params: dict
     dims: dict
+    data_root: str | None  # the building's source data root (--data-root), None = the source default
+
+    def record(self, key: str, value: Any) -> None:
+        """Keep a JSON-able fact in the completion marker (e.g. the Blender version used)."""
 
     def read(self, name: str) -> np.ndarray:
         """This shard's region of a stored array: shape (len(views), 4) + tail."""

@@ -125,3 +125,18 @@ def input_fingerprint(source: str, building_id: str, data_root: os.PathLike | st
         d = stanford2d3d.area_dir(building_id, data_root)
         files = [d / "3d" / "rgb.obj", d / "3d" / "semantic.obj", d / "3d" / "rgb.mtl", d / "3d" / "semantic.mtl"]
     return {str(p.relative_to(d)): (p.stat().st_size if p.is_file() else None) for p in files}
+
+
+def color_source(source: str, building_id: str, data_root: os.PathLike | str | None) -> str:
+    """Where the building's colour will come from, decided from the files present (cheap):
+    "texture", or "vertex_color" for a Matterport3D house without its textured mesh."""
+    _check_source(source)
+    if source == "synthetic":
+        if synthetic.FORMATS.get(building_id) != "matterport3d":
+            return "texture"
+        root, source = _ensure_synthetic(building_id, data_root), "matterport3d"
+        data_root = root
+    if source == "stanford2d3d":
+        return "texture"
+    obj, _why = matterport3d.find_textured_obj(matterport3d.find_house_dir(building_id, data_root))
+    return "texture" if obj is not None else "vertex_color"

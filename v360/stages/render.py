@@ -24,8 +24,10 @@ What is rendered (see `render_building_views`)
   flat Kd colour. All bounces 0, `emission_sampling = 'NONE'` (no light tree over the mesh), world
   black, denoising and adaptive sampling off, fixed seed, persistent data on, Standard view transform.
   Cycles' Combined pass is scene linear; its sRGB encoding gives back the texture values.
-- Equirectangular PANO camera at rotation (90 deg, 0, 0): Blender's mapping is exactly the one of
-  `v360.conventions.pixel_directions`.
+- Equirectangular PANO camera at rotation (90 deg, 0, 0): Blender's mapping is the one of
+  `v360.conventions.pixel_directions` (up to the sample-0 offset cancelled below).
+- Pixel filter: box of width 1 by default (`pixel_filter`, `filter_width`), so colour is the mean
+  over the pixel's area and matte coverage the fraction of the pixel's area.
 - One multilayer EXR (32-bit float, uncompressed) per render in a temporary directory, read back
   with OpenEXR and deleted.
 
@@ -40,9 +42,10 @@ Outputs per camera (shapes for one camera; H = params.height, W = 2H, K = params
 - normal float32 (H, W, 3): unit world-frame normal of the surface hit by the pixel-centre ray,
   oriented towards the camera (n . d < 0), 0 where nothing is hit. Cycles' Normal pass is averaged
   over the samples (and not renormalised), so it is taken from a second, 1-sample render of each
-  camera, where the only sample is the pixel-centre ray. The 1-sample renders of a shard run after
-  all its full renders, so the sample-count change resets Cycles' persistent session once per shard,
-  not once per camera (each 1-sample render then costs about 0.1 s at 1M faces).
+  camera (Normal and Depth passes only), where the only sample is the pixel-centre ray. The
+  1-sample renders of a shard run after all its full renders, so the sample-count change resets
+  Cycles' persistent session once per shard, not once per camera (each 1-sample render then costs
+  about 0.1 s at 1M faces, the reset about 0.3 s once).
 - matte_label int32 (H, W, K), matte_coverage float32 (H, W, K): Cryptomatte material ranks,
   decoded through the manifest in the EXR header (MurmurHash3 of the material names as fallback),
   mapped to source labels. Ranks of materials with the same source label (same label, different
@@ -772,7 +775,11 @@ def worker_main(argv: list[str]) -> int:
         import bpy
 
         meta = json.dumps({"warnings": warnings, "timings": timings,
-                           "blender": bpy.app.version_string, "threads": _render_threads(params)})
+                           "blender": bpy.app.version_string, "threads": _render_threads(params),
+                           "building_warnings": list(building.warnings),
+                           "color_source": building.mesh.color_source,
+                           "flagged_views": [int(v) for v in building.attrs.get("flagged_views", [])]},
+                          default=str)
         tmp = out_path + ".part"
         with open(tmp, "wb") as fh:
             np.savez(fh, __meta__=np.array(meta), **out)
@@ -858,8 +865,18 @@ def run(ctx: Any) -> None:
         ctx.write(name, arrays[name])
     for message in meta.get("warnings", []):
         ctx.warn(f"render: {message}")
+    if views and views[0] == 0:  # building-level facts: reported once, by the shard holding view 0
+        for message in meta.get("building_warnings", []):
+            ctx.warn(f"source: {message}")
+    names = list(getattr(ctx, "scan_names", []) or [])
+    for v in meta.get("flagged_views", []):
+        if v in views:
+            ctx.warn(f"view {v} ({names[v] if v < len(names) else '?'}) is flagged: its scan position lies "
+                     "outside the mesh", view=v)
     record = getattr(ctx, "record", None)
     if callable(record):
+        record("color_source", meta.get("color_source"))
+        record("blender_version", meta.get("blender"))
         tm = meta.get("timings", {})
         record("render", {"blender": meta.get("blender"), "threads": meta.get("threads"),
                           "scene_s": tm.get("scene_s"), "load_s": tm.get("load_s"),
