@@ -155,15 +155,15 @@ def test_cli_errors_before_any_work(tmp_path, capsys):
     lst = write_list(tmp_path, "synthetic/t2")
     assert build(tmp_path, tmp_path / "missing.txt") == 2
     assert "missing.txt: not found" in capsys.readouterr().err
-    # read-only output location
+    # read-only output location (root ignores permission bits, so use a kernel file system there)
     ro = tmp_path / "ro"
     ro.mkdir()
     ro.chmod(0o500)
     try:
-        if os.geteuid() == 0:
-            pytest.skip("root ignores directory permissions")
-        assert build(tmp_path, lst, out=str(ro / "s.zarr")) == 2
-        assert "cannot write there" in capsys.readouterr().err
+        target = Path("/proc/v360-no-such-dir/s.zarr") if os.geteuid() == 0 else ro / "s.zarr"
+        assert build(tmp_path, lst, out=str(target)) == 2
+        err = capsys.readouterr().err
+        assert "cannot write there" in err and str(target) in err
     finally:
         ro.chmod(0o700)
 

@@ -8,7 +8,7 @@ from collections import Counter, defaultdict
 from pathlib import Path
 
 from .config import resolve_config
-from .plan import (KNOWN_SOURCES, BuildingEntry, BuildingListError, build_plan, inspect_buildings,
+from .plan import (BuildingEntry, BuildingListError, build_plan, inspect_buildings,
                    parse_data_roots, prepare_store, read_building_list)
 from .registry import DEFAULT_REGISTRY, load_registry
 from .runner import execute_plan

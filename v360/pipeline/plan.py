@@ -6,7 +6,6 @@ upstream outputs it consumed are still the current ones.
 """
 from __future__ import annotations
 
-import dataclasses
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -296,7 +295,3 @@ def parse_data_roots(items: list[str]) -> dict[str, str]:
             raise ConfigError(f"--data-root {item!r}: unknown source {source!r} (known: {', '.join(KNOWN_SOURCES)})")
         roots[source] = path
     return roots
-
-
-def dataclass_replace(obj, **kw):
-    return dataclasses.replace(obj, **kw)

@@ -224,7 +224,6 @@ def _run_dask(client, todo, result, progress, keep_going) -> None:
             if stop or tid in submitted or tid in result.skipped:
                 continue
             if _ready(t, todo, result):
-                # Render tasks first within the graph so Blender work starts early.
                 fut = client.submit(execute_task, t.spec, key=f"v360-{run_tag}-{tid}", pure=False, retries=0)
                 submitted[tid] = fut
                 futures.add(fut)
