@@ -422,3 +422,21 @@ def test_progress_lines_when_not_a_terminal_and_quiet_silences(tmp_path):
     time.sleep(0.05)
     q.close()
     assert quiet.getvalue() == ""
+
+
+def test_progress_eta_weights_remaining_tasks_by_their_stage():
+    import io
+
+    from v360.pipeline.runner import Progress
+
+    p = Progress(4, stream=io.StringIO(), stages=["render", "render", "crf", "crf"], slots=1, interval=100)
+    p.finished_task("crf", 1.0)
+    p.update(done=1)
+    # two renders (no time known yet: the slowest known stage, 1 s) + one crf (1 s) left
+    assert p.eta() == "0:00:03"
+    p.finished_task("render", 100.0)
+    p.update(done=1)
+    assert p.eta() == "0:01:41"  # one render (100 s) + one crf (1 s) left
+    p.slots = 2
+    assert p.eta() == "0:00:50"
+    p.close()

@@ -33,8 +33,15 @@ class RunResult:
 class Progress:
     """A live bar on a terminal, periodic plain lines otherwise, nothing with quiet=True."""
 
-    def __init__(self, total: int, quiet: bool = False, stream=None, interval: float = 10.0):
+    def __init__(self, total: int, quiet: bool = False, stream=None, interval: float = 10.0,
+                 stages: list[str] | None = None, slots: int = 1):
+        """stages: the stage name of every task to run (for a per-stage ETA); slots: parallel workers."""
         self.total, self.done, self.running, self.failed = total, 0, 0, 0
+        self.remaining: dict[str, int] = {}
+        for name in stages or []:
+            self.remaining[name] = self.remaining.get(name, 0) + 1
+        self.seconds: dict[str, list[float]] = {}
+        self.slots = max(1, slots)
         self.quiet = quiet
         self.stream = stream or sys.stderr
         self.tty = hasattr(self.stream, "isatty") and self.stream.isatty()
@@ -63,12 +70,27 @@ class Progress:
                     self._line("")
 
     def eta(self) -> str:
+        """Remaining time: per stage, tasks left x that stage's mean task time (stages with no finished
+        task yet use the slowest known stage), over the parallel slots. Renders dominate and vary."""
         finished = self.done + self.failed
         if not finished:
             return "?"
-        rate = (time.time() - self.start) / finished
-        s = int(rate * (self.total - finished))
+        if not self.seconds:
+            rate = (time.time() - self.start) / finished
+            s = int(rate * (self.total - finished))
+        else:
+            means = {k: sum(v) / len(v) for k, v in self.seconds.items()}
+            slowest = max(means.values())
+            s = int(sum(n * means.get(k, slowest) for k, n in self.remaining.items()) / self.slots)
         return f"{s // 3600}:{s // 60 % 60:02d}:{s % 60:02d}"
+
+    def finished_task(self, stage: str, seconds: float | None) -> None:
+        """Record one finished (or failed) task of `stage` for the ETA."""
+        with self._lock:
+            if stage in self.remaining:
+                self.remaining[stage] = max(0, self.remaining[stage] - 1)
+            if seconds is not None:
+                self.seconds.setdefault(stage, []).append(float(seconds))
 
     def update(self, *, done: int = 0, failed: int = 0, running: int | None = None, last: str = "") -> None:
         self.done += done
@@ -139,7 +161,8 @@ def execute_plan(plan: Plan, *, workers: int = 1, scheduler: str | None = None, 
     if not todo:
         return result
     start = time.time()
-    progress = Progress(len(todo), quiet=quiet)
+    slots = 1 if (workers == 0 and not scheduler) else max(1, workers)
+    progress = Progress(len(todo), quiet=quiet, stages=[t.spec.stage for t in todo.values()], slots=slots)
     try:
         if workers == 0 and not scheduler:
             _run_inline(todo, result, progress, keep_going)
@@ -199,14 +222,17 @@ def _run_inline(todo, result, progress, keep_going) -> None:
             result.skipped[tid] = "upstream not done"
             continue
         progress.update(running=1)
+        t0 = time.time()
         try:
             execute_task(t.spec)
         except Exception as e:  # noqa: BLE001 - recorded, reported in the summary
             result.failed[tid] = f"{type(e).__name__}: {e}"
             _skip_downstream(tid, todo, deps, result, f"upstream {tid} failed")
+            progress.finished_task(t.spec.stage, None)
             progress.update(failed=1, running=0, last=tid)
         else:
             result.succeeded.append(tid)
+            progress.finished_task(t.spec.stage, time.time() - t0)
             progress.update(done=1, running=0, last=tid)
 
 
@@ -232,6 +258,7 @@ def _run_dask(client, todo, result, progress, keep_going) -> None:
         slots = sum(w.get("nthreads", 1) for w in client.scheduler_info()["workers"].values()) or 1
     except Exception:  # noqa: BLE001 - only used for the progress display
         slots = 1
+    progress.slots = slots
     submit_ready()
     progress.update(running=min(slots, len(submitted)))
     by_key = {}
@@ -245,6 +272,10 @@ def _run_dask(client, todo, result, progress, keep_going) -> None:
         if fut.status == "finished":
             result.succeeded.append(tid)
             done, failed = 1, 0
+            try:
+                progress.finished_task(todo[tid].spec.stage, fut.result().get("seconds"))
+            except Exception:  # noqa: BLE001 - only the ETA depends on it
+                progress.finished_task(todo[tid].spec.stage, None)
         else:
             try:
                 exc = fut.exception()
@@ -254,6 +285,7 @@ def _run_dask(client, todo, result, progress, keep_going) -> None:
             if fut.status == "cancelled":
                 err = "cancelled (worker lost or run stopped)"
             result.failed[tid] = err
+            progress.finished_task(todo[tid].spec.stage, None)
             _skip_downstream(tid, todo, deps, result, f"upstream {tid} failed")
             done, failed = 0, 1
             if not keep_going:
