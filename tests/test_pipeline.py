@@ -351,10 +351,11 @@ def test_kill_9_then_resume_equals_uninterrupted(tmp_path):
             np.testing.assert_array_equal(a[name], e[name], err_msg=f"{b}/{name}")
 
 
-@pytest.mark.slow
-def test_distributed_cluster_matches_local(tmp_path):
-    lst = write_list(tmp_path, "synthetic/t6")
-    sched_file = tmp_path / "scheduler.json"
+@pytest.fixture(scope="module")
+def dask_cluster(tmp_path_factory):
+    """A real `dask scheduler` and two `dask worker` processes on 127.0.0.1 (tests on PYTHONPATH)."""
+    tmp = tmp_path_factory.mktemp("cluster")
+    sched_file = tmp / "scheduler.json"
     env = env_with_tests()
     procs = [subprocess.Popen([sys.executable, "-m", "distributed.cli.dask_scheduler", "--host", "127.0.0.1",
                                "--port", "0", "--dashboard-address", "127.0.0.1:0", "--scheduler-file",
@@ -377,13 +378,10 @@ def test_distributed_cluster_matches_local(tmp_path):
 
         with Client(address, timeout="30s") as c:
             c.wait_for_workers(2, timeout=60)
-            assert len(c.scheduler_info()["workers"]) == 2
-        dist = tmp_path / "dist.zarr"
-        r = subprocess.run(_cli_cmd(lst, dist, "--scheduler", address, "--quiet"), env=env, capture_output=True,
-                           text=True, timeout=300)
-        assert r.returncode == 0, r.stderr
-        hosts = {json.loads(p.read_text())["pid"] for p in (dist / "_v360/markers").rglob("shard-*.json")}
-        assert len(hosts) >= 1
+            workers = c.scheduler_info()["workers"]
+            assert len(workers) == 2
+            pids = set(c.run(os.getpid).values())
+        yield address, pids
     finally:
         for p in procs:
             try:
@@ -391,12 +389,51 @@ def test_distributed_cluster_matches_local(tmp_path):
             except ProcessLookupError:
                 pass
             p.wait()
+
+
+def _worker_pids(store: Path) -> set:
+    return {json.loads(p.read_text())["pid"] for p in (store / "_v360/markers").rglob("shard-*.json")}
+
+
+@pytest.mark.slow
+def test_distributed_cluster_matches_local(tmp_path, dask_cluster):
+    lst = write_list(tmp_path, "synthetic/t6")
+    dist = tmp_path / "dist.zarr"
+    address, worker_pids = dask_cluster
+    r = subprocess.run(_cli_cmd(lst, dist, "--scheduler", address, "--quiet"), env=env_with_tests(),
+                       capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr
+    assert _worker_pids(dist) <= worker_pids  # every task ran in a cluster worker
     local = tmp_path / "local.zarr"
     assert build(tmp_path, lst, out=str(local)) == 0
     a, e = arrays(dist, "synthetic/t6"), arrays(local, "synthetic/t6")
     assert a.keys() == e.keys()
     for name in e:
         np.testing.assert_array_equal(a[name], e[name])
+
+
+@pytest.mark.slow
+@pytest.mark.blender
+def test_distributed_real_stages_match_local(tmp_path, dask_cluster):
+    """The product's chain (Blender render included) on the cluster gives the arrays of a local run."""
+    lst = write_list(tmp_path, "synthetic/box_room")
+    small = ["--set", "render.height=64", "--set", "render.samples=4", "--set", "pipeline.views_per_shard=1",
+             "--data-root", f"synthetic={tmp_path / 'src'}", "--quiet"]
+    cmd = [sys.executable, "-c", "import sys; from v360.pipeline.cli import build_main; sys.exit(build_main())",
+           "--buildings", str(lst)]
+    dist, local = tmp_path / "dist.zarr", tmp_path / "local.zarr"
+    address, worker_pids = dask_cluster
+    r = subprocess.run(cmd + ["--out", str(dist), "--scheduler", address, *small], env=env_with_tests(),
+                       capture_output=True, text=True, timeout=600)
+    assert r.returncode == 0, r.stderr[-3000:]
+    assert _worker_pids(dist) <= worker_pids  # every task ran in a cluster worker
+    r = subprocess.run(cmd + ["--out", str(local), "--workers", "0", *small], capture_output=True, text=True,
+                       timeout=600)
+    assert r.returncode == 0, r.stderr[-3000:]
+    a, e = arrays(dist, "synthetic/box_room"), arrays(local, "synthetic/box_room")
+    assert a.keys() == e.keys() and "boundary_bottom" in e
+    for name in e:
+        np.testing.assert_array_equal(a[name], e[name], err_msg=name)
 
 
 def test_progress_lines_when_not_a_terminal_and_quiet_silences(tmp_path):
