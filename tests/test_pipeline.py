@@ -477,3 +477,20 @@ def test_progress_eta_weights_remaining_tasks_by_their_stage():
     p.slots = 2
     assert p.eta() == "0:00:50"
     p.close()
+
+
+def test_fsspec_url_store_holds_arrays_and_markers(tmp_path, capsys):
+    """A store given as an fsspec URL (here the in-memory file system) keeps arrays and run state."""
+    lst = write_list(tmp_path, "synthetic/t3")
+    url = f"memory://v360-test-{os.getpid()}-{time.time_ns()}/s.zarr"
+    common = ["--buildings", str(lst), "--out", url, "--workers", "0", "--registry", REG,
+              "--report", str(tmp_path / "report")]
+    assert cli.build_main(common + ["--quiet"]) == 0
+    np.testing.assert_array_equal(np.asarray(zarr.open_group(url, mode="r")["synthetic/t3/twice"][:]),
+                                  2 * expected_depth(3))
+    capsys.readouterr()
+    assert cli.build_main(common + ["--dry-run"]) == 0
+    assert "0 task(s) to run" in capsys.readouterr().out
+    assert cli.build_main(["--buildings", str(lst), "--out", "file://" + str(tmp_path / "f.zarr"), "--workers", "0",
+                           "--quiet", "--registry", REG]) == 0
+    assert (tmp_path / "f.zarr" / "zarr.json").is_file()

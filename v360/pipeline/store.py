@@ -148,7 +148,9 @@ class Store:
     """Open (or create) the v360 zarr store at `location` (a local path or an fsspec URL)."""
 
     def __init__(self, location: str, create: bool = True):
-        self.location = str(location)
+        location = str(location)
+        # file:// URLs are local paths (zarr's LocalStore creates folders; its fsspec route does not)
+        self.location = location[len("file://"):] if location.startswith("file://") else location
         self.files = _Files(self.location)
         try:
             mode = "a" if create else "r+"
