@@ -522,3 +522,32 @@ def test_registry_errors(tmp_path):
         check_data_root("stanford2d3d", f)
     with raises("--data-root", "matterport3d"):
         check_data_root("matterport3d", None)
+
+
+def test_label_transfer_between_different_triangulations_of_one_surface():
+    """The textured OBJ and the labelled PLY of a real house triangulate the same surfaces
+    differently: labels still transfer by surface distance, not centroid distance."""
+    from v360.sources.common import closest_points_on_triangles, transfer_face_labels
+
+    # source: a 4 m x 2 m wall plane (y = 0) in 0.1 m cells, left half label 1, right half label 2
+    n = 40
+    xs, zs = np.meshgrid(np.linspace(0, 4, n + 1), np.linspace(0, 2, 21), indexing="ij")
+    sv = np.stack([xs.ravel(), np.zeros(xs.size), zs.ravel()], axis=1)
+    vid = np.arange(xs.size).reshape(xs.shape)
+    sf = np.concatenate([np.stack([vid[:-1, :-1].ravel(), vid[1:, :-1].ravel(), vid[1:, 1:].ravel()], 1),
+                         np.stack([vid[:-1, :-1].ravel(), vid[1:, 1:].ravel(), vid[:-1, 1:].ravel()], 1)])
+    cx = sv[sf].mean(axis=1)[:, 0]
+    sl = np.where(cx < 2.0, 1, 2).astype(np.int32)
+    # destination: two big triangles per half, centroids far (> 0.3 m) from every source centroid's
+    # neighbourhood tolerance of 5 cm, but lying on the source surface; plus one face 0.5 m off it
+    dv = np.array([[0, 0, 0], [2, 0, 0], [2, 0, 2], [0, 0, 2], [4, 0, 0], [4, 0, 2],
+                   [1, -0.5, 1], [1.2, -0.5, 1], [1.1, -0.5, 1.2]], float)
+    df = np.array([[0, 1, 2], [0, 2, 3], [1, 4, 5], [1, 5, 2], [6, 7, 8]])
+    labels, stats = transfer_face_labels(sv, sf, sl, dv, df, tolerance=0.05)
+    np.testing.assert_array_equal(labels, [1, 1, 2, 2, -1])
+    assert stats["n_beyond_tolerance"] == 1 and abs(stats["max_distance_m"] - 0.5) < 1e-9
+    # closest points: interior, edge and vertex regions
+    a, b, c = np.array([0.0, 0, 0]), np.array([1.0, 0, 0]), np.array([0.0, 1, 0])
+    pts = np.array([[0.2, 0.2, 1.0], [0.5, -1.0, 0.0], [2.0, -1.0, 0.0], [-1.0, -1.0, 3.0], [1.0, 1.0, 0.0]])
+    got = closest_points_on_triangles(pts, a, b, c)
+    np.testing.assert_allclose(got, [[0.2, 0.2, 0], [0.5, 0, 0], [1, 0, 0], [0, 0, 0], [0.5, 0.5, 0]], atol=1e-12)

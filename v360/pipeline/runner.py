@@ -52,7 +52,11 @@ class Progress:
         if not quiet and self.tty and total:
             from tqdm import tqdm
 
-            self._bar = tqdm(total=total, file=self.stream, unit="task", dynamic_ncols=True)
+            import shutil
+
+            width = shutil.get_terminal_size((0, 0)).columns
+            self._bar = tqdm(total=total, file=self.stream, unit="task", desc="v360",
+                             dynamic_ncols=width > 0, ncols=None if width > 0 else 100)
         self._lock = threading.Lock()
         self._stop = threading.Event()
         self._beat = None

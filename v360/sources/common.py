@@ -20,27 +20,89 @@ def face_centroids(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
     return (v[f[:, 0]] + v[f[:, 1]] + v[f[:, 2]]) / 3.0
 
 
+def closest_points_on_triangles(p: np.ndarray, a: np.ndarray, b: np.ndarray, c: np.ndarray) -> np.ndarray:
+    """Closest point float64 (..., 3) to each point p (..., 3) on triangle (a, b, c) (each (..., 3)).
+
+    The region tests of Ericson, Real-Time Collision Detection, 5.1.5, vectorised; degenerate
+    triangles fall back to their nearest vertex/edge through the same tests."""
+    ab, ac, ap = b - a, c - a, p - a
+    d1, d2 = np.einsum("...i,...i", ab, ap), np.einsum("...i,...i", ac, ap)
+    bp = p - b
+    d3, d4 = np.einsum("...i,...i", ab, bp), np.einsum("...i,...i", ac, bp)
+    cp = p - c
+    d5, d6 = np.einsum("...i,...i", ab, cp), np.einsum("...i,...i", ac, cp)
+    va, vb, vc = d3 * d6 - d5 * d4, d5 * d2 - d1 * d6, d1 * d4 - d3 * d2
+    with np.errstate(divide="ignore", invalid="ignore"):
+        denom = va + vb + vc
+        v_in = np.where(denom != 0, vb / denom, 0.0)
+        w_in = np.where(denom != 0, vc / denom, 0.0)
+        t_ab = np.where(d1 - d3 != 0, d1 / (d1 - d3), 0.0)
+        t_ac = np.where(d2 - d6 != 0, d2 / (d2 - d6), 0.0)
+        t_bc = np.where((d4 - d3) + (d5 - d6) != 0, (d4 - d3) / ((d4 - d3) + (d5 - d6)), 0.0)
+    out = a + ab * v_in[..., None] + ac * w_in[..., None]  # interior
+    cases = [  # applied from the last to the first, so the first matching region wins
+        ((va <= 0) & (d4 - d3 >= 0) & (d5 - d6 >= 0), b + (c - b) * t_bc[..., None]),
+        ((vb <= 0) & (d2 >= 0) & (d6 <= 0), a + ac * t_ac[..., None]),
+        ((d6 >= 0) & (d5 <= d6), c),
+        ((vc <= 0) & (d1 >= 0) & (d3 <= 0), a + ab * t_ab[..., None]),
+        ((d3 >= 0) & (d4 <= d3), b),
+        ((d1 <= 0) & (d2 <= 0), a),
+    ]
+    for mask, value in cases:
+        out = np.where(mask[..., None], np.broadcast_to(value, out.shape), out)
+    return out
+
+
 def transfer_face_labels(src_vertices: np.ndarray, src_faces: np.ndarray, src_labels: np.ndarray,
                          dst_vertices: np.ndarray, dst_faces: np.ndarray,
-                         tolerance: float = DEFAULT_LABEL_TOLERANCE_M) -> tuple[np.ndarray, dict]:
-    """Give each destination face the label of the source face with the nearest centroid.
+                         tolerance: float = DEFAULT_LABEL_TOLERANCE_M, candidates: int = 16,
+                         chunk: int = 200_000) -> tuple[np.ndarray, dict]:
+    """Give each destination face the label of the source face nearest to its centroid.
 
     src_vertices float (Ns, 3), src_faces int (Ms, 3), src_labels int (Ms,);
-    dst_vertices float (Nd, 3), dst_faces int (Md, 3). Destination faces whose nearest source
-    centroid is farther than `tolerance` metres get UNLABELLED. Exact when both meshes are the
-    same triangulation (in any face/vertex order): matching centroids are at distance ~0.
+    dst_vertices float (Nd, 3), dst_faces int (Md, 3). The `candidates` source faces with the
+    nearest centroids are compared by the exact point-to-triangle distance from the destination
+    face's centroid, so two different triangulations of one surface (Matterport's textured OBJ and
+    its house PLY) still match where their faces differ in size. Destination faces farther than
+    `tolerance` metres from every candidate get UNLABELLED. Exact for the same triangulation.
 
     Returns (labels int32 (Md,), stats) with stats = {"max_distance_m", "n_beyond_tolerance",
     "tolerance_m"} (JSON-ready).
     """
-    src_c = face_centroids(src_vertices, src_faces)
+    sv = np.asarray(src_vertices, dtype=np.float64)
+    sf = np.asarray(src_faces, dtype=np.int64)
+    src_c = face_centroids(sv, sf)
     dst_c = face_centroids(dst_vertices, dst_faces)
-    tree = cKDTree(src_c)
-    dist, idx = tree.query(dst_c, k=1, workers=-1)
-    labels = np.asarray(src_labels, dtype=np.int32)[idx]
-    far = dist > tolerance
-    labels = np.where(far, np.int32(UNLABELLED), labels).astype(np.int32)
-    stats = {"max_distance_m": float(dist.max()) if len(dist) else 0.0,
+    src_labels = np.asarray(src_labels, dtype=np.int32)
+    labels = np.full(len(dst_c), UNLABELLED, np.int32)
+    best = np.full(len(dst_c), np.inf)
+    if len(src_c) and len(dst_c):
+        k = int(min(max(1, candidates), len(src_c)))
+        tree = cKDTree(src_c)
+        # fast path: a face whose centroid coincides with a source centroid is the same face
+        d0, i0 = tree.query(dst_c, k=1, workers=-1)
+        same = d0 <= 1e-5  # 10 um: the same face written at float32 / text precision
+        labels[same] = src_labels[i0[same]]
+        best[same] = d0[same]
+        rest = np.flatnonzero(~same)
+        for lo in range(0, len(rest), chunk):
+            sel = rest[lo:lo + chunk]
+            q = dst_c[sel]
+            _, idx = tree.query(q, k=k, workers=-1)
+            idx = idx.reshape(len(q), k)
+            tri = sf[idx]  # (n, k, 3)
+            pts = closest_points_on_triangles(q[:, None, :], sv[tri[..., 0]], sv[tri[..., 1]], sv[tri[..., 2]])
+            dist = np.linalg.norm(pts - q[:, None, :], axis=-1)
+            # among faces the centroid touches (within 1e-7 m: rounding), the nearest centroid wins,
+            # so a face keeps its own label where another face meets it at an edge
+            dmin = dist.min(axis=1)
+            j = np.argmax(dist <= dmin[:, None] + 1e-7, axis=1)
+            rows = np.arange(len(q))
+            best[sel] = dmin
+            labels[sel] = src_labels[idx[rows, j]]
+    far = best > tolerance
+    labels[far] = UNLABELLED
+    stats = {"max_distance_m": float(best.max()) if len(best) else 0.0,
              "n_beyond_tolerance": int(far.sum()), "tolerance_m": float(tolerance)}
     return labels, stats
 
