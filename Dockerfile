@@ -2,7 +2,8 @@
 FROM python:3.11-slim-bookworm
 # build-essential: pydensecrf2 compiles at install time; the rest are Blender's (bpy) runtime libraries.
 RUN apt-get update && apt-get install -y --no-install-recommends \
-        build-essential libxrender1 libxxf86vm1 libxfixes3 libxi6 libxkbcommon0 libsm6 libgl1 libgomp1 \
+        build-essential libx11-6 libxext6 libxrender1 libxxf86vm1 libxfixes3 libxi6 libxkbcommon0 libsm6 \
+        libice6 libgl1 libegl1 libgomp1 \
     && rm -rf /var/lib/apt/lists/*
 WORKDIR /opt/v360
 COPY . .
