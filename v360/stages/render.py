@@ -391,6 +391,9 @@ class _BlenderScene:
         c.sample_clamp_indirect = 0.0
         c.film_exposure = 1.0
         c.use_layer_samples = "IGNORE"
+        # No lights exist (emission shaders only, black world): skip building a light tree. This
+        # saves a fixed cost per render (~5% at 64 spp on 1M faces; nothing measurable at 512 spp).
+        c.use_light_tree = False
 
         vl = scene.view_layers[0]
         vl.name = _LAYER
@@ -414,6 +417,7 @@ class _BlenderScene:
             bg.inputs["Strength"].default_value = 0.0
             out = nt.nodes.new("ShaderNodeOutputWorld")
             nt.links.new(bg.outputs["Background"], out.inputs["Surface"])
+        world.cycles.sampling_method = "NONE"  # a black world needs no importance map
         scene.world = world
 
     def _build_camera(self, scene: Any) -> Any:
