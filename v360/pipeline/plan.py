@@ -12,6 +12,7 @@ from pathlib import Path
 import numpy as np
 
 from v360 import conventions
+from v360.sources.building import SourceError
 
 from .config import ResolvedConfig
 from .keys import task_key
@@ -105,6 +106,7 @@ def inspect_buildings(entries: list[BuildingEntry], data_roots: dict[str, str], 
         from v360 import sources
     scan_positions, label_space = sources.scan_positions, sources.label_space
     fingerprint = getattr(sources, "input_fingerprint", None)
+    colour = getattr(sources, "color_source", None)
     out = []
     for e in entries:
         info = BuildingInfo(entry=e, data_root=data_roots.get(e.source))
@@ -116,12 +118,10 @@ def inspect_buildings(entries: list[BuildingEntry], data_roots: dict[str, str], 
                 raise ValueError("has no scan positions")
             info.label_space = label_space(e.source, e.building_id)
             info.fingerprint = fingerprint(e.source, e.building_id, info.data_root) if fingerprint else None
-            colour = getattr(sources, "color_source", None)
             info.color_source = colour(e.source, e.building_id, info.data_root) if colour else None
         except Exception as ex:  # noqa: BLE001 - reported per building, the run decides what to do
             msg = str(ex).removeprefix(f"{e.name}: ")
-            info.error = msg if isinstance(ex, (OSError, ValueError)) or type(ex).__name__ == "SourceError" \
-                else f"{type(ex).__name__}: {msg}"
+            info.error = msg if isinstance(ex, (OSError, ValueError, SourceError)) else f"{type(ex).__name__}: {msg}"
             out.append(info)
             continue
         n = len(info.scan_names)

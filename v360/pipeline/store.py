@@ -36,13 +36,14 @@ def _is_url(location: str) -> bool:
 
 
 class _Files:
-    """Tiny file API over a local directory or an fsspec URL (for markers and reports)."""
+    """Tiny file API over a local directory or an fsspec URL (for markers and the reader); file:// URLs
+    are local paths."""
 
     def __init__(self, root: str):
         self.root = root
         self.local = not _is_url(root)
         if self.local:
-            self.base = Path(root[7:] if root.startswith("file://") else root)
+            self.base = Path(root.removeprefix("file://"))
         else:
             import fsspec
 
@@ -126,7 +127,7 @@ def check_writable(location: str) -> None:
     """Fail early, naming the path, when the output location cannot be written."""
     if _is_url(location):
         return  # remote stores are checked when the root group is opened
-    p = Path(location[7:] if location.startswith("file://") else location)
+    p = Path(location.removeprefix("file://"))
     probe_dir = p
     while not probe_dir.exists():
         probe_dir = probe_dir.parent

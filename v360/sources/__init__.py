@@ -5,6 +5,8 @@
     load_building(source, building_id, data_root, **options) -> Building
     check_data_root(source, data_root) -> None                        raises SourceError naming the path
     label_space(source, building_id) -> str                           "mp3d_category" or "s2d3d_class"
+    input_fingerprint(source, building_id, data_root) -> dict         input file names and sizes (task keys)
+    color_source(source, building_id, data_root) -> str               "texture" or "vertex_color"
 
 `data_root` is the folder given by `--data-root SOURCE=DIR`. For "synthetic" it is a cache folder
 (None -> `synthetic.default_cache_dir()`, i.e. `$XDG_CACHE_HOME or ~/.cache` + `/v360/synthetic-<version>`);
@@ -132,10 +134,9 @@ def color_source(source: str, building_id: str, data_root: os.PathLike | str | N
     "texture", or "vertex_color" for a Matterport3D house without its textured mesh."""
     _check_source(source)
     if source == "synthetic":
-        if synthetic.FORMATS.get(building_id) != "matterport3d":
+        if _synthetic_adapter(building_id) is not matterport3d:
             return "texture"
-        root, source = _ensure_synthetic(building_id, data_root), "matterport3d"
-        data_root = root
+        source, data_root = "matterport3d", _ensure_synthetic(building_id, data_root)
     if source == "stanford2d3d":
         return "texture"
     obj, _why = matterport3d.find_textured_obj(matterport3d.find_house_dir(building_id, data_root))
