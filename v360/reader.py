@@ -30,6 +30,7 @@ import numpy as np
 
 from v360 import conventions
 from v360.conventions import CAMERAS, depth_to_points, direction_to_pixel, theta_to_row
+from v360.pipeline import state
 
 __all__ = ["open_dataset", "V360Dataset", "split_of", "pixel_to_direction", "direction_to_pixel",
            "depth_to_point_cloud", "sample_point_cloud", "boundary_rows", "theta_to_row", "TorchDataset",
@@ -350,12 +351,9 @@ class V360Dataset:
         for stage in sorted({ARRAY_STAGE[a] for a in arrays if a in ARRAY_STAGE}):
             key = (meta.name, stage)
             if key not in self._done_cache:
-                shards = set()
-                for fname in self.files.list_json(f"_v360/markers/{meta.source}/{meta.building_id}/{stage}"):
-                    m = re.fullmatch(r"shard-(\d+)\.json", fname)
-                    if m:
-                        shards.add(int(m.group(1)))
-                self._done_cache[key] = shards
+                # the marker layout is state.py's; without a config the reader can tell only whether
+                # a task's outputs are in the store (done or stale), not whether they are current
+                self._done_cache[key] = state.shards_with_marker(self.files, stage, meta.source, meta.building_id)
             shards = self._done_cache[key]
             shard_of = np.arange(meta.n_views) // meta.views_per_shard
             done &= np.isin(shard_of, sorted(shards))

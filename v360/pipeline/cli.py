@@ -10,6 +10,7 @@ from pathlib import Path
 from .config import resolve_config
 from .plan import (BuildingEntry, BuildingListError, build_plan, inspect_buildings,
                    parse_data_roots, prepare_store, read_building_list)
+from . import state
 from .registry import DEFAULT_REGISTRY, load_registry
 from .runner import execute_plan
 from .stage import ConfigError
@@ -156,7 +157,7 @@ def _run(args, stage: str | None) -> int:
         if args.rerun:
             force = {stage}
     plan = build_plan(registry, config, infos, store, out if not local_out else str(out_path), args.registry,
-                      stages=selected, force=force, report_dir=_report_dir(args))
+                      stages=selected, force=force, report_dir=_report_dir(args), data_roots=data_roots)
 
     if args.status:
         _print_status(plan, registry)
@@ -215,24 +216,37 @@ def _summary(plan, result, bad, args, out) -> int:
 
 
 def _state(t) -> str:
+    """done / stale / failed / pending of a planned task: its state.py state, or stale where the plan
+    recomputes a done task (--rerun, or its upstream will be recomputed)."""
     if t.action == "done":
         return "done"
-    if t.reason.startswith("failed before"):
+    if t.state is not None and t.state.state == state.FAILED:
         return "failed"
-    if t.reason.startswith("stale") or t.reason == "rerun requested":
+    if (t.state is not None and t.state.state == state.STALE) or t.reason.startswith("stale") \
+            or t.reason == "rerun requested":
         return "stale"
     return "pending"
+
+
+def _why(t) -> str:
+    """The reason of a stale task, as state.py gives it (no "stale: " prefix)."""
+    if t.state is not None and t.state.state == state.STALE:
+        return t.state.reason
+    return t.reason.removeprefix("stale: ")
 
 
 def _print_status(plan, registry) -> None:
     rows = defaultdict(lambda: defaultdict(Counter))
     errors = defaultdict(list)
+    whys = defaultdict(list)
     for t in plan.tasks.values():
         b = t.building or "(dataset)"
         st = _state(t)
         rows[b][t.spec.stage][st] += 1
         if st == "failed":
-            errors[(b, t.spec.stage)].append(t.reason.removeprefix("failed before: "))
+            errors[(b, t.spec.stage)].append(t.state.reason.removeprefix("failed before: "))
+        elif st == "stale" and _why(t) not in whys[(b, t.spec.stage)]:
+            whys[(b, t.spec.stage)].append(_why(t))
     for info in plan.buildings:
         if info.error:
             print(f"{info.name}: cannot be read: {info.error}")
@@ -246,6 +260,8 @@ def _print_status(plan, registry) -> None:
             print(f"  {s:16s} {line}")
             for e in errors.get((b, s), [])[:3]:
                 print(f"    error: {e}")
+            for w in whys.get((b, s), [])[:3]:
+                print(f"    why: {w}")
 
 
 def _print_plan(plan, selected) -> None:

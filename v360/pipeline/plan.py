@@ -15,11 +15,11 @@ from v360 import conventions
 from v360.sources.building import SourceError
 
 from .config import ResolvedConfig
-from .keys import task_key
+from . import state
 from .registry import Registry
 from .stage import ConfigError
 from .store import Store
-from .tasks import TaskSpec, task_id
+from .tasks import TaskSpec
 
 KNOWN_SOURCES = ("matterport3d", "stanford2d3d", "synthetic")
 
@@ -105,7 +105,6 @@ def inspect_buildings(entries: list[BuildingEntry], data_roots: dict[str, str], 
     if sources is None:
         from v360 import sources
     scan_positions, label_space = sources.scan_positions, sources.label_space
-    fingerprint = getattr(sources, "input_fingerprint", None)
     colour = getattr(sources, "color_source", None)
     out = []
     for e in entries:
@@ -117,7 +116,7 @@ def inspect_buildings(entries: list[BuildingEntry], data_roots: dict[str, str], 
             if len(info.scan_names) == 0:
                 raise ValueError("has no scan positions")
             info.label_space = label_space(e.source, e.building_id)
-            info.fingerprint = fingerprint(e.source, e.building_id, info.data_root) if fingerprint else None
+            info.fingerprint = state.input_identity(sources, e.source, e.building_id, info.data_root)
             info.color_source = colour(e.source, e.building_id, info.data_root) if colour else None
         except Exception as ex:  # noqa: BLE001 - reported per building, the run decides what to do
             msg = str(ex).removeprefix(f"{e.name}: ")
@@ -169,6 +168,7 @@ class PlannedTask:
     action: str  # "done" | "run" | "blocked"
     reason: str
     building: str | None
+    state: "state.TaskState | None" = None  # the task's state in the store (state.evaluate)
 
     @property
     def id(self) -> str:
@@ -188,100 +188,61 @@ class Plan:
         return [t for t in self.tasks.values() if t.action == "blocked"]
 
 
-def _stale_reason(marker: dict, stage, params_sig: dict) -> str:
-    if marker.get("version") != stage.version:
-        return f"stale: code version of {stage.name} changed ({marker.get('version')} -> {stage.version})"
-    old = marker.get("significant") or {}
-    changed = [k for k in sorted(set(old) | set(params_sig)) if old.get(k) != params_sig.get(k)]
-    if changed:
-        k = changed[0]
-        more = f" (+{len(changed) - 1} more)" if len(changed) > 1 else ""
-        return f"stale: param {stage.name}.{k} changed ({old.get(k)!r} -> {params_sig.get(k)!r}){more}"
-    return "stale: upstream changed"
-
-
 def build_plan(registry: Registry, config: ResolvedConfig, buildings: list[BuildingInfo], store: Store,
                store_location: str, registry_ref: str, *, stages: list[str] | None = None,
-               force: set[str] = frozenset(), report_dir: str | None = None) -> Plan:
+               force: set[str] = frozenset(), report_dir: str | None = None,
+               data_roots: dict | None = None) -> Plan:
     """Every task of `stages` (default: all) for every building, with what to do and why.
 
-    force: stage names to recompute even where done (--rerun). Tasks of stages outside `stages`
-    are still planned (so their status is known) but never run: if one is not done, tasks that
-    need it are "blocked".
+    The state of each task and its reason come from `state.evaluate`; the plan only adds what to do
+    about it. force: stage names to recompute even where done (--rerun). Tasks of stages outside
+    `stages` are still planned (so their status is known) but never run: if one is not done, tasks
+    that need it are "blocked".
     """
     selected = set(stages) if stages is not None else set(registry.names)
     all_params = config.params
     dims = registry.dims(all_params)
     resolved = {name: p.resolved() for name, p in all_params.items()}
+    expected, states = state.evaluate(registry, all_params, buildings, store)
+    by_name = {b.name: b for b in buildings}
+    readable = tuple((x.source, x.building_id) for x in buildings if not x.error)
+    unreadable = tuple((x.name, x.error) for x in buildings if x.error)
     tasks: dict[str, PlannedTask] = {}
-    for stage in registry.stages:
-        params_sig = all_params[stage.name].significant()
-        if stage.scope == "shard":
-            units = [(b, k, r) for b in buildings if not b.error for k, r in enumerate(b.shards)]
-        else:
-            units = [(None, None, None)]
-        for b, k, views in units:
-            if b is None:
-                up_ids = [t.id for t in tasks.values() if t.spec.stage in stage.upstream]
-                identity = {"buildings": [x.name for x in buildings if not x.error]}
-                source = bid = None
-            else:
-                up_ids = [task_id(u, b.source, b.building_id, k) for u in stage.upstream]
-                identity = {"source": b.source, "building_id": b.building_id, "shard": k,
-                            "views": [views.start, views.stop],
-                            "scan_names": b.scan_names[views.start:views.stop],
-                            "scan_xyz": np.round(b.scan_xyz[views.start:views.stop], 6).tolist(),
-                            "dims": {d: dims[d] for d in ("H", "W", "K") if d in dims}}
-                if not stage.upstream:
-                    identity["input"] = b.fingerprint
-                source, bid = b.source, b.building_id
-            ups = [tasks[u] for u in up_ids]
-            key = task_key(stage.name, stage.version, params_sig, [u.spec.key for u in ups], identity)
-            spec = TaskSpec(stage=stage.name, source=source, building_id=bid, shard=k,
-                            view_start=views.start if views else 0, view_stop=views.stop if views else 0,
-                            key=key, upstream=tuple((u.id, u.spec.key) for u in ups), store=store_location,
-                            registry=registry_ref, params=resolved, dims=dims,
-                            data_root=b.data_root if b else None, report_dir=report_dir,
-                            buildings=tuple((x.source, x.building_id) for x in buildings if not x.error)
-                            if b is None else (),
-                            unreadable=tuple((x.name, x.error) for x in buildings if x.error) if b is None else ())
-            marker = store.read_marker(stage.name, source, bid, k)
-            upstream_running = [u for u in ups if u.action in ("run", "blocked")]
+    for tid, e in expected.items():
+        stage = registry.get(e.stage)
+        b = by_name[f"{e.source}/{e.building_id}"] if e.source is not None else None
+        views = e.views
+        up_ids = [u for u, _ in e.upstream]
+        ups = [tasks[u] for u in up_ids]
+        spec = TaskSpec(stage=e.stage, source=e.source, building_id=e.building_id, shard=e.shard,
+                        view_start=views.start if views else 0, view_stop=views.stop if views else 0,
+                        key=e.key, upstream=e.upstream, store=store_location,
+                        registry=registry_ref, params=resolved, dims=dims,
+                        data_root=b.data_root if b else None, report_dir=report_dir,
+                        buildings=readable if b is None else (), unreadable=unreadable if b is None else (),
+                        identity=e.identity, data_roots=tuple(sorted((data_roots or {}).items())) if b is None else (),
+                        views_per_shard=config.pipeline.views_per_shard)
+        st = states[tid]
+        upstream_running = [u for u in ups if u.action in ("run", "blocked")]
+        if st.state == state.DONE:
             action, reason = "done", "done"
-            if marker is None:
-                failure = store.read_failure(stage.name, source, bid, k)
-                action = "run"
-                reason = "missing"
-                if failure is not None and failure.get("key") == key:
-                    reason = f"failed before: {failure.get('error', '?')}"
-            elif marker.get("key") != key:
-                action, reason = "run", _stale_reason(marker, stage, params_sig)
-                if reason == "stale: upstream changed" and upstream_running:
-                    reason = f"stale: upstream {upstream_running[0].spec.stage} will be recomputed"
-            elif stage.name in force:
+            if stage.name in force:
                 action, reason = "run", "rerun requested"
-            else:
-                recorded = marker.get("inputs") or {}
-                for u in ups:
-                    um = store.read_marker(*_loc(u.spec))
-                    if recorded.get(u.id, {}).get("output_id") != (um or {}).get("output_id"):
-                        action, reason = "run", f"stale: upstream {u.spec.stage} was recomputed"
-                        break
-            if action == "done" and upstream_running:
+            elif upstream_running:
                 action, reason = "run", f"stale: upstream {upstream_running[0].spec.stage} will be recomputed"
-            if action == "run" and stage.name not in selected:
-                action = "blocked"
-            elif action == "run" and stage.scope == "shard":
-                blockers = [u for u in ups if u.action == "blocked"]
-                if blockers:
-                    action, reason = "blocked", f"upstream {blockers[0].id} is not done ({blockers[0].reason})"
-            tasks[spec.task_id] = PlannedTask(spec=spec, upstream_ids=up_ids, action=action, reason=reason,
-                                              building=b.name if b else None)
+        elif st.state == state.STALE:
+            action, reason = "run", f"stale: {st.reason}"
+        else:
+            action, reason = "run", st.reason
+        if action == "run" and stage.name not in selected:
+            action = "blocked"
+        elif action == "run" and stage.scope == "shard":
+            blockers = [u for u in ups if u.action == "blocked"]
+            if blockers:
+                action, reason = "blocked", f"upstream {blockers[0].id} is not done ({blockers[0].reason})"
+        tasks[tid] = PlannedTask(spec=spec, upstream_ids=up_ids, action=action, reason=reason,
+                                 building=b.name if b else None, state=st)
     return Plan(tasks=tasks, buildings=buildings, config=config)
-
-
-def _loc(spec: TaskSpec):
-    return spec.stage, spec.source, spec.building_id, spec.shard
 
 
 def parse_data_roots(items: list[str]) -> dict[str, str]:

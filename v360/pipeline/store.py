@@ -3,9 +3,7 @@
 Layout (see docs/architecture.md):
     <root>/zarr.json                      attrs: v360_schema, created_by
     <root>/<source>/<building_id>/<array> arrays with leading axes (view, camera)
-    <root>/_v360/markers/<source>/<building_id>/<stage>/shard-<k>.json     completion markers
-    <root>/_v360/markers/<source>/<building_id>/<stage>/shard-<k>.failed.json  last failure
-    <root>/_v360/markers/_dataset/<stage>.json                               dataset-scope tasks
+    <root>/_v360/markers/...              completion markers and failure records (layout: state.py)
 
 A marker is written last, atomically (temp file + rename locally; a single PUT on object stores),
 and holds the task key; "done" = marker present and its key (and upstream outputs) match.
@@ -21,10 +19,11 @@ from typing import Any
 import numpy as np
 import zarr
 
+from . import state
 from .stage import ArraySpec
 
 SCHEMA_VERSION = 1
-STATE_DIR = "_v360"
+STATE_DIR = state.STATE_DIR
 
 
 class StoreError(Exception):
@@ -243,11 +242,7 @@ class Store:
         a[views.start:views.stop] = np.ascontiguousarray(data, dtype=a.dtype)
 
     # ---- markers ----------------------------------------------------------------------------
-    @staticmethod
-    def marker_rel(stage: str, source: str | None, building_id: str | None, shard: int | None) -> str:
-        if source is None:
-            return f"{STATE_DIR}/markers/_dataset/{stage}.json"
-        return f"{STATE_DIR}/markers/{source}/{building_id}/{stage}/shard-{shard:05d}.json"
+    marker_rel = staticmethod(state.marker_rel)
 
     def read_marker(self, stage, source, building_id, shard) -> dict | None:
         return self.files.read_json(self.marker_rel(stage, source, building_id, shard))
@@ -258,8 +253,7 @@ class Store:
     def delete_marker(self, stage, source, building_id, shard) -> None:
         self.files.delete(self.marker_rel(stage, source, building_id, shard))
 
-    def failure_rel(self, stage, source, building_id, shard) -> str:
-        return self.marker_rel(stage, source, building_id, shard)[: -len(".json")] + ".failed.json"
+    failure_rel = staticmethod(state.failure_rel)
 
     def read_failure(self, stage, source, building_id, shard) -> dict | None:
         return self.files.read_json(self.failure_rel(stage, source, building_id, shard))
@@ -271,11 +265,11 @@ class Store:
         self.files.delete(self.failure_rel(stage, source, building_id, shard))
 
     def delete_stage_markers(self, stage: str, source: str, building_id: str) -> None:
-        self.files.delete_tree(f"{STATE_DIR}/markers/{source}/{building_id}/{stage}")
+        self.files.delete_tree(state.stage_marker_dir(stage, source, building_id))
 
     def stage_markers(self, stage: str, source: str, building_id: str) -> list[dict]:
         """All completion markers (not failures) of one stage of one building."""
-        rel = f"{STATE_DIR}/markers/{source}/{building_id}/{stage}"
+        rel = state.stage_marker_dir(stage, source, building_id)
         out = []
         for name in self.files.list_json(rel):
             if name.endswith(".failed.json"):

@@ -20,6 +20,8 @@ import numpy as np
 
 from .registry import load_registry
 from .stage import Params
+from . import state
+from .state import parse_task_id, task_id  # noqa: F401 - task ids live in state
 from .store import Store
 
 
@@ -43,25 +45,13 @@ class TaskSpec:
     report_dir: str | None = None
     buildings: tuple = ()  # dataset-scope: ((source, building_id), ...)
     unreadable: tuple = ()  # dataset-scope: ((building name, error), ...) of buildings that failed inspection
+    identity: dict | None = None  # the slice of data the key covers (state.Expected.identity), kept in the marker
+    data_roots: tuple = ()  # dataset-scope: ((source, dir), ...) so the report can judge task state
+    views_per_shard: int = 0
 
     @property
     def task_id(self) -> str:
         return task_id(self.stage, self.source, self.building_id, self.shard)
-
-
-def task_id(stage: str, source: str | None, building_id: str | None, shard: int | None) -> str:
-    if source is None:
-        return stage
-    return f"{stage}/{source}/{building_id}/shard-{shard}"
-
-
-def parse_task_id(tid: str) -> tuple[str, str | None, str | None, int | None]:
-    parts = tid.split("/")
-    if len(parts) == 1:
-        return parts[0], None, None, None
-    stage, source = parts[0], parts[1]
-    shard = int(parts[-1].removeprefix("shard-"))
-    return stage, source, "/".join(parts[2:-1]), shard
 
 
 @lru_cache(maxsize=8)
@@ -163,12 +153,19 @@ class DatasetContext:
     def record(self, key: str, value: Any) -> None:
         self.facts[key] = value
 
+    def task_states(self) -> dict:
+        """{task id: state.TaskState} of every shard task of this build, judged now (after the tasks
+        of this run finished) exactly as the plan and --status judge them."""
+        from .plan import BuildingEntry, inspect_buildings
 
-def execute_task(spec: TaskSpec, *_upstream_results: Any) -> dict:
-    """Run one task on this process. Returns a small summary; raises on failure (after recording it).
+        entries = [BuildingEntry(s, b, 0) for s, b in self.buildings]
+        infos = inspect_buildings(entries, dict(self.spec.data_roots), self.spec.views_per_shard or 1,
+                                  sources=self.registry.sources)
+        return state.evaluate(self.registry, self.all_params, infos, self.store)[1]
 
-    Extra positional arguments are the upstream tasks' results (they only order the dask graph).
-    """
+
+def execute_task(spec: TaskSpec) -> dict:
+    """Run one task on this process. Returns a small summary; raises on failure (after recording it)."""
     registry = _registry(spec.registry)
     stage = registry.get(spec.stage)
     all_params = {name: registry.get(name).params(**vals) for name, vals in spec.params.items()
@@ -207,8 +204,8 @@ def execute_task(spec: TaskSpec, *_upstream_results: Any) -> dict:
     marker = {
         "key": spec.key, "task": spec.task_id, "stage": stage.name, "version": stage.version,
         "params": params.resolved(), "significant": params.significant(),
-        "identity": {"source": spec.source, "building_id": spec.building_id, "shard": spec.shard,
-                     "views": [spec.view_start, spec.view_stop]},
+        "identity": {**(spec.identity or {}), "source": spec.source, "building_id": spec.building_id,
+                     "shard": spec.shard, "views": [spec.view_start, spec.view_stop]},
         "inputs": inputs, "output_id": uuid.uuid4().hex, "warnings": ctx.warnings, "facts": ctx.facts,
         "started": started, "finished": finished, "seconds": finished - started,
         "host": socket.gethostname(), "pid": os.getpid(), "versions": software_versions(),

@@ -34,7 +34,7 @@ import numpy as np
 
 from v360 import conventions, qa
 from v360.pipeline.stage import ConfigError, Params, Stage, param
-from v360.pipeline.tasks import task_id
+from v360.pipeline import state
 from v360.qa import esc, fmt
 
 PAPER_R_360V = 0.14  # the paper's L-vs-inverse-depth correlation of 360V (unlit texture colour)
@@ -159,66 +159,13 @@ def layout_palette(classes: ClassTable | None = None) -> np.ndarray:
 
 # ============================================================================ run state (markers)
 
-
-@dataclass
-class ShardState:
-    state: str  # done | stale | failed | missing
-    reason: str = ""
-    marker: dict | None = None
-    failure: dict | None = None
-
-    @property
-    def has_data(self) -> bool:
-        return self.state in ("done", "stale")
+ShardState = state.TaskState  # the report's per-task state is the pipeline's (v360.pipeline.state)
 
 
-def shard_states(store, registry, all_params: dict, source: str, building_id: str,
-                 n_shards: int) -> dict[str, list[ShardState]]:
-    """State of every shard-scope stage's task for one building, from the markers alone.
-
-    done: marker present, code version and significant params are the current ones, and the
-    upstream outputs it consumed are the current ones (transitively). stale: a marker that fails
-    one of these. failed: no marker, a failure record. missing: neither.
-    """
-    out: dict[str, list[ShardState]] = {}
-    for stage in registry.stages:
-        if stage.scope != "shard":
-            continue
-        cur = all_params.get(stage.name)
-        sig = cur.significant() if cur is not None else None
-        states = []
-        for k in range(n_shards):
-            m = store.read_marker(stage.name, source, building_id, k)
-            if m is None:
-                f = store.read_failure(stage.name, source, building_id, k)
-                states.append(ShardState("failed", "failed", None, f) if f else ShardState("missing", "not run"))
-                continue
-            reason = ""
-            if m.get("version") != stage.version:
-                reason = f"code version {m.get('version')} -> {stage.version}"
-            elif sig is not None and m.get("significant") is not None and m.get("significant") != sig:
-                changed = sorted(k2 for k2 in set(sig) | set(m["significant"]) if sig.get(k2) != m["significant"].get(k2))
-                reason = f"param {stage.name}.{changed[0]} changed" if changed else "params changed"
-            else:
-                inputs = m.get("inputs") or {}
-                for up in stage.upstream:
-                    us = out.get(up)
-                    if us is None:
-                        continue
-                    u = us[k]
-                    if not u.has_data:
-                        reason = f"upstream {up} is {u.state}"
-                        break
-                    if u.state == "stale":
-                        reason = f"upstream {up} is stale"
-                        break
-                    rec = inputs.get(task_id(up, source, building_id, k), {})
-                    if rec.get("output_id") != u.marker.get("output_id"):
-                        reason = f"upstream {up} was recomputed"
-                        break
-            states.append(ShardState("stale" if reason else "done", reason or "done", m, None))
-        out[stage.name] = states
-    return out
+def shard_states(store, registry, all_params: dict, source: str, building_id: str, n_shards: int,
+                 states: dict | None = None) -> dict[str, list[state.TaskState]]:
+    """{stage: [state per shard]} of one building, as state.building_states judges it."""
+    return state.building_states(store, registry, all_params, source, building_id, n_shards, states)
 
 
 # ============================================================================ per-building scan
@@ -316,7 +263,7 @@ def _arrays_in(group) -> dict:
 
 
 def collect_building(store, registry, params: ReportParams, all_params: dict, source: str, building_id: str,
-                     out_dir: Path, classes: ClassTable) -> BuildingResult:
+                     out_dir: Path, classes: ClassTable, states: dict | None = None) -> BuildingResult:
     """One pass over one building, shard by shard: numbers per view and camera, images, aggregates."""
     from v360.reader import split_of
 
@@ -337,7 +284,7 @@ def collect_building(store, registry, params: ReportParams, all_params: dict, so
     res.n_views = n_views
     cameras = list(attrs.get("cameras") or conventions.CAMERAS)
     res.n_cameras = len(cameras)
-    res.states = shard_states(store, registry, all_params, source, building_id, n_shards)
+    res.states = shard_states(store, registry, all_params, source, building_id, n_shards, states)
     _collect_marker_notes(res)
     if not present:
         res.error = "no building group in the store (the building could not be prepared)"
@@ -412,13 +359,13 @@ def collect_building(store, registry, params: ReportParams, all_params: dict, so
 
 
 def _shards_on_disk(store, registry, source: str, building_id: str) -> int:
-    top = -1
+    shards = set()
     for stage in registry.stages:
-        for name in store.files.list_json(f"_v360/markers/{source}/{building_id}/{stage.name}"):
-            m = re.match(r"shard-(\d+)", name)
-            if m:
-                top = max(top, int(m.group(1)))
-    return top + 1
+        if stage.scope == "shard":
+            shards |= state.shards_with_marker(store.files, stage.name, source, building_id)
+            shards |= {int(m.group(1)) for n in store.files.list_json(state.stage_marker_dir(stage.name, source, building_id))
+                       if (m := re.fullmatch(r"shard-(\d+)\.failed\.json", n))}
+    return max(shards) + 1 if shards else 0
 
 
 def _collect_marker_notes(res: BuildingResult) -> None:
@@ -940,11 +887,14 @@ class ReportResult:
 
 
 def build_report(store, registry, all_params: dict, buildings: list[tuple[str, str]], report_dir: str | Path,
-                 params: ReportParams | None = None, unreadable: list | tuple = ()) -> ReportResult:
+                 params: ReportParams | None = None, unreadable: list | tuple = (),
+                 states: dict | None = None) -> ReportResult:
     """Write the whole report folder for `buildings` of `store` into `report_dir`.
 
     unreadable: (building name, error) of listed buildings whose files could not even be inspected
-    (they have no group in the store); they are listed among the failures."""
+    (they have no group in the store); they are listed among the failures. states: {task id:
+    state.TaskState} from state.evaluate (what --status says); tasks not in it are judged from
+    their markers alone."""
     params = params or all_params.get("report") or ReportParams()
     out = Path(report_dir)
     out.mkdir(parents=True, exist_ok=True)
@@ -956,7 +906,7 @@ def build_report(store, registry, all_params: dict, buildings: list[tuple[str, s
     (out / "img").mkdir(exist_ok=True)
     classes = load_class_table()
     nonce = secrets.token_hex(12)
-    blds = [collect_building(store, registry, params, all_params, s, b, out, classes) for s, b in buildings]
+    blds = [collect_building(store, registry, params, all_params, s, b, out, classes, states) for s, b in buildings]
     run = collect_run_info(store, registry, all_params, blds)
     run.dataset_failures.extend((f"inspect {name}", str(err), "") for name, err in unreadable)
     pages = []
@@ -980,8 +930,9 @@ def run(ctx) -> None:
     """Stage wrapper (dataset scope): the report of every building of this build."""
     if not ctx.report_dir:
         raise ValueError("report: no report folder was given (--report DIR)")
+    states = ctx.task_states() if hasattr(ctx, "task_states") else None
     res = build_report(ctx.store, ctx.registry, ctx.all_params, list(ctx.buildings), ctx.report_dir, ctx.params,
-                       unreadable=getattr(ctx, "unreadable", ()))
+                       unreadable=getattr(ctx, "unreadable", ()), states=states)
     ctx.record("index", str(res.index))
     ctx.record("images", res.images)
     ctx.record("lighting_r", None if not math.isfinite(res.overall_r) else round(res.overall_r, 4))

@@ -1,0 +1,284 @@
+"""Task state, in one place: the marker layout, task ids, task keys and "done / stale / missing / failed, and why".
+
+Every view of run state asks this module and none re-derives it: the plan (what to run), `--status`,
+`--dry-run`, the QA report and the reader's completeness check.
+
+A task is one stage applied to one shard of one building (or, for dataset-scope stages, to the whole
+store). What a task *should* be is an `Expected` (stage, code version, significant params, identity,
+upstream task keys -> the task key). What it *is* comes from its completion marker and its failure
+record. `judge` compares the two and names the first thing that differs, in this order:
+code version; parameter X (old -> new); input file F; identity (views, scan names, dims); upstream S
+(its key changed, it is not done, or it was recomputed after this task consumed it).
+
+The input fingerprint of a source task (which files a building is made from) is one replaceable
+piece: `input_identity`.
+
+Marker layout (relative to the store root):
+    _v360/markers/<source>/<building_id>/<stage>/shard-<k>.json         completion marker
+    _v360/markers/<source>/<building_id>/<stage>/shard-<k>.failed.json  last failure record
+    _v360/markers/_dataset/<stage>.json                                 dataset-scope tasks
+"""
+from __future__ import annotations
+
+import re
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from .keys import task_key
+
+STATE_DIR = "_v360"
+MARKERS = f"{STATE_DIR}/markers"
+_SHARD_FILE = re.compile(r"shard-(\d+)\.json")
+
+DONE, STALE, MISSING, FAILED = "done", "stale", "missing", "failed"
+
+
+# ============================================================================ layout and ids
+
+
+def marker_rel(stage: str, source: str | None, building_id: str | None, shard: int | None) -> str:
+    """Path of a completion marker relative to the store root."""
+    if source is None:
+        return f"{MARKERS}/_dataset/{stage}.json"
+    return f"{stage_marker_dir(stage, source, building_id)}/shard-{shard:05d}.json"
+
+
+def failure_rel(stage: str, source: str | None, building_id: str | None, shard: int | None) -> str:
+    """Path of a task's last failure record relative to the store root."""
+    return marker_rel(stage, source, building_id, shard)[: -len(".json")] + ".failed.json"
+
+
+def stage_marker_dir(stage: str, source: str, building_id: str) -> str:
+    return f"{MARKERS}/{source}/{building_id}/{stage}"
+
+
+def shard_of_marker_file(name: str) -> int | None:
+    """The shard number of a completion-marker file name ("shard-00003.json" -> 3); None for others."""
+    m = _SHARD_FILE.fullmatch(name)
+    return int(m.group(1)) if m else None
+
+
+def shards_with_marker(files, stage: str, source: str, building_id: str) -> set[int]:
+    """Shards of one stage of one building that have a completion marker (files: store.Files-like)."""
+    out = set()
+    for name in files.list_json(stage_marker_dir(stage, source, building_id)):
+        k = shard_of_marker_file(name)
+        if k is not None:
+            out.add(k)
+    return out
+
+
+def task_id(stage: str, source: str | None, building_id: str | None, shard: int | None) -> str:
+    if source is None:
+        return stage
+    return f"{stage}/{source}/{building_id}/shard-{shard}"
+
+
+def parse_task_id(tid: str) -> tuple[str, str | None, str | None, int | None]:
+    parts = tid.split("/")
+    if len(parts) == 1:
+        return parts[0], None, None, None
+    stage, source = parts[0], parts[1]
+    shard = int(parts[-1].removeprefix("shard-"))
+    return stage, source, "/".join(parts[2:-1]), shard
+
+
+# ============================================================================ what a task should be
+
+
+def input_identity(sources, source: str, building_id: str, data_root: str | None) -> dict | None:
+    """Identity of a building's input files; enters the keys of source stages (no upstream).
+
+    Today: file names and sizes (sources.input_fingerprint). This is the one place to change for a
+    content-hash fingerprint. sources without input_fingerprint -> None.
+    """
+    fingerprint = getattr(sources, "input_fingerprint", None)
+    return fingerprint(source, building_id, data_root) if fingerprint else None
+
+
+@dataclass(frozen=True)
+class Expected:
+    """What the current code and config say one task is. identity: the slice of data it covers."""
+
+    stage: str
+    version: str
+    source: str | None
+    building_id: str | None
+    shard: int | None
+    views: range | None
+    significant: dict
+    identity: dict
+    upstream: tuple  # ((task_id, key), ...)
+    key: str
+
+    @property
+    def task_id(self) -> str:
+        return task_id(self.stage, self.source, self.building_id, self.shard)
+
+
+def expected_tasks(registry, all_params: dict, buildings: list) -> dict[str, Expected]:
+    """Every task of the registry for `buildings` (plan.BuildingInfo-like: source, building_id, name,
+    error, shards, scan_names, scan_xyz, fingerprint), in topological order. Unreadable buildings
+    (error set) have no shard tasks."""
+    dims = registry.dims(all_params)
+    readable = [b for b in buildings if not b.error]
+    out: dict[str, Expected] = {}
+    for stage in registry.stages:
+        sig = all_params[stage.name].significant()
+        if stage.scope == "shard":
+            units = [(b, k, r) for b in readable for k, r in enumerate(b.shards)]
+        else:
+            units = [(None, None, None)]
+        for b, k, views in units:
+            if b is None:
+                ups = [e for e in out.values() if e.stage in stage.upstream]
+                identity: dict[str, Any] = {"buildings": [x.name for x in readable]}
+                source = bid = None
+            else:
+                ups = [out[task_id(u, b.source, b.building_id, k)] for u in stage.upstream]
+                identity = {"source": b.source, "building_id": b.building_id, "shard": k,
+                            "views": [views.start, views.stop],
+                            "scan_names": b.scan_names[views.start:views.stop],
+                            "scan_xyz": np.round(b.scan_xyz[views.start:views.stop], 6).tolist(),
+                            "dims": {d: dims[d] for d in ("H", "W", "K") if d in dims}}
+                if not stage.upstream:
+                    identity["input"] = b.fingerprint
+                source, bid = b.source, b.building_id
+            key = task_key(stage.name, stage.version, sig, [u.key for u in ups], identity)
+            e = Expected(stage.name, stage.version, source, bid, k, views, sig, identity,
+                         tuple((u.task_id, u.key) for u in ups), key)
+            out[e.task_id] = e
+    return out
+
+
+# ============================================================================ what a task is, and why
+
+
+@dataclass
+class TaskState:
+    """state: done | stale | missing | failed; reason: why (names what changed); marker / failure:
+    the records read from the store (None if absent)."""
+
+    state: str
+    reason: str = ""
+    marker: dict | None = None
+    failure: dict | None = None
+
+    @property
+    def has_data(self) -> bool:
+        """The task's outputs are in the store (maybe from older code, params or inputs)."""
+        return self.state in (DONE, STALE)
+
+
+@dataclass
+class _Current:
+    """What a marker is judged against; None fields are unknown (judged from the markers alone)."""
+
+    stage: str
+    version: str
+    significant: dict | None
+    identity: dict | None = None
+    key: str | None = None
+    upstream: list = field(default_factory=list)  # [(stage name, task id, key or None)]
+
+
+def judge(cur: _Current, marker: dict | None, failure: dict | None, upstream_states: dict) -> TaskState:
+    """The state of one task. upstream_states: {task id: TaskState} of its upstream tasks."""
+    if marker is None:
+        if failure is not None:
+            since = "" if cur.key is None or failure.get("key") == cur.key else " (the task has changed since)"
+            return TaskState(FAILED, f"failed before: {failure.get('error', '?')}{since}", None, failure)
+        return TaskState(MISSING, "missing")
+    reason = _changed(cur, marker, upstream_states)
+    return TaskState(STALE if reason else DONE, reason or "done", marker, None)
+
+
+def _changed(cur: _Current, m: dict, upstream_states: dict) -> str:
+    if m.get("version") != cur.version:
+        return f"code version of {cur.stage} changed ({m.get('version')} -> {cur.version})"
+    old = m.get("significant")
+    if cur.significant is not None and old is not None:
+        changed = [k for k in sorted(set(old) | set(cur.significant)) if old.get(k) != cur.significant.get(k)]
+        if changed:
+            k = changed[0]
+            more = f" (+{len(changed) - 1} more)" if len(changed) > 1 else ""
+            return f"param {cur.stage}.{k} changed ({old.get(k)!r} -> {cur.significant.get(k)!r}){more}"
+    if cur.identity is not None:
+        why = _identity_changed(m.get("identity") or {}, cur.identity)
+        if why:
+            return why
+    recorded = m.get("inputs") or {}
+    for up_stage, up_id, up_key in cur.upstream:
+        rec = recorded.get(up_id, {})
+        u = upstream_states.get(up_id)
+        if u is not None and u.state != DONE:
+            return f"upstream {up_stage} will be recomputed (it is {u.state})"
+        if (u is not None and rec.get("output_id") != u.marker.get("output_id")) or \
+                (up_key is not None and rec.get("key") != up_key):
+            return f"upstream {up_stage} was recomputed"
+    if cur.key is not None and m.get("key") != cur.key:
+        return "task key changed (marker written by another v360 version)"
+    return ""
+
+
+def _identity_changed(old: dict, new: dict) -> str:
+    if "input" in new and old.get("input") != new["input"]:
+        a, b = old.get("input") or {}, new["input"] or {}
+        if not isinstance(a, dict) or not isinstance(b, dict):
+            return "input files changed"
+        files = sorted(k for k in set(a) | set(b) if a.get(k) != b.get(k))
+        f = files[0]
+        more = f" (+{len(files) - 1} more)" if len(files) > 1 else ""
+        return f"input file {f} changed ({a.get(f)!r} -> {b.get(f)!r}){more}"
+    for k in ("views", "scan_names", "scan_xyz", "dims", "buildings"):
+        if k in old and k in new and old[k] != new[k]:
+            return f"identity changed: {k}"
+    return ""
+
+
+def _loc(e: Expected) -> tuple:
+    return e.stage, e.source, e.building_id, e.shard
+
+
+def evaluate(registry, all_params: dict, buildings: list, store) -> tuple[dict[str, Expected], dict[str, TaskState]]:
+    """Every task's expected form and its state in `store`, in topological order (see `judge`)."""
+    expected = expected_tasks(registry, all_params, buildings)
+    states: dict[str, TaskState] = {}
+    for tid, e in expected.items():
+        cur = _Current(e.stage, e.version, e.significant, e.identity, e.key,
+                       [(parse_task_id(u_id)[0], u_id, u_key) for u_id, u_key in e.upstream])
+        ups = {u_id: states[u_id] for u_id, _ in e.upstream}
+        states[tid] = judge(cur, store.read_marker(*_loc(e)), store.read_failure(*_loc(e)), ups)
+    return expected, states
+
+
+def building_states(store, registry, all_params: dict, source: str, building_id: str, n_shards: int,
+                    states: dict[str, TaskState] | None = None) -> dict[str, list[TaskState]]:
+    """{stage: [TaskState per shard]} of every shard-scope stage of one building.
+
+    states: the full evaluation (from `evaluate`) when the building is known to the current build;
+    its entries are used as they are. Otherwise (a building no longer listed or readable, or a store
+    inspected without its sources) the markers alone are judged: code version, significant params and
+    the upstream outputs consumed.
+    """
+    out: dict[str, list[TaskState]] = {}
+    for stage in registry.stages:
+        if stage.scope != "shard":
+            continue
+        cur_params = all_params.get(stage.name)
+        sig = cur_params.significant() if cur_params is not None else None
+        row = []
+        for k in range(n_shards):
+            tid = task_id(stage.name, source, building_id, k)
+            if states is not None and tid in states:
+                row.append(states[tid])
+                continue
+            ups = {task_id(u, source, building_id, k): out[u][k] for u in stage.upstream if u in out}
+            cur = _Current(stage.name, stage.version, sig, None, None,
+                           [(u, task_id(u, source, building_id, k), None) for u in stage.upstream])
+            row.append(judge(cur, store.read_marker(stage.name, source, building_id, k),
+                             store.read_failure(stage.name, source, building_id, k), ups))
+        out[stage.name] = row
+    return out
