@@ -4,6 +4,7 @@ Never used by the product: the CLI loads them only through the hidden --registry
 """
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import time
@@ -25,11 +26,19 @@ class FakeSources:
             raise ValueError("synthetic/bad: scan list file /nowhere/bad.house is missing")
         n = int(building_id.lstrip("t"))
         xyz = np.stack([np.arange(n) * 0.5, np.zeros(n), np.full(n, 1.5)], axis=1)
-        return ScanPositions(names=[f"p{i}" for i in range(n)], xyz=xyz)
+        return ScanPositions(names=[f"{FakeSources.scan_prefix}{i}" for i in range(n)], xyz=xyz)
 
     @staticmethod
     def label_space(source, building_id):
         return "mp3d_category"
+
+    # what the buildings are "made of"; test_state changes these in turn
+    scan_prefix = "p"
+    input_files = {"t.house": 100}
+
+    @classmethod
+    def input_fingerprint(cls, source, building_id, data_root):
+        return dict(cls.input_files)
 
 
 @dataclass(frozen=True)
@@ -89,6 +98,10 @@ def _summary(ctx):
     Path(ctx.report_dir, "summary.json").write_text(json.dumps(total))
 
 
+def gen_dims(p: GenParams) -> dict:
+    return {"H": p.height, "W": 2 * p.height, "K": p.matte_ranks, "baseline": p.baseline}
+
+
 def framework_registry() -> Registry:
     return Registry([
         Stage("render", (), (ArraySpec("depth", "float32", ("H", "W")),), GenParams, "1", _gen),
@@ -96,3 +109,20 @@ def framework_registry() -> Registry:
                                       ArraySpec("colsum", "float32", ("W",))), DoubleParams, "1", _double),
         Stage("summary", ("double",), (), SummaryParams, "1", _summary, scope="dataset"),
     ], sources=FakeSources(), default_config="")
+
+
+def state_registry(double_version: str = "1") -> Registry:
+    """render -> double -> the product's QA report (test_state: every view of task state)."""
+    from v360.stages import report
+
+    return Registry([
+        Stage("render", (), (ArraySpec("depth", "float32", ("H", "W")),), GenParams, "1", _gen),
+        Stage("double", ("render",), (ArraySpec("twice", "float32", ("H", "W")),
+                                      ArraySpec("colsum", "float32", ("W",))), DoubleParams, double_version,
+              _double),
+        dataclasses.replace(report.STAGE, upstream=("double",)),
+    ], sources=FakeSources(), default_config="")
+
+
+def state_registry_double_v2() -> Registry:
+    return state_registry(double_version="2")

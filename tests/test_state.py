@@ -1,0 +1,177 @@
+"""Every view of task state agrees: the plan, --status, --dry-run, the QA report and the reader.
+
+One store of the framework stages (render -> double) plus the product report; each kind of change
+is made in turn (code version, parameter, input file, identity, upstream recomputed), and each view
+must give the same state and the same reason, which names what changed.
+"""
+from __future__ import annotations
+
+import html
+import re
+from pathlib import Path
+
+import pytest
+
+import framework_stages
+from framework_stages import FakeSources
+from v360.pipeline import cli, state
+from v360.pipeline.config import resolve_config
+from v360.pipeline.plan import build_plan, inspect_buildings, read_building_list
+from v360.pipeline.registry import load_registry
+from v360.pipeline.store import Store
+from v360.reader import open_dataset
+
+REG = "framework_stages:state_registry"
+REG_V2 = "framework_stages:state_registry_double_v2"
+BUILDING = "synthetic/t3"
+
+
+@pytest.fixture
+def restore_sources():
+    saved = (FakeSources.scan_prefix, dict(FakeSources.input_files))
+    yield
+    FakeSources.scan_prefix, FakeSources.input_files = saved[0], saved[1]
+
+
+def _cli(main, argv, capsys) -> str:
+    capsys.readouterr()
+    assert main(argv) == 0, capsys.readouterr().err
+    return capsys.readouterr().out
+
+
+def _views(tmp: Path, capsys, reg: str, sets: list[str]) -> dict:
+    """{view name: {task id: (state, reason)}} for the double and render tasks of BUILDING."""
+    out, rep = str(tmp / "s.zarr"), tmp / "report"
+    lst = tmp / "b.txt"
+    common = ["--out", out, "--workers", "0", "--quiet", "--registry", reg, "--report", str(rep)]
+    for kv in sets:
+        common += ["--set", kv]
+    tids = [state.task_id(s, "synthetic", "t3", k) for s in ("render", "double") for k in (0, 1)]
+    views: dict = {}
+
+    # the plan
+    registry = load_registry(reg)
+    config = resolve_config(registry, [], sets)
+    infos = inspect_buildings(read_building_list(lst), {}, config.pipeline.views_per_shard, registry.sources)
+    plan = build_plan(registry, config, infos, Store(out, create=False), out, reg)
+    views["plan"] = {t: (plan.tasks[t].state.state, plan.tasks[t].state.reason) for t in tids}
+
+    # --dry-run: "run   <task>: stale: <reason>" (done tasks are not listed)
+    dry = _cli(cli.build_main, ["--buildings", str(lst), "--dry-run", *common], capsys)
+    got = {}
+    for t in tids:
+        m = re.search(rf"^run   {re.escape(t)}: (.*)$", dry, re.M)
+        if m is None:
+            got[t] = ("done", "done")
+        elif m.group(1).startswith("stale: "):
+            got[t] = ("stale", m.group(1).removeprefix("stale: "))
+        else:
+            got[t] = ("missing", m.group(1))
+    views["dry-run"] = got
+
+    # --status: per stage a count line, then "why: <reason>" lines
+    status = _cli(cli.build_main, ["--buildings", str(lst), "--status", *common], capsys)
+    got = {}
+    for t in tids:
+        stage = t.split("/")[0]
+        block = re.search(rf"^  {stage} +(.*)\n((?:    .*\n)*)", status, re.M)
+        assert block, status
+        whys = re.findall(r"^    why: (.*)$", block.group(2), re.M)
+        st = "stale" if "stale" in block.group(1) else "done"
+        got[t] = (st, whys[0] if st == "stale" and len(whys) == 1 else ("done" if st == "done" else whys))
+    views["status"] = got
+
+    # the report (run now, over the store as it is): the building page's "stale because" column
+    _cli(cli.stage_main, ["report", "--rerun", "--buildings", str(lst), *common], capsys)
+    page = next((rep / "b").glob("synthetic-t3-*.html")).read_text(encoding="utf-8")
+    got = {}
+    for t in tids:
+        stage = t.split("/")[0]
+        row = re.search(rf"<tr><td[^>]*>{stage}</td>(.*?)</tr>", page, re.S)
+        assert row, page
+        cells = re.findall(r"<td[^>]*>(.*?)</td>", row.group(1), re.S)
+        why = html.unescape(re.sub("<[^>]+>", "", cells[-1])).strip()
+        got[t] = ("stale", why) if why else ("done", "done")
+    views["report"] = got
+
+    # the reader: outputs present (done or stale) for every view of the shard
+    ds = open_dataset(out)
+    listed = {v for _, v, _ in ds.index(buildings=[BUILDING], arrays=["twice"])}
+    views["reader"] = {t: t.split("/")[0] == "double" and {0, 1} <= listed or t.startswith("render") for t in tids}
+    views["_has_data"] = {t: plan.tasks[t].state.has_data for t in tids}
+    return views
+
+
+def _agree(views: dict, expect_state: str, expect_reason: str) -> None:
+    plan = views["plan"]
+    t = "double/synthetic/t3/shard-0"
+    assert plan[t] == (expect_state, plan[t][1]) and expect_reason in plan[t][1], plan
+    for name in ("dry-run", "status", "report"):
+        for tid in ("double/synthetic/t3/shard-0", "render/synthetic/t3/shard-0"):
+            assert views[name][tid] == plan[tid], (name, tid, views[name][tid], plan[tid])
+    assert views["reader"]["double/synthetic/t3/shard-0"] == views["_has_data"]["double/synthetic/t3/shard-0"]
+
+
+def test_five_views_of_task_state_agree(tmp_path, capsys, restore_sources):
+    lst = tmp_path / "b.txt"
+    lst.write_text(f"{BUILDING}\n")  # 3 views, 2 per shard -> shards 0 and 1
+    sets = ["pipeline.views_per_shard=2"]
+
+    def build(reg=REG):
+        argv = ["--buildings", str(lst), "--out", str(tmp_path / "s.zarr"), "--workers", "0", "--quiet",
+                "--registry", reg, "--report", str(tmp_path / "report")]
+        assert cli.build_main(argv + [a for kv in sets for a in ("--set", kv)]) == 0
+
+    build()
+    v = _views(tmp_path, capsys, REG, sets)
+    _agree(v, "done", "done")
+
+    # code version of double
+    v = _views(tmp_path, capsys, REG_V2, sets)
+    _agree(v, "stale", "code version of double changed (1 -> 2)")
+    build(REG_V2)
+
+    # a parameter
+    sets.append("double.factor=3.0")
+    v = _views(tmp_path, capsys, REG_V2, sets)
+    _agree(v, "stale", "param double.factor changed (2.0 -> 3.0)")
+    build(REG_V2)
+
+    # an input file of the building: render stale naming the file, double stale because of render
+    FakeSources.input_files = {"t.house": 250}
+    v = _views(tmp_path, capsys, REG_V2, sets)
+    assert v["plan"]["render/synthetic/t3/shard-0"] == ("stale", "input file t.house changed (100 -> 250)")
+    _agree(v, "stale", "upstream render will be recomputed (it is stale)")
+    build(REG_V2)
+
+    # identity: the building's scan names
+    FakeSources.scan_prefix = "q"
+    v = _views(tmp_path, capsys, REG_V2, sets)
+    assert v["plan"]["render/synthetic/t3/shard-0"] == ("stale", "identity changed: scan_names")
+    _agree(v, "stale", "identity changed: scan_names")  # double's own slice of data changed too
+    build(REG_V2)
+
+    # upstream recomputed: render rerun alone
+    capsys.readouterr()
+    assert cli.stage_main(["render", "--rerun", "--out", str(tmp_path / "s.zarr"), "--workers", "0", "--quiet",
+                           "--registry", REG_V2, "--buildings", str(lst)]
+                          + [a for kv in sets for a in ("--set", kv)]) == 0
+    v = _views(tmp_path, capsys, REG_V2, sets)
+    assert v["plan"]["render/synthetic/t3/shard-0"] == ("done", "done")
+    _agree(v, "stale", "upstream render was recomputed")
+
+
+def test_render_task_never_says_upstream_changed(tmp_path, capsys, restore_sources):
+    """A source task (no upstream) that is stale names its own cause, never its upstream."""
+    lst = tmp_path / "b.txt"
+    lst.write_text(f"{BUILDING}\n")
+    argv = ["--buildings", str(lst), "--out", str(tmp_path / "s.zarr"), "--workers", "0", "--quiet",
+            "--registry", REG, "--report", str(tmp_path / "report")]
+    assert cli.build_main(argv) == 0
+    FakeSources.input_files = {"t.house": 100, "t.obj": 7}
+    capsys.readouterr()
+    assert cli.build_main(argv + ["--dry-run"]) == 0
+    out = capsys.readouterr().out
+    lines = [ln for ln in out.splitlines() if ln.startswith("run   render/")]
+    assert lines and all("input file t.obj changed (None -> 7)" in ln for ln in lines), out
+    assert "upstream" not in " ".join(lines)
