@@ -104,9 +104,10 @@ def gen_dims(p: GenParams) -> dict:
 
 def framework_registry() -> Registry:
     return Registry([
-        Stage("render", (), (ArraySpec("depth", "float32", ("H", "W")),), GenParams, "1", _gen),
+        Stage("render", (), (ArraySpec("depth", "float32", ("H", "W")),), GenParams, "1", _gen, dims=gen_dims),
         Stage("double", ("render",), (ArraySpec("twice", "float32", ("H", "W")),
-                                      ArraySpec("colsum", "float32", ("W",))), DoubleParams, "1", _double),
+                                      ArraySpec("colsum", "float32", ("W",))), DoubleParams, "1", _double,
+              inputs=("depth",)),
         Stage("summary", ("double",), (), SummaryParams, "1", _summary, scope="dataset"),
     ], sources=FakeSources(), default_config="")
 
@@ -116,10 +117,10 @@ def state_registry(double_version: str = "1") -> Registry:
     from v360.stages import report
 
     return Registry([
-        Stage("render", (), (ArraySpec("depth", "float32", ("H", "W")),), GenParams, "1", _gen),
+        Stage("render", (), (ArraySpec("depth", "float32", ("H", "W")),), GenParams, "1", _gen, dims=gen_dims),
         Stage("double", ("render",), (ArraySpec("twice", "float32", ("H", "W")),
                                       ArraySpec("colsum", "float32", ("W",))), DoubleParams, double_version,
-              _double),
+              _double, inputs=("depth",)),
         dataclasses.replace(report.STAGE, upstream=("double",)),
     ], sources=FakeSources(), default_config="")
 

@@ -58,7 +58,8 @@ def _render(ctx):
 
 
 def layout_registry() -> Registry:
-    analytic_render = Stage("render", (), product_render.STAGE.outputs, AnalyticRenderParams, "1", _render)
+    analytic_render = Stage("render", (), product_render.STAGE.outputs, AnalyticRenderParams, "1", _render,
+                            dims=product_render.render_dims)
     return Registry([analytic_render, matte_labels.STAGE, label_remap.STAGE, crf.STAGE, edge_scan.STAGE,
                      bottom_boundary.STAGE, validity.STAGE], sources=AnalyticSources(),
                     default_config="")

@@ -20,8 +20,6 @@ depth_valid_fraction}. All positions are in the building's world frame (metres, 
 from __future__ import annotations
 
 import functools
-import importlib.resources
-import re
 import warnings
 from dataclasses import dataclass
 from typing import Iterator
@@ -31,6 +29,7 @@ import numpy as np
 from v360 import conventions
 from v360.conventions import CAMERAS, depth_to_points, direction_to_pixel, theta_to_row
 from v360.pipeline import state
+from v360.splits import S2D3D_FOLD1_TEST, S2D3D_FOLD1_TRAIN, SPLITS, split_of  # noqa: F401
 
 __all__ = ["open_dataset", "V360Dataset", "split_of", "pixel_to_direction", "direction_to_pixel",
            "depth_to_point_cloud", "sample_point_cloud", "boundary_rows", "theta_to_row", "TorchDataset",
@@ -39,57 +38,22 @@ __all__ = ["open_dataset", "V360Dataset", "split_of", "pixel_to_direction", "dir
 # The arrays of the output contract (conventions.md), returned by default.
 CONTRACT_ARRAYS: tuple[str, ...] = ("color", "depth", "normal", "semantic", "nyu40", "layout", "boundary_top",
                                     "boundary_bottom", "boundary_top_valid", "boundary_bottom_valid", "depth_valid")
-# Which stage writes each array (docs/dev-interfaces.md); a view counts as done for an array when
-# that stage's completion marker for the view's shard exists.
-ARRAY_STAGE: dict[str, str] = {
-    "color": "render", "depth": "render", "normal": "render", "matte_label": "render", "matte_coverage": "render",
-    "source_label": "matte_labels", "matte_confidence": "matte_labels", "semantic": "label_remap",
-    "nyu40": "label_remap", "layout": "crf", "layout_unfilled": "crf", "boundary_top": "edge_scan",
-    "boundary_top_raw": "edge_scan", "boundary_bottom_raw": "edge_scan", "boundary_bottom": "bottom_boundary",
-    "depth_valid": "validity", "boundary_top_valid": "validity", "boundary_bottom_valid": "validity",
-    "valid_top_fraction": "validity", "valid_bottom_fraction": "validity", "layout_usable": "validity",
-}
 _VALIDITY = ("layout_usable", "valid_top_fraction", "valid_bottom_fraction")
 
-SPLITS = ("train", "val", "test", "demo", "unknown")
-# Stanford2D3D fold 1 (the standard one): areas 1, 2, 3, 4, 6 train; area 5 (5a + 5b) test.
-S2D3D_FOLD1_TRAIN = ("1", "2", "3", "4", "6")
-S2D3D_FOLD1_TEST = ("5", "5a", "5b")
 
-
-# ============================================================================ splits
+# ARRAY_STAGE (which stage writes each array) is derived from the product registry on first use.
+def __getattr__(name: str):
+    if name == "ARRAY_STAGE":
+        return dict(_array_stage())
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 
 @functools.lru_cache(maxsize=1)
-def _mp3d_splits() -> dict[str, str]:
-    out = {}
-    for split in ("train", "val", "test"):
-        try:
-            text = (importlib.resources.files("v360.manifests") / f"mp3d_scenes_{split}.txt").read_text(encoding="utf-8")
-        except (FileNotFoundError, OSError):
-            continue
-        for line in text.splitlines():
-            name = line.split("#", 1)[0].strip()
-            if name:
-                out[name] = split
-    return out
+def _array_stage() -> dict[str, str]:
+    """{array: the stage writing it}, from the product stage registry (no Blender is started)."""
+    from v360.pipeline.registry import default_registry
 
-
-def split_of(source: str, building_id: str) -> str:
-    """The split of a building: Matterport3D official scene splits (train / val / test),
-    Stanford2D3D fold 1 (areas 1-4, 6 train; 5a, 5b test), synthetic -> "demo"; else "unknown"."""
-    if source == "synthetic":
-        return "demo"
-    if source == "matterport3d":
-        return _mp3d_splits().get(building_id, "unknown")
-    if source == "stanford2d3d":
-        m = re.fullmatch(r"area_?(\d[ab]?)", building_id.strip().lower())
-        if m:
-            if m.group(1) in S2D3D_FOLD1_TRAIN:
-                return "train"
-            if m.group(1) in S2D3D_FOLD1_TEST:
-                return "test"
-    return "unknown"
+    return dict(default_registry().array_owner)
 
 
 # ============================================================================ convention helpers
@@ -348,7 +312,15 @@ class V360Dataset:
     def _done_views(self, meta: BuildingMeta, arrays: set) -> np.ndarray:
         """bool (V,): views whose shard has a completion marker for every stage writing `arrays`."""
         done = np.ones(meta.n_views, bool)
-        for stage in sorted({ARRAY_STAGE[a] for a in arrays if a in ARRAY_STAGE}):
+        handles = self._handles(meta)
+        stages = set()
+        for a in arrays:
+            owner = (handles[a].attrs.get("stage") if a in handles else None) or _array_stage().get(a)
+            if owner is None:
+                raise ReaderError(f"store {self.location}: array {a!r} of {meta.name} names no stage that "
+                                  "writes it, so its finished views are unknown (pass done_only=False)")
+            stages.add(owner)
+        for stage in sorted(stages):
             key = (meta.name, stage)
             if key not in self._done_cache:
                 # the marker layout is state.py's; without a config the reader can tell only whether

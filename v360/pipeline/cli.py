@@ -8,8 +8,8 @@ from collections import Counter, defaultdict
 from pathlib import Path
 
 from .config import resolve_config
-from .plan import (BuildingEntry, BuildingListError, build_plan, inspect_buildings,
-                   parse_data_roots, prepare_store, read_building_list)
+from .buildings import BuildingEntry, BuildingListError, inspect_buildings, parse_data_roots, read_building_list
+from .plan import build_plan, prepare_store
 from . import state
 from .registry import DEFAULT_REGISTRY, load_registry
 from .runner import execute_plan
@@ -103,7 +103,7 @@ def _run(args, stage: str | None) -> int:
     config = resolve_config(registry, args.config, args.set)
     if stage is not None:
         registry.get(stage)  # unknown stage: error listing the known ones
-    data_roots = parse_data_roots(args.data_root)
+    data_roots = parse_data_roots(args.data_root, registry.sources)
     out = args.out
     local_out = "://" not in out or out.startswith("file://")
     out_path = Path(out.removeprefix("file://")).resolve() if local_out else None
@@ -113,7 +113,7 @@ def _run(args, stage: str | None) -> int:
 
     # Buildings: from the list, or (v360-stage without --buildings) from the store.
     if args.buildings:
-        entries = read_building_list(args.buildings)
+        entries = read_building_list(args.buildings, registry.sources)
     else:
         if not store_exists:
             raise StoreError(f"store {out}: does not exist; pass --buildings or run v360-build first")

@@ -1,34 +1,48 @@
 """The one explicit stage registry: stages in dependency order, nothing registered at import time."""
 from __future__ import annotations
 
+import dataclasses
 import importlib
 from typing import Iterable
 
-from .stage import ConfigError, Params, Stage
+from .stage import ConfigError, Stage
 
 DEFAULT_REGISTRY = "v360.pipeline.registry:default_registry"
 
 
 class Registry:
-    """An ordered, validated list of stages (every upstream must come earlier; names unique)."""
+    """An ordered, validated list of stages (every upstream must come earlier; names unique).
+
+    Derived here, once, from the stages' declarations: each stage's upstream (the writers of its
+    inputs, plus any declared upstream), `array_owner` (array -> the stage writing it) and `dims`.
+    """
 
     def __init__(self, stages: Iterable[Stage], dims=None, sources=None, default_config: str | None = None):
-        """dims: function {stage: Params} -> {"H", "W", "K", "baseline"}; default reads the render stage.
-        sources: object with scan_positions(source, id, root) and label_space(source, id); default
-        v360.sources (tests plug in their own buildings here). default_config: TOML text of the
-        defaults; None = manifests/default_config.toml."""
-        self.stages: tuple[Stage, ...] = tuple(stages)
-        self.dims = dims or render_dims
+        """dims: function {stage: Params} -> {"H", "W", "K", "baseline"}; default: from the stages that
+        declare `dims` (the render). sources: object with scan_positions(source, id, root) and
+        label_space(source, id); default v360.sources (tests plug in their own buildings here).
+        default_config: TOML text of the defaults; None = manifests/default_config.toml."""
         self.sources = sources
         self.default_config = default_config
         self.by_name: dict[str, Stage] = {}
         outputs: dict[str, str] = {}
-        for s in self.stages:
+        derived = []
+        for s in stages:
             if s.name in self.by_name:
                 raise ValueError(f"stage {s.name!r} registered twice")
+            ups: list[str] = []
+            for a in s.inputs:
+                if a not in outputs:
+                    raise ValueError(f"stage {s.name!r}: input array {a!r} is written by no stage registered "
+                                     f"before it")
+                if outputs[a] not in ups:
+                    ups.append(outputs[a])
             for up in s.upstream:
                 if up not in self.by_name:
                     raise ValueError(f"stage {s.name!r}: upstream {up!r} is not registered before it")
+                if up not in ups:
+                    ups.append(up)
+            s = dataclasses.replace(s, upstream=tuple(ups)) if tuple(ups) != s.upstream else s
             for a in s.outputs:
                 if a.name in outputs:
                     raise ValueError(f"array {a.name!r} written by both {outputs[a.name]!r} and {s.name!r}")
@@ -36,7 +50,20 @@ class Registry:
             if s.params.stage_name != s.name:
                 raise ValueError(f"stage {s.name!r}: its Params declare stage_name {s.params.stage_name!r}")
             self.by_name[s.name] = s
+            derived.append(s)
+        self.stages: tuple[Stage, ...] = tuple(derived)
         self.array_owner = outputs
+        self.dims = dims or self._stage_dims
+
+    def _stage_dims(self, all_params: dict) -> dict:
+        """Array sizes, from the stages that declare them (the render's height, matte ranks, baseline)."""
+        out: dict = {}
+        for s in self.stages:
+            if s.dims is not None:
+                out.update(s.dims(all_params[s.name]))
+        if not out:
+            raise ConfigError("no registered stage declares the array dims (H, W, K)")
+        return out
 
     @property
     def names(self) -> list[str]:
@@ -58,23 +85,6 @@ class Registry:
                 out.append(s.name)
         return out
 
-    def upstream_closure(self, name: str) -> list[str]:
-        need = set(self.get(name).upstream)
-        for s in reversed(self.stages):
-            if s.name in need:
-                need.update(s.upstream)
-        return [s.name for s in self.stages if s.name in need]
-
-    def array_spec(self, array: str):
-        stage = self.by_name[self.array_owner[array]]
-        return next(a for a in stage.outputs if a.name == array)
-
-
-def render_dims(all_params: dict) -> dict:
-    """Panorama size, matte ranks and rig baseline, from the render stage's params."""
-    r = all_params["render"]
-    return {"H": r.height, "W": 2 * r.height, "K": r.matte_ranks, "baseline": r.baseline}
-
 
 def default_registry() -> Registry:
     """The product's stage chain: render -> ... -> report."""
@@ -90,6 +100,3 @@ def load_registry(ref: str) -> Registry:
     module, _, func = ref.partition(":")
     return getattr(importlib.import_module(module), func)()
 
-
-def params_from_dict(stage: Stage, values: dict) -> Params:
-    return stage.params(**values)

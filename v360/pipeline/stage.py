@@ -186,19 +186,32 @@ class TaskContext(Protocol):
 
 @dataclass(frozen=True)
 class Stage:
-    """One entry of the stage registry.
+    """One entry of the stage registry (a unit that names its data).
 
+    inputs: the arrays its wrapper reads through `ctx.read` (reading any other is an error). The
+      registry derives `upstream` from them (the stages that write them, in order of first use),
+      the reader's array -> stage map and the array table of docs/conventions.md.
+    outputs: the arrays it writes (whole shard regions, through `ctx.write`).
+    upstream: stages it must run after; give it only for order without data (dataset-scope
+      stages such as the report). The registry adds the writers of `inputs`.
     run: wrapper called once per task. For scope "shard" it gets a TaskContext for one shard of one
       building and writes that shard's region of each output. For scope "dataset" (the report) it
       is called once per build with a DatasetContext and writes no arrays.
     version: bump when the code changes its outputs; it enters every task key.
+    dims: params -> {"H", "W", "K", "baseline"}: the stage that fixes the array sizes (the render).
     """
 
     name: str
-    upstream: tuple[str, ...]
-    outputs: tuple[ArraySpec, ...]
-    params: type[Params]
-    version: str
-    run: Callable[[Any], Any]
+    upstream: tuple[str, ...] = ()
+    outputs: tuple[ArraySpec, ...] = ()
+    params: type[Params] | None = None
+    version: str = "1"
+    run: Callable[[Any], Any] | None = None
     scope: str = "shard"
     doc: str = ""
+    inputs: tuple[str, ...] = ()
+    dims: Callable[[Any], dict] | None = None
+
+    def __post_init__(self) -> None:
+        if self.params is None or self.run is None:
+            raise TypeError(f"stage {self.name!r}: params and run are required")

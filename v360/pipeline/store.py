@@ -203,8 +203,9 @@ class Store:
         return g
 
     def ensure_array(self, source: str, building_id: str, spec: ArraySpec, n_views: int, dims: dict,
-                     views_per_shard: int) -> bool:
-        """Create the array if missing or of another shape/dtype/sharding. Returns True if (re)created."""
+                     views_per_shard: int, stage: str | None = None) -> bool:
+        """Create the array if missing or of another shape/dtype/sharding. Returns True if (re)created.
+        stage: the stage writing it, kept in the array's attrs (the reader's completeness check)."""
         g = self.building_group(source, building_id)
         shape = spec.shape(n_views, dims)
         lead = 2 if spec.per_camera else 1
@@ -221,7 +222,7 @@ class Store:
                        fill_value=spec.fill, overwrite=True,
                        dimension_names=(("view", "camera") if spec.per_camera else ("view",))
                        + tuple(str(t) if isinstance(t, str) else f"c{i}" for i, t in enumerate(spec.tail)),
-                       attributes={"doc": spec.doc})
+                       attributes={"doc": spec.doc, **({"stage": stage} if stage else {})})
         return True
 
     def array(self, source: str, building_id: str, name: str):

@@ -110,6 +110,10 @@ class ShardContext:
         return np.asarray(self.building_attrs()["rig_offsets"], dtype=np.float64)
 
     def read(self, name: str) -> np.ndarray:
+        stage = _registry(self.spec.registry).get(self.spec.stage)
+        if name not in stage.inputs:
+            raise ValueError(f"stage {stage.name!r} read {name!r}, which is not one of its declared inputs "
+                             f"({', '.join(stage.inputs) or 'none'}); declare it in Stage(inputs=...)")
         return self.store.read_region(self.source, self.building_id, name, self.views)
 
     def write(self, name: str, data: np.ndarray) -> None:
@@ -156,7 +160,7 @@ class DatasetContext:
     def task_states(self) -> dict:
         """{task id: state.TaskState} of every shard task of this build, judged now (after the tasks
         of this run finished) exactly as the plan and --status judge them."""
-        from .plan import BuildingEntry, inspect_buildings
+        from .buildings import BuildingEntry, inspect_buildings
 
         entries = [BuildingEntry(s, b, 0) for s, b in self.buildings]
         infos = inspect_buildings(entries, dict(self.spec.data_roots), self.spec.views_per_shard or 1,

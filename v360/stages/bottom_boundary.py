@@ -104,10 +104,10 @@ def run(ctx: TaskContext) -> None:
 
 STAGE = Stage(
     name="bottom_boundary",
-    upstream=("edge_scan", "crf", "render"),
+    inputs=("boundary_top", "layout", "depth", "normal"),
     outputs=(
         ArraySpec("boundary_bottom", "float32", ("W",), fill=np.nan,
-                  doc="floor-wall boundary theta reconstructed from the top boundary (Manhattan); NaN = impossible"),
+                  doc="θ of the floor–wall boundary, reconstructed (Manhattan) from the top boundary and depth"),
     ),
     params=BottomBoundaryParams,
     version="1",

@@ -153,10 +153,10 @@ def run(ctx: TaskContext) -> None:
 
 STAGE = Stage(
     name="crf",
-    upstream=("label_remap", "render"),
+    inputs=("semantic", "depth", "normal"),
     outputs=(
-        ArraySpec("layout", "uint8", ("H", "W"), fill=0, doc="1 ceiling, 2 wall, 3 floor after the CRF fill; 0 no surface"),
-        ArraySpec("layout_unfilled", "uint8", ("H", "W"), fill=0, doc="layout before the fill; 4 = other"),
+        ArraySpec("layout", "uint8", ("H", "W"), fill=0, doc="after the CRF fill: 1 ceiling, 2 wall, 3 floor (0 only where no surface)"),
+        ArraySpec("layout_unfilled", "uint8", ("H", "W"), fill=0, doc="layout classes before the CRF: 1 ceiling, 2 wall, 3 floor, 4 other, 0 no surface"),
     ),
     params=CrfParams,
     version="1",

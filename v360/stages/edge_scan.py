@@ -201,11 +201,11 @@ def run(ctx: TaskContext) -> None:
 
 STAGE = Stage(
     name="edge_scan",
-    upstream=("crf", "render"),
+    inputs=("layout", "layout_unfilled", "matte_label", "matte_coverage"),
     outputs=(
-        ArraySpec("boundary_top", "float32", ("W",), fill=np.nan, doc="ceiling-wall boundary theta (rad from zenith); NaN = none or rejected"),
-        ArraySpec("boundary_top_raw", "float32", ("W",), fill=np.nan, doc="top scan before outlier rejection; NaN = no transition"),
-        ArraySpec("boundary_bottom_raw", "float32", ("W",), fill=np.nan, doc="floor-wall scan (not used for training); NaN = no transition"),
+        ArraySpec("boundary_top", "float32", ("W",), fill=np.nan, doc="θ of the ceiling–wall boundary per column (MAD-filtered; NaN = rejected / none)"),
+        ArraySpec("boundary_top_raw", "float32", ("W",), fill=np.nan, doc="θ of the raw top-down scan (NaN = no transition)"),
+        ArraySpec("boundary_bottom_raw", "float32", ("W",), fill=np.nan, doc="θ of the raw bottom-up floor–wall scan (NaN = no transition)"),
     ),
     params=EdgeScanParams,
     version="1",

@@ -389,10 +389,10 @@ def run(ctx: TaskContext) -> None:
 
 STAGE = Stage(
     name="label_remap",
-    upstream=("matte_labels",),
+    inputs=("source_label",),
     outputs=(
-        ArraySpec("semantic", "uint8", ("H", "W"), fill=0, doc="structural class id (manifests/structural_classes.tsv); 0 void"),
-        ArraySpec("nyu40", "uint8", ("H", "W"), fill=0, doc="NYU40 id; 0 void"),
+        ArraySpec("semantic", "uint8", ("H", "W"), fill=0, doc="structural class id (`manifests/structural_classes.tsv`); 0 = void/unlabelled"),
+        ArraySpec("nyu40", "uint8", ("H", "W"), fill=0, doc="NYU40 id; 0 = void"),
     ),
     params=LabelRemapParams,
     version="1",

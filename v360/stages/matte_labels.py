@@ -68,10 +68,10 @@ def run(ctx: TaskContext) -> None:
 
 STAGE = Stage(
     name="matte_labels",
-    upstream=("render",),
+    inputs=("matte_label", "matte_coverage"),
     outputs=(
-        ArraySpec("source_label", "int32", ("H", "W"), fill=-1, doc="source label with the largest summed matte coverage; -1 void"),
-        ArraySpec("matte_confidence", "float32", ("H", "W"), fill=0.0, doc="winner's coverage / total coverage"),
+        ArraySpec("source_label", "int32", ("H", "W"), fill=-1, doc="majority-vote source label (Matterport3D category index / Stanford2D3D class id); −1 = void"),
+        ArraySpec("matte_confidence", "float32", ("H", "W"), fill=0.0, doc="coverage share of the winning label"),
     ),
     params=MatteLabelsParams,
     version="1",

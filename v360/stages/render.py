@@ -888,24 +888,30 @@ def run(ctx: Any) -> None:
                           "centre_offset_px": tm.get("centre_offset_px")})
 
 
+def render_dims(p: RenderParams) -> dict:
+    """Panorama size, matte ranks and rig baseline (the sizes every stage's arrays are made of)."""
+    return {"H": p.height, "W": 2 * p.height, "K": p.matte_ranks, "baseline": p.baseline}
+
+
 STAGE = Stage(
     name="render",
-    upstream=(),
+    inputs=(),
     outputs=(
         ArraySpec("color", "uint8", ("H", "W", 3), fill=0,
-                  doc="sRGB texture colour, unlit (Standard view transform); 0 where nothing is hit"),
+                  doc="sRGB texture colour, unlit; 0 where nothing is hit"),
         ArraySpec("depth", "float32", ("H", "W"), fill=0.0,
-                  doc="Euclidean distance along the pixel-centre ray, metres; 0 = no surface"),
+                  doc="Euclidean distance from the camera centre along d, metres; 0 = no surface"),
         ArraySpec("normal", "float32", ("H", "W", 3), fill=0.0,
-                  doc="unit world-frame normal at the pixel-centre hit, facing the camera; 0 = none"),
+                  doc="unit world-frame normal, oriented towards the camera (n·d < 0); 0 = none"),
         ArraySpec("matte_label", "int32", ("H", "W", "K"), fill=UNLABELLED,
-                  doc="source label per Cryptomatte material rank, by coverage (-1 = none)"),
+                  doc="source label of each matte rank, rank 0 = largest coverage; −1 = empty rank (coverage 0) or an unlabelled face (coverage > 0)"),
         ArraySpec("matte_coverage", "float32", ("H", "W", "K"), fill=0.0,
-                  doc="coverage fraction of each matte rank"),
+                  doc="coverage fraction of each rank over the pixel's samples"),
     ),
     params=RenderParams,
     version="1",
     run=run,
+    dims=render_dims,
     doc="Blender Cycles unlit render of the 4-camera equirectangular rig: colour, pixel-centre "
         "depth and normals, Cryptomatte material ranks mapped to source labels",
 )

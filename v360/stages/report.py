@@ -35,6 +35,7 @@ import numpy as np
 from v360 import conventions, qa
 from v360.pipeline.stage import ConfigError, Params, Stage, param
 from v360.pipeline import state
+from v360.splits import split_of
 from v360.qa import esc, fmt
 
 PAPER_R_360V = 0.14  # the paper's L-vs-inverse-depth correlation of 360V (unlit texture colour)
@@ -265,8 +266,6 @@ def _arrays_in(group) -> dict:
 def collect_building(store, registry, params: ReportParams, all_params: dict, source: str, building_id: str,
                      out_dir: Path, classes: ClassTable, states: dict | None = None) -> BuildingResult:
     """One pass over one building, shard by shard: numbers per view and camera, images, aggregates."""
-    from v360.reader import split_of
-
     slug = slug_for(source, building_id)
     present = store.has_building(source, building_id)
     attrs = dict(store.building_group(source, building_id).attrs) if present else {}

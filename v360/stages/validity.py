@@ -83,14 +83,14 @@ def run(ctx: TaskContext) -> None:
 
 STAGE = Stage(
     name="validity",
-    upstream=("render", "edge_scan", "bottom_boundary"),
+    inputs=("depth", "boundary_top", "boundary_bottom"),
     outputs=(
         ArraySpec("depth_valid", "bool", ("H", "W"), fill=False, doc="depth is a real, in-range measurement"),
-        ArraySpec("boundary_top_valid", "bool", ("W",), fill=False, doc="ceiling-wall boundary usable at this column"),
-        ArraySpec("boundary_bottom_valid", "bool", ("W",), fill=False, doc="reconstructed floor-wall boundary usable at this column"),
+        ArraySpec("boundary_top_valid", "bool", ("W",), fill=False, doc="per-column validity of the top boundary"),
+        ArraySpec("boundary_bottom_valid", "bool", ("W",), fill=False, doc="per-column validity of the bottom boundary"),
         ArraySpec("valid_top_fraction", "float32", (), fill=0.0, doc="fraction of columns with a valid top boundary"),
         ArraySpec("valid_bottom_fraction", "float32", (), fill=0.0, doc="fraction of columns with a valid bottom boundary"),
-        ArraySpec("layout_usable", "bool", (), fill=False, doc="both boundaries valid in at least min_valid_fraction of columns"),
+        ArraySpec("layout_usable", "bool", (), fill=False, doc="the view is usable for layout supervision"),
     ),
     params=ValidityParams,
     version="1",

@@ -1,0 +1,117 @@
+"""The shape of the code: derived docs match the registry, no import cycles, small modules."""
+from __future__ import annotations
+
+import ast
+from pathlib import Path
+
+import pytest
+
+from v360.pipeline import docs
+from v360.pipeline.registry import default_registry
+
+ROOT = Path(__file__).resolve().parents[1]
+PACKAGE = ROOT / "v360"
+
+
+def test_conventions_array_table_is_the_registry():
+    text = (ROOT / "docs" / "conventions.md").read_text(encoding="utf-8")
+    assert docs.table_in(text) == docs.array_table(default_registry()), \
+        "docs/conventions.md is out of date: run python -m v360.pipeline.docs docs/conventions.md"
+
+
+def test_array_table_lists_every_output_with_its_stage():
+    reg = default_registry()
+    rows = docs.array_table(reg).splitlines()[2:]
+    got = {r.split(" | ")[0].lstrip("| "): r.rsplit(" | ", 1)[1].rstrip(" |") for r in rows}
+    assert got == reg.array_owner and len(rows) == len(reg.array_owner)
+
+
+def _module_name(path: Path) -> str:
+    rel = path.relative_to(ROOT).with_suffix("")
+    parts = list(rel.parts)
+    if parts[-1] == "__init__":
+        parts = parts[:-1]
+    return ".".join(parts)
+
+
+def _imports(path: Path, modules: set[str]) -> set[str]:
+    """v360 modules imported anywhere in the file (module level and inside functions: a cycle
+    through a lazy import is still a cycle of the design), relative imports resolved."""
+    name = _module_name(path)
+    package = name if path.name == "__init__.py" else name.rpartition(".")[0]
+    tree = ast.parse(path.read_text(encoding="utf-8"))
+    out = set()
+    for node in ast.walk(tree):
+        targets = []
+        if isinstance(node, ast.Import):
+            targets = [a.name for a in node.names]
+        elif isinstance(node, ast.ImportFrom):
+            if node.level:
+                base = package.split(".")[: len(package.split(".")) - (node.level - 1)]
+                mod = ".".join(base + ([node.module] if node.module else []))
+            else:
+                mod = node.module or ""
+            targets = [mod] + [f"{mod}.{a.name}" for a in node.names]
+        for t in targets:
+            while t and t not in modules:
+                t = t.rpartition(".")[0]
+            if t and t != name:
+                out.add(t)
+    return out
+
+
+def import_graph() -> dict[str, set[str]]:
+    files = sorted(PACKAGE.rglob("*.py"))
+    modules = {_module_name(p) for p in files}
+    return {_module_name(p): _imports(p, modules) for p in files}
+
+
+def find_cycle(graph: dict[str, set[str]]) -> list[str] | None:
+    """One import cycle of the graph (as a path a -> ... -> a), or None."""
+    state: dict[str, int] = {}
+    stack: list[str] = []
+
+    def visit(n: str):
+        state[n] = 1
+        stack.append(n)
+        for m in sorted(graph.get(n, ())):
+            if state.get(m) == 1:
+                return stack[stack.index(m):] + [m]
+            if m not in state:
+                found = visit(m)
+                if found:
+                    return found
+        stack.pop()
+        state[n] = 2
+        return None
+
+    for n in sorted(graph):
+        if n not in state:
+            found = visit(n)
+            if found:
+                return found
+    return None
+
+
+def test_cycle_finder_finds_a_cycle():
+    assert find_cycle({"a": {"b"}, "b": {"c"}, "c": {"a"}}) == ["a", "b", "c", "a"]
+    assert find_cycle({"a": {"b"}, "b": set()}) is None
+
+
+def test_no_import_cycles_in_v360():
+    graph = import_graph()
+    assert "v360.pipeline.state" in graph and graph["v360.pipeline.plan"] >= {"v360.pipeline.state"}
+    cycle = find_cycle(graph)
+    assert cycle is None, " -> ".join(cycle)
+
+
+# Modules another branch is splitting (remove the entry when it lands).
+SIZE_EXCEPTIONS = {"v360/sources/synthetic.py": "split by the layout work (issue 8)"}
+
+
+@pytest.mark.parametrize("path", sorted(str(p.relative_to(ROOT)) for p in PACKAGE.rglob("*.py")))
+def test_no_module_over_500_lines(path):
+    if path in SIZE_EXCEPTIONS:
+        pytest.skip(SIZE_EXCEPTIONS[path])
+    n = len((ROOT / path).read_text(encoding="utf-8").splitlines())
+    assert n <= 520, f"{path}: {n} lines (keep modules under ~500 lines)"
