@@ -28,6 +28,7 @@ import numpy as np
 
 from v360 import conventions
 from v360.conventions import CAMERAS, depth_to_points, direction_to_pixel, theta_to_row
+from v360.errors import ReaderError
 from v360.pipeline import state
 from v360.splits import S2D3D_FOLD1_TEST, S2D3D_FOLD1_TRAIN, SPLITS, split_of  # noqa: F401
 
@@ -102,10 +103,6 @@ def boundary_rows(theta: np.ndarray, height: int, valid: np.ndarray | None = Non
 
 
 # ============================================================================ the dataset
-
-
-class ReaderError(Exception):
-    """The store cannot be read as a v360 store, or a requested item does not exist."""
 
 
 @dataclass(frozen=True)

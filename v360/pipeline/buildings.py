@@ -6,14 +6,9 @@ from pathlib import Path
 
 import numpy as np
 
-from v360.sources.building import SourceError
+from v360.errors import BuildingListError, ConfigError, SourceError
 
 from . import state
-from .stage import ConfigError
-
-
-class BuildingListError(ValueError):
-    """The building list is unreadable or malformed; the message names the file and line."""
 
 
 @dataclass(frozen=True)

@@ -8,8 +8,10 @@ from collections import Counter, defaultdict
 from pathlib import Path
 
 from .config import resolve_config
-from .buildings import BuildingEntry, BuildingListError, inspect_buildings, parse_data_roots, read_building_list
+from .buildings import BuildingEntry, inspect_buildings, parse_data_roots, read_building_list
 from .plan import build_plan, prepare_store
+from v360.errors import V360Error
+
 from . import state
 from .registry import DEFAULT_REGISTRY, load_registry
 from .runner import execute_plan
@@ -82,9 +84,9 @@ def _err(msg: str) -> None:
 def _main(args, stage: str | None) -> int:
     try:
         return _run(args, stage)
-    except (ConfigError, BuildingListError, StoreError) as e:
+    except V360Error as e:  # every v360 error names what is wrong; the class gives the exit status
         _err(str(e))
-        return EXIT_USAGE
+        return e.exit_code
     except KeyboardInterrupt:
         _err("interrupted; finished tasks are kept, run the same command again to resume")
         return 130

@@ -14,9 +14,7 @@ from typing import Any, Callable, ClassVar, Protocol
 
 import numpy as np
 
-
-class ConfigError(ValueError):
-    """A configuration value is invalid; the message names the key (e.g. `crf.sxy`)."""
+from v360.errors import ConfigError  # noqa: F401 - re-exported: stages raise it from Params.check
 
 
 def param(default: Any, *, significant: bool = True, doc: str = "", **checks: Any) -> Any:

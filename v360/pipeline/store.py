@@ -19,15 +19,13 @@ from typing import Any
 import numpy as np
 import zarr
 
+from v360.errors import StoreError  # noqa: F401 - re-exported
+
 from . import state
 from .stage import ArraySpec
 
 SCHEMA_VERSION = 1
 STATE_DIR = state.STATE_DIR
-
-
-class StoreError(Exception):
-    """The output location cannot be used (wrong schema, not writable, ...); names the location."""
 
 
 def _is_url(location: str) -> bool:

@@ -20,6 +20,8 @@ import numpy as np
 
 from .registry import load_registry
 from .stage import Params
+from v360.errors import TaskError
+
 from . import state
 from .state import parse_task_id, task_id  # noqa: F401 - task ids live in state
 from .store import Store
@@ -183,7 +185,7 @@ def execute_task(spec: TaskSpec) -> dict:
         m = store.read_marker(*parse_task_id(up_id))
         ok = m is not None and m.get("key") == up_key
         if not ok and spec.source is not None:
-            raise RuntimeError(f"{spec.task_id}: upstream task {up_id} is not done with the expected key")
+            raise TaskError(f"{spec.task_id}: upstream task {up_id} is not done with the expected key")
         # Dataset-scope tasks (the report) also run over partial results and say what is missing.
         inputs[up_id] = {"key": up_key if ok else None, "output_id": m.get("output_id") if ok else None}
 

@@ -9,12 +9,10 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from v360.errors import SourceError  # noqa: F401 - re-exported: the sources raise it
+
 # Source label used for faces that carry no label (Matterport3D category -1, Stanford2D3D <UNK>).
 UNLABELLED = -1
-
-
-class SourceError(Exception):
-    """A building's input files are missing or malformed. The message names the file and the problem."""
 
 
 @dataclass

@@ -34,6 +34,7 @@ from typing import ClassVar
 import numpy as np
 
 from v360.conventions import LAYOUT_CEILING, LAYOUT_FLOOR, LAYOUT_NONE, LAYOUT_OTHER, LAYOUT_WALL
+from v360.errors import LabelTableError
 from v360.pipeline.stage import ArraySpec, Params, Stage, TaskContext, param
 
 LABEL_SPACES = ("mp3d_category", "s2d3d_class")
@@ -51,10 +52,6 @@ S2D3D_CLASSES: tuple[str, ...] = (
 )
 LAYOUT_BY_NAME = {"none": LAYOUT_NONE, "ceiling": LAYOUT_CEILING, "wall": LAYOUT_WALL,
                   "floor": LAYOUT_FLOOR, "other": LAYOUT_OTHER}
-
-
-class LabelTableError(ValueError):
-    """A label table is malformed; the message names the file and line."""
 
 
 # ----------------------------------------------------------------------------- strict TSV reading
