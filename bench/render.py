@@ -41,7 +41,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from v360 import conventions  # noqa: E402
-from v360.stages import render as R  # noqa: E402
+from v360.render import params as render_params, scene, worker  # noqa: E402
 
 
 # ----------------------------------------------------------------------------- buildings
@@ -114,7 +114,7 @@ def default_worker(job_path: str, out_path: str) -> None:
     """Subprocess: build the scene as the stage does, switch to default path tracing, time renders."""
     with open(job_path) as fh:
         job = json.load(fh)
-    params = R.RenderParams(**job["params"])
+    params = render_params.RenderParams(**job["params"])
     from v360.sources import load_building
 
     building = load_building(job["source"], job["building_id"], job["data_root"])
@@ -122,7 +122,7 @@ def default_worker(job_path: str, out_path: str) -> None:
     warnings: list[str] = []
     times, cpu = [], []
     try:
-        scene = R._BlenderScene(building.mesh, params, work, warnings)
+        scene = scene._BlenderScene(building.mesh, params, work, warnings)
         _to_default_path_tracing(scene)
         for xyz in job["camera_xyz"]:
             t0, c0 = time.perf_counter(), time.process_time()
@@ -145,7 +145,7 @@ def run_default(job: dict, cameras: np.ndarray) -> list[float]:
             rc = subprocess.call([sys.executable, __file__, "--default-worker", jp, op], stdout=lf,
                                  stderr=subprocess.STDOUT)
         if rc != 0:
-            raise RuntimeError(f"default path tracing worker failed:\n{R._log_tail(log)}")
+            raise RuntimeError(f"default path tracing worker failed:\n{worker._log_tail(log)}")
         with open(op) as fh:
             r = json.load(fh)
             return r["times"], r["cpu"]
@@ -235,7 +235,7 @@ def main(argv=None) -> int:
 
     cores = args.threads or os.cpu_count() or 1
     h, w, spp = args.height, 2 * args.height, args.samples
-    params = R.RenderParams(height=h, samples=spp, threads=args.threads)
+    params = render_params.RenderParams(height=h, samples=spp, threads=args.threads)
     print(f"# v360 render bench: {w}x{h}, {spp} spp, {cores} cores, load avg {os.getloadavg()[0]:.2f}", flush=True)
     summary = []
     for label, source, bid, root in prepare_buildings(args):
@@ -253,7 +253,7 @@ def main(argv=None) -> int:
                "params": params.resolved()}
         # ours
         t0 = time.perf_counter()
-        arrays, meta = R.render_in_subprocess(job)
+        arrays, meta = worker.render_in_subprocess(job)
         wall = time.perf_counter() - t0
         tm = meta["timings"]
         per_cam = [f + c for f, c in zip(tm["full_s"], tm["centre_s"])]

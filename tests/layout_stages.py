@@ -12,7 +12,7 @@ from v360.pipeline.registry import Registry
 from v360.pipeline.stage import Params, Stage, param
 from v360.sources.building import ScanPositions
 from v360.stages import bottom_boundary, crf, edge_scan, label_remap, matte_labels, validity
-from v360.stages import render as product_render
+from v360.render import stage as product_render
 
 SCENES = {"box_room": box_room, "furniture_room": furniture_room}
 

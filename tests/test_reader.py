@@ -219,7 +219,7 @@ def test_torch_adapter(store_path, monkeypatch):
 def test_reader_never_imports_blender(store_path):
     code = ("import sys; from v360.reader import open_dataset; ds = open_dataset(sys.argv[1]); "
             "s = ds.sample(ds.buildings[0], 0, 0); "
-            "bad = [m for m in ('bpy', 'dask', 'distributed', 'v360.stages.render') if m in sys.modules]; "
+            "bad = [m for m in ('bpy', 'dask', 'distributed', 'v360.render.stage', 'v360.render.scene') if m in sys.modules]; "
             "print('BAD', bad) if bad else print('OK')")
     r = subprocess.run([sys.executable, "-c", code, str(store_path)], capture_output=True, text=True, timeout=120)
     assert r.returncode == 0 and r.stdout.strip() == "OK", r.stdout + r.stderr

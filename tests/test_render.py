@@ -21,40 +21,40 @@ import pytest
 from v360 import conventions
 from v360.pipeline.stage import ConfigError
 from v360.sources.building import Building, Material, RenderMesh, ScanPositions
-from v360.stages import render as R
+from v360.render import cryptomatte, params as render_params, stage as render_stage, worker
 
 # ----------------------------------------------------------------------------- pure helpers
 
 
 def test_import_does_not_start_blender():
-    code = "import sys, v360.stages.render; assert 'bpy' not in sys.modules, 'bpy imported'"
+    code = "import sys, v360.render.stage, v360.render.worker, v360.render.scene; assert 'bpy' not in sys.modules, 'bpy imported'"
     subprocess.run([sys.executable, "-c", code], check=True)
 
 
 def test_params_defaults_and_checks():
-    p = R.RenderParams()
+    p = render_params.RenderParams()
     assert (p.height, p.width, p.samples, p.baseline, p.matte_ranks, p.gamma) == (256, 512, 512, 0.26, 6, None)
     assert "threads" not in p.significant() and "timeout_s" not in p.significant()
-    assert R.RenderParams(gamma=2.2).gamma == 2.2
+    assert render_params.RenderParams(gamma=2.2).gamma == 2.2
     with pytest.raises(ConfigError, match="render.gamma"):
-        R.RenderParams(gamma=-1.0)
+        render_params.RenderParams(gamma=-1.0)
     with pytest.raises(ConfigError, match="render.height"):
-        R.RenderParams(height=2)
-    assert R.STAGE.name == "render" and R.STAGE.params is R.RenderParams
-    assert [s.name for s in R.STAGE.outputs] == list(R.OUTPUT_NAMES)
+        render_params.RenderParams(height=2)
+    assert render_stage.STAGE.name == "render" and render_stage.STAGE.params is render_params.RenderParams
+    assert [s.name for s in render_stage.STAGE.outputs] == list(render_params.OUTPUT_NAMES)
 
 
 def test_material_names_roundtrip():
     for label, cm in [(1, 0), (-1, 3), (1659, -1), (0, 12)]:
-        assert R.label_from_material_name(R.material_name(label, cm)) == label
-    assert R.label_from_material_name("default_surface") is None
+        assert cryptomatte.label_from_material_name(cryptomatte.material_name(label, cm)) == label
+    assert cryptomatte.label_from_material_name("default_surface") is None
 
 
 def test_cryptomatte_hash_matches_blender_manifest():
     # Values from a manifest Blender 5.0.1 wrote.
-    assert R.cryptomatte_id("v360_L0_M0") == 0x35478DD6
-    assert R.cryptomatte_id("v360_L5_M0") == 0x7E00EC5E
-    assert R.cryptomatte_id("default_surface") == 0x78D05529
+    assert cryptomatte.cryptomatte_id("v360_L0_M0") == 0x35478DD6
+    assert cryptomatte.cryptomatte_id("v360_L5_M0") == 0x7E00EC5E
+    assert cryptomatte.cryptomatte_id("default_surface") == 0x78D05529
 
 
 def test_decode_cryptomatte_merges_same_label_and_sorts():
@@ -66,7 +66,7 @@ def test_decode_cryptomatte_merges_same_label_and_sorts():
 
     ids = np.stack([f([idc, ida, 0, 0]), f([ida, idb, 0, 0])])[None]  # (1, 2, 4)
     cov = np.array([[[0.4, 0.35, 0.0, 0.0], [0.5, 0.5, 0.0, 0.0]]], np.float32)
-    lab, c = R.decode_cryptomatte(ids, cov, table, 3)
+    lab, c = cryptomatte.decode_cryptomatte(ids, cov, table, 3)
     assert lab.shape == (1, 2, 3) and c.dtype == np.float32
     np.testing.assert_array_equal(lab[0, 0], [9, 7, -1])
     np.testing.assert_allclose(c[0, 0], [0.4, 0.35, 0.0])
@@ -78,16 +78,16 @@ def test_face_material_groups():
     mesh = RenderMesh(vertices=np.zeros((3, 3)), faces=np.zeros((4, 3), np.int64),
                       face_material=np.array([0, 1, 0, 0], np.int32), materials=[Material("a"), Material("b")],
                       face_label=np.array([5, 5, -1, 5], np.int32))
-    g, groups = R.face_material_groups(mesh)
+    g, groups = cryptomatte.face_material_groups(mesh)
     assert sorted(groups) == groups and set(groups) == {(0, 5), (1, 5), (0, -1)}
     assert [groups[i] for i in g] == [(0, 5), (1, 5), (0, -1), (0, 5)]
 
 
 def test_encode_color_and_depth_cleanup():
     lin = conventions.srgb_decode(np.array([[0.0, 0.5, 1.0]]))
-    np.testing.assert_array_equal(R.encode_color(lin), [[0, 128, 255]])
-    assert R.encode_color(lin, 2.0)[0, 1] == round(255 * 0.5 ** 0.5)
-    np.testing.assert_array_equal(R.clean_depth(np.array([1e10, 2.5, 0.0])), [0.0, 2.5, 0.0])
+    np.testing.assert_array_equal(cryptomatte.encode_color(lin), [[0, 128, 255]])
+    assert cryptomatte.encode_color(lin, 2.0)[0, 1] == round(255 * 0.5 ** 0.5)
+    np.testing.assert_array_equal(cryptomatte.clean_depth(np.array([1e10, 2.5, 0.0])), [0.0, 2.5, 0.0])
 
 
 def _tiny_mesh(**kw):
@@ -111,7 +111,7 @@ def test_bad_render_mesh_is_a_source_error(kw, match):
     from v360.sources.building import SourceError
 
     with pytest.raises(SourceError, match=match):
-        R._check_mesh(_tiny_mesh(**kw))
+        cryptomatte._check_mesh(_tiny_mesh(**kw))
 
 
 # ----------------------------------------------------------------------------- mesh-level box room
@@ -248,11 +248,11 @@ def box_render(tmp_path_factory):
     building = box_room_building(tmp)
     with open(tmp / "building.pkl", "wb") as fh:
         pickle.dump(building, fh)
-    params = R.RenderParams(height=H, samples=SAMPLES, threads=2)
+    params = render_params.RenderParams(height=H, samples=SAMPLES, threads=2)
     cams = conventions.rig_positions(SCAN[None], params.baseline)      # (1, 4, 3)
     job = {"source": "test", "building_id": "box_room", "data_root": None, "camera_xyz": cams.tolist(),
            "params": params.resolved(), "building_pickle": str(tmp / "building.pkl")}
-    arrays, meta = R.render_in_subprocess(job, timeout_s=300)
+    arrays, meta = worker.render_in_subprocess(job, timeout_s=300)
     return building, cams[0], arrays, meta
 
 
@@ -368,10 +368,10 @@ def test_no_temporary_files_left_and_deterministic(tmp_path, monkeypatch):
         pickle.dump(building, fh)
     monkeypatch.setenv("TMPDIR", str(work))
     monkeypatch.setattr(tempfile, "tempdir", str(work))
-    params = R.RenderParams(height=16, samples=4, threads=1)
+    params = render_params.RenderParams(height=16, samples=4, threads=1)
     job = {"source": "test", "building_id": "box_room", "data_root": None, "camera_xyz": [SCAN.tolist()] * 2,
            "params": params.resolved(), "building_pickle": str(tmp_path / "b.pkl")}
-    arrays, _ = R.render_in_subprocess(job)
+    arrays, _ = worker.render_in_subprocess(job)
     assert arrays["depth"].shape == (2, 16, 32)
     assert list(work.iterdir()) == []
     for name, a in arrays.items():  # deterministic: the same camera twice gives the same arrays
@@ -528,7 +528,7 @@ def render_through_adapter(source, name, root, params):
 
     scans = scan_positions(source, name, str(root))
     ctx = FakeCtx(source, name, str(root), scans.xyz, params)
-    R.run(ctx)
+    render_stage.run(ctx)
     return ctx
 
 
@@ -543,7 +543,7 @@ def mp3d_box(tmp_path_factory):
 
     root = tmp_path_factory.mktemp("mp3d")
     truth = synthetic.generate("box_room", root)
-    params = R.RenderParams(height=MP3D_H, samples=16, threads=2)
+    params = render_params.RenderParams(height=MP3D_H, samples=16, threads=2)
     ctx = render_through_adapter("matterport3d", "box_room", root, params)
     return truth, params, ctx
 
@@ -608,9 +608,9 @@ def test_run_renders_only_its_shard(tmp_path):
     from v360.sources import synthetic
 
     truth = synthetic.generate("box_room", tmp_path)
-    params = R.RenderParams(height=16, samples=1, threads=1)
+    params = render_params.RenderParams(height=16, samples=1, threads=1)
     ctx = FakeCtx("matterport3d", "box_room", str(tmp_path), truth.scan_xyz, params, views=range(1, 2))
-    R.run(ctx)
+    render_stage.run(ctx)
     assert ctx.written["depth"].shape == (1, 4, 16, 32)
     S = surface_arrays(truth.surfaces)
     _, t = cast_surfaces(S, truth.scan_xyz[1] + conventions.rig_offsets(0.26)[2], _dirs(16).reshape(-1, 3))
@@ -625,9 +625,9 @@ def test_mp3d_vertex_colour_fallback(tmp_path):
 
     truth = synthetic.generate("box_room", tmp_path)
     shutil.rmtree(tmp_path / "box_room" / "matterport_mesh")
-    params = R.RenderParams(height=64, samples=4, threads=2)
+    params = render_params.RenderParams(height=64, samples=4, threads=2)
     ctx = FakeCtx("matterport3d", "box_room", str(tmp_path), truth.scan_xyz[:1], params)
-    R.run(ctx)
+    render_stage.run(ctx)
     from v360.sources import load_building
 
     b = load_building("matterport3d", "box_room", str(tmp_path))
@@ -658,7 +658,7 @@ def test_s2d3d_office_golden(tmp_path):
     from v360.sources import synthetic
 
     truth = synthetic.generate("s2d3d_office", tmp_path)
-    params = R.RenderParams(height=S2D_H, samples=16, threads=2)
+    params = render_params.RenderParams(height=S2D_H, samples=16, threads=2)
     ctx = render_through_adapter("stanford2d3d", "s2d3d_office", tmp_path, params)
     np.testing.assert_allclose(ctx.scan_xyz, truth.scan_xyz)
     S = surface_arrays(truth.surfaces)
@@ -684,18 +684,18 @@ def test_bad_texture_is_a_source_error(tmp_path):
     synthetic.generate("box_room", tmp_path)
     pngs = sorted((tmp_path / "box_room" / "matterport_mesh").rglob("*.png"))
     pngs[0].write_bytes(b"not a png")
-    params = R.RenderParams(height=16, samples=1, threads=1)
+    params = render_params.RenderParams(height=16, samples=1, threads=1)
     ctx = FakeCtx("matterport3d", "box_room", str(tmp_path), np.array([[0.9, 0.6, 1.6]]), params)
     with pytest.raises(SourceError, match=pngs[0].name):
-        R.run(ctx)
+        render_stage.run(ctx)
     assert ctx.written == {}
 
 
 def test_subprocess_failure_carries_log_tail(tmp_path):
-    params = R.RenderParams(height=16, samples=1)
+    params = render_params.RenderParams(height=16, samples=1)
     job = {"source": "test", "building_id": "nope", "data_root": None, "camera_xyz": [[0.0, 0.0, 0.0]],
            "params": params.resolved(), "building_pickle": str(tmp_path / "missing.pkl")}
     with pytest.raises(RuntimeError) as e:
-        R.render_in_subprocess(job)
+        worker.render_in_subprocess(job)
     msg = str(e.value)
     assert "test/nope" in msg and "FileNotFoundError" in msg and "missing.pkl" in msg and "log tail" in msg

@@ -1,0 +1,77 @@
+"""render: building mesh + scan positions -> 4-camera equirectangular rig via Blender Cycles.
+
+The stage wrapper only: it renders each shard in a fresh Blender subprocess (v360.render.worker)
+and writes the arrays. What is rendered and how: v360.render.scene; parameters: v360.render.params.
+"""
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+from v360 import conventions
+from v360.pipeline.stage import ArraySpec, Stage
+from v360.sources.building import UNLABELLED
+
+from .params import OUTPUT_NAMES, RenderParams, render_dims
+from .worker import RenderJob, run_job
+
+
+def run(ctx: Any) -> None:
+    """Stage wrapper: render this shard's views (all 4 rig cameras each) in a Blender subprocess
+    and write color, depth, normal, matte_label and matte_coverage, shaped (len(views), 4, ...)."""
+    params: RenderParams = ctx.params
+    views = list(ctx.views)
+    scan = np.asarray(ctx.scan_xyz, dtype=np.float64).reshape(-1, 3)[views]
+    cams = conventions.rig_positions(scan, params.baseline)  # (n, 4, 3)
+    data_root = getattr(ctx, "data_root", None)
+    job = RenderJob(source=ctx.source, building_id=ctx.building_id,
+                    data_root=None if data_root is None else str(data_root),
+                    camera_xyz=cams.tolist(), params=params.resolved())
+    arrays, meta = run_job(job, params.timeout_s or None)
+    for name in OUTPUT_NAMES:
+        ctx.write(name, arrays[name])
+    for message in meta.warnings:
+        ctx.warn(f"render: {message}")
+    if views and views[0] == 0:  # building-level facts: reported once, by the shard holding view 0
+        for message in meta.building_warnings:
+            ctx.warn(f"source: {message}")
+    names = list(getattr(ctx, "scan_names", []) or [])
+    for v in meta.flagged_views:
+        if v in views:
+            ctx.warn(f"view {v} ({names[v] if v < len(names) else '?'}) is flagged: its scan position lies "
+                     "outside the mesh", view=v)
+    record = getattr(ctx, "record", None)
+    if callable(record):
+        record("color_source", meta.color_source)
+        record("blender_version", meta.blender)
+        tm = meta.timings
+        record("render", {"blender": meta.blender, "threads": meta.threads,
+                          "scene_s": tm.get("scene_s"), "load_s": tm.get("load_s"),
+                          "camera_s": [round(a + b, 3) for a, b in zip(tm.get("full_s", []), tm.get("centre_s", []))],
+                          "centre_offset_px": tm.get("centre_offset_px")})
+
+
+STAGE = Stage(
+    name="render",
+    inputs=(),
+    outputs=(
+        ArraySpec("color", "uint8", ("H", "W", 3), fill=0,
+                  doc="sRGB texture colour, unlit; 0 where nothing is hit"),
+        ArraySpec("depth", "float32", ("H", "W"), fill=0.0,
+                  doc="Euclidean distance from the camera centre along d, metres; 0 = no surface"),
+        ArraySpec("normal", "float32", ("H", "W", 3), fill=0.0,
+                  doc="unit world-frame normal, oriented towards the camera (n·d < 0); 0 = none"),
+        ArraySpec("matte_label", "int32", ("H", "W", "K"), fill=UNLABELLED,
+                  doc="source label of each matte rank, rank 0 = largest coverage; −1 = empty rank (coverage 0) or an unlabelled face (coverage > 0)"),
+        ArraySpec("matte_coverage", "float32", ("H", "W", "K"), fill=0.0,
+                  doc="coverage fraction of each rank over the pixel's samples"),
+    ),
+    params=RenderParams,
+    version="1",
+    run=run,
+    dims=render_dims,
+    doc="Blender Cycles unlit render of the 4-camera equirectangular rig: colour, pixel-centre "
+        "depth and normals, Cryptomatte material ranks mapped to source labels",
+)
+
