@@ -114,7 +114,7 @@ def framework_registry() -> Registry:
 
 def state_registry(double_version: str = "1") -> Registry:
     """render -> double -> the product's QA report (test_state: every view of task state)."""
-    from v360.stages import report
+    from v360 import report
 
     return Registry([
         Stage("render", (), (ArraySpec("depth", "float32", ("H", "W")),), GenParams, "1", _gen, dims=gen_dims),

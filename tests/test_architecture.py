@@ -55,7 +55,8 @@ def _imports(path: Path, modules: set[str]) -> set[str]:
         for t in targets:
             while t and t not in modules:
                 t = t.rpartition(".")[0]
-            if t and t != name:
+            # a package's own __init__ runs before any of its modules: not an edge of the design
+            if t and t != name and not name.startswith(t + "."):
                 out.add(t)
     return out
 

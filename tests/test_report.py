@@ -15,11 +15,11 @@ import numpy as np
 import pytest
 
 import qa_store
-from v360 import qa
 from v360.conventions import theta_to_row
 from v360.pipeline import cli
 from v360.pipeline.store import Store
-from v360.stages import report
+from v360 import report
+from v360.report import qa
 
 REG = "qa_store:qa_registry"
 

@@ -89,7 +89,8 @@ class Registry:
 def default_registry() -> Registry:
     """The product's stage chain: render -> ... -> report."""
     from v360.render import stage as render
-    from v360.stages import bottom_boundary, crf, edge_scan, label_remap, matte_labels, report, validity
+    from v360.report import stage as report
+    from v360.stages import bottom_boundary, crf, edge_scan, label_remap, matte_labels, validity
 
     return Registry([render.STAGE, matte_labels.STAGE, label_remap.STAGE, crf.STAGE, edge_scan.STAGE,
                      bottom_boundary.STAGE, validity.STAGE, report.STAGE])

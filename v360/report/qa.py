@@ -1,7 +1,7 @@
 """Pure building blocks of the QA report: statistics, image encoders, SVG plots and HTML helpers.
 
 Everything here is numpy in, numpy/str/bytes out: no store, no paths, no zarr. The report stage
-(`v360/stages/report.py`) reads the store and calls these. Shapes follow the store conventions:
+(`v360/report/collect.py`, `pages.py`) reads the store and calls these. Shapes follow the store conventions:
 colour uint8 (H, W, 3), depth float32 (H, W) (0 = miss), normal float32 (H, W, 3), label maps
 uint8 (H, W), boundaries float32 (W,) as theta (radians from the zenith), NaN = none.
 """

@@ -1,0 +1,115 @@
+"""report: the dataset QA report, a self-contained static HTML folder beside the store.
+
+Layout of the report folder (default `out/report/`):
+    index.html                 run summary, stage table, failures, buildings table, dataset checks,
+                               parameters and versions
+    b/<slug>.html              one page per building (more pages, <slug>-pN.html, for many views):
+                               stage status, failures, warnings, legends, per-view table, view grid
+    img/<slug>/*.png           the images (thumbnails, colour with layout cues, depth, normals,
+                               semantic classes, layout), plain files next to the pages
+
+No server, no network: inline CSS, one inline sorting script (CSP allows nothing else), PNG files.
+Every string from the data is HTML-escaped. Cost: one pass over the store, one shard at a time, so
+time grows linearly with the number of views and memory stays that of one shard.
+
+Parts: `collect` (store -> records, and the PNGs), `pages` (records -> HTML), `qa` (statistics,
+image encoders, plots, HTML helpers), `classes` (structural class names and colours); this module
+is the stage wrapper and `build_report`, which wires them.
+"""
+from __future__ import annotations
+
+import math
+import secrets
+import shutil
+from dataclasses import dataclass
+from pathlib import Path
+
+from v360.pipeline.stage import Stage
+
+from . import qa
+from .classes import load_class_table
+from .collect import collect_building, collect_run_info
+from .pages import build_building_pages, build_index
+from .params import REPORT_MARK, ReportParams
+
+# ============================================================================ the store wrapper
+
+
+@dataclass
+class ReportResult:
+    index: Path
+    pages: list
+    images: int
+    overall_r: float
+    flagged: int
+    failures: int
+
+
+def build_report(store, registry, all_params: dict, buildings: list[tuple[str, str]], report_dir: str | Path,
+                 params: ReportParams | None = None, unreadable: list | tuple = (),
+                 states: dict | None = None) -> ReportResult:
+    """Write the whole report folder for `buildings` of `store` into `report_dir`.
+
+    unreadable: (building name, error) of listed buildings whose files could not even be inspected
+    (they have no group in the store); they are listed among the failures. states: {task id:
+    state.TaskState} from state.evaluate (what --status says); tasks not in it are judged from
+    their markers alone."""
+    params = params or all_params.get("report") or ReportParams()
+    out = Path(report_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    if (out / REPORT_MARK).exists():  # only ever delete what a previous report wrote
+        for sub in ("b", "img"):
+            shutil.rmtree(out / sub, ignore_errors=True)
+    (out / REPORT_MARK).write_text("written by the v360 report stage; b/ and img/ are rewritten on every run\n")
+    (out / "b").mkdir(exist_ok=True)
+    (out / "img").mkdir(exist_ok=True)
+    classes = load_class_table()
+    nonce = secrets.token_hex(12)
+    blds = [collect_building(store, registry, params, all_params, s, b, out, classes, states) for s, b in buildings]
+    run = collect_run_info(store, registry, all_params, blds)
+    run.dataset_failures.extend((f"inspect {name}", str(err), "") for name, err in unreadable)
+    pages = []
+    for b in blds:
+        for name, text in build_building_pages(b, params, classes, nonce):
+            (out / "b" / name).write_text(text, encoding="utf-8")
+            pages.append(out / "b" / name)
+    index = out / "index.html"
+    tmp = out / f".index.{secrets.token_hex(4)}.tmp"
+    tmp.write_text(build_index(run, blds, params, classes, nonce), encoding="utf-8")
+    tmp.replace(index)
+    overall = qa.Moments()
+    for b in blds:
+        overall = overall.merge(b.moments)
+    n_img = sum(1 for _ in (out / "img").rglob("*.png"))
+    return ReportResult(index, pages, n_img, overall.r, sum(len(b.flagged) for b in blds),
+                        sum(len(b.failures()) for b in blds))
+
+
+def run(ctx) -> None:
+    """Stage wrapper (dataset scope): the report of every building of this build."""
+    if not ctx.report_dir:
+        raise ValueError("report: no report folder was given (--report DIR)")
+    states = ctx.task_states() if hasattr(ctx, "task_states") else None
+    res = build_report(ctx.store, ctx.registry, ctx.all_params, list(ctx.buildings), ctx.report_dir, ctx.params,
+                       unreadable=getattr(ctx, "unreadable", ()), states=states)
+    ctx.record("index", str(res.index))
+    ctx.record("images", res.images)
+    ctx.record("lighting_r", None if not math.isfinite(res.overall_r) else round(res.overall_r, 4))
+    ctx.record("flagged_panoramas", res.flagged)
+    ctx.record("failed_tasks", res.failures)
+    if math.isfinite(res.overall_r) and abs(res.overall_r) > ctx.params.lighting_r_max:
+        ctx.warn(f"report: lighting-bias check failed: r(L*, 1/depth) = {res.overall_r:.3f} "
+                 f"> {ctx.params.lighting_r_max:g}")
+
+
+STAGE = Stage(
+    name="report",
+    upstream=("validity",),
+    outputs=(),
+    params=ReportParams,
+    version="1",
+    run=run,
+    scope="dataset",
+    doc="static HTML QA report beside the store: run summary, per-building view grids, dataset checks",
+)
+
