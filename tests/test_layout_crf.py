@@ -11,7 +11,7 @@ from v360.conventions import pixel_lon_lat
 from v360.pipeline.stage import ConfigError
 from v360.stages import crf
 from v360.stages.crf import CrfParams, fill_layout, layout_inputs, normal_layout_class
-from v360.stages.label_remap import load_label_tables
+from v360.labels import load_label_tables
 
 H, W = 32, 64
 

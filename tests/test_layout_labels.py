@@ -10,7 +10,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from hypothesis.extra import numpy as hnp
 
-from v360.stages import label_remap as lr
+from v360.labels import tables as lr
 from v360.stages.matte_labels import MatteLabelsParams, vote_labels
 
 MANIFESTS = importlib.resources.files("v360.manifests")

@@ -7,6 +7,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from v360.labels.tables import tsv_lines
+
 from . import qa
 
 
@@ -34,16 +36,18 @@ class ClassTable:
 
 
 def parse_class_table(text: str) -> ClassTable:
-    """Parse structural_classes.tsv (id, name, layout, color, ...); bad lines are skipped, not fatal."""
-    lines = [ln for ln in text.splitlines() if ln.strip() and not ln.startswith("#")]
-    if not lines:
+    """Parse structural_classes.tsv (id, name, layout, color, ...) for display: the report must render
+    whatever the table holds, so bad lines are skipped and counted, not fatal (the label_remap stage
+    reads the same table strictly). Tokenized by v360.labels.tsv_lines, like every table."""
+    header, body = tsv_lines("\n".join(ln for ln in text.splitlines() if not ln.startswith("#")))
+    if not header:
         return ClassTable({}, {}, "structural class table is empty")
-    head = [h.strip().lower() for h in lines[0].split("\t")]
+    head = [h.lower() for h in header]
     if "id" not in head or "name" not in head:
         return ClassTable({}, {}, "structural class table has no id/name header")
     names, colors, skipped = {}, {}, 0
-    for ln in lines[1:]:
-        cells = dict(zip(head, (c.strip() for c in ln.split("\t"))))
+    for _line, fields in body:
+        cells = dict(zip(head, (c.strip() for c in fields)))
         try:
             i = int(cells.get("id", ""))
         except ValueError:

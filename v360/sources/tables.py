@@ -4,12 +4,13 @@ from __future__ import annotations
 import functools
 from importlib import resources
 
+from v360.labels.tables import read_tsv
+
 
 def _read_tsv(name: str) -> list[dict[str, str]]:
+    """The rows of a manifest table, read strictly (v360.labels.read_tsv: errors name file and line)."""
     text = (resources.files("v360.manifests") / name).read_text(encoding="utf-8")
-    rows = [ln.rstrip("\r").split("\t") for ln in text.split("\n") if ln.strip()]
-    header = rows[0]
-    return [dict(zip(header, r + [""] * (len(header) - len(r)))) for r in rows[1:]]
+    return [r.values for r in read_tsv(text, name, ())]
 
 
 @functools.lru_cache(maxsize=None)

@@ -34,6 +34,7 @@ from typing import ClassVar
 import numpy as np
 
 from v360.conventions import BLENDER_DEPTH_MISS, LAYOUT_NONE, LAYOUT_OTHER
+from v360.labels.tables import semantic_to_layout, tables_for
 from v360.pipeline.stage import ArraySpec, Params, Stage, TaskContext, param
 
 N_LABELS = 4  # CRF labels 0 ceiling, 1 wall, 2 floor, 3 other (= layout id - 1)
@@ -120,7 +121,6 @@ def normal_layout_class(normal: np.ndarray, cos_limit: float = np.cos(np.radians
 def layout_inputs(semantic: np.ndarray, depth: np.ndarray, tables) -> np.ndarray:
     """semantic uint8 (H, W) + depth float32 (H, W) -> 4-class layout uint8 (H, W) before the fill
     (0 where depth is not a finite positive number, or a renderer's miss value >= 1e9)."""
-    from v360.stages.label_remap import semantic_to_layout
 
     d = np.asarray(depth)
     with np.errstate(invalid="ignore"):
@@ -131,7 +131,6 @@ def layout_inputs(semantic: np.ndarray, depth: np.ndarray, tables) -> np.ndarray
 def run(ctx: TaskContext) -> None:
     """Reads label_remap.semantic (V, 4, H, W), render.depth (V, 4, H, W), render.normal
     (V, 4, H, W, 3); writes layout and layout_unfilled uint8 (V, 4, H, W)."""
-    from v360.stages.label_remap import tables_for
 
     tables = tables_for(ctx)
     sem = ctx.read("semantic")

@@ -34,6 +34,7 @@ from typing import ClassVar
 import numpy as np
 
 from v360.conventions import LAYOUT_CEILING, LAYOUT_FLOOR, LAYOUT_WALL, row_to_theta
+from v360.labels.tables import tables_for
 from v360.pipeline.stage import ArraySpec, ConfigError, Params, Stage, TaskContext, param
 
 MAD_SCALE = 1.4826  # MAD -> standard deviation for Gaussian noise
@@ -178,7 +179,6 @@ def edge_scan(layout: np.ndarray, layout_unfilled: np.ndarray | None = None, fra
 def run(ctx: TaskContext) -> None:
     """Reads crf.layout / layout_unfilled (V, 4, H, W), render.matte_label / matte_coverage
     (V, 4, H, W, K); writes boundary_top, boundary_top_raw, boundary_bottom_raw float32 (V, 4, W)."""
-    from v360.stages.label_remap import tables_for
 
     tables = tables_for(ctx)
     layout = ctx.read("layout")
