@@ -19,16 +19,13 @@ import numpy as np
 CAMERAS: tuple[str, ...] = ("center", "down", "up", "right")
 DEFAULT_BASELINE_M = 0.26
 DEFAULT_HEIGHT = 256
-DEFAULT_WIDTH = 512
 
 # Layout classes (the `layout` array).
 LAYOUT_NONE, LAYOUT_CEILING, LAYOUT_WALL, LAYOUT_FLOOR = 0, 1, 2, 3
 # Only used inside the CRF stage before filling: pixels of a surface that is not ceiling/wall/floor.
 LAYOUT_OTHER = 4
-LAYOUT_NAMES = {0: "none", 1: "ceiling", 2: "wall", 3: "floor"}
 
-# Invalid / "no value" encodings.
-DEPTH_NONE = 0.0  # depth where no surface was hit
+# Invalid / "no value" encodings (depth 0 = no surface hit).
 BLENDER_DEPTH_MISS = 1e9  # Cycles writes 1e10 for rays that hit nothing; anything above this is a miss
 
 
