@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 import zarr
 
-from analytic import Box, Scene, analytic_boundaries, cast
+from helpers.analytic import Box, Scene, analytic_boundaries, cast
 from v360 import conventions
 from v360.sources import synthetic
 

@@ -6,7 +6,7 @@ import time
 import numpy as np
 import pytest
 
-from analytic import StoreContext
+from helpers.analytic import StoreContext
 from v360.conventions import pixel_lon_lat
 from v360.pipeline.stage import ConfigError
 from v360.stages import crf

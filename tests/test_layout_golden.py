@@ -1,6 +1,6 @@
 """Golden tests of the six label/layout stages against analytic truth (issue 4).
 
-Analytic Manhattan rooms (tests/analytic.py) are rendered for the 4 rig cameras and pushed
+Analytic Manhattan rooms (tests/helpers/analytic.py) are rendered for the 4 rig cameras and pushed
 through the stage wrappers (matte_labels -> label_remap -> crf -> edge_scan -> bottom_boundary
 -> validity) with an in-memory TaskContext. Boundaries are compared in rows of the 256-row
 panorama against the exact floor-plan boundaries.
@@ -12,7 +12,7 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from analytic import (MP3D, S2D3D, Box, analytic_boundaries, box_room, furniture_room, l_room, render,
+from helpers.analytic import (MP3D, S2D3D, Box, analytic_boundaries, box_room, furniture_room, l_room, render,
                       render_rig, rig_cameras, run_layout_stages)
 from v360.conventions import CAMERAS, theta_to_row
 from v360.stages.bottom_boundary import bottom_boundary

@@ -196,7 +196,7 @@ def test_semantic_to_layout_no_surface():
 
 
 def test_remap_wrapper_warns_about_unknown_labels():
-    from analytic import StoreContext
+    from helpers.analytic import StoreContext
     from v360.stages import label_remap
 
     src = np.full((2, 4, 8, 16), 1, np.int32)

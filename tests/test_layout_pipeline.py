@@ -1,16 +1,16 @@
 """The six label/layout stages through the real pipeline (CLI, zarr store, markers), fed by an
-analytic render stage (tests/layout_stages.py)."""
+analytic render stage (tests/helpers/layout_stages.py)."""
 from __future__ import annotations
 
 import numpy as np
 import zarr
 
-from analytic import analytic_boundaries, rig_cameras
-from layout_stages import scene_of
+from helpers.analytic import analytic_boundaries, rig_cameras
+from helpers.layout_stages import scene_of
 from v360.conventions import theta_to_row
 from v360.pipeline import cli
 
-REG = "layout_stages:layout_registry"
+REG = "helpers.layout_stages:layout_registry"
 
 
 def test_layout_stages_in_the_pipeline(tmp_path):

@@ -1,6 +1,6 @@
 """The stage framework: keys, config, building lists, store, markers, resume, CLIs, dask.
 
-Uses the test-only stages of tests/framework_stages.py (never the product's stages).
+Uses the test-only stages of tests/helpers/framework_stages.py (never the product's stages).
 """
 from __future__ import annotations
 
@@ -24,7 +24,7 @@ from v360.pipeline.stage import ConfigError
 from v360.pipeline.store import Store, StoreError
 
 TESTS = Path(__file__).resolve().parent
-REG = "framework_stages:framework_registry"
+REG = "helpers.framework_stages:framework_registry"
 
 
 def env_with_tests(**extra) -> dict:
@@ -76,7 +76,7 @@ def test_canonical_json_and_key_are_order_independent():
 
 
 def test_config_overrides_and_errors_name_the_key(tmp_path):
-    from framework_stages import framework_registry
+    from helpers.framework_stages import framework_registry
 
     reg = framework_registry()
     cfg = resolve_config(reg, [], ["double.factor=3", "render.height=4"])

@@ -1,4 +1,4 @@
-"""The reader API on directly written stores (tests/qa_store.py): samples per conventions.md,
+"""The reader API on directly written stores (tests/helpers/qa_store.py): samples per conventions.md,
 metadata, filters and splits, convention helpers, the optional torch adapter, the docs snippet."""
 from __future__ import annotations
 
@@ -13,7 +13,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-import qa_store
+from helpers import qa_store
 from v360 import conventions
 from v360.reader import (CONTRACT_ARRAYS, ReaderError, boundary_rows, depth_to_point_cloud, direction_to_pixel,
                          open_dataset, pixel_to_direction, sample_point_cloud, split_of)

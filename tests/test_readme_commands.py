@@ -33,7 +33,7 @@ def test_readme_shows_both_commands():
 
 
 @pytest.mark.parametrize("command", readme_commands())
-def test_readme_command_dry_runs_on_the_demo_list(command, tmp_path, capsys):
+def test_readme_command_dry_runs_on_the_demo_list(command, tmp_path, capsys, demo_list):
     prog, *args = shlex.split(command)
     # the demo list instead of the README's lists; a store and synthetic cache of our own
     if "--buildings" in args:
@@ -45,7 +45,7 @@ def test_readme_command_dry_runs_on_the_demo_list(command, tmp_path, capsys):
     args = [a for a in args if a not in ("--dry-run", "--status")]
     args = [str(ROOT / a) if prev == "--config" and not Path(a).is_absolute() else a
             for prev, a in zip([""] + args, args)]
-    args += ["--buildings", str(ROOT / "manifests" / "demo.txt"), "--out", str(tmp_path / "360v.zarr"),
+    args += ["--buildings", str(demo_list), "--out", str(tmp_path / "360v.zarr"),
              "--data-root", f"synthetic={tmp_path / 'synthetic'}", "--dry-run"]
     main = cli.build_main if prog == "v360-build" else cli.stage_main
     rc = main(args)

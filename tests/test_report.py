@@ -14,14 +14,14 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-import qa_store
+from helpers import qa_store
 from v360.conventions import theta_to_row
 from v360.pipeline import cli
 from v360.pipeline.store import Store
 from v360 import report
 from v360.report import qa
 
-REG = "qa_store:qa_registry"
+REG = "helpers.qa_store:qa_registry"
 
 
 # ---------------------------------------------------------------------------- fixtures
@@ -341,7 +341,7 @@ def test_report_cost_is_per_shard(demo_store, tmp_path, monkeypatch):
 # ---------------------------------------------------------------------------- in a real browser
 @pytest.fixture(scope="session")
 def chromium_exe():
-    import chromium
+    from helpers import chromium
 
     exe, why = chromium.find_or_install_chromium(timeout_s=900)
     if exe is None:
@@ -368,7 +368,7 @@ SORT_CHECK_JS = r"""
 
 
 def test_report_in_headless_chromium(chromium_exe, demo_report, tmp_path):
-    import chromium
+    from helpers import chromium
 
     out, _ = demo_report
     with chromium.Browser(chromium_exe, tmp_path / "profile", timeout=60) as browser:
@@ -398,7 +398,7 @@ def test_demo_build_report_in_headless_chromium(chromium_exe, tmp_path):
     cores), then its report in Chromium: every section filled from real stage outputs."""
     import subprocess
 
-    import chromium
+    from helpers import chromium
 
     root = Path(__file__).resolve().parents[1]
     out = tmp_path / "out"

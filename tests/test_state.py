@@ -10,10 +10,6 @@ import html
 import re
 from pathlib import Path
 
-import pytest
-
-import framework_stages
-from framework_stages import FakeSources
 from v360.pipeline import cli, state
 from v360.pipeline.config import resolve_config
 from v360.pipeline.plan import build_plan, inspect_buildings, read_building_list
@@ -21,16 +17,9 @@ from v360.pipeline.registry import load_registry
 from v360.pipeline.store import Store
 from v360.reader import open_dataset
 
-REG = "framework_stages:state_registry"
-REG_V2 = "framework_stages:state_registry_double_v2"
+REG = "helpers.framework_stages:state_registry"
+REG_V2 = "helpers.framework_stages:state_registry_double_v2"
 BUILDING = "synthetic/t3"
-
-
-@pytest.fixture
-def restore_sources():
-    saved = (FakeSources.scan_prefix, dict(FakeSources.input_files))
-    yield
-    FakeSources.scan_prefix, FakeSources.input_files = saved[0], saved[1]
 
 
 def _cli(main, argv, capsys) -> str:
@@ -112,9 +101,8 @@ def _agree(views: dict, expect_state: str, expect_reason: str) -> None:
     assert views["reader"]["double/synthetic/t3/shard-0"] == views["_has_data"]["double/synthetic/t3/shard-0"]
 
 
-def test_five_views_of_task_state_agree(tmp_path, capsys, restore_sources):
-    lst = tmp_path / "b.txt"
-    lst.write_text(f"{BUILDING}\n")  # 3 views, 2 per shard -> shards 0 and 1
+def test_five_views_of_task_state_agree(tmp_path, capsys, fake_sources, one_building):
+    lst = one_building  # synthetic/t3: 3 views, 2 per shard -> shards 0 and 1
     sets = ["pipeline.views_per_shard=2"]
 
     def build(reg=REG):
@@ -138,14 +126,14 @@ def test_five_views_of_task_state_agree(tmp_path, capsys, restore_sources):
     build(REG_V2)
 
     # an input file of the building: render stale naming the file, double stale because of render
-    FakeSources.input_files = {"t.house": 250}
+    fake_sources.input_files = {"t.house": 250}
     v = _views(tmp_path, capsys, REG_V2, sets)
     assert v["plan"]["render/synthetic/t3/shard-0"] == ("stale", "input file t.house changed (100 -> 250)")
     _agree(v, "stale", "upstream render will be recomputed (it is stale)")
     build(REG_V2)
 
     # identity: the building's scan names
-    FakeSources.scan_prefix = "q"
+    fake_sources.scan_prefix = "q"
     v = _views(tmp_path, capsys, REG_V2, sets)
     assert v["plan"]["render/synthetic/t3/shard-0"] == ("stale", "identity changed: scan_names")
     _agree(v, "stale", "identity changed: scan_names")  # double's own slice of data changed too
@@ -161,17 +149,33 @@ def test_five_views_of_task_state_agree(tmp_path, capsys, restore_sources):
     _agree(v, "stale", "upstream render was recomputed")
 
 
-def test_render_task_never_says_upstream_changed(tmp_path, capsys, restore_sources):
+def test_render_task_never_says_upstream_changed(tmp_path, capsys, fake_sources, one_building):
     """A source task (no upstream) that is stale names its own cause, never its upstream."""
-    lst = tmp_path / "b.txt"
-    lst.write_text(f"{BUILDING}\n")
+    lst = one_building
     argv = ["--buildings", str(lst), "--out", str(tmp_path / "s.zarr"), "--workers", "0", "--quiet",
             "--registry", REG, "--report", str(tmp_path / "report")]
     assert cli.build_main(argv) == 0
-    FakeSources.input_files = {"t.house": 100, "t.obj": 7}
+    fake_sources.input_files = {"t.house": 100, "t.obj": 7}
     capsys.readouterr()
     assert cli.build_main(argv + ["--dry-run"]) == 0
     out = capsys.readouterr().out
     lines = [ln for ln in out.splitlines() if ln.startswith("run   render/")]
     assert lines and all("input file t.obj changed (None -> 7)" in ln for ln in lines), out
     assert "upstream" not in " ".join(lines)
+
+
+def test_reader_and_plan_agree_on_missing_outputs(tmp_path, one_building):
+    """The reader lists a view only where the plan's state says its outputs are in the store."""
+    out = tmp_path / "s.zarr"
+    argv = ["--buildings", str(one_building), "--out", str(out), "--workers", "0", "--quiet",
+            "--registry", REG, "--report", str(tmp_path / "report"), "--set", "pipeline.views_per_shard=2"]
+    assert cli.build_main(argv) == 0
+    Store(str(out), create=False).delete_marker("double", "synthetic", "t3", 0)
+    registry = load_registry(REG)
+    config = resolve_config(registry, [], ["pipeline.views_per_shard=2"])
+    infos = inspect_buildings(read_building_list(one_building), {}, 2, registry.sources)
+    plan = build_plan(registry, config, infos, Store(str(out), create=False), str(out), REG)
+    has = {k: plan.tasks[f"double/synthetic/t3/shard-{k}"].state.has_data for k in (0, 1)}
+    assert has == {0: False, 1: True} and plan.tasks["double/synthetic/t3/shard-0"].state.state == "missing"
+    listed = {v for _, v, _ in open_dataset(str(out)).index(buildings=[BUILDING], arrays=["twice"])}
+    assert listed == {v for v in range(3) if has[v // 2]}

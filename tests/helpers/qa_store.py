@@ -5,7 +5,7 @@ through `Store.ensure_building` / `ensure_array` / `write_region` with the produ
 specs, plus completion markers and failure records shaped like the framework's. `qa_registry()` is
 the product registry whose shard stages never run (the report is the real one) and whose buildings
 come from DEMO, so the CLI can run `v360-stage report` on these stores (hidden --registry
-qa_store:qa_registry, with --set RENDER_SETS).
+helpers.qa_store:qa_registry, with --set RENDER_SETS).
 """
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""Test-only registry: an analytic "render" stage (tests/analytic.py) + the six product label/layout
+"""Test-only registry: an analytic "render" stage (tests/helpers/analytic.py) + the six product label/layout
 stages, run through the real pipeline (store, markers, CLI). Never used by the product."""
 from __future__ import annotations
 
@@ -7,7 +7,7 @@ from typing import ClassVar
 
 import numpy as np
 
-from analytic import box_room, furniture_room, render
+from helpers.analytic import box_room, furniture_room, render
 from v360.pipeline.registry import Registry
 from v360.pipeline.stage import Params, Stage, param
 from v360.sources.building import ScanPositions

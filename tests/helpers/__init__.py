@@ -1,0 +1,1 @@
+"""Test-only helpers (stores, stages, analytic scenes, a headless browser), imported as `helpers.<module>`."""
