@@ -13,10 +13,11 @@ ROOT = Path(__file__).resolve().parents[1]
 PACKAGE = ROOT / "v360"
 
 
-def test_conventions_array_table_is_the_registry():
-    text = (ROOT / "docs" / "conventions.md").read_text(encoding="utf-8")
-    assert docs.table_in(text) == docs.array_table(default_registry()), \
-        "docs/conventions.md is out of date: run python -m v360.pipeline.docs docs/conventions.md"
+@pytest.mark.parametrize("rel, begin, end, func", docs.TABLES)
+def test_generated_doc_tables_are_the_registry(rel, begin, end, func):
+    text = (ROOT / rel).read_text(encoding="utf-8")
+    assert docs.table_in(text, begin, end) == getattr(docs, func)(default_registry()), \
+        f"{rel} is out of date: run python -m v360.pipeline.docs"
 
 
 def test_array_table_lists_every_output_with_its_stage():

@@ -1,9 +1,10 @@
-"""Docs derived from the stage registry: the array table of docs/conventions.md.
+"""Docs derived from the stage registry: the array table of docs/conventions.md and the stage
+table (reads / writes) of docs/labels-and-layout.md.
 
-    python -m v360.pipeline.docs docs/conventions.md     # rewrite the table between the markers
+    python -m v360.pipeline.docs          # rewrite both tables between their markers
 
-The table lists every array a shard stage writes (name, dtype and per-view shape, `ArraySpec.doc`,
-the stage), in registry order; tests/test_architecture.py checks the file against the registry.
+The array table lists every array a shard stage writes (name, dtype and per-view shape,
+`ArraySpec.doc`, the stage), in registry order; tests/test_architecture.py checks both files.
 """
 from __future__ import annotations
 
@@ -12,6 +13,11 @@ from pathlib import Path
 
 BEGIN = "<!-- array table: generated from the stage registry by `python -m v360.pipeline.docs`; do not edit -->"
 END = "<!-- end of array table -->"
+STAGES_BEGIN = "<!-- stage table: generated from the stage registry by `python -m v360.pipeline.docs`; do not edit -->"
+STAGES_END = "<!-- end of stage table -->"
+# where each generated table lives: (file, begin marker, end marker, table function name)
+TABLES = (("docs/conventions.md", BEGIN, END, "array_table"),
+          ("docs/labels-and-layout.md", STAGES_BEGIN, STAGES_END, "stage_table"))
 
 
 def _shape(tail: tuple) -> str:
@@ -31,20 +37,35 @@ def array_table(registry) -> str:
     return "\n".join(lines)
 
 
-def table_in(text: str) -> str:
+def stage_table(registry, stages=("matte_labels", "label_remap", "crf", "edge_scan", "bottom_boundary",
+                                    "validity")) -> str:
+    """The markdown table of what the label/layout stages read (grouped by writing stage) and write."""
+    lines = ["| stage | reads | writes |", "|---|---|---|"]
+    for name in stages:
+        stage = registry.get(name)
+        by_owner: dict[str, list[str]] = {}
+        for a in stage.inputs:
+            by_owner.setdefault(registry.array_owner[a], []).append(a)
+        reads = "; ".join(f"{owner}: {', '.join(arrays)}" for owner, arrays in by_owner.items())
+        writes = ", ".join(f"{a.name} {a.dtype} {_shape(a.tail)}" for a in stage.outputs)
+        lines.append(f"| {name} | {reads} | {writes} |")
+    return "\n".join(lines)
+
+
+def table_in(text: str, begin: str = BEGIN, end: str = END) -> str:
     """The generated table as it stands in a document (between the markers)."""
-    if BEGIN not in text or END not in text:
-        raise ValueError("no generated array table (markers missing)")
-    return text.split(BEGIN, 1)[1].split(END, 1)[0].strip()
+    if begin not in text or end not in text:
+        raise ValueError("no generated table (markers missing)")
+    return text.split(begin, 1)[1].split(end, 1)[0].strip()
 
 
-def rewrite(path: str | Path, registry) -> bool:
+def rewrite(path: str | Path, table: str, begin: str = BEGIN, end: str = END) -> bool:
     """Replace the table between the markers in `path`; True if the file changed."""
     p = Path(path)
     text = p.read_text(encoding="utf-8")
-    head, rest = text.split(BEGIN, 1)
-    _, tail = rest.split(END, 1)
-    new = f"{head}{BEGIN}\n{array_table(registry)}\n{END}{tail}"
+    head, rest = text.split(begin, 1)
+    _, tail = rest.split(end, 1)
+    new = f"{head}{begin}\n{table}\n{end}{tail}"
     if new != text:
         p.write_text(new, encoding="utf-8")
     return new != text
@@ -53,11 +74,13 @@ def rewrite(path: str | Path, registry) -> bool:
 def main(argv: list[str] | None = None) -> int:
     from .registry import default_registry
 
-    args = sys.argv[1:] if argv is None else argv
-    for path in args or ["docs/conventions.md"]:
-        print(f"{path}: {'rewritten' if rewrite(path, default_registry()) else 'up to date'}")
+    root = Path(argv[0]) if argv else Path(".")
+    registry = default_registry()
+    for rel, begin, end, func in TABLES:
+        changed = rewrite(root / rel, globals()[func](registry), begin, end)
+        print(f"{rel}: {'rewritten' if changed else 'up to date'}")
     return 0
 
 
 if __name__ == "__main__":  # pragma: no cover
-    sys.exit(main())
+    sys.exit(main(sys.argv[1:]))
