@@ -19,6 +19,7 @@ from .registry import Registry
 from .store import Store
 from .tasks import TaskSpec
 
+
 def building_attrs(info: BuildingInfo, dims: dict, views_per_shard: int) -> dict:
     baseline = float(dims.get("baseline", conventions.DEFAULT_BASELINE_M))
     return {
