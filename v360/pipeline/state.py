@@ -250,7 +250,9 @@ def evaluate(registry, all_params: dict, buildings: list, store) -> tuple[dict[s
         cur = _Current(e.stage, e.version, e.significant, e.identity, e.key,
                        [(parse_task_id(u_id)[0], u_id, u_key) for u_id, u_key in e.upstream])
         ups = {u_id: states[u_id] for u_id, _ in e.upstream}
-        states[tid] = judge(cur, store.read_marker(*_loc(e)), store.read_failure(*_loc(e)), ups)
+        marker = store.read_marker(*_loc(e))
+        failure = store.read_failure(*_loc(e)) if marker is None else None  # one read per done task
+        states[tid] = judge(cur, marker, failure, ups)
     return expected, states
 
 
@@ -278,7 +280,8 @@ def building_states(store, registry, all_params: dict, source: str, building_id:
             ups = {task_id(u, source, building_id, k): out[u][k] for u in stage.upstream if u in out}
             cur = _Current(stage.name, stage.version, sig, None, None,
                            [(u, task_id(u, source, building_id, k), None) for u in stage.upstream])
-            row.append(judge(cur, store.read_marker(stage.name, source, building_id, k),
-                             store.read_failure(stage.name, source, building_id, k), ups))
+            marker = store.read_marker(stage.name, source, building_id, k)
+            failure = store.read_failure(stage.name, source, building_id, k) if marker is None else None
+            row.append(judge(cur, marker, failure, ups))
         out[stage.name] = row
     return out
