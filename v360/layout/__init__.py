@@ -1,0 +1,1 @@
+"""Layout geometry derived from the stored boundaries (pure numpy, no stage)."""
