@@ -1,0 +1,72 @@
+"""Test-only v360 stores for the export tests, written analytically (no Blender).
+
+Each view of a building is rendered by tests/analytic.py (exact ray casting) and run through the
+product's layout stages (run_layout_stages), so boundaries, labels and validity are what the
+pipeline computes; colour is a deterministic pattern of the labels and geometry. The arrays are
+written with the product stages' array specs through Store, with completion markers, so
+v360.reader reads them as a built store.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+import analytic as A
+from v360 import conventions
+from v360.pipeline.registry import default_registry
+from v360.pipeline.store import Store
+
+# (source, building_id, scene name, scan positions, scan names)
+MP_UUIDS = ("0f3a9c1e5b7d4e2a8c6b1d3f5a7e9c0b", "a1b2c3d4e5f60718293a4b5c6d7e8f90")
+BUILDINGS = (
+    ("synthetic", "box_room", "box", ((1.9, 2.35, 1.55), (3.1, 1.5, 1.4)), ("scan00", "scan01")),
+    ("matterport3d", "TbHJrupSAjP", "l", ((1.8, 2.2, 1.45),), MP_UUIDS[:1]),  # "up" in the id
+    ("stanford2d3d", "area_5a", "box", ((2.6, 1.9, 1.5),), ("camera_x_office_1",)),
+    ("synthetic", "upcenter_emission", "l", ((1.8, 2.0, 1.5),), ("scan00",)),  # Pano3D replace hazards
+)
+
+
+def scene(kind: str):
+    if kind == "box":
+        return A.box_room()[0]
+    return A.Scene(rooms=A.l_room()[0].rooms)  # the L of two boxes, walls only
+
+
+def _color(view: dict) -> np.ndarray:
+    """uint8 (H, W, 3): a pattern of label, depth and normal (every channel varies)."""
+    lab = view["label"].astype(np.int64)
+    d = view["depth"]
+    n = view["normal"]
+    r = (lab * 53 + 40) % 256
+    g = np.floor(d * 97.0) % 256
+    b = np.round((n[..., 0] + 2 * n[..., 1] + 3 * n[..., 2]) * 30 + 128) % 256
+    return np.stack([r, g, b], -1).astype(np.uint8)
+
+
+def make_store(path, height: int = 256, buildings=BUILDINGS) -> Store:
+    store = Store(str(path))
+    stages = [s for s in default_registry().stages if s.scope == "shard"]
+    for source, bid, kind, scans, names in buildings:
+        xyz = np.asarray(scans, np.float64)
+        n = len(xyz)
+        label_space = "s2d3d_class" if source == "stanford2d3d" else "mp3d_category"
+        store.ensure_building(source, bid, {
+            "source": source, "building_id": bid, "scan_names": list(names), "scan_xyz": xyz.tolist(),
+            "n_views": n, "cameras": list(conventions.CAMERAS), "baseline_m": 0.26,
+            "rig_offsets": conventions.rig_offsets(0.26).tolist(), "height": height, "width": 2 * height,
+            "views_per_shard": n, "label_space": label_space})
+        per_view = []
+        for p in xyz:
+            arr = A.render_rig(scene(kind), p, height=height, ss=2, ranks=4)
+            A.run_layout_stages(arr, label_space="mp3d_category")
+            arr["color"] = np.stack([_color({k: arr[k][0, c] for k in ("label", "depth", "normal")})
+                                     for c in range(4)])[None]
+            per_view.append(arr)
+        dims = {"H": height, "W": 2 * height, "K": 4}
+        for st in stages:
+            for spec in st.outputs:
+                store.ensure_array(source, bid, spec, n, dims, n)
+                store.write_region(source, bid, spec.name, range(n),
+                                   np.concatenate([pv[spec.name] for pv in per_view]))
+            store.write_marker(st.name, source, bid, 0, {"stage": st.name, "version": st.version,
+                                                          "identity": {"shard": 0, "views": [0, n]}})
+    return store

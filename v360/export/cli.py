@@ -1,0 +1,149 @@
+"""`v360-export` command line: select samples through v360.reader, write them in one format.
+
+Exit status: 0 when every selected unit was exported (units the format excludes by rule, e.g.
+HorizonNet's non-Manhattan views, are listed but are not failures); 1 when some unit failed;
+2 when nothing could be exported (bad arguments, unreadable store, refused folder, wrong height,
+empty selection).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from collections import Counter
+
+from v360.export import files as F
+from v360.export.formats import FORMATS, INDEX, Format
+from v360.layout.corners import CornerError
+
+HEIGHT_HINT = "rebuild the store with --set render.height={h} (width {w})"
+
+
+def _parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="v360-export", description="Export a built v360 store to the file layout of "
+                                "3D60, Pano3D or HorizonNet (see docs/conventions.md, 'Export').")
+    p.add_argument("--store", required=True, help="the v360 store (path or URL), as built by v360-build")
+    p.add_argument("--format", required=True, choices=sorted(FORMATS), help="target layout")
+    p.add_argument("--out", required=True, help="export folder: created, or an empty or earlier v360-export folder")
+    p.add_argument("--split", help="only buildings of this split (train, val, test, demo, unknown)")
+    p.add_argument("--buildings", nargs="+", metavar="SOURCE/ID", help="only these buildings")
+    p.add_argument("--layout-valid", action="store_true", help="only panoramas with layout_usable "
+                   "(always on for horizonnet)")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = _parser().parse_args(argv)
+    try:
+        summary = export(args.store, args.format, args.out, split=args.split, buildings=args.buildings,
+                         layout_valid=args.layout_valid, progress=not args.no_progress)
+    except F.ExportError as e:
+        print(f"v360-export: error: {e}", file=sys.stderr)
+        return 2
+    for unit, reason in summary["excluded"]:
+        print(f"v360-export: excluded {unit}: {reason}", file=sys.stderr)
+    for unit, reason in summary["failed"]:
+        print(f"v360-export: FAILED {unit}: {reason}", file=sys.stderr)
+    c = summary["counts"]
+    print(f"v360-export: {summary['exported']} of {summary['selected']} {summary['unit']}s exported as {args.format} "
+          f"to {args.out} ({c['written']} files written, {c['skipped']} unchanged); "
+          f"{len(summary['excluded'])} excluded, {len(summary['failed'])} failed")
+    return 1 if summary["failed"] else 0
+
+
+def _units(ds, fmt: Format, split, buildings, layout_valid) -> tuple[list, list]:
+    """Selected units and (unit, reason) of views left out because a camera is missing."""
+    from v360.reader import ReaderError
+
+    try:
+        idx = ds.index(split=split, buildings=buildings, layout_valid=layout_valid or fmt.layout_only,
+                       cameras=fmt.cameras, arrays=list(fmt.arrays))
+    except ReaderError as e:
+        raise F.ExportError(str(e)) from None
+    if not fmt.per_view:
+        return [(b, v, ds.building(b).cameras[c]) for b, v, c in idx], []
+    got: dict = {}
+    for b, v, c in idx:
+        got.setdefault((b, v), set()).add(ds.building(b).cameras[c])
+    units, left = [], []
+    for key, cams in got.items():
+        missing = [c for c in fmt.cameras if c not in cams]
+        if missing:
+            left.append((f"{key[0]} view {key[1]}", f"camera(s) {', '.join(missing)} not selected "
+                                                       "(not layout_usable or not built)"))
+        else:
+            units.append(key)
+    return units, left
+
+
+def export(store, fmt_name: str, out, *, split=None, buildings=None, layout_valid=False, progress=True) -> dict:
+    """Export the selected samples of `store` as `fmt_name` into `out`. Returns a summary dict:
+    selected, exported, unit, counts {written, skipped}, excluded [(unit, reason)], failed [(unit, reason)]."""
+    from v360.reader import ReaderError, open_dataset
+
+    fmt = FORMATS[fmt_name]
+    for word in fmt.forbidden_in_out:
+        from pathlib import Path
+
+        full = str(Path(out).resolve())
+        if word in full:
+            raise F.ExportError(f"{full}: the {fmt.name} loader replaces {word!r} in whole paths, and this "
+                                f"folder's path contains it; choose another --out")
+    try:
+        ds = open_dataset(store)
+    except ReaderError as e:
+        raise F.ExportError(str(e)) from None
+    units, excluded = _units(ds, fmt, split, buildings, layout_valid)
+    for name in sorted({u[0] for u in units}):
+        meta = ds.building(name)
+        if meta.height != fmt.height or meta.width != 2 * fmt.height:
+            raise F.ExportError(f"store {ds.location}: building {name} was built at {meta.width}x{meta.height}; "
+                                f"{fmt.name} needs {2 * fmt.height}x{fmt.height}: "
+                                + HEIGHT_HINT.format(h=fmt.height, w=2 * fmt.height))
+    if not units:
+        raise F.ExportError(f"store {ds.location}: nothing to export as {fmt.name} with these filters"
+                            + (f" ({len(excluded)} views incomplete)" if excluded else ""))
+    folder = F.OwnedFolder(out, fmt.name, ds.location)
+    records, failed = [], []
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=len(units), desc=f"v360-export {fmt.name}", unit="view" if fmt.per_view else "pano",
+                   file=sys.stderr, disable=None)
+    try:
+        for unit in units:
+            label = " ".join(str(p) for p in unit)
+            try:
+                cams = fmt.cameras if fmt.per_view else (unit[2],)
+                samples = {c: ds.sample(unit[0], unit[1], c, arrays=list(fmt.arrays)) for c in cams}
+                written, rec = fmt.unit_files(ds, unit, samples)
+                for rel, data in written:
+                    folder.write(rel, data)
+                meta = ds.building(unit[0])
+                rec.update({"source": meta.source, "building_id": meta.building_id, "view": int(unit[1]),
+                            "scan_name": samples[cams[0]]["scan_name"], "cameras": list(cams)})
+                records.append(rec)
+            except CornerError as e:
+                excluded.append((label, f"no Manhattan wall corners: {e}"))
+            except (F.ExportError, ReaderError, OSError, ValueError) as e:
+                failed.append((label, f"{type(e).__name__}: {e}"))
+            if bar is not None:
+                bar.update(1)
+        if records:
+            for rel, data in fmt.finish_files(records):
+                folder.write(rel, data)
+            index = "".join(json.dumps(r, sort_keys=True) + "\n" for r in records)
+            folder.write(INDEX, F.text(index))
+    finally:
+        if bar is not None:
+            bar.close()
+        folder.close()
+    return {"selected": len(units), "exported": len(records), "unit": "view" if fmt.per_view else "panorama",
+            "counts": dict(folder.counts), "excluded": excluded, "failed": failed,
+            "reasons": Counter(r for _, r in excluded)}
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

@@ -1,0 +1,215 @@
+"""The three export layouts: which v360 arrays go into which file, under which name.
+
+Each format turns one *unit* (3D60 and Pano3D: one view with all its cameras; HorizonNet: one
+panorama) into files `(relative path, bytes)` and, at the end, writes its split files. Names are
+built only from characters the loaders cannot misread (see each class). The mapping of arrays is
+documented in docs/conventions.md ("Export").
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+import re
+
+import numpy as np
+
+from v360.export import files as F
+from v360.layout.corners import wall_corners
+
+NORMALS_SIDECAR = "v360-normals.json"
+INDEX = "v360-index.jsonl"
+_SAFE = re.compile(r"[A-Za-z0-9_-]+")
+_HEX32 = re.compile(r"[0-9a-f]{32}")
+
+
+def hex_id(*parts: str) -> str:
+    """A 32-hex-digit id of `parts` (stable across runs)."""
+    return hashlib.md5("/".join(parts).encode("utf-8")).hexdigest()
+
+
+def scan_uuid(source: str, building_id: str, scan_name: str) -> str:
+    """The panorama uuid used in names: the scan name when it is one already (Matterport3D), else a
+    hex id of (source, building, scan name). Hex digits contain none of the loaders' slot words."""
+    return scan_name if _HEX32.fullmatch(scan_name) else hex_id(source, building_id, scan_name)
+
+
+def safe_name(name: str, forbidden: tuple[str, ...] = ()) -> str:
+    """`name` when it is plain ([A-Za-z0-9_-]) and contains no forbidden word (any case), else a
+    16-hex-digit id of it (the index file maps it back)."""
+    if _SAFE.fullmatch(name) and not any(w in name.lower() for w in forbidden):
+        return name
+    return hex_id(name)[:16]
+
+
+def normals_sidecar(fmt: str) -> bytes:
+    info = {
+        "format": fmt,
+        "written_by": "v360-export",
+        "frame": "the building's world frame (metres, z up); cameras are not rotated: the centre column "
+                 "of a panorama looks along +y, column 3W/4 along +x, the top row along +z",
+        "channels": "as OpenCV reads the EXR: channel 0 = x, 1 = y, 2 = z (stored as EXR channels B, G, R)",
+        "orientation": "unit normals facing the camera (n . ray < 0)",
+        "invalid": [0.0, 0.0, 0.0],
+    }
+    return F.text(json.dumps(info, indent=1) + "\n")
+
+
+def depth_with_inf(sample: dict) -> np.ndarray:
+    """float32 (H, W): radial depth in metres, +inf where the depth is not valid (depth_valid false)."""
+    d = np.asarray(sample["depth"], np.float32)
+    valid = np.asarray(sample["depth_valid"], bool) if "depth_valid" in sample else d > 0
+    return np.where(valid & (d > 0), d, np.float32(np.inf)).astype(np.float32)
+
+
+def boundary_pixel_rows(theta: np.ndarray, valid: np.ndarray, height: int) -> np.ndarray:
+    """float32 (W,): boundary theta -> continuous row y = theta * H / pi (0 = top edge), 0 where invalid."""
+    theta = np.asarray(theta, np.float64)
+    ok = np.asarray(valid, bool) & np.isfinite(theta)
+    return np.where(ok, theta * height / np.pi, 0.0).astype(np.float32)
+
+
+class Format:
+    name = ""
+    cameras: tuple[str, ...] = ()
+    height = 256
+    arrays: tuple[str, ...] = ()
+    per_view = True          # a unit is a view with all `cameras` (else one panorama)
+    layout_only = False      # export only layout_usable panoramas
+    forbidden_in_out: tuple[str, ...] = ()  # words the loader replaces in whole paths
+
+    def unit_files(self, ds, unit, samples: dict) -> tuple[list[tuple[str, bytes]], dict]:
+        raise NotImplementedError
+
+    def finish_files(self, records: list[dict]) -> list[tuple[str, bytes]]:
+        raise NotImplementedError
+
+
+class ThreeD60(Format):
+    """3D60: `<Matterport3D|Stanford2D3D>/<view>_<uuid>_{color,depth,normal}_0_{Left_Down,Right,Up}_0.0.{png,exr}`,
+    split files `3d60_<split>.txt` with 9 paths per row, relative to the export folder. The loader
+    finds a row's slots by substring of the lower-cased path; only the class folder, digits, hex and
+    the slot words appear in a path, so each path matches exactly its own slot."""
+
+    name = "3d60"
+    cameras = ("center", "right", "up")
+    placement = {"center": "Left_Down", "right": "Right", "up": "Up"}
+    arrays = ("color", "depth", "depth_valid", "normal")
+
+    @staticmethod
+    def class_folder(meta) -> str:
+        s2d3d = meta.source == "stanford2d3d" or meta.label_space == "s2d3d_class"
+        return "Stanford2D3D" if s2d3d else "Matterport3D"
+
+    def unit_files(self, ds, unit, samples):
+        name, view = unit
+        meta = ds.building(name)
+        s0 = samples[self.cameras[0]]
+        uid = scan_uuid(meta.source, meta.building_id, s0["scan_name"])
+        folder = self.class_folder(meta)
+        out, paths = [], {"color": [], "depth": [], "normal": []}
+        for cam in self.cameras:
+            s = samples[cam]
+            stem = f"{folder}/{view}_{uid}_{{}}_0_{self.placement[cam]}_0.0"
+            items = (("color", "png", F.png_rgb(s["color"])), ("depth", "exr", F.exr(depth_with_inf(s))),
+                     ("normal", "exr", F.exr(s["normal"])))
+            for kind, ext, data in items:
+                rel = stem.format(kind) + "." + ext
+                out.append((rel, data))
+                paths[kind].append(rel)
+        row = paths["color"] + paths["depth"] + paths["normal"]
+        return out, {"row": " ".join(row), "split": meta.split, "files": row}
+
+    def finish_files(self, records):
+        out = [(NORMALS_SIDECAR, normals_sidecar(self.name))]
+        for split in sorted({r["split"] for r in records}):
+            rows = sorted(r["row"] for r in records if r["split"] == split)
+            out.append((f"3d60_{split}.txt", F.text("\n".join(rows) + "\n")))
+        return out
+
+
+class Pano3D(Format):
+    """Pano3D: `<split>/<building>/<view>_spherical_1_<type>_<pos>_0.<ext>`, split files
+    `pano3d_<split>.yaml` (building -> its `..._emission_center_0.png` names). The loader applies
+    str.replace('center' / 'emission' / '.png') to whole paths: building folders containing those
+    words (or other characters than [A-Za-z0-9_-]) get a hex name, and an export folder whose path
+    contains them is refused."""
+
+    name = "pano3d"
+    cameras = ("center", "down", "up", "right")
+    arrays = ("color", "depth", "depth_valid", "normal", "nyu40", "layout", "boundary_top", "boundary_bottom",
+              "boundary_top_valid", "boundary_bottom_valid")
+    forbidden_in_out = ("center", "emission", ".png")
+
+    def unit_files(self, ds, unit, samples):
+        name, view = unit
+        meta = ds.building(name)
+        bdir = safe_name(meta.building_id, ("center", "emission", "png"))
+        part = meta.split
+        out = []
+        for cam in self.cameras:
+            s = samples[cam]
+            stem = f"{part}/{bdir}/{view}_spherical_1_{{}}_{cam}_0"
+            h = int(s["height"])
+            layout_rows = np.stack([boundary_pixel_rows(s["boundary_top"], s["boundary_top_valid"], h),
+                                    boundary_pixel_rows(s["boundary_bottom"], s["boundary_bottom_valid"], h)])
+            out += [(stem.format("emission") + ".png", F.png_rgb(s["color"])),
+                    (stem.format("depth") + ".exr", F.exr(depth_with_inf(s))),
+                    (stem.format("normal_map") + ".exr", F.exr(s["normal"])),
+                    (stem.format("semantic_map") + ".exr", F.class_exr(s["nyu40"])),
+                    (stem.format("layout") + ".exr", F.class_exr(s["layout"])),
+                    (stem.format("layout") + ".npz", F.npz(arr_0=layout_rows))]
+        center = f"{view}_spherical_1_emission_center_0.png"
+        return out, {"split": part, "building_dir": bdir, "name": center, "files": [r for r, _ in out]}
+
+    def finish_files(self, records):
+        out = [(NORMALS_SIDECAR, normals_sidecar(self.name))]
+        for split in sorted({r["split"] for r in records}):
+            by_b: dict[str, list[str]] = {}
+            for r in records:
+                if r["split"] == split:
+                    by_b.setdefault(r["building_dir"], []).append(r["name"])
+            lines = []
+            for b in sorted(by_b):
+                lines.append(f"{json.dumps(b)}:")
+                lines += [f"  - {json.dumps(n)}" for n in sorted(by_b[b], key=lambda n: int(n.split('_', 1)[0]))]
+            out.append((f"pano3d_{split}.yaml", F.text("\n".join(lines) + "\n")))
+        return out
+
+
+class HorizonNet(Format):
+    """HorizonNet: `<train|valid|test|demo|...>/img/<stem>.png` (1024 x 512) and
+    `.../label_cor/<stem>.txt`: per wall corner a ceiling then a floor line `x y` (pixel coordinates,
+    pixel centres at integers), corners ordered by x. Only layout_usable panoramas whose walls give
+    Manhattan corners (v360.layout.corners) are exported."""
+
+    name = "horizonnet"
+    cameras = ("center", "down", "up", "right")
+    height = 512
+    arrays = ("color", "normal", "boundary_top", "boundary_bottom", "boundary_top_valid", "boundary_bottom_valid")
+    per_view = False
+    layout_only = True
+    split_folder = {"train": "train", "val": "valid", "test": "test"}
+
+    def unit_files(self, ds, unit, samples):
+        name, view, cam = unit
+        meta = ds.building(name)
+        s = samples[cam]
+        h, w = int(s["height"]), int(s["width"])
+        corners = wall_corners(s["boundary_top"], s["boundary_bottom"], s["normal"],
+                               s["boundary_top_valid"], s["boundary_bottom_valid"])
+        stem = f"{meta.source}_{safe_name(meta.building_id)}_{view:04d}_{cam}"
+        part = self.split_folder.get(meta.split, meta.split)
+        lines = []
+        for x, tt, tb in zip(corners.x, corners.theta_top, corners.theta_bottom):
+            xs = f"{(x - 0.5) % w:.4f}"
+            lines.append(f"{xs} {tt * h / np.pi - 0.5:.4f}")
+            lines.append(f"{xs} {tb * h / np.pi - 0.5:.4f}")
+        out = [(f"{part}/img/{stem}.png", F.png_rgb(s["color"])),
+               (f"{part}/label_cor/{stem}.txt", F.text("\n".join(lines) + "\n"))]
+        return out, {"split": part, "files": [r for r, _ in out], "n_corners": len(corners)}
+
+    def finish_files(self, records):
+        return []
+
+
+FORMATS: dict[str, Format] = {f.name: f for f in (ThreeD60(), Pano3D(), HorizonNet())}
