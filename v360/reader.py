@@ -32,7 +32,7 @@ from v360 import conventions
 from v360.conventions import CAMERAS, depth_to_points, direction_to_pixel, theta_to_row
 
 __all__ = ["open_dataset", "V360Dataset", "split_of", "pixel_to_direction", "direction_to_pixel",
-           "depth_to_point_cloud", "sample_point_cloud", "boundary_rows", "theta_to_row", "TorchDataset",
+           "depth_to_point_cloud", "sample_point_cloud", "boundary_rows", "theta_to_row", "sample_corners", "TorchDataset",
            "CONTRACT_ARRAYS", "ARRAY_STAGE"]
 
 # The arrays of the output contract (conventions.md), returned by default.
@@ -134,6 +134,20 @@ def boundary_rows(theta: np.ndarray, height: int, valid: np.ndarray | None = Non
     if valid is not None:
         y = np.where(np.asarray(valid, bool), y, np.nan)
     return y
+
+
+def sample_corners(sample: dict):
+    """Wall corners of one sample (v360.layout.corners.wall_corners on its boundaries, validity and
+    normals): a WallCorners with x (continuous column), theta_top, theta_bottom, occlusion, all (N,).
+    Raises v360.layout.corners.CornerError for views whose walls are not Manhattan."""
+    from v360.layout.corners import wall_corners
+
+    need = ("normal", "boundary_top", "boundary_bottom", "boundary_top_valid", "boundary_bottom_valid")
+    missing = [k for k in need if k not in sample]
+    if missing:
+        raise ReaderError(f"sample_corners needs the arrays {', '.join(need)}; the sample lacks {', '.join(missing)}")
+    return wall_corners(sample["boundary_top"], sample["boundary_bottom"], sample["normal"],
+                        sample["boundary_top_valid"], sample["boundary_bottom_valid"])
 
 
 # ============================================================================ the dataset

@@ -1,0 +1,243 @@
+"""v360-export: each format read back exactly as its public loader reads it, compared with the store.
+
+The loaders' rules (from the issue; the loaders' code is not used): 3D60 keeps a split-file row
+when every path contains the class name and finds each slot by substring of the lower-cased path;
+Pano3D derives every file from the `..._emission_center_0.png` name by str.replace on the whole
+path; HorizonNet pairs ceiling/floor corner lines and turns corners into 1D boundaries.
+"""
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+os.environ.setdefault("OPENCV_IO_ENABLE_OPENEXR", "1")
+
+import cv2  # noqa: E402
+import numpy as np  # noqa: E402
+import pytest  # noqa: E402
+import yaml  # noqa: E402
+
+import export_store as ES  # noqa: E402
+from v360.export.cli import main  # noqa: E402
+from v360.export.files import JOURNAL, MARKER  # noqa: E402
+from v360.layout.corners import WallCorners, corners_to_boundaries  # noqa: E402
+from v360.reader import open_dataset, sample_corners  # noqa: E402
+
+H = 256
+
+
+@pytest.fixture(scope="module")
+def store256(tmp_path_factory):
+    path = tmp_path_factory.mktemp("store") / "s.zarr"
+    ES.make_store(path, H)
+    return path
+
+
+@pytest.fixture(scope="module")
+def store512(tmp_path_factory):
+    path = tmp_path_factory.mktemp("store512") / "s.zarr"
+    ES.make_store(path, 512, buildings=(ES.BUILDINGS[0], ES.BUILDINGS[3]))
+    return path
+
+
+def _index(out: Path) -> list[dict]:
+    return [json.loads(line) for line in (out / "v360-index.jsonl").read_text().splitlines()]
+
+
+def _expected_depth(s):
+    return np.where(s["depth_valid"], s["depth"], np.float32(np.inf)).astype(np.float32)
+
+
+# ---------------------------------------------------------------------------- 3D60
+def _threed60_rows(split_file: Path, class_name: str) -> list[dict]:
+    """The 3D60 loader's row parsing: space-separated, rows kept when every path contains the class
+    name, each (placement, type) slot = the first path whose lower-cased text contains both words."""
+    rows = [line.split(" ") for line in split_file.read_text().splitlines() if line]
+    out = []
+    for row in rows:
+        if not all(class_name in p for p in row):
+            continue
+        out.append({(pl, ty): next(p for p in row if pl in p.lower() and ty in p.lower())
+                    for pl in ("left_down", "right", "up") for ty in ("color", "depth", "normal")})
+    return out
+
+
+def test_3d60_read_back(store256, tmp_path):
+    out = tmp_path / "e3d60"
+    assert main(["--store", str(store256), "--format", "3d60", "--out", str(out), "--no-progress"]) == 0
+    ds = open_dataset(store256)
+    index = {r["row"]: r for r in _index(out)}
+    n_rows = 0
+    cams = {"left_down": "center", "right": "right", "up": "up"}
+    for split_file in sorted(out.glob("3d60_*.txt")):
+        for cls in ("Matterport3D", "Stanford2D3D"):
+            for slots in _threed60_rows(split_file, cls):
+                row = " ".join(slots[(pl, ty)] for ty in ("color", "depth", "normal")
+                               for pl in ("left_down", "right", "up"))
+                rec = index[row]  # each slot got exactly the path written for it, in the loader's order
+                assert "TbHJrupSAjP" not in row and rec["building_id"] not in row
+                name = f"{rec['source']}/{rec['building_id']}"
+                for pl, cam in cams.items():
+                    s = ds.sample(name, rec["view"], cam)
+                    p = str(out / slots[(pl, "color")])
+                    color = cv2.cvtColor(cv2.imread(p, cv2.IMREAD_ANYCOLOR), cv2.COLOR_BGR2RGB)
+                    assert color.shape == (H, 2 * H, 3) and np.array_equal(color, s["color"])
+                    depth = cv2.imread(str(out / slots[(pl, "depth")]), cv2.IMREAD_ANYDEPTH)
+                    assert depth.dtype == np.float32 and depth.shape == (H, 2 * H)
+                    assert np.array_equal(depth, _expected_depth(s))
+                    assert np.isinf(depth[~s["depth_valid"]]).all()
+                    for flags in (cv2.IMREAD_UNCHANGED, cv2.IMREAD_ANYCOLOR | cv2.IMREAD_ANYDEPTH):
+                        normal = cv2.imread(str(out / slots[(pl, "normal")]), flags)
+                        assert normal.dtype == np.float32 and np.array_equal(normal, s["normal"])
+                n_rows += 1
+    n_views = sum(len(b[3]) for b in ES.BUILDINGS)
+    assert n_rows == n_views
+    assert (out / "Stanford2D3D").is_dir() and (out / "Matterport3D").is_dir()
+    assert json.loads((out / "v360-normals.json").read_text())["invalid"] == [0.0, 0.0, 0.0]
+
+
+def test_3d60_building_id_with_slot_word_never_in_a_path(store256, tmp_path):
+    out = tmp_path / "e"
+    assert main(["--store", str(store256), "--format", "3d60", "--out", str(out), "--no-progress",
+                 "--buildings", "matterport3d/TbHJrupSAjP"]) == 0
+    rows = (out / "3d60_val.txt").read_text().split()
+    assert len(rows) == 9 and all("TbHJrupSAjP" not in p and ES.MP_UUIDS[0] in p for p in rows)
+    assert len(_threed60_rows(out / "3d60_val.txt", "Matterport3D")) == 1
+
+
+# ---------------------------------------------------------------------------- Pano3D
+def test_pano3d_read_back(store256, tmp_path):
+    out = tmp_path / "ep3d"
+    assert main(["--store", str(store256), "--format", "pano3d", "--out", str(out), "--no-progress"]) == 0
+    ds = open_dataset(store256)
+    recs = {(r["split"], r["building_dir"], r["name"]): r for r in _index(out)}
+    seen = 0
+    for split_file in sorted(out.glob("pano3d_*.yaml")):
+        split = split_file.stem[len("pano3d_"):]
+        for bdir, names in yaml.safe_load(split_file.read_text()).items():
+            assert "center" not in bdir and "emission" not in bdir
+            for name in names:
+                rec = recs[(split, bdir, name)]
+                filename = os.path.join(str(out), split, bdir, name)
+                for pos in ("center", "down", "up", "right"):
+                    f = filename.replace("center", pos)  # the loader's position substitution
+                    s = ds.sample(f"{rec['source']}/{rec['building_id']}", rec["view"], pos)
+                    color = cv2.cvtColor(cv2.imread(f, cv2.IMREAD_UNCHANGED), cv2.COLOR_BGR2RGB)
+                    assert np.array_equal(color, s["color"])
+                    depth = cv2.imread(f.replace("emission", "depth").replace(".png", ".exr"), cv2.IMREAD_ANYDEPTH)
+                    assert np.array_equal(depth, _expected_depth(s))
+                    normal = cv2.imread(f.replace("emission", "normal_map").replace(".png", ".exr"),
+                                        cv2.IMREAD_ANYDEPTH | cv2.IMREAD_ANYCOLOR)
+                    assert np.array_equal(normal, s["normal"])
+                    sem = cv2.imread(f.replace("emission", "semantic_map").replace(".png", ".exr"))[:, :, 0]
+                    assert sem.dtype == np.uint8 and np.array_equal(sem, s["nyu40"])
+                    structure = cv2.imread(f.replace("emission", "layout").replace(".png", ".exr"))
+                    assert all(np.array_equal(structure[..., k], s["layout"]) for k in range(3))
+                    with np.load(f.replace("emission", "layout").replace(".png", ".npz")) as z:
+                        lay = z["arr_0.npy"]
+                        assert np.array_equal(lay, z["arr_0"])
+                    assert lay.shape == (2, 2 * H)
+                    for row, key in ((0, "boundary_top"), (1, "boundary_bottom")):
+                        valid = s[f"{key}_valid"]
+                        assert valid.any()
+                        assert np.abs(lay[row][valid] - s[key][valid] * H / np.pi).max() < 1e-3
+                        assert (lay[row][~valid] == 0).all() and (lay[row][valid] > 0).all()
+                seen += 1
+    assert seen == sum(len(b[3]) for b in ES.BUILDINGS)
+    hazard = [r for r in _index(out) if r["building_id"] == "upcenter_emission"]
+    assert len(hazard) == 1 and hazard[0]["building_dir"] != "upcenter_emission"
+
+
+def test_pano3d_refuses_an_out_path_with_a_replace_word(store256, tmp_path, capsys):
+    out = tmp_path / "center_export"
+    assert main(["--store", str(store256), "--format", "pano3d", "--out", str(out), "--no-progress"]) == 2
+    assert "'center'" in capsys.readouterr().err and not out.exists()
+
+
+# ---------------------------------------------------------------------------- HorizonNet
+def test_horizonnet_read_back_and_corners(store512, tmp_path):
+    out = tmp_path / "ehn"
+    assert main(["--store", str(store512), "--format", "horizonnet", "--out", str(out), "--no-progress"]) == 0
+    ds = open_dataset(store512)
+    recs = _index(out)
+    assert len(recs) == len(ds.index(layout_valid=True)) > 0
+    for rec in recs:
+        img, txt = rec["files"]
+        s = ds.sample(f"{rec['source']}/{rec['building_id']}", rec["view"], rec["cameras"][0])
+        color = cv2.cvtColor(cv2.imread(str(out / img), cv2.IMREAD_UNCHANGED), cv2.COLOR_BGR2RGB)
+        assert color.shape == (512, 1024, 3) and np.array_equal(color, s["color"])
+        assert Path(txt).stem == Path(img).stem and Path(img).parts[-2] == "img" and Path(txt).parts[-2] == "label_cor"
+        with open(out / txt) as f:
+            cor = np.array([line.strip().split() for line in f if line.strip()], np.float32)
+        cor = np.roll(cor[:, :2], -2 * np.argmin(cor[::2, 0]), 0)  # the loader's reordering and checks
+        assert (cor[0::2, 0] != cor[1::2, 0]).sum() == 0
+        assert (cor[0::2, 1] > cor[1::2, 1]).sum() == 0
+        assert np.all(np.diff(cor[0::2, 0]) >= 0)
+        n_walls = 4 if rec["building_id"] == "box_room" else 6
+        assert len(cor) == 2 * n_walls
+        # the loader's 1D boundary in radians, ((y + 0.5) / H - 0.5) * pi, back in v360's theta
+        back = WallCorners(x=cor[0::2, 0].astype(np.float64) + 0.5,
+                           theta_top=(cor[0::2, 1].astype(np.float64) + 0.5) * np.pi / 512,
+                           theta_bottom=(cor[1::2, 1].astype(np.float64) + 0.5) * np.pi / 512,
+                           occlusion=np.zeros(len(cor) // 2, bool), axis_deg=0.0)
+        top, bottom = corners_to_boundaries(back, 1024)
+        tv, bv = s["boundary_top_valid"], s["boundary_bottom_valid"]
+        assert np.abs(top - s["boundary_top"])[tv].max() * 512 / np.pi < 1.0
+        assert np.abs(bottom - s["boundary_bottom"])[bv].max() * 512 / np.pi < 1.0
+        assert len(sample_corners(s)) == n_walls
+
+
+def test_horizonnet_refuses_another_height(store256, tmp_path, capsys):
+    out = tmp_path / "h"
+    assert main(["--store", str(store256), "--format", "horizonnet", "--out", str(out), "--no-progress"]) == 2
+    assert "--set render.height=512" in capsys.readouterr().err
+    assert not out.exists()
+
+
+# ---------------------------------------------------------------------------- the folder
+def test_refuses_a_foreign_non_empty_folder(store256, tmp_path, capsys):
+    out = tmp_path / "theirs"
+    out.mkdir()
+    (out / "notes.txt").write_text("mine")
+    assert main(["--store", str(store256), "--format", "3d60", "--out", str(out), "--no-progress"]) == 2
+    err = capsys.readouterr().err
+    assert str(out) in err and "not created by v360-export" in err
+    assert sorted(p.name for p in out.iterdir()) == ["notes.txt"]
+
+
+def test_resume_skips_identical_files_and_never_overwrites_foreign_ones(store256, tmp_path, capsys):
+    out = tmp_path / "r"
+    args = ["--store", str(store256), "--format", "3d60", "--out", str(out), "--no-progress",
+            "--buildings", "synthetic/box_room"]
+    assert main(args) == 0
+    assert (out / MARKER).is_file() and (out / JOURNAL).is_file()
+    capsys.readouterr()
+    assert main(args) == 0
+    assert "(0 files written" in capsys.readouterr().out
+    # a file of ours that changed is rewritten; a file someone else put where we write is not
+    rows = [line.split() for line in (out / "3d60_demo.txt").read_text().splitlines()]
+    assert len(rows) == 2
+    ours = out / rows[1][1]  # colour Right of one view
+    good = ours.read_bytes()
+    ours.write_bytes(b"changed")
+    row = rows[0]
+    foreign = out / row[3]  # depth Left_Down of the other view
+    journal = (out / JOURNAL).read_text().splitlines()
+    (out / JOURNAL).write_text("\n".join(l for l in journal if row[3] not in l) + "\n")
+    foreign.write_bytes(b"someone else's")
+    assert main(args) == 1
+    captured = capsys.readouterr()
+    assert str(foreign) in captured.err and "not written by v360-export" in captured.err
+    assert foreign.read_bytes() == b"someone else's" and ours.read_bytes() == good
+    # another format into the same folder is refused
+    assert main(["--store", str(store256), "--format", "pano3d", "--out", str(out), "--no-progress"]) == 2
+
+
+def test_cli_entry_point_shows_progress_and_summary(store256, tmp_path):
+    out = tmp_path / "cli"
+    r = subprocess.run([sys.executable, "-m", "v360.export.cli", "--store", str(store256), "--format", "3d60",
+                        "--out", str(out), "--split", "test"], capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr
+    assert "1 of 1 views exported as 3d60" in r.stdout
+    assert (out / "3d60_test.txt").is_file() and not (out / "3d60_demo.txt").exists()
