@@ -199,11 +199,14 @@ class HorizonNet(Format):
                                s["boundary_top_valid"], s["boundary_bottom_valid"])
         stem = f"{meta.source}_{safe_name(meta.building_id)}_{view:04d}_{cam}"
         part = self.split_folder.get(meta.split, meta.split)
+        # HorizonNet pixel coordinates have pixel centres at integers: x - 0.5, theta * H / pi - 0.5
+        hx = (corners.x - 0.5) % w
+        first = int(np.argmin(hx))  # the shift can wrap one corner (pair) past x = 0: rotate, keep the cycle
         lines = []
-        for x, tt, tb in zip(corners.x, corners.theta_top, corners.theta_bottom):
-            xs = f"{(x - 0.5) % w:.4f}"
-            lines.append(f"{xs} {tt * h / np.pi - 0.5:.4f}")
-            lines.append(f"{xs} {tb * h / np.pi - 0.5:.4f}")
+        for i in np.roll(np.arange(len(corners)), -first):
+            xs = f"{hx[i]:.4f}"
+            lines.append(f"{xs} {corners.theta_top[i] * h / np.pi - 0.5:.4f}")
+            lines.append(f"{xs} {corners.theta_bottom[i] * h / np.pi - 0.5:.4f}")
         out = [(f"{part}/img/{stem}.png", F.png_rgb(s["color"])),
                (f"{part}/label_cor/{stem}.txt", F.text("\n".join(lines) + "\n"))]
         return out, {"split": part, "files": [r for r, _ in out], "n_corners": len(corners)}
