@@ -90,3 +90,28 @@ def test_not_manhattan_is_refused():
     normal[..., 1] = np.where(np.abs(normal[..., 2]) < 0.5, np.sin(lon)[None], normal[..., 1])
     with pytest.raises(CornerError, match="not a Manhattan room"):
         wall_corners(arr["boundary_top"][0, 0], arr["boundary_bottom"][0, 0], normal)
+
+
+def test_l_room_seen_from_a_wing_gives_a_parallel_occlusion_pair():
+    """From the north wing the reflex corner (3, 3) hides part of the east wing: the near wall x = 3
+    ends there and the far wall x = 6 (same orientation) continues behind it: one occlusion pair."""
+    scene, _ = A.l_room()
+    walls_only = A.Scene(rooms=scene.rooms)
+    scan = np.array([1.2, 4.5, 1.5])
+    arr, cams = _views(walls_only, scan)
+    cam = cams[0]
+    t, b = arr["boundary_top"][0, 0], arr["boundary_bottom"][0, 0]
+    tv, bv = arr["boundary_top_valid"][0, 0], arr["boundary_bottom_valid"][0, 0]
+    wc = wall_corners(t, b, arr["normal"][0, 0], tv, bv)
+    assert len(wc) == 6 and wc.occlusion.sum() == 2
+    x, tt, tb = _analytic_corners([(6, 0), (0, 0), (0, 6.5), (3, 6.5)], cam, walls_only)
+    assert np.abs(wc.x[~wc.occlusion] - x).max() < 1.0
+    assert np.abs(wc.theta_top[~wc.occlusion] - tt).max() * H / np.pi < 1.0
+    assert np.abs(wc.theta_bottom[~wc.occlusion] - tb).max() * H / np.pi < 1.0
+    xo, tto, _ = _analytic_corners([(3, 3)], cam, walls_only)
+    pair = np.nonzero(wc.occlusion)[0]
+    assert wc.x[pair[0]] == wc.x[pair[1]] and abs(wc.x[pair[0]] - xo[0]) < 1.0
+    assert abs(wc.theta_top[pair[0]] - tto[0]) * H / np.pi < 1.0  # the near wall's end is the reflex corner
+    ct, cb = corners_to_boundaries(wc, W)
+    assert np.abs(ct - t)[tv].max() * H / np.pi < 1.0
+    assert np.abs(cb - b)[bv].max() * H / np.pi < 1.0
