@@ -241,3 +241,17 @@ def test_cli_entry_point_shows_progress_and_summary(store256, tmp_path):
     assert r.returncode == 0, r.stderr
     assert "1 of 1 views exported as 3d60" in r.stdout
     assert (out / "3d60_test.txt").is_file() and not (out / "3d60_demo.txt").exists()
+
+
+def test_unfinished_views_are_named_and_fail_the_exit_status(tmp_path, capsys):
+    store = ES.make_store(tmp_path / "half.zarr", H, buildings=(ES.BUILDINGS[0], ES.BUILDINGS[2]))
+    store.delete_marker("validity", "synthetic", "box_room", 0)  # the validity stage never finished
+    args = ["--store", str(tmp_path / "half.zarr"), "--format", "3d60", "--no-progress"]
+    assert main(args + ["--out", str(tmp_path / "o")]) == 1  # the finished building is exported, the run fails
+    captured = capsys.readouterr()
+    assert "synthetic/box_room view 0" in captured.err and "synthetic/box_room view 1" in captured.err
+    assert "1 of 1 views exported" in captured.out
+    assert len((tmp_path / "o" / "3d60_test.txt").read_text().splitlines()) == 1
+    assert main(args + ["--out", str(tmp_path / "o2"), "--buildings", "synthetic/box_room"]) == 2
+    err = capsys.readouterr().err
+    assert "nothing to export" in err and "2 views not finished" in err

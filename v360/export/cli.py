@@ -1,7 +1,9 @@
 """`v360-export` command line: select samples through v360.reader, write them in one format.
 
 Exit status: 0 when every selected unit was exported (units the format excludes by rule, e.g.
-HorizonNet's non-Manhattan views, are listed but are not failures); 1 when some unit failed;
+HorizonNet's non-Manhattan or not layout_usable views, are listed but are not failures); 1 when
+some unit failed or some view of the selected buildings is not finished in the store (the finished
+ones are still exported);
 2 when nothing could be exported (bad arguments, unreadable store, refused folder, wrong height,
 empty selection).
 """
@@ -10,7 +12,7 @@ from __future__ import annotations
 import argparse
 import json
 import sys
-from collections import Counter
+from pathlib import Path
 
 from v360.export import files as F
 from v360.export.formats import FORMATS, INDEX, Format
@@ -45,11 +47,16 @@ def main(argv: list[str] | None = None) -> int:
         print(f"v360-export: excluded {unit}: {reason}", file=sys.stderr)
     for unit, reason in summary["failed"]:
         print(f"v360-export: FAILED {unit}: {reason}", file=sys.stderr)
+    if summary["unfinished"]:
+        print(f"v360-export: NOT EXPORTED: {len(summary['unfinished'])} views are not finished in the store "
+              f"(run v360-build to finish them): {', '.join(summary['unfinished'][:10])}"
+              + (" ..." if len(summary["unfinished"]) > 10 else ""), file=sys.stderr)
     c = summary["counts"]
     print(f"v360-export: {summary['exported']} of {summary['selected']} {summary['unit']}s exported as {args.format} "
           f"to {args.out} ({c['written']} files written, {c['skipped']} unchanged); "
-          f"{len(summary['excluded'])} excluded, {len(summary['failed'])} failed")
-    return 1 if summary["failed"] else 0
+          f"{len(summary['excluded'])} excluded, {len(summary['failed'])} failed, "
+          f"{len(summary['unfinished'])} not finished in the store")
+    return 1 if summary["failed"] or summary["unfinished"] else 0
 
 
 def _units(ds, fmt: Format, split, buildings, layout_valid) -> tuple[list, list]:
@@ -77,16 +84,23 @@ def _units(ds, fmt: Format, split, buildings, layout_valid) -> tuple[list, list]
     return units, left
 
 
+def _unfinished(ds, fmt: Format, split, buildings) -> list[str]:
+    """Views of the selected buildings whose stages have not all finished (so they cannot be exported)."""
+    done = {(b, v) for b, v, _ in ds.index(split=split, buildings=buildings, cameras=fmt.cameras,
+                                           arrays=list(fmt.arrays))}
+    every = {(b, v) for b, v, _ in ds.index(split=split, buildings=buildings, cameras=fmt.cameras,
+                                            arrays=list(fmt.arrays), done_only=False)}
+    return [f"{b} view {v}" for b, v in sorted(every - done)]
+
+
 def export(store, fmt_name: str, out, *, split=None, buildings=None, layout_valid=False, progress=True) -> dict:
     """Export the selected samples of `store` as `fmt_name` into `out`. Returns a summary dict:
     selected, exported, unit, counts {written, skipped}, excluded [(unit, reason)], failed [(unit, reason)]."""
     from v360.reader import ReaderError, open_dataset
 
     fmt = FORMATS[fmt_name]
+    full = str(Path(out).resolve())
     for word in fmt.forbidden_in_out:
-        from pathlib import Path
-
-        full = str(Path(out).resolve())
         if word in full:
             raise F.ExportError(f"{full}: the {fmt.name} loader replaces {word!r} in whole paths, and this "
                                 f"folder's path contains it; choose another --out")
@@ -95,6 +109,7 @@ def export(store, fmt_name: str, out, *, split=None, buildings=None, layout_vali
     except ReaderError as e:
         raise F.ExportError(str(e)) from None
     units, excluded = _units(ds, fmt, split, buildings, layout_valid)
+    unfinished = _unfinished(ds, fmt, split, buildings)
     for name in sorted({u[0] for u in units}):
         meta = ds.building(name)
         if meta.height != fmt.height or meta.width != 2 * fmt.height:
@@ -103,7 +118,8 @@ def export(store, fmt_name: str, out, *, split=None, buildings=None, layout_vali
                                 + HEIGHT_HINT.format(h=fmt.height, w=2 * fmt.height))
     if not units:
         raise F.ExportError(f"store {ds.location}: nothing to export as {fmt.name} with these filters"
-                            + (f" ({len(excluded)} views incomplete)" if excluded else ""))
+                            + (f" ({len(excluded)} views incomplete)" if excluded else "")
+                            + (f" ({len(unfinished)} views not finished in the store)" if unfinished else ""))
     folder = F.OwnedFolder(out, fmt.name, ds.location)
     records, failed = [], []
     bar = None
@@ -141,8 +157,7 @@ def export(store, fmt_name: str, out, *, split=None, buildings=None, layout_vali
             bar.close()
         folder.close()
     return {"selected": len(units), "exported": len(records), "unit": "view" if fmt.per_view else "panorama",
-            "counts": dict(folder.counts), "excluded": excluded, "failed": failed,
-            "reasons": Counter(r for _, r in excluded)}
+            "counts": dict(folder.counts), "excluded": excluded, "failed": failed, "unfinished": unfinished}
 
 
 if __name__ == "__main__":  # pragma: no cover
