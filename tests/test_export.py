@@ -15,6 +15,7 @@ os.environ.setdefault("OPENCV_IO_ENABLE_OPENEXR", "1")
 
 import cv2  # noqa: E402
 import numpy as np  # noqa: E402
+import OpenEXR  # noqa: E402
 import pytest  # noqa: E402
 import yaml  # noqa: E402
 
@@ -84,6 +85,8 @@ def test_3d60_read_back(store256, tmp_path):
                     color = cv2.cvtColor(cv2.imread(p, cv2.IMREAD_ANYCOLOR), cv2.COLOR_BGR2RGB)
                     assert color.shape == (H, 2 * H, 3) and np.array_equal(color, s["color"])
                     depth = cv2.imread(str(out / slots[(pl, "depth")]), cv2.IMREAD_ANYDEPTH)
+                    channels = OpenEXR.File(str(out / slots[(pl, "depth")])).channels()
+                    assert list(channels) == ["Y"] and channels["Y"].pixels.dtype == np.float32
                     assert depth.dtype == np.float32 and depth.shape == (H, 2 * H)
                     assert np.array_equal(depth, _expected_depth(s))
                     assert np.isinf(depth[~s["depth_valid"]]).all()
