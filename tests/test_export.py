@@ -258,3 +258,19 @@ def test_unfinished_views_are_named_and_fail_the_exit_status(tmp_path, capsys):
     assert main(args + ["--out", str(tmp_path / "o2"), "--buildings", "synthetic/box_room"]) == 2
     err = capsys.readouterr().err
     assert "nothing to export" in err and "2 views not finished" in err
+
+
+def test_horizonnet_excludes_views_without_manhattan_corners(tmp_path, capsys):
+    store = ES.make_store(tmp_path / "s.zarr", 512, buildings=(ES.BUILDINGS[0],))
+    normal = store.read_region("synthetic", "box_room", "normal", range(0, 1)).copy()
+    lon = np.linspace(0, 6 * np.pi, 1024)
+    wall = np.abs(normal[0, 0, ..., 2]) < 0.5
+    normal[0, 0, ..., 0] = np.where(wall, np.cos(lon)[None], normal[0, 0, ..., 0])  # walls turning everywhere
+    normal[0, 0, ..., 1] = np.where(wall, np.sin(lon)[None], normal[0, 0, ..., 1])
+    store.write_region("synthetic", "box_room", "normal", range(0, 1), normal)
+    out = tmp_path / "h"
+    assert main(["--store", str(tmp_path / "s.zarr"), "--format", "horizonnet", "--out", str(out), "--no-progress"]) == 0
+    captured = capsys.readouterr()
+    assert "excluded synthetic/box_room 0 center: no Manhattan wall corners" in captured.err
+    assert "7 of 8 panoramas exported" in captured.out
+    assert len(list((out / "demo" / "label_cor").glob("*.txt"))) == 7
