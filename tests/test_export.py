@@ -274,3 +274,21 @@ def test_horizonnet_excludes_views_without_manhattan_corners(tmp_path, capsys):
     assert "excluded synthetic/box_room 0 center: no Manhattan wall corners" in captured.err
     assert "7 of 8 panoramas exported" in captured.out
     assert len(list((out / "demo" / "label_cor").glob("*.txt"))) == 7
+
+
+def test_names_and_collisions(tmp_path, capsys):
+    from v360.export.formats import safe_name, scan_uuid
+
+    evil = 'evil<script>alert(1)&"\''
+    assert safe_name(evil) == safe_name(evil) and len(safe_name(evil)) == 16 and safe_name(evil) != evil
+    assert safe_name("17DRP5sb8fy", ("center",)) == "17DRP5sb8fy"
+    assert safe_name("upcenter_emission", ("center", "emission")) != "upcenter_emission"
+    assert scan_uuid("matterport3d", "x", ES.MP_UUIDS[0]) == ES.MP_UUIDS[0]
+    assert scan_uuid("synthetic", "a", "scan00") != scan_uuid("synthetic", "b", "scan00")
+    # one panorama uuid used by two buildings: the second view is a failure, the first file is kept
+    same = (("matterport3d", "aaa", "box", ((1.9, 2.35, 1.55),), ES.MP_UUIDS[:1]),
+            ("matterport3d", "bbb", "box", ((3.1, 1.5, 1.4),), ES.MP_UUIDS[:1]))
+    ES.make_store(tmp_path / "s.zarr", H, buildings=same)
+    out = tmp_path / "o"
+    assert main(["--store", str(tmp_path / "s.zarr"), "--format", "3d60", "--out", str(out), "--no-progress"]) == 1
+    assert "also the name of matterport3d/aaa 0" in capsys.readouterr().err

@@ -122,6 +122,7 @@ def export(store, fmt_name: str, out, *, split=None, buildings=None, layout_vali
                             + (f" ({len(unfinished)} views not finished in the store)" if unfinished else ""))
     folder = F.OwnedFolder(out, fmt.name, ds.location)
     records, failed = [], []
+    seen: dict[str, str] = {}  # file -> the unit that wrote it in this run
     bar = None
     if progress:
         from tqdm import tqdm
@@ -135,7 +136,11 @@ def export(store, fmt_name: str, out, *, split=None, buildings=None, layout_vali
                 cams = fmt.cameras if fmt.per_view else (unit[2],)
                 samples = {c: ds.sample(unit[0], unit[1], c, arrays=list(fmt.arrays)) for c in cams}
                 written, rec = fmt.unit_files(ds, unit, samples)
+                clash = [rel for rel, _ in written if seen.get(rel, label) != label]
+                if clash:  # two units would share a file name (e.g. one panorama uuid in two buildings)
+                    raise F.ExportError(f"{folder.root / clash[0]}: also the name of {seen[clash[0]]}; not overwriting it")
                 for rel, data in written:
+                    seen[rel] = label
                     folder.write(rel, data)
                 meta = ds.building(unit[0])
                 rec.update({"source": meta.source, "building_id": meta.building_id, "view": int(unit[1]),
