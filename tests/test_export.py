@@ -237,7 +237,13 @@ def test_resume_skips_identical_files_and_never_overwrites_foreign_ones(store256
     assert main(["--store", str(store256), "--format", "pano3d", "--out", str(out), "--no-progress"]) == 2
 
 
-def test_cli_entry_point_shows_progress_and_summary(store256, tmp_path):
+def test_cli_entry_point_runs_and_summarises(store256, tmp_path):
+    import importlib
+    import tomllib
+
+    target = tomllib.loads((Path(__file__).parents[1] / "pyproject.toml").read_text())["project"]["scripts"]["v360-export"]
+    module, func = target.split(":")
+    assert getattr(importlib.import_module(module), func) is main
     out = tmp_path / "cli"
     r = subprocess.run([sys.executable, "-m", "v360.export.cli", "--store", str(store256), "--format", "3d60",
                         "--out", str(out), "--split", "test"], capture_output=True, text=True, timeout=300)
