@@ -298,3 +298,22 @@ def test_names_and_collisions(tmp_path, capsys):
     out = tmp_path / "o"
     assert main(["--store", str(tmp_path / "s.zarr"), "--format", "3d60", "--out", str(out), "--no-progress"]) == 1
     assert "also the name of matterport3d/aaa 0" in capsys.readouterr().err
+
+
+def test_3d60_absolute_paths(store256, tmp_path, capsys):
+    from v360.export.formats import ThreeD60
+
+    if any(w in str(tmp_path).lower() for w in ThreeD60.SLOT_WORDS):
+        pytest.skip(f"the temporary folder {tmp_path} itself holds a 3D60 slot word")
+    out = tmp_path / "abs"
+    assert main(["--store", str(store256), "--format", "3d60", "--out", str(out), "--no-progress",
+                 "--absolute-paths", "--split", "test"]) == 0
+    (slots,) = _threed60_rows(out / "3d60_test.txt", "Stanford2D3D")
+    assert not _threed60_rows(out / "3d60_test.txt", "Matterport3D")
+    color = cv2.imread(slots[("up", "color")], cv2.IMREAD_ANYCOLOR)
+    s = open_dataset(store256).sample("stanford2d3d/area_5a", 0, "up")
+    assert np.array_equal(cv2.cvtColor(color, cv2.COLOR_BGR2RGB), s["color"])
+    bad = tmp_path / "backup"  # "up" in the folder path would be misread as the Up slot
+    assert main(["--store", str(store256), "--format", "3d60", "--out", str(bad), "--no-progress",
+                 "--absolute-paths"]) == 2
+    assert "'up'" in capsys.readouterr().err and not bad.exists()

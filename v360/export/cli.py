@@ -31,6 +31,8 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--buildings", nargs="+", metavar="SOURCE/ID", help="only these buildings")
     p.add_argument("--layout-valid", action="store_true", help="only panoramas with layout_usable "
                    "(always on for horizonnet)")
+    p.add_argument("--absolute-paths", action="store_true", help="3d60: absolute paths in the split files "
+                   "(default: relative to the export folder)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     return p
 
@@ -39,7 +41,8 @@ def main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(argv)
     try:
         summary = export(args.store, args.format, args.out, split=args.split, buildings=args.buildings,
-                         layout_valid=args.layout_valid, progress=not args.no_progress)
+                         layout_valid=args.layout_valid, progress=not args.no_progress,
+                         absolute_paths=args.absolute_paths)
     except F.ExportError as e:
         print(f"v360-export: error: {e}", file=sys.stderr)
         return 2
@@ -93,13 +96,18 @@ def _unfinished(ds, fmt: Format, split, buildings) -> list[str]:
     return [f"{b} view {v}" for b, v in sorted(every - done)]
 
 
-def export(store, fmt_name: str, out, *, split=None, buildings=None, layout_valid=False, progress=True) -> dict:
+def export(store, fmt_name: str, out, *, split=None, buildings=None, layout_valid=False, progress=True,
+           absolute_paths=False) -> dict:
     """Export the selected samples of `store` as `fmt_name` into `out`. Returns a summary dict:
     selected, exported, unit, counts {written, skipped}, excluded [(unit, reason)], failed [(unit, reason)]."""
     from v360.reader import ReaderError, open_dataset
 
     fmt = FORMATS[fmt_name]
     full = str(Path(out).resolve())
+    if absolute_paths:
+        if fmt_name != "3d60":
+            raise F.ExportError("--absolute-paths applies to --format 3d60 only")
+        fmt = fmt.with_absolute_paths(full)
     for word in fmt.forbidden_in_out:
         if word in full:
             raise F.ExportError(f"{full}: the {fmt.name} loader replaces {word!r} in whole paths, and this "

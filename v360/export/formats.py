@@ -86,7 +86,8 @@ class Format:
 
 class ThreeD60(Format):
     """3D60: `<Matterport3D|Stanford2D3D>/<view>_<uuid>_{color,depth,normal}_0_{Left_Down,Right,Up}_0.0.{png,exr}`,
-    split files `3d60_<split>.txt` with 9 paths per row, relative to the export folder. The loader
+    split files `3d60_<split>.txt` with 9 paths per row, relative to the export folder (or absolute,
+    `with_absolute_paths`). The loader
     finds a row's slots by substring of the lower-cased path; only the class folder, digits, hex and
     the slot words appear in a path, so each path matches exactly its own slot."""
 
@@ -117,7 +118,26 @@ class ThreeD60(Format):
                 out.append((rel, data))
                 paths[kind].append(rel)
         row = paths["color"] + paths["depth"] + paths["normal"]
-        return out, {"row": " ".join(row), "split": meta.split, "files": row}
+        return out, {"row": " ".join(self.path_prefix + r for r in row), "split": meta.split, "files": row}
+
+    path_prefix = ""  # "" = split-file paths relative to the export folder; else the folder's absolute path + "/"
+    SLOT_WORDS = ("left_down", "right", "up", "color", "depth", "normal")
+    CLASS_NAMES = ("Matterport3D", "Stanford2D3D", "SunCG")
+
+    def with_absolute_paths(self, folder: str) -> "ThreeD60":
+        """A copy writing absolute paths under `folder`, refused (ExportError) when the loader would
+        misread them: a slot word in the lower-cased folder path, a class name, or a space."""
+        low = folder.lower()
+        bad = [w for w in self.SLOT_WORDS if w in low] + [c for c in self.CLASS_NAMES if c in folder]
+        if " " in folder:
+            bad.append("a space")
+        if bad:
+            raise F.ExportError(f"{folder}: the 3D60 loader finds files by substrings of their full path, and this "
+                                f"folder's path contains {', '.join(map(repr, bad))}; choose another --out or "
+                                f"leave out --absolute-paths (paths relative to the export folder)")
+        other = ThreeD60()
+        other.path_prefix = folder.rstrip("/") + "/"
+        return other
 
     def finish_files(self, records):
         out = [(NORMALS_SIDECAR, normals_sidecar(self.name))]
