@@ -228,9 +228,11 @@ class V360Dataset:
                 f"{sum(self.views.values())} views x {len(self.cameras)} cameras>")
 
     # ---- one sample
-    def sample(self, building, view: int, camera=0, arrays=None) -> dict:
+    def sample(self, building, view: int, camera=0, arrays=None, done_only: bool = True) -> dict:
         """Arrays and metadata of one panorama. camera: index or name. arrays: names to read
-        (default: the contract arrays present in the store; "all": every per-view array)."""
+        (default: the contract arrays present in the store; "all": every per-view array).
+        done_only: raise ReaderError if a stage writing one of those arrays has not finished this
+        view (its values would be fill values); done_only=False reads whatever is stored."""
         meta = self.building(building)
         view = int(view)
         if not 0 <= view < meta.n_views:
@@ -238,7 +240,15 @@ class V360Dataset:
         c = self._camera_index(meta, camera)
         arrs = self._handles(meta)
         out: dict = {}
-        for name in self._array_names(arrs, arrays):
+        names = self._array_names(arrs, arrays)
+        if done_only:
+            unfinished = [a for a in names if not self._done_views(meta, {a})[view]]
+            if unfinished:
+                stages = sorted({ARRAY_STAGE.get(a, "?") for a in unfinished})
+                raise ReaderError(f"{meta.name}: view {view} is not finished for {', '.join(unfinished)} (stage "
+                                  f"{', '.join(stages)} has no completion marker for it); its values would be "
+                                  "fill values. Finish the build, or pass done_only=False to read them anyway")
+        for name in names:
             out[name] = np.asarray(arrs[name][view, c])
         out.update(self._metadata(meta, arrs, view, c, out))
         return out
@@ -251,7 +261,7 @@ class V360Dataset:
         (only views whose stages have completion markers, so no unwritten fill values)."""
         for name, view, c in self.index(source=source, split=split, layout_valid=layout_valid, buildings=buildings,
                                         cameras=cameras, arrays=arrays, done_only=done_only):
-            yield self.sample(name, view, c, arrays=arrays)
+            yield self.sample(name, view, c, arrays=arrays, done_only=False)  # index() applied done_only
 
     __iter__ = samples
 
@@ -417,6 +427,6 @@ class TorchDataset(_TorchBase):  # type: ignore[misc, valid-type]
         import torch
 
         b, v, c = self.items[i]
-        s = self.dataset.sample(b, v, c, arrays=self.arrays)
+        s = self.dataset.sample(b, v, c, arrays=self.arrays, done_only=False)  # index() applied done_only
         return {k: torch.from_numpy(np.ascontiguousarray(x)) if isinstance(x, np.ndarray) else x
                 for k, x in s.items()}

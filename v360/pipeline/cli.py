@@ -8,6 +8,8 @@ from collections import Counter, defaultdict
 from pathlib import Path
 
 from .config import resolve_config
+from .lock import StoreLock, StoreLockedError
+from .ownership import OwnershipError, check_location
 from .plan import (BuildingEntry, BuildingListError, build_plan, inspect_buildings,
                    parse_data_roots, prepare_store, read_building_list)
 from .registry import DEFAULT_REGISTRY, load_registry
@@ -74,19 +76,30 @@ def stage_main(argv: list[str] | None = None) -> int:
     return _main(args, stage=args.name)
 
 
+class _Refused:
+    """A building refused before running (its list line is bad, or its upstream is not done)."""
+
+    def __init__(self, name: str, error: str):
+        self.name, self.error = name, error
+
+
 def _err(msg: str) -> None:
     print(f"v360: error: {msg}", file=sys.stderr, flush=True)
 
 
 def _main(args, stage: str | None) -> int:
+    args.held_lock = None  # the store's build lock, held from before prepare_store to the end of the run
     try:
         return _run(args, stage)
-    except (ConfigError, BuildingListError, StoreError) as e:
+    except (ConfigError, BuildingListError, StoreError, StoreLockedError) as e:
         _err(str(e))
         return EXIT_USAGE
     except KeyboardInterrupt:
         _err("interrupted; finished tasks are kept, run the same command again to resume")
         return 130
+    finally:
+        if args.held_lock is not None:
+            args.held_lock.release()
 
 
 def _report_dir(args) -> str:
@@ -112,7 +125,7 @@ def _run(args, stage: str | None) -> int:
 
     # Buildings: from the list, or (v360-stage without --buildings) from the store.
     if args.buildings:
-        entries = read_building_list(args.buildings)
+        entries = read_building_list(args.buildings, keep_going=args.keep_going)
     else:
         if not store_exists:
             raise StoreError(f"store {out}: does not exist; pass --buildings or run v360-build first")
@@ -123,7 +136,7 @@ def _run(args, stage: str | None) -> int:
         if args.limit < 1:
             raise ConfigError("--limit must be >= 1")
         entries = entries[: args.limit]
-    for src in sorted({e.source for e in entries}):
+    for src in sorted({e.source for e in entries if not e.error}):
         if src == "synthetic":
             continue
         root = data_roots.get(src)
@@ -133,9 +146,19 @@ def _run(args, stage: str | None) -> int:
             raise ConfigError(f"--data-root {src}={root}: {root} is not a directory")
 
     read_only = args.dry_run or args.status
+    if stage is not None and registry.get(stage).upstream and not store_exists:
+        read_only = True  # nothing upstream can be done in a store that does not exist: never create it
     if not read_only:
-        check_writable(str(out_path) if local_out else out)
-    store = Store(out, create=not read_only) if (store_exists or not read_only) else _NoStore()
+        location = str(out_path) if local_out else out
+        try:
+            check_location(location)  # before any write, the probe included
+        except OwnershipError as e:
+            raise StoreError(str(e)) from None
+        check_writable(location)
+        store = Store(out, create=True)  # claims the location
+        args.held_lock = StoreLock(location).acquire()  # refuses at once if another run holds it
+    else:
+        store = Store(out, create=False) if store_exists else _NoStore()
 
     views_per_shard = config.pipeline.views_per_shard
     infos = inspect_buildings(entries, data_roots, views_per_shard, sources=registry.sources)
@@ -171,7 +194,11 @@ def _run(args, stage: str | None) -> int:
                 _err(f"{t.id}: {t.reason}")
             _err(f"stage {stage!r} cannot run: its upstream is not done for {len(blocked)} task(s); "
                  f"run v360-build (or v360-stage for the upstream stages) first")
-            return EXIT_FAILED
+            lacking = {t.building for t in blocked}
+            if not args.keep_going or read_only or all(t.building in lacking for t in plan.to_run()):
+                return EXIT_FAILED
+            # --keep-going: only the buildings lacking their upstream are refused, the others run.
+            bad = bad + [_Refused(b, f"stage {stage!r}: upstream not done") for b in sorted(lacking)]
 
     to_run = plan.to_run()
     if not args.quiet:
@@ -208,8 +235,11 @@ def _summary(plan, result, bad, args, out) -> int:
         print(f"[v360] {len(skipped)} task(s) skipped because of failures", file=stream)
     if not args.quiet:
         print(f"[v360] store: {out}", file=stream)
-        if any(t.spec.source is None for t in plan.tasks.values()):
-            print(f"[v360] QA report: {os.path.join(_report_dir(args), 'index.html')}", file=stream)
+        index = os.path.join(_report_dir(args), "index.html")
+        report_tasks = [t for t in plan.tasks.values() if t.spec.source is None]
+        written = all(t.id in result.succeeded or t.action == "done" for t in report_tasks)
+        if report_tasks and written and os.path.exists(index):  # never name a report that was not written
+            print(f"[v360] QA report: {index}", file=stream)
     stream.flush()
     return EXIT_OK if (result.ok and not bad) else EXIT_FAILED
 

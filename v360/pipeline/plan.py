@@ -33,21 +33,35 @@ class BuildingEntry:
     source: str
     building_id: str
     line: int
+    error: str | None = None  # a bad list line kept (--keep-going) to be reported as a failed building
 
     @property
     def name(self) -> str:
+        if self.error is not None:
+            return f"{self.source}/{self.building_id} (line {self.line})"
         return f"{self.source}/{self.building_id}"
 
 
-def read_building_list(path: str | Path) -> list[BuildingEntry]:
-    """Parse a building list: one `<source>/<building_id>` per line; blank lines and # comments ignored."""
+def read_building_list(path: str | Path, keep_going: bool = False) -> list[BuildingEntry]:
+    """Parse a building list: one `<source>/<building_id>` per line; blank lines and # comments ignored.
+
+    Every building id is checked here (see building_id_problem). A bad line raises BuildingListError
+    naming the file and line; with keep_going it becomes an entry whose `error` says so instead, and
+    the run reports it as a failed building while the good ones build.
+    """
     p = Path(path)
     try:
-        text = p.read_text(encoding="utf-8")
+        data = p.read_bytes()
     except FileNotFoundError:
         raise BuildingListError(f"building list {p}: not found") from None
-    except (OSError, UnicodeDecodeError) as e:
-        raise BuildingListError(f"building list {p}: cannot be read ({e})") from None
+    except OSError as e:
+        raise BuildingListError(f"building list {p}: cannot be read ({e.strerror or e})") from None
+    try:
+        text = data.decode("utf-8")
+    except UnicodeDecodeError as e:
+        line = data[: e.start].count(b"\n") + 1
+        raise BuildingListError(f"building list {p}, line {line}: not UTF-8 text (byte 0x{data[e.start]:02x} "
+                                f"at offset {e.start}); save the list as UTF-8") from None
     entries: list[BuildingEntry] = []
     seen: dict[str, int] = {}
     for no, raw in enumerate(text.splitlines(), start=1):
@@ -55,18 +69,57 @@ def read_building_list(path: str | Path) -> list[BuildingEntry]:
         if not line:
             continue
         source, slash, bid = line.partition("/")
-        if not slash or not bid or any(c.isspace() for c in line) or bid.startswith("/") or ".." in bid.split("/"):
-            raise BuildingListError(f"building list {p}, line {no}: {line!r} is not <source>/<building_id>")
-        if source not in KNOWN_SOURCES:
-            raise BuildingListError(f"building list {p}, line {no}: unknown source {source!r} "
-                                    f"(known: {', '.join(KNOWN_SOURCES)})")
-        if line in seen:
-            raise BuildingListError(f"building list {p}, line {no}: {line} is a duplicate of line {seen[line]}")
+        problem = None
+        if not slash or not bid or any(c.isspace() for c in line):
+            problem = f"{line!r} is not <source>/<building_id>"
+        elif source not in KNOWN_SOURCES:
+            problem = f"unknown source {source!r} (known: {', '.join(KNOWN_SOURCES)})"
+        elif (why := building_id_problem(bid)) is not None:
+            problem = f"building id {bid!r} {why}"
+        elif line in seen:
+            problem = f"{line} is a duplicate of line {seen[line]}"
+        if problem is not None:
+            msg = f"building list {p}, line {no}: {problem}"
+            if not keep_going:
+                raise BuildingListError(msg)
+            entries.append(BuildingEntry(source, bid, no, error=msg))
+            continue
         seen[line] = no
         entries.append(BuildingEntry(source, bid, no))
-    if not entries:
+    if not any(e.error is None for e in entries):
+        if entries:  # every line is bad: nothing to build
+            raise BuildingListError("; ".join(e.error for e in entries[:5]) +
+                                    (f" (+{len(entries) - 5} more)" if len(entries) > 5 else ""))
         raise BuildingListError(f"building list {p}: lists no buildings")
     return entries
+
+
+# Names a building id segment may not take: zarr's own metadata files and v360's state folder.
+RESERVED_NAMES = frozenset({"zarr.json", ".zgroup", ".zarray", ".zattrs", ".zmetadata", "_v360"})
+_SAFE_FIRST = set("abcdefghijklmnopqrstuvwxyzABCDEFGHIJKLMNOPQRSTUVWXYZ0123456789_-")
+_SAFE = _SAFE_FIRST | {"."}
+
+
+def building_id_problem(building_id: str) -> str | None:
+    """Why `building_id` cannot name a zarr group path, or None. Segments (split at "/") must be
+    non-empty, not `.`/`..`, not reserved (RESERVED_NAMES, or starting with `__`, which zarr reserves),
+    and use only ASCII letters, digits, `_`, `-` and `.` (not first)."""
+    if building_id.endswith("/"):
+        return "ends with '/'"
+    for seg in building_id.split("/"):
+        if seg in (".", ".."):
+            return f"has a {seg!r} path segment"
+        if seg == "":
+            return "has an empty path segment ('//' or a leading '/')"
+        if seg in RESERVED_NAMES or seg.startswith("__"):
+            return f"uses the reserved name {seg!r}"
+        if seg[0] == ".":
+            return f"has a segment {seg!r} that starts with '.'"
+        bad = sorted({c for c in seg if c not in _SAFE})
+        if bad:
+            return (f"has characters that are not safe in zarr paths ({' '.join(repr(c) for c in bad)}); "
+                    "use ASCII letters, digits, '_', '-' and '.' (not first)")
+    return None
 
 
 @dataclass
@@ -110,6 +163,10 @@ def inspect_buildings(entries: list[BuildingEntry], data_roots: dict[str, str], 
     out = []
     for e in entries:
         info = BuildingInfo(entry=e, data_root=data_roots.get(e.source))
+        if e.error is not None:  # a bad list line (kept by --keep-going): fails as a building
+            info.error = e.error
+            out.append(info)
+            continue
         try:
             scans = scan_positions(e.source, e.building_id, info.data_root)
             info.scan_names = list(scans.names)

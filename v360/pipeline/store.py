@@ -21,6 +21,7 @@ from typing import Any
 import numpy as np
 import zarr
 
+from .ownership import OwnershipError, claim_location
 from .stage import ArraySpec
 
 SCHEMA_VERSION = 1
@@ -71,11 +72,15 @@ class _Files:
             path = self._p(rel)
             path.parent.mkdir(parents=True, exist_ok=True)
             tmp = path.with_name(f".{path.name}.{uuid.uuid4().hex}.tmp")
-            with open(tmp, "wb") as f:
-                f.write(data)
-                f.flush()
-                os.fsync(f.fileno())
-            os.replace(tmp, path)
+            try:
+                with open(tmp, "wb") as f:
+                    f.write(data)
+                    f.flush()
+                    os.fsync(f.fileno())
+                os.replace(tmp, path)
+            except OSError as e:  # e.g. disk full: leave no temp file behind, and say which file
+                tmp.unlink(missing_ok=True)
+                raise OSError(e.errno, f"{e.strerror or e} (writing {path})") from None
         else:
             self.fs.pipe_file(self._p(rel), data)
 
@@ -153,6 +158,11 @@ class Store:
         # file:// URLs are local paths (zarr's LocalStore creates folders; its fsspec route does not)
         self.location = location[len("file://"):] if location.startswith("file://") else location
         self.files = _Files(self.location)
+        if create:
+            try:
+                claim_location(self.location)  # refuses a foreign location before anything is written
+            except OwnershipError as e:
+                raise StoreError(str(e)) from None
         try:
             mode = "a" if create else "r+"
             self.root = zarr.open_group(self.location, mode=mode, zarr_format=3)
@@ -240,7 +250,11 @@ class Store:
         if tuple(data.shape) != expect:
             raise ValueError(f"{source}/{building_id}/{name}: wrote shape {tuple(data.shape)}, "
                              f"the shard region is {expect}")
-        a[views.start:views.stop] = np.ascontiguousarray(data, dtype=a.dtype)
+        try:
+            a[views.start:views.stop] = np.ascontiguousarray(data, dtype=a.dtype)
+        except OSError as e:  # e.g. disk full: name the array region that could not be written
+            raise OSError(e.errno, f"{e.strerror or e} (writing {self.location}/{source}/{building_id}/{name}, "
+                          f"views {views.start}-{views.stop - 1})") from None
 
     # ---- markers ----------------------------------------------------------------------------
     @staticmethod

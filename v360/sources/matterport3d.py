@@ -38,6 +38,7 @@ H_COUNTS = ("images", "panoramas", "vertices", "surfaces", "segments", "objects"
 # Record type -> the H count it should match.
 _LINE_COUNTS = {"I": "images", "V": "vertices", "S": "surfaces", "E": "segments", "O": "objects",
                 "C": "categories", "R": "regions", "L": "levels"}
+_KNOWN_RECORDS = frozenset(_LINE_COUNTS) | {"H", "P"}
 
 
 @dataclass
@@ -136,6 +137,9 @@ def parse_house(path: os.PathLike | str) -> HouseFile:
     for no, tok in nonempty[2:]:
         t = tok[0]
         seen[t] = seen.get(t, 0) + 1
+        if t not in _KNOWN_RECORDS and seen[t] == 1:  # once per type: a file may hold thousands
+            warnings.append(f"{path}: line {no + 1}: unknown record type {t[:20]!r} ignored "
+                            f"(known: {' '.join(sorted(_KNOWN_RECORDS))})")
         if t == "P":
             p_lines.append((no, tok))
         elif t == "C" and len(tok) >= 6:
@@ -158,6 +162,7 @@ def parse_house(path: os.PathLike | str) -> HouseFile:
     names: list[str] = []
     xyz = np.zeros((n_panos, 3))
     region: list[int] = []
+    first_line: dict[str, int] = {}
     for j, (no, tok) in enumerate(p_lines[n_portals:]):
         if len(tok) < 8:
             raise SourceError(f"{path}: line {no + 1}: panorama P line has {len(tok)} tokens, expected "
@@ -170,6 +175,10 @@ def parse_house(path: os.PathLike | str) -> HouseFile:
                               f"{' '.join(tok[5:8])!r}") from None
         if not np.isfinite(xyz[j]).all():
             raise SourceError(f"{path}: line {no + 1}: panorama {tok[1]} has a non-finite position")
+        if tok[1] in first_line:
+            raise SourceError(f"{path}: line {no + 1}: panorama name {tok[1]!r} is a duplicate of line "
+                              f"{first_line[tok[1]]}")
+        first_line[tok[1]] = no + 1
         names.append(tok[1])
     for t, key in _LINE_COUNTS.items():
         if seen.get(t, 0) != counts[key]:

@@ -838,13 +838,18 @@ def ensure_generated(name: str, root: os.PathLike | str | None = None) -> Path:
     root = Path(root) if root is not None else default_cache_dir()
     final = root / name
     stamp = final / "v360_synthetic.json"
-    if final.is_dir():
+    if final.exists() or final.is_symlink():
         try:
-            if json.loads(stamp.read_text()).get("generator") == GENERATOR_VERSION:
-                return root
-        except (OSError, ValueError):
-            pass
-        # written by another generator version (or torn): move it aside, then regenerate
+            generator = json.loads(stamp.read_text()).get("generator")
+        except (OSError, ValueError, AttributeError):
+            generator = None
+        if generator == GENERATOR_VERSION:
+            return root
+        if generator is None:  # not written by this generator (the stamp is renamed in with the folder)
+            raise ValueError(f"synthetic building folder {final}: exists but was not written by v360's synthetic "
+                             f"generator (no valid {stamp.name}); v360 never deletes it: move it away or "
+                             "choose another --data-root synthetic=DIR")
+        # written by another generator version: move it aside, then regenerate
         old = root / f".{name}.old-{os.getpid()}-{time.time_ns()}"
         try:
             os.rename(final, old)
