@@ -38,7 +38,7 @@ class BuildingEntry:
     @property
     def name(self) -> str:
         if self.error is not None:
-            return f"{self.source}/{self.building_id} (line {self.line})"
+            return f"{self.source}{'/' if self.building_id else ''}{self.building_id} (line {self.line})"
         return f"{self.source}/{self.building_id}"
 
 

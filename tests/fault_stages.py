@@ -1,0 +1,73 @@
+"""Test-only stages for the fault suite: the product's real source adapters (so every bad-input error
+is the one a user would see) feeding cheap non-Blender stages.
+
+  render  (shard): load_building() for real (house, PLY, OBJ, label transfer), write the face count
+                   per view, and pass on every source warning as a task warning.
+  double  (shard): a deterministic pseudo-random (H, W) array per view and camera: incompressible, so
+                   a full disk fails on its shard write.
+  summary (dataset): writes report_dir/index.html (16 KiB) listing every building's face count.
+
+Never used by the product: the CLI loads it only through the hidden --registry option.
+"""
+from __future__ import annotations
+
+import hashlib
+from dataclasses import dataclass
+from pathlib import Path
+from typing import ClassVar
+
+import numpy as np
+
+from v360 import sources as real_sources
+from v360.pipeline.registry import Registry
+from v360.pipeline.stage import ArraySpec, Params, Stage, param
+
+
+@dataclass(frozen=True)
+class LoadParams(Params):
+    stage_name: ClassVar[str] = "render"
+    height: int = param(8, ge=2)
+    matte_ranks: int = param(2, ge=1)
+    baseline: float = param(0.26, gt=0)
+
+
+def _load(ctx):
+    b = real_sources.load_building(ctx.source, ctx.building_id, ctx.data_root)
+    for w in b.warnings:
+        ctx.warn(w)
+    ctx.write("n_faces", np.full(len(ctx.views), len(b.mesh.faces), np.int32))
+
+
+@dataclass(frozen=True)
+class NoiseParams(Params):
+    stage_name: ClassVar[str] = "double"
+
+
+def _noise(ctx):
+    n = ctx.read("n_faces")
+    seed = int.from_bytes(hashlib.sha256(f"{ctx.source}/{ctx.building_id}/{ctx.views.start}".encode()).digest()[:8],
+                          "little")
+    noise = np.random.default_rng(seed).random((len(ctx.views), 4, ctx.dims["H"], ctx.dims["W"]), np.float32)
+    ctx.write("noise", noise + n[:, None, None, None].astype(np.float32))
+
+
+@dataclass(frozen=True)
+class SummaryParams(Params):
+    stage_name: ClassVar[str] = "summary"
+
+
+def _summary(ctx):
+    rows = []
+    for source, bid in ctx.buildings:
+        rows.append(f"<li>{source}/{bid}: {int(np.asarray(ctx.store.array(source, bid, 'n_faces')[:]).max())}</li>")
+    html = "<html><body><ul>" + "".join(rows) + "</ul><!--" + "x" * 16384 + "--></body></html>"
+    Path(ctx.report_dir).mkdir(parents=True, exist_ok=True)
+    Path(ctx.report_dir, "index.html").write_text(html)
+
+
+def fault_registry() -> Registry:
+    return Registry([
+        Stage("render", (), (ArraySpec("n_faces", "int32", (), per_camera=False),), LoadParams, "1", _load),
+        Stage("double", ("render",), (ArraySpec("noise", "float32", ("H", "W")),), NoiseParams, "1", _noise),
+        Stage("summary", ("double",), (), SummaryParams, "1", _summary, scope="dataset"),
+    ], sources=real_sources, default_config="")

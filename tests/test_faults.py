@@ -1,0 +1,328 @@
+"""The fault suite: bad inputs, two builds on one store, a full disk, foreign output locations.
+
+Every case is tiny (Matterport3D-layout copies of the synthetic box_room: 2 views, no Blender; the
+stages are tests/fault_stages.py and tests/framework_stages.py) and asserts its exact outcome. The
+bad-input cases run as ONE `--keep-going` build over a list that mixes them with good buildings, so
+the suite also proves that good buildings in the same list are built and that `--status` agrees.
+"""
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import zarr
+
+from v360.pipeline import cli
+from v360.sources import synthetic
+from v360.sources.ply import read_house_ply, write_house_ply
+
+TESTS = Path(__file__).resolve().parent
+FAULT_REG = "fault_stages:fault_registry"
+FRAME_REG = "framework_stages:framework_registry"
+
+
+def env_with_tests(**extra) -> dict:
+    env = dict(os.environ)
+    env["PYTHONPATH"] = os.pathsep.join([str(TESTS), env.get("PYTHONPATH", "")]).rstrip(os.pathsep)
+    env.update(extra)
+    return env
+
+
+def run_build(*args: str, registry: str = FAULT_REG) -> int:
+    return cli.build_main([*args, "--workers", "0", "--registry", registry])
+
+
+def arrays(store_path, building: str) -> dict:
+    g = zarr.open_group(str(store_path), mode="r")[building]
+    return {name: np.asarray(a[:]) for name, a in g.arrays()}
+
+
+def snapshot(folder: Path) -> dict:
+    """Every file and folder under `folder`: relative path -> bytes (None for folders)."""
+    return {str(p.relative_to(folder)): (None if p.is_dir() else p.read_bytes()) for p in sorted(folder.rglob("*"))}
+
+
+def leftovers(folder: Path) -> list[str]:
+    """Temp files a writer could leave behind (our atomic writes, zarr's partial chunk files)."""
+    return sorted(str(p) for p in folder.rglob("*") if p.name.endswith((".tmp", ".partial")))
+
+
+# ------------------------------------------------------------------------------------------
+# The corpus: one good template, and one defect per building
+# ------------------------------------------------------------------------------------------
+@pytest.fixture(scope="module")
+def template(tmp_path_factory) -> Path:
+    root = tmp_path_factory.mktemp("template")
+    synthetic.generate("box_room", root)
+    return root / "box_room"
+
+
+def add_house(root: Path, template: Path, name: str) -> dict:
+    """Copy the template as Matterport3D building `name`; returns its file paths."""
+    d = root / name
+    shutil.copytree(template, d)
+    seg = d / "house_segmentations"
+    (seg / "box_room.house").rename(seg / f"{name}.house")
+    (seg / "box_room.ply").rename(seg / f"{name}.ply")
+    obj = next((d / "matterport_mesh").rglob("*.obj"))
+    return {"house": seg / f"{name}.house", "ply": seg / f"{name}.ply", "obj": obj, "mtl": obj.with_suffix(".mtl"),
+            "dir": d}
+
+
+def _edit_house(path: Path, fn) -> None:
+    lines = path.read_text().splitlines()
+    path.write_text("\n".join(fn(lines)) + "\n")
+
+
+def _p_lines(lines):
+    return [i for i, ln in enumerate(lines) if ln.startswith("P ")]
+
+
+def _with_p(lines, j, fn):
+    i = _p_lines(lines)[j]
+    tok = lines[i].split()
+    lines[i] = " ".join(fn(tok))
+    return lines
+
+
+def _rewrite_ply(path: Path, fn) -> None:
+    m = read_house_ply(path)
+    v, f = fn(m.vertices.copy(), m.faces.copy())
+    per_face = {k: a[: len(f)] for k, a in (("material_id", m.material_id), ("segment_id", m.segment_id),
+                                            ("category_id", m.category_id))}
+    write_house_ply(path, v, f, normals=m.normals, uv=m.uv, colors=m.colors, **per_face)
+
+
+# Each defect: name -> (edit of the building's files, the stage it fails in, its exact error).
+# "{house}", "{ply}", "{obj}", "{mtl}", "{dir}" in the error stand for that building's paths.
+def _truncate(p: Path, keep: int | None = None, cut: int = 100):
+    data = p.read_bytes()
+    p.write_bytes(data[:keep] if keep is not None else data[:-cut])
+
+
+def _nan_vertex(v, f):
+    v[5] = np.nan
+    return v, f
+
+
+def _bad_index(v, f):
+    f[3, 2] = len(v) + 7
+    return v, f
+
+
+P0, P1 = "6bc62a74edc95dacb2a4315a06cd8a4c", "e0d9e8504676995b2d35d3357ccab79e"  # the template's panoramas
+SOURCE_DEFECTS = {
+    "house_bad_header": (lambda f: f["house"].write_text(f["house"].read_text().replace("ASCII 1.1", "ASCII 2.0", 1)),
+                         "(inspect)", "{house}: bad .house header: first line is 'ASCII 2.0', expected 'ASCII 1.1'"),
+    "house_counts_not_int": (lambda f: _edit_house(f["house"], lambda ls: [ls[0], ls[1].replace(" 36 2 ", " 36 x ", 1)]
+                                                   + ls[2:]),
+                             "(inspect)", "{house}: bad .house header: H line (line 2) counts are not integers: "
+                                          "'36 x 4 1 8 8 3 1 0 1'"),
+    "house_short_h": (lambda f: _edit_house(f["house"], lambda ls: [ls[0], "H short - 36 2"] + ls[2:]),
+                      "(inspect)", "{house}: bad .house header: H line (line 2) has 5 tokens, expected at least 13 "
+                                   "(H name label #images #panoramas #vertices #surfaces #segments #objects "
+                                   "#categories #regions #portals #levels)"),
+    "house_no_p_lines": (lambda f: _edit_house(f["house"], lambda ls: [x for x in ls if not x.startswith("P ")]),
+                         "(inspect)", "{house}: the H line promises 0 portal + 2 panorama P lines, the file has 0 "
+                                      "P lines (truncated or inconsistent file)"),
+    "house_empty": (lambda f: f["house"].write_text(""), "(inspect)", "{house}: bad .house header: the file is empty"),
+    "house_missing": (lambda f: f["house"].unlink(), "(inspect)", "{house}: file not found"),
+    "house_dup_pano": (lambda f: _edit_house(f["house"], lambda ls: _with_p(ls, 1, lambda t: t[:1] + [P0] + t[2:])),
+                       "(inspect)", "{house}: line 11: panorama name '" + P0 + "' is a duplicate of line 10"),
+    "house_pos_text": (lambda f: _edit_house(f["house"], lambda ls: _with_p(ls, 0, lambda t: t[:5] + ["a", "b", "c"]
+                                                                             + t[8:])),
+                       "(inspect)", "{house}: line 10: panorama P line has a non-numeric position 'a b c'"),
+    "house_pos_nan": (lambda f: _edit_house(f["house"], lambda ls: _with_p(ls, 1, lambda t: t[:5] + ["nan"] + t[6:])),
+                      "(inspect)", "{house}: line 11: panorama " + P1 + " has a non-finite position"),
+    "house_short_p": (lambda f: _edit_house(f["house"], lambda ls: _with_p(ls, 0, lambda t: t[:4])),
+                      "(inspect)", "{house}: line 10: panorama P line has 4 tokens, expected 'P name panorama_index "
+                                   "region_index 0 px py pz ...'"),
+    "house_no_folder": (lambda f: shutil.rmtree(f["dir"]), "(inspect)", "{dir}: house folder not found"),
+    "ply_truncated": (lambda f: _truncate(f["ply"]), "render",
+                      "SourceError: {ply}: truncated: the header promises 594 vertices and 888 triangles (42990 data "
+                      "bytes), the file has only 42890 data bytes"),
+    "ply_cut_in_header": (lambda f: _truncate(f["ply"], keep=200), "render",
+                          "SourceError: {ply}: bad PLY header: no 'end_header' line in the first 64 KiB"),
+    "ply_nan_vertex": (lambda f: _rewrite_ply(f["ply"], _nan_vertex), "render",
+                       "SourceError: {ply}: non-finite vertex coordinates: 1 of 594 vertices (first: vertex 5)"),
+    "ply_no_faces": (lambda f: _rewrite_ply(f["ply"], lambda v, fc: (v, fc[:0])), "render",
+                     "SourceError: {ply}: no faces (element face 0)"),
+    "ply_face_out_of_range": (lambda f: _rewrite_ply(f["ply"], _bad_index), "render",
+                              "SourceError: {ply}: vertex index out of range: face 3 references [1, 9, 601], the "
+                              "file has 594 vertices"),
+    "ply_missing": (lambda f: f["ply"].unlink(), "render", "SourceError: {ply}: file not found"),
+    "ply_big_endian": (lambda f: f["ply"].write_bytes(f["ply"].read_bytes().replace(
+        b"binary_little_endian", b"binary_big_endian", 1)), "render",
+        "SourceError: {ply}: unsupported PLY format 'binary_big_endian 1.0'; expected 'binary_little_endian 1.0'"),
+    "obj_nan_vertex": (lambda f: f["obj"].write_text(f["obj"].read_text().replace("v ", "v nan ", 1)), "render",
+                       "SourceError: {obj}: non-finite vertex coordinates: 1 of 594 vertices (first at line 3)"),
+    "mtl_missing": (lambda f: f["mtl"].unlink(), "render", "SourceError: {mtl}: file not found"),
+}
+
+# List lines that are bad by themselves: line text -> the exact error after "line N: ".
+LIST_DEFECTS = {
+    "matterport3d/./good": "building id './good' has a '.' path segment",
+    "matterport3d/good/../good2": "building id 'good/../good2' has a '..' path segment",
+    "matterport3d/zarr.json": "building id 'zarr.json' uses the reserved name 'zarr.json'",
+    "matterport3d/_v360": "building id '_v360' uses the reserved name '_v360'",
+    "matterport3d/.zgroup": "building id '.zgroup' uses the reserved name '.zgroup'",
+    "matterport3d/__meta": "building id '__meta' uses the reserved name '__meta'",
+    "matterport3d/good/": "building id 'good/' ends with '/'",
+    "matterport3d/a//b": "building id 'a//b' has an empty path segment ('//' or a leading '/')",
+    "matterport3d/.hidden": "building id '.hidden' has a segment '.hidden' that starts with '.'",
+    "matterport3d/café": "building id 'café' has characters that are not safe in zarr paths ('é'); use ASCII "
+                         "letters, digits, '_', '-' and '.' (not first)",
+    "matterport3d/a:b": "building id 'a:b' has characters that are not safe in zarr paths (':'); use ASCII "
+                        "letters, digits, '_', '-' and '.' (not first)",
+    "scannet/scene0000": "unknown source 'scannet' (known: matterport3d, stanford2d3d, synthetic)",
+    "justaname": "'justaname' is not <source>/<building_id>",
+    "matterport3d/good": "matterport3d/good is a duplicate of line 1",  # the list's first line is the same
+}
+
+
+def _failed_lines(err: str) -> dict:
+    """`FAILED name [stage]: error` lines of the end summary -> {name: (stage, error)}."""
+    out = {}
+    for ln in err.splitlines():
+        ln = ln.strip()
+        if ln.startswith("FAILED "):
+            head, _, error = ln[len("FAILED "):].partition("]: ")
+            name, _, stage = head.rpartition(" [")
+            assert name not in out, f"{name} reported twice"
+            out[name] = (stage, error)
+    return out
+
+
+@pytest.fixture(scope="module")
+def corpus(tmp_path_factory, template):
+    """The bad-input build, run once: (paths, list file, store, build stderr, status stdout)."""
+    tmp = tmp_path_factory.mktemp("corpus")
+    root = tmp / "mp3d"
+    root.mkdir()
+    paths = {"good": add_house(root, template, "good"), "good_warn": add_house(root, template, "good_warn")}
+    _edit_house(paths["good_warn"]["house"], lambda ls: ls[:3] + ["X a record type from the future 1 2 3"] + ls[3:])
+    for name, (edit, _, _) in SOURCE_DEFECTS.items():
+        paths[name] = add_house(root, template, name)
+        edit(paths[name])
+    syn = tmp / "syn"
+    (syn / "box_room").mkdir(parents=True)
+    (syn / "box_room" / "notes.txt").write_text("a user's folder that happens to share the name")
+    lines = (["matterport3d/good", "matterport3d/good_warn"] + [f"matterport3d/{n}" for n in SOURCE_DEFECTS]
+             + list(LIST_DEFECTS) + ["synthetic/box_room"])
+    lst = tmp / "buildings.txt"
+    lst.write_text("\n".join(lines) + "\n", encoding="utf-8")
+    out = tmp / "s.zarr"
+    common = ["--buildings", str(lst), "--out", str(out), "--data-root", f"matterport3d={root}",
+              "--data-root", f"synthetic={syn}", "--keep-going"]
+    r = subprocess.run([sys.executable, "-c", "import sys; from v360.pipeline.cli import build_main; "
+                        "sys.exit(build_main())", *common, "--workers", "0", "--registry", FAULT_REG],
+                       env=env_with_tests(), capture_output=True, text=True, timeout=300)
+    st = subprocess.run([sys.executable, "-c", "import sys; from v360.pipeline.cli import build_main; "
+                         "sys.exit(build_main())", *common, "--status", "--registry", FAULT_REG],
+                        env=env_with_tests(), capture_output=True, text=True, timeout=300)
+    return dict(paths=paths, lines=lines, lst=lst, out=out, syn=syn, rc=r.returncode, err=r.stderr,
+                status_rc=st.returncode, status=st.stdout, status_err=st.stderr)
+
+
+def _expected_failures(corpus) -> dict:
+    """{name in the summary: (stage, exact error)} for every bad building of the corpus."""
+    exp = {}
+    for name, (_, stage, error) in SOURCE_DEFECTS.items():
+        f = corpus["paths"][name]
+        exp[f"matterport3d/{name}"] = (stage, error.format(**{k: str(v) for k, v in f.items()}))
+    for no, line in enumerate(corpus["lines"], start=1):
+        if line in LIST_DEFECTS and no > 1:
+            source, slash, bid = line.partition("/")
+            exp[f"{line} (line {no})" if slash else f"{line} (line {no})"] = (
+                "(inspect)", f"building list {corpus['lst']}, line {no}: {LIST_DEFECTS[line]}")
+    exp["synthetic/box_room"] = ("(inspect)", f"synthetic building folder {corpus['syn'] / 'box_room'}: exists but "
+                                 "was not written by v360's synthetic generator (no valid v360_synthetic.json); "
+                                 "v360 never deletes it: move it away or choose another --data-root synthetic=DIR")
+    return exp
+
+
+def test_bad_inputs_fail_alone_with_exact_errors(corpus):
+    assert corpus["rc"] == 1, corpus["err"]
+    assert "Traceback" not in corpus["err"]
+    expected = _expected_failures(corpus)
+    assert len(expected) >= 25
+    got = _failed_lines(corpus["err"])
+    assert set(got) == set(expected)
+    for name, exp in expected.items():
+        assert got[name] == exp, name
+
+
+def test_good_buildings_in_the_same_list_are_built(corpus):
+    for name in ("good", "good_warn"):
+        a = arrays(corpus["out"], f"matterport3d/{name}")
+        assert a["n_faces"].tolist() == [888, 888]
+        assert a["noise"].shape == (2, 4, 8, 16) and (a["noise"] >= 888).all()
+    bad_in_store = {b for b in zarr.open_group(str(corpus["out"]), mode="r")["matterport3d"].group_keys()}
+    # every building that passed the inspection has its group; no group exists for a refused line
+    assert bad_in_store == {"good", "good_warn"} | {n for n, (_, st, _) in SOURCE_DEFECTS.items() if st == "render"}
+    assert "[v360] QA report: " in corpus["err"]
+    html = (corpus["out"].parent / "report" / "index.html").read_text()
+    assert "matterport3d/good: 888" in html and "matterport3d/good_warn: 888" in html
+
+
+def test_unknown_house_record_is_a_warning_on_the_building(corpus):
+    marker = json.loads((corpus["out"] / "_v360/markers/matterport3d/good_warn/render/shard-00000.json").read_text())
+    house = corpus["paths"]["good_warn"]["house"]
+    assert [w["message"] for w in marker["warnings"] if "record type" in w["message"]] == [
+        f"{house}: line 4: unknown record type 'X' ignored (known: C E H I L O P R S V)"]
+    good = json.loads((corpus["out"] / "_v360/markers/matterport3d/good/render/shard-00000.json").read_text())
+    assert not [w for w in good["warnings"] if "record type" in w["message"]]
+
+
+def test_status_agrees_with_the_build(corpus):
+    assert corpus["status_rc"] == 0, corpus["status_err"]
+    out = corpus["status"]
+    expected = _expected_failures(corpus)
+    blocks, current = {}, None
+    for ln in out.splitlines():
+        if not ln.startswith(" ") and ": cannot be read: " not in ln:
+            current = ln
+            blocks[current] = []
+        elif ln.startswith(" "):
+            blocks[current].append(ln.strip())
+    for name, (stage, error) in expected.items():
+        if stage == "(inspect)":
+            assert f"{name}: cannot be read: {error}" in out.splitlines()
+        else:
+            assert blocks[name] == ["render           failed 1", f"error: {error}", "double           pending 1"]
+    for name in ("matterport3d/good", "matterport3d/good_warn"):
+        assert blocks[name] == ["render           done 1", "double           done 1"]
+    # the report ran over the partial result; it is stale because the failed buildings' tasks would run again
+    assert blocks["(dataset)"] == ["summary          stale 1"]
+
+
+def test_non_utf8_list_and_config_are_clear_errors(tmp_path, capsys):
+    lst = tmp_path / "buildings.txt"
+    lst.write_bytes(b"synthetic/t2\nsynthetic/caf\xe9\n")
+    assert run_build("--buildings", str(lst), "--out", str(tmp_path / "s.zarr"), registry=FRAME_REG) == 2
+    assert capsys.readouterr().err == (f"v360: error: building list {lst}, line 2: not UTF-8 text (byte 0xe9 at "
+                                       "offset 26); save the list as UTF-8\n")
+    lst.write_text("synthetic/t2\n")
+    cfg = tmp_path / "c.toml"
+    cfg.write_bytes(b"[render]\n# h\xf6he\nheight = 8\n")
+    assert run_build("--buildings", str(lst), "--out", str(tmp_path / "s.zarr"), "--config", str(cfg),
+                     registry=FRAME_REG) == 2
+    assert capsys.readouterr().err == (f"v360: error: config file {cfg}, line 2: not UTF-8 text (byte 0xf6 at "
+                                       "offset 12); TOML files must be UTF-8\n")
+    assert not (tmp_path / "s.zarr").exists()
+
+
+def test_bad_list_line_without_keep_going_stops_before_any_work(tmp_path, capsys):
+    lst = tmp_path / "buildings.txt"
+    lst.write_text("synthetic/t2\nsynthetic/zarr.json\n")
+    assert run_build("--buildings", str(lst), "--out", str(tmp_path / "s.zarr"), registry=FRAME_REG) == 2
+    assert capsys.readouterr().err == (f"v360: error: building list {lst}, line 2: building id 'zarr.json' uses "
+                                       "the reserved name 'zarr.json'\n")
+    assert not (tmp_path / "s.zarr").exists()
