@@ -326,3 +326,129 @@ def test_bad_list_line_without_keep_going_stops_before_any_work(tmp_path, capsys
     assert capsys.readouterr().err == (f"v360: error: building list {lst}, line 2: building id 'zarr.json' uses "
                                        "the reserved name 'zarr.json'\n")
     assert not (tmp_path / "s.zarr").exists()
+
+
+# ------------------------------------------------------------------------------------------
+# Ownership: locations v360 did not create are refused, untouched
+# ------------------------------------------------------------------------------------------
+def _foreign_locations(tmp: Path) -> dict:
+    """name -> (location, the exact reason in the refusal)."""
+    user = tmp / "user_dir"
+    (user / "sub").mkdir(parents=True)
+    (user / "thesis.tex").write_text("\\section{mine}")
+    (user / "sub" / "data.bin").write_bytes(bytes(range(256)))
+    v2 = tmp / "v2.zarr"
+    g = zarr.open_group(str(v2), mode="w", zarr_format=2)
+    g.attrs["owner"] = "someone else"
+    g.create_array("x", shape=(4,), dtype="f4", fill_value=1.5)
+    v3 = tmp / "v3.zarr"
+    zarr.open_group(str(v3), mode="w", zarr_format=3).create_array("y", shape=(2,), dtype="i2")
+    empty_v3 = tmp / "empty_v3.zarr"
+    zarr.open_group(str(empty_v3), mode="w", zarr_format=3)
+    a_file = tmp / "a_file.zarr"
+    a_file.write_text("not a store")
+    return {
+        "user files": (user, "is a directory holding 2 entries v360 did not write (sub, thesis.tex)"),
+        "zarr v2 group": (v2, "is a zarr v2 store, not a v360 store (.zgroup, .zattrs)"),
+        "foreign zarr v3": (v3, "is a zarr v3 store but not a v360 store (no v360_schema attribute)"),
+        "empty zarr v3 group": (empty_v3, "is a zarr v3 store but not a v360 store (no v360_schema attribute)"),
+        "a file": (a_file, None),
+    }
+
+
+def test_foreign_locations_are_refused_and_untouched(tmp_path, capsys):
+    lst = tmp_path / "buildings.txt"
+    lst.write_text("synthetic/t2\n")
+    cases = _foreign_locations(tmp_path / "places")
+    before = snapshot(tmp_path / "places")
+    for name, (loc, why) in cases.items():
+        for extra in ([], ["--keep-going"]):
+            assert run_build("--buildings", str(lst), "--out", str(loc), "--quiet", *extra, registry=FRAME_REG) == 2
+            err = capsys.readouterr().err
+            if why is None:
+                assert err == f"v360: error: store {loc}: is a file, not a v360 store; choose another --out\n", name
+            else:
+                assert err == (f"v360: error: store {loc}: {why}; v360 writes only into a location it created. "
+                               "Choose another --out (nothing was written there)\n"), name
+        # v360-stage too; and the read-only commands write nothing either
+        assert cli.stage_main(["render", "--buildings", str(lst), "--out", str(loc), "--workers", "0", "--quiet",
+                               "--registry", FRAME_REG]) == 2
+        capsys.readouterr()
+        for ro in ("--status", "--dry-run"):
+            run_build("--buildings", str(lst), "--out", str(loc), ro, registry=FRAME_REG)
+            capsys.readouterr()
+    assert snapshot(tmp_path / "places") == before  # every user file byte for byte, and nothing added
+    assert not (tmp_path / "places" / "report").exists()
+
+
+def test_own_store_and_empty_folder_are_accepted(tmp_path):
+    lst = tmp_path / "buildings.txt"
+    lst.write_text("synthetic/t2\n")
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    assert run_build("--buildings", str(lst), "--out", str(empty), "--quiet", registry=FRAME_REG) == 0
+    owner = json.loads((empty / "_v360/owner.json").read_text())
+    assert owner["created_by"] == "v360" and owner["pid"] == os.getpid()
+    assert run_build("--buildings", str(lst), "--out", str(empty), "--quiet", registry=FRAME_REG) == 0
+    # a store written before owner.json existed (v360 zarr.json only) is still v360's own
+    (empty / "_v360/owner.json").unlink()
+    assert run_build("--buildings", str(lst), "--out", str(empty), "--quiet", registry=FRAME_REG) == 0
+
+
+# ------------------------------------------------------------------------------------------
+# v360-stage on a store without the upstream
+# ------------------------------------------------------------------------------------------
+def test_stage_rerun_on_missing_store_creates_nothing(tmp_path, capsys):
+    lst = tmp_path / "buildings.txt"
+    lst.write_text("synthetic/t2\n")
+    out = tmp_path / "never.zarr"
+    for extra in ([], ["--keep-going"]):
+        assert cli.stage_main(["double", "--rerun", "--buildings", str(lst), "--out", str(out), "--workers", "0",
+                               "--quiet", "--registry", FRAME_REG, *extra]) == 1
+        err = capsys.readouterr().err
+        assert "stage 'double' cannot run: its upstream is not done for 1 task(s)" in err
+        assert "double/synthetic/t2/shard-0: upstream render/synthetic/t2/shard-0 is not done (missing)" in err
+        assert not out.exists()
+
+
+def test_stage_keep_going_refuses_only_buildings_lacking_upstream(tmp_path, capsys):
+    lst = tmp_path / "buildings.txt"
+    lst.write_text("synthetic/t3\nsynthetic/t6\n")
+    out = tmp_path / "s.zarr"
+    assert run_build("--buildings", str(lst), "--out", str(out), "--quiet", "--keep-going",
+                     "--set", "render.fail_building=t6", registry=FRAME_REG) == 1
+    capsys.readouterr()
+    done = out / "_v360/markers/synthetic/t3/double/shard-00000.json"
+    first = json.loads(done.read_text())["output_id"]
+    args = ["double", "--rerun", "--buildings", str(lst), "--out", str(out), "--workers", "0", "--registry",
+            FRAME_REG, "--set", "render.fail_building=t6"]
+    assert cli.stage_main(args) == 1
+    capsys.readouterr()
+    assert json.loads(done.read_text())["output_id"] == first  # without --keep-going nothing ran
+    assert cli.stage_main(args + ["--keep-going"]) == 1
+    err = capsys.readouterr().err
+    assert "FAILED synthetic/t6 [(inspect)]: stage 'double': upstream not done" in err
+    assert "FAILED synthetic/t3" not in err
+    assert json.loads(done.read_text())["output_id"] != first  # t3 was recomputed
+    assert not (out / "_v360/markers/synthetic/t6/double").exists()
+
+
+# ------------------------------------------------------------------------------------------
+# The reader on unfinished views
+# ------------------------------------------------------------------------------------------
+def test_reader_sample_refuses_unfinished_view(tmp_path):
+    import qa_store
+    from v360.reader import ReaderError, open_dataset
+
+    path = tmp_path / "s.zarr"
+    qa_store.make_store(path, buildings=(("synthetic", "half_done", 4, "validity_missing_shard1"),))
+    ds = open_dataset(str(path))
+    ds.sample("synthetic/half_done", 1, 0)  # shard 0 is complete
+    with pytest.raises(ReaderError) as e:
+        ds.sample("synthetic/half_done", 2, 0)
+    assert str(e.value) == ("synthetic/half_done: view 2 is not finished for boundary_top_valid, boundary_bottom_valid, "
+                            "depth_valid (stage validity has no completion marker for it); its values "
+                            "would be fill values. Finish the build, or pass done_only=False to read them anyway")
+    s = ds.sample("synthetic/half_done", 2, 0, done_only=False)
+    assert not s["depth_valid"].any()  # the fill value
+    assert ds.sample("synthetic/half_done", 2, 0, arrays=["color", "depth"])["depth"].shape  # render is done
