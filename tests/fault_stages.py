@@ -2,7 +2,8 @@
 is the one a user would see) feeding cheap non-Blender stages.
 
   render  (shard): load_building() for real (house, PLY, OBJ, label transfer), write the face count
-                   per view, and pass on every source warning as a task warning.
+                   per view, and pass on every source warning as a task warning. With V360_TEST_GATE=FILE
+                   it first waits until FILE exists (so a test can hold a build while it holds the lock).
   double  (shard): a deterministic pseudo-random (H, W) array per view and camera: incompressible, so
                    a full disk fails on its shard write.
   summary (dataset): writes report_dir/index.html (16 KiB) listing every building's face count.
@@ -12,6 +13,8 @@ Never used by the product: the CLI loads it only through the hidden --registry o
 from __future__ import annotations
 
 import hashlib
+import os
+import time
 from dataclasses import dataclass
 from pathlib import Path
 from typing import ClassVar
@@ -32,6 +35,11 @@ class LoadParams(Params):
 
 
 def _load(ctx):
+    gate = os.environ.get("V360_TEST_GATE")  # concurrency tests: hold the run here until the file exists
+    if gate:
+        deadline = time.time() + 120
+        while not os.path.exists(gate) and time.time() < deadline:
+            time.sleep(0.05)
     b = real_sources.load_building(ctx.source, ctx.building_id, ctx.data_root)
     for w in b.warnings:
         ctx.warn(w)

@@ -452,3 +452,128 @@ def test_reader_sample_refuses_unfinished_view(tmp_path):
     s = ds.sample("synthetic/half_done", 2, 0, done_only=False)
     assert not s["depth_valid"].any()  # the fill value
     assert ds.sample("synthetic/half_done", 2, 0, arrays=["color", "depth"])["depth"].shape  # render is done
+
+
+# ------------------------------------------------------------------------------------------
+# One build per store
+# ------------------------------------------------------------------------------------------
+def _build_cmd(lst, out, root, *extra) -> list[str]:
+    return [sys.executable, "-c", "import sys; from v360.pipeline.cli import build_main; sys.exit(build_main())",
+            "--buildings", str(lst), "--out", str(out), "--data-root", f"matterport3d={root}", "--workers", "0",
+            "--quiet", "--registry", FAULT_REG, *extra]
+
+
+@pytest.fixture
+def two_houses(tmp_path, template):
+    root = tmp_path / "mp3d"
+    root.mkdir()
+    for name in ("h1", "h2"):
+        add_house(root, template, name)
+    lst = tmp_path / "buildings.txt"
+    lst.write_text("matterport3d/h1\nmatterport3d/h2\n")
+    ref = tmp_path / "ref.zarr"
+    assert run_build("--buildings", str(lst), "--out", str(ref), "--data-root", f"matterport3d={root}",
+                     "--quiet") == 0
+    return root, lst, ref
+
+
+def _same_as(store: Path, ref: Path) -> None:
+    for b in ("matterport3d/h1", "matterport3d/h2"):
+        a, e = arrays(store, b), arrays(ref, b)
+        assert a.keys() == e.keys()
+        for name in e:
+            np.testing.assert_array_equal(a[name], e[name], err_msg=f"{b}/{name}")
+    markers = lambda s: sorted(str(p.relative_to(s)) for p in (s / "_v360/markers").rglob("*.json"))  # noqa: E731
+    assert markers(store) == markers(ref)
+    assert leftovers(store) == []
+
+
+def _wait_for_holder(store: Path, pid: int) -> dict:
+    lock = store / "_v360/build.lock"
+    deadline = time.time() + 120
+    while time.time() < deadline:
+        try:
+            holder = json.loads(lock.read_text())
+            if holder.get("pid") == pid:
+                return holder
+        except (OSError, ValueError):
+            pass
+        time.sleep(0.05)
+    raise AssertionError(f"pid {pid} never took the lock of {store}")
+
+
+def _refusal_text(store: Path, holder: dict) -> str:
+    started = time.strftime("%Y-%m-%d %H:%M:%S %Z", time.localtime(holder["started"]))
+    return (f"v360: error: store {store}: another v360 run is writing it: pid {holder['pid']} on host "
+            f"{holder['host']}, started {started} ({holder['command']}). Wait for it to finish (or stop it); "
+            "--status and --dry-run work meanwhile\n")
+
+
+def test_second_build_started_apart_refuses_naming_the_holder(tmp_path, two_houses):
+    root, lst, ref = two_houses
+    out, gate = tmp_path / "s.zarr", tmp_path / "gate"
+    first = subprocess.Popen(_build_cmd(lst, out, root), env=env_with_tests(V360_TEST_GATE=str(gate)),
+                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
+    try:
+        holder = _wait_for_holder(out, first.pid)
+        import socket
+
+        assert holder["host"] == socket.gethostname()
+        second = subprocess.run(_build_cmd(lst, out, root), env=env_with_tests(), capture_output=True, text=True,
+                                timeout=120)
+        assert second.returncode == 2 and second.stderr == _refusal_text(out, holder)
+        st = subprocess.run([sys.executable, "-c", "import sys; from v360.pipeline.cli import stage_main; "
+                             "sys.exit(stage_main())", "double", "--buildings", str(lst), "--out", str(out),
+                             "--data-root", f"matterport3d={root}", "--workers", "0", "--registry", FAULT_REG],
+                            env=env_with_tests(), capture_output=True, text=True, timeout=120)
+        assert st.returncode == 2 and st.stderr == _refusal_text(out, holder)
+        # readers work while the build runs (and take no lock)
+        status = subprocess.run(_build_cmd(lst, out, root, "--status"), env=env_with_tests(), capture_output=True,
+                                text=True, timeout=120)
+        assert status.returncode == 0 and status.stdout.splitlines()[:3] == [
+            "matterport3d/h1", "  render           pending 1", "  double           pending 1"], status
+        dry = subprocess.run(_build_cmd(lst, out, root, "--dry-run"), env=env_with_tests(), capture_output=True,
+                             text=True, timeout=120)
+        assert dry.returncode == 0 and dry.stdout.splitlines()[-1] == "5 task(s) to run, 0 done", dry
+    finally:
+        gate.write_text("open")
+        _, err = first.communicate(timeout=120)
+    assert first.returncode == 0, err
+    _same_as(out, ref)
+
+
+def test_two_builds_started_together_one_refuses(tmp_path, two_houses):
+    root, lst, ref = two_houses
+    out, gate = tmp_path / "s.zarr", tmp_path / "gate"
+    env = env_with_tests(V360_TEST_GATE=str(gate))
+    procs = [subprocess.Popen(_build_cmd(lst, out, root), env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                              text=True, start_new_session=True) for _ in range(2)]
+    try:
+        deadline = time.time() + 120  # the loser exits at once; the winner waits at the gate
+        while all(p.poll() is None for p in procs) and time.time() < deadline:
+            time.sleep(0.05)
+        loser = next(p for p in procs if p.poll() is not None)
+        winner = next(p for p in procs if p is not loser)
+    finally:
+        gate.write_text("open")
+    results = {p.pid: (p.wait(timeout=120), p.stderr.read()) for p in procs}
+    assert results[winner.pid][0] == 0, results[winner.pid][1]
+    rc, err = results[loser.pid]
+    assert rc == 2 and "Traceback" not in err
+    assert err.startswith(f"v360: error: store {out}: another v360 run is writing it: pid {winner.pid} on host ")
+    _same_as(out, ref)
+
+
+def test_lock_of_a_killed_build_is_recovered(tmp_path, two_houses):
+    import signal
+
+    root, lst, ref = two_houses
+    out, gate = tmp_path / "s.zarr", tmp_path / "gate"
+    first = subprocess.Popen(_build_cmd(lst, out, root), env=env_with_tests(V360_TEST_GATE=str(gate)),
+                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
+    _wait_for_holder(out, first.pid)
+    os.killpg(first.pid, signal.SIGKILL)
+    first.wait()
+    r = subprocess.run(_build_cmd(lst, out, root), env=env_with_tests(), capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr
+    _same_as(out, ref)

@@ -9,7 +9,7 @@ from pathlib import Path
 
 from .config import resolve_config
 from .lock import StoreLock, StoreLockedError
-from .ownership import OwnershipError, check_location
+from .ownership import OwnershipError, check_location, claim_location
 from .plan import (BuildingEntry, BuildingListError, build_plan, inspect_buildings,
                    parse_data_roots, prepare_store, read_building_list)
 from .registry import DEFAULT_REGISTRY, load_registry
@@ -155,8 +155,12 @@ def _run(args, stage: str | None) -> int:
         except OwnershipError as e:
             raise StoreError(str(e)) from None
         check_writable(location)
-        store = Store(out, create=True)  # claims the location
+        try:
+            claim_location(location)  # the lock lives in the store's own state folder
+        except OwnershipError as e:
+            raise StoreError(str(e)) from None
         args.held_lock = StoreLock(location).acquire()  # refuses at once if another run holds it
+        store = Store(out, create=True)
     else:
         store = Store(out, create=False) if store_exists else _NoStore()
 
