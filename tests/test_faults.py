@@ -577,3 +577,104 @@ def test_lock_of_a_killed_build_is_recovered(tmp_path, two_houses):
     r = subprocess.run(_build_cmd(lst, out, root), env=env_with_tests(), capture_output=True, text=True, timeout=120)
     assert r.returncode == 0, r.stderr
     _same_as(out, ref)
+
+
+# ------------------------------------------------------------------------------------------
+# A full disk
+# ------------------------------------------------------------------------------------------
+@pytest.fixture
+def small_disk(tmp_path):
+    """A 1 MiB tmpfs (needs root: mount)."""
+    mnt = tmp_path / "small"
+    mnt.mkdir()
+    if os.geteuid() != 0:
+        pytest.skip("the disk-full case mounts a small tmpfs, which needs root")
+    r = subprocess.run(["mount", "-t", "tmpfs", "-o", "size=1m", "tmpfs", str(mnt)], capture_output=True, text=True)
+    if r.returncode != 0:
+        pytest.skip(f"cannot mount a tmpfs here (no CAP_SYS_ADMIN?): {r.stderr.strip()}")
+    try:
+        yield mnt
+    finally:
+        subprocess.run(["umount", str(mnt)], check=True)
+
+
+def _fill(mnt: Path, name: str, leave_pages: int) -> Path:
+    """Fill the file system with file `name`, then free `leave_pages` pages (4 KiB each)."""
+    ballast = mnt / name
+    fd = os.open(ballast, os.O_WRONLY | os.O_CREAT, 0o644)
+    try:
+        while True:
+            os.write(fd, b"\0" * 4096)
+    except OSError:
+        pass
+    finally:
+        os.close(fd)
+    size = ballast.stat().st_size // 4096 * 4096
+    os.truncate(ballast, max(0, size - 4096 * leave_pages))
+    return ballast
+
+
+def test_disk_full_names_the_path_leaves_nothing_and_resumes(tmp_path, template, small_disk, capsys):
+    root = tmp_path / "mp3d"
+    root.mkdir()
+    add_house(root, template, "h1")
+    lst = tmp_path / "buildings.txt"
+    lst.write_text("matterport3d/h1\n")
+    common = ["--buildings", str(lst), "--data-root", f"matterport3d={root}", "--set", "render.height=32"]
+    ref = tmp_path / "ref.zarr"
+    assert run_build(*common, "--out", str(ref), "--quiet") == 0
+    out = small_disk / "s.zarr"
+    assert cli.stage_main(["render", *common, "--out", str(out), "--workers", "0", "--quiet",
+                           "--registry", FAULT_REG]) == 0
+    capsys.readouterr()
+    ballast = _fill(small_disk, "ballast", leave_pages=1)  # small probes fit, the data does not
+    assert run_build(*common, "--out", str(out)) == 1
+    err = capsys.readouterr().err
+    assert "Traceback" not in err and "QA report:" not in err
+    assert _failed_lines(err) == {"matterport3d/h1": (
+        "double", f"OSError: [Errno 28] No space left on device (writing {out}/matterport3d/h1/noise, views 0-1)")}
+    assert "[v360] 1 task(s) skipped because of failures" in err  # the report
+    assert leftovers(small_disk) == []
+    # the failure record took the last page: now not even the start-up probe fits, and that is said up front
+    assert run_build(*common, "--out", str(out), "--keep-going") == 2
+    assert capsys.readouterr().err == f"v360: error: output location {out}: cannot write there (No space left on device)\n"
+    assert leftovers(small_disk) == []
+    os.truncate(ballast, ballast.stat().st_size - 4096)
+    # --keep-going: the report runs over the partial result, and cannot be written either
+    assert run_build(*common, "--out", str(out), "--keep-going") == 1
+    err = capsys.readouterr().err
+    assert "Traceback" not in err
+    failed = _failed_lines(err)
+    assert failed == {
+        "matterport3d/h1": ("double", f"OSError: [Errno 28] No space left on device (writing {out}/matterport3d/h1/"
+                                      "noise, views 0-1)"),
+        "-": ("summary", f"OSError: [Errno 28] No space left on device (task summary, writing under "
+                         f"{small_disk / 'report'})"),
+    }
+    assert "QA report:" not in err  # the report was not written
+    assert leftovers(small_disk) == []
+    status = subprocess.run([sys.executable, "-c", "import sys; from v360.pipeline.cli import build_main; "
+                             "sys.exit(build_main())", *common, "--out", str(out), "--status", "--registry",
+                             FAULT_REG], env=env_with_tests(), capture_output=True, text=True, timeout=120)
+    assert status.stdout.splitlines() == [
+        "matterport3d/h1", "  render           done 1", "  double           failed 1",
+        f"    error: {failed['matterport3d/h1'][1]}", "(dataset)", "  summary          pending 1"], status.stdout
+    # the store's atomic JSON write on a completely full disk: the error names the file, no temp is left
+    from v360.pipeline.store import Store
+
+    full = _fill(small_disk, "ballast2", leave_pages=0)
+    store = Store(str(out), create=False)
+    target = out / "_v360/markers/matterport3d/h1/double/shard-00000.failed.json"
+    with pytest.raises(OSError) as e:
+        store.write_failure("double", "matterport3d", "h1", 0, {"error": "x" * 20000})
+    assert str(e.value) == f"[Errno 28] No space left on device (writing {target})"
+    assert leftovers(small_disk) == []
+    full.unlink()
+    ballast.unlink()
+    assert run_build(*common, "--out", str(out)) == 0
+    err = capsys.readouterr().err
+    assert f"[v360] QA report: {small_disk / 'report' / 'index.html'}" in err
+    a, e = arrays(out, "matterport3d/h1"), arrays(ref, "matterport3d/h1")
+    for name in e:
+        np.testing.assert_array_equal(a[name], e[name], err_msg=name)
+    assert leftovers(small_disk) == []

@@ -195,14 +195,17 @@ def execute_task(spec: TaskSpec, *_upstream_results: Any) -> dict:
         ctx = ShardContext(spec, store, params, all_params)
     try:
         stage.run(ctx)
-    except BaseException as e:
+    except BaseException as exc:
+        e = _with_place(exc, spec)
         record = {"key": spec.key, "task": spec.task_id, "error": f"{type(e).__name__}: {e}",
                   "traceback": traceback.format_exc()[-4000:], "time": time.time(), "host": socket.gethostname()}
         try:
             store.write_failure(*loc, record)
         except Exception:  # noqa: BLE001 - never mask the task's own error
             pass
-        raise
+        if e is exc:
+            raise
+        raise e from None
     finished = time.time()
     marker = {
         "key": spec.key, "task": spec.task_id, "stage": stage.name, "version": stage.version,
@@ -216,3 +219,12 @@ def execute_task(spec: TaskSpec, *_upstream_results: Any) -> dict:
     store.write_marker(*loc, marker)  # last, atomically: from here the task counts as done
     store.clear_failure(*loc)
     return {"task": spec.task_id, "seconds": finished - started, "warnings": len(ctx.warnings)}
+
+
+def _with_place(e: BaseException, spec: TaskSpec) -> BaseException:
+    """An OSError that names no file (e.g. a full disk hit by a plain write) gets the place the task
+    was writing to, so the error always says where; other errors pass unchanged."""
+    if not isinstance(e, OSError) or e.filename is not None or e.errno is None or "(writing " in str(e):
+        return e
+    where = spec.report_dir if spec.source is None else f"{spec.store}/{spec.source}/{spec.building_id}"
+    return OSError(e.errno, f"{e.strerror or e} (task {spec.task_id}, writing under {where})")
