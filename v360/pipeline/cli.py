@@ -77,7 +77,7 @@ def stage_main(argv: list[str] | None = None) -> int:
 
 
 class _Refused:
-    """A building refused before running (its list line is bad, or its upstream is not done)."""
+    """A building v360-stage --keep-going refuses because its upstream is not done (as a summary failure)."""
 
     def __init__(self, name: str, error: str):
         self.name, self.error = name, error
