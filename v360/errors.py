@@ -32,6 +32,19 @@ class StoreError(V360Error, OSError):
     exit_code = 2
 
 
+class OwnershipError(StoreError):
+    """A location exists and is not v360's own (a foreign zarr store, a directory or report folder
+    with files v360 did not write, a file); the message names it and what was found there."""
+
+    exit_code = 2
+
+
+class StoreLockedError(StoreError):
+    """Another v360 run holds the store's build lock; the message names the holder (host, pid, start)."""
+
+    exit_code = 2
+
+
 class ReaderError(V360Error, LookupError):
     """The store cannot be read as a v360 store, or a requested item does not exist."""
 
@@ -52,8 +65,9 @@ class TaskError(V360Error, RuntimeError):
     """A task cannot run (e.g. its upstream task is not done with the expected key)."""
 
 
-_BY_NAME = {c.__name__: c for c in (V360Error, ConfigError, BuildingListError, StoreError, ReaderError,
-                                    SourceError, LabelTableError, RenderError, TaskError)}
+_BY_NAME = {c.__name__: c for c in (V360Error, ConfigError, BuildingListError, StoreError, OwnershipError,
+                                    StoreLockedError, ReaderError, SourceError, LabelTableError, RenderError,
+                                    TaskError)}
 
 
 def to_record(e: BaseException) -> dict:

@@ -200,9 +200,9 @@ def write_building(store: Store, source: str, bid: str, n_views: int, problem: s
              "width": 2 * H, "views_per_shard": VPS, "label_space": QASources.label_space(source, bid)}
     store.ensure_building(source, bid, attrs)
     dims = {"H": H, "W": 2 * H, "K": K}
-    for specs in SPECS.values():
+    for stage, specs in SPECS.items():
         for spec in specs:
-            store.ensure_array(source, bid, spec, n_views, dims, VPS)
+            store.ensure_array(source, bid, spec, n_views, dims, VPS, stage=stage)
     cams = conventions.rig_positions(xyz, 0.26)
     for k, a in enumerate(range(0, n_views, VPS)):
         views = range(a, min(n_views, a + VPS))

@@ -9,6 +9,8 @@ from pathlib import Path
 
 from .config import resolve_config
 from .buildings import BuildingEntry, inspect_buildings, parse_data_roots, read_building_list
+from .lock import StoreLock
+from .ownership import check_location, claim_location
 from .plan import build_plan, prepare_store
 from v360.errors import V360Error
 
@@ -77,11 +79,19 @@ def stage_main(argv: list[str] | None = None) -> int:
     return _main(args, stage=args.name)
 
 
+class _Refused:
+    """A building v360-stage --keep-going refuses because its upstream is not done (as a summary failure)."""
+
+    def __init__(self, name: str, error: str):
+        self.name, self.error = name, error
+
+
 def _err(msg: str) -> None:
     print(f"v360: error: {msg}", file=sys.stderr, flush=True)
 
 
 def _main(args, stage: str | None) -> int:
+    args.held_lock = None  # the store's build lock, held from before prepare_store to the end of the run
     try:
         return _run(args, stage)
     except V360Error as e:  # every v360 error names what is wrong; the class gives the exit status
@@ -90,6 +100,9 @@ def _main(args, stage: str | None) -> int:
     except KeyboardInterrupt:
         _err("interrupted; finished tasks are kept, run the same command again to resume")
         return 130
+    finally:
+        if args.held_lock is not None:
+            args.held_lock.release()
 
 
 def _report_dir(args) -> str:
@@ -115,7 +128,7 @@ def _run(args, stage: str | None) -> int:
 
     # Buildings: from the list, or (v360-stage without --buildings) from the store.
     if args.buildings:
-        entries = read_building_list(args.buildings, registry.sources)
+        entries = read_building_list(args.buildings, registry.sources, keep_going=args.keep_going)
     else:
         if not store_exists:
             raise StoreError(f"store {out}: does not exist; pass --buildings or run v360-build first")
@@ -126,7 +139,7 @@ def _run(args, stage: str | None) -> int:
         if args.limit < 1:
             raise ConfigError("--limit must be >= 1")
         entries = entries[: args.limit]
-    for src in sorted({e.source for e in entries}):
+    for src in sorted({e.source for e in entries if not e.error}):
         if src == "synthetic":
             continue
         root = data_roots.get(src)
@@ -136,9 +149,17 @@ def _run(args, stage: str | None) -> int:
             raise ConfigError(f"--data-root {src}={root}: {root} is not a directory")
 
     read_only = args.dry_run or args.status
+    if stage is not None and registry.get(stage).upstream and not store_exists:
+        read_only = True  # nothing upstream can be done in a store that does not exist: never create it
     if not read_only:
-        check_writable(str(out_path) if local_out else out)
-    store = Store(out, create=not read_only) if (store_exists or not read_only) else _NoStore()
+        location = str(out_path) if local_out else out
+        check_location(location)  # before any write, the probe included (OwnershipError: rc 2)
+        check_writable(location)
+        claim_location(location)  # the lock lives in the store's own state folder
+        args.held_lock = StoreLock(location).acquire()  # refuses at once if another run holds it
+        store = Store(out, create=True)
+    else:
+        store = Store(out, create=False) if store_exists else _NoStore()
 
     views_per_shard = config.pipeline.views_per_shard
     infos = inspect_buildings(entries, data_roots, views_per_shard, sources=registry.sources)
@@ -174,7 +195,11 @@ def _run(args, stage: str | None) -> int:
                 _err(f"{t.id}: {t.reason}")
             _err(f"stage {stage!r} cannot run: its upstream is not done for {len(blocked)} task(s); "
                  f"run v360-build (or v360-stage for the upstream stages) first")
-            return EXIT_FAILED
+            lacking = {t.building for t in blocked}
+            if not args.keep_going or read_only or all(t.building in lacking for t in plan.to_run()):
+                return EXIT_FAILED
+            # --keep-going: only the buildings lacking their upstream are refused, the others run.
+            bad = bad + [_Refused(b, f"stage {stage!r}: upstream not done") for b in sorted(lacking)]
 
     to_run = plan.to_run()
     if not args.quiet:
@@ -211,8 +236,11 @@ def _summary(plan, result, bad, args, out) -> int:
         print(f"[v360] {len(skipped)} task(s) skipped because of failures", file=stream)
     if not args.quiet:
         print(f"[v360] store: {out}", file=stream)
-        if any(t.spec.source is None for t in plan.tasks.values()):
-            print(f"[v360] QA report: {os.path.join(_report_dir(args), 'index.html')}", file=stream)
+        index = os.path.join(_report_dir(args), "index.html")
+        report_tasks = [t for t in plan.tasks.values() if t.spec.source is None]
+        written = all(t.id in result.succeeded or t.action == "done" for t in report_tasks)
+        if report_tasks and written and os.path.exists(index):  # never name a report that was not written
+            print(f"[v360] QA report: {index}", file=stream)
     stream.flush()
     return EXIT_OK if (result.ok and not bad) else EXIT_FAILED
 

@@ -30,6 +30,8 @@ from .keys import task_key
 
 STATE_DIR = "_v360"
 MARKERS = f"{STATE_DIR}/markers"
+OWNER_FILE = f"{STATE_DIR}/owner.json"  # written when v360 creates a store: the location is v360's own
+LOCK_FILE = f"{STATE_DIR}/build.lock"  # flock'ed by the one run writing the store (pipeline/lock.py)
 _SHARD_FILE = re.compile(r"shard-(\d+)\.json")
 
 DONE, STALE, MISSING, FAILED = "done", "stale", "missing", "failed"

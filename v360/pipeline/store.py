@@ -22,6 +22,7 @@ import zarr
 from v360.errors import StoreError  # noqa: F401 - re-exported
 
 from . import state
+from .ownership import claim_location
 from .stage import ArraySpec
 
 SCHEMA_VERSION = 1
@@ -68,11 +69,15 @@ class _Files:
             path = self._p(rel)
             path.parent.mkdir(parents=True, exist_ok=True)
             tmp = path.with_name(f".{path.name}.{uuid.uuid4().hex}.tmp")
-            with open(tmp, "wb") as f:
-                f.write(data)
-                f.flush()
-                os.fsync(f.fileno())
-            os.replace(tmp, path)
+            try:
+                with open(tmp, "wb") as f:
+                    f.write(data)
+                    f.flush()
+                    os.fsync(f.fileno())
+                os.replace(tmp, path)
+            except OSError as e:  # e.g. disk full: leave no temp file behind, and say which file
+                tmp.unlink(missing_ok=True)
+                raise OSError(e.errno, f"{e.strerror or e} (writing {path})") from None
         else:
             self.fs.pipe_file(self._p(rel), data)
 
@@ -150,6 +155,8 @@ class Store:
         # file:// URLs are local paths (zarr's LocalStore creates folders; its fsspec route does not)
         self.location = location[len("file://"):] if location.startswith("file://") else location
         self.files = _Files(self.location)
+        if create:
+            claim_location(self.location)  # refuses a foreign location (OwnershipError) before anything is written
         try:
             mode = "a" if create else "r+"
             self.root = zarr.open_group(self.location, mode=mode, zarr_format=3)
@@ -238,7 +245,11 @@ class Store:
         if tuple(data.shape) != expect:
             raise ValueError(f"{source}/{building_id}/{name}: wrote shape {tuple(data.shape)}, "
                              f"the shard region is {expect}")
-        a[views.start:views.stop] = np.ascontiguousarray(data, dtype=a.dtype)
+        try:
+            a[views.start:views.stop] = np.ascontiguousarray(data, dtype=a.dtype)
+        except OSError as e:  # e.g. disk full: name the array region that could not be written
+            raise OSError(e.errno, f"{e.strerror or e} (writing {self.location}/{source}/{building_id}/{name}, "
+                          f"views {views.start}-{views.stop - 1})") from None
 
     # ---- markers ----------------------------------------------------------------------------
     marker_rel = staticmethod(state.marker_rel)
