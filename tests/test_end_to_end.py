@@ -92,7 +92,7 @@ def test_cluttered_room_reconstructed_floor_boundary_beats_raw_scan(built):
 
 
 def test_report_written_and_rebuild_is_a_no_op(built):
-    assert (built / "out/report/index.html").is_file()
+    assert (built / "out/360v.zarr.report/index.html").is_file()
     r = _cli("--buildings", "list.txt", "--out", "out/360v.zarr", "--set", f"render.samples={SAMPLES}",
              "--workers", "0", "--data-root", f"synthetic={built / 'src'}", cwd=built)
     assert r.returncode == 0, r.stderr[-2000:]
@@ -148,5 +148,5 @@ def test_matterport_house_without_textured_mesh_falls_back_to_vertex_colours(tmp
     assert marker["facts"]["color_source"] == "vertex_color"
     assert any("vertex colour" in w["message"] or "vertex color" in w["message"] for w in marker["warnings"])
     assert g["color"][:].any()
-    index = (tmp_path / "out/report/index.html").read_text()
+    index = (tmp_path / "out/360v.zarr.report/index.html").read_text()
     assert "vertex_color" in index

@@ -7,6 +7,7 @@ the suite also proves that good buildings in the same list are built and that `-
 """
 from __future__ import annotations
 
+import hashlib
 import json
 import os
 import shutil
@@ -19,7 +20,7 @@ import numpy as np
 import pytest
 import zarr
 
-from v360.pipeline import cli
+from v360.pipeline import cli, state
 from v360.sources import synthetic
 from v360.sources.ply import read_house_ply, write_house_ply
 
@@ -268,7 +269,7 @@ def test_good_buildings_in_the_same_list_are_built(corpus):
     # every building that passed the inspection has its group; no group exists for a refused line
     assert bad_in_store == {"good", "good_warn"} | {n for n, (_, st, _) in SOURCE_DEFECTS.items() if st == "render"}
     assert "[v360] QA report: " in corpus["err"]
-    html = (corpus["out"].parent / "report" / "index.html").read_text()
+    html = (corpus["out"].parent / "s.zarr.report" / "index.html").read_text()
     assert "matterport3d/good: 888" in html and "matterport3d/good_warn: 888" in html
 
 
@@ -650,7 +651,7 @@ def test_disk_full_names_the_path_leaves_nothing_and_resumes(tmp_path, template,
         "matterport3d/h1": ("double", f"OSError: [Errno 28] No space left on device (writing {out}/matterport3d/h1/"
                                       "noise, views 0-1)"),
         "-": ("summary", f"OSError: [Errno 28] No space left on device (task summary, writing under "
-                         f"{small_disk / 'report'})"),
+                         f"{small_disk / 's.zarr.report'})"),
     }
     assert "QA report:" not in err  # the report was not written
     assert leftovers(small_disk) == []
@@ -674,8 +675,128 @@ def test_disk_full_names_the_path_leaves_nothing_and_resumes(tmp_path, template,
     ballast.unlink()
     assert run_build(*common, "--out", str(out)) == 0
     err = capsys.readouterr().err
-    assert f"[v360] QA report: {small_disk / 'report' / 'index.html'}" in err
+    assert f"[v360] QA report: {small_disk / 's.zarr.report' / 'index.html'}" in err
     a, e = arrays(out, "matterport3d/h1"), arrays(ref, "matterport3d/h1")
     for name in e:
         np.testing.assert_array_equal(a[name], e[name], err_msg=name)
     assert leftovers(small_disk) == []
+
+
+# ------------------------------------------------------------------------------------------
+# Content fingerprints: an edit that keeps the size makes exactly that building stale
+# ------------------------------------------------------------------------------------------
+def _age(folder: Path, seconds: int = 3600) -> None:
+    """Date every file back, as inputs usually are: the hash cache trusts only entries of files
+    that were not changed just before they were hashed (state.InputHashes.RACY_NS)."""
+    t = time.time_ns() - seconds * 10**9
+    for p in folder.rglob("*"):
+        if p.is_file():
+            os.utime(p, ns=(t, t))
+
+
+@pytest.fixture
+def hash_calls(monkeypatch) -> list:
+    """Names of the files state.sha256_file reads (every content hash goes through it)."""
+    calls, real = [], state.sha256_file
+    monkeypatch.setattr(state, "sha256_file", lambda p: calls.append(os.path.relpath(p)) or real(p))
+    return calls
+
+
+def test_same_size_edit_makes_exactly_that_building_stale(tmp_path, template, hash_calls, capsys, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    root = tmp_path / "mp3d"
+    root.mkdir()
+    files = {n: add_house(root, template, n) for n in ("h1", "h2")}
+    _age(root)
+    lst = tmp_path / "buildings.txt"
+    lst.write_text("matterport3d/h1\nmatterport3d/h2\n")
+    out = tmp_path / "s.zarr"
+    common = ["--buildings", str(lst), "--out", str(out), "--data-root", f"matterport3d={root}"]
+    inputs = sorted(os.path.relpath(p) for p in root.rglob("*") if p.is_file())  # .house, .ply, .obj, .mtl, textures
+    assert len(inputs) >= 8
+    assert run_build(*common, "--quiet") == 0
+    assert sorted(hash_calls) == inputs  # each input file read once
+    cache = json.loads((out / "_v360/input-hashes.json").read_text())
+    assert sorted(os.path.relpath(k) for k in cache["files"]) == inputs
+    # an unchanged building costs no rehash: not on a dry run, not on a build
+    hash_calls.clear()
+    capsys.readouterr()
+    assert run_build(*common, "--dry-run") == 0
+    assert capsys.readouterr().out.splitlines() == ["0 task(s) to run, 5 done"]
+    assert run_build(*common, "--quiet") == 0
+    assert hash_calls == []
+    # relabel every face of h1's PLY: same size, other bytes
+    ply = files["h1"]["ply"]
+    size, old = ply.stat().st_size, ply.read_bytes()
+    _relabel_every_face(ply)
+    assert ply.stat().st_size == size and ply.read_bytes() != old
+    assert (read_house_ply(ply).category_id != read_house_ply(files["h2"]["ply"]).category_id).all()
+    capsys.readouterr()
+    assert run_build(*common, "--dry-run") == 0
+    assert hash_calls == [os.path.relpath(ply)]  # only the changed file is read again
+    lines = capsys.readouterr().out.splitlines()
+    old_hash, new_hash = _sha256(old), _sha256(ply.read_bytes())
+    assert lines == [
+        f"run   render/matterport3d/h1/shard-0: stale: input file house_segmentations/h1.ply changed "
+        f"(sha256 {old_hash[:12]} -> sha256 {new_hash[:12]})",
+        "run   double/matterport3d/h1/shard-0: stale: upstream render will be recomputed (it is stale)",
+        "run   summary: stale: upstream double will be recomputed (it is stale)",
+        "3 task(s) to run, 2 done"], lines
+    render_ids = lambda: {h: json.loads((out / f"_v360/markers/matterport3d/{h}/render/shard-00000.json")  # noqa: E731
+                                        .read_text())["output_id"] for h in ("h1", "h2")}
+    before = render_ids()
+    assert run_build(*common, "--quiet") == 0
+    after = render_ids()
+    assert after["h1"] != before["h1"] and after["h2"] == before["h2"]  # exactly that building re-ran
+    capsys.readouterr()
+    assert run_build(*common, "--dry-run") == 0
+    assert capsys.readouterr().out.splitlines() == ["0 task(s) to run, 5 done"]
+
+
+def _sha256(data: bytes) -> str:
+    return hashlib.sha256(data).hexdigest()
+
+
+def _relabel_every_face(ply: Path) -> None:
+    """Add 1 to the category_id of every face, in place: the file keeps its size (and inode)."""
+    data = bytearray(ply.read_bytes())
+    start = data.index(b"end_header\n") + len(b"end_header\n")
+    header = data[:start].decode()
+    assert "property list uchar int vertex_indices\nproperty int material_id\nproperty int segment_id\n" \
+           "property int category_id\nend_header" in header  # the generator's layout
+    n_vert = int(header.split("element vertex ")[1].split()[0])
+    n_face = int(header.split("element face ")[1].split()[0])
+    faces = start + n_vert * (8 * 4 + 3)  # x y z nx ny nz tx ty (float32) + r g b (uint8)
+    rec = np.dtype([("n", "u1"), ("v", "<i4", 3), ("material", "<i4"), ("segment", "<i4"), ("category", "<i4")])
+    f = np.frombuffer(bytes(data[faces:faces + n_face * rec.itemsize]), rec).copy()
+    assert (f["n"] == 3).all() and len(data) == faces + n_face * rec.itemsize
+    f["category"] += 1
+    data[faces:] = f.tobytes()
+    with open(ply, "r+b") as out:
+        out.write(data)
+
+
+def test_input_hash_cache_keys_on_size_mtime_and_inode(tmp_path, hash_calls):
+    from v360.pipeline.store import Store
+
+    store = Store(str(tmp_path / "s.zarr"))
+    f = tmp_path / "in.bin"
+    f.write_bytes(b"a" * 100)
+    _age(tmp_path)
+    first = state.InputHashes(store.files)
+    digest = first.digest(f)
+    assert digest == "sha256:" + _sha256(b"a" * 100) and len(hash_calls) == 1
+    first.save()
+    again = state.InputHashes(store.files)  # a later run: the saved cache answers
+    assert again.digest(f) == digest and len(hash_calls) == 1
+    # same size and same mtime, but another file (inode): hashed again
+    g = tmp_path / "other.bin"
+    g.write_bytes(b"b" * 100)
+    os.utime(g, ns=(f.stat().st_atime_ns, f.stat().st_mtime_ns))
+    os.replace(g, f)
+    assert again.digest(f) == "sha256:" + _sha256(b"b" * 100) and len(hash_calls) == 2
+    # a file changed just before it was hashed is not trusted (its next edit could keep size and mtime)
+    f.write_bytes(b"c" * 100)
+    assert again.digest(f) == again.digest(f) == "sha256:" + _sha256(b"c" * 100)
+    assert len(hash_calls) == 4
+    assert again.digest(tmp_path / "absent.bin") is None and len(hash_calls) == 4

@@ -224,7 +224,7 @@ def test_inline_build_values_and_skip_when_done(tmp_path, capsys):
     assert a["depth"].shape == (5, 4, 8, 16)
     np.testing.assert_array_equal(a["depth"], expected_depth(5))
     np.testing.assert_array_equal(a["twice"], 2 * expected_depth(5))
-    summary = json.loads((tmp_path / "report" / "summary.json").read_text())
+    summary = json.loads((tmp_path / "store.zarr.report" / "summary.json").read_text())
     assert set(summary) == {"synthetic/t5", "synthetic/t2"}
     g = zarr.open_group(str(tmp_path / "store.zarr"), mode="r")["synthetic/t5"]
     assert g.attrs["scan_names"] == [f"p{i}" for i in range(5)]
@@ -304,7 +304,7 @@ def test_keep_going_skips_only_the_failed_building(tmp_path, capsys):
     assert "FAILED synthetic/bad [(inspect)]" in err and "bad.house is missing" in err
     np.testing.assert_array_equal(arrays(store, "synthetic/t3")["twice"], 2 * expected_depth(3))
     assert not (store / "_v360/markers/synthetic/t6/double").exists()
-    assert json.loads((tmp_path / "report/summary.json").read_text()).keys() == {"synthetic/t3", "synthetic/t6"}
+    assert json.loads((tmp_path / "store.zarr.report/summary.json").read_text()).keys() == {"synthetic/t3", "synthetic/t6"}
     assert cli.build_main(["--buildings", str(lst), "--out", str(store), "--status", "--registry", REG,
                            "--set", "render.fail_building=t6"]) == 0
     out = capsys.readouterr().out

@@ -273,8 +273,6 @@ def test_building_pages_show_views_numbers_warnings(demo_report):
 def test_report_pages_split_and_rewrite(demo_store, tmp_path):
     store = Store(str(demo_store), create=False)
     out = tmp_path / "r"
-    (out / "keep.txt").parent.mkdir(parents=True)
-    (out / "keep.txt").write_text("a user's file")
     params = report.ReportParams(max_views_per_page=2, image_cameras=("center",), thumbnail_width=32)
     reg = qa_store.qa_registry()
     report.build_report(store, reg, qa_store.all_params(), [("synthetic", "box_room")], out, params)
@@ -283,10 +281,19 @@ def test_report_pages_split_and_rewrite(demo_store, tmp_path):
     p3 = (out / "b" / f"{slug}-p3.html").read_text()
     assert 'id="v4"' in p3 and 'id="v0"' not in p3 and "-down-" not in p3
     assert f'href="{slug}-p3.html#v4"' in (out / "b" / f"{slug}.html").read_text()
-    # a second run with fewer views per page rewrites b/ and img/, never the user's files
+    # files a user drops into the report folder, into b/ and into img/<building>/ (the folder is v360's own now)
+    user = {"keep.txt": b"a user's file", "b/mine.html": b"<p>mine</p>", f"img/{slug}/mine.png": b"\x89PNG mine"}
+    for rel, data in user.items():
+        (out / rel).write_bytes(data)
+    # a second run with fewer views per page and other cameras rewrites and deletes only v360's own files
     report.build_report(store, reg, qa_store.all_params(), [("synthetic", "box_room")], out, report.ReportParams())
-    assert sorted(p.name for p in (out / "b").iterdir()) == [f"{slug}.html"]
-    assert (out / "keep.txt").read_text() == "a user's file"
+    assert sorted(p.name for p in (out / "b").iterdir()) == ["mine.html", f"{slug}.html"]
+    assert {rel: (out / rel).read_bytes() for rel in user} == user
+    manifest = json.loads((out / ".v360-report.json").read_text())
+    listed = set(manifest["files"])
+    on_disk = {str(p.relative_to(out)) for p in out.rglob("*") if p.is_file()} - {".v360-report.json"}
+    assert on_disk == listed | set(user) and not listed & set(user)  # every other file is listed, and no user file
+    assert not (out / ".v360-report.journal").exists() and not [p for p in on_disk if p.endswith(".v360-tmp")]
 
 
 def test_report_lists_a_building_without_data(tmp_path):
@@ -407,7 +414,7 @@ def test_demo_build_report_in_headless_chromium(chromium_exe, tmp_path):
            "--set", "render.height=64", "--set", "render.samples=8", "--workers", "2", "--quiet"]
     r = subprocess.run(cmd, capture_output=True, text=True, timeout=900, cwd=tmp_path)
     assert r.returncode == 0, r.stderr[-3000:]
-    index = out / "report" / "index.html"
+    index = out / "360v.zarr.report" / "index.html"
     demo = [ln.split("#")[0].strip() for ln in (root / "manifests/demo.txt").read_text().splitlines()]
     demo = [d.split("/", 1) for d in demo if d]
     text = index.read_text()
@@ -418,7 +425,7 @@ def test_demo_build_report_in_headless_chromium(chromium_exe, tmp_path):
         assert res["errors"] == [] and res["broken"] == [] and res["images"] == len(demo)
         for source, bid in demo:
             assert bid in res["text"]
-            page = browser.open((out / "report" / "b" / f"{report.slug_for(source, bid)}.html").as_uri())
+            page = browser.open((out / "360v.zarr.report" / "b" / f"{report.slug_for(source, bid)}.html").as_uri())
             assert page["errors"] == [] and page["broken"] == [] and page["images"] > 0, (bid, page["errors"])
     for needle in ("r(L*, 1/depth) = <b>", "layout-usable", "Depth histogram", "v360"):
         assert needle in text, needle

@@ -126,7 +126,7 @@ class BuildingInfo:
     label_space: str | None = None
     error: str | None = None
     shards: list[range] = field(default_factory=list)
-    fingerprint: dict | None = None  # input files' names and sizes (enters the keys of source stages)
+    fingerprint: dict | None = None  # input files' content hashes (enters the keys of source stages)
     color_source: str | None = None  # "texture" or "vertex_color" (Matterport3D without textured mesh)
 
     @property
@@ -143,10 +143,12 @@ class BuildingInfo:
 
 
 def inspect_buildings(entries: list[BuildingEntry], data_roots: dict[str, str], views_per_shard: int,
-                      sources=None) -> list[BuildingInfo]:
-    """Read each building's scan positions (cheap; no mesh) and cut its views into shards.
+                      sources=None, hashes: state.InputHashes | None = None) -> list[BuildingInfo]:
+    """Read each building's scan positions (cheap; no mesh), fingerprint its input files
+    (state.input_identity; hashes: the store's hash cache) and cut its views into shards.
 
-    sources: object with scan_positions, label_space and (optional) input_fingerprint; default v360.sources.
+    sources: object with scan_positions, label_space and (optional) input_paths / input_fingerprint;
+    default v360.sources.
     """
     if sources is None:
         from v360 import sources
@@ -166,7 +168,7 @@ def inspect_buildings(entries: list[BuildingEntry], data_roots: dict[str, str], 
             if len(info.scan_names) == 0:
                 raise ValueError("has no scan positions")
             info.label_space = label_space(e.source, e.building_id)
-            info.fingerprint = state.input_identity(sources, e.source, e.building_id, info.data_root)
+            info.fingerprint = state.input_identity(sources, e.source, e.building_id, info.data_root, hashes)
             info.color_source = colour(e.source, e.building_id, info.data_root) if colour else None
         except Exception as ex:  # noqa: BLE001 - reported per building, the run decides what to do
             msg = str(ex).removeprefix(f"{e.name}: ")

@@ -10,7 +10,7 @@ from pathlib import Path
 from .config import resolve_config
 from .buildings import BuildingEntry, inspect_buildings, parse_data_roots, read_building_list
 from .lock import StoreLock
-from .ownership import check_location, claim_location
+from .ownership import ReportFolder, check_location, claim_location, default_report_dir
 from .plan import build_plan, prepare_store
 from v360.errors import V360Error
 
@@ -54,7 +54,8 @@ def _common(p: argparse.ArgumentParser) -> None:
     p.add_argument("--dry-run", action="store_true", help="print the plan and why each task would run")
     p.add_argument("--status", action="store_true", help="print done/stale/failed/pending per building and stage")
     p.add_argument("--quiet", action="store_true", help="no progress output")
-    p.add_argument("--report", default=None, metavar="DIR", help="QA report folder (default: report/ beside the store)")
+    p.add_argument("--report", default=None, metavar="DIR", help="QA report folder (default: <store>.report beside "
+                   "the store, e.g. out/360v.zarr.report)")
     p.add_argument("--registry", default=os.environ.get("V360_REGISTRY", DEFAULT_REGISTRY), help=argparse.SUPPRESS)
 
 
@@ -105,12 +106,19 @@ def _main(args, stage: str | None) -> int:
             args.held_lock.release()
 
 
+def _save_hashes(hashes) -> None:
+    """Keep the input hashes for the next run; a cache that cannot be written only costs a rehash."""
+    try:
+        hashes.save()
+    except OSError as e:
+        print(f"v360: note: the input hash cache was not updated ({e}); the next run hashes those files again",
+              file=sys.stderr, flush=True)
+
+
 def _report_dir(args) -> str:
     if args.report:
         return str(Path(args.report).resolve())
-    if "://" in args.out and not args.out.startswith("file://"):
-        return str(Path("report").resolve())
-    return str((Path(args.out.removeprefix("file://")).resolve().parent / "report"))
+    return str(default_report_dir(args.out))  # <store>.report: one per store
 
 
 def _run(args, stage: str | None) -> int:
@@ -153,6 +161,9 @@ def _run(args, stage: str | None) -> int:
         read_only = True  # nothing upstream can be done in a store that does not exist: never create it
     if not read_only:
         location = str(out_path) if local_out else out
+        stages = registry.names if stage is None else [stage] + (registry.downstream(stage) if args.downstream else [])
+        if any(registry.get(s).scope == "dataset" for s in stages):  # the report will be written
+            ReportFolder(_report_dir(args), location).check()  # a folder with a user's files: refused up front
         check_location(location)  # before any write, the probe included (OwnershipError: rc 2)
         check_writable(location)
         claim_location(location)  # the lock lives in the store's own state folder
@@ -162,7 +173,10 @@ def _run(args, stage: str | None) -> int:
         store = Store(out, create=False) if store_exists else _NoStore()
 
     views_per_shard = config.pipeline.views_per_shard
-    infos = inspect_buildings(entries, data_roots, views_per_shard, sources=registry.sources)
+    hashes = state.InputHashes(getattr(store, "files", None))  # the store's cache of input file hashes
+    infos = inspect_buildings(entries, data_roots, views_per_shard, sources=registry.sources, hashes=hashes)
+    if not read_only:
+        _save_hashes(hashes)
     bad = [i for i in infos if i.error]
     for i in bad:
         _err(f"{i.name}: {i.error}")

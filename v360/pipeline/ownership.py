@@ -1,4 +1,4 @@
-"""Store location ownership: v360 writes only into a location it created or marked as its own.
+"""Ownership: v360 writes only into a location it created or marked as its own (the store, the report).
 
 A location is v360's own when it holds `_v360/owner.json` (written when v360 creates the store, before
 anything else) or, for stores made before that file existed, a `zarr.json` whose attributes carry
@@ -117,18 +117,193 @@ def claim_location(location: str) -> None:
         return
     p = Path(location.removeprefix("file://"))
     target = p / OWNER_FILE
-    if target.exists():
-        return
-    target.parent.mkdir(parents=True, exist_ok=True)
-    tmp = target.with_name(f".owner.json.{uuid.uuid4().hex}.tmp")
+    if not target.exists():
+        target.parent.mkdir(parents=True, exist_ok=True)
+        _create_exclusive(target, data)
+
+
+def _create_exclusive(target: Path, data: bytes) -> bool:
+    """Write `target` with `data` unless it exists (never replacing it); False if it existed."""
+    tmp = target.with_name(f".{target.name}.{uuid.uuid4().hex}.tmp")
     try:
         with open(tmp, "wb") as f:
             f.write(data)
             f.flush()
             os.fsync(f.fileno())
         try:
-            os.link(tmp, target)  # exclusive: never replaces an owner file another process wrote
+            os.link(tmp, target)  # exclusive: never replaces a file another process wrote
         except FileExistsError:
-            pass
+            return False
+        return True
     finally:
         tmp.unlink(missing_ok=True)
+
+
+# ============================================================================ the report folder
+
+REPORT_MANIFEST = ".v360-report.json"  # whose report this is, and every file v360 wrote here
+REPORT_JOURNAL = ".v360-report.journal"  # names a running report is about to create (crash safety)
+LEGACY_REPORT_MARK = ".v360-report"  # older v360 versions: a mark without a file list
+
+
+def store_identity(location: str) -> str:
+    """How a report folder names its store: the absolute local path, or the URL."""
+    if _is_url(location):
+        return location.rstrip("/")
+    return str(Path(location.removeprefix("file://")).resolve())
+
+
+def default_report_dir(store_location: str) -> Path:
+    """The report folder of a store when --report is not given: `<store>.report` beside a local store
+    (`out/360v.zarr` -> `out/360v.zarr.report`), `./<last URL segment>.report` for a URL store. One
+    per store name, so two stores in one folder never share a report."""
+    if _is_url(store_location):
+        return Path(store_location.rstrip("/").rsplit("/", 1)[-1] + ".report").resolve()
+    p = Path(store_identity(store_location))
+    return p.with_name(p.name + ".report")
+
+
+class ReportFolder:
+    """A folder v360 writes a report into, and the only files in it that v360 may replace or delete.
+
+    Owned = holds REPORT_MANIFEST naming this store (written when v360 claims a new or empty folder).
+    The manifest lists every file v360 wrote there. A report run (`begin`, `write_*`, `finish`)
+    replaces only listed files, creates new ones only where nothing exists, and at the end deletes
+    the listed files it did not write again (and folders that became empty). Everything else stays:
+    a user's file in the folder, in `img/` or in `b/` is never touched. A name is appended to
+    REPORT_JOURNAL before its file is created, so after a crash the next run knows it as its own.
+    """
+
+    def __init__(self, path, store_location: str):
+        self.path = Path(path)
+        self.store = store_identity(store_location)
+        self.owned: set[str] = set()
+        self.written: set[str] = set()
+        self._journal = None
+
+    def _manifest(self) -> dict | None:
+        try:
+            m = json.loads((self.path / REPORT_MANIFEST).read_text(encoding="utf-8"))
+        except (OSError, ValueError):
+            return None
+        return m if isinstance(m, dict) and m.get("created_by") == "v360" else None
+
+    def check(self) -> None:
+        """Raise OwnershipError, naming the folder, unless it is absent, empty or this store's report
+        folder (reads only)."""
+        p = self.path
+        if not p.exists() and not p.is_symlink():
+            return
+        if not p.is_dir():
+            raise OwnershipError(f"report folder {p}: is a file, not a folder; choose another --report")
+        m = self._manifest()
+        if m is not None:
+            if m.get("store") != self.store:
+                raise OwnershipError(f"report folder {p}: holds the report of another store ({m.get('store')}); "
+                                     "a report folder belongs to one store. Choose another --report "
+                                     "(nothing was written there)")
+            return
+        names = sorted(os.listdir(p))
+        if not names:
+            return
+        if LEGACY_REPORT_MARK in names:
+            why = (f"holds a report of an older v360 ({LEGACY_REPORT_MARK} without a list of its files), so "
+                   "v360 cannot tell its files from yours")
+        else:
+            shown = ", ".join(names[:3]) + (", ..." if len(names) > 3 else "")
+            why = (f"holds {len(names)} entr{'y' if len(names) == 1 else 'ies'} v360 did not write ({shown}); "
+                   "v360 writes a report only into a new or empty folder, or its own report folder")
+        raise OwnershipError(f"report folder {p}: {why}. Choose another --report, or move it away "
+                             "(nothing was written there)")
+
+    def claim(self) -> None:
+        """check, then create the folder and its manifest if absent (safe against a concurrent claim)."""
+        self.check()
+        target = self.path / REPORT_MANIFEST
+        if target.exists():
+            return
+        self.path.mkdir(parents=True, exist_ok=True)
+        data = json.dumps({"created_by": "v360", "store": self.store, "files": []}, indent=1).encode("utf-8")
+        if not _create_exclusive(target, data):
+            self.check()  # another run claimed it first: fine if for the same store
+
+    def begin(self) -> None:
+        """Start writing a report: claim, and take as v360's own the manifest's and the journal's names."""
+        self.claim()
+        self.owned = set((self._manifest() or {}).get("files") or [])
+        journal = self.path / REPORT_JOURNAL
+        if journal.exists():
+            self.owned |= {ln for ln in journal.read_text(encoding="utf-8").splitlines() if ln}
+        self.written = set()
+        self._journal = open(journal, "a", encoding="utf-8")
+
+    def _target(self, rel: str) -> Path:
+        parts = rel.split("/")
+        if rel.startswith("/") or any(x in ("", ".", "..") for x in parts) or \
+                rel in (REPORT_MANIFEST, REPORT_JOURNAL):
+            raise ValueError(f"report folder {self.path}: {rel!r} is not a file name inside the report")
+        return self.path.joinpath(*parts)
+
+    def write_bytes(self, rel: str, data: bytes) -> Path:
+        """Write the report file `rel` (a "/"-separated relative name) atomically; refuse, naming it,
+        to replace a file v360 did not write."""
+        path = self._target(rel)
+        tmp_rel = f"{rel.rpartition('/')[0] + '/' if '/' in rel else ''}.{path.name}.v360-tmp"
+        new = [r for r in (rel, tmp_rel) if r not in self.owned]
+        for r in new:
+            q = self._target(r)
+            if q.exists() or q.is_symlink():
+                raise OwnershipError(f"report folder {self.path}: {r} exists and was not written by v360; v360 "
+                                     "never replaces it: move it away")
+        if new:
+            self._journal.write("".join(r + "\n" for r in new))
+            self._journal.flush()
+            self.owned.update(new)
+        tmp = self._target(tmp_rel)
+        try:
+            path.parent.mkdir(parents=True, exist_ok=True)
+            tmp.write_bytes(data)
+            os.replace(tmp, path)
+        except OSError as e:  # e.g. disk full: leave no temp file, and say which file
+            tmp.unlink(missing_ok=True)
+            raise OSError(e.errno, f"{e.strerror or e} (writing {path})") from None
+        self.written.add(rel)
+        return path
+
+    def write_text(self, rel: str, text: str) -> Path:
+        return self.write_bytes(rel, text.encode("utf-8"))
+
+    def finish(self) -> None:
+        """End a report run: delete v360's files of earlier runs not written again, then list the
+        files written now as the folder's own."""
+        for rel in sorted(self.owned - self.written):
+            path = self._target(rel)
+            try:
+                path.unlink()
+            except FileNotFoundError:
+                pass
+            except OSError:
+                continue  # e.g. replaced by a folder: not v360's any more, left alone
+            d = path.parent
+            while d != self.path:  # folders v360 emptied (img/<building>/), never one with files
+                try:
+                    d.rmdir()
+                except OSError:
+                    break
+                d = d.parent
+        record = {"created_by": "v360", "store": self.store, "files": sorted(self.written)}
+        target = self.path / REPORT_MANIFEST
+        tmp = self.path / f".{REPORT_MANIFEST}.{uuid.uuid4().hex}.tmp"
+        try:
+            tmp.write_text(json.dumps(record, indent=0), encoding="utf-8")
+            os.replace(tmp, target)
+        except OSError as e:
+            tmp.unlink(missing_ok=True)
+            raise OSError(e.errno, f"{e.strerror or e} (writing {target})") from None
+        self.close()
+        (self.path / REPORT_JOURNAL).unlink(missing_ok=True)
+
+    def close(self) -> None:
+        if self._journal is not None:
+            self._journal.close()
+            self._journal = None

@@ -10,17 +10,22 @@ record. `judge` compares the two and names the first thing that differs, in this
 code version; parameter X (old -> new); input file F; identity (views, scan names, dims); upstream S
 (its key changed, it is not done, or it was recomputed after this task consumed it).
 
-The input fingerprint of a source task (which files a building is made from) is one replaceable
-piece: `input_identity`.
+The input fingerprint of a source task (the sha256 of every file a building is made from) is one
+replaceable piece: `input_identity`, with its per-file hash cache `InputHashes`.
 
 Marker layout (relative to the store root):
     _v360/markers/<source>/<building_id>/<stage>/shard-<k>.json         completion marker
     _v360/markers/<source>/<building_id>/<stage>/shard-<k>.failed.json  last failure record
     _v360/markers/_dataset/<stage>.json                                 dataset-scope tasks
+    _v360/input-hashes.json                                             input file hash cache
 """
 from __future__ import annotations
 
+import hashlib
+import os
 import re
+import stat as stat_mode
+import time
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -32,6 +37,7 @@ STATE_DIR = "_v360"
 MARKERS = f"{STATE_DIR}/markers"
 OWNER_FILE = f"{STATE_DIR}/owner.json"  # written when v360 creates a store: the location is v360's own
 LOCK_FILE = f"{STATE_DIR}/build.lock"  # flock'ed by the one run writing the store (pipeline/lock.py)
+INPUT_HASHES = f"{STATE_DIR}/input-hashes.json"  # InputHashes' cache
 _SHARD_FILE = re.compile(r"shard-(\d+)\.json")
 
 DONE, STALE, MISSING, FAILED = "done", "stale", "missing", "failed"
@@ -90,14 +96,80 @@ def parse_task_id(tid: str) -> tuple[str, str | None, str | None, int | None]:
 # ============================================================================ what a task should be
 
 
-def input_identity(sources, source: str, building_id: str, data_root: str | None) -> dict | None:
+def input_identity(sources, source: str, building_id: str, data_root: str | None,
+                   hashes: "InputHashes | None" = None) -> dict | None:
     """Identity of a building's input files; enters the keys of source stages (no upstream).
 
-    Today: file names and sizes (sources.input_fingerprint). This is the one place to change for a
-    content-hash fingerprint. sources without input_fingerprint -> None.
+    {file name relative to the building folder: "sha256:<hex>" of its bytes, or None if absent}, for
+    every file `sources.input_paths` names, so any edit of any input (even one that keeps the size)
+    makes that building's source tasks stale, and the reason names the file. hashes: the store's
+    cache (an unchanged file is not read again); None hashes every file. Sources without
+    input_paths but with input_fingerprint (test doubles naming no real files) give that instead;
+    neither -> None.
     """
-    fingerprint = getattr(sources, "input_fingerprint", None)
-    return fingerprint(source, building_id, data_root) if fingerprint else None
+    paths_of = getattr(sources, "input_paths", None)
+    if paths_of is None:
+        fingerprint = getattr(sources, "input_fingerprint", None)
+        return fingerprint(source, building_id, data_root) if fingerprint else None
+    hashes = hashes if hashes is not None else InputHashes(None)
+    return {name: hashes.digest(path) for name, path in sorted(paths_of(source, building_id, data_root).items())}
+
+
+def sha256_file(path) -> str:
+    """"sha256:<hex>" of a file's bytes (read in 1 MiB blocks)."""
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        while block := f.read(1 << 20):
+            h.update(block)
+    return "sha256:" + h.hexdigest()
+
+
+class InputHashes:
+    """sha256 of input files, cached per file (absolute path) by (size, mtime_ns, inode).
+
+    The cache is `_v360/input-hashes.json` of the store (`files`: store.Files-like, or None for no
+    cache); `save` writes it atomically (temp + rename) when an entry changed. Only a run holding the
+    build lock saves; --status and --dry-run use it read-only. An entry is trusted only if its file
+    was last modified more than RACY_NS before it was hashed: a file rewritten within the file
+    system's timestamp granularity of being hashed could keep its (size, mtime_ns, inode), so such an
+    entry is hashed again next time (as git does for "racily clean" files). What the cache cannot
+    see: an edit that restores size, mtime and inode (e.g. `touch -r` afterwards); `--rerun` then.
+    """
+
+    RACY_NS = 2_000_000_000
+
+    def __init__(self, files=None):
+        self.files = files
+        saved = files.read_json(INPUT_HASHES) if files is not None else None
+        ok = isinstance(saved, dict) and saved.get("version") == 1 and isinstance(saved.get("files"), dict)
+        self.entries: dict[str, dict] = dict(saved["files"]) if ok else {}
+        self.changed = False
+
+    def digest(self, path) -> str | None:
+        """"sha256:<hex>" of the file at `path`, or None if it is not a regular file."""
+        key = os.path.abspath(path)
+        try:
+            before = os.stat(key)
+        except (FileNotFoundError, NotADirectoryError):
+            return None
+        if not stat_mode.S_ISREG(before.st_mode):
+            return None
+        sig = [before.st_size, before.st_mtime_ns, before.st_ino]
+        e = self.entries.get(key)
+        if e is not None and e.get("stat") == sig and e.get("hashed_ns", 0) - before.st_mtime_ns > self.RACY_NS:
+            return e["sha256"]
+        hashed_ns = time.time_ns()
+        digest = sha256_file(key)
+        after = os.stat(key)
+        if [after.st_size, after.st_mtime_ns, after.st_ino] == sig:  # not changed while being read
+            self.entries[key] = {"stat": sig, "sha256": digest, "hashed_ns": hashed_ns}
+            self.changed = True
+        return digest
+
+    def save(self) -> None:
+        if self.changed and self.files is not None:
+            self.files.write_json(INPUT_HASHES, {"version": 1, "files": self.entries})
+            self.changed = False
 
 
 @dataclass(frozen=True)
@@ -233,11 +305,18 @@ def _identity_changed(old: dict, new: dict) -> str:
         files = sorted(k for k in set(a) | set(b) if a.get(k) != b.get(k))
         f = files[0]
         more = f" (+{len(files) - 1} more)" if len(files) > 1 else ""
-        return f"input file {f} changed ({a.get(f)!r} -> {b.get(f)!r}){more}"
+        return f"input file {f} changed ({_short(a.get(f))} -> {_short(b.get(f))}){more}"
     for k in ("views", "scan_names", "scan_xyz", "dims", "buildings"):
         if k in old and k in new and old[k] != new[k]:
             return f"identity changed: {k}"
     return ""
+
+
+def _short(value) -> str:
+    """A fingerprint value for a message: a content hash cut to 12 hex digits, others as repr."""
+    if isinstance(value, str) and value.startswith("sha256:"):
+        return f"sha256 {value[7:19]}"
+    return repr(value)
 
 
 def _loc(e: Expected) -> tuple:

@@ -23,6 +23,7 @@ from .stage import Params
 from v360.errors import TaskError
 
 from . import state
+from .ownership import ReportFolder
 from .state import parse_task_id, task_id  # noqa: F401 - task ids live in state
 from .store import Store
 
@@ -166,7 +167,7 @@ class DatasetContext:
 
         entries = [BuildingEntry(s, b, 0) for s, b in self.buildings]
         infos = inspect_buildings(entries, dict(self.spec.data_roots), self.spec.views_per_shard or 1,
-                                  sources=self.registry.sources)
+                                  sources=self.registry.sources, hashes=state.InputHashes(self.store.files))
         return state.evaluate(self.registry, self.all_params, infos, self.store)[1]
 
 
@@ -197,6 +198,8 @@ def execute_task(spec: TaskSpec) -> dict:
     else:
         ctx = ShardContext(spec, store, params, all_params)
     try:
+        if spec.source is None and spec.report_dir:
+            ReportFolder(spec.report_dir, spec.store).claim()  # dataset stages write there: it must be ours
         stage.run(ctx)
     except BaseException as exc:
         e = _with_place(exc, spec)

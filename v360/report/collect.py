@@ -11,7 +11,6 @@ import re
 import time
 from collections import Counter, defaultdict
 from dataclasses import dataclass, field
-from pathlib import Path
 
 import numpy as np
 
@@ -130,8 +129,9 @@ def _arrays_in(group) -> dict:
 
 
 def collect_building(store, registry, params: ReportParams, all_params: dict, source: str, building_id: str,
-                     out_dir: Path, classes: ClassTable, states: dict | None = None) -> BuildingResult:
-    """One pass over one building, shard by shard: numbers per view and camera, images, aggregates."""
+                     folder, classes: ClassTable, states: dict | None = None) -> BuildingResult:
+    """One pass over one building, shard by shard: numbers per view and camera, images, aggregates.
+    folder: the pipeline.ownership.ReportFolder the images are written to (img/<slug>/*.png)."""
     slug = slug_for(source, building_id)
     present = store.has_building(source, building_id)
     attrs = dict(store.building_group(source, building_id).attrs) if present else {}
@@ -157,8 +157,7 @@ def collect_building(store, registry, params: ReportParams, all_params: dict, so
 
     scan_names = list(attrs.get("scan_names") or [f"view {i}" for i in range(n_views)])
     H = int(attrs.get("height") or 0)
-    img_dir = out_dir / "img" / slug
-    img_dir.mkdir(parents=True, exist_ok=True)
+    img_dir = f"img/{slug}"
     rule = params.outlier_rule
     edges = np.linspace(0.0, params.hist_max_m, params.hist_bins + 1)
     pal_sem, pal_lay = classes.palette(), layout_palette(classes)
@@ -213,11 +212,11 @@ def collect_building(store, registry, params: ReportParams, all_params: dict, so
                     if colorbar is None and depth is not None:
                         f = qa.downscale_factor(depth.shape[1], params.image_width)
                         colorbar = qa.depth_colorbar(depth.shape[1] // f, params.depth_max_m)
-                    cr.images = _view_images(get, H, params, img_dir, f"v{v:05d}-{cam}", pal_sem, pal_lay,
-                                             colorbar, slug)
+                    cr.images = _view_images(get, H, params, folder, img_dir, f"v{v:05d}-{cam}", pal_sem,
+                                             pal_lay, colorbar)
                 if res.thumbnail is None and c == 0 and color is not None:
-                    res.thumbnail = _write_image(img_dir / "thumb.png", _color_with_cues(get, H, params.thumbnail_width),
-                                                 params.png_level, slug)
+                    res.thumbnail = _write_image(folder, f"{img_dir}/thumb.png",
+                                                 _color_with_cues(get, H, params.thumbnail_width), params.png_level)
                 rec.cams.append(cr)
             res.views.append(rec)
     return res
@@ -261,8 +260,8 @@ def _color_with_cues(get, H: int, width: int) -> np.ndarray:
     return qa.draw_boundaries(small, H or color.shape[0], curves, thickness=2 if small.shape[0] >= 96 else 1)
 
 
-def _view_images(get, H, params: ReportParams, img_dir: Path, stem: str, pal_sem, pal_lay, colorbar,
-                 slug: str) -> dict:
+def _view_images(get, H, params: ReportParams, folder, img_dir: str, stem: str, pal_sem, pal_lay,
+                 colorbar) -> dict:
     out = {}
     lvl = params.png_level
     color, depth, normal = get("color"), get("depth"), get("normal")
@@ -280,13 +279,14 @@ def _view_images(get, H, params: ReportParams, img_dir: Path, stem: str, pal_sem
         "layout": (lambda: qa.palette_image(qa.downscale(lay, f, "nearest"), pal_lay)) if lay is not None else None,
     }
     for kind, make in imgs.items():
-        out[kind] = None if make is None else _write_image(img_dir / f"{stem}-{kind}.png", make(), lvl, slug)
+        out[kind] = None if make is None else _write_image(folder, f"{img_dir}/{stem}-{kind}.png", make(), lvl)
     return out
 
 
-def _write_image(path: Path, img: np.ndarray, level: int, slug: str) -> str:
-    path.write_bytes(qa.png_encode(img, level))
-    return f"img/{slug}/{path.name}"
+def _write_image(folder, rel: str, img: np.ndarray, level: int) -> str:
+    """Write a PNG into the report folder; returns its name relative to the folder (for the pages)."""
+    folder.write_bytes(rel, qa.png_encode(img, level))
+    return rel
 
 
 # ============================================================================ dataset records

@@ -17,7 +17,6 @@ RAW_COLOR = (255, 0, 255)  # raw bottom scan
 KINDS = ("color", "depth", "normal", "semantic", "layout")
 KIND_TITLES = {"color": "colour + layout cues", "depth": "depth", "normal": "normals",
                "semantic": "semantic", "layout": "layout (CRF)"}
-REPORT_MARK = ".v360-report"
 
 
 @dataclass(frozen=True)

@@ -1,12 +1,18 @@
 """report: the dataset QA report, a self-contained static HTML folder beside the store.
 
-Layout of the report folder (default `out/report/`):
+Layout of the report folder (default `<store>.report/` beside the store, e.g. `out/360v.zarr.report/`;
+pipeline/ownership.py `default_report_dir`):
     index.html                 run summary, stage table, failures, buildings table, dataset checks,
                                parameters and versions
     b/<slug>.html              one page per building (more pages, <slug>-pN.html, for many views):
                                stage status, failures, warnings, legends, per-view table, view grid
     img/<slug>/*.png           the images (thumbnails, colour with layout cues, depth, normals,
                                semantic classes, layout), plain files next to the pages
+    .v360-report.json          the manifest: whose report this is and every file v360 wrote here
+
+The folder is v360's only when it made it (or found it empty) and wrote the manifest; any other
+non-empty folder is refused. A run replaces only the files the manifest lists and deletes only
+those of them it does not write again: a user's file anywhere in the folder stays (ReportFolder).
 
 No server, no network: inline CSS, one inline sorting script (CSP allows nothing else), PNG files.
 Every string from the data is HTML-escaped. Cost: one pass over the store, one shard at a time, so
@@ -20,17 +26,17 @@ from __future__ import annotations
 
 import math
 import secrets
-import shutil
 from dataclasses import dataclass
 from pathlib import Path
 
+from v360.pipeline.ownership import ReportFolder
 from v360.pipeline.stage import Stage
 
 from . import qa
 from .classes import load_class_table
 from .collect import collect_building, collect_run_info
 from .pages import build_building_pages, build_index
-from .params import REPORT_MARK, ReportParams
+from .params import ReportParams
 
 # ============================================================================ the store wrapper
 
@@ -55,32 +61,27 @@ def build_report(store, registry, all_params: dict, buildings: list[tuple[str, s
     state.TaskState} from state.evaluate (what --status says); tasks not in it are judged from
     their markers alone."""
     params = params or all_params.get("report") or ReportParams()
-    out = Path(report_dir)
-    out.mkdir(parents=True, exist_ok=True)
-    if (out / REPORT_MARK).exists():  # only ever delete what a previous report wrote
-        for sub in ("b", "img"):
-            shutil.rmtree(out / sub, ignore_errors=True)
-    (out / REPORT_MARK).write_text("written by the v360 report stage; b/ and img/ are rewritten on every run\n")
-    (out / "b").mkdir(exist_ok=True)
-    (out / "img").mkdir(exist_ok=True)
-    classes = load_class_table()
-    nonce = secrets.token_hex(12)
-    blds = [collect_building(store, registry, params, all_params, s, b, out, classes, states) for s, b in buildings]
-    run = collect_run_info(store, registry, all_params, blds)
-    run.dataset_failures.extend((f"inspect {name}", str(err), "") for name, err in unreadable)
-    pages = []
-    for b in blds:
-        for name, text in build_building_pages(b, params, classes, nonce):
-            (out / "b" / name).write_text(text, encoding="utf-8")
-            pages.append(out / "b" / name)
-    index = out / "index.html"
-    tmp = out / f".index.{secrets.token_hex(4)}.tmp"
-    tmp.write_text(build_index(run, blds, params, classes, nonce), encoding="utf-8")
-    tmp.replace(index)
+    folder = ReportFolder(report_dir, store.location)
+    folder.begin()  # refuses (OwnershipError) a folder that is not this store's report folder
+    try:
+        classes = load_class_table()
+        nonce = secrets.token_hex(12)
+        blds = [collect_building(store, registry, params, all_params, s, b, folder, classes, states)
+                for s, b in buildings]
+        run = collect_run_info(store, registry, all_params, blds)
+        run.dataset_failures.extend((f"inspect {name}", str(err), "") for name, err in unreadable)
+        pages = []
+        for b in blds:
+            for name, text in build_building_pages(b, params, classes, nonce):
+                pages.append(folder.write_text(f"b/{name}", text))
+        index = folder.write_text("index.html", build_index(run, blds, params, classes, nonce))  # atomic
+        n_img = sum(1 for rel in folder.written if rel.startswith("img/") and rel.endswith(".png"))
+        folder.finish()  # only now are the files of an earlier report that were not rewritten deleted
+    finally:
+        folder.close()
     overall = qa.Moments()
     for b in blds:
         overall = overall.merge(b.moments)
-    n_img = sum(1 for _ in (out / "img").rglob("*.png"))
     return ReportResult(index, pages, n_img, overall.r, sum(len(b.flagged) for b in blds),
                         sum(len(b.failures()) for b in blds))
 

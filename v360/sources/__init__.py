@@ -5,7 +5,7 @@
     load_building(source, building_id, data_root, **options) -> Building
     check_data_root(source, data_root) -> None                        raises SourceError naming the path
     label_space(source, building_id) -> str                           "mp3d_category" or "s2d3d_class"
-    input_fingerprint(source, building_id, data_root) -> dict         input file names and sizes (task keys)
+    input_paths(source, building_id, data_root) -> dict[str, Path]   every input file (their bytes: task keys)
     color_source(source, building_id, data_root) -> str               "texture" or "vertex_color"
 
 `data_root` is the folder given by `--data-root SOURCE=DIR`. For "synthetic" it is a cache folder
@@ -111,22 +111,33 @@ def load_building(source: str, building_id: str, data_root: os.PathLike | str | 
     return _FILE_ADAPTERS[source].load_building(building_id, data_root, **options)
 
 
-def input_fingerprint(source: str, building_id: str, data_root: os.PathLike | str | None) -> dict:
-    """A cheap fingerprint of a building's input files (names and sizes; the synthetic generator's
-    version), so that changed inputs make the render tasks stale. Reads no file contents."""
+def input_paths(source: str, building_id: str, data_root: os.PathLike | str | None) -> dict[str, Path]:
+    """Every file a building is made from, {name relative to the building folder: path} (the path
+    may be absent: the fingerprint says so). The pipeline hashes their bytes into the keys of the
+    tasks that read them (pipeline/state.py input_identity). Lists folders, reads no file contents.
+
+    matterport3d: the .house, the house PLY, every file under matterport_mesh/ (OBJ, MTL, textures).
+    stanford2d3d: the pose JSONs, rgb/semantic OBJ and MTL, every file under 3d/rgb_textures/.
+    synthetic: those of its generated files (its format's layout, in the synthetic cache folder).
+    """
     _check_source(source)
     if source == "synthetic":
-        return {"generator": synthetic.GENERATOR_VERSION}
+        source, data_root = synthetic.FORMATS[building_id], _ensure_synthetic(building_id, data_root)
     if source == "matterport3d":
         d = matterport3d.find_house_dir(building_id, data_root)
         files = [d / "house_segmentations" / f"{building_id}.house", d / "house_segmentations" / f"{building_id}.ply"]
-        mesh = d / "matterport_mesh"
-        if mesh.is_dir():
-            files += sorted(p for p in mesh.rglob("*") if p.suffix.lower() in (".obj", ".mtl"))
+        files += _files_under(d / "matterport_mesh")
     else:
         d = stanford2d3d.area_dir(building_id, data_root)
-        files = [d / "3d" / "rgb.obj", d / "3d" / "semantic.obj", d / "3d" / "rgb.mtl", d / "3d" / "semantic.mtl"]
-    return {str(p.relative_to(d)): (p.stat().st_size if p.is_file() else None) for p in files}
+        pose = d / "pano" / "pose"
+        files = sorted(p for p in pose.iterdir() if p.name.endswith("_pose.json")) if pose.is_dir() else []
+        files += [d / "3d" / "rgb.obj", d / "3d" / "semantic.obj", d / "3d" / "rgb.mtl", d / "3d" / "semantic.mtl"]
+        files += _files_under(d / "3d" / "rgb_textures")
+    return {p.relative_to(d).as_posix(): p for p in files}
+
+
+def _files_under(folder: Path) -> list[Path]:
+    return sorted(p for p in folder.rglob("*") if p.is_file()) if folder.is_dir() else []
 
 
 def color_source(source: str, building_id: str, data_root: os.PathLike | str | None) -> str:
