@@ -298,11 +298,28 @@ def test_status_agrees_with_the_build(corpus):
             assert f"{name}: cannot be read: {error}" in out.splitlines()
         else:
             assert blocks[name] == ["render           failed 1", f"error: {error}", "double           pending 1"]
-    for name in ("matterport3d/good", "matterport3d/good_warn"):
-        assert blocks[name] == ["render           done 1", "double           done 1"]
+    assert blocks["matterport3d/good"] == ["render           done 1", "double           done 1"]
+    assert blocks["matterport3d/good_warn"] == ["render           done 1, warnings 1", "double           done 1"]
     # the report ran over the partial result; it is stale because the failed buildings' tasks would run again
     assert blocks["(dataset)"] == ["summary          stale 1",
                                    "why: upstream double will be recomputed (it is missing)"]
+
+
+def test_warnings_reach_the_summary_and_status(corpus, capsys):
+    house = corpus["paths"]["good_warn"]["house"]
+    text = f"{house}: line 4: unknown record type 'X' ignored (known: C E H I L O P R S V)"
+    assert "[v360] 1 warning(s): matterport3d/good_warn [render] 1; --status --verbose lists them" \
+        in corpus["err"].splitlines()
+    assert corpus["status"].splitlines()[-1] == "1 warning(s); --status --verbose prints them"
+    common = ["--buildings", str(corpus["lst"]), "--out", str(corpus["out"]), "--data-root",
+              f"matterport3d={corpus['paths']['good']['dir'].parent}", "--data-root", f"synthetic={corpus['syn']}",
+              "--keep-going", "--status", "--verbose"]
+    assert run_build(*common) == 0
+    lines = capsys.readouterr().out.splitlines()
+    i = lines.index("matterport3d/good_warn")
+    assert lines[i + 1:i + 4] == ["  render           done 1, warnings 1", f"    warning: shard 0: {text}",
+                                  "  double           done 1"]
+    assert sum(ln.startswith("    warning: ") for ln in lines) == 1 and "--status --verbose" not in lines[-1]
 
 
 def test_non_utf8_list_and_config_are_clear_errors(tmp_path, capsys):
@@ -380,7 +397,7 @@ def test_foreign_locations_are_refused_and_untouched(tmp_path, capsys):
             run_build("--buildings", str(lst), "--out", str(loc), ro, registry=FRAME_REG)
             capsys.readouterr()
     assert snapshot(tmp_path / "places") == before  # every user file byte for byte, and nothing added
-    assert not (tmp_path / "places" / "report").exists()
+    assert not list((tmp_path / "places").glob("*.report"))
 
 
 def test_own_store_and_empty_folder_are_accepted(tmp_path):
@@ -395,6 +412,104 @@ def test_own_store_and_empty_folder_are_accepted(tmp_path):
     # a store written before owner.json existed (v360 zarr.json only) is still v360's own
     (empty / "_v360/owner.json").unlink()
     assert run_build("--buildings", str(lst), "--out", str(empty), "--quiet", registry=FRAME_REG) == 0
+
+
+# ------------------------------------------------------------------------------------------
+# Report folders: v360 writes only into its own, and replaces only its own files there
+# ------------------------------------------------------------------------------------------
+def _refused_report(folder: Path, why: str) -> str:
+    return (f"v360: error: report folder {folder}: {why}. Choose another --report, or move it away "
+            "(nothing was written there)\n")
+
+
+def test_report_folder_with_user_files_is_refused_before_any_work(tmp_path, capsys):
+    lst = tmp_path / "buildings.txt"
+    lst.write_text("synthetic/t2\n")
+    places = tmp_path / "places"
+    mine = places / "mine"  # a user's folder named by --report
+    (mine / "img").mkdir(parents=True)
+    (mine / "index.html").write_text("<h1>my homepage</h1>")
+    (mine / "img" / "me.png").write_bytes(bytes(range(256)))
+    default = places / "s.zarr.report"  # the default location of s.zarr's report, already taken by a user
+    default.mkdir()
+    (default / "notes.txt").write_text("not a report")
+    legacy = places / "old"  # a report of an older v360: a mark, no list of its files
+    (legacy / "b").mkdir(parents=True)
+    (legacy / ".v360-report").write_text("written by the v360 report stage\n")
+    (legacy / "index.html").write_text("<h1>old report</h1>")
+    (legacy / "b" / "user.html").write_text("a user's page")
+    a_file = places / "report.html"
+    a_file.write_text("<h1>a file</h1>")
+    cases = {
+        "user files": (["--report", str(mine)], mine,
+                       "holds 2 entries v360 did not write (img, index.html); v360 writes a report only into a "
+                       "new or empty folder, or its own report folder"),
+        "default taken": ([], default, "holds 1 entry v360 did not write (notes.txt); v360 writes a report only "
+                                       "into a new or empty folder, or its own report folder"),
+        "older v360": (["--report", str(legacy)], legacy,
+                       "holds a report of an older v360 (.v360-report without a list of its files), so v360 cannot "
+                       "tell its files from yours"),
+    }
+    before = snapshot(places)
+    out = places / "s.zarr"
+    for name, (extra, folder, why) in cases.items():
+        for keep_going in ([], ["--keep-going"]):
+            assert run_build("--buildings", str(lst), "--out", str(out), *extra, *keep_going,
+                             registry=FRAME_REG) == 2, name
+            assert capsys.readouterr().err == _refused_report(folder, why), name
+        assert not out.exists(), name  # refused before any work: not even the store was created
+    assert run_build("--buildings", str(lst), "--out", str(out), "--report", str(a_file), registry=FRAME_REG) == 2
+    assert capsys.readouterr().err == (f"v360: error: report folder {a_file}: is a file, not a folder; choose "
+                                       "another --report\n")
+    # the report stage alone is refused the same way; stages that write no report are not
+    assert run_build("--buildings", str(lst), "--out", str(out), "--report", str(places / "ok"), "--quiet",
+                     registry=FRAME_REG) == 0
+    capsys.readouterr()
+    stage = ["--buildings", str(lst), "--out", str(out), "--workers", "0", "--quiet", "--registry", FRAME_REG]
+    assert cli.stage_main(["summary", "--rerun", *stage, "--report", str(mine)]) == 2
+    assert capsys.readouterr().err == _refused_report(mine, cases["user files"][2])
+    assert cli.stage_main(["render", "--rerun", *stage, "--report", str(mine)]) == 0
+    # another store's report folder is not this one's
+    other = places / "other.zarr"
+    assert run_build("--buildings", str(lst), "--out", str(other), "--report", str(places / "ok"),
+                     registry=FRAME_REG) == 2
+    assert capsys.readouterr().err == (f"v360: error: report folder {places / 'ok'}: holds the report of another "
+                                       f"store ({out}); a report folder belongs to one store. Choose another "
+                                       "--report (nothing was written there)\n")
+    after = snapshot(places)
+    assert {k: v for k, v in after.items() if k in before} == before  # every user file, byte for byte
+    assert sorted({k.split("/")[0] for k in set(after) - set(before)}) == ["ok", "s.zarr"]
+
+
+def test_two_stores_in_one_folder_get_two_reports(tmp_path):
+    a, b = tmp_path / "a.txt", tmp_path / "b.txt"
+    a.write_text("synthetic/t2\n")
+    b.write_text("synthetic/t3\n")
+    for lst, name in ((a, "a.zarr"), (b, "b.zarr")):
+        assert run_build("--buildings", str(lst), "--out", str(tmp_path / name), "--quiet", registry=FRAME_REG) == 0
+    assert json.loads((tmp_path / "a.zarr.report" / "summary.json").read_text()).keys() == {"synthetic/t2"}
+    assert json.loads((tmp_path / "b.zarr.report" / "summary.json").read_text()).keys() == {"synthetic/t3"}
+    for name in ("a.zarr", "b.zarr"):
+        manifest = json.loads((tmp_path / f"{name}.report" / ".v360-report.json").read_text())
+        assert manifest["store"] == str(tmp_path / name)
+    assert not (tmp_path / "report").exists()
+
+
+def test_user_file_in_an_owned_report_folder_survives_reruns(tmp_path, capsys):
+    lst = tmp_path / "buildings.txt"
+    lst.write_text("synthetic/t2\n")
+    out, rep = tmp_path / "s.zarr", tmp_path / "s.zarr.report"
+    assert run_build("--buildings", str(lst), "--out", str(out), "--quiet", registry=FRAME_REG) == 0
+    (rep / "b").mkdir()
+    user = {"notes.txt": b"my notes", "b/mine.html": b"<p>mine</p>"}
+    for rel, data in user.items():
+        (rep / rel).write_bytes(data)
+    assert cli.stage_main(["summary", "--rerun", "--out", str(out), "--workers", "0", "--quiet",
+                           "--registry", FRAME_REG]) == 0
+    lst.write_text("synthetic/t2\nsynthetic/t3\n")
+    assert run_build("--buildings", str(lst), "--out", str(out), "--quiet", registry=FRAME_REG) == 0
+    assert json.loads((rep / "summary.json").read_text()).keys() == {"synthetic/t2", "synthetic/t3"}
+    assert {rel: (rep / rel).read_bytes() for rel in user} == user
 
 
 # ------------------------------------------------------------------------------------------
@@ -574,6 +689,11 @@ def test_lock_of_a_killed_build_is_recovered(tmp_path, two_houses):
     first = subprocess.Popen(_build_cmd(lst, out, root), env=env_with_tests(V360_TEST_GATE=str(gate)),
                              stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
     _wait_for_holder(out, first.pid)
+    reached = Path(str(gate) + ".reached")
+    deadline = time.time() + 120
+    while not reached.exists() and time.time() < deadline:  # killed in a task, not inside a zarr write
+        time.sleep(0.05)
+    assert reached.exists()
     os.killpg(first.pid, signal.SIGKILL)
     first.wait()
     r = subprocess.run(_build_cmd(lst, out, root), env=env_with_tests(), capture_output=True, text=True, timeout=120)

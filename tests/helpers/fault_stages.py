@@ -3,7 +3,8 @@ is the one a user would see) feeding cheap non-Blender stages.
 
   render  (shard): load_building() for real (house, PLY, OBJ, label transfer), write the face count
                    per view, and pass on every source warning as a task warning. With V360_TEST_GATE=FILE
-                   it first waits until FILE exists (so a test can hold a build while it holds the lock).
+                   it first creates FILE.reached, then waits until FILE exists (so a test can hold a build while
+                   it holds the lock, and kill it at a known point).
   double  (shard): a deterministic pseudo-random (H, W) array per view and camera: incompressible, so
                    a full disk fails on its shard write.
   summary (dataset): writes report_dir/index.html (16 KiB) listing every building's face count.
@@ -37,6 +38,7 @@ class LoadParams(Params):
 def _load(ctx):
     gate = os.environ.get("V360_TEST_GATE")  # concurrency tests: hold the run here until the file exists
     if gate:
+        Path(gate + ".reached").touch()  # ... and say that the run is there (between two writes)
         deadline = time.time() + 120
         while not os.path.exists(gate) and time.time() < deadline:
             time.sleep(0.05)

@@ -54,6 +54,7 @@ def _common(p: argparse.ArgumentParser) -> None:
     p.add_argument("--dry-run", action="store_true", help="print the plan and why each task would run")
     p.add_argument("--status", action="store_true", help="print done/stale/failed/pending per building and stage")
     p.add_argument("--quiet", action="store_true", help="no progress output")
+    p.add_argument("--verbose", action="store_true", help="with --status: also print the text of every warning")
     p.add_argument("--report", default=None, metavar="DIR", help="QA report folder (default: <store>.report beside "
                    "the store, e.g. out/360v.zarr.report)")
     p.add_argument("--registry", default=os.environ.get("V360_REGISTRY", DEFAULT_REGISTRY), help=argparse.SUPPRESS)
@@ -197,7 +198,7 @@ def _run(args, stage: str | None) -> int:
                       stages=selected, force=force, report_dir=_report_dir(args), data_roots=data_roots)
 
     if args.status:
-        _print_status(plan, registry)
+        _print_status(plan, registry, verbose=args.verbose)
         return EXIT_OK
     if args.dry_run:
         _print_plan(plan, selected)
@@ -223,10 +224,22 @@ def _run(args, stage: str | None) -> int:
     workers = args.workers if args.workers is not None else max(1, min(os.cpu_count() or 1, 8))
     result = execute_plan(plan, workers=workers, scheduler=args.scheduler, keep_going=args.keep_going,
                           quiet=args.quiet)
-    return _summary(plan, result, bad, args, out)
+    return _summary(plan, result, bad, args, out, store)
 
 
-def _summary(plan, result, bad, args, out) -> int:
+def _warnings(marker: dict | None) -> list[str]:
+    """The warnings a task recorded in its marker, as text ("view V camera C: message" where given)."""
+    out = []
+    for w in (marker or {}).get("warnings") or []:
+        if not isinstance(w, dict):
+            out.append(str(w))
+            continue
+        where = " ".join(f"{k} {w[k]}" for k in ("view", "camera") if w.get(k) is not None)
+        out.append(f"{where}: {w.get('message', '')}" if where else str(w.get("message", "")))
+    return out
+
+
+def _summary(plan, result, bad, args, out, store) -> int:
     stream = sys.stderr
     by_stage = defaultdict(Counter)
     for tid in result.succeeded:
@@ -248,6 +261,15 @@ def _summary(plan, result, bad, args, out) -> int:
     skipped = [t for t in result.skipped]
     if skipped and not args.quiet:
         print(f"[v360] {len(skipped)} task(s) skipped because of failures", file=stream)
+    warned = Counter()
+    for tid in result.succeeded:  # what the tasks of this run recorded (their markers, written last)
+        t = plan.tasks[tid]
+        n = len(_warnings(store.read_marker(t.spec.stage, t.spec.source, t.spec.building_id, t.spec.shard)))
+        if n:
+            warned[f"{t.building or '(dataset)'} [{t.spec.stage}]"] += n
+    if warned and not args.quiet:
+        shown = ", ".join(f"{k} {v}" for k, v in sorted(warned.items())[:5]) + (", ..." if len(warned) > 5 else "")
+        print(f"[v360] {sum(warned.values())} warning(s): {shown}; --status --verbose lists them", file=stream)
     if not args.quiet:
         print(f"[v360] store: {out}", file=stream)
         index = os.path.join(_report_dir(args), "index.html")
@@ -279,14 +301,21 @@ def _why(t) -> str:
     return t.reason.removeprefix("stale: ")
 
 
-def _print_status(plan, registry) -> None:
+def _print_status(plan, registry, verbose: bool = False) -> None:
+    """done / stale / failed / pending and warnings per building and stage; verbose: every warning's text."""
     rows = defaultdict(lambda: defaultdict(Counter))
     errors = defaultdict(list)
     whys = defaultdict(list)
+    warns = defaultdict(list)
     for t in plan.tasks.values():
         b = t.building or "(dataset)"
         st = _state(t)
         rows[b][t.spec.stage][st] += 1
+        if t.state is not None and t.state.has_data:  # the warnings of the data in the store
+            texts = _warnings(t.state.marker)
+            rows[b][t.spec.stage]["warnings"] += len(texts)
+            prefix = f"shard {t.spec.shard}: " if t.spec.shard is not None else ""
+            warns[(b, t.spec.stage)] += [prefix + w for w in texts]
         if st == "failed":
             errors[(b, t.spec.stage)].append(t.state.reason.removeprefix("failed before: "))
         elif st == "stale" and _why(t) not in whys[(b, t.spec.stage)]:
@@ -300,12 +329,17 @@ def _print_status(plan, registry) -> None:
             if s not in stages:
                 continue
             c = stages[s]
-            line = ", ".join(f"{k} {c[k]}" for k in ("done", "stale", "failed", "pending") if c[k])
+            line = ", ".join(f"{k} {c[k]}" for k in ("done", "stale", "failed", "pending", "warnings") if c[k])
             print(f"  {s:16s} {line}")
             for e in errors.get((b, s), [])[:3]:
                 print(f"    error: {e}")
             for w in whys.get((b, s), [])[:3]:
                 print(f"    why: {w}")
+            for w in warns.get((b, s), []) if verbose else []:
+                print(f"    warning: {w}")
+    n_warn = sum(len(v) for v in warns.values())
+    if n_warn and not verbose:
+        print(f"{n_warn} warning(s); --status --verbose prints them")
 
 
 def _print_plan(plan, selected) -> None:
