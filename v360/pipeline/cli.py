@@ -5,6 +5,7 @@ import argparse
 import os
 import sys
 from collections import Counter, defaultdict
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 from .config import resolve_config
@@ -262,11 +263,16 @@ def _summary(plan, result, bad, args, out, store) -> int:
     if skipped and not args.quiet:
         print(f"[v360] {len(skipped)} task(s) skipped because of failures", file=stream)
     warned = Counter()
-    for tid in result.succeeded:  # what the tasks of this run recorded (their markers, written last)
-        t = plan.tasks[tid]
-        n = len(_warnings(store.read_marker(t.spec.stage, t.spec.source, t.spec.building_id, t.spec.shard)))
-        if n:
-            warned[f"{t.building or '(dataset)'} [{t.spec.stage}]"] += n
+    ran = [plan.tasks[tid] for tid in result.succeeded]
+
+    def read(t):  # what a task of this run recorded (its marker, written last)
+        return store.read_marker(t.spec.stage, t.spec.source, t.spec.building_id, t.spec.shard)
+
+    with ThreadPoolExecutor(max_workers=16) as pool:  # one small read per task; object stores answer slowly
+        for t, marker in zip(ran, pool.map(read, ran)):
+            n = len(_warnings(marker))
+            if n:
+                warned[f"{t.building or '(dataset)'} [{t.spec.stage}]"] += n
     if warned and not args.quiet:
         shown = ", ".join(f"{k} {v}" for k, v in sorted(warned.items())[:5]) + (", ..." if len(warned) > 5 else "")
         print(f"[v360] {sum(warned.values())} warning(s): {shown}; --status --verbose lists them", file=stream)

@@ -167,7 +167,9 @@ class InputHashes:
         return digest
 
     def save(self) -> None:
+        """Write the cache if an entry changed, dropping entries of files that no longer exist."""
         if self.changed and self.files is not None:
+            self.entries = {k: e for k, e in self.entries.items() if os.path.exists(k)}
             self.files.write_json(INPUT_HASHES, {"version": 1, "files": self.entries})
             self.changed = False
 
