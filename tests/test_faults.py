@@ -512,6 +512,33 @@ def test_user_file_in_an_owned_report_folder_survives_reruns(tmp_path, capsys):
     assert {rel: (rep / rel).read_bytes() for rel in user} == user
 
 
+def test_killed_report_run_is_recognised_and_user_files_are_never_replaced(tmp_path):
+    from v360.errors import OwnershipError
+    from v360.pipeline.ownership import ReportFolder
+
+    rep, store = tmp_path / "r", str(tmp_path / "s.zarr")
+    first = ReportFolder(rep, store)
+    first.begin()
+    first.write_text("index.html", "old")
+    first.write_bytes("img/gone/v0.png", b"png")
+    first.close()  # killed before finish(): the manifest lists nothing yet, the journal names both files
+    (rep / "b").mkdir()
+    (rep / "b" / "mine.html").write_text("a user's page")
+    second = ReportFolder(rep, store)
+    second.begin()
+    second.write_text("index.html", "new")  # v360's own (from the journal): replaced
+    with pytest.raises(OwnershipError) as e:
+        second.write_text("b/mine.html", "a report page")
+    assert str(e.value) == (f"report folder {rep}: b/mine.html exists and was not written by v360; v360 never "
+                            "replaces it: move it away")
+    second.finish()
+    assert (rep / "index.html").read_text() == "new" and (rep / "b" / "mine.html").read_text() == "a user's page"
+    assert not (rep / "img").exists()  # the killed run's image is deleted, and the folders it emptied
+    assert json.loads((rep / ".v360-report.json").read_text())["files"] == ["index.html"]
+    assert sorted(str(p.relative_to(rep)) for p in rep.rglob("*")) == [".v360-report.json", "b", "b/mine.html",
+                                                                       "index.html"]
+
+
 # ------------------------------------------------------------------------------------------
 # v360-stage on a store without the upstream
 # ------------------------------------------------------------------------------------------
