@@ -43,6 +43,15 @@ class RenderParams(Params):
                              "local cluster) or else one per core")
     timeout_s: float = param(0.0, ge=0.0, significant=False,
                              doc="kill a render subprocess after this many seconds (0 = no limit)")
+    process_shards: int = param(16, ge=1, le=100000, significant=False,
+                                doc="shards one Blender process renders before it is replaced by a fresh "
+                                    "one (1 = a fresh process per shard); it keeps the scene of its last "
+                                    "building, so shards of one building after the first skip the "
+                                    "process start, the building load and the scene build")
+    process_max_growth_mb: int = param(2048, ge=0, significant=False,
+                                       doc="replace a Blender process after a shard once its resident "
+                                           "memory has grown by more than this since its first shard "
+                                           "(MiB; 0 = no limit)")
 
     def check(self) -> None:
         if self.gamma is not None and not (0.05 <= self.gamma <= 20.0):

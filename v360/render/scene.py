@@ -5,14 +5,14 @@ importing it never starts Blender.
 
 Process model
 -------------
-`run(ctx)` (the stage wrapper) writes a small job JSON into a temporary directory and runs
-`python -m v360.render.worker JOB.json OUT.npz` in a fresh subprocess. The subprocess loads the
-building once (`v360.sources.load_building`), builds the Blender scene once, renders every camera
-of the shard, and writes the arrays to OUT.npz; the wrapper loads them and writes them to the store.
-A fresh Blender process per shard is how render workers are recycled: the process exits after its
-building, so Blender's memory goes back to the system. A failure of the subprocess raises in the
-wrapper with the tail of the subprocess's log; a `SourceError` inside it is re-raised as a
-`SourceError`.
+Blender runs only in render subprocesses (v360.render.worker), started and recycled by
+v360.render.server: one persistent process per pipeline worker, which keeps the scene of the
+building it last rendered (`build_scene`) and renders shard after shard of it (`render_views`
+into memory-mapped output buffers), and is replaced after `render.process_shards` shards or when
+its memory grows by `render.process_max_growth_mb`. `render_building_views` (build, render,
+close) is the one-shot form (the fresh-process route of `worker.run_job`). A failure in the
+subprocess raises in the parent with the tail of the subprocess's log; a `SourceError` inside it
+is re-raised as a `SourceError`.
 
 What is rendered (see `render_building_views`)
 ----------------------------------------------
@@ -107,6 +107,7 @@ class _BlenderScene:
         self._build_world(scene)
         self.camera = self._build_camera(scene)
         self.centre_offset_px = self._calibrate_centre_offset(warnings)
+        self.rendered = False  # render_views ran on this scene (it then resets the phase first)
 
     # -- scene setup ---------------------------------------------------------------------------
     def _setup_render(self, scene: Any, p: RenderParams, exr_path: str, persistent: bool = True) -> None:
@@ -407,10 +408,46 @@ def _channel(ch: dict, name: str) -> np.ndarray:
     return ch[key]
 
 
+def output_layout(n: int, params: RenderParams) -> dict[str, tuple[tuple, np.dtype, int | float]]:
+    """{name: (shape, dtype, fill value)} of the output buffers of n cameras."""
+    h, w, k = params.height, params.width, params.matte_ranks
+    return {
+        "color": ((n, h, w, 3), np.dtype(np.uint8), 0),
+        "depth": ((n, h, w), np.dtype(np.float32), 0.0),
+        "normal": ((n, h, w, 3), np.dtype(np.float32), 0.0),
+        "matte_label": ((n, h, w, k), np.dtype(np.int32), UNLABELLED),
+        "matte_coverage": ((n, h, w, k), np.dtype(np.float32), 0.0),
+    }
+
+
+def new_outputs(n: int, params: RenderParams) -> dict[str, np.ndarray]:
+    """Output buffers of n cameras, filled with the stage's fill values (shapes: render_views)."""
+    return {name: np.full(shape, fill, dtype) for name, (shape, dtype, fill) in output_layout(n, params).items()}
+
+
+def build_scene(building: Building, params: RenderParams, workdir: str,
+                warnings: list[str] | None = None, timings: dict | None = None) -> "_BlenderScene":
+    """Build the Blender scene of `building` in this process (replacing any other scene); its
+    renders write their EXR into `workdir`. timings receives "scene_s", "scene_cpu_s", "faces",
+    "materials" and "centre_offset_px"; warnings the scene build's warnings."""
+    warnings = [] if warnings is None else warnings
+    timings = {} if timings is None else timings
+    _check_mesh(building.mesh)
+    t0, c0 = time.perf_counter(), time.process_time()
+    scene = _BlenderScene(building.mesh, params, workdir, warnings)
+    timings["scene_s"] = time.perf_counter() - t0
+    timings["scene_cpu_s"] = time.process_time() - c0
+    timings["faces"] = int(len(building.mesh.faces))
+    timings["materials"] = len(scene.groups)
+    timings["centre_offset_px"] = list(scene.centre_offset_px)
+    return scene
+
+
 def render_building_views(building: Building, camera_xyz: np.ndarray, params: RenderParams, *,
                           warnings: list[str] | None = None,
-                          timings: dict | None = None) -> dict[str, np.ndarray]:
-    """Render every camera of `camera_xyz` in the current (Blender) process.
+                          timings: dict | None = None, workdir: str | None = None) -> dict[str, np.ndarray]:
+    """Render every camera of `camera_xyz` in the current (Blender) process: build the scene,
+    `render_views`, close the scene.
 
     building: the loaded building (only `building.mesh` is used).
     camera_xyz: float (..., 3) camera centres, world frame (e.g. (V, 4, 3) from
@@ -418,86 +455,92 @@ def render_building_views(building: Building, camera_xyz: np.ndarray, params: Re
     Returns {"color": uint8 (..., H, W, 3), "depth": float32 (..., H, W),
       "normal": float32 (..., H, W, 3), "matte_label": int32 (..., H, W, K),
       "matte_coverage": float32 (..., H, W, K)} with the leading axes of camera_xyz.
-    warnings: list that receives human-readable warnings. timings: dict that receives wall
-      seconds "scene_s" (scene build), "full_s" and "centre_s" (lists, per camera: the full render
-      and the 1-sample normal render), the same as process CPU seconds ("*_cpu_s"), and
-      "centre_offset_px" (the cancelled sample-0 offset).
+    warnings: list that receives human-readable warnings. timings: see build_scene and render_views.
+    workdir: an existing folder for the EXR files (default: a new temp folder, removed after).
     """
     warnings = [] if warnings is None else warnings
     timings = {} if timings is None else timings
     cams = np.asarray(camera_xyz, dtype=np.float64)
-    if cams.shape[-1:] != (3,) or not np.isfinite(cams).all():
-        raise ValueError(f"camera_xyz must be finite (..., 3), got shape {cams.shape}")
-    lead = cams.shape[:-1]
-    flat = cams.reshape(-1, 3)
-    n = len(flat)
-    h, w, k = params.height, params.width, params.matte_ranks
-    _check_mesh(building.mesh)
-    out = {
-        "color": np.zeros((n, h, w, 3), np.uint8),
-        "depth": np.zeros((n, h, w), np.float32),
-        "normal": np.zeros((n, h, w, 3), np.float32),
-        "matte_label": np.full((n, h, w, k), UNLABELLED, np.int32),
-        "matte_coverage": np.zeros((n, h, w, k), np.float32),
-    }
-    directions = conventions.pixel_directions(h, w)
-    for key in ("full_s", "centre_s", "full_cpu_s", "centre_cpu_s"):
-        timings.setdefault(key, [])
-    workdir = tempfile.mkdtemp(prefix="v360-render-")
+    _check_cameras(cams)
+    own = workdir is None
+    workdir = tempfile.mkdtemp(prefix="v360-scene-") if own else workdir
     scene = None
     try:
-        t0, c0 = time.perf_counter(), time.process_time()
-        scene = _BlenderScene(building.mesh, params, workdir, warnings)
-        timings["scene_s"] = time.perf_counter() - t0
-        timings["scene_cpu_s"] = time.process_time() - c0
-        timings["faces"] = int(len(building.mesh.faces))
-        timings["materials"] = len(scene.groups)
-        timings["centre_offset_px"] = list(scene.centre_offset_px)
-        id_table = None
-        levels = scene.crypto_depth // 2
-        for i, xyz in enumerate(flat):
-            t0, c0 = time.perf_counter(), time.process_time()
-            ch = scene.render(xyz)
-            rgb = np.stack([_channel(ch, f"Combined.{c}") for c in "RGB"], axis=-1)
-            depth = clean_depth(_channel(ch, "Depth.Z"))
-            if id_table is None:
-                id_table = scene.id_to_label(ch["__manifest__"])
-                if ch["__manifest__"] is None:
-                    warnings.append("render EXR has no Cryptomatte manifest: ids decoded by MurmurHash3")
-            ids, cov = [], []
-            for lvl in range(levels):
-                base = f"CryptoMaterial{lvl:02d}"
-                ids += [_channel(ch, f"{base}.r"), _channel(ch, f"{base}.b")]
-                cov += [_channel(ch, f"{base}.g"), _channel(ch, f"{base}.a")]
-            labels, coverage = decode_cryptomatte(np.stack(ids, -1), np.stack(cov, -1), id_table, k)
-            out["color"][i] = encode_color(rgb, params.gamma)
-            out["depth"][i] = depth
-            out["matte_label"][i] = labels
-            out["matte_coverage"][i] = coverage
-            timings["full_s"].append(time.perf_counter() - t0)
-            timings["full_cpu_s"].append(time.process_time() - c0)
-        # Pixel-centre normals: one 1-sample render per camera, after all full renders (one
-        # persistent-session reset for the sample-count change, not one per camera).
-        scene.set_phase(1, normal=True, matte=False)
-        for i, xyz in enumerate(flat):
-            t0, c0 = time.perf_counter(), time.process_time()
-            ch = scene.render(xyz)
-            normal = np.stack([_channel(ch, f"Normal.{c}") for c in "XYZ"], axis=-1)
-            centre_depth = clean_depth(_channel(ch, "Depth.Z"))
-            hit = out["depth"][i] > 0
-            length = np.linalg.norm(normal, axis=-1)
-            if hit.any() and np.abs(length[hit] - 1.0).max() > 1e-3:
-                raise RuntimeError("the 1-sample Normal pass is not unit (Cycles did not render 1 "
-                                   f"sample?): length range {length[hit].min()}..{length[hit].max()}")
-            if not np.array_equal(hit, centre_depth > 0):
-                warnings.append(f"camera {i}: pixel-centre hits differ between the full and the "
-                                f"1-sample render at {int(np.sum(hit != (centre_depth > 0)))} pixels")
-            out["normal"][i] = orient_normals(normal, hit, directions)
-            timings["centre_s"].append(time.perf_counter() - t0)
-            timings["centre_cpu_s"].append(time.process_time() - c0)
+        scene = build_scene(building, params, workdir, warnings, timings)
+        out = new_outputs(int(np.prod(cams.shape[:-1])), params)
+        render_views(scene, cams.reshape(-1, 3), out, warnings=warnings, timings=timings)
     finally:
         if scene is not None:
             scene.close()
-        shutil.rmtree(workdir, ignore_errors=True)
+        if own:
+            shutil.rmtree(workdir, ignore_errors=True)
+    lead = cams.shape[:-1]
     return {name: arr.reshape(lead + arr.shape[1:]) for name, arr in out.items()}
 
+
+def _check_cameras(cams: np.ndarray) -> None:
+    if cams.shape[-1:] != (3,) or not np.isfinite(cams).all():
+        raise ValueError(f"camera_xyz must be finite (..., 3), got shape {cams.shape}")
+
+
+def render_views(scene: "_BlenderScene", flat: np.ndarray, out: dict[str, np.ndarray], *,
+                 warnings: list[str], timings: dict) -> None:
+    """Render the cameras `flat` (float (N, 3), world frame) with a built scene into `out` (the
+    buffers of `new_outputs(N, scene.params)`, or memory maps of the same shapes and dtypes; they
+    must hold the fill values). A scene may render any number of such batches: each starts from
+    the same state (full renders, then the 1-sample normal renders), so a batch's arrays do not
+    depend on what the scene rendered before. timings receives wall seconds "full_s" and
+    "centre_s" (lists, per camera: the full render and the 1-sample normal render) and the same
+    as process CPU seconds ("*_cpu_s")."""
+    params = scene.params
+    _check_cameras(flat)
+    k = params.matte_ranks
+    directions = conventions.pixel_directions(params.height, params.width)
+    for key in ("full_s", "centre_s", "full_cpu_s", "centre_cpu_s"):
+        timings.setdefault(key, [])
+    if scene.rendered:
+        # back to the state of a new scene: full samples, Cryptomatte on, Normal off, new session
+        scene.set_phase(params.samples, normal=False, matte=True)
+    scene.rendered = True
+    id_table = None
+    levels = scene.crypto_depth // 2
+    for i, xyz in enumerate(flat):
+        t0, c0 = time.perf_counter(), time.process_time()
+        ch = scene.render(xyz)
+        rgb = np.stack([_channel(ch, f"Combined.{c}") for c in "RGB"], axis=-1)
+        depth = clean_depth(_channel(ch, "Depth.Z"))
+        if id_table is None:
+            id_table = scene.id_to_label(ch["__manifest__"])
+            if ch["__manifest__"] is None:
+                warnings.append("render EXR has no Cryptomatte manifest: ids decoded by MurmurHash3")
+        ids, cov = [], []
+        for lvl in range(levels):
+            base = f"CryptoMaterial{lvl:02d}"
+            ids += [_channel(ch, f"{base}.r"), _channel(ch, f"{base}.b")]
+            cov += [_channel(ch, f"{base}.g"), _channel(ch, f"{base}.a")]
+        labels, coverage = decode_cryptomatte(np.stack(ids, -1), np.stack(cov, -1), id_table, k)
+        out["color"][i] = encode_color(rgb, params.gamma)
+        out["depth"][i] = depth
+        out["matte_label"][i] = labels
+        out["matte_coverage"][i] = coverage
+        timings["full_s"].append(time.perf_counter() - t0)
+        timings["full_cpu_s"].append(time.process_time() - c0)
+    # Pixel-centre normals: one 1-sample render per camera, after all full renders (one
+    # persistent-session reset for the sample-count change, not one per camera).
+    scene.set_phase(1, normal=True, matte=False)
+    for i, xyz in enumerate(flat):
+        t0, c0 = time.perf_counter(), time.process_time()
+        ch = scene.render(xyz)
+        normal = np.stack([_channel(ch, f"Normal.{c}") for c in "XYZ"], axis=-1)
+        centre_depth = clean_depth(_channel(ch, "Depth.Z"))
+        hit = out["depth"][i] > 0
+        length = np.linalg.norm(normal, axis=-1)
+        if hit.any() and np.abs(length[hit] - 1.0).max() > 1e-3:
+            raise RuntimeError("the 1-sample Normal pass is not unit (Cycles did not render 1 "
+                               f"sample?): length range {length[hit].min()}..{length[hit].max()}")
+        if not np.array_equal(hit, centre_depth > 0):
+            warnings.append(f"camera {i}: pixel-centre hits differ between the full and the "
+                            f"1-sample render at {int(np.sum(hit != (centre_depth > 0)))} pixels")
+        out["normal"][i] = orient_normals(normal, hit, directions)
+        timings["centre_s"].append(time.perf_counter() - t0)
+        timings["centre_cpu_s"].append(time.process_time() - c0)

@@ -1,7 +1,7 @@
 """render: building mesh + scan positions -> 4-camera equirectangular rig via Blender Cycles.
 
-The stage wrapper only: it renders each shard in a fresh Blender subprocess (v360.render.worker)
-and writes the arrays. What is rendered and how: v360.render.scene; parameters: v360.render.params.
+The stage wrapper only: it renders each shard in this worker's persistent Blender subprocess
+(v360.render.server, v360.render.worker) and writes the arrays. What is rendered and how: v360.render.scene; parameters: v360.render.params.
 """
 from __future__ import annotations
 
@@ -14,7 +14,9 @@ from v360.pipeline.stage import ArraySpec, Stage
 from v360.sources.building import UNLABELLED
 
 from .params import OUTPUT_NAMES, RenderParams, render_dims
-from .worker import RenderJob, run_job
+from .scene import _render_threads
+from .server import render_shard
+from .worker import RenderJob
 
 
 def run(ctx: Any) -> None:
@@ -25,12 +27,21 @@ def run(ctx: Any) -> None:
     scan = np.asarray(ctx.scan_xyz, dtype=np.float64).reshape(-1, 3)[views]
     cams = conventions.rig_positions(scan, params.baseline)  # (n, 4, 3)
     data_root = getattr(ctx, "data_root", None)
+    spec = getattr(ctx, "spec", None)
+    # threads resolved here: the persistent process keeps the environment it was started with
+    resolved = {**params.resolved(), "threads": _render_threads(params)}
     job = RenderJob(source=ctx.source, building_id=ctx.building_id,
                     data_root=None if data_root is None else str(data_root),
-                    camera_xyz=cams.tolist(), params=params.resolved())
-    arrays, meta = run_job(job, params.timeout_s or None)
-    for name in OUTPUT_NAMES:
-        ctx.write(name, arrays[name])
+                    camera_xyz=cams.tolist(), params=resolved,
+                    input_fingerprint=(getattr(spec, "identity", None) or {}).get("input"))
+    with render_shard(job, params) as (arrays, meta):
+        for name in OUTPUT_NAMES:
+            ctx.write(name, arrays[name])
+    _report(ctx, views, meta)
+
+
+def _report(ctx: Any, views: list[int], meta) -> None:
+    """Warnings and facts of one rendered shard."""
     for message in meta.warnings:
         ctx.warn(f"render: {message}")
     if views and views[0] == 0:  # building-level facts: reported once, by the shard holding view 0
@@ -48,6 +59,7 @@ def run(ctx: Any) -> None:
         tm = meta.timings
         record("render", {"blender": meta.blender, "threads": meta.threads,
                           "scene_s": tm.get("scene_s"), "load_s": tm.get("load_s"),
+                          "scene_reused": tm.get("scene_reused"),
                           "camera_s": [round(a + b, 3) for a, b in zip(tm.get("full_s", []), tm.get("centre_s", []))],
                           "centre_offset_px": tm.get("centre_offset_px")})
 

@@ -1,5 +1,12 @@
 """The render subprocess and its protocol: `RenderJob` in, arrays + `RenderMeta` (or an error record) out.
 
+Two routes share the job and meta types:
+- the persistent process, `python -m v360.render.worker --serve FD` (started and recycled by
+  v360.render.server; `serve_main`): it reads one JSON request per line on stdin, keeps the
+  scene of the building it last rendered, writes each shard's arrays straight into memory-mapped
+  .npy files the parent then reads in place, and answers one JSON line on pipe FD;
+- the fresh process per shard, `run_job` (the reference route, and what bench/ compares with):
+
 `run_job` (in the pipeline worker) writes the job as JSON into a temporary directory and runs
 `python -m v360.render.worker JOB.json OUT.npz` in a fresh process. That process loads the
 building once, builds the Blender scene once (v360.render.scene), renders every camera of the
@@ -13,9 +20,9 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 import subprocess
 import sys
-import tempfile
 import time
 import traceback
 from dataclasses import asdict, dataclass, field
@@ -27,6 +34,7 @@ import numpy as np
 from v360 import errors
 from v360.errors import RenderError, SourceError
 
+from . import procs
 from .params import OUTPUT_NAMES, RenderParams
 
 _LOG_TAIL_CHARS = 4000
@@ -44,16 +52,32 @@ class RenderJob:
     camera_xyz: list
     params: dict
     building_pickle: str | None = None
+    input_fingerprint: Any = None  # the building's input fingerprint (the task key's); keys the scene cache
 
     @classmethod
     def from_dict(cls, d: dict) -> "RenderJob":
         return cls(source=d["source"], building_id=d["building_id"], data_root=d.get("data_root"),
                    camera_xyz=list(d["camera_xyz"]), params=dict(d["params"]),
-                   building_pickle=d.get("building_pickle"))
+                   building_pickle=d.get("building_pickle"), input_fingerprint=d.get("input_fingerprint"))
 
     @property
     def name(self) -> str:
         return f"{self.source}/{self.building_id}"
+
+    def scene_key(self) -> str:
+        """What a persistent render process's scene is made of: the building (its inputs' fingerprint,
+        and the pickle file's size and mtime where one is given) and every render parameter but the
+        process-lifecycle ones. Two jobs with the same key render from the same scene."""
+        pickle_stat = None
+        if self.building_pickle:
+            st = os.stat(self.building_pickle)
+            pickle_stat = [st.st_size, st.st_mtime_ns, st.st_ino]
+        params = {k: v for k, v in self.params.items() if k not in _NOT_SCENE_PARAMS}
+        return json.dumps([self.source, self.building_id, self.data_root, self.building_pickle, pickle_stat,
+                           self.input_fingerprint, params], sort_keys=True, default=str)
+
+
+_NOT_SCENE_PARAMS = ("timeout_s", "process_shards", "process_max_growth_mb")
 
 
 @dataclass
@@ -90,6 +114,7 @@ def worker_main(argv: list[str]) -> int:
         print("usage: python -m v360.render.worker JOB.json OUT.npz", file=sys.stderr)
         return 2
     job_path, out_path = argv
+    procs.start_watchdog()
     try:
         from .scene import _render_threads, render_building_views
 
@@ -101,7 +126,8 @@ def worker_main(argv: list[str]) -> int:
         warnings: list[str] = []
         timings: dict = {"load_s": time.perf_counter() - t0}
         out = render_building_views(building, np.asarray(job.camera_xyz, dtype=np.float64), params,
-                                    warnings=warnings, timings=timings)
+                                    warnings=warnings, timings=timings,
+                                    workdir=os.path.dirname(os.path.abspath(out_path)))
         import bpy
 
         meta = RenderMeta(warnings=warnings, timings=timings, blender=bpy.app.version_string,
@@ -123,52 +149,173 @@ def worker_main(argv: list[str]) -> int:
         return 3 if isinstance(e, SourceError) else 1
 
 
-def _log_tail(path: str, n: int = _LOG_TAIL_CHARS) -> str:
+class _SceneCache:
+    """The persistent process's current scene: its key, building and the warnings of its build."""
+
+    def __init__(self, workdir: str):
+        self.workdir = workdir
+        self.key: str | None = None
+        self.building = None
+        self.scene = None
+        self.warnings: list[str] = []
+        self.build_timings: dict = {}
+
+    def get(self, job: RenderJob, params: RenderParams, timings: dict):
+        from .scene import build_scene
+
+        key = job.scene_key()
+        if key == self.key:
+            timings.update({"load_s": 0.0, "scene_s": 0.0, "scene_reused": True,
+                            **{k: v for k, v in self.build_timings.items() if k in ("faces", "materials",
+                                                                                  "centre_offset_px")}})
+            return self.building, self.scene
+        self.drop()
+        t0 = time.perf_counter()
+        building = _load_job_building(job)
+        timings["load_s"] = time.perf_counter() - t0
+        warnings: list[str] = []
+        build_timings: dict = {}
+        scene = build_scene(building, params, self.workdir, warnings, build_timings)
+        timings.update(build_timings)
+        timings["scene_reused"] = False
+        self.key, self.building, self.scene = key, building, scene
+        self.warnings, self.build_timings = warnings, build_timings
+        return building, scene
+
+    def drop(self) -> None:
+        if self.scene is not None:
+            self.scene.close()
+        self.key = self.building = self.scene = None
+
+
+def _serve_one(request: dict, cache: _SceneCache) -> dict:
+    """Render one shard for the persistent process; the arrays go into memory-mapped .npy files
+    under request["out_dir"] (created here, filled with the fill values first)."""
+    from .scene import _render_threads, output_layout, render_views
+
+    job = RenderJob.from_dict(request["job"])
+    params = RenderParams(**job.params)
+    timings: dict = {}
+    building, scene = cache.get(job, params, timings)
+    cams = np.asarray(job.camera_xyz, dtype=np.float64)
+    lead = cams.shape[:-1]
+    flat = cams.reshape(-1, 3)
+    out_dir = request["out_dir"]
+    out = {}
+    for name, (shape, dtype, fill) in output_layout(len(flat), params).items():
+        out[name] = np.lib.format.open_memmap(os.path.join(out_dir, f"{name}.npy"), mode="w+", dtype=dtype,
+                                              shape=shape)
+        if fill != 0:  # a new file reads as zeros
+            out[name][...] = fill
+    warnings = list(cache.warnings)
+    render_views(scene, flat, out, warnings=warnings, timings=timings)
+    for arr in out.values():
+        arr.flush()
+    del out
+    import bpy
+
+    meta = RenderMeta(warnings=warnings, timings=timings, blender=bpy.app.version_string,
+                      threads=_render_threads(params), building_warnings=list(building.warnings),
+                      color_source=building.mesh.color_source,
+                      flagged_views=[int(v) for v in building.attrs.get("flagged_views", [])])
+    return {"ok": True, "meta": asdict(meta), "lead": list(lead)}
+
+
+def serve_main(response_fd: int, workdir: str) -> int:
+    """Entry point of the persistent render process: `python -m v360.render.worker --serve FD DIR`
+    (DIR: an existing folder of the parent's, for Blender's EXR files).
+
+    Reads one JSON request per line on stdin: {"job": RenderJob as a dict, "out_dir": folder} or
+    {"op": "exit"}; answers each with one JSON line on file descriptor FD: {"ok": true, "meta":
+    RenderMeta as a dict, "lead": the leading shape of the arrays}, or {"ok": false, "error": an
+    error record}. After an error it exits (the scene's state is unknown); at end of input too."""
+    procs.start_watchdog()
+    respond = os.fdopen(response_fd, "w", encoding="utf-8", buffering=1)
+    cache = _SceneCache(workdir)
+    while True:
+        line = sys.stdin.readline()
+        if not line:
+            return 0
+        request = json.loads(line)
+        if request.get("op") == "exit":
+            return 0
+        try:
+            answer = _serve_one(request, cache)
+        except BaseException as e:  # report every failure to the parent, as data, then exit
+            traceback.print_exc()
+            sys.stdout.flush()
+            respond.write(json.dumps({"ok": False, "error": errors.to_record(e)}) + "\n")
+            return 3 if isinstance(e, SourceError) else 1
+        sys.stdout.flush()
+        respond.write(json.dumps(answer, default=str) + "\n")
+
+
+def _log_tail(path: str, n: int = _LOG_TAIL_CHARS, start: int = 0) -> str:
     try:
         with open(path, "rb") as fh:
             fh.seek(0, os.SEEK_END)
             size = fh.tell()
-            fh.seek(max(0, size - n))
+            fh.seek(max(start, size - n))
             return fh.read().decode("utf-8", "replace")
     except OSError:
         return ""
 
 
+def subprocess_env() -> dict:
+    """The environment of a render subprocess: ours, with this checkout first on PYTHONPATH."""
+    env = dict(os.environ)
+    root = str(Path(__file__).resolve().parents[2])
+    env["PYTHONPATH"] = root + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
+    return env
+
+
 def run_job(job: RenderJob, timeout_s: float | None = None) -> tuple[dict[str, np.ndarray], RenderMeta]:
     """Run one render job in a fresh Blender subprocess; returns (arrays, meta). Arrays are shaped
     (V, 4) + the per-camera shape of OUTPUT_NAMES. Raises the worker's v360 error (SourceError for
-    bad inputs), or RenderError with the tail of the subprocess log on any other failure or timeout."""
-    with tempfile.TemporaryDirectory(prefix="v360-render-job-") as tmp:
+    bad inputs), or RenderError with the tail of the subprocess log on any other failure or timeout.
+    The job's files live under this process's render temp folder (v360.render.procs), removed after."""
+    tmp = str(procs.new_dir("job-"))
+    try:
         job_path = os.path.join(tmp, "job.json")
         out_path = os.path.join(tmp, "out.npz")
         log_path = os.path.join(tmp, "render.log")
         with open(job_path, "w") as fh:
             json.dump(asdict(job), fh)
-        env = dict(os.environ)
-        root = str(Path(__file__).resolve().parents[2])
-        env["PYTHONPATH"] = root + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
         cmd = [sys.executable, "-m", "v360.render.worker", job_path, out_path]
         with open(log_path, "wb") as log:
+            proc = procs.spawn(cmd, stdout=log, stderr=subprocess.STDOUT, env=subprocess_env())
             try:
-                proc = subprocess.run(cmd, stdout=log, stderr=subprocess.STDOUT, env=env,
-                                      timeout=timeout_s or None, check=False)
+                proc.wait(timeout=timeout_s or None)
             except subprocess.TimeoutExpired as e:
+                procs.kill_tree(proc)
                 raise RenderError(f"render of {job.name} timed out after {timeout_s} s; log tail:\n"
                                   f"{_log_tail(log_path)}") from e
+            except BaseException:
+                procs.kill_tree(proc)
+                raise
         if proc.returncode != 0 or not os.path.exists(out_path):
-            record: dict[str, Any] = {}
-            if os.path.exists(out_path + ".error.json"):
-                with open(out_path + ".error.json") as fh:
-                    record = json.load(fh)
-            if record.get("kind") == "SourceError":
-                raise errors.from_record(record)
-            what = f": {record.get('type', '')}: {record.get('message', '')}" if record else ""
-            raise RenderError(f"render subprocess for {job.name} failed (exit {proc.returncode}){what}\n"
-                              f"--- log tail ---\n{_log_tail(log_path)}")
+            raise job_error(job, proc.returncode, out_path + ".error.json", log_path)
         with np.load(out_path, allow_pickle=False) as z:
             arrays = {name: z[name] for name in OUTPUT_NAMES}
             meta = RenderMeta.from_dict(json.loads(str(z["__meta__"])))
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
     return arrays, meta
+
+
+def job_error(job: RenderJob, returncode, record_path: str | None, log_path: str, record: dict | None = None,
+              log_from: int = 0) -> Exception:
+    """The exception for a failed render: the worker's SourceError as it was, else a RenderError
+    with the worker's error (from `record`, or the JSON file `record_path`) and the log tail."""
+    if record is None and record_path and os.path.exists(record_path):
+        with open(record_path) as fh:
+            record = json.load(fh)
+    record = record or {}
+    if record.get("kind") == "SourceError":
+        return errors.from_record(record)
+    what = f": {record.get('type', '')}: {record.get('message', '')}" if record else ""
+    return RenderError(f"render subprocess for {job.name} failed (exit {returncode}){what}\n"
+                       f"--- log tail ---\n{_log_tail(log_path, start=log_from)}")
 
 
 def render_in_subprocess(job: RenderJob | dict, timeout_s: float | None = None) -> tuple[dict[str, np.ndarray], dict]:
@@ -178,4 +325,6 @@ def render_in_subprocess(job: RenderJob | dict, timeout_s: float | None = None) 
 
 
 if __name__ == "__main__":
+    if sys.argv[1:2] == ["--serve"]:
+        sys.exit(serve_main(int(sys.argv[2]), sys.argv[3]))
     sys.exit(worker_main(sys.argv[1:]))
