@@ -206,6 +206,10 @@ def _summary(plan, result, bad, args, out) -> int:
         print(f"[v360] {len(failures)} failure(s):", file=stream)
         for b, s, e in failures:
             print(f"  FAILED {b} [{s}]: {e}", file=stream)
+    if result.lost_workers:  # worker death: the scheduler ran their tasks again elsewhere
+        print(f"[v360] {len(result.lost_workers)} worker(s) lost during the run "
+              f"({', '.join(result.lost_workers)}); {len(result.retried)} task(s) retried on other workers"
+              + (f": {', '.join(result.retried)}" if result.retried else ""), file=stream)
     skipped = [t for t in result.skipped]
     if skipped and not args.quiet:
         print(f"[v360] {len(skipped)} task(s) skipped because of failures", file=stream)

@@ -24,6 +24,8 @@ class RunResult:
     failed: dict[str, str] = field(default_factory=dict)  # task id -> error
     skipped: dict[str, str] = field(default_factory=dict)  # task id -> why
     seconds: float = 0.0
+    lost_workers: list[str] = field(default_factory=list)  # dask workers that died during the run
+    retried: list[str] = field(default_factory=list)  # task ids rescheduled because their worker died
 
     @property
     def ok(self) -> bool:
@@ -175,8 +177,36 @@ def execute_plan(plan: Plan, *, workers: int = 1, scheduler: str | None = None, 
                 _run_dask(client, todo, result, progress, keep_going)
     finally:
         progress.close()
+        _sweep_render_temp()
     result.seconds = time.time() - start
     return result
+
+
+def _sweep_render_temp() -> None:
+    """Remove render temp folders of dead processes on this host (a killed worker's, say)."""
+    from v360.render import procs
+
+    procs.sweep_stale()
+
+
+def _lost_workers(client, since: float, run_tag: str, todo, result: RunResult) -> None:
+    """Workers the scheduler removed unexpectedly since `since`, and this run's tasks that were
+    running on them (the scheduler runs those again elsewhere), from the scheduler's event log."""
+    try:
+        events = client.get_events("all")
+    except Exception:  # noqa: BLE001 - the summary only
+        return
+    prefix = f"v360-{run_tag}-"
+    for stamp, msg in events:
+        if stamp < since or not isinstance(msg, dict) or msg.get("action") != "remove-worker":
+            continue
+        if msg.get("expected"):
+            continue
+        result.lost_workers.append(str(msg.get("worker", "?")))
+        for key in msg.get("processing-tasks") or ():
+            key = str(key)
+            if key.startswith(prefix) and key[len(prefix):] in todo and key[len(prefix):] not in result.retried:
+                result.retried.append(key[len(prefix):])
 
 
 def _dependents(todo: dict[str, PlannedTask]) -> dict[str, list[str]]:
@@ -246,6 +276,10 @@ def _run_dask(client, todo, result, progress, keep_going) -> None:
     deps = _dependents(todo)
     submitted: dict[str, object] = {}
     run_tag = uuid.uuid4().hex[:8]
+    try:  # event times are the scheduler's clock
+        since = float(client.run_on_scheduler(time.time)) - 1.0
+    except Exception:  # noqa: BLE001 - the summary only
+        since = time.time() - 60.0
     futures = as_completed([], with_results=False)
     stop = False
 
@@ -302,3 +336,4 @@ def _run_dask(client, todo, result, progress, keep_going) -> None:
         if tid not in submitted and tid not in result.skipped:
             result.skipped[tid] = ("run stopped after a failure (use --keep-going to continue)" if stop
                                    else "upstream not done")
+    _lost_workers(client, since, run_tag, todo, result)
