@@ -70,8 +70,11 @@ class RenderJob:
         process-lifecycle ones. Two jobs with the same key render from the same scene."""
         pickle_stat = None
         if self.building_pickle:
-            st = os.stat(self.building_pickle)
-            pickle_stat = [st.st_size, st.st_mtime_ns, st.st_ino]
+            try:
+                st = os.stat(self.building_pickle)
+                pickle_stat = [st.st_size, st.st_mtime_ns, st.st_ino]
+            except OSError:
+                pickle_stat = "missing"  # the render reports it
         params = {k: v for k, v in self.params.items() if k not in _NOT_SCENE_PARAMS}
         return json.dumps([self.source, self.building_id, self.data_root, self.building_pickle, pickle_stat,
                            self.input_fingerprint, params], sort_keys=True, default=str)
@@ -91,6 +94,7 @@ class RenderMeta:
     building_warnings: list = field(default_factory=list)  # from the source adapter
     color_source: str | None = None  # "texture" or "vertex_color"
     flagged_views: list = field(default_factory=list)  # views whose scan position lies outside the mesh
+    pid: int | None = None  # the render process
 
     @classmethod
     def from_dict(cls, d: dict) -> "RenderMeta":
@@ -133,7 +137,8 @@ def worker_main(argv: list[str]) -> int:
         meta = RenderMeta(warnings=warnings, timings=timings, blender=bpy.app.version_string,
                           threads=_render_threads(params), building_warnings=list(building.warnings),
                           color_source=building.mesh.color_source,
-                          flagged_views=[int(v) for v in building.attrs.get("flagged_views", [])])
+                          flagged_views=[int(v) for v in building.attrs.get("flagged_views", [])],
+                          pid=os.getpid())
         tmp = out_path + ".part"
         with open(tmp, "wb") as fh:
             np.savez(fh, __meta__=np.array(json.dumps(asdict(meta), default=str)), **out)
@@ -217,7 +222,7 @@ def _serve_one(request: dict, cache: _SceneCache) -> dict:
     meta = RenderMeta(warnings=warnings, timings=timings, blender=bpy.app.version_string,
                       threads=_render_threads(params), building_warnings=list(building.warnings),
                       color_source=building.mesh.color_source,
-                      flagged_views=[int(v) for v in building.attrs.get("flagged_views", [])])
+                      flagged_views=[int(v) for v in building.attrs.get("flagged_views", [])], pid=os.getpid())
     return {"ok": True, "meta": asdict(meta), "lead": list(lead)}
 
 
