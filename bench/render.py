@@ -6,8 +6,8 @@
 For each building (a demo building and a generated ~1M-face building, both read back through the
 real source adapters) and the 4 rig cameras of its first scan position, it measures in one command:
 
-  ours     the render stage's own path: one fresh Blender subprocess (`render_in_subprocess`, as
-           `run(ctx)` does) rendering all modalities (colour, depth, normals, Cryptomatte labels) at
+  ours     the render stage's path in one fresh Blender subprocess (`render_in_subprocess`; the
+           stage itself keeps one persistent process per worker, see bench/fixed_cost.py) rendering all modalities (colour, depth, normals, Cryptomatte labels) at
            `--samples`. Reported per camera (the full render + the 1-sample normal render) and per
            rig, plus the per-shard fixed costs (process start, building load, scene build).
   (a)      Blender's default path tracing of the same scene, passes and samples: Principled BSDF

@@ -2,8 +2,9 @@
 
 Temp files. Every process that starts Blender subprocesses (a dask worker, or the driver with
 --workers 0) owns one folder, `<base>/v360-render-<host>-<pid>-<start>`, where <base> is
-$V360_TMPDIR, else /dev/shm (memory, so the arrays handed back by a render never touch a disk),
-else the system temp dir, and <start> is the process's start time (clock ticks since boot, from
+$V360_TMPDIR, else /dev/shm where it has 2 GiB free (memory, so the arrays handed back by a
+render never touch a disk; a container's default 64 MiB /dev/shm is not used), else the system
+temp dir, and <start> is the process's start time (clock ticks since boot, from
 /proc) so a reused pid never makes a dead owner look alive. Everything a render writes (job
 files, Blender's EXR, the arrays handed back, logs) goes under it. `sweep_stale()` removes the
 folders of owners on this host that are no longer alive; it runs before every render and at the
@@ -63,14 +64,23 @@ def _start_ticks(pid: int) -> str | None:
     return "0"
 
 
+_SHM_MIN_FREE = 2 << 30  # bytes: a shard's arrays and EXR files must fit (a full tmpfs is a SIGBUS)
+
+
 def temp_base() -> Path:
-    """Where render temp folders live: $V360_TMPDIR, else /dev/shm, else the system temp dir."""
+    """Where render temp folders live: $V360_TMPDIR, else /dev/shm (with 2 GiB free), else the
+    system temp dir."""
     env = os.environ.get("V360_TMPDIR")
     if env:
         return Path(env)
     shm = Path("/dev/shm")
-    if shm.is_dir() and os.access(shm, os.W_OK | os.X_OK):
-        return shm
+    try:
+        if shm.is_dir() and os.access(shm, os.W_OK | os.X_OK):
+            st = os.statvfs(shm)
+            if st.f_bavail * st.f_frsize >= _SHM_MIN_FREE:
+                return shm
+    except OSError:
+        pass
     return Path(tempfile.gettempdir())
 
 
@@ -110,10 +120,14 @@ def _owner(name: str) -> tuple[str, int, str] | None:
 
 
 def sweep_stale(base: Path | None = None) -> list[Path]:
-    """Remove the render temp folders (under `base`, default temp_base()) whose owner process on
-    this host is gone; returns what was removed. Folders of other hosts (a shared temp dir) and
-    names v360 did not make are left alone."""
-    base = temp_base() if base is None else Path(base)
+    """Remove the render temp folders (under `base`; default: every place temp_base() may pick)
+    whose owner process on this host is gone; returns what was removed. Folders of other hosts
+    (a shared temp dir) and names v360 did not make are left alone."""
+    if base is None:
+        env = os.environ.get("V360_TMPDIR")
+        bases = [Path(env)] if env else [Path("/dev/shm"), Path(tempfile.gettempdir())]
+        return [p for b in dict.fromkeys(bases) for p in sweep_stale(b)]
+    base = Path(base)
     removed = []
     try:
         names = os.listdir(base)
