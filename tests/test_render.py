@@ -44,6 +44,23 @@ def test_params_defaults_and_checks():
     assert [s.name for s in render_stage.STAGE.outputs] == list(render_params.OUTPUT_NAMES)
 
 
+def test_sampling_params_defaults_and_checks():
+    p = render_params.RenderParams()
+    assert (p.sampling, p.adaptive_threshold, p.adaptive_min_samples) == ("fixed", 0.0003, 16)
+    assert {"sampling", "adaptive_threshold", "adaptive_min_samples"} <= set(p.significant())
+    assert render_params.RenderParams(sampling="adaptive", samples=64, adaptive_min_samples=64).adaptive_min_samples == 64
+    with pytest.raises(ConfigError, match="render.sampling"):
+        render_params.RenderParams(sampling="fast-ish")
+    with pytest.raises(ConfigError, match="render.adaptive_min_samples"):
+        render_params.RenderParams(sampling="adaptive", samples=32, adaptive_min_samples=64)
+    with pytest.raises(ConfigError, match="render.adaptive_threshold"):
+        render_params.RenderParams(adaptive_threshold=-0.1)
+    with pytest.raises(ConfigError, match="render.adaptive_min_samples"):
+        render_params.RenderParams(adaptive_min_samples=-1)
+    # the fixed route ignores the adaptive settings, so they need not fit its sample count
+    assert render_params.RenderParams(samples=4, adaptive_min_samples=16).samples == 4
+
+
 def test_material_names_roundtrip():
     for label, cm in [(1, 0), (-1, 3), (1659, -1), (0, 12)]:
         assert cryptomatte.label_from_material_name(cryptomatte.material_name(label, cm)) == label
@@ -376,6 +393,36 @@ def test_no_temporary_files_left_and_deterministic(tmp_path, monkeypatch):
     assert list(work.iterdir()) == []
     for name, a in arrays.items():  # deterministic: the same camera twice gives the same arrays
         np.testing.assert_array_equal(a[0], a[1], err_msg=name)
+
+
+@pytest.mark.blender
+def test_adaptive_route_renders_same_geometry_and_near_colours(tmp_path):
+    """The adaptive route at a small size: same shapes, the same pixel-centre depth and normals as
+    the fixed route (sample 0 and the 1-sample render do not depend on the route), colour and
+    labels close to the fixed route's, and a full coverage where the pixel sees one face."""
+    building = box_room_building(tmp_path)
+    with open(tmp_path / "b.pkl", "wb") as fh:
+        pickle.dump(building, fh)
+    cams = conventions.rig_positions(SCAN[None], 0.26)[:, :2]      # (1, 2, 3): centre and down
+    out = {}
+    for route in ("fixed", "adaptive"):
+        params = render_params.RenderParams(height=32, samples=32, threads=1, sampling=route, adaptive_threshold=0.01,
+                                adaptive_min_samples=8)
+        job = {"source": "test", "building_id": "box_room", "data_root": None, "camera_xyz": cams.tolist(),
+               "params": params.resolved(), "building_pickle": str(tmp_path / "b.pkl")}
+        out[route], _ = worker.render_in_subprocess(job, timeout_s=300)
+    fixed, fast = out["fixed"], out["adaptive"]
+    for name in render_params.OUTPUT_NAMES:
+        assert fast[name].shape == fixed[name].shape and fast[name].dtype == fixed[name].dtype, name
+    np.testing.assert_array_equal(fast["depth"], fixed["depth"])
+    np.testing.assert_array_equal(fast["normal"], fixed["normal"])
+    diff = np.abs(fast["color"].astype(int) - fixed["color"].astype(int))
+    assert np.median(diff) == 0 and diff.mean() < 2.0, diff.mean()
+    assert (diff > 0).any()  # the route is applied: pixels that stopped early differ from the fixed route
+    single = fixed["matte_coverage"][..., 0] == 1.0               # footprint inside one face
+    assert single.mean() > 0.8
+    np.testing.assert_array_equal(fast["matte_label"][..., 0][single], fixed["matte_label"][..., 0][single])
+    np.testing.assert_allclose(fast["matte_coverage"][..., 0][single], 1.0, atol=1e-6)
 
 
 # ----------------------------------------------------------------------------- analytic helpers

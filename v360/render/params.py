@@ -9,6 +9,7 @@ from v360.errors import ConfigError
 from v360.pipeline.stage import Params, param
 
 OUTPUT_NAMES = ("color", "depth", "normal", "matte_label", "matte_coverage")
+SAMPLING_ROUTES = ("fixed", "adaptive")  # render.sampling choices (see RenderParams.sampling)
 
 
 @dataclass(frozen=True)
@@ -38,6 +39,17 @@ class RenderParams(Params):
                                   "2 x filter_width for BLACKMAN_HARRIS and 6 x for GAUSSIAN")
     filter_width: float = param(1.0, ge=0.01, le=10.0, doc="Cycles pixel filter width in pixels")
     seed: int = param(0, ge=0, le=2**31 - 1, doc="Cycles sampling seed (fixed: renders are deterministic)")
+    sampling: str = param("fixed", choices=SAMPLING_ROUTES,
+                          doc="sampling route of colour and labels: 'fixed' = every pixel gets `samples` "
+                              "(the paper's route, the reference); 'adaptive' = Cycles adaptive sampling: "
+                              "every pixel gets adaptive_min_samples, then sampling stops per pixel once "
+                              "its colour noise estimate is below adaptive_threshold, at most `samples`")
+    adaptive_threshold: float = param(0.0003, ge=0.0, le=1.0,
+                                      doc="adaptive route: Cycles noise threshold (smaller = more samples; "
+                                          "0 = Cycles' automatic choice from the sample count)")
+    adaptive_min_samples: int = param(16, ge=0, le=65536,
+                                      doc="adaptive route: samples every pixel gets before the noise test "
+                                          "(0 = Cycles' automatic choice); at most `samples`")
     threads: int = param(0, ge=0, significant=False,
                          doc="Blender render threads; 0 = $V360_THREADS_PER_WORKER (set by the pipeline's "
                              "local cluster) or else one per core")
@@ -47,6 +59,9 @@ class RenderParams(Params):
     def check(self) -> None:
         if self.gamma is not None and not (0.05 <= self.gamma <= 20.0):
             raise ConfigError(f"render.gamma = {self.gamma!r}: must be null or in [0.05, 20]")
+        if self.sampling == "adaptive" and self.adaptive_min_samples > self.samples:
+            raise ConfigError(f"render.adaptive_min_samples = {self.adaptive_min_samples}: must not exceed "
+                              f"render.samples = {self.samples}")
 
     @property
     def width(self) -> int:

@@ -22,7 +22,8 @@ What is rendered (see `render_building_views`)
 - Unlit colour: each material is an Emission shader (strength 1) fed by the material's image texture
   through the mesh UVs, by the mesh's colour attribute (`color_source == "vertex_color"`), or by the
   flat Kd colour. All bounces 0, `emission_sampling = 'NONE'` (no light tree over the mesh), world
-  black, denoising and adaptive sampling off, fixed seed, persistent data on, Standard view transform.
+  black, denoising off, adaptive sampling off unless `sampling = "adaptive"` (`_apply_sampling`),
+  fixed seed, persistent data on, Standard view transform.
   Cycles' Combined pass is scene linear; its sRGB encoding gives back the texture values.
 - Equirectangular PANO camera at rotation (90 deg, 0, 0): Blender's mapping is the one of
   `v360.conventions.pixel_directions` (up to the sample-0 offset cancelled below).
@@ -86,6 +87,20 @@ def _render_threads(p: RenderParams) -> int:
         return 0
 
 
+def _apply_sampling(cycles: Any, p: RenderParams) -> None:
+    """Set the sample count and sampling route of `scene.cycles` for the colour + label renders.
+
+    'adaptive': Cycles stops sampling a pixel once its colour noise estimate is below
+    adaptive_threshold, checked after adaptive_min_samples and then in steps. Cryptomatte coverage
+    and the colour are normalised by each pixel's own sample count, so both stay means over the
+    pixel's samples. Depth comes from sample 0, the same ray in both routes."""
+    cycles.samples = p.samples
+    cycles.use_adaptive_sampling = p.sampling == "adaptive"
+    if p.sampling == "adaptive":
+        cycles.adaptive_threshold = p.adaptive_threshold
+        cycles.adaptive_min_samples = p.adaptive_min_samples
+
+
 class _BlenderScene:
     """The scene of one building in the current Blender process; renders one camera at a time."""
 
@@ -140,8 +155,7 @@ class _BlenderScene:
 
         c = scene.cycles
         c.device = "CPU"
-        c.samples = p.samples
-        c.use_adaptive_sampling = False
+        _apply_sampling(c, p)
         c.use_denoising = False
         c.max_bounces = 0
         for name in ("diffuse_bounces", "glossy_bounces", "transmission_bounces", "volume_bounces",
@@ -301,6 +315,7 @@ class _BlenderScene:
             self._setup_render(cal, p, self.exr_path.replace("render.exr", "calibrate.exr"),
                                persistent=False)
             cal.cycles.samples = 1
+            cal.cycles.use_adaptive_sampling = False
             vl = cal.view_layers[0]
             vl.use_pass_cryptomatte_material = False
             vl.use_pass_normal = False
@@ -357,6 +372,8 @@ class _BlenderScene:
         and on, which makes the next render start a new session (one scene sync)."""
         r = self.scene.render
         self.scene.cycles.samples = int(samples)
+        if samples == 1:  # the pixel-centre renders: exactly one sample per pixel, whatever the route
+            self.scene.cycles.use_adaptive_sampling = False
         vl = self.scene.view_layers[0]
         vl.use_pass_normal = normal
         vl.use_pass_cryptomatte_material = matte
