@@ -109,9 +109,26 @@ def test_scan_positions_cheap(tmp_path):
     assert sp.names == tr.scan_names and len(sp.names) == 5
     np.testing.assert_allclose(sp.xyz, tr.scan_xyz)
     house = matterport3d.parse_house(tr.files["house"])
-    assert house.counts["portals"] == 1 and house.counts["panoramas"] == 5  # a portal P line is skipped
+    assert house.counts["portals"] == 0 and house.counts["panoramas"] == 5  # real houses have no portals
     assert house.warnings == []
-    assert {c.mapping_index for c in house.categories} == set(tr.category_index.values())
+    # as real houses: a C line per category_mapping.tsv row, index = mapping index - 1, raw names
+    cats = mp3d_categories()
+    assert len(house.categories) == len(cats) == 1659
+    assert all(c.category_index == c.mapping_index - 1 for c in house.categories)
+    assert [c.mapping_name for c in house.categories] == [cats[i]["raw_category"] for i in sorted(cats)]
+    assert set(tr.category_index.values()) <= {c.mapping_index for c in house.categories}
+    text = Path(tr.files["house"]).read_text()
+    assert all(ln.split()[3] in tr.scan_names for ln in text.splitlines() if ln.startswith("I "))
+    # a portal P line (older files) comes before the panorama lines and is skipped
+    lines = text.splitlines()
+    head = lines[1].split()
+    head[11] = "1"
+    first_p = next(i for i, ln in enumerate(lines) if ln.startswith("P "))
+    lines[1] = " ".join(head)
+    lines.insert(first_p, "P  0 0 1 door  3.9 1.2 0.0  4.1 2.1 2.1  0 0 0 0")
+    Path(tr.files["house"]).write_text("\n".join(lines) + "\n")
+    again = matterport3d.parse_house(tr.files["house"])
+    assert again.panorama_names == tr.scan_names and again.warnings == []
 
 
 def test_scan_positions_s2d3d_sorted(root):

@@ -7,9 +7,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-GENERATOR_VERSION = "2"
+GENERATOR_VERSION = "3"
 BUILDINGS: tuple[str, ...] = ("box_room", "cluttered_room", "l_room", "two_rooms", "s2d3d_office", "s2d3d_box_room",
-                               "large_room")
+                               "large_room", "scan_like")
 DEMO_BUILDINGS: tuple[str, ...] = ("box_room", "cluttered_room", "l_room", "two_rooms", "s2d3d_office")
 FORMATS = {n: ("stanford2d3d" if n.startswith("s2d3d_") else "matterport3d") for n in BUILDINGS}
 DECAL_OFFSET_M = 0.0015
@@ -82,6 +82,11 @@ class Truth:
     n_vertices, n_faces: colour-mesh sizes. floor_wall_hidden_fraction: fraction of the floor-wall
     boundary length covered by boxes standing on the floor flush against a wall.
     files: {"kind": path} written by generate() (empty from truth()).
+    frame: float64 (4, 4) local -> world transform of `rooms`, `openings`, `obstacles` (the boxes
+    are axis-aligned in the local frame; identity except for rotated buildings such as scan_like).
+    Surfaces, scan_xyz and the files are in the world frame.
+    special_views: {role: view index} of views built to test one thing (scan_like: "table" = the
+    view whose nadir sees a table top, "tripod_hole" = the view whose nadir is a hole).
     """
 
     name: str
@@ -103,6 +108,8 @@ class Truth:
     n_faces: int
     floor_wall_hidden_fraction: float
     files: dict[str, str] = field(default_factory=dict)
+    frame: np.ndarray = field(default_factory=lambda: np.eye(4))
+    special_views: dict[str, int] = field(default_factory=dict)
 
 
 # --------------------------------------------------------------------------------------------

@@ -9,6 +9,7 @@ import numpy as np
 
 from ..building import UNLABELLED
 from ..tables import mp3d_category_index_by_raw, s2d3d_classes
+from .scan_like import build_scan_like
 from .geometry import (BUILDINGS, DEFAULT_CELL_M, GENERATOR_VERSION, MP3D_RAW, Box, Truth, _Mesher,
                        _outline_edges)
 
@@ -29,6 +30,9 @@ class _Scene:
     obstacles: list[tuple[str, Box]] = field(default_factory=list)
     markers: dict[str, int] = field(default_factory=dict)
     walls: list[tuple[tuple, tuple, float]] = field(default_factory=list)  # outline edges (p, q, floor z)
+    frame: np.ndarray = field(default_factory=lambda: np.eye(4))  # local -> world of rooms/obstacles/walls
+    special_views: dict[str, int] = field(default_factory=dict)
+    colour_cell: float | None = None  # textured-OBJ grid cell, when it differs from the PLY's
 
 
 def _mp3d_label_id(label: str | None) -> int:
@@ -208,7 +212,9 @@ def _s2d3d_office(cell: float) -> _Scene:
 
 _SCENES = {"box_room": _box_room, "cluttered_room": _cluttered_room, "l_room": _l_room, "two_rooms": _two_rooms,
            "s2d3d_office": _s2d3d_office, "s2d3d_box_room": lambda cell: _box_room(cell, "stanford2d3d"),
-           "large_room": _cluttered_room}
+           "large_room": _cluttered_room,
+           "scan_like": lambda cell: build_scan_like(cell, _mp3d_label_id, _Scene,
+                                                     {"wall": WALL, "floor": FLOOR, "ceiling": CEIL})}
 
 
 def _hidden_fraction(sc: _Scene) -> float:
@@ -250,21 +256,36 @@ def _mesh_hash(name: str) -> str:
     return hashlib.sha1(f"v360-synthetic-mesh:{name}".encode()).hexdigest()[:32]
 
 
+def _mesh_arrays(sc: _Scene) -> tuple:
+    """(V, UV, F, FS, VS, surf_mat, colors, perm) of a scene's mesher: colour materials are one per
+    distinct colour in order of first use; perm is the colour-mesh face order (grouped by material)."""
+    m = sc.mesher
+    m.objects = {k: o for k, o in m.objects.items() if o["surfaces"]}
+    V, UV, F, FS, VS = m.arrays()
+    colors: dict[tuple, int] = {}
+    for s in m.surfaces:
+        colors.setdefault(s.color, len(colors))
+    surf_mat = np.array([colors[s.color] for s in m.surfaces], dtype=np.int32)
+    perm = np.argsort(surf_mat[FS], kind="stable")
+    return V, UV, F, FS, VS, surf_mat, colors, perm
+
+
 def _build(name: str, cell: float | None = None) -> tuple[_Scene, Truth]:
     if name not in _SCENES:
         raise ValueError(f"unknown synthetic building {name!r}; known: {', '.join(BUILDINGS)}")
     sc = _SCENES[name](DEFAULT_CELL_M if cell is None else cell)
     sc.name = name
     m = sc.mesher
-    m.objects = {k: o for k, o in m.objects.items() if o["surfaces"]}
-    V, UV, F, FS, VS = m.arrays()
+    sc._arrays = _mesh_arrays(sc)  # type: ignore[attr-defined]
+    # The colour mesh (textured OBJ): the same triangles, or, for scan-like buildings, the same
+    # surfaces triangulated on another grid (as Matterport's textured mesh and house PLY differ).
+    if sc.colour_cell is not None:
+        sc_obj = _SCENES[name](sc.colour_cell)
+        sc._obj_arrays = _mesh_arrays(sc_obj)  # type: ignore[attr-defined]
+    else:
+        sc._obj_arrays = sc._arrays  # type: ignore[attr-defined]
+    V, UV, F, FS, VS, surf_mat, colors, perm = sc._obj_arrays  # type: ignore[attr-defined]
     label_ids = np.array([s.label_id for s in m.surfaces], dtype=np.int32)
-    # Colour materials: one per distinct colour, in order of first use.
-    colors: dict[tuple, int] = {}
-    for s in m.surfaces:
-        colors.setdefault(s.color, len(colors))
-    surf_mat = np.array([colors[s.color] for s in m.surfaces], dtype=np.int32)
-    perm = np.argsort(surf_mat[FS], kind="stable")  # colour-mesh face order: grouped by material
     if sc.format == "matterport3d":
         names = [_uuid(name, "pano", str(i)) for i in range(len(sc.scan_xyz))]
         scan_xyz = sc.scan_xyz.copy()
@@ -285,8 +306,7 @@ def _build(name: str, cell: float | None = None) -> tuple[_Scene, Truth]:
         markers={k: m.surfaces[i] for k, i in sc.markers.items()}, scan_names=names, scan_xyz=scan_xyz,
         category_index=used, texel_colors={s.name: s.color for s in m.surfaces},
         face_label=label_ids[FS][perm], face_surface=FS[perm].astype(np.int32), n_vertices=len(V), n_faces=len(F),
-        floor_wall_hidden_fraction=_hidden_fraction(sc))
-    sc._arrays = (V, UV, F, FS, VS, surf_mat, colors, perm)  # type: ignore[attr-defined]
+        floor_wall_hidden_fraction=_hidden_fraction(sc), frame=sc.frame.copy(), special_views=dict(sc.special_views))
     return sc, truth
 
 

@@ -8,7 +8,6 @@ from pathlib import Path
 
 import numpy as np
 
-from ..building import UNLABELLED
 from ..obj import write_mtl, write_obj, z_up_to_y_up
 from ..ply import write_house_ply
 from ..tables import mp3d_categories
@@ -51,10 +50,7 @@ def _write_house(path: Path, sc: _Scene, truth_: Truth, V: np.ndarray) -> None:
         for x, y in outline:
             lines_V.append(f"V  {nverts} {ri} -  {x:.6f} {y:.6f} {lo[2]:.6f}  0 0 1  0 0 0")
             nverts += 1
-    lines_Pt = []
-    for k, (r0, r1, b) in enumerate(sc.portals):
-        lines_Pt.append(f"P  {k} {r0} {r1} door  " + " ".join(map(_fmt, b.lo)) + "  " + " ".join(map(_fmt, b.hi))
-                        + "  0 0 0 0")
+    lines_Pt: list[str] = []  # real houses have no portal P lines (sc.portals stays in the truth only)
     lines_P, lines_I = [], []
     n_img = 0
     for i, (nm, p) in enumerate(zip(truth_.scan_names, truth_.scan_xyz)):
@@ -67,19 +63,16 @@ def _write_house(path: Path, sc: _Scene, truth_: Truth, V: np.ndarray) -> None:
                 E = np.eye(4)
                 E[:3, :3], E[:3, 3] = R, -R @ cz
                 K = [1075.0, 0, 640.0, 0, 1075.0, 512.0, 0, 0, 1]
-                lines_I.append(f"I  {n_img} {i}  {nm}_i{cam}_{yaw}.jpg  {cam} {yaw}  "
+                lines_I.append(f"I  {n_img} {i}  {nm}  {cam} {yaw}  "  # real I lines name the bare panorama uuid
                                + " ".join(f"{x:.6f}" for x in E.ravel()) + "  " + " ".join(f"{x:g}" for x in K)
                                + "  1280 1024  " + " ".join(map(_fmt, cz)) + "  0 0 0 0 0")
                 n_img += 1
-    # Categories: one C line per used mapping index.
+    # Categories as in real houses: a C line for every category_mapping.tsv row, category index =
+    # mapping index - 1, names from raw_category ('#' for spaces).
     cats = mp3d_categories()
-    used_ids = sorted({s.label_id for s in surfaces if s.label_id != UNLABELLED})
-    c_index = {cid: k for k, cid in enumerate(used_ids)}
-    lines_C = []
-    for cid in used_ids:
-        row = cats[cid]
-        lines_C.append(f"C  {c_index[cid]}  {cid} {row['category'].replace(' ', '#')}  {row['mpcat40index']} "
-                       f"{row['mpcat40'].replace(' ', '#')}  0 0 0 0 0")
+    c_index = {cid: cid - 1 for cid in cats}
+    lines_C = [f"C  {cid - 1}  {cid} {row['raw_category'].replace(' ', '#')}  {row['mpcat40index']} "
+               f"{row['mpcat40'].replace(' ', '#')}  0 0 0 0 0" for cid, row in sorted(cats.items())]
     lines_O, lines_E = [], []
     obj_names = list(m.objects)
     for oi, on in enumerate(obj_names):
@@ -133,7 +126,9 @@ def _write_mp3d(sc: _Scene, truth_: Truth, out_dir: Path, layout: str) -> dict[s
         _write_texture(md / tex, col)
         mats.append((f"{h}_{k:03d}", tuple(c / 255.0 for c in col), tex))
     write_mtl(md / f"{h}.mtl", mats)
-    # Textured OBJ: same triangles, faces grouped by material, vertices in reverse order.
+    V, UV, F, FS, VS, surf_mat, colors, perm = sc._obj_arrays  # type: ignore[attr-defined]
+    # Textured OBJ: the same triangles (another grid where sc.colour_cell is set), faces grouped by
+    # material, vertices in reverse order.
     n = len(V)
     rev = n - 1 - np.arange(n)
     obj_faces = rev[F[perm]]
