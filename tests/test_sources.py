@@ -568,3 +568,21 @@ def test_label_transfer_between_different_triangulations_of_one_surface():
     pts = np.array([[0.2, 0.2, 1.0], [0.5, -1.0, 0.0], [2.0, -1.0, 0.0], [-1.0, -1.0, 3.0], [1.0, 1.0, 0.0]])
     got = closest_points_on_triangles(pts, a, b, c)
     np.testing.assert_allclose(got, [[0.2, 0.2, 0], [0.5, 0, 0], [1, 0, 0], [0, 0, 0], [0.5, 0.5, 0]], atol=1e-12)
+
+
+def test_label_transfer_with_coplanar_furniture_bottoms(tmp_path):
+    """scan_like: the textured OBJ is triangulated on another grid than the PLY, and furniture
+    bottom faces lie in the floor plane. A floor face whose centroid lies under a sofa touches the
+    sofa's bottom too; it must stay floor (issue 8, defect 3: a strip beside the sofa rendered as
+    sofa). Only faces hidden wholly under furniture may take either label."""
+    tr = synthetic.generate("scan_like", tmp_path)
+    b = load_building("matterport3d", "scan_like", tmp_path)
+    assert b.attrs["label_transfer"]["n_beyond_tolerance"] == 0
+    wrong = np.flatnonzero(b.mesh.face_label != tr.face_label)
+    inv = np.linalg.inv(tr.frame)
+    for f in wrong:
+        local = b.mesh.vertices[b.mesh.faces[f]] @ inv[:3, :3].T + inv[:3, 3]
+        hidden = any(((local[:, :2] >= box.lo[:2] - 1e-6) & (local[:, :2] <= box.hi[:2] + 1e-6)).all()
+                     and np.allclose(local[:, 2], box.lo[2], atol=1e-6) for _, box in tr.obstacles)
+        assert hidden, (f, tr.face_label[f], b.mesh.face_label[f], local)
+    assert len(wrong) < 0.03 * len(tr.face_label)

@@ -53,18 +53,31 @@ def closest_points_on_triangles(p: np.ndarray, a: np.ndarray, b: np.ndarray, c: 
     return out
 
 
+# Barycentric sample points of a face for the label transfer: the centroid first, then points
+# near the vertices and the edge midpoints (so that a sliver of the face is seen) and in between.
+_E = 0.02
+_FACE_SAMPLES = np.array([[1 / 3, 1 / 3, 1 / 3],
+                          [1 - 2 * _E, _E, _E], [_E, 1 - 2 * _E, _E], [_E, _E, 1 - 2 * _E],
+                          [0.5 - _E / 2, 0.5 - _E / 2, _E], [_E, 0.5 - _E / 2, 0.5 - _E / 2],
+                          [0.5 - _E / 2, _E, 0.5 - _E / 2],
+                          [2 / 3, 1 / 6, 1 / 6], [1 / 6, 2 / 3, 1 / 6], [1 / 6, 1 / 6, 2 / 3]])
+
+
 def transfer_face_labels(src_vertices: np.ndarray, src_faces: np.ndarray, src_labels: np.ndarray,
                          dst_vertices: np.ndarray, dst_faces: np.ndarray,
                          tolerance: float = DEFAULT_LABEL_TOLERANCE_M, candidates: int = 16,
-                         chunk: int = 200_000) -> tuple[np.ndarray, dict]:
+                         chunk: int = 20_000) -> tuple[np.ndarray, dict]:
     """Give each destination face the label of the source face nearest to its centroid.
 
     src_vertices float (Ns, 3), src_faces int (Ms, 3), src_labels int (Ms,);
     dst_vertices float (Nd, 3), dst_faces int (Md, 3). The `candidates` source faces with the
     nearest centroids are compared by the exact point-to-triangle distance from the destination
     face's centroid, so two different triangulations of one surface (Matterport's textured OBJ and
-    its house PLY) still match where their faces differ in size. Destination faces farther than
-    `tolerance` metres from every candidate get UNLABELLED. Exact for the same triangulation.
+    its house PLY) still match where their faces differ in size. Where source surfaces overlap in one
+    plane (a furniture box's bottom faces lying in the floor), a destination face's centroid can
+    touch both: the label is then the one that covers most of the face's sample points
+    (`_FACE_SAMPLES`), so a floor face reaching under a sofa stays floor. Destination faces farther
+    than `tolerance` metres from every candidate get UNLABELLED. Exact for the same triangulation.
 
     Returns (labels int32 (Md,), stats) with stats = {"max_distance_m", "n_beyond_tolerance",
     "tolerance_m"} (JSON-ready).
@@ -85,21 +98,42 @@ def transfer_face_labels(src_vertices: np.ndarray, src_faces: np.ndarray, src_la
         labels[same] = src_labels[i0[same]]
         best[same] = d0[same]
         rest = np.flatnonzero(~same)
+        dv = np.asarray(dst_vertices, dtype=np.float64)
+        df = np.asarray(dst_faces, dtype=np.int64)
         for lo in range(0, len(rest), chunk):
             sel = rest[lo:lo + chunk]
-            q = dst_c[sel]
-            _, idx = tree.query(q, k=k, workers=-1)
-            idx = idx.reshape(len(q), k)
-            tri = sf[idx]  # (n, k, 3)
-            pts = closest_points_on_triangles(q[:, None, :], sv[tri[..., 0]], sv[tri[..., 1]], sv[tri[..., 2]])
-            dist = np.linalg.norm(pts - q[:, None, :], axis=-1)
-            # among faces the centroid touches (within 1e-7 m: rounding), the nearest centroid wins,
-            # so a face keeps its own label where another face meets it at an edge
-            dmin = dist.min(axis=1)
-            j = np.argmax(dist <= dmin[:, None] + 1e-7, axis=1)
-            rows = np.arange(len(q))
-            best[sel] = dmin
-            labels[sel] = src_labels[idx[rows, j]]
+            # the face's sample points (centroid first), and per point the labels of the source
+            # faces it touches (within 1e-7 m of the nearest: rounding)
+            pts = np.einsum("sj,njc->nsc", _FACE_SAMPLES, dv[df[sel]])  # (n, S, 3)
+            n, ns = pts.shape[:2]
+            _, idx = tree.query(pts.reshape(-1, 3), k=k, workers=-1)
+            idx = idx.reshape(n, ns, k)
+            tri = sf[idx]  # (n, S, k, 3)
+            cp = closest_points_on_triangles(pts[:, :, None, :], sv[tri[..., 0]], sv[tri[..., 1]], sv[tri[..., 2]])
+            dist = np.linalg.norm(cp - pts[:, :, None, :], axis=-1)  # (n, S, k)
+            dmin = dist.min(axis=2)
+            touch = dist <= dmin[..., None] + 1e-7
+            lab = src_labels[idx]  # (n, S, k)
+            # centroid rule: among the faces the centroid touches, the nearest centroid wins, so a
+            # face keeps its own label where another face meets it at an edge
+            rows = np.arange(n)
+            j = np.argmax(touch[:, 0], axis=1)
+            chosen = lab[rows, 0, j]
+            # Several labels touch the face where source surfaces overlap in one plane (furniture
+            # bottoms lying in the floor): the label must then hold for the whole face, not for
+            # one point of it. Score each touching label by the sample points it covers; the
+            # centroid's label keeps ties.
+            big = np.iinfo(np.int32).max
+            lo_lab = np.where(touch, lab, big).min(axis=(1, 2))
+            hi_lab = np.where(touch, lab, -big).max(axis=(1, 2))
+            for f in np.flatnonzero(lo_lab != hi_lab):
+                cands = np.unique(lab[f][touch[f]])
+                score = np.array([(touch[f] & (lab[f] == c)).any(axis=1).sum() for c in cands])
+                own = score[cands == chosen[f]][0]
+                if score.max() > own:
+                    chosen[f] = cands[np.argmax(score)]
+            best[sel] = dmin[:, 0]
+            labels[sel] = chosen
     far = best > tolerance
     labels[far] = UNLABELLED
     stats = {"max_distance_m": float(best.max()) if len(best) else 0.0,
