@@ -305,6 +305,7 @@ class StoreContext:
         self.dims = {"H": first.shape[2], "W": first.shape[3], "K": k}
         self.source, self.building_id = "analytic", "test"
         self.label_space = label_space
+        self.rig = rig_offsets(0.26)  # render_rig's default baseline
         self.warnings: list[tuple[str, int | None, int | None]] = []
 
     def read(self, name: str) -> np.ndarray:
@@ -327,14 +328,18 @@ class StoreContext:
         raise NotImplementedError
 
 
-def run_layout_stages(arrays: dict, label_space: str = "mp3d_category", params: dict | None = None) -> list:
-    """Run matte_labels ... validity on render-like `arrays` (in place). Returns the warnings."""
+def run_layout_stages(arrays: dict, label_space: str = "mp3d_category", params: dict | None = None,
+                      rig: np.ndarray | None = None) -> list:
+    """Run matte_labels ... validity on render-like `arrays` (in place). Returns the warnings.
+    rig: camera offsets (4, 3) the cameras were rendered at (default: render_rig's)."""
     from v360.stages import bottom_boundary, crf, edge_scan, label_remap, matte_labels, validity
 
     params = params or {}
     warnings = []
     for mod in (matte_labels, label_remap, crf, edge_scan, bottom_boundary, validity):
         ctx = StoreContext(mod.STAGE, arrays, params.get(mod.STAGE.name), label_space)
+        if rig is not None:
+            ctx.rig = np.asarray(rig, np.float64)
         mod.STAGE.run(ctx)
         warnings += [(mod.STAGE.name, *w) for w in ctx.warnings]
     return warnings

@@ -9,8 +9,10 @@ from hypothesis.extra import numpy as hnp
 
 from v360.conventions import pixel_lon_lat, row_to_theta
 from v360.pipeline.stage import ConfigError
-from v360.stages.bottom_boundary import BottomBoundaryParams, pole_height, reconstruct_bottom
-from v360.stages.edge_scan import (EdgeScanParams, circular_median, edge_scan, reject_outliers,
+from v360.stages.bottom_boundary import (CEILING_SUPPORT, FLOOR_DISAGREE, FLOOR_SUPPORT, PLANE_OK,
+                                         BottomBoundaryParams, fit_view_plane, plane_status_text,
+                                         reconstruct_bottom, view_bottom_boundary)
+from v360.stages.edge_scan import (EdgeScanParams, circular_neighbours, edge_scan, reject_outliers,
                                    scan_boundaries)
 from v360.stages.validity import ValidityParams, boundary_validity, depth_validity
 
@@ -76,7 +78,7 @@ def test_first_transition_wins_and_evidence():
     yt, yb = scan_boundaries(lay, unfilled)
     assert yt[0] == 4
     assert np.isnan(yt[1]) and yt[2] == 4 and np.isnan(yb[3])
-    yt0, _ = scan_boundaries(lay, unfilled, params=EdgeScanParams(min_evidence_px=0))
+    yt0, _ = scan_boundaries(lay, unfilled, params=EdgeScanParams(min_evidence_px=0, local_evidence_rows=0))
     assert yt0[1] == 4
 
 
@@ -115,12 +117,52 @@ def test_mad_rejects_spikes_keeps_steps_and_never_replaces():
     assert np.array_equal(kept[ok], y[ok])  # accepted columns keep their own value
 
 
-def test_circular_median_wraps():
+def test_circular_neighbours_wrap():
     x = np.arange(10, dtype=float)
-    m = circular_median(x, 3)
-    assert m[0] == 1.0 and m[9] == 8.0  # window at 0 is {9, 0, 1}; at 9 {8, 9, 0}
-    assert np.isnan(circular_median(np.full(5, np.nan), 3)).all()
-    assert np.array_equal(circular_median(x, 1), x)
+    nb = circular_neighbours(x, 3)
+    assert sorted(nb[:, 0]) == [1.0, 9.0] and sorted(nb[:, 9]) == [0.0, 8.0]  # the column itself left out
+    assert circular_neighbours(x, 1).shape == (0, 10)
+
+
+def test_mad_beside_void_uses_valid_neighbours_only():
+    """Issue 8: beside a run of void columns, the window holds few valid neighbours. Columns that
+    cannot be judged are rejected, never kept by default; outliers among valid columns still go."""
+    w = 64
+    y = np.full(w, 40.0) + 0.01 * np.arange(w)
+    y[20:30] = np.nan  # an unlabelled wall: no transition
+    y[30] += 30.0  # bad columns right beside the void run
+    y[31] += 30.0
+    kept, rejected = reject_outliers(y)
+    assert rejected[30] and rejected[31]  # too few valid neighbours / outlier: never kept
+    assert np.isnan(kept[20:32]).all()
+    # column 32 has 31, 30 (bad) and 33..35 as valid neighbours: their median is good, it stays
+    assert not rejected[32:].any() and not rejected[:19].any()
+    assert rejected[19]  # 3 valid neighbours (16..18): cannot be judged
+    # a lone valid column inside a void run cannot be judged
+    z = np.full(w, np.nan)
+    z[10] = 40.0
+    z[11] = 40.0
+    assert np.isnan(reject_outliers(z)[0]).all()
+    with pytest.raises(ConfigError, match="min_neighbours"):
+        EdgeScanParams(min_neighbours=7)
+
+
+def test_transition_needs_its_own_evidence():
+    """A ceiling->wall transition whose wall rows were all filled by the CRF (an unlabelled wall)
+    has no evidence of its own: NaN, even with pre-fill ceiling above."""
+    h, w = 32, 8
+    lay = np.full((h, w), 2, np.uint8)
+    lay[:10] = 1
+    lay[24:] = 3
+    unf = lay.copy()
+    unf[10:24, 3:5] = 4  # unlabelled wall in columns 3, 4 (the fill made it wall)
+    yt, _ = scan_boundaries(lay, unf, None, EdgeScanParams(subpixel=False))
+    assert np.isnan(yt[3:5]).all() and (yt[[0, 1, 2, 5, 6, 7]] == 10).all()
+    yt, _ = scan_boundaries(lay, unf, None, EdgeScanParams(subpixel=False, local_evidence_rows=0))
+    assert (yt == 10).all()
+    unf[10:12, 3:5] = 2  # labelled wall right below the ceiling: evidence again
+    yt, _ = scan_boundaries(lay, unf, None, EdgeScanParams(subpixel=False))
+    assert (yt == 10).all()
 
 
 def test_edge_scan_params_checked():
@@ -193,37 +235,69 @@ def test_reconstruction_invalid_inputs():
     assert np.isnan(reconstruct_bottom(t, 1.2, 0.0)).all()
 
 
-def pole_scene(h=32, w=64, hc=1.3, hf=1.5):
-    """Depth of an infinite floor / ceiling pair, with layout and normals."""
+def plane_view(h=32, w=64, zc=1.3, zf=-1.5, rig=None):
+    """Depth of an infinite floor / ceiling pair seen by the 4 rig cameras, with pre-fill layout
+    and normals: depth (4, H, W), layout (4, H, W), normal (4, H, W, 3), rig (4, 3)."""
+    from v360.conventions import rig_offsets
+
+    rig = rig_offsets(0.26) if rig is None else rig
     _, lat = pixel_lon_lat(h, w)
     s = np.sin(lat)[:, None] * np.ones((1, w))
-    depth = np.where(s > 0, hc / np.where(s > 0, s, 1), hf / np.where(s < 0, -s, 1)).astype(np.float32)
-    layout = np.where(s > 0, 1, 3).astype(np.uint8)
-    normal = np.zeros((h, w, 3), np.float32)
+    depth = np.stack([np.where(s > 0, (zc - r[2]) / np.where(s > 0, s, 1), (r[2] - zf) / np.where(s < 0, -s, 1))
+                      for r in rig]).astype(np.float32)
+    layout = np.broadcast_to(np.where(s > 0, 1, 3).astype(np.uint8), depth.shape).copy()
+    normal = np.zeros(depth.shape + (3,), np.float32)
     normal[..., 2] = np.where(s > 0, -1, 1)
-    return depth, layout, normal
+    return depth, layout, normal, rig
 
 
-def test_pole_heights_robust_to_holes():
-    depth, layout, normal = pole_scene()
-    assert pole_height(depth, layout, normal, True) == pytest.approx(1.3, abs=1e-6)
-    assert pole_height(depth, layout, normal, False) == pytest.approx(1.5, abs=1e-6)
+def test_plane_heights_from_the_whole_panorama():
+    depth, layout, normal, rig = plane_view()
+    z, sup, spread, enough, agree = fit_view_plane(depth, layout, normal, rig, False)
+    assert z == pytest.approx(-1.5, abs=1e-6) and sup == pytest.approx(1.0) and spread < 1e-6 and enough and agree
+    z, *_ = fit_view_plane(depth, layout, normal, rig, True)
+    assert z == pytest.approx(1.3, abs=1e-6)
     d = depth.copy()
-    d[-3:, :20] = 0.0  # 30 % hole
-    d[-3:, 20:25] = np.nan
-    d[0, :10] = 9.0  # a few bad values (an object hanging down): the median ignores them
-    assert pole_height(d, layout, normal, False) == pytest.approx(1.5, abs=1e-6)
-    assert pole_height(d, layout, normal, True) == pytest.approx(1.3, abs=1e-6)
-    d[-3:, :40] = np.nan  # more than half missing
-    assert np.isnan(pole_height(d, layout, normal, False))
+    d[:, -8:, :] = 0.0  # a tripod hole: no floor near the nadir at all
     lay = layout.copy()
-    lay[:3] = 2  # ceiling not visible at the zenith (labels)
-    assert np.isnan(pole_height(depth, lay, normal, True))
+    lay[:, 18:22, :] = 4  # a table top near the nadir is not floor before the fill
+    d[:, 22:24, :] = np.nan
+    top = np.full((4, 64), 0.7, np.float32)
+    bottom, fit, status = view_bottom_boundary(top, d, lay, normal, rig)
+    assert status == PLANE_OK
+    np.testing.assert_allclose(fit[:, 0], 1.3 - rig[:, 2], atol=1e-5)
+    np.testing.assert_allclose(fit[:, 1], rig[:, 2] + 1.5, atol=1e-5)
+    np.testing.assert_allclose(bottom[0], reconstruct_bottom(top[0], 1.3, 1.5), atol=1e-6)
+    # objects at another height labelled floor (a rug on a step): the mode ignores them
+    d2 = depth.copy()
+    d2[:, 17:20, :] *= 0.8
+    z, *_ = fit_view_plane(d2, layout, normal, rig, False)
+    assert z == pytest.approx(-1.5, abs=1e-6)
     n = normal.copy()
-    n[:3] = (1, 0, 0)  # geometry says vertical surface
-    assert np.isnan(pole_height(depth, layout, n, True))
-    assert pole_height(depth, layout, n, True, BottomBoundaryParams(min_normal_z=0.0)) == pytest.approx(1.3, abs=1e-6)
-    assert pole_height(depth, layout, None, True) == pytest.approx(1.3, abs=1e-6)
+    n[:, 16:] = (1, 0, 0)  # geometry says vertical surfaces
+    assert fit_view_plane(depth, layout, n, rig, False)[3] is False
+    assert fit_view_plane(depth, layout, n, rig, False, BottomBoundaryParams(min_normal_z=0.0))[3]
+
+
+def test_plane_support_and_disagreement_invalidate_the_view():
+    depth, layout, normal, rig = plane_view()
+    top = np.full((4, 64), 0.7, np.float32)
+    lay = layout.copy()
+    lay[:, 16:] = 4  # the floor is all "other" but half a row per camera: 32 of 1024 pixels
+    lay[:, 31, :32] = 3
+    bottom, fit, status = view_bottom_boundary(top, depth, lay, normal, rig)
+    assert status == FLOOR_SUPPORT and np.isnan(bottom).all() and np.isnan(fit[:, :2]).all()
+    assert plane_status_text(status, fit[0]) == "floor_height: 3% support"
+    # one camera's depth is off (wrong rig offsets, a bad depth pass): the cameras disagree
+    d = depth.copy()
+    _, lat = pixel_lon_lat(32, 64)
+    d[2, 16:] += (0.31 / np.abs(np.sin(lat[16:])))[:, None]
+    bottom, fit, status = view_bottom_boundary(top, d, layout, normal, rig)
+    assert status == FLOOR_DISAGREE and np.isnan(bottom).all()
+    assert plane_status_text(status, fit[0]) == "floor_height: cameras disagree by 0.31 m"
+    lay = layout.copy()
+    lay[:, :16] = 4  # no ceiling labels
+    assert view_bottom_boundary(top, depth, lay, normal, rig)[2] == CEILING_SUPPORT
 
 
 # ----------------------------------------------------------------------------- validity

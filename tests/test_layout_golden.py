@@ -15,8 +15,10 @@ import pytest
 from analytic import (MP3D, S2D3D, Box, analytic_boundaries, box_room, furniture_room, l_room, render,
                       render_rig, rig_cameras, run_layout_stages)
 from v360.conventions import CAMERAS, theta_to_row
-from v360.stages.bottom_boundary import bottom_boundary
+from v360.conventions import rig_offsets
+from v360.stages.bottom_boundary import view_bottom_boundary
 from v360.stages.crf import CrfParams, normal_layout_class
+from v360.stages.validity import bottom_reason_text
 
 H = 256
 FURNITURE = (MP3D["cabinet"], MP3D["table"], MP3D["couch"])
@@ -104,7 +106,11 @@ def test_reconstruction_exact_for_all_rig_heights(box):
     """Analytic top boundary + analytic depth -> analytic floor boundary within 0.01 px."""
     scene, scan, a, _ = box
     for c, (tt, tb) in enumerate(truths(scene, scan)):
-        bb, hc, hf = bottom_boundary(tt, a["depth"][0, c], a["layout"][0, c], a["normal"][0, c])
+        tops = np.stack([tt] * 4)
+        bbs, fit, status = view_bottom_boundary(tops, a["depth"][0], a["layout_unfilled"][0], a["normal"][0],
+                                                rig_offsets(0.26))
+        assert status == 0
+        bb, hc, hf = bbs[c], fit[c, 0], fit[c, 1]
         cam = rig_cameras(scan)[c]
         assert abs(hc - (scene.ceiling_z - cam[2])) < 1e-5 and abs(hf - (cam[2] - scene.floor_z)) < 1e-5
         err = np.abs(theta_to_row(bb, H) - theta_to_row(tb, H))
@@ -139,7 +145,10 @@ def test_furniture_room(furniture):
         assert consistent >= 0.95, (name, consistent)
         assert top <= 0.5, (name, top)
         assert bot <= 1.0, (name, bot)
-        assert raw > 10 * bot and raw > 5.0, (name, raw, bot)
+        # the raw floor scan has no transition of its own where furniture hides the edge (the CRF
+        # fills furniture fronts with wall, but they were not wall before the fill)
+        raw_cover = np.isfinite(a["boundary_bottom_raw"][0, c]).mean()
+        assert raw_cover <= 1.0 - hidden.mean() + 0.05, (name, raw_cover, hidden.mean())
         assert a["boundary_bottom_valid"][0, c].mean() > 0.95
         assert acc < 0.99  # furniture fronts look like walls: the layout map cannot match the plain room
     assert a["layout_usable"].all()
@@ -177,7 +186,9 @@ def test_missing_ceiling_labels_invalidates_boundaries():
 
 
 @pytest.mark.parametrize("kind", ["mesh_hole", "depth_zero", "depth_nan"])
-def test_nadir_depth_hole_invalidates_bottom(kind):
+def test_nadir_depth_hole_keeps_bottom(kind):
+    """Issue 8: the floor height comes from the whole panorama, so a tripod hole (or a depth hole)
+    at the nadir no longer costs the floor boundary."""
     scene, scan = box_room()
     if kind == "mesh_hole":  # no surface under the rig (e.g. the tripod area was never scanned)
         hole = Box((scan[0] - 0.8, scan[1] - 0.8, -0.001), (scan[0] + 0.8, scan[1] + 0.8, 0.001), None)
@@ -187,10 +198,22 @@ def test_nadir_depth_hole_invalidates_bottom(kind):
         a["depth"][..., -12:, :] = 0.0 if kind == "depth_zero" else np.nan
     run_layout_stages(a)
     assert not a["depth_valid"][..., -12:, :].any()
-    assert not a["boundary_bottom_valid"].any()
-    assert a["boundary_top_valid"].all()  # the top boundary does not need the nadir
-    assert not a["layout_usable"].any()
-    assert np.all(a["valid_top_fraction"] == 1.0) and np.all(a["valid_bottom_fraction"] == 0.0)
+    assert a["boundary_top_valid"].all() and a["boundary_bottom_valid"].all()
+    assert a["layout_usable"].all() and (a["bottom_reason"] == 0).all()
+    for c, (_, tb) in enumerate(truths(scene, scan)):
+        assert rmse_px(a["boundary_bottom"][0, c], tb) < 0.5, CAMERAS[c]
+
+
+def test_too_little_floor_invalidates_bottom_with_reason():
+    """Floor labels nearly absent (e.g. carpet unlabelled): the view's bottom is invalid and says why."""
+    scene, scan = box_room()
+    a = render_rig(replace(scene, floor_label=-1), scan)
+    warnings = run_layout_stages(a)
+    assert a["boundary_top_valid"].all() and not a["boundary_bottom_valid"].any()
+    assert (a["bottom_reason"] == 1).all() and (a["plane_status"] == 1).all()
+    text = bottom_reason_text(int(a["bottom_reason"][0, 0]), a["plane_fit"][0, 0])
+    assert text == "floor_height: 0% support"
+    assert any(stage == "bottom_boundary" and "floor_height: 0% support" in m for stage, m, *_ in warnings)
 
 
 def test_s2d3d_label_space_box_room():
@@ -199,7 +222,7 @@ def test_s2d3d_label_space_box_room():
                     patches=(Box((4.999, 1.0, 1.0), (5.001, 2.0, 2.0), S2D3D["board"]),))
     one = render(scene, rig_cameras(scan)[0])  # the center camera, stored as all four
     a = {k: np.stack([v] * 4)[None] for k, v in one.items()}
-    run_layout_stages(a, label_space="s2d3d_class")
+    run_layout_stages(a, label_space="s2d3d_class", rig=np.zeros((4, 3)))  # four copies of one camera
     tt, tb = analytic_boundaries(scene, rig_cameras(scan)[0], 2 * H)
     assert rmse_px(a["boundary_top"][0, 0], tt) <= 0.35
     assert rmse_px(a["boundary_bottom"][0, 0], tb) <= 0.5

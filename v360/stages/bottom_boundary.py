@@ -7,12 +7,18 @@ ceiling at zenith angle theta_t and the floor at theta_b with
 where h_c is the ceiling height above the camera and h_f the floor depth below it. This is exact
 (no small-angle approximation) for any camera height.
 
-h_c and h_f come from the depth at the zenith / nadir: over the top (bottom) `pole_rows` rows,
-the pixels whose layout is ceiling (floor), whose depth is finite and positive and (optionally)
-whose normal is horizontal-facing (|n_z| >= `min_normal_z`) each give a height
-depth * |sin(latitude)|; the median of those is robust to holes and small objects. When fewer
-than `min_pole_fraction` of the pole pixels qualify, the height is unknown and the whole
-reconstructed boundary is NaN (ceiling or floor not visible at the poles, or a depth hole).
+Floor and ceiling heights come from the whole panorama, once per view (issue 8: the nadir alone
+sees table tops and tripod holes). Per camera, every pixel labelled floor (ceiling) *before* the
+CRF fill (crf.layout_unfilled), with a valid depth and a near-vertical normal (|n_z| >=
+`min_normal_z`), gives the height of its surface in the scan-position frame:
+rig_offset_z + depth * sin(latitude). The camera's estimate is the mode of those heights (bins of
+`height_tol_m`) refined by the median of the heights within `height_tol_m` of it; its support is
+the number of such inliers over the pixels of its lower (upper) hemisphere. The four rig cameras
+share one floor and one ceiling plane and their offsets are known, so their estimates must agree:
+- a camera's support below `min_support` -> status "too little support";
+- estimates spread by more than `max_disagreement_m` -> status "cameras disagree";
+and then the view has no floor boundary (NaN in every camera). Otherwise the view's plane height
+is the median of the cameras' estimates, converted back to each camera's h_c / h_f.
 Columns whose top boundary is NaN (no transition, MAD-rejected) are NaN too.
 """
 from __future__ import annotations
@@ -25,38 +31,92 @@ import numpy as np
 from v360.conventions import BLENDER_DEPTH_MISS, LAYOUT_CEILING, LAYOUT_FLOOR, pixel_lon_lat
 from v360.pipeline.stage import ArraySpec, Params, Stage, TaskContext, param
 
+# plane_status codes (per view): the first failing test, floor before ceiling
+PLANE_OK, FLOOR_SUPPORT, FLOOR_DISAGREE, CEILING_SUPPORT, CEILING_DISAGREE = 0, 1, 2, 3, 4
+# plane_fit entries (per camera)
+FIT_FIELDS = ("ceiling_height_m", "floor_depth_m", "ceiling_support", "floor_support", "ceiling_spread_m",
+              "floor_spread_m")
+
 
 @dataclass(frozen=True)
 class BottomBoundaryParams(Params):
     stage_name: ClassVar[str] = "bottom_boundary"
-    pole_rows: int = param(3, ge=1, le=64, doc="rows at the zenith / nadir used for the ceiling / floor height")
-    min_pole_fraction: float = param(0.5, gt=0.0, le=1.0,
-                                     doc="fraction of pole pixels that must be valid ceiling / floor with depth")
     min_normal_z: float = param(0.9, ge=0.0, le=1.0,
-                                doc="pole pixels need |normal z| at least this (0 = ignore normals)")
+                                doc="floor / ceiling pixels need |normal z| at least this (0 = ignore normals)")
+    height_tol_m: float = param(0.03, gt=0.0, le=1.0,
+                                doc="histogram bin of the height mode; pixels within this of it are support (metres)")
+    min_support: float = param(0.05, gt=0.0, le=1.0,
+                               doc="each camera needs this fraction of its lower (upper) hemisphere to be floor "
+                                   "(ceiling) at the estimated height")
+    max_disagreement_m: float = param(0.03, gt=0.0,
+                                      doc="the cameras' floor (ceiling) heights may differ by at most this (metres)")
 
 
-def pole_height(depth: np.ndarray, layout: np.ndarray, normal: np.ndarray | None, top: bool,
-                params: BottomBoundaryParams = BottomBoundaryParams()) -> float:
-    """Ceiling height above (top=True) or floor depth below (top=False) the camera, metres.
+def plane_heights(depth: np.ndarray, layout_unfilled: np.ndarray, normal: np.ndarray | None, offset_z: float,
+                  ceiling: bool, params: BottomBoundaryParams = BottomBoundaryParams()) -> tuple[np.ndarray, int]:
+    """Heights of one camera's floor (ceiling) pixels in the scan-position frame.
 
-    depth float32 (H, W), layout uint8 (H, W), normal float32 (H, W, 3) or None.
-    Returns NaN when too few pole pixels are usable.
+    depth float32 (H, W), layout_unfilled uint8 (H, W) (pre-fill layout), normal float32 (H, W, 3)
+    or None, offset_z: the camera's rig offset z (metres). Returns (z float64 (n,) of the qualifying
+    pixels, number of pixels in the camera's upper (ceiling) or lower (floor) hemisphere).
     """
     h, w = depth.shape
-    k = min(params.pole_rows, h)
-    rows = slice(0, k) if top else slice(h - k, h)
     _, lat = pixel_lon_lat(h, w)
-    d = np.asarray(depth, np.float64)[rows]
-    cls = LAYOUT_CEILING if top else LAYOUT_FLOOR
-    ok = np.isfinite(d) & (d > 0) & (d < BLENDER_DEPTH_MISS) & (np.asarray(layout)[rows] == cls)
-    if normal is not None and params.min_normal_z > 0:
-        nz = np.asarray(normal, np.float64)[rows][..., 2]
-        ok &= np.isfinite(nz) & ((-nz if top else nz) >= params.min_normal_z)
-    if ok.sum() < params.min_pole_fraction * ok.size:
-        return float("nan")
-    z = d * np.abs(np.sin(lat[rows]))[:, None]
-    return float(np.median(z[ok]))
+    sin = np.broadcast_to(np.sin(lat)[:, None], (h, w))
+    d = np.asarray(depth, np.float64)
+    cls = LAYOUT_CEILING if ceiling else LAYOUT_FLOOR
+    with np.errstate(invalid="ignore"):
+        ok = np.isfinite(d) & (d > 0) & (d < BLENDER_DEPTH_MISS) & (np.asarray(layout_unfilled) == cls)
+        ok &= (sin > 0) if ceiling else (sin < 0)
+        if normal is not None and params.min_normal_z > 0:
+            nz = np.asarray(normal, np.float64)[..., 2]
+            ok &= np.isfinite(nz) & ((-nz if ceiling else nz) >= params.min_normal_z)
+    hemisphere = int(np.count_nonzero(sin > 0) if ceiling else np.count_nonzero(sin < 0))
+    return offset_z + d[ok] * sin[ok], hemisphere
+
+
+def robust_height(z: np.ndarray, tol: float) -> tuple[float, int]:
+    """Mode of heights z float (n,) in bins of `tol`, refined by the median within `tol` of it.
+    Returns (height, number of inliers); (NaN, 0) for no heights."""
+    z = np.asarray(z, np.float64)
+    if z.size == 0:
+        return float("nan"), 0
+    lo = float(z.min())
+    bins = np.floor((z - lo) / tol).astype(np.int64)
+    counts = np.bincount(bins)
+    k = int(np.argmax(counts))
+    centre = lo + (k + 0.5) * tol
+    near = np.abs(z - centre) <= tol
+    est = float(np.median(z[near]))
+    inl = np.abs(z - est) <= tol
+    return est, int(inl.sum())
+
+
+def fit_view_plane(depth: np.ndarray, layout_unfilled: np.ndarray, normal: np.ndarray | None, rig: np.ndarray,
+                   ceiling: bool, params: BottomBoundaryParams = BottomBoundaryParams()
+                   ) -> tuple[float, float, float, bool, bool]:
+    """The floor (ceiling) plane of one view from its cameras.
+
+    depth float32 (C, H, W), layout_unfilled uint8 (C, H, W), normal float32 (C, H, W, 3) or None,
+    rig float64 (C, 3) camera offsets from the scan position.
+    Returns (z, support, spread, enough_support, agree): z = plane height in the scan-position
+    frame (median of the cameras' estimates), support = the smallest camera support, spread = max
+    - min of the cameras' estimates (metres; NaN when a camera has no estimate).
+    """
+    est, sup = [], []
+    for c in range(depth.shape[0]):
+        z, n_hemi = plane_heights(depth[c], layout_unfilled[c], None if normal is None else normal[c],
+                                  float(rig[c, 2]), ceiling, params)
+        e, n_in = robust_height(z, params.height_tol_m)
+        est.append(e)
+        sup.append(n_in / n_hemi if n_hemi else 0.0)
+    est_a = np.asarray(est)
+    support = float(min(sup)) if sup else 0.0
+    spread = float(np.ptp(est_a)) if np.isfinite(est_a).all() and est_a.size else float("nan")
+    enough = support >= params.min_support
+    agree = bool(np.isfinite(spread) and spread <= params.max_disagreement_m)
+    z = float(np.median(est_a)) if np.isfinite(est_a).all() and est_a.size else float("nan")
+    return z, support, spread, enough, agree
 
 
 def reconstruct_bottom(boundary_top: np.ndarray, h_ceiling: float, h_floor: float) -> np.ndarray:
@@ -74,32 +134,71 @@ def reconstruct_bottom(boundary_top: np.ndarray, h_ceiling: float, h_floor: floa
     return np.where(ok, np.pi / 2 + np.arctan2(h_floor, r), np.nan)
 
 
-def bottom_boundary(boundary_top: np.ndarray, depth: np.ndarray, layout: np.ndarray,
-                    normal: np.ndarray | None = None,
-                    params: BottomBoundaryParams = BottomBoundaryParams()) -> tuple[np.ndarray, float, float]:
-    """One panorama: boundary_top float32 (W,), depth float32 (H, W), layout uint8 (H, W),
-    normal float32 (H, W, 3) or None -> (boundary_bottom float32 (W,), h_ceiling, h_floor)."""
-    hc = pole_height(depth, layout, normal, True, params)
-    hf = pole_height(depth, layout, normal, False, params)
-    return reconstruct_bottom(boundary_top, hc, hf).astype(np.float32), hc, hf
+def view_bottom_boundary(boundary_top: np.ndarray, depth: np.ndarray, layout_unfilled: np.ndarray,
+                         normal: np.ndarray | None, rig: np.ndarray,
+                         params: BottomBoundaryParams = BottomBoundaryParams()
+                         ) -> tuple[np.ndarray, np.ndarray, int]:
+    """One view (all its cameras).
+
+    boundary_top float32 (C, W), depth float32 (C, H, W), layout_unfilled uint8 (C, H, W), normal
+    float32 (C, H, W, 3) or None, rig float64 (C, 3).
+    Returns (boundary_bottom float32 (C, W), plane_fit float32 (C, 6) with the FIT_FIELDS (heights
+    NaN where the view's planes failed), plane_status int: PLANE_OK or the first failure code).
+    """
+    rig = np.asarray(rig, np.float64)
+    zc, sc, spc, enough_c, agree_c = fit_view_plane(depth, layout_unfilled, normal, rig, True, params)
+    zf, sf, spf, enough_f, agree_f = fit_view_plane(depth, layout_unfilled, normal, rig, False, params)
+    status = (FLOOR_SUPPORT if not enough_f else FLOOR_DISAGREE if not agree_f else
+              CEILING_SUPPORT if not enough_c else CEILING_DISAGREE if not agree_c else PLANE_OK)
+    n = depth.shape[0]
+    fit = np.full((n, 6), np.nan, np.float32)
+    fit[:, 2], fit[:, 3], fit[:, 4], fit[:, 5] = sc, sf, spc, spf
+    bottom = np.full(np.shape(boundary_top), np.nan, np.float32)
+    if status == PLANE_OK:
+        for c in range(n):
+            hc, hf = zc - rig[c, 2], rig[c, 2] - zf
+            fit[c, 0], fit[c, 1] = hc, hf
+            bottom[c] = reconstruct_bottom(boundary_top[c], hc, hf).astype(np.float32)
+    return bottom, fit, status
+
+
+def plane_status_text(status: int, plane_fit: np.ndarray) -> str:
+    """Why a view's floor boundary is invalid, e.g. 'floor_height: 3% support' or
+    'floor_height: cameras disagree by 0.31 m'; '' for PLANE_OK. plane_fit float (6,) (one camera)."""
+    f = np.asarray(plane_fit, np.float64)
+    if status == FLOOR_SUPPORT:
+        return f"floor_height: {100 * f[3]:.0f}% support"
+    if status == FLOOR_DISAGREE:
+        return f"floor_height: cameras disagree by {f[5]:.2f} m"
+    if status == CEILING_SUPPORT:
+        return f"ceiling_height: {100 * f[2]:.0f}% support"
+    if status == CEILING_DISAGREE:
+        return f"ceiling_height: cameras disagree by {f[4]:.2f} m"
+    return ""
 
 
 def run(ctx: TaskContext) -> None:
-    """Reads edge_scan.boundary_top (V, 4, W), crf.layout (V, 4, H, W), render.depth (V, 4, H, W),
-    render.normal (V, 4, H, W, 3); writes boundary_bottom float32 (V, 4, W)."""
+    """Reads edge_scan.boundary_top (V, 4, W), crf.layout_unfilled (V, 4, H, W), render.depth
+    (V, 4, H, W), render.normal (V, 4, H, W, 3) and the rig offsets (ctx.rig, (4, 3)); writes
+    boundary_bottom float32 (V, 4, W), plane_fit float32 (V, 4, 6), plane_status uint8 (V, 4)."""
     top = ctx.read("boundary_top")
-    layout = ctx.read("layout")
+    unfilled = ctx.read("layout_unfilled")
     depth = ctx.read("depth")
     normal = ctx.read("normal")
+    rig = np.asarray(ctx.rig, np.float64)
+    n, cams = top.shape[:2]
     out = np.full(top.shape, np.nan, np.float32)
-    for i in range(top.shape[0]):
-        for c in range(top.shape[1]):
-            out[i, c], hc, hf = bottom_boundary(top[i, c], depth[i, c], layout[i, c], normal[i, c], ctx.params)
-            for name, val in (("ceiling", hc), ("floor", hf)):
-                if not np.isfinite(val):
-                    ctx.warn(f"bottom_boundary: {name} not visible at the pole (labels or depth); "
-                             "no floor boundary for this view", view=ctx.views[i], camera=c)
+    fit = np.full((n, cams, 6), np.nan, np.float32)
+    status = np.zeros((n, cams), np.uint8)
+    for i in range(n):
+        out[i], fit[i], st = view_bottom_boundary(top[i], depth[i], unfilled[i], normal[i], rig, ctx.params)
+        status[i] = st
+        if st != PLANE_OK:
+            ctx.warn(f"bottom_boundary: {plane_status_text(st, fit[i, 0])}; no floor boundary for this view",
+                     view=ctx.views[i])
     ctx.write("boundary_bottom", out)
+    ctx.write("plane_fit", fit)
+    ctx.write("plane_status", status)
 
 
 STAGE = Stage(
@@ -108,9 +207,15 @@ STAGE = Stage(
     outputs=(
         ArraySpec("boundary_bottom", "float32", ("W",), fill=np.nan,
                   doc="floor-wall boundary theta reconstructed from the top boundary (Manhattan); NaN = impossible"),
+        ArraySpec("plane_fit", "float32", (6,), fill=np.nan,
+                  doc="ceiling height above / floor depth below the camera (m, NaN = not estimated), ceiling / "
+                      "floor support (fraction of the hemisphere), ceiling / floor camera spread (m)"),
+        ArraySpec("plane_status", "uint8", (), fill=0,
+                  doc="per view: 0 planes ok, 1 floor too little support, 2 floor cameras disagree, "
+                      "3 ceiling too little support, 4 ceiling cameras disagree"),
     ),
     params=BottomBoundaryParams,
-    version="1",
+    version="2",
     run=run,
-    doc="exact Manhattan floor boundary from the top boundary and the pole depths",
+    doc="exact Manhattan floor boundary from the top boundary and per-view floor/ceiling planes",
 )

@@ -17,13 +17,20 @@ of the pixel column above the boundary). Otherwise the hard row edge is kept.
 Evidence: a transition only counts if the ceiling (floor) run it ends contains at least
 `min_evidence_px` pixels that were labelled ceiling (floor) *before* the CRF fill
 (crf.layout_unfilled), so a boundary cannot be invented by the fill alone (e.g. a view whose
-ceiling is unlabelled).
+ceiling is unlabelled). And every transition needs evidence of its own, at the transition: a
+pre-fill ceiling (floor) pixel within `local_evidence_rows` rows on its side and a pre-fill wall
+pixel within as many rows on the other side. Beside an unlabelled wall the CRF-filled wall
+would otherwise give a transition that only the fill supports (issue 8).
 
-Filtering (top only): a circular median filter along the columns (`median_window`), then the
-median absolute deviation of the residuals; columns deviating by more than `mad_threshold`
-scaled MADs (1.4826 MAD, and never less than `min_deviation_px`) are rejected. Rejected
-columns become NaN in `boundary_top`; accepted columns keep their own (raw) value: nothing is
-silently replaced by the median. `boundary_top_raw` / `boundary_bottom_raw` keep the scans.
+Filtering (top only): per column, the median of its valid neighbours in a circular window of
+`median_window` columns (the column itself excluded; NaN neighbours: no transition, no
+evidence, are left out) and the MAD of those neighbours around it; the column is rejected if it
+deviates by more than `mad_threshold` scaled MADs (1.4826 MAD, never less than
+`min_deviation_px`), and also if fewer than `min_neighbours` neighbours are valid: a column that
+cannot be judged is invalid, never kept by default. A local MAD keeps real occlusion jumps (the
+neighbours then spread widely) and needs no column far away. Rejected columns become NaN in
+`boundary_top`; accepted columns keep their own (raw) value: nothing is silently replaced by the
+median. `boundary_top_raw` / `boundary_bottom_raw` keep the scans.
 """
 from __future__ import annotations
 
@@ -49,10 +56,17 @@ class EdgeScanParams(Params):
     median_window: int = param(7, ge=1, doc="circular median filter width along columns (odd)")
     mad_threshold: float = param(3.5, gt=0.0, doc="reject columns deviating more than this many scaled MADs")
     min_deviation_px: float = param(1.0, ge=0.0, doc="deviations below this (rows) are never rejected")
+    local_evidence_rows: int = param(3, ge=0, le=64,
+                                     doc="a transition needs pre-fill ceiling (floor) and wall pixels within this "
+                                         "many rows on their sides (0 = no such test)")
+    min_neighbours: int = param(4, ge=1, doc="valid neighbours in the median window needed to judge a column")
 
     def check(self) -> None:
         if self.median_window % 2 != 1:
             raise ConfigError(f"edge_scan.median_window = {self.median_window}: must be odd")
+        if self.min_neighbours > self.median_window - 1:
+            raise ConfigError(f"edge_scan.min_neighbours = {self.min_neighbours}: a window of "
+                              f"{self.median_window} columns has only {self.median_window - 1} neighbours")
 
 
 def layout_fractions(matte_label: np.ndarray, matte_coverage: np.ndarray, tables) -> np.ndarray:
@@ -95,6 +109,13 @@ def _scan_down(layout: np.ndarray, unfilled: np.ndarray | None, frac: np.ndarray
         ev = np.cumsum(unfilled == upper, axis=0)
         count = ev[v, cols] - np.where(start > 0, ev[np.maximum(start - 1, 0), cols], 0)
         has &= count >= params.min_evidence_px
+    if unfilled is not None and params.local_evidence_rows > 0:
+        r = params.local_evidence_rows
+        above = v[None, :] - np.arange(r)[:, None]  # rows v, v-1, ... (the upper side)
+        below = v[None, :] + 1 + np.arange(r)[:, None]  # rows v+1, ... (the lower side)
+        up_ok = ((above >= 0) & (unfilled[np.clip(above, 0, h - 1), cols[None, :]] == upper)).any(axis=0)
+        lo_ok = ((below < h) & (unfilled[np.clip(below, 0, h - 1), cols[None, :]] == lower)).any(axis=0)
+        has &= up_ok & lo_ok
     if frac is not None and params.subpixel:
         r = params.refine_half_window
         a = v + 1 - r
@@ -131,33 +152,34 @@ def scan_boundaries(layout: np.ndarray, layout_unfilled: np.ndarray | None = Non
     return y_top, h - y_b
 
 
-def circular_median(x: np.ndarray, window: int) -> np.ndarray:
-    """Median over a circular window of `window` (odd) columns, ignoring NaN. float64 (W,) -> (W,)."""
+def circular_neighbours(x: np.ndarray, window: int) -> np.ndarray:
+    """The window - 1 circular neighbours of each column (the column itself left out).
+    float64 (W,) -> (window - 1, W)."""
     x = np.asarray(x, np.float64)
     k = window // 2
-    if k == 0:
-        return x.copy()
-    stack = np.stack([np.roll(x, s) for s in range(-k, k + 1)])
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", RuntimeWarning)  # all-NaN windows -> NaN
-        return np.nanmedian(stack, axis=0)
+    return np.stack([np.roll(x, s) for s in range(-k, k + 1) if s != 0]) if k else np.empty((0,) + x.shape)
 
 
 def reject_outliers(y: np.ndarray, params: EdgeScanParams = EdgeScanParams()) -> tuple[np.ndarray, np.ndarray]:
-    """MAD outlier rejection against a circular median filter.
+    """MAD outlier rejection against the median of each column's valid neighbours.
 
     y float64 (W,) rows (NaN = none) -> (y_kept float64 (W,) with rejected columns NaN,
-    rejected bool (W,)).
+    rejected bool (W,)): columns with fewer than min_neighbours valid neighbours, or deviating
+    from their neighbours' median by more than max(mad_threshold * 1.4826 * MAD, min_deviation_px)
+    with MAD the neighbours' median absolute deviation from that median.
     """
     y = np.asarray(y, np.float64)
-    med = circular_median(y, params.median_window)
-    res = y - med
-    ok = np.isfinite(res)
-    rejected = np.zeros(y.shape, bool)
-    if ok.any():
-        mad = float(np.median(np.abs(res[ok])))
-        thr = max(params.mad_threshold * MAD_SCALE * mad, params.min_deviation_px)
-        rejected = ok & (np.abs(res) > thr)
+    nb = circular_neighbours(y, params.median_window)
+    count = np.isfinite(nb).sum(axis=0)
+    judged = np.isfinite(y) & (count >= params.min_neighbours)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)  # all-NaN neighbourhoods -> NaN
+        med = np.nanmedian(nb, axis=0)
+        mad = np.nanmedian(np.abs(nb - med[None, :]), axis=0)
+    thr = np.maximum(params.mad_threshold * MAD_SCALE * np.where(judged, mad, 0.0), params.min_deviation_px)
+    with np.errstate(invalid="ignore"):
+        outlier = judged & (np.abs(y - med) > thr)
+    rejected = np.isfinite(y) & (~judged | outlier)
     return np.where(rejected, np.nan, y), rejected
 
 
@@ -208,7 +230,7 @@ STAGE = Stage(
         ArraySpec("boundary_bottom_raw", "float32", ("W",), fill=np.nan, doc="floor-wall scan (not used for training); NaN = no transition"),
     ),
     params=EdgeScanParams,
-    version="1",
+    version="2",
     run=run,
-    doc="per-column boundary scan with sub-pixel matte refinement, circular median + MAD rejection",
+    doc="per-column boundary scan with sub-pixel matte refinement, neighbour median + local MAD rejection",
 )

@@ -9,6 +9,11 @@
   holes), its column's top is valid, and it lies below the horizon (pi/2 < theta < pi).
 - valid_top_fraction / valid_bottom_fraction: fraction of valid columns; layout_usable: both
   fractions at least `min_valid_fraction`.
+- bottom_reason: why a view has no valid floor boundary (per view, the same in its cameras):
+  bottom_boundary.plane_status (1-4: floor / ceiling plane with too little support or cameras
+  that disagree), 5 = no valid top boundary column, 0 = valid columns exist. `bottom_reason_text`
+  turns it into words (with the support / spread from bottom_boundary.plane_fit), e.g.
+  `floor_height: 3% support`; the QA report shows it.
 """
 from __future__ import annotations
 
@@ -18,6 +23,9 @@ from typing import ClassVar
 import numpy as np
 
 from v360.pipeline.stage import ArraySpec, ConfigError, Params, Stage, TaskContext, param
+from v360.stages.bottom_boundary import PLANE_OK, plane_status_text
+
+NO_VALID_TOP = 5  # bottom_reason: the planes are fine but no column has a valid top boundary
 
 
 @dataclass(frozen=True)
@@ -56,13 +64,34 @@ def boundary_validity(boundary_top: np.ndarray, boundary_bottom: np.ndarray,
             "valid_bottom_fraction": fb, "layout_usable": np.bool_(usable)}
 
 
+def bottom_reason(plane_status: int, boundary_top_valid: np.ndarray) -> int:
+    """Per-view reason code of an invalid floor boundary (see the module doc). plane_status int,
+    boundary_top_valid bool (C, W) of the view's cameras."""
+    if plane_status != PLANE_OK:
+        return int(plane_status)
+    if not np.asarray(boundary_top_valid).any():
+        return NO_VALID_TOP
+    return 0
+
+
+def bottom_reason_text(code: int, plane_fit: np.ndarray | None = None) -> str:
+    """Words for a bottom_reason code; plane_fit float (6,) (bottom_boundary.plane_fit of one
+    camera) gives the numbers. '' for 0."""
+    if code == 0:
+        return ""
+    if code == NO_VALID_TOP:
+        return "no valid top boundary"
+    return plane_status_text(code, np.full(6, np.nan) if plane_fit is None else plane_fit)
+
+
 def run(ctx: TaskContext) -> None:
     """Reads render.depth (V, 4, H, W), edge_scan.boundary_top and bottom_boundary.boundary_bottom
-    (V, 4, W); writes depth_valid bool (V, 4, H, W), boundary_top_valid / boundary_bottom_valid bool
-    (V, 4, W), valid_top_fraction / valid_bottom_fraction float32 (V, 4), layout_usable bool (V, 4)."""
+    (V, 4, W), bottom_boundary.plane_status (V, 4); writes depth_valid bool (V, 4, H, W), boundary_top_valid / boundary_bottom_valid bool
+    (V, 4, W), valid_top_fraction / valid_bottom_fraction float32 (V, 4), layout_usable bool (V, 4), bottom_reason uint8 (V, 4)."""
     depth = ctx.read("depth")
     top = ctx.read("boundary_top")
     bot = ctx.read("boundary_bottom")
+    status = ctx.read("plane_status")
     n, cams = top.shape[:2]
     out = {
         "depth_valid": np.zeros(depth.shape, bool),
@@ -71,12 +100,14 @@ def run(ctx: TaskContext) -> None:
         "valid_top_fraction": np.zeros((n, cams), np.float32),
         "valid_bottom_fraction": np.zeros((n, cams), np.float32),
         "layout_usable": np.zeros((n, cams), bool),
+        "bottom_reason": np.zeros((n, cams), np.uint8),
     }
     for i in range(n):
         for c in range(cams):
             out["depth_valid"][i, c] = depth_validity(depth[i, c], ctx.params)
             for k, v in boundary_validity(top[i, c], bot[i, c], ctx.params).items():
                 out[k][i, c] = v
+        out["bottom_reason"][i] = bottom_reason(int(status[i].max()), out["boundary_top_valid"][i])
     for k, v in out.items():
         ctx.write(k, v)
 
@@ -91,9 +122,12 @@ STAGE = Stage(
         ArraySpec("valid_top_fraction", "float32", (), fill=0.0, doc="fraction of columns with a valid top boundary"),
         ArraySpec("valid_bottom_fraction", "float32", (), fill=0.0, doc="fraction of columns with a valid bottom boundary"),
         ArraySpec("layout_usable", "bool", (), fill=False, doc="both boundaries valid in at least min_valid_fraction of columns"),
+        ArraySpec("bottom_reason", "uint8", (), fill=0,
+                  doc="per view: why the floor boundary is invalid (0 it has valid columns, 1-4 "
+                      "bottom_boundary.plane_status, 5 no valid top boundary); bottom_reason_text"),
     ),
     params=ValidityParams,
-    version="1",
+    version="2",
     run=run,
     doc="depth, boundary and per-view layout validity masks",
 )
