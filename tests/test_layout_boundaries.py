@@ -12,7 +12,7 @@ from v360.pipeline.stage import ConfigError
 from v360.stages.bottom_boundary import (CEILING_SUPPORT, FLOOR_DISAGREE, FLOOR_SUPPORT, PLANE_OK,
                                          BottomBoundaryParams, fit_view_plane, plane_status_text,
                                          reconstruct_bottom, view_bottom_boundary)
-from v360.stages.edge_scan import (EdgeScanParams, circular_neighbours, edge_scan, reject_outliers,
+from v360.stages.edge_scan import (EdgeScanParams, circular_neighbours, edge_scan, unlabelled_walls, reject_outliers,
                                    scan_boundaries)
 from v360.stages.validity import ValidityParams, boundary_validity, depth_validity
 
@@ -160,6 +160,23 @@ def test_transition_needs_its_own_evidence():
     assert np.isnan(yt[3:5]).all() and (yt[[0, 1, 2, 5, 6, 7]] == 10).all()
     yt, _ = scan_boundaries(lay, unf, None, EdgeScanParams(subpixel=False, local_evidence_rows=0))
     assert (yt == 10).all()
+    # an unlabelled face with a vertical-surface normal right at the transition is evidence...
+    ml = np.full((h, w, 2), 1, np.int32)
+    ml[10:24, 3:5, 0] = -1
+    mc = np.zeros((h, w, 2), np.float32)
+    mc[..., 0] = 1.0
+    nrm = np.zeros((h, w, 3), np.float32)
+    nrm[..., 0] = 1.0
+    wl = unlabelled_walls(ml, mc, nrm, 0.1)
+    assert wl[10:24, 3:5].all() and wl.sum() == 28
+    yt, _ = scan_boundaries(lay, unf, None, EdgeScanParams(subpixel=False), wl)
+    assert (yt == 10).all()
+    # ... but not when it faces up or down (a table top), nor a labelled furniture front
+    nrm[10:24, 3:5] = (0.0, 0.0, 1.0)
+    assert not unlabelled_walls(ml, mc, nrm, 0.1)[10:24, 3:5].any()
+    ml[10:24, 3:5, 0] = 7
+    nrm[..., :] = (1.0, 0.0, 0.0)
+    assert not unlabelled_walls(ml, mc, nrm, 0.1).any()
     unf[10:12, 3:5] = 2  # labelled wall right below the ceiling: evidence again
     yt, _ = scan_boundaries(lay, unf, None, EdgeScanParams(subpixel=False))
     assert (yt == 10).all()

@@ -47,8 +47,8 @@ def test_seam_hole_filled_like_any_other():
     hole = lay.copy()
     hole[16:112, w - w // 4:] = 4
     assert np.array_equal(fill_layout(hole, nrm), lay)
-    unpadded = fill_layout(hole, nrm, CrfParams(seam_pad=0.0))
-    assert (unpadded != lay).sum() > 500  # what the padding is for
+    unpadded = fill_layout(hole, nrm, CrfParams(seam_pad=0.0, normal_prior=0.25))
+    assert (unpadded != lay).sum() > 500  # what the padding is for (without the normal prior)
     # a hole crossing column 0 is filled exactly like the same hole away from the seam
     hole = lay.copy()
     hole[16:112, np.r_[w - w // 4:w, 0:w // 8]] = 4
@@ -56,6 +56,21 @@ def test_seam_hole_filled_like_any_other():
     s = w // 2
     shifted = fill_layout(np.roll(hole, s, axis=1), np.roll(nrm, s, axis=1))
     assert np.array_equal(out, lay) and np.array_equal(np.roll(shifted, -s, axis=1), out)
+
+
+def test_unlabelled_wall_with_its_own_normal_is_wall():
+    """Issue 8: a whole wall unlabelled, with a normal no labelled pixel shares (a wall at an angle
+    the others are not), was filled from the ceiling and floor around it; the normal prior makes
+    it wall."""
+    h, w = 128, 256
+    lay, nrm = room_map(h, w, 32, 96)
+    hole = lay.copy()
+    cols = slice(40, 216)  # wide: the labelled walls are far beyond the bilateral sigma
+    hole[32:96, cols] = 4
+    nrm[32:96, cols] = (0.96, 0.28, 0.0)
+    assert np.array_equal(fill_layout(hole, nrm), lay)
+    uniform = fill_layout(hole, nrm, CrfParams(normal_prior=0.25))
+    assert (uniform[32:96, cols] != 2).mean() > 0.2  # what the prior is for
 
 
 def test_all_other_uses_normals():

@@ -5,7 +5,9 @@ ceiling -> ceiling; wall, door, column, beam -> wall; floor -> floor; everything
 labels on a surface, -> other. A fully connected CRF (pydensecrf2) with 4 labels fills "other":
 
 - unary: a known class gets `known_prob` (0.75) on itself and the rest spread evenly over the
-  other 3 labels; "other" pixels get a uniform unary over all 4 labels.
+  other 3 labels; "other" pixels get `normal_prior` (0.5) on the class their normal implies
+  (up -> floor, down -> ceiling, else wall) and the rest evenly: without it an unlabelled wall,
+  whose normal no labelled pixel shares, was filled from the floor and ceiling around it (issue 8).
 - pairwise: a Gaussian over pixel position (sigma `sxy_gaussian` = 7 px) and a bilateral term
   over position (sigma `sxy_bilateral` = 35 px) and the world-frame *normal map* (sigma
   `snormal_bilateral` = 0.2), both Potts with weights `compat_gaussian` / `compat_bilateral`.
@@ -51,6 +53,9 @@ class CrfParams(Params):
     iterations: int = param(5, ge=1, le=100, doc="mean-field iterations")
     seam_pad: float = param(0.25, ge=0.0, le=1.0, doc="circular padding each side, as a fraction of W")
     keep_known: bool = param(True, doc="pixels with a known layout class keep it (the CRF fills 'other' only)")
+    normal_prior: float = param(0.5, ge=0.25, lt=1.0,
+                                doc="unary probability of an 'other' pixel on the class its normal implies "
+                                    "(0.25 = uniform)")
 
 
 def fill_layout(layout4: np.ndarray, normal: np.ndarray, params: CrfParams = CrfParams()) -> np.ndarray:
@@ -86,6 +91,15 @@ def fill_layout(layout4: np.ndarray, normal: np.ndarray, params: CrfParams = Crf
     wp = lay_p.shape[1]
 
     prob = np.full((N_LABELS, h, wp), 1.0 / N_LABELS, np.float32)
+    # "other" pixels lean towards the class their normal implies: a surface whose normal no
+    # labelled pixel shares (an unlabelled wall) is otherwise filled from the nearest labels only
+    other = lay_p == LAYOUT_OTHER
+    implied = normal_layout_class(nrm_p)
+    off_n = (1.0 - params.normal_prior) / (N_LABELS - 1)
+    for c in (1, 2, 3):
+        m = other & (implied == c)
+        prob[:, m] = off_n
+        prob[c - 1, m] = params.normal_prior
     off = (1.0 - params.known_prob) / (N_LABELS - 1)
     for c in (1, 2, 3):
         m = lay_p == c
@@ -159,7 +173,7 @@ STAGE = Stage(
         ArraySpec("layout_unfilled", "uint8", ("H", "W"), fill=0, doc="layout before the fill; 4 = other"),
     ),
     params=CrfParams,
-    version="1",
+    version="2",
     run=run,
     doc="normal-guided dense CRF fill of the 4-class layout map (seam-aware)",
 )

@@ -19,8 +19,11 @@ Evidence: a transition only counts if the ceiling (floor) run it ends contains a
 (crf.layout_unfilled), so a boundary cannot be invented by the fill alone (e.g. a view whose
 ceiling is unlabelled). And every transition needs evidence of its own, at the transition: a
 pre-fill ceiling (floor) pixel within `local_evidence_rows` rows on its side and a pre-fill wall
-pixel within as many rows on the other side. Beside an unlabelled wall the CRF-filled wall
-would otherwise give a transition that only the fill supports (issue 8).
+pixel within as many rows on the other side, or, for an unlabelled wall, the last pre-fill
+ceiling (floor) pixel right next to a pixel of an unlabelled face (matte rank 0 label -1) whose
+normal is that of a vertical surface (|n_z| <= `max_vertical_nz`; labelled furniture fronts do
+not count). A transition the CRF fill alone supports (beside an unlabelled
+wall, inside an unlabelled ceiling patch) is no boundary (issue 8).
 
 Filtering (top only): per column, the median of its valid neighbours in a circular window of
 `median_window` columns (the column itself excluded; NaN neighbours: no transition, no
@@ -60,6 +63,9 @@ class EdgeScanParams(Params):
                                      doc="a transition needs pre-fill ceiling (floor) and wall pixels within this "
                                          "many rows on their sides (0 = no such test)")
     min_neighbours: int = param(4, ge=1, doc="valid neighbours in the median window needed to judge a column")
+    max_vertical_nz: float = param(0.1, ge=0.0, lt=1.0,
+                                   doc="an unlabelled face with |normal z| up to this right at the transition "
+                                       "is wall evidence (0 = only wall labels are)")
 
     def check(self) -> None:
         if self.median_window % 2 != 1:
@@ -90,9 +96,21 @@ def layout_fractions(matte_label: np.ndarray, matte_coverage: np.ndarray, tables
     return out.astype(np.float32)
 
 
+def unlabelled_walls(matte_label: np.ndarray, matte_coverage: np.ndarray, normal: np.ndarray,
+                     max_nz: float) -> np.ndarray:
+    """Pixels of unlabelled vertical surfaces: matte rank 0 is an unlabelled face (label -1 with
+    coverage) and |normal z| <= max_nz. matte_label int32 (H, W, K), matte_coverage float32
+    (H, W, K), normal float32 (H, W, 3) -> bool (H, W). Labelled furniture fronts are not in it."""
+    nz = np.asarray(normal, np.float64)[..., 2]
+    with np.errstate(invalid="ignore"):
+        return ((np.asarray(matte_label)[..., 0] == -1) & (np.asarray(matte_coverage)[..., 0] > 0)
+                & np.isfinite(nz) & (np.abs(nz) <= max_nz) & (np.abs(np.asarray(normal)).sum(-1) > 0))
+
+
 def _scan_down(layout: np.ndarray, unfilled: np.ndarray | None, frac: np.ndarray | None,
-               upper: int, lower: int, params: EdgeScanParams) -> np.ndarray:
-    """First upper -> lower transition scanning top-down. -> y float64 (W,), NaN = none."""
+               upper: int, lower: int, params: EdgeScanParams, wall_like: np.ndarray | None = None) -> np.ndarray:
+    """First upper -> lower transition scanning top-down. wall_like bool (H, W) or None
+    (unlabelled_walls). -> y float64 (W,), NaN = none."""
     h, w = layout.shape
     if h < 2:
         return np.full(w, np.nan)
@@ -115,6 +133,11 @@ def _scan_down(layout: np.ndarray, unfilled: np.ndarray | None, frac: np.ndarray
         below = v[None, :] + 1 + np.arange(r)[:, None]  # rows v+1, ... (the lower side)
         up_ok = ((above >= 0) & (unfilled[np.clip(above, 0, h - 1), cols[None, :]] == upper)).any(axis=0)
         lo_ok = ((below < h) & (unfilled[np.clip(below, 0, h - 1), cols[None, :]] == lower)).any(axis=0)
+        if wall_like is not None:
+            # an unlabelled wall: right at the transition, pre-fill ceiling (floor) meets an
+            # unlabelled surface whose normal says it is vertical
+            nxt = np.minimum(v + 1, h - 1)
+            lo_ok |= (unfilled[v, cols] == upper) & wall_like[nxt, cols] & (v + 1 < h)
         has &= up_ok & lo_ok
     if frac is not None and params.subpixel:
         r = params.refine_half_window
@@ -132,12 +155,14 @@ def _scan_down(layout: np.ndarray, unfilled: np.ndarray | None, frac: np.ndarray
 
 def scan_boundaries(layout: np.ndarray, layout_unfilled: np.ndarray | None = None,
                     fractions: np.ndarray | None = None,
-                    params: EdgeScanParams = EdgeScanParams()) -> tuple[np.ndarray, np.ndarray]:
+                    params: EdgeScanParams = EdgeScanParams(),
+                    wall_like: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Raw boundary scans in rows.
 
     layout uint8 (H, W) (1 ceiling, 2 wall, 3 floor, 0 none); layout_unfilled uint8 (H, W) (the
     pre-fill map, for the evidence test; None = no test); fractions float32 (H, W, 5) from
-    layout_fractions (None = no sub-pixel refinement).
+    layout_fractions (None = no sub-pixel refinement); wall_like bool (H, W) from unlabelled_walls
+    (None = unlabelled vertical surfaces are no wall evidence).
     Returns y_top, y_bottom float64 (W,): continuous row coordinate of the first ceiling -> wall
     transition top-down and of the first floor -> wall transition bottom-up (NaN = none).
     """
@@ -146,9 +171,10 @@ def scan_boundaries(layout: np.ndarray, layout_unfilled: np.ndarray | None = Non
     unf = None if layout_unfilled is None else np.asarray(layout_unfilled)
     fc = None if fractions is None else fractions[..., LAYOUT_CEILING]
     ff = None if fractions is None else fractions[..., LAYOUT_FLOOR]
-    y_top = _scan_down(lay, unf, fc, LAYOUT_CEILING, LAYOUT_WALL, params)
+    wl = None if wall_like is None else np.asarray(wall_like, bool)
+    y_top = _scan_down(lay, unf, fc, LAYOUT_CEILING, LAYOUT_WALL, params, wl)
     y_b = _scan_down(lay[::-1], None if unf is None else unf[::-1], None if ff is None else ff[::-1],
-                     LAYOUT_FLOOR, LAYOUT_WALL, params)
+                     LAYOUT_FLOOR, LAYOUT_WALL, params, None if wl is None else wl[::-1])
     return y_top, h - y_b
 
 
@@ -184,14 +210,14 @@ def reject_outliers(y: np.ndarray, params: EdgeScanParams = EdgeScanParams()) ->
 
 
 def edge_scan(layout: np.ndarray, layout_unfilled: np.ndarray | None = None, fractions: np.ndarray | None = None,
-              params: EdgeScanParams = EdgeScanParams()) -> dict[str, np.ndarray]:
+              params: EdgeScanParams = EdgeScanParams(), wall_like: np.ndarray | None = None) -> dict[str, np.ndarray]:
     """Boundaries of one panorama (inputs as in scan_boundaries).
 
     Returns float32 (W,) arrays of theta (radians from the zenith): boundary_top (filtered, NaN
     where none or rejected), boundary_top_raw, boundary_bottom_raw (NaN where none).
     """
     h = np.asarray(layout).shape[0]
-    y_top, y_bot = scan_boundaries(layout, layout_unfilled, fractions, params)
+    y_top, y_bot = scan_boundaries(layout, layout_unfilled, fractions, params, wall_like)
     kept, _ = reject_outliers(y_top, params)
     f32 = lambda y: row_to_theta(y, h).astype(np.float32)  # noqa: E731
     return {"boundary_top": f32(kept), "boundary_top_raw": f32(y_top), "boundary_bottom_raw": f32(y_bot)}
@@ -199,20 +225,23 @@ def edge_scan(layout: np.ndarray, layout_unfilled: np.ndarray | None = None, fra
 
 def run(ctx: TaskContext) -> None:
     """Reads crf.layout / layout_unfilled (V, 4, H, W), render.matte_label / matte_coverage
-    (V, 4, H, W, K); writes boundary_top, boundary_top_raw, boundary_bottom_raw float32 (V, 4, W)."""
+    (V, 4, H, W, K), render.normal (V, 4, H, W, 3); writes boundary_top, boundary_top_raw, boundary_bottom_raw float32 (V, 4, W)."""
     from v360.stages.label_remap import tables_for
 
     tables = tables_for(ctx)
     layout = ctx.read("layout")
     unfilled = ctx.read("layout_unfilled")
-    ml = ctx.read("matte_label") if ctx.params.subpixel else None
-    mc = ctx.read("matte_coverage") if ctx.params.subpixel else None
+    walls = ctx.params.max_vertical_nz > 0
+    ml = ctx.read("matte_label") if ctx.params.subpixel or walls else None
+    mc = ctx.read("matte_coverage") if ctx.params.subpixel or walls else None
+    normal = ctx.read("normal") if walls else None
     n, cams, _, w = layout.shape
     out = {k: np.full((n, cams, w), np.nan, np.float32) for k in ("boundary_top", "boundary_top_raw", "boundary_bottom_raw")}
     for i in range(n):
         for c in range(cams):
-            frac = layout_fractions(ml[i, c], mc[i, c], tables) if ml is not None else None
-            res = edge_scan(layout[i, c], unfilled[i, c], frac, ctx.params)
+            frac = layout_fractions(ml[i, c], mc[i, c], tables) if ctx.params.subpixel else None
+            wl = unlabelled_walls(ml[i, c], mc[i, c], normal[i, c], ctx.params.max_vertical_nz) if walls else None
+            res = edge_scan(layout[i, c], unfilled[i, c], frac, ctx.params, wl)
             for k, v in res.items():
                 out[k][i, c] = v
             if not np.isfinite(res["boundary_top_raw"]).any():

@@ -27,7 +27,7 @@ ROOM_LO, ROOM_HI = np.array([0.0, 0.0, 0.0]), np.array([6.0, 4.6, 2.7])
 TRIPOD_HOLE_M = 0.3
 REVERSED_EVERY = 3  # every third triangle has reversed winding
 # local scan positions: [general view over a tripod hole, view above the table, view over a tripod hole]
-SCANS_LOCAL = np.array([[4.4, 2.1, 1.55], [1.5, 1.4, 1.5], [2.9, 2.6, 1.45]])
+SCANS_LOCAL = np.array([[4.4, 2.3, 1.55], [3.3, 1.2, 1.5], [2.9, 2.9, 1.45]])
 HOLE_UNDER = (0, 2)
 COLOUR_CELL_M = 0.7
 
