@@ -52,7 +52,7 @@ def floor_edge_visible(truth, S, cam: np.ndarray, theta_bottom: np.ndarray, h: i
 def structural_truth(truth, S, cam, h: int, tables):
     """(expected structural class uint8 (H, W), edge-free mask bool (H, W)): the class of the one
     label the pixel's footprint sees (void where nothing is hit or the surface is unlabelled)."""
-    A = analytic_view(S, np.asarray(cam, float), h, s=5)
+    A = analytic_view(S, np.asarray(cam, float), h, s=3)
     edge_free = A["lmin"] == A["lmax"]
     lab = np.where(A["lmin"] > -(10 ** 6), A["lmin"], -1)
     idx, _ = tables.index(lab)
