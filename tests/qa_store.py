@@ -124,6 +124,8 @@ def render_view(cam: np.ndarray, h: int = H) -> dict:
         "boundary_bottom_valid": bottom_valid, "valid_top_fraction": np.float32(valid_top),
         "valid_bottom_fraction": np.float32(valid_bottom),
         "layout_usable": np.bool_(min(valid_top, valid_bottom) >= 0.5),
+        "plane_fit": np.array([ROOM_HI[2] - cam[2], cam[2] - ROOM_LO[2], 0.6, 0.5, 0.0, 0.0], np.float32),
+        "plane_status": np.uint8(0), "bottom_reason": np.uint8(0),
     }
 
 
@@ -214,6 +216,10 @@ def write_building(store: Store, source: str, bid: str, n_views: int, problem: s
                 "time": time.time(), "host": "test"})
             continue
         per_view = [[render_view(cams[v, c]) for c in range(4)] for v in views]
+        if bid == "box_room" and 1 in views:  # view 1: too little floor for the floor height
+            for rec in per_view[list(views).index(1)]:
+                rec["plane_fit"][[1, 3]] = (np.nan, 0.03)
+                rec["plane_status"], rec["bottom_reason"] = np.uint8(1), np.uint8(1)
         ups: dict = {}
         for stage, specs in SPECS.items():
             if problem == "validity_missing_shard1" and stage == "validity" and k == 1:

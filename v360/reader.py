@@ -47,6 +47,7 @@ ARRAY_STAGE: dict[str, str] = {
     "boundary_top_raw": "edge_scan", "boundary_bottom_raw": "edge_scan", "boundary_bottom": "bottom_boundary",
     "depth_valid": "validity", "boundary_top_valid": "validity", "boundary_bottom_valid": "validity",
     "valid_top_fraction": "validity", "valid_bottom_fraction": "validity", "layout_usable": "validity",
+    "plane_fit": "bottom_boundary", "plane_status": "bottom_boundary", "bottom_reason": "validity",
 }
 _VALIDITY = ("layout_usable", "valid_top_fraction", "valid_bottom_fraction")
 

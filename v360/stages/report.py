@@ -36,6 +36,7 @@ from v360 import conventions, qa
 from v360.pipeline.stage import ConfigError, Params, Stage, param
 from v360.pipeline.tasks import task_id
 from v360.qa import esc, fmt
+from v360.stages.validity import bottom_reason_text
 
 PAPER_R_360V = 0.14  # the paper's L-vs-inverse-depth correlation of 360V (unlit texture colour)
 PAPER_R_LIT = 0.64  # ... and of the lit OmniDepth renders
@@ -234,6 +235,7 @@ class CamRecord:
     near_pct: float = math.nan
     far_pct: float = math.nan
     usable: bool | None = None
+    bottom_reason: str = ""  # why the floor boundary is invalid (validity.bottom_reason_text), "" = valid
     flags: list = field(default_factory=list)
     images: dict = field(default_factory=dict)  # kind -> path relative to the report folder, or None
 
@@ -366,7 +368,8 @@ def collect_building(store, registry, params: ReportParams, all_params: dict, so
         arr = {nm: np.asarray(names[nm][v0:v1]) for nm in (
             "color", "depth", "normal", "matte_confidence", "semantic", "layout", "boundary_top",
             "boundary_bottom", "boundary_bottom_raw", "boundary_top_valid", "boundary_bottom_valid",
-            "depth_valid", "valid_top_fraction", "valid_bottom_fraction", "layout_usable") if available(nm, k)}
+            "depth_valid", "valid_top_fraction", "valid_bottom_fraction", "layout_usable", "bottom_reason",
+            "plane_fit") if available(nm, k)}
         for i, v in enumerate(range(v0, v1)):
             rec = ViewRecord(v, str(scan_names[v]) if v < len(scan_names) else f"view {v}", [])
             for c, cam in enumerate(cameras):
@@ -383,6 +386,8 @@ def collect_building(store, registry, params: ReportParams, all_params: dict, so
                         if get("valid_bottom_fraction") is not None else math.nan
                 if get("layout_usable") is not None:
                     cr.usable = bool(get("layout_usable"))
+                if get("bottom_reason") is not None:
+                    cr.bottom_reason = bottom_reason_text(int(get("bottom_reason")), get("plane_fit"))
                 if get("matte_confidence") is not None:
                     cr.matte_conf = qa.masked_mean(get("matte_confidence"), depth > 0 if depth is not None else None)
                 if depth is not None:
@@ -869,7 +874,7 @@ def _building_summary(b: BuildingResult, params: ReportParams, classes: ClassTab
         rows.append([(f'<a href="{esc(href)}">{vr.view}</a>', vr.view), (esc(vr.scan_name), vr.scan_name),
                      (fmt(mean("depth_valid_pct"), 1, "%"), mean("depth_valid_pct")),
                      (fmt(mean("top_pct"), 1, "%"), mean("top_pct")),
-                     (fmt(mean("bottom_pct"), 1, "%"), mean("bottom_pct")),
+                     (fmt(mean("bottom_pct"), 1, "%") + _reasons(vr), mean("bottom_pct")),
                      (fmt(min(conf) if conf else math.nan, 3), min(conf) if conf else math.nan),
                      (fmt(mean("near_pct"), 1, "%"), mean("near_pct")), (fmt(mean("far_pct"), 1, "%"), mean("far_pct")),
                      (f"{sum(us)}/{len(us)}" if us else "–", sum(us) if us else None),
@@ -879,6 +884,12 @@ def _building_summary(b: BuildingResult, params: ReportParams, classes: ClassTab
     parts.append('<p class="muted">Means over the four cameras; matte confidence is the mean winner coverage '
                  "over surface pixels, minimum over cameras.</p>")
     return "\n".join(parts)
+
+
+def _reasons(vr: ViewRecord) -> str:
+    """' (why)' for a view whose floor boundary is invalid (the reason is per view), else ''."""
+    why = sorted({c.bottom_reason for c in vr.cams if c.bottom_reason})
+    return f' <span class="warn">({esc("; ".join(why))})</span>' if why else ""
 
 
 def _finite_mean(values) -> float:
@@ -913,7 +924,8 @@ def _view_grid(b: BuildingResult, views: list, params: ReportParams) -> str:
             cells = "".join(f'<div class="cell">{_img(c.images.get(k), "../", f"{k} view {vr.view} {c.camera}")}'
                             f"<span>{esc(KIND_TITLES[k])}</span></div>" for k in KINDS)
             nums = (f"{esc(c.camera)}: valid depth {fmt(c.depth_valid_pct, 1, '%')} · top cols "
-                    f"{fmt(c.top_pct, 1, '%')} · bottom cols {fmt(c.bottom_pct, 1, '%')} · matte conf "
+                    f"{fmt(c.top_pct, 1, '%')} · bottom cols {fmt(c.bottom_pct, 1, '%')}"
+                    f"{' (' + esc(c.bottom_reason) + ')' if c.bottom_reason else ''} · matte conf "
                     f"{fmt(c.matte_conf, 3)} · near {fmt(c.near_pct, 1, '%')} · far {fmt(c.far_pct, 1, '%')} · "
                     f"usable {'–' if c.usable is None else ('yes' if c.usable else 'no')}")
             if c.flags:
