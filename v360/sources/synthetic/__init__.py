@@ -4,10 +4,14 @@ The generator meshes simple Manhattan rooms (walls, floor, ceiling as subdivided
 quads with UVs and flat-colour PNG textures), furniture boxes and wall decals, then WRITES them:
 
 Matterport3D format (`<out_dir>/<name>/...`, flattened layout, or `<out_dir>/<name>/<name>/...`):
-    house_segmentations/<name>.house    H, L, R, P (portals), S, V, P (panoramas), I, C, O, E lines
+    house_segmentations/<name>.house    H, L, R, S, V, P (panoramas), I, C, O, E lines, as real houses:
+                                        no portal lines, a C line for each of the 1659 categories
+                                        (category index = table index - 1, raw_category names with
+                                        '#' for spaces), I lines naming the bare panorama uuid
     house_segmentations/<name>.ply      binary PLY, category_id = category_mapping.tsv `index`
-    matterport_mesh/<hash>/<hash>.obj   + .mtl + <hash>_NNN.png; same triangulation as the PLY but
-                                        faces grouped by material and vertices in reverse order
+    matterport_mesh/<hash>/<hash>.obj   + .mtl + <hash>_NNN.png; same triangulation as the PLY (scan_like:
+                                        another grid) but faces grouped by material and vertices in
+                                        reverse order
 Stanford2D3D format (`<out_dir>/<name>/...`):
     3d/rgb.obj + rgb.mtl + rgb_textures/  y-up, `f v/vt/vn` faces grouped by colour material
     3d/semantic.obj + semantic.mtl        y-up, quads with negative indices, one material per
@@ -16,14 +20,18 @@ Stanford2D3D format (`<out_dir>/<name>/...`):
 
 Buildings: box_room, cluttered_room, l_room, two_rooms (Matterport3D format), s2d3d_office and
 s2d3d_box_room (the box_room geometry, markers and scans in the Stanford2D3D format, for the
-golden tests through that adapter), large_room (~1M faces, `generate_large`).
+golden tests through that adapter), large_room (~1M faces, `generate_large`), scan_like (the
+defects of real scans: rotated, tripod holes, reversed windings, unlabelled wall and ceiling
+patch, furniture bottoms in the floor plane, a view above a table; see scan_like.py).
+
+Modules: geometry (truth records, mesher), scenes (the scenes and `_build`), scan_like, writers.
 
 `generate(name, out_dir) -> Truth` writes a building and returns its analytic truth; `truth(name)`
 returns the truth without writing. The adapters in this package read the files back, so tests
 and the demo use the same code path as real data. Nothing here imports Blender.
 
 Conventions of the geometry: metres, z up; every face's normal (right-hand rule on its vertex
-order) points to the side it is seen from: room surfaces inward, box faces outward. Decals sit
+order) points to the side it is seen from (except scan_like's reversed third): room surfaces inward, box faces outward. Decals sit
 DECAL_OFFSET_M in front of their wall. In `box_room` the two markers are *insets*: separate faces
 in the wall plane (the wall is meshed around them), labelled wall, so depth stays the analytic
 ray-box distance everywhere.
