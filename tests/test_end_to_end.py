@@ -86,9 +86,12 @@ def test_cluttered_room_reconstructed_floor_boundary_beats_raw_scan(built):
             top, bottom = analytic_boundaries(scene, cams[v, c])
             assert _rmse(g["boundary_top"][v, c], top) <= 0.5
             rec = _rmse(g["boundary_bottom"][v, c], bottom)
-            raw = _rmse(g["boundary_bottom_raw"][v, c], bottom)
-            assert rec <= 1.0 and raw > 5 * rec, (v, c, rec, raw)
-            assert g["boundary_bottom_valid"][v, c].mean() > 0.9
+            # the raw floor scan has no transition where furniture hides the floor edge (furniture
+            # fronts are no wall evidence); the reconstruction has the boundary there too
+            raw_cover = float(np.isfinite(g["boundary_bottom_raw"][v, c]).mean())
+            valid = float(g["boundary_bottom_valid"][v, c].mean())
+            assert rec <= 1.0 and raw_cover < valid - 0.1, (v, c, rec, raw_cover, valid)
+            assert valid > 0.9
 
 
 def test_report_written_and_rebuild_is_a_no_op(built):
