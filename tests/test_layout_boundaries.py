@@ -288,6 +288,7 @@ def test_plane_heights_from_the_whole_panorama():
     # objects at another height labelled floor (a rug on a step): the mode ignores them
     d2 = depth.copy()
     d2[:, 17:20, :] *= 0.8
+    d2[:, 20, :5] = 1e8  # absurd depths do not blow up the histogram
     z, *_ = fit_view_plane(d2, layout, normal, rig, False)
     assert z == pytest.approx(-1.5, abs=1e-6)
     n = normal.copy()

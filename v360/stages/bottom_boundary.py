@@ -83,8 +83,8 @@ def robust_height(z: np.ndarray, tol: float) -> tuple[float, int]:
         return float("nan"), 0
     lo = float(z.min())
     bins = np.floor((z - lo) / tol).astype(np.int64)
-    counts = np.bincount(bins)
-    k = int(np.argmax(counts))
+    ids, counts = np.unique(bins, return_counts=True)  # sparse: any spread of heights is fine
+    k = int(ids[np.argmax(counts)])
     centre = lo + (k + 0.5) * tol
     near = np.abs(z - centre) <= tol
     est = float(np.median(z[near]))
