@@ -10,7 +10,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from hypothesis.extra import numpy as hnp
 
-from v360.stages import label_remap as lr
+from v360.labels import tables as lr
 from v360.stages.matte_labels import MatteLabelsParams, vote_labels
 
 MANIFESTS = importlib.resources.files("v360.manifests")
@@ -196,7 +196,7 @@ def test_semantic_to_layout_no_surface():
 
 
 def test_remap_wrapper_warns_about_unknown_labels():
-    from analytic import StoreContext
+    from helpers.analytic import StoreContext
     from v360.stages import label_remap
 
     src = np.full((2, 4, 8, 16), 1, np.int32)

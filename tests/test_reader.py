@@ -1,4 +1,4 @@
-"""The reader API on directly written stores (tests/qa_store.py): samples per conventions.md,
+"""The reader API on directly written stores (tests/helpers/qa_store.py): samples per conventions.md,
 metadata, filters and splits, convention helpers, the optional torch adapter, the docs snippet."""
 from __future__ import annotations
 
@@ -13,7 +13,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-import qa_store
+from helpers import qa_store
 from v360 import conventions
 from v360.reader import (CONTRACT_ARRAYS, ReaderError, boundary_rows, depth_to_point_cloud, direction_to_pixel,
                          open_dataset, pixel_to_direction, sample_point_cloud, split_of)
@@ -219,7 +219,7 @@ def test_torch_adapter(store_path, monkeypatch):
 def test_reader_never_imports_blender(store_path):
     code = ("import sys; from v360.reader import open_dataset; ds = open_dataset(sys.argv[1]); "
             "s = ds.sample(ds.buildings[0], 0, 0); "
-            "bad = [m for m in ('bpy', 'dask', 'distributed', 'v360.stages.render') if m in sys.modules]; "
+            "bad = [m for m in ('bpy', 'dask', 'distributed', 'v360.render.stage', 'v360.render.scene') if m in sys.modules]; "
             "print('BAD', bad) if bad else print('OK')")
     r = subprocess.run([sys.executable, "-c", code, str(store_path)], capture_output=True, text=True, timeout=120)
     assert r.returncode == 0 and r.stdout.strip() == "OK", r.stdout + r.stderr

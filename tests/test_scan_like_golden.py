@@ -12,13 +12,13 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from analytic import run_layout_stages
-from scan_like_truth import boundaries, floor_edge_visible, structural_truth, surface_arrays
+from helpers.analytic import run_layout_stages
+from helpers.scan_like_truth import boundaries, floor_edge_visible, structural_truth, surface_arrays
 from test_render import FakeCtx
 from v360 import conventions
 from v360.conventions import CAMERAS, theta_to_row
-from v360.stages import render as R
-from v360.stages.label_remap import load_label_tables
+from v360.render import params as render_params, stage as render_stage
+from v360.labels.tables import load_label_tables
 from v360.stages.validity import bottom_reason_text
 
 H = 256
@@ -33,9 +33,9 @@ def scan_like(tmp_path_factory):
     root = tmp_path_factory.mktemp("scan_like")
     truth = synthetic.generate("scan_like", root)
     scans = scan_positions("matterport3d", "scan_like", str(root))
-    params = R.RenderParams(height=H, samples=SPP, threads=2)
+    params = render_params.RenderParams(height=H, samples=SPP, threads=2)
     ctx = FakeCtx("matterport3d", "scan_like", str(root), scans.xyz, params)
-    R.run(ctx)
+    render_stage.run(ctx)
     arrays = dict(ctx.written)
     warnings = run_layout_stages(arrays, rig=conventions.rig_offsets(params.baseline))
     cams = conventions.rig_positions(truth.scan_xyz, params.baseline)

@@ -8,8 +8,11 @@ from collections import Counter, defaultdict
 from pathlib import Path
 
 from .config import resolve_config
-from .plan import (BuildingEntry, BuildingListError, build_plan, inspect_buildings,
-                   parse_data_roots, prepare_store, read_building_list)
+from .buildings import BuildingEntry, inspect_buildings, parse_data_roots, read_building_list
+from .plan import build_plan, prepare_store
+from v360.errors import V360Error
+
+from . import state
 from .registry import DEFAULT_REGISTRY, load_registry
 from .runner import execute_plan
 from .stage import ConfigError
@@ -81,9 +84,9 @@ def _err(msg: str) -> None:
 def _main(args, stage: str | None) -> int:
     try:
         return _run(args, stage)
-    except (ConfigError, BuildingListError, StoreError) as e:
+    except V360Error as e:  # every v360 error names what is wrong; the class gives the exit status
         _err(str(e))
-        return EXIT_USAGE
+        return e.exit_code
     except KeyboardInterrupt:
         _err("interrupted; finished tasks are kept, run the same command again to resume")
         return 130
@@ -102,7 +105,7 @@ def _run(args, stage: str | None) -> int:
     config = resolve_config(registry, args.config, args.set)
     if stage is not None:
         registry.get(stage)  # unknown stage: error listing the known ones
-    data_roots = parse_data_roots(args.data_root)
+    data_roots = parse_data_roots(args.data_root, registry.sources)
     out = args.out
     local_out = "://" not in out or out.startswith("file://")
     out_path = Path(out.removeprefix("file://")).resolve() if local_out else None
@@ -112,7 +115,7 @@ def _run(args, stage: str | None) -> int:
 
     # Buildings: from the list, or (v360-stage without --buildings) from the store.
     if args.buildings:
-        entries = read_building_list(args.buildings)
+        entries = read_building_list(args.buildings, registry.sources)
     else:
         if not store_exists:
             raise StoreError(f"store {out}: does not exist; pass --buildings or run v360-build first")
@@ -156,7 +159,7 @@ def _run(args, stage: str | None) -> int:
         if args.rerun:
             force = {stage}
     plan = build_plan(registry, config, infos, store, out if not local_out else str(out_path), args.registry,
-                      stages=selected, force=force, report_dir=_report_dir(args))
+                      stages=selected, force=force, report_dir=_report_dir(args), data_roots=data_roots)
 
     if args.status:
         _print_status(plan, registry)
@@ -215,24 +218,37 @@ def _summary(plan, result, bad, args, out) -> int:
 
 
 def _state(t) -> str:
+    """done / stale / failed / pending of a planned task: its state.py state, or stale where the plan
+    recomputes a done task (--rerun, or its upstream will be recomputed)."""
     if t.action == "done":
         return "done"
-    if t.reason.startswith("failed before"):
+    if t.state is not None and t.state.state == state.FAILED:
         return "failed"
-    if t.reason.startswith("stale") or t.reason == "rerun requested":
+    if (t.state is not None and t.state.state == state.STALE) or t.reason.startswith("stale") \
+            or t.reason == "rerun requested":
         return "stale"
     return "pending"
+
+
+def _why(t) -> str:
+    """The reason of a stale task, as state.py gives it (no "stale: " prefix)."""
+    if t.state is not None and t.state.state == state.STALE:
+        return t.state.reason
+    return t.reason.removeprefix("stale: ")
 
 
 def _print_status(plan, registry) -> None:
     rows = defaultdict(lambda: defaultdict(Counter))
     errors = defaultdict(list)
+    whys = defaultdict(list)
     for t in plan.tasks.values():
         b = t.building or "(dataset)"
         st = _state(t)
         rows[b][t.spec.stage][st] += 1
         if st == "failed":
-            errors[(b, t.spec.stage)].append(t.reason.removeprefix("failed before: "))
+            errors[(b, t.spec.stage)].append(t.state.reason.removeprefix("failed before: "))
+        elif st == "stale" and _why(t) not in whys[(b, t.spec.stage)]:
+            whys[(b, t.spec.stage)].append(_why(t))
     for info in plan.buildings:
         if info.error:
             print(f"{info.name}: cannot be read: {info.error}")
@@ -246,6 +262,8 @@ def _print_status(plan, registry) -> None:
             print(f"  {s:16s} {line}")
             for e in errors.get((b, s), [])[:3]:
                 print(f"    error: {e}")
+            for w in whys.get((b, s), [])[:3]:
+                print(f"    why: {w}")
 
 
 def _print_plan(plan, selected) -> None:

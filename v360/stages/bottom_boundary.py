@@ -203,10 +203,10 @@ def run(ctx: TaskContext) -> None:
 
 STAGE = Stage(
     name="bottom_boundary",
-    upstream=("edge_scan", "crf", "render"),
+    inputs=("boundary_top", "layout_unfilled", "depth", "normal"),
     outputs=(
         ArraySpec("boundary_bottom", "float32", ("W",), fill=np.nan,
-                  doc="floor-wall boundary theta reconstructed from the top boundary (Manhattan); NaN = impossible"),
+                  doc="θ of the floor–wall boundary, reconstructed (Manhattan) from the top boundary and the view's floor/ceiling planes (NaN = invalid)"),
         ArraySpec("plane_fit", "float32", (6,), fill=np.nan,
                   doc="ceiling height above / floor depth below the camera (m, NaN = not estimated), ceiling / "
                       "floor support (fraction of the hemisphere), ceiling / floor camera spread (m)"),

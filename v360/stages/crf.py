@@ -36,6 +36,7 @@ from typing import ClassVar
 import numpy as np
 
 from v360.conventions import BLENDER_DEPTH_MISS, LAYOUT_NONE, LAYOUT_OTHER
+from v360.labels.tables import semantic_to_layout, tables_for
 from v360.pipeline.stage import ArraySpec, Params, Stage, TaskContext, param
 
 N_LABELS = 4  # CRF labels 0 ceiling, 1 wall, 2 floor, 3 other (= layout id - 1)
@@ -134,7 +135,6 @@ def normal_layout_class(normal: np.ndarray, cos_limit: float = np.cos(np.radians
 def layout_inputs(semantic: np.ndarray, depth: np.ndarray, tables) -> np.ndarray:
     """semantic uint8 (H, W) + depth float32 (H, W) -> 4-class layout uint8 (H, W) before the fill
     (0 where depth is not a finite positive number, or a renderer's miss value >= 1e9)."""
-    from v360.stages.label_remap import semantic_to_layout
 
     d = np.asarray(depth)
     with np.errstate(invalid="ignore"):
@@ -145,7 +145,6 @@ def layout_inputs(semantic: np.ndarray, depth: np.ndarray, tables) -> np.ndarray
 def run(ctx: TaskContext) -> None:
     """Reads label_remap.semantic (V, 4, H, W), render.depth (V, 4, H, W), render.normal
     (V, 4, H, W, 3); writes layout and layout_unfilled uint8 (V, 4, H, W)."""
-    from v360.stages.label_remap import tables_for
 
     tables = tables_for(ctx)
     sem = ctx.read("semantic")
@@ -167,10 +166,10 @@ def run(ctx: TaskContext) -> None:
 
 STAGE = Stage(
     name="crf",
-    upstream=("label_remap", "render"),
+    inputs=("semantic", "depth", "normal"),
     outputs=(
-        ArraySpec("layout", "uint8", ("H", "W"), fill=0, doc="1 ceiling, 2 wall, 3 floor after the CRF fill; 0 no surface"),
-        ArraySpec("layout_unfilled", "uint8", ("H", "W"), fill=0, doc="layout before the fill; 4 = other"),
+        ArraySpec("layout", "uint8", ("H", "W"), fill=0, doc="after the CRF fill: 1 ceiling, 2 wall, 3 floor (0 only where no surface)"),
+        ArraySpec("layout_unfilled", "uint8", ("H", "W"), fill=0, doc="layout classes before the CRF: 1 ceiling, 2 wall, 3 floor, 4 other, 0 no surface"),
     ),
     params=CrfParams,
     version="2",

@@ -44,6 +44,7 @@ from typing import ClassVar
 import numpy as np
 
 from v360.conventions import LAYOUT_CEILING, LAYOUT_FLOOR, LAYOUT_WALL, row_to_theta
+from v360.labels.tables import tables_for
 from v360.pipeline.stage import ArraySpec, ConfigError, Params, Stage, TaskContext, param
 
 MAD_SCALE = 1.4826  # MAD -> standard deviation for Gaussian noise
@@ -226,7 +227,6 @@ def edge_scan(layout: np.ndarray, layout_unfilled: np.ndarray | None = None, fra
 def run(ctx: TaskContext) -> None:
     """Reads crf.layout / layout_unfilled (V, 4, H, W), render.matte_label / matte_coverage
     (V, 4, H, W, K), render.normal (V, 4, H, W, 3); writes boundary_top, boundary_top_raw, boundary_bottom_raw float32 (V, 4, W)."""
-    from v360.stages.label_remap import tables_for
 
     tables = tables_for(ctx)
     layout = ctx.read("layout")
@@ -252,11 +252,11 @@ def run(ctx: TaskContext) -> None:
 
 STAGE = Stage(
     name="edge_scan",
-    upstream=("crf", "render"),
+    inputs=("layout", "layout_unfilled", "matte_label", "matte_coverage", "normal"),
     outputs=(
-        ArraySpec("boundary_top", "float32", ("W",), fill=np.nan, doc="ceiling-wall boundary theta (rad from zenith); NaN = none or rejected"),
-        ArraySpec("boundary_top_raw", "float32", ("W",), fill=np.nan, doc="top scan before outlier rejection; NaN = no transition"),
-        ArraySpec("boundary_bottom_raw", "float32", ("W",), fill=np.nan, doc="floor-wall scan (not used for training); NaN = no transition"),
+        ArraySpec("boundary_top", "float32", ("W",), fill=np.nan, doc="θ of the ceiling–wall boundary per column (MAD-filtered; NaN = rejected / none)"),
+        ArraySpec("boundary_top_raw", "float32", ("W",), fill=np.nan, doc="θ of the raw top-down scan (NaN = no transition)"),
+        ArraySpec("boundary_bottom_raw", "float32", ("W",), fill=np.nan, doc="θ of the raw bottom-up floor–wall scan (NaN = no transition)"),
     ),
     params=EdgeScanParams,
     version="2",

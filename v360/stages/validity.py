@@ -114,14 +114,14 @@ def run(ctx: TaskContext) -> None:
 
 STAGE = Stage(
     name="validity",
-    upstream=("render", "edge_scan", "bottom_boundary"),
+    inputs=("depth", "boundary_top", "boundary_bottom", "plane_status"),
     outputs=(
         ArraySpec("depth_valid", "bool", ("H", "W"), fill=False, doc="depth is a real, in-range measurement"),
-        ArraySpec("boundary_top_valid", "bool", ("W",), fill=False, doc="ceiling-wall boundary usable at this column"),
-        ArraySpec("boundary_bottom_valid", "bool", ("W",), fill=False, doc="reconstructed floor-wall boundary usable at this column"),
+        ArraySpec("boundary_top_valid", "bool", ("W",), fill=False, doc="per-column validity of the ceiling–wall boundary"),
+        ArraySpec("boundary_bottom_valid", "bool", ("W",), fill=False, doc="per-column validity of the reconstructed floor–wall boundary"),
         ArraySpec("valid_top_fraction", "float32", (), fill=0.0, doc="fraction of columns with a valid top boundary"),
         ArraySpec("valid_bottom_fraction", "float32", (), fill=0.0, doc="fraction of columns with a valid bottom boundary"),
-        ArraySpec("layout_usable", "bool", (), fill=False, doc="both boundaries valid in at least min_valid_fraction of columns"),
+        ArraySpec("layout_usable", "bool", (), fill=False, doc="the view is usable for layout supervision: both boundaries valid in at least validity.min_valid_fraction of the columns"),
         ArraySpec("bottom_reason", "uint8", (), fill=0,
                   doc="per view: why the floor boundary is invalid (0 it has valid columns, 1-4 "
                       "bottom_boundary.plane_status, 5 no valid top boundary); bottom_reason_text"),

@@ -1,4 +1,4 @@
-"""Test-only registry: an analytic "render" stage (tests/analytic.py) + the six product label/layout
+"""Test-only registry: an analytic "render" stage (tests/helpers/analytic.py) + the six product label/layout
 stages, run through the real pipeline (store, markers, CLI). Never used by the product."""
 from __future__ import annotations
 
@@ -7,12 +7,12 @@ from typing import ClassVar
 
 import numpy as np
 
-from analytic import box_room, furniture_room, render
+from helpers.analytic import box_room, furniture_room, render
 from v360.pipeline.registry import Registry
 from v360.pipeline.stage import Params, Stage, param
 from v360.sources.building import ScanPositions
 from v360.stages import bottom_boundary, crf, edge_scan, label_remap, matte_labels, validity
-from v360.stages import render as product_render
+from v360.render import stage as product_render
 
 SCENES = {"box_room": box_room, "furniture_room": furniture_room}
 
@@ -58,7 +58,8 @@ def _render(ctx):
 
 
 def layout_registry() -> Registry:
-    analytic_render = Stage("render", (), product_render.STAGE.outputs, AnalyticRenderParams, "1", _render)
+    analytic_render = Stage("render", (), product_render.STAGE.outputs, AnalyticRenderParams, "1", _render,
+                            dims=product_render.render_dims)
     return Registry([analytic_render, matte_labels.STAGE, label_remap.STAGE, crf.STAGE, edge_scan.STAGE,
                      bottom_boundary.STAGE, validity.STAGE], sources=AnalyticSources(),
                     default_config="")
