@@ -109,9 +109,26 @@ def test_scan_positions_cheap(tmp_path):
     assert sp.names == tr.scan_names and len(sp.names) == 5
     np.testing.assert_allclose(sp.xyz, tr.scan_xyz)
     house = matterport3d.parse_house(tr.files["house"])
-    assert house.counts["portals"] == 1 and house.counts["panoramas"] == 5  # a portal P line is skipped
+    assert house.counts["portals"] == 0 and house.counts["panoramas"] == 5  # real houses have no portals
     assert house.warnings == []
-    assert {c.mapping_index for c in house.categories} == set(tr.category_index.values())
+    # as real houses: a C line per category_mapping.tsv row, index = mapping index - 1, raw names
+    cats = mp3d_categories()
+    assert len(house.categories) == len(cats) == 1659
+    assert all(c.category_index == c.mapping_index - 1 for c in house.categories)
+    assert [c.mapping_name for c in house.categories] == [cats[i]["raw_category"] for i in sorted(cats)]
+    assert set(tr.category_index.values()) <= {c.mapping_index for c in house.categories}
+    text = Path(tr.files["house"]).read_text()
+    assert all(ln.split()[3] in tr.scan_names for ln in text.splitlines() if ln.startswith("I "))
+    # a portal P line (older files) comes before the panorama lines and is skipped
+    lines = text.splitlines()
+    head = lines[1].split()
+    head[11] = "1"
+    first_p = next(i for i, ln in enumerate(lines) if ln.startswith("P "))
+    lines[1] = " ".join(head)
+    lines.insert(first_p, "P  0 0 1 door  3.9 1.2 0.0  4.1 2.1 2.1  0 0 0 0")
+    Path(tr.files["house"]).write_text("\n".join(lines) + "\n")
+    again = matterport3d.parse_house(tr.files["house"])
+    assert again.panorama_names == tr.scan_names and again.warnings == []
 
 
 def test_scan_positions_s2d3d_sorted(root):
@@ -551,3 +568,21 @@ def test_label_transfer_between_different_triangulations_of_one_surface():
     pts = np.array([[0.2, 0.2, 1.0], [0.5, -1.0, 0.0], [2.0, -1.0, 0.0], [-1.0, -1.0, 3.0], [1.0, 1.0, 0.0]])
     got = closest_points_on_triangles(pts, a, b, c)
     np.testing.assert_allclose(got, [[0.2, 0.2, 0], [0.5, 0, 0], [1, 0, 0], [0, 0, 0], [0.5, 0.5, 0]], atol=1e-12)
+
+
+def test_label_transfer_with_coplanar_furniture_bottoms(tmp_path):
+    """scan_like: the textured OBJ is triangulated on another grid than the PLY, and furniture
+    bottom faces lie in the floor plane. A floor face whose centroid lies under a sofa touches the
+    sofa's bottom too; it must stay floor (issue 8, defect 3: a strip beside the sofa rendered as
+    sofa). Only faces hidden wholly under furniture may take either label."""
+    tr = synthetic.generate("scan_like", tmp_path)
+    b = load_building("matterport3d", "scan_like", tmp_path)
+    assert b.attrs["label_transfer"]["n_beyond_tolerance"] == 0
+    wrong = np.flatnonzero(b.mesh.face_label != tr.face_label)
+    inv = np.linalg.inv(tr.frame)
+    for f in wrong:
+        local = b.mesh.vertices[b.mesh.faces[f]] @ inv[:3, :3].T + inv[:3, 3]
+        hidden = any(((local[:, :2] >= box.lo[:2] - 1e-6) & (local[:, :2] <= box.hi[:2] + 1e-6)).all()
+                     and np.allclose(local[:, 2], box.lo[2], atol=1e-6) for _, box in tr.obstacles)
+        assert hidden, (f, tr.face_label[f], b.mesh.face_label[f], local)
+    assert len(wrong) < 0.03 * len(tr.face_label)

@@ -18,6 +18,7 @@ import numpy as np
 from v360 import conventions
 from v360.pipeline import state
 from v360.splits import split_of
+from v360.stages.validity import bottom_reason_text
 
 from . import qa
 from .classes import ClassTable, layout_palette
@@ -48,6 +49,7 @@ class CamRecord:
     near_pct: float = math.nan
     far_pct: float = math.nan
     usable: bool | None = None
+    bottom_reason: str = ""  # why the floor boundary is invalid (validity.bottom_reason_text), "" = valid
     flags: list = field(default_factory=list)
     images: dict = field(default_factory=dict)  # kind -> path relative to the report folder, or None
 
@@ -178,7 +180,8 @@ def collect_building(store, registry, params: ReportParams, all_params: dict, so
         arr = {nm: np.asarray(names[nm][v0:v1]) for nm in (
             "color", "depth", "normal", "matte_confidence", "semantic", "layout", "boundary_top",
             "boundary_bottom", "boundary_bottom_raw", "boundary_top_valid", "boundary_bottom_valid",
-            "depth_valid", "valid_top_fraction", "valid_bottom_fraction", "layout_usable") if available(nm, k)}
+            "depth_valid", "valid_top_fraction", "valid_bottom_fraction", "layout_usable", "bottom_reason",
+            "plane_fit") if available(nm, k)}
         for i, v in enumerate(range(v0, v1)):
             rec = ViewRecord(v, str(scan_names[v]) if v < len(scan_names) else f"view {v}", [])
             for c, cam in enumerate(cameras):
@@ -195,6 +198,8 @@ def collect_building(store, registry, params: ReportParams, all_params: dict, so
                         if get("valid_bottom_fraction") is not None else math.nan
                 if get("layout_usable") is not None:
                     cr.usable = bool(get("layout_usable"))
+                if get("bottom_reason") is not None:
+                    cr.bottom_reason = bottom_reason_text(int(get("bottom_reason")), get("plane_fit"))
                 if get("matte_confidence") is not None:
                     cr.matte_conf = qa.masked_mean(get("matte_confidence"), depth > 0 if depth is not None else None)
                 if depth is not None:
