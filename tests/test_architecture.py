@@ -117,3 +117,12 @@ def test_no_module_over_500_lines(path):
         pytest.skip(SIZE_EXCEPTIONS[path])
     n = len((ROOT / path).read_text(encoding="utf-8").splitlines())
     assert n <= 520, f"{path}: {n} lines (keep modules under ~500 lines)"
+
+
+def test_pyproject_lists_every_package():
+    """A package missing from [tool.setuptools] packages is left out of a non-editable install."""
+    import tomllib
+
+    listed = set(tomllib.loads((ROOT / "pyproject.toml").read_text(encoding="utf-8"))["tool"]["setuptools"]["packages"])
+    found = {".".join(p.parent.relative_to(ROOT).parts) for p in PACKAGE.rglob("__init__.py")}
+    assert found - listed == set(), f"packages missing from pyproject.toml: {sorted(found - listed)}"
