@@ -37,7 +37,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from v360 import conventions  # noqa: E402
-from v360.render import params as render_params, scene, server, worker  # noqa: E402
+from v360.render import params as render_params, server, shard, worker  # noqa: E402
 
 
 def _building(args) -> tuple[str, str, str, np.ndarray]:
@@ -92,7 +92,7 @@ def main() -> None:
     src, bid, root, scan = _building(args)
     threads = args.threads or (os.cpu_count() or 1)
     params = render_params.RenderParams(height=args.height, samples=args.samples, threads=threads)
-    mb_per_view = sum(np.prod(s) * d.itemsize for s, d, _ in scene.output_layout(4, params).values()) / 1e6
+    mb_per_view = sum(np.prod(s) * d.itemsize for s, d, _ in shard.output_layout(4, params).values()) / 1e6
     print(f"# {bid}, {2 * args.height}x{args.height}, {args.samples} spp, "
           f"{args.views} views/shard, {threads} threads, {mb_per_view:.1f} MB of arrays per view", flush=True)
 

@@ -4,6 +4,8 @@ recycled as configured, and failures and timeouts come back as errors and end th
 from __future__ import annotations
 
 
+import dataclasses
+
 import numpy as np
 import pytest
 
@@ -61,6 +63,22 @@ def test_reused_process_is_bit_identical_to_a_fresh_process_per_shard(rooms):
     assert len(pids) == 1 and server.POOL.started == started + 1  # one process rendered all four
     assert reused == [False, True, False, False]  # the scene is kept for the same building only
     assert fresh[0]["matte_coverage"].max() > 0 and (fresh[0]["depth"] > 0).all()
+
+
+def test_reused_process_keeps_the_adaptive_route_bit_identical(rooms):
+    """The reset between shards restores the sampling route (adaptive is switched off for the
+    1-sample normal renders of the shard before)."""
+    server.POOL.close_all()
+    p = render_params.RenderParams(height=32, samples=64, threads=2, sampling="adaptive",
+                                   adaptive_threshold=0.5, adaptive_min_samples=4)
+    shards = [slice(0, 1), slice(1, 2)]
+    fresh = [worker.run_job(_job(rooms, "box_room", v, p))[0] for v in shards]
+    fixed = worker.run_job(_job(rooms, "box_room", shards[1], dataclasses.replace(p, sampling="fixed")))[0]
+    assert not np.array_equal(fixed["matte_coverage"], fresh[1]["matte_coverage"])  # the routes differ here
+    for views, expect in zip(shards, fresh):
+        got, meta = _server_render(_job(rooms, "box_room", views, p), p)
+        _assert_identical(got, expect, f"adaptive views {views}")
+    assert meta.timings["scene_reused"]
 
 
 def test_recycled_after_process_shards(rooms):

@@ -10,11 +10,12 @@ v360.render.server: one persistent process per pipeline worker, which keeps the 
 building it last rendered (`build_scene`) and renders shard after shard of it (`render_views`
 into memory-mapped output buffers), and is replaced after `render.process_shards` shards or when
 its memory grows by `render.process_max_growth_mb`. `render_building_views` (build, render,
-close) is the one-shot form (the fresh-process route of `worker.run_job`). A failure in the
+close) is the one-shot form (the fresh-process route of `worker.run_job`); both live in
+v360.render.shard. A failure in the
 subprocess raises in the parent with the tail of the subprocess's log; a `SourceError` inside it
 is re-raised as a `SourceError`.
 
-What is rendered (see `render_building_views`)
+What is rendered (see `shard.render_views`)
 ----------------------------------------------
 - One mesh object from `Building.mesh` (built with `foreach_set`, flat shaded) and one material
   per (colour material, source label) pair, named `material_name(label, colour material)`, so the
@@ -22,7 +23,8 @@ What is rendered (see `render_building_views`)
 - Unlit colour: each material is an Emission shader (strength 1) fed by the material's image texture
   through the mesh UVs, by the mesh's colour attribute (`color_source == "vertex_color"`), or by the
   flat Kd colour. All bounces 0, `emission_sampling = 'NONE'` (no light tree over the mesh), world
-  black, denoising and adaptive sampling off, fixed seed, persistent data on, Standard view transform.
+  black, denoising off, adaptive sampling off unless `sampling = "adaptive"` (`_apply_sampling`),
+  fixed seed, persistent data on, Standard view transform.
   Cycles' Combined pass is scene linear; its sRGB encoding gives back the texture values.
 - Equirectangular PANO camera at rotation (90 deg, 0, 0): Blender's mapping is the one of
   `v360.conventions.pixel_directions` (up to the sample-0 offset cancelled below).
@@ -58,18 +60,15 @@ from __future__ import annotations
 import json
 import math
 import os
-import shutil
-import tempfile
-import time
 from typing import Any
 
 import numpy as np
 
 from v360 import conventions
 from v360.errors import SourceError
-from v360.sources.building import UNLABELLED, Building, RenderMesh
+from v360.sources.building import RenderMesh
 
-from .cryptomatte import material_name, cryptomatte_id, face_material_groups, decode_cryptomatte, encode_color, clean_depth, orient_normals, _check_mesh
+from .cryptomatte import material_name, cryptomatte_id, face_material_groups
 from .params import RenderParams
 
 _LAYER = "v360"  # view layer name (prefix of the EXR channel names)
@@ -84,6 +83,20 @@ def _render_threads(p: RenderParams) -> int:
         return max(0, int(os.environ.get("V360_THREADS_PER_WORKER", "0")))
     except ValueError:
         return 0
+
+
+def _apply_sampling(cycles: Any, p: RenderParams) -> None:
+    """Set the sample count and sampling route of `scene.cycles` for the colour + label renders.
+
+    'adaptive': Cycles stops sampling a pixel once its colour noise estimate is below
+    adaptive_threshold, checked after adaptive_min_samples and then in steps. Cryptomatte coverage
+    and the colour are normalised by each pixel's own sample count, so both stay means over the
+    pixel's samples. Depth comes from sample 0, the same ray in both routes."""
+    cycles.samples = p.samples
+    cycles.use_adaptive_sampling = p.sampling == "adaptive"
+    if p.sampling == "adaptive":
+        cycles.adaptive_threshold = p.adaptive_threshold
+        cycles.adaptive_min_samples = p.adaptive_min_samples
 
 
 class _BlenderScene:
@@ -141,8 +154,7 @@ class _BlenderScene:
 
         c = scene.cycles
         c.device = "CPU"
-        c.samples = p.samples
-        c.use_adaptive_sampling = False
+        _apply_sampling(c, p)
         c.use_denoising = False
         c.max_bounces = 0
         for name in ("diffuse_bounces", "glossy_bounces", "transmission_bounces", "volume_bounces",
@@ -302,6 +314,7 @@ class _BlenderScene:
             self._setup_render(cal, p, self.exr_path.replace("render.exr", "calibrate.exr"),
                                persistent=False)
             cal.cycles.samples = 1
+            cal.cycles.use_adaptive_sampling = False
             vl = cal.view_layers[0]
             vl.use_pass_cryptomatte_material = False
             vl.use_pass_normal = False
@@ -358,6 +371,8 @@ class _BlenderScene:
         and on, which makes the next render start a new session (one scene sync)."""
         r = self.scene.render
         self.scene.cycles.samples = int(samples)
+        if samples == 1:  # the pixel-centre renders: exactly one sample per pixel, whatever the route
+            self.scene.cycles.use_adaptive_sampling = False
         vl = self.scene.view_layers[0]
         vl.use_pass_normal = normal
         vl.use_pass_cryptomatte_material = matte
@@ -399,148 +414,3 @@ class _BlenderScene:
 
     def close(self) -> None:
         self.bpy.ops.wm.read_factory_settings(use_empty=True)
-
-
-def _channel(ch: dict, name: str) -> np.ndarray:
-    key = f"{_LAYER}.{name}"
-    if key not in ch:
-        raise RuntimeError(f"render EXR lacks channel {key}; has {sorted(k for k in ch if k != '__manifest__')}")
-    return ch[key]
-
-
-def output_layout(n: int, params: RenderParams) -> dict[str, tuple[tuple, np.dtype, int | float]]:
-    """{name: (shape, dtype, fill value)} of the output buffers of n cameras."""
-    h, w, k = params.height, params.width, params.matte_ranks
-    return {
-        "color": ((n, h, w, 3), np.dtype(np.uint8), 0),
-        "depth": ((n, h, w), np.dtype(np.float32), 0.0),
-        "normal": ((n, h, w, 3), np.dtype(np.float32), 0.0),
-        "matte_label": ((n, h, w, k), np.dtype(np.int32), UNLABELLED),
-        "matte_coverage": ((n, h, w, k), np.dtype(np.float32), 0.0),
-    }
-
-
-def new_outputs(n: int, params: RenderParams) -> dict[str, np.ndarray]:
-    """Output buffers of n cameras, filled with the stage's fill values (shapes: render_views)."""
-    return {name: np.full(shape, fill, dtype) for name, (shape, dtype, fill) in output_layout(n, params).items()}
-
-
-def build_scene(building: Building, params: RenderParams, workdir: str,
-                warnings: list[str] | None = None, timings: dict | None = None) -> "_BlenderScene":
-    """Build the Blender scene of `building` in this process (replacing any other scene); its
-    renders write their EXR into `workdir`. timings receives "scene_s", "scene_cpu_s", "faces",
-    "materials" and "centre_offset_px"; warnings the scene build's warnings."""
-    warnings = [] if warnings is None else warnings
-    timings = {} if timings is None else timings
-    _check_mesh(building.mesh)
-    t0, c0 = time.perf_counter(), time.process_time()
-    scene = _BlenderScene(building.mesh, params, workdir, warnings)
-    timings["scene_s"] = time.perf_counter() - t0
-    timings["scene_cpu_s"] = time.process_time() - c0
-    timings["faces"] = int(len(building.mesh.faces))
-    timings["materials"] = len(scene.groups)
-    timings["centre_offset_px"] = list(scene.centre_offset_px)
-    return scene
-
-
-def render_building_views(building: Building, camera_xyz: np.ndarray, params: RenderParams, *,
-                          warnings: list[str] | None = None,
-                          timings: dict | None = None, workdir: str | None = None) -> dict[str, np.ndarray]:
-    """Render every camera of `camera_xyz` in the current (Blender) process: build the scene,
-    `render_views`, close the scene.
-
-    building: the loaded building (only `building.mesh` is used).
-    camera_xyz: float (..., 3) camera centres, world frame (e.g. (V, 4, 3) from
-      `conventions.rig_positions`). Cameras are not rotated.
-    Returns {"color": uint8 (..., H, W, 3), "depth": float32 (..., H, W),
-      "normal": float32 (..., H, W, 3), "matte_label": int32 (..., H, W, K),
-      "matte_coverage": float32 (..., H, W, K)} with the leading axes of camera_xyz.
-    warnings: list that receives human-readable warnings. timings: see build_scene and render_views.
-    workdir: an existing folder for the EXR files (default: a new temp folder, removed after).
-    """
-    warnings = [] if warnings is None else warnings
-    timings = {} if timings is None else timings
-    cams = np.asarray(camera_xyz, dtype=np.float64)
-    _check_cameras(cams)
-    own = workdir is None
-    workdir = tempfile.mkdtemp(prefix="v360-scene-") if own else workdir
-    scene = None
-    try:
-        scene = build_scene(building, params, workdir, warnings, timings)
-        out = new_outputs(int(np.prod(cams.shape[:-1])), params)
-        render_views(scene, cams.reshape(-1, 3), out, warnings=warnings, timings=timings)
-    finally:
-        if scene is not None:
-            scene.close()
-        if own:
-            shutil.rmtree(workdir, ignore_errors=True)
-    lead = cams.shape[:-1]
-    return {name: arr.reshape(lead + arr.shape[1:]) for name, arr in out.items()}
-
-
-def _check_cameras(cams: np.ndarray) -> None:
-    if cams.shape[-1:] != (3,) or not np.isfinite(cams).all():
-        raise ValueError(f"camera_xyz must be finite (..., 3), got shape {cams.shape}")
-
-
-def render_views(scene: "_BlenderScene", flat: np.ndarray, out: dict[str, np.ndarray], *,
-                 warnings: list[str], timings: dict) -> None:
-    """Render the cameras `flat` (float (N, 3), world frame) with a built scene into `out` (the
-    buffers of `new_outputs(N, scene.params)`, or memory maps of the same shapes and dtypes; they
-    must hold the fill values). A scene may render any number of such batches: each starts from
-    the same state (full renders, then the 1-sample normal renders), so a batch's arrays do not
-    depend on what the scene rendered before. timings receives wall seconds "full_s" and
-    "centre_s" (lists, per camera: the full render and the 1-sample normal render) and the same
-    as process CPU seconds ("*_cpu_s")."""
-    params = scene.params
-    _check_cameras(flat)
-    k = params.matte_ranks
-    directions = conventions.pixel_directions(params.height, params.width)
-    for key in ("full_s", "centre_s", "full_cpu_s", "centre_cpu_s"):
-        timings.setdefault(key, [])
-    if scene.rendered:
-        # back to the state of a new scene: full samples, Cryptomatte on, Normal off, new session
-        scene.set_phase(params.samples, normal=False, matte=True)
-    scene.rendered = True
-    id_table = None
-    levels = scene.crypto_depth // 2
-    for i, xyz in enumerate(flat):
-        t0, c0 = time.perf_counter(), time.process_time()
-        ch = scene.render(xyz)
-        rgb = np.stack([_channel(ch, f"Combined.{c}") for c in "RGB"], axis=-1)
-        depth = clean_depth(_channel(ch, "Depth.Z"))
-        if id_table is None:
-            id_table = scene.id_to_label(ch["__manifest__"])
-            if ch["__manifest__"] is None:
-                warnings.append("render EXR has no Cryptomatte manifest: ids decoded by MurmurHash3")
-        ids, cov = [], []
-        for lvl in range(levels):
-            base = f"CryptoMaterial{lvl:02d}"
-            ids += [_channel(ch, f"{base}.r"), _channel(ch, f"{base}.b")]
-            cov += [_channel(ch, f"{base}.g"), _channel(ch, f"{base}.a")]
-        labels, coverage = decode_cryptomatte(np.stack(ids, -1), np.stack(cov, -1), id_table, k)
-        out["color"][i] = encode_color(rgb, params.gamma)
-        out["depth"][i] = depth
-        out["matte_label"][i] = labels
-        out["matte_coverage"][i] = coverage
-        timings["full_s"].append(time.perf_counter() - t0)
-        timings["full_cpu_s"].append(time.process_time() - c0)
-    # Pixel-centre normals: one 1-sample render per camera, after all full renders (one
-    # persistent-session reset for the sample-count change, not one per camera).
-    scene.set_phase(1, normal=True, matte=False)
-    for i, xyz in enumerate(flat):
-        t0, c0 = time.perf_counter(), time.process_time()
-        ch = scene.render(xyz)
-        normal = np.stack([_channel(ch, f"Normal.{c}") for c in "XYZ"], axis=-1)
-        centre_depth = clean_depth(_channel(ch, "Depth.Z"))
-        hit = out["depth"][i] > 0
-        length = np.linalg.norm(normal, axis=-1)
-        if hit.any() and np.abs(length[hit] - 1.0).max() > 1e-3:
-            raise RuntimeError("the 1-sample Normal pass is not unit (Cycles did not render 1 "
-                               f"sample?): length range {length[hit].min()}..{length[hit].max()}")
-        if not np.array_equal(hit, centre_depth > 0):
-            warnings.append(f"camera {i}: pixel-centre hits differ between the full and the "
-                            f"1-sample render at {int(np.sum(hit != (centre_depth > 0)))} pixels")
-        out["normal"][i] = orient_normals(normal, hit, directions)
-        timings["centre_s"].append(time.perf_counter() - t0)
-        timings["centre_cpu_s"].append(time.process_time() - c0)

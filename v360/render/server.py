@@ -14,7 +14,7 @@ once its resident memory has grown by more than `render.process_max_growth_mb` s
 shard (Blender's memory goes back to the system when the process exits), or after any failure.
 It dies with its parent (v360.render.procs: PR_SET_PDEATHSIG, own process group, watchdog), and
 at this process's normal exit (atexit). Results are bit-identical to a fresh process per shard:
-each shard starts from the state of a new scene (scene.render_views), which tests check.
+each shard starts from the state of a new scene (shard.render_views), which tests check.
 """
 from __future__ import annotations
 

@@ -120,7 +120,8 @@ def worker_main(argv: list[str]) -> int:
     job_path, out_path = argv
     procs.start_watchdog()
     try:
-        from .scene import _render_threads, render_building_views
+        from .scene import _render_threads
+        from .shard import render_building_views
 
         with open(job_path) as fh:
             job = RenderJob.from_dict(json.load(fh))
@@ -166,7 +167,7 @@ class _SceneCache:
         self.build_timings: dict = {}
 
     def get(self, job: RenderJob, params: RenderParams, timings: dict):
-        from .scene import build_scene
+        from .shard import build_scene
 
         key = job.scene_key()
         if key == self.key:
@@ -196,7 +197,8 @@ class _SceneCache:
 def _serve_one(request: dict, cache: _SceneCache) -> dict:
     """Render one shard for the persistent process; the arrays go into memory-mapped .npy files
     under request["out_dir"] (created here, filled with the fill values first)."""
-    from .scene import _render_threads, output_layout, render_views
+    from .scene import _render_threads
+    from .shard import output_layout, render_views
 
     job = RenderJob.from_dict(request["job"])
     params = RenderParams(**job.params)
