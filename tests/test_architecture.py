@@ -108,7 +108,7 @@ def test_no_import_cycles_in_v360():
 
 
 # Modules another branch is splitting (remove the entry when it lands).
-SIZE_EXCEPTIONS = {"v360/sources/synthetic.py": "split by the layout work (issue 8)"}
+SIZE_EXCEPTIONS: dict[str, str] = {}  # path -> why it may stay over the limit (none today)
 
 
 @pytest.mark.parametrize("path", sorted(str(p.relative_to(ROOT)) for p in PACKAGE.rglob("*.py")))
@@ -117,3 +117,12 @@ def test_no_module_over_500_lines(path):
         pytest.skip(SIZE_EXCEPTIONS[path])
     n = len((ROOT / path).read_text(encoding="utf-8").splitlines())
     assert n <= 520, f"{path}: {n} lines (keep modules under ~500 lines)"
+
+
+def test_pyproject_lists_every_package():
+    """A package missing from [tool.setuptools] packages is left out of a non-editable install."""
+    import tomllib
+
+    listed = set(tomllib.loads((ROOT / "pyproject.toml").read_text(encoding="utf-8"))["tool"]["setuptools"]["packages"])
+    found = {".".join(p.parent.relative_to(ROOT).parts) for p in PACKAGE.rglob("__init__.py")}
+    assert found - listed == set(), f"packages missing from pyproject.toml: {sorted(found - listed)}"

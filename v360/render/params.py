@@ -9,6 +9,7 @@ from v360.errors import ConfigError
 from v360.pipeline.stage import Params, param
 
 OUTPUT_NAMES = ("color", "depth", "normal", "matte_label", "matte_coverage")
+SAMPLING_ROUTES = ("fixed", "adaptive")  # render.sampling choices (see RenderParams.sampling)
 
 
 @dataclass(frozen=True)
@@ -38,15 +39,38 @@ class RenderParams(Params):
                                   "2 x filter_width for BLACKMAN_HARRIS and 6 x for GAUSSIAN")
     filter_width: float = param(1.0, ge=0.01, le=10.0, doc="Cycles pixel filter width in pixels")
     seed: int = param(0, ge=0, le=2**31 - 1, doc="Cycles sampling seed (fixed: renders are deterministic)")
+    sampling: str = param("fixed", choices=SAMPLING_ROUTES,
+                          doc="sampling route of colour and labels: 'fixed' = every pixel gets `samples` "
+                              "(the paper's route, the reference); 'adaptive' = Cycles adaptive sampling: "
+                              "every pixel gets adaptive_min_samples, then sampling stops per pixel once "
+                              "its colour noise estimate is below adaptive_threshold, at most `samples`")
+    adaptive_threshold: float = param(0.0003, ge=0.0, le=1.0,
+                                      doc="adaptive route: Cycles noise threshold (smaller = more samples; "
+                                          "0 = Cycles' automatic choice from the sample count)")
+    adaptive_min_samples: int = param(16, ge=0, le=65536,
+                                      doc="adaptive route: samples every pixel gets before the noise test "
+                                          "(0 = Cycles' automatic choice); at most `samples`")
     threads: int = param(0, ge=0, significant=False,
                          doc="Blender render threads; 0 = $V360_THREADS_PER_WORKER (set by the pipeline's "
                              "local cluster) or else one per core")
     timeout_s: float = param(0.0, ge=0.0, significant=False,
                              doc="kill a render subprocess after this many seconds (0 = no limit)")
+    process_shards: int = param(16, ge=1, le=100000, significant=False,
+                                doc="shards one Blender process renders before it is replaced by a fresh "
+                                    "one (1 = a fresh process per shard); it keeps the scene of its last "
+                                    "building, so shards of one building after the first skip the "
+                                    "process start, the building load and the scene build")
+    process_max_growth_mb: int = param(2048, ge=0, significant=False,
+                                       doc="replace a Blender process after a shard once its resident "
+                                           "memory has grown by more than this since its first shard "
+                                           "(MiB; 0 = no limit)")
 
     def check(self) -> None:
         if self.gamma is not None and not (0.05 <= self.gamma <= 20.0):
             raise ConfigError(f"render.gamma = {self.gamma!r}: must be null or in [0.05, 20]")
+        if self.sampling == "adaptive" and self.adaptive_min_samples > self.samples:
+            raise ConfigError(f"render.adaptive_min_samples = {self.adaptive_min_samples}: must not exceed "
+                              f"render.samples = {self.samples}")
 
     @property
     def width(self) -> int:

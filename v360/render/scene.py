@@ -5,16 +5,17 @@ importing it never starts Blender.
 
 Process model
 -------------
-`run(ctx)` (the stage wrapper) writes a small job JSON into a temporary directory and runs
-`python -m v360.render.worker JOB.json OUT.npz` in a fresh subprocess. The subprocess loads the
-building once (`v360.sources.load_building`), builds the Blender scene once, renders every camera
-of the shard, and writes the arrays to OUT.npz; the wrapper loads them and writes them to the store.
-A fresh Blender process per shard is how render workers are recycled: the process exits after its
-building, so Blender's memory goes back to the system. A failure of the subprocess raises in the
-wrapper with the tail of the subprocess's log; a `SourceError` inside it is re-raised as a
-`SourceError`.
+Blender runs only in render subprocesses (v360.render.worker), started and recycled by
+v360.render.server: one persistent process per pipeline worker, which keeps the scene of the
+building it last rendered (`build_scene`) and renders shard after shard of it (`render_views`
+into memory-mapped output buffers), and is replaced after `render.process_shards` shards or when
+its memory grows by `render.process_max_growth_mb`. `render_building_views` (build, render,
+close) is the one-shot form (the fresh-process route of `worker.run_job`); both live in
+v360.render.shard. A failure in the
+subprocess raises in the parent with the tail of the subprocess's log; a `SourceError` inside it
+is re-raised as a `SourceError`.
 
-What is rendered (see `render_building_views`)
+What is rendered (see `shard.render_views`)
 ----------------------------------------------
 - One mesh object from `Building.mesh` (built with `foreach_set`, flat shaded) and one material
   per (colour material, source label) pair, named `material_name(label, colour material)`, so the
@@ -22,7 +23,8 @@ What is rendered (see `render_building_views`)
 - Unlit colour: each material is an Emission shader (strength 1) fed by the material's image texture
   through the mesh UVs, by the mesh's colour attribute (`color_source == "vertex_color"`), or by the
   flat Kd colour. All bounces 0, `emission_sampling = 'NONE'` (no light tree over the mesh), world
-  black, denoising and adaptive sampling off, fixed seed, persistent data on, Standard view transform.
+  black, denoising off, adaptive sampling off unless `sampling = "adaptive"` (`_apply_sampling`),
+  fixed seed, persistent data on, Standard view transform.
   Cycles' Combined pass is scene linear; its sRGB encoding gives back the texture values.
 - Equirectangular PANO camera at rotation (90 deg, 0, 0): Blender's mapping is the one of
   `v360.conventions.pixel_directions` (up to the sample-0 offset cancelled below).
@@ -58,18 +60,15 @@ from __future__ import annotations
 import json
 import math
 import os
-import shutil
-import tempfile
-import time
 from typing import Any
 
 import numpy as np
 
 from v360 import conventions
 from v360.errors import SourceError
-from v360.sources.building import UNLABELLED, Building, RenderMesh
+from v360.sources.building import RenderMesh
 
-from .cryptomatte import material_name, cryptomatte_id, face_material_groups, decode_cryptomatte, encode_color, clean_depth, orient_normals, _check_mesh
+from .cryptomatte import material_name, cryptomatte_id, face_material_groups
 from .params import RenderParams
 
 _LAYER = "v360"  # view layer name (prefix of the EXR channel names)
@@ -84,6 +83,20 @@ def _render_threads(p: RenderParams) -> int:
         return max(0, int(os.environ.get("V360_THREADS_PER_WORKER", "0")))
     except ValueError:
         return 0
+
+
+def _apply_sampling(cycles: Any, p: RenderParams) -> None:
+    """Set the sample count and sampling route of `scene.cycles` for the colour + label renders.
+
+    'adaptive': Cycles stops sampling a pixel once its colour noise estimate is below
+    adaptive_threshold, checked after adaptive_min_samples and then in steps. Cryptomatte coverage
+    and the colour are normalised by each pixel's own sample count, so both stay means over the
+    pixel's samples. Depth comes from sample 0, the same ray in both routes."""
+    cycles.samples = p.samples
+    cycles.use_adaptive_sampling = p.sampling == "adaptive"
+    if p.sampling == "adaptive":
+        cycles.adaptive_threshold = p.adaptive_threshold
+        cycles.adaptive_min_samples = p.adaptive_min_samples
 
 
 class _BlenderScene:
@@ -107,6 +120,7 @@ class _BlenderScene:
         self._build_world(scene)
         self.camera = self._build_camera(scene)
         self.centre_offset_px = self._calibrate_centre_offset(warnings)
+        self.rendered = False  # render_views ran on this scene (it then resets the phase first)
 
     # -- scene setup ---------------------------------------------------------------------------
     def _setup_render(self, scene: Any, p: RenderParams, exr_path: str, persistent: bool = True) -> None:
@@ -140,8 +154,7 @@ class _BlenderScene:
 
         c = scene.cycles
         c.device = "CPU"
-        c.samples = p.samples
-        c.use_adaptive_sampling = False
+        _apply_sampling(c, p)
         c.use_denoising = False
         c.max_bounces = 0
         for name in ("diffuse_bounces", "glossy_bounces", "transmission_bounces", "volume_bounces",
@@ -301,6 +314,7 @@ class _BlenderScene:
             self._setup_render(cal, p, self.exr_path.replace("render.exr", "calibrate.exr"),
                                persistent=False)
             cal.cycles.samples = 1
+            cal.cycles.use_adaptive_sampling = False
             vl = cal.view_layers[0]
             vl.use_pass_cryptomatte_material = False
             vl.use_pass_normal = False
@@ -357,6 +371,8 @@ class _BlenderScene:
         and on, which makes the next render start a new session (one scene sync)."""
         r = self.scene.render
         self.scene.cycles.samples = int(samples)
+        if samples == 1:  # the pixel-centre renders: exactly one sample per pixel, whatever the route
+            self.scene.cycles.use_adaptive_sampling = False
         vl = self.scene.view_layers[0]
         vl.use_pass_normal = normal
         vl.use_pass_cryptomatte_material = matte
@@ -398,106 +414,3 @@ class _BlenderScene:
 
     def close(self) -> None:
         self.bpy.ops.wm.read_factory_settings(use_empty=True)
-
-
-def _channel(ch: dict, name: str) -> np.ndarray:
-    key = f"{_LAYER}.{name}"
-    if key not in ch:
-        raise RuntimeError(f"render EXR lacks channel {key}; has {sorted(k for k in ch if k != '__manifest__')}")
-    return ch[key]
-
-
-def render_building_views(building: Building, camera_xyz: np.ndarray, params: RenderParams, *,
-                          warnings: list[str] | None = None,
-                          timings: dict | None = None) -> dict[str, np.ndarray]:
-    """Render every camera of `camera_xyz` in the current (Blender) process.
-
-    building: the loaded building (only `building.mesh` is used).
-    camera_xyz: float (..., 3) camera centres, world frame (e.g. (V, 4, 3) from
-      `conventions.rig_positions`). Cameras are not rotated.
-    Returns {"color": uint8 (..., H, W, 3), "depth": float32 (..., H, W),
-      "normal": float32 (..., H, W, 3), "matte_label": int32 (..., H, W, K),
-      "matte_coverage": float32 (..., H, W, K)} with the leading axes of camera_xyz.
-    warnings: list that receives human-readable warnings. timings: dict that receives wall
-      seconds "scene_s" (scene build), "full_s" and "centre_s" (lists, per camera: the full render
-      and the 1-sample normal render), the same as process CPU seconds ("*_cpu_s"), and
-      "centre_offset_px" (the cancelled sample-0 offset).
-    """
-    warnings = [] if warnings is None else warnings
-    timings = {} if timings is None else timings
-    cams = np.asarray(camera_xyz, dtype=np.float64)
-    if cams.shape[-1:] != (3,) or not np.isfinite(cams).all():
-        raise ValueError(f"camera_xyz must be finite (..., 3), got shape {cams.shape}")
-    lead = cams.shape[:-1]
-    flat = cams.reshape(-1, 3)
-    n = len(flat)
-    h, w, k = params.height, params.width, params.matte_ranks
-    _check_mesh(building.mesh)
-    out = {
-        "color": np.zeros((n, h, w, 3), np.uint8),
-        "depth": np.zeros((n, h, w), np.float32),
-        "normal": np.zeros((n, h, w, 3), np.float32),
-        "matte_label": np.full((n, h, w, k), UNLABELLED, np.int32),
-        "matte_coverage": np.zeros((n, h, w, k), np.float32),
-    }
-    directions = conventions.pixel_directions(h, w)
-    for key in ("full_s", "centre_s", "full_cpu_s", "centre_cpu_s"):
-        timings.setdefault(key, [])
-    workdir = tempfile.mkdtemp(prefix="v360-render-")
-    scene = None
-    try:
-        t0, c0 = time.perf_counter(), time.process_time()
-        scene = _BlenderScene(building.mesh, params, workdir, warnings)
-        timings["scene_s"] = time.perf_counter() - t0
-        timings["scene_cpu_s"] = time.process_time() - c0
-        timings["faces"] = int(len(building.mesh.faces))
-        timings["materials"] = len(scene.groups)
-        timings["centre_offset_px"] = list(scene.centre_offset_px)
-        id_table = None
-        levels = scene.crypto_depth // 2
-        for i, xyz in enumerate(flat):
-            t0, c0 = time.perf_counter(), time.process_time()
-            ch = scene.render(xyz)
-            rgb = np.stack([_channel(ch, f"Combined.{c}") for c in "RGB"], axis=-1)
-            depth = clean_depth(_channel(ch, "Depth.Z"))
-            if id_table is None:
-                id_table = scene.id_to_label(ch["__manifest__"])
-                if ch["__manifest__"] is None:
-                    warnings.append("render EXR has no Cryptomatte manifest: ids decoded by MurmurHash3")
-            ids, cov = [], []
-            for lvl in range(levels):
-                base = f"CryptoMaterial{lvl:02d}"
-                ids += [_channel(ch, f"{base}.r"), _channel(ch, f"{base}.b")]
-                cov += [_channel(ch, f"{base}.g"), _channel(ch, f"{base}.a")]
-            labels, coverage = decode_cryptomatte(np.stack(ids, -1), np.stack(cov, -1), id_table, k)
-            out["color"][i] = encode_color(rgb, params.gamma)
-            out["depth"][i] = depth
-            out["matte_label"][i] = labels
-            out["matte_coverage"][i] = coverage
-            timings["full_s"].append(time.perf_counter() - t0)
-            timings["full_cpu_s"].append(time.process_time() - c0)
-        # Pixel-centre normals: one 1-sample render per camera, after all full renders (one
-        # persistent-session reset for the sample-count change, not one per camera).
-        scene.set_phase(1, normal=True, matte=False)
-        for i, xyz in enumerate(flat):
-            t0, c0 = time.perf_counter(), time.process_time()
-            ch = scene.render(xyz)
-            normal = np.stack([_channel(ch, f"Normal.{c}") for c in "XYZ"], axis=-1)
-            centre_depth = clean_depth(_channel(ch, "Depth.Z"))
-            hit = out["depth"][i] > 0
-            length = np.linalg.norm(normal, axis=-1)
-            if hit.any() and np.abs(length[hit] - 1.0).max() > 1e-3:
-                raise RuntimeError("the 1-sample Normal pass is not unit (Cycles did not render 1 "
-                                   f"sample?): length range {length[hit].min()}..{length[hit].max()}")
-            if not np.array_equal(hit, centre_depth > 0):
-                warnings.append(f"camera {i}: pixel-centre hits differ between the full and the "
-                                f"1-sample render at {int(np.sum(hit != (centre_depth > 0)))} pixels")
-            out["normal"][i] = orient_normals(normal, hit, directions)
-            timings["centre_s"].append(time.perf_counter() - t0)
-            timings["centre_cpu_s"].append(time.process_time() - c0)
-    finally:
-        if scene is not None:
-            scene.close()
-        shutil.rmtree(workdir, ignore_errors=True)
-    return {name: arr.reshape(lead + arr.shape[1:]) for name, arr in out.items()}
-

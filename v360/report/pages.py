@@ -351,7 +351,7 @@ def _building_summary(b: BuildingResult, params: ReportParams, classes: ClassTab
         rows.append([(f'<a href="{esc(href)}">{vr.view}</a>', vr.view), (esc(vr.scan_name), vr.scan_name),
                      (fmt(mean("depth_valid_pct"), 1, "%"), mean("depth_valid_pct")),
                      (fmt(mean("top_pct"), 1, "%"), mean("top_pct")),
-                     (fmt(mean("bottom_pct"), 1, "%"), mean("bottom_pct")),
+                     (fmt(mean("bottom_pct"), 1, "%") + _reasons(vr), mean("bottom_pct")),
                      (fmt(min(conf) if conf else math.nan, 3), min(conf) if conf else math.nan),
                      (fmt(mean("near_pct"), 1, "%"), mean("near_pct")), (fmt(mean("far_pct"), 1, "%"), mean("far_pct")),
                      (f"{sum(us)}/{len(us)}" if us else "–", sum(us) if us else None),
@@ -361,6 +361,12 @@ def _building_summary(b: BuildingResult, params: ReportParams, classes: ClassTab
     parts.append('<p class="muted">Means over the four cameras; matte confidence is the mean winner coverage '
                  "over surface pixels, minimum over cameras.</p>")
     return "\n".join(parts)
+
+
+def _reasons(vr) -> str:
+    """' (why)' for a view whose floor boundary is invalid (the reason is per view), else ''."""
+    why = sorted({c.bottom_reason for c in vr.cams if c.bottom_reason})
+    return f' <span class="warn">({esc("; ".join(why))})</span>' if why else ""
 
 
 def _finite_mean(values) -> float:
@@ -395,7 +401,8 @@ def _view_grid(b: BuildingResult, views: list, params: ReportParams) -> str:
             cells = "".join(f'<div class="cell">{_img(c.images.get(k), "../", f"{k} view {vr.view} {c.camera}")}'
                             f"<span>{esc(KIND_TITLES[k])}</span></div>" for k in KINDS)
             nums = (f"{esc(c.camera)}: valid depth {fmt(c.depth_valid_pct, 1, '%')} · top cols "
-                    f"{fmt(c.top_pct, 1, '%')} · bottom cols {fmt(c.bottom_pct, 1, '%')} · matte conf "
+                    f"{fmt(c.top_pct, 1, '%')} · bottom cols {fmt(c.bottom_pct, 1, '%')}"
+                    f"{' (' + esc(c.bottom_reason) + ')' if c.bottom_reason else ''} · matte conf "
                     f"{fmt(c.matte_conf, 3)} · near {fmt(c.near_pct, 1, '%')} · far {fmt(c.far_pct, 1, '%')} · "
                     f"usable {'–' if c.usable is None else ('yes' if c.usable else 'no')}")
             if c.flags:
