@@ -73,8 +73,10 @@ def add_house(root: Path, template: Path, name: str) -> dict:
     (seg / "box_room.house").rename(seg / f"{name}.house")
     (seg / "box_room.ply").rename(seg / f"{name}.ply")
     obj = next((d / "matterport_mesh").rglob("*.obj"))
-    return {"house": seg / f"{name}.house", "ply": seg / f"{name}.ply", "obj": obj, "mtl": obj.with_suffix(".mtl"),
-            "dir": d}
+    house = seg / f"{name}.house"
+    p0, p1 = [ln.split()[1] for ln in house.read_text().splitlines() if ln.startswith("P ")][:2]  # its panoramas
+    return {"house": house, "ply": seg / f"{name}.ply", "obj": obj, "mtl": obj.with_suffix(".mtl"),
+            "dir": d, "p0": p0, "p1": p1}
 
 
 def _edit_house(path: Path, fn) -> None:
@@ -118,14 +120,13 @@ def _bad_index(v, f):
     return v, f
 
 
-P0, P1 = "6bc62a74edc95dacb2a4315a06cd8a4c", "e0d9e8504676995b2d35d3357ccab79e"  # the template's panoramas
 SOURCE_DEFECTS = {
     "house_bad_header": (lambda f: f["house"].write_text(f["house"].read_text().replace("ASCII 1.1", "ASCII 2.0", 1)),
                          "(inspect)", "{house}: bad .house header: first line is 'ASCII 2.0', expected 'ASCII 1.1'"),
     "house_counts_not_int": (lambda f: _edit_house(f["house"], lambda ls: [ls[0], ls[1].replace(" 36 2 ", " 36 x ", 1)]
                                                    + ls[2:]),
                              "(inspect)", "{house}: bad .house header: H line (line 2) counts are not integers: "
-                                          "'36 x 4 1 8 8 3 1 0 1'"),
+                                          "'36 x 4 1 8 8 1659 1 0 1'"),  # 1659 C lines, as real houses
     "house_short_h": (lambda f: _edit_house(f["house"], lambda ls: [ls[0], "H short - 36 2"] + ls[2:]),
                       "(inspect)", "{house}: bad .house header: H line (line 2) has 5 tokens, expected at least 13 "
                                    "(H name label #images #panoramas #vertices #surfaces #segments #objects "
@@ -135,13 +136,13 @@ SOURCE_DEFECTS = {
                                       "P lines (truncated or inconsistent file)"),
     "house_empty": (lambda f: f["house"].write_text(""), "(inspect)", "{house}: bad .house header: the file is empty"),
     "house_missing": (lambda f: f["house"].unlink(), "(inspect)", "{house}: file not found"),
-    "house_dup_pano": (lambda f: _edit_house(f["house"], lambda ls: _with_p(ls, 1, lambda t: t[:1] + [P0] + t[2:])),
-                       "(inspect)", "{house}: line 11: panorama name '" + P0 + "' is a duplicate of line 10"),
+    "house_dup_pano": (lambda f: _edit_house(f["house"], lambda ls: _with_p(ls, 1, lambda t: t[:1] + [f["p0"]] + t[2:])),
+                       "(inspect)", "{house}: line 11: panorama name '{p0}' is a duplicate of line 10"),
     "house_pos_text": (lambda f: _edit_house(f["house"], lambda ls: _with_p(ls, 0, lambda t: t[:5] + ["a", "b", "c"]
                                                                              + t[8:])),
                        "(inspect)", "{house}: line 10: panorama P line has a non-numeric position 'a b c'"),
     "house_pos_nan": (lambda f: _edit_house(f["house"], lambda ls: _with_p(ls, 1, lambda t: t[:5] + ["nan"] + t[6:])),
-                      "(inspect)", "{house}: line 11: panorama " + P1 + " has a non-finite position"),
+                      "(inspect)", "{house}: line 11: panorama {p1} has a non-finite position"),
     "house_short_p": (lambda f: _edit_house(f["house"], lambda ls: _with_p(ls, 0, lambda t: t[:4])),
                       "(inspect)", "{house}: line 10: panorama P line has 4 tokens, expected 'P name panorama_index "
                                    "region_index 0 px py pz ...'"),
