@@ -7,6 +7,7 @@ from pathlib import Path
 import numpy as np
 
 from v360.errors import BuildingListError, ConfigError, SourceError
+from v360.textfile import read_user_text
 
 from . import state
 
@@ -43,18 +44,7 @@ def read_building_list(path: str | Path, sources=None, keep_going: bool = False)
     """
     KNOWN_SOURCES = known_sources(sources)
     p = Path(path)
-    try:
-        data = p.read_bytes()
-    except FileNotFoundError:
-        raise BuildingListError(f"building list {p}: not found") from None
-    except OSError as e:
-        raise BuildingListError(f"building list {p}: cannot be read ({e.strerror or e})") from None
-    try:
-        text = data.decode("utf-8")
-    except UnicodeDecodeError as e:
-        line = data[: e.start].count(b"\n") + 1
-        raise BuildingListError(f"building list {p}, line {line}: not UTF-8 text (byte 0x{data[e.start]:02x} "
-                                f"at offset {e.start}); save the list as UTF-8") from None
+    text = read_user_text(p, "building list", BuildingListError, "save the list as UTF-8")
     entries: list[BuildingEntry] = []
     seen: dict[str, int] = {}
     for no, raw in enumerate(text.splitlines(), start=1):

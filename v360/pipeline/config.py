@@ -12,6 +12,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import ClassVar
 
+from v360.textfile import read_user_text
+
 from .registry import Registry
 from .stage import ConfigError, Params, param
 
@@ -43,18 +45,7 @@ def default_config_text() -> str:
 
 def _read_toml(path: str | Path) -> dict:
     p = Path(path)
-    try:
-        data = p.read_bytes()
-    except FileNotFoundError:
-        raise ConfigError(f"config file {p}: not found") from None
-    except OSError as e:
-        raise ConfigError(f"config file {p}: cannot be read ({e.strerror})") from None
-    try:
-        text = data.decode("utf-8")
-    except UnicodeDecodeError as e:
-        line = data[: e.start].count(b"\n") + 1
-        raise ConfigError(f"config file {p}, line {line}: not UTF-8 text (byte 0x{data[e.start]:02x} at offset "
-                          f"{e.start}); TOML files must be UTF-8") from None
+    text = read_user_text(p, "config file", ConfigError, "TOML files must be UTF-8")
     try:
         return tomllib.loads(text)
     except tomllib.TOMLDecodeError as e:
