@@ -730,6 +730,135 @@ def test_lock_of_a_killed_build_is_recovered(tmp_path, two_houses):
 
 
 # ------------------------------------------------------------------------------------------
+# Temp files a killed run left in the store
+# ------------------------------------------------------------------------------------------
+class _Killed(BaseException):
+    """Stops a writer like `kill -9` does: none of its except clauses (which delete the temp file) run."""
+
+
+def _killed_writes(store: Path) -> list[Path]:
+    """The temp files zarr's LocalStore and v360's write_json really leave when stopped mid-write."""
+    from unittest import mock
+
+    from zarr.storage._local import _atomic_write
+
+    from v360.pipeline.store import _Files
+
+    before = set(store.rglob("*"))
+    with pytest.raises(_Killed), _atomic_write(store / "matterport3d/h2/noise/c/0/0/0/0", "wb") as f:
+        f.write(b"half a shard")
+        raise _Killed
+    with pytest.raises(_Killed), mock.patch("os.fsync", side_effect=_Killed):
+        _Files(str(store)).write_json("_v360/markers/matterport3d/h2/render/shard-00000.json", {"torn": 1})
+    left = sorted(set(store.rglob("*")) - before)
+    assert len(left) == 2, left
+    return left
+
+
+def _plant_interrupted_writes(store: Path, user_file: Path) -> tuple[list[Path], dict]:
+    """Plant what a `kill -9` mid-write leaves (zarr's and v360's temp names) and decoys that merely look
+    similar. Returns (the temps, decoy path -> its bytes or ("link", target))."""
+    import uuid
+
+    hx = lambda: uuid.uuid4().hex  # noqa: E731 - the 32 hex digits both writers use
+    temps = [store / rel for rel in (
+        f"zarr.{hx()}.partial",  # root group metadata (zarr: zarr.json -> zarr.<hex>.partial)
+        f"matterport3d/h1/noise/zarr.{hx()}.partial",  # array metadata
+        f"matterport3d/h1/noise/c/0/0/0/0.{hx()}.partial",  # a shard
+        f"matterport3d/h2/n_faces/c/0.{hx()}.partial",
+        f"_v360/.owner.json.{hx()}.tmp",  # v360: .<name>.<hex>.tmp
+        f"_v360/.input-hashes.json.{hx()}.tmp",
+        f"_v360/markers/matterport3d/h1/render/.shard-00000.json.{hx()}.tmp",
+    )]
+    for i, p in enumerate(temps):
+        p.write_bytes(b'{"torn' if p.suffix == ".tmp" else bytes(range(i, 200)))
+    temps += _killed_writes(store)
+    decoys = {store / rel: f"not v360's: {rel}\n".encode() for rel in (
+        "matterport3d/h1/noise/user.partial.txt",
+        "matterport3d/h1/notes.tmp",
+        "_v360/markers/matterport3d/h1/render/.shard-00000.json.tmp",  # no hex part
+        "_v360/.owner.json.0123abcd.tmp",  # too few hex digits
+        f"_v360/.owner.json.{hx().upper()}.tmp",  # not lowercase hex
+        f"notes.{hx()}.tmp",  # no leading dot
+        f"matterport3d/h1/noise/zarr.{hx()}.partial.orig",
+        f"matterport3d/h1/noise/c/0/0/0/0.{hx()[:31]}.partial",
+        f"_v360/zarr.{hx()}.partial",  # zarr never writes into v360's state folder
+        f"_v360/.x.{hx()}.tmp/keep.txt",  # a folder with v360's temp name is not a temp file
+    )}
+    for p, data in decoys.items():
+        p.parent.mkdir(parents=True, exist_ok=True)
+        p.write_bytes(data)
+    link = store / f"matterport3d/h1/n_faces/c/0.{hx()}.partial"  # a symlink is never v360's
+    link.symlink_to(user_file)
+    decoys[link] = ("link", str(user_file))
+    return temps, decoys
+
+
+def _decoys_intact(decoys: dict) -> None:
+    for p, want in decoys.items():
+        if isinstance(want, tuple):
+            assert p.is_symlink() and os.readlink(p) == want[1], p
+        else:
+            assert p.read_bytes() == want, p
+
+
+def test_rerun_removes_exactly_the_temp_files_a_killed_run_left(tmp_path, two_houses, capsys):
+    root, lst, ref = two_houses
+    out = tmp_path / "s.zarr"
+    common = ("--buildings", str(lst), "--out", str(out), "--data-root", f"matterport3d={root}")
+    assert run_build(*common, "--quiet") == 0
+    user_file = tmp_path / "mine.txt"
+    user_file.write_bytes(b"the user's own file\n")
+    temps, decoys = _plant_interrupted_writes(out, user_file)
+    planted = snapshot(out)
+    capsys.readouterr()
+
+    # readers take no lock, so they never remove anything
+    assert run_build(*common, "--status") == 0 and run_build(*common, "--dry-run") == 0
+    assert snapshot(out) == planted
+    assert "removed" not in capsys.readouterr().err
+
+    assert run_build(*common) == 0
+    err = capsys.readouterr().err
+    assert f"[v360] removed {len(temps)} temp file(s) left by an interrupted run\n" in err
+    assert "0 to run" in err
+    assert [p for p in temps if os.path.lexists(p)] == []
+    _decoys_intact(decoys)
+    assert user_file.read_bytes() == b"the user's own file\n"
+    for p in decoys:  # without the decoys, the store is a clean run's
+        p.unlink()
+        if p.name == "keep.txt":
+            p.parent.rmdir()
+    _same_as(out, ref)
+
+    assert run_build(*common) == 0  # nothing left to remove: nothing said
+    assert "removed" not in capsys.readouterr().err
+
+
+def test_owner_claim_whose_temp_the_lock_holder_swept_finds_the_owner_file(tmp_path, monkeypatch):
+    # A second run claims a new store while the first, which created the owner file and took the lock,
+    # sweeps: the second's temp file vanishes before it is linked into place.
+    from v360.pipeline import ownership
+
+    store = tmp_path / "s.zarr"
+    ownership.claim_location(str(store))
+    owner = store / state.OWNER_FILE
+    mine = owner.read_bytes()
+    real_link = os.link
+
+    def link_after_sweep(src, dst):
+        os.unlink(src)
+        return real_link(src, dst)
+
+    monkeypatch.setattr(ownership.os, "link", link_after_sweep)
+    assert ownership._create_exclusive(owner, b"{}") is False
+    assert owner.read_bytes() == mine
+    with pytest.raises(FileNotFoundError):  # no owner file: a vanished temp is still an error
+        ownership._create_exclusive(store / "_v360" / "other.json", b"{}")
+    assert sorted(os.listdir(store / "_v360")) == ["owner.json"]
+
+
+# ------------------------------------------------------------------------------------------
 # A full disk
 # ------------------------------------------------------------------------------------------
 @pytest.fixture

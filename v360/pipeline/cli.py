@@ -20,6 +20,7 @@ from .registry import DEFAULT_REGISTRY, load_registry
 from .runner import execute_plan
 from .stage import ConfigError
 from .store import Store, StoreError, check_writable
+from .sweep import remove_interrupted_temps
 
 EXIT_OK, EXIT_FAILED, EXIT_USAGE = 0, 1, 2
 
@@ -170,6 +171,11 @@ def _run(args, stage: str | None) -> int:
         check_writable(location)
         claim_location(location)  # the lock lives in the store's own state folder
         args.held_lock = StoreLock(location).acquire()  # refuses at once if another run holds it
+        if local_out:  # only under the lock: no other run is writing these temp files
+            n_removed = remove_interrupted_temps(out_path)
+            if n_removed and not args.quiet:
+                print(f"[v360] removed {n_removed} temp file(s) left by an interrupted run", file=sys.stderr,
+                      flush=True)
         store = Store(out, create=True)
     else:
         store = Store(out, create=False) if store_exists else _NoStore()

@@ -134,6 +134,12 @@ def _create_exclusive(target: Path, data: bytes) -> bool:
             os.link(tmp, target)  # exclusive: never replaces a file another process wrote
         except FileExistsError:
             return False
+        except FileNotFoundError:
+            # Our temp file was removed by the run holding the store's lock (pipeline/sweep.py), which
+            # created the target before it locked: the target exists, as with FileExistsError.
+            if target.exists():
+                return False
+            raise
         return True
     finally:
         tmp.unlink(missing_ok=True)
