@@ -9,7 +9,9 @@ the temp file behind. Only two names are v360's or zarr's temps, and only those 
 - v360's own (`store.write_json`, `ownership._create_exclusive`): `.<name>.<32 hex>.tmp`.
 
 Only regular files are removed (a symlink or folder with such a name is not one of these temps), and
-only in a store that is v360's own, under its build lock, so no other v360 run is writing it.
+only in a store that is v360's own, under its build lock, so no other v360 run is writing it (the
+one file another run may write before it asks for the lock, a new store's owner file, tolerates its
+temp file vanishing: `ownership._create_exclusive`).
 fsspec URL stores are not swept.
 """
 from __future__ import annotations
