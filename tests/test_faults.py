@@ -24,16 +24,9 @@ from v360.pipeline import cli, state
 from v360.sources import synthetic
 from v360.sources.ply import read_house_ply, write_house_ply
 
-TESTS = Path(__file__).resolve().parent
+from helpers.env import env_with_tests
 FAULT_REG = "helpers.fault_stages:fault_registry"
 FRAME_REG = "helpers.framework_stages:framework_registry"
-
-
-def env_with_tests(**extra) -> dict:
-    env = dict(os.environ)
-    env["PYTHONPATH"] = os.pathsep.join([str(TESTS), env.get("PYTHONPATH", "")]).rstrip(os.pathsep)
-    env.update(extra)
-    return env
 
 
 def run_build(*args: str, registry: str = FAULT_REG) -> int:

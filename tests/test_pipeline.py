@@ -23,15 +23,8 @@ from v360.pipeline.plan import BuildingListError, read_building_list
 from v360.pipeline.stage import ConfigError
 from v360.pipeline.store import Store, StoreError
 
-TESTS = Path(__file__).resolve().parent
+from helpers.env import env_with_tests
 REG = "helpers.framework_stages:framework_registry"
-
-
-def env_with_tests(**extra) -> dict:
-    env = dict(os.environ)
-    env["PYTHONPATH"] = os.pathsep.join([str(TESTS), env.get("PYTHONPATH", "")]).rstrip(os.pathsep)
-    env.update(extra)
-    return env
 
 
 def write_list(tmp: Path, *lines: str) -> Path:
