@@ -7,7 +7,7 @@ from pathlib import Path
 import numpy as np
 
 from v360.errors import BuildingListError, ConfigError, SourceError
-from v360.textfile import read_user_text
+from v360.fileio import read_user_text
 
 from . import state
 

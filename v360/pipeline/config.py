@@ -12,7 +12,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import ClassVar
 
-from v360.textfile import read_user_text
+from v360.fileio import read_user_text
 
 from .registry import Registry
 from .stage import ConfigError, Params, param

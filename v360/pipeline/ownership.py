@@ -16,6 +16,7 @@ import uuid
 from pathlib import Path
 
 from v360.errors import OwnershipError  # noqa: F401 - re-exported
+from v360.fileio import replace_atomically
 
 from .state import OWNER_FILE, STATE_DIR
 
@@ -265,14 +266,8 @@ class ReportFolder:
             self._journal.write("".join(r + "\n" for r in new))
             self._journal.flush()
             self.owned.update(new)
-        tmp = self._target(tmp_rel)
-        try:
-            path.parent.mkdir(parents=True, exist_ok=True)
-            tmp.write_bytes(data)
-            os.replace(tmp, path)
-        except OSError as e:  # e.g. disk full: leave no temp file, and say which file
-            tmp.unlink(missing_ok=True)
-            raise OSError(e.errno, f"{e.strerror or e} (writing {path})") from None
+        path.parent.mkdir(parents=True, exist_ok=True)
+        replace_atomically(path, self._target(tmp_rel), data, sync=False)
         self.written.add(rel)
         return path
 
@@ -299,13 +294,8 @@ class ReportFolder:
                 d = d.parent
         record = {"created_by": "v360", "store": self.store, "files": sorted(self.written)}
         target = self.path / REPORT_MANIFEST
-        tmp = self.path / f".{REPORT_MANIFEST}.{uuid.uuid4().hex}.tmp"
-        try:
-            tmp.write_text(json.dumps(record, indent=0), encoding="utf-8")
-            os.replace(tmp, target)
-        except OSError as e:
-            tmp.unlink(missing_ok=True)
-            raise OSError(e.errno, f"{e.strerror or e} (writing {target})") from None
+        replace_atomically(target, self.path / f".{REPORT_MANIFEST}.{uuid.uuid4().hex}.tmp",
+                           json.dumps(record, indent=0).encode("utf-8"), sync=False)
         self.close()
         (self.path / REPORT_JOURNAL).unlink(missing_ok=True)
 

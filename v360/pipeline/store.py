@@ -20,6 +20,7 @@ import numpy as np
 import zarr
 
 from v360.errors import StoreError  # noqa: F401 - re-exported
+from v360.fileio import replace_atomically
 
 from . import state
 from .ownership import claim_location
@@ -68,16 +69,7 @@ class _Files:
         if self.local:
             path = self._p(rel)
             path.parent.mkdir(parents=True, exist_ok=True)
-            tmp = path.with_name(f".{path.name}.{uuid.uuid4().hex}.tmp")
-            try:
-                with open(tmp, "wb") as f:
-                    f.write(data)
-                    f.flush()
-                    os.fsync(f.fileno())
-                os.replace(tmp, path)
-            except OSError as e:  # e.g. disk full: leave no temp file behind, and say which file
-                tmp.unlink(missing_ok=True)
-                raise OSError(e.errno, f"{e.strerror or e} (writing {path})") from None
+            replace_atomically(path, path.with_name(f".{path.name}.{uuid.uuid4().hex}.tmp"), data, sync=True)
         else:
             self.fs.pipe_file(self._p(rel), data)
 
