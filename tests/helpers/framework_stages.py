@@ -41,6 +41,14 @@ class FakeSources:
         return dict(cls.input_files)
 
 
+def _trace(stage: str, ctx) -> None:
+    """Append `stage building first_view` to $V360_TEST_TRACE (tests count which tasks ran)."""
+    trace = os.environ.get("V360_TEST_TRACE")
+    if trace:
+        with open(trace, "a") as f:
+            f.write(f"{stage} {ctx.building_id} {ctx.views.start}\n")
+
+
 @dataclass(frozen=True)
 class GenParams(Params):
     stage_name: ClassVar[str] = "render"
@@ -63,10 +71,7 @@ def _gen(ctx):
     base = np.arange(h * w, dtype=np.float32).reshape(h, w) * p.scale
     depth = base[None, None] + cams[..., 0, None, None].astype(np.float32) * 100
     ctx.write("depth", depth.astype(np.float32))
-    marker = os.environ.get("V360_TEST_TRACE")
-    if marker:
-        with open(marker, "a") as f:
-            f.write(f"gen {ctx.building_id} {ctx.views.start}\n")
+    _trace("gen", ctx)
 
 
 @dataclass(frozen=True)
@@ -79,10 +84,7 @@ def _double(ctx):
     d = ctx.read("depth")
     ctx.write("twice", (d * ctx.params.factor).astype(np.float32))
     ctx.write("colsum", d.sum(axis=2).astype(np.float32))
-    marker = os.environ.get("V360_TEST_TRACE")
-    if marker:
-        with open(marker, "a") as f:
-            f.write(f"double {ctx.building_id} {ctx.views.start}\n")
+    _trace("double", ctx)
 
 
 @dataclass(frozen=True)
