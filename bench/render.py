@@ -122,11 +122,11 @@ def default_worker(job_path: str, out_path: str) -> None:
     warnings: list[str] = []
     times, cpu = [], []
     try:
-        scene = scene._BlenderScene(building.mesh, params, work, warnings)
-        _to_default_path_tracing(scene)
+        blender_scene = scene._BlenderScene(building.mesh, params, work, warnings)
+        _to_default_path_tracing(blender_scene)
         for xyz in job["camera_xyz"]:
             t0, c0 = time.perf_counter(), time.process_time()
-            scene.render(np.asarray(xyz))
+            blender_scene.render(np.asarray(xyz))
             times.append(time.perf_counter() - t0)
             cpu.append(time.process_time() - c0)
     finally:

@@ -206,8 +206,6 @@ def run_chain(arrays: dict) -> dict:
 
 def camera_figures(a: dict, ref: dict, v: int, c: int, truth) -> dict:
     """Quality figures of camera (v, c) of chain outputs `a` against the reference chain `ref`."""
-    from helpers.analytic import analytic_boundaries
-
     h, w = a["depth"].shape[2:4]
     col = a["color"][v, c].astype(np.float64) - ref["color"][v, c].astype(np.float64)
     top_t, bottom_t = truth
@@ -348,14 +346,14 @@ def main(argv=None) -> int:
 
 
 def print_table(row: dict) -> None:
-    print(f"\n| route | s/rig | cameras s | fixed s | CPU s/rig | colour RMSE | label disagr. | coverage MAE | top RMSE px "
-          f"| bottom RMSE px |")
+    print("\n| route | s/rig | cameras s | fixed s | CPU s/rig | colour RMSE | label disagr. | coverage MAE | top RMSE px "
+          "| bottom RMSE px |")
     print("|---|---|---|---|---|---|---|---|---|---|")
     for name, r in row["routes"].items():
         print(f"| {name} | {r['rig_s']:.2f} | {r['render_s']:.2f} | {r['fixed_s']:.2f} | {r['rig_cpu_s']:.2f} | {r['color_rmse']:.4f} | "
               f"{r['label_disagreement']:.2e} | {r['coverage_mae']:.2e} | {r['top_rmse_px']:.4f} | "
               f"{r['bottom_rmse_px']:.4f} |")
-    print(f"  per camera (colour RMSE / label disagr. / coverage MAE): " + "; ".join(
+    print("  per camera (colour RMSE / label disagr. / coverage MAE): " + "; ".join(
         f"{name}: " + ", ".join(f"{c['color_rmse']:.3f}/{c['label_disagreement']:.1e}/{c['coverage_mae']:.1e}"
                                 for c in r["per_camera"]) for name, r in row["routes"].items()))
     print(f"  speedup_rig {row['speedup_rig']:.2f}x wall, {row['speedup_rig_cpu']:.2f}x CPU; equal quality: {row['checks']} -> "
