@@ -129,6 +129,7 @@ def _run(args, stage: str | None) -> int:
     config = resolve_config(registry, args.config, args.set)
     if stage is not None:
         registry.get(stage)  # unknown stage: error listing the known ones
+    args.render_device = _check_render_device(registry, config, stage, args)  # before any store work
     data_roots = parse_data_roots(args.data_root, registry.sources)
     out = args.out
     local_out = "://" not in out or out.startswith("file://")
@@ -209,6 +210,7 @@ def _run(args, stage: str | None) -> int:
         return EXIT_OK
     if args.dry_run:
         _print_plan(plan, selected)
+        _print_render_device(plan, args.render_device)
         return EXIT_OK
     if stage is not None:
         blocked = [t for t in plan.blocked() if t.spec.stage == stage]
@@ -232,6 +234,57 @@ def _run(args, stage: str | None) -> int:
     result = execute_plan(plan, workers=workers, scheduler=args.scheduler, keep_going=args.keep_going,
                           quiet=args.quiet)
     return _summary(plan, result, bad, args, out, store)
+
+
+def _check_render_device(registry, config, stage: str | None, args):
+    """render.device against this machine, once per run, before any store work: a named backend
+    Blender finds no device for is a ConfigError (status 2) naming the backends it reports; `auto`
+    says once what it chose. Skipped where no render runs (--status, another stage), for "cpu", and
+    with --scheduler (the workers' machines are not this one: each render process checks)."""
+    if "render" not in registry.names or args.status or stage not in (None, "render"):
+        return None
+    params = config.params.get("render")
+    if getattr(params, "device", "cpu") == "cpu":
+        return None
+    from v360.render import devices
+
+    if args.scheduler:
+        print(f"v360: note: render.device = {params.device!r} is checked by each render worker of the "
+              "cluster when it builds its first scene (this machine's devices say nothing about theirs)",
+              file=sys.stderr, flush=True)
+        return None
+    choice = devices.check_at_start(params)
+    if choice.note:  # `auto`: what it chose, once per run
+        print(f"v360: note: {choice.note}", file=sys.stderr, flush=True)
+    return choice
+
+
+def _print_render_device(plan, choice) -> None:
+    """--dry-run: the device the render tasks would use, and what that means for done renders."""
+    renders = [t for t in plan.tasks.values() if t.spec.stage == "render"]
+    if not renders:
+        return
+    from v360.render import devices
+
+    used = "cpu" if choice is None else devices.device_words(choice.as_record())
+    recorded = devices.recorded_devices(t.state.marker for t in renders if t.state is not None and t.state.has_data)
+    line = f"render device: {used}"
+    if recorded:
+        line += "; done renders were made on " + ", ".join(f"{k} ({n})" for k, n in sorted(recorded.items()))
+    print(line)
+    print(f"  ({devices.SIGNIFICANCE})")
+
+
+def _print_recorded_devices(plan) -> None:
+    """--status: the devices the stored renders were made with (the render markers' device fact)."""
+    from v360.render import devices
+
+    renders = [t for t in plan.tasks.values() if t.spec.stage == "render" and t.state is not None and t.state.has_data]
+    recorded = devices.recorded_devices(t.state.marker for t in renders)
+    if recorded:
+        print("render devices: " + ", ".join(f"{k} ({n} shard{'s' if n != 1 else ''})"
+                                             for k, n in sorted(recorded.items())))
+        print(f"  ({devices.SIGNIFICANCE})")
 
 
 def _warnings(marker: dict | None) -> list[str]:
@@ -353,6 +406,7 @@ def _print_status(plan, registry, verbose: bool = False) -> None:
                 print(f"    why: {w}")
             for w in warns.get((b, s), []) if verbose else []:
                 print(f"    warning: {w}")
+    _print_recorded_devices(plan)
     n_warn = sum(len(v) for v in warns.values())
     if n_warn and not verbose:
         print(f"{n_warn} warning(s); --status --verbose prints them")

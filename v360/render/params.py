@@ -10,6 +10,10 @@ from v360.pipeline.stage import Params, param
 
 OUTPUT_NAMES = ("color", "depth", "normal", "matte_label", "matte_coverage")
 SAMPLING_ROUTES = ("fixed", "adaptive")  # render.sampling choices (see RenderParams.sampling)
+# Cycles GPU backends, in the order `render.device = "auto"` tries them (v360 name -> Cycles name)
+GPU_BACKENDS = {"optix": "OPTIX", "cuda": "CUDA", "hip": "HIP", "oneapi": "ONEAPI", "metal": "METAL"}
+DEVICES = ("cpu", "auto") + tuple(GPU_BACKENDS)  # render.device choices
+GPU_RESOURCE = "GPU"  # the dask worker resource a render task asks for when render.device is not "cpu"
 
 
 @dataclass(frozen=True)
@@ -65,7 +69,23 @@ class RenderParams(Params):
                                            "memory has grown by more than this since its first shard "
                                            "(MiB; 0 = no limit)")
 
+    device: str = param("cpu", choices=DEVICES, significant=False,
+                        doc="Cycles render device: 'cpu' (default), 'auto' (the first GPU backend with a "
+                            "device, in the order optix, cuda, hip, oneapi, metal, else the CPU), or one "
+                            "backend; a backend without a device is an error at start-up. Not in the task "
+                            "key (docs/conventions.md, 'Render device'): the marker records the device used")
+    gpu_ids: tuple[int, ...] = param((), significant=False,
+                                     doc="GPUs of the chosen backend to render on, as indices into the list "
+                                         "Blender reports for it (after CUDA_VISIBLE_DEVICES and the like); "
+                                         "empty = all of them")
+
     def check(self) -> None:
+        if self.gpu_ids:
+            if any(i < 0 for i in self.gpu_ids) or len(set(self.gpu_ids)) != len(self.gpu_ids):
+                raise ConfigError(f"render.gpu_ids = {list(self.gpu_ids)}: must be distinct indices >= 0")
+            if self.device == "cpu":
+                raise ConfigError(f"render.gpu_ids = {list(self.gpu_ids)}: only for a GPU render.device "
+                                  "(render.device = 'cpu')")
         if self.gamma is not None and not (0.05 <= self.gamma <= 20.0):
             raise ConfigError(f"render.gamma = {self.gamma!r}: must be null or in [0.05, 20]")
         if self.sampling == "adaptive" and self.adaptive_min_samples > self.samples:

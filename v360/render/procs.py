@@ -161,6 +161,14 @@ def _set_pdeathsig(parent_pid: int) -> None:
         os._exit(1)
 
 
+def subprocess_env() -> dict:
+    """The environment of a render subprocess: ours, with this checkout first on PYTHONPATH."""
+    env = dict(os.environ)
+    root = str(Path(__file__).resolve().parents[2])
+    env["PYTHONPATH"] = root + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
+    return env
+
+
 def spawn(cmd: list[str], **popen_kwargs) -> subprocess.Popen:
     """Start a render subprocess that dies with this process: PR_SET_PDEATHSIG from one long-lived
     thread, its own process group, and $V360_PARENT_PID for its watchdog."""

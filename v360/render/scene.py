@@ -69,7 +69,7 @@ from v360.errors import SourceError
 from v360.sources.building import RenderMesh
 
 from .cryptomatte import material_name, cryptomatte_id, face_material_groups
-from .params import RenderParams
+from .params import GPU_BACKENDS, RenderParams
 
 _LAYER = "v360"  # view layer name (prefix of the EXR channel names)
 
@@ -99,10 +99,58 @@ def _apply_sampling(cycles: Any, p: RenderParams) -> None:
         cycles.adaptive_min_samples = p.adaptive_min_samples
 
 
-class _BlenderScene:
-    """The scene of one building in the current Blender process; renders one camera at a time."""
+def _cycles_preferences() -> Any:
+    import bpy  # noqa: WPS433 (Blender only here)
 
-    def __init__(self, mesh: RenderMesh, params: RenderParams, workdir: str, warnings: list[str]):
+    return bpy.context.preferences.addons["cycles"].preferences
+
+
+def probe_devices() -> dict:
+    """What this Blender reports (the probe of v360.render.devices): its version, the GPU backends
+    built in, and per backend (and "cpu") the names of the devices it finds, in Blender's order.
+    Asks the Cycles preferences (`refresh_devices`, `get_devices_for_type`); may take seconds the
+    first time a GPU driver initialises."""
+    import bpy  # noqa: WPS433 (Blender only here)
+
+    prefs = _cycles_preferences()
+    built_in = {item[0] for item in prefs.get_device_types(bpy.context)}
+    prefs.refresh_devices()
+    devices: dict[str, list[str]] = {"cpu": [d.name for d in prefs.devices if d.type == "CPU"]}
+    compiled = []
+    for backend, cycles_name in GPU_BACKENDS.items():
+        if cycles_name not in built_in:
+            continue
+        compiled.append(backend)
+        devices[backend] = [d.name for d in prefs.get_devices_for_type(cycles_name) if d.type == cycles_name]
+    return {"blender": bpy.app.version_string, "compiled": compiled, "devices": devices}
+
+
+def _use_device(choice: Any) -> str:
+    """Point Cycles' preferences at the chosen device(s) (a devices.DeviceChoice); returns the
+    value of `scene.cycles.device` ("CPU" or "GPU"). Preferences are per process, and
+    `read_factory_settings` resets them, so this runs after it, once per scene build. Only the
+    chosen GPUs are used (never the CPU beside them: a hybrid render is neither route)."""
+    if choice is None or not choice.on_gpu:
+        return "CPU"
+    prefs = _cycles_preferences()
+    cycles_name = GPU_BACKENDS[choice.backend]
+    prefs.compute_device_type = cycles_name
+    gpus = [d for d in prefs.get_devices_for_type(cycles_name) if d.type == cycles_name]
+    if len(gpus) <= max(choice.ids):  # resolved in this process a moment ago: cannot happen
+        raise RuntimeError(f"Blender lists {len(gpus)} {cycles_name} device(s); render.gpu_ids wants {choice.ids}")
+    for d in prefs.devices:
+        d.use = False
+    for i in choice.ids:
+        gpus[i].use = True
+    return "GPU"
+
+
+class _BlenderScene:
+    """The scene of one building in the current Blender process; renders one camera at a time.
+    device: the devices.DeviceChoice to render with (None = the CPU)."""
+
+    def __init__(self, mesh: RenderMesh, params: RenderParams, workdir: str, warnings: list[str],
+                 device: Any = None):
         import bpy  # noqa: WPS433 (Blender only here)
 
         self.bpy = bpy
@@ -110,6 +158,8 @@ class _BlenderScene:
         self.exr_path = os.path.join(workdir, "render.exr")
         self.crypto_depth = max(2, params.matte_ranks + (params.matte_ranks % 2))
         bpy.ops.wm.read_factory_settings(use_empty=True)
+        self.device = device
+        self.cycles_device = _use_device(device)
         scene = bpy.context.scene
         self.scene = scene
         self._setup_render(scene, params, self.exr_path)
@@ -153,7 +203,7 @@ class _BlenderScene:
         scene.display_settings.display_device = "sRGB"
 
         c = scene.cycles
-        c.device = "CPU"
+        c.device = self.cycles_device
         _apply_sampling(c, p)
         c.use_denoising = False
         c.max_bounces = 0

@@ -16,8 +16,9 @@ from v360 import conventions
 from v360.sources.building import UNLABELLED, Building
 
 from .cryptomatte import _check_mesh, clean_depth, decode_cryptomatte, encode_color, orient_normals
+from .devices import DeviceChoice, resolve
 from .params import RenderParams
-from .scene import _LAYER, _BlenderScene, _apply_sampling
+from .scene import _LAYER, _BlenderScene, _apply_sampling, probe_devices
 
 
 def _channel(ch: dict, name: str) -> np.ndarray:
@@ -44,16 +45,27 @@ def new_outputs(n: int, params: RenderParams) -> dict[str, np.ndarray]:
     return {name: np.full(shape, fill, dtype) for name, (shape, dtype, fill) in output_layout(n, params).items()}
 
 
+def device_choice(params: RenderParams) -> DeviceChoice:
+    """The device this Blender process renders with: render.device resolved against what this
+    process's Blender reports (the driver checked the same at start-up; a worker elsewhere may
+    differ, and then its render fails with the same ConfigError). "cpu" asks Blender nothing."""
+    if params.device == "cpu":
+        return DeviceChoice("cpu", "cpu")
+    return resolve(params.device, params.gpu_ids, probe_devices())
+
+
 def build_scene(building: Building, params: RenderParams, workdir: str,
                 warnings: list[str] | None = None, timings: dict | None = None) -> "_BlenderScene":
     """Build the Blender scene of `building` in this process (replacing any other scene); its
     renders write their EXR into `workdir`. timings receives "scene_s", "scene_cpu_s", "faces",
-    "materials" and "centre_offset_px"; warnings the scene build's warnings."""
+    "materials", "centre_offset_px" and "device" (DeviceChoice.as_record); warnings the scene build's warnings."""
     warnings = [] if warnings is None else warnings
     timings = {} if timings is None else timings
     _check_mesh(building.mesh)
     t0, c0 = time.perf_counter(), time.process_time()
-    scene = _BlenderScene(building.mesh, params, workdir, warnings)
+    device = device_choice(params)
+    scene = _BlenderScene(building.mesh, params, workdir, warnings, device=device)
+    timings["device"] = device.as_record()
     timings["scene_s"] = time.perf_counter() - t0
     timings["scene_cpu_s"] = time.process_time() - c0
     timings["faces"] = int(len(building.mesh.faces))

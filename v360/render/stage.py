@@ -56,6 +56,7 @@ def _report(ctx: Any, views: list[int], meta) -> None:
     if callable(record):
         record("color_source", meta.color_source)
         record("blender_version", meta.blender)
+        record("render_device", meta.device or {"requested": "cpu", "backend": "cpu", "ids": [], "names": []})
         tm = meta.timings
         record("render", {"blender": meta.blender, "threads": meta.threads,
                           "scene_s": tm.get("scene_s"), "load_s": tm.get("load_s"),

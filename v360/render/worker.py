@@ -26,7 +26,6 @@ import sys
 import time
 import traceback
 from dataclasses import asdict, dataclass, field
-from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -35,6 +34,7 @@ from v360 import errors
 from v360.errors import RenderError, SourceError
 
 from . import procs
+from .procs import subprocess_env  # noqa: F401 - the render subprocesses' environment (server uses it)
 from .params import OUTPUT_NAMES, RenderParams
 
 _LOG_TAIL_CHARS = 4000
@@ -95,6 +95,7 @@ class RenderMeta:
     color_source: str | None = None  # "texture" or "vertex_color"
     flagged_views: list = field(default_factory=list)  # views whose scan position lies outside the mesh
     pid: int | None = None  # the render process
+    device: dict | None = None  # the device it rendered with (devices.DeviceChoice.as_record)
 
     @classmethod
     def from_dict(cls, d: dict) -> "RenderMeta":
@@ -139,7 +140,7 @@ def worker_main(argv: list[str]) -> int:
                           threads=_render_threads(params), building_warnings=list(building.warnings),
                           color_source=building.mesh.color_source,
                           flagged_views=[int(v) for v in building.attrs.get("flagged_views", [])],
-                          pid=os.getpid())
+                          pid=os.getpid(), device=timings.get("device"))
         tmp = out_path + ".part"
         with open(tmp, "wb") as fh:
             np.savez(fh, __meta__=np.array(json.dumps(asdict(meta), default=str)), **out)
@@ -173,7 +174,7 @@ class _SceneCache:
         if key == self.key:
             timings.update({"load_s": 0.0, "scene_s": 0.0, "scene_reused": True,
                             **{k: v for k, v in self.build_timings.items() if k in ("faces", "materials",
-                                                                                  "centre_offset_px")}})
+                                                                                  "centre_offset_px", "device")}})
             return self.building, self.scene
         self.drop()
         t0 = time.perf_counter()
@@ -224,7 +225,8 @@ def _serve_one(request: dict, cache: _SceneCache) -> dict:
     meta = RenderMeta(warnings=warnings, timings=timings, blender=bpy.app.version_string,
                       threads=_render_threads(params), building_warnings=list(building.warnings),
                       color_source=building.mesh.color_source,
-                      flagged_views=[int(v) for v in building.attrs.get("flagged_views", [])], pid=os.getpid())
+                      flagged_views=[int(v) for v in building.attrs.get("flagged_views", [])], pid=os.getpid(),
+                      device=timings.get("device"))
     return {"ok": True, "meta": asdict(meta), "lead": list(lead)}
 
 
@@ -266,14 +268,6 @@ def _log_tail(path: str, n: int = _LOG_TAIL_CHARS, start: int = 0) -> str:
             return fh.read().decode("utf-8", "replace")
     except OSError:
         return ""
-
-
-def subprocess_env() -> dict:
-    """The environment of a render subprocess: ours, with this checkout first on PYTHONPATH."""
-    env = dict(os.environ)
-    root = str(Path(__file__).resolve().parents[2])
-    env["PYTHONPATH"] = root + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
-    return env
 
 
 def run_job(job: RenderJob, timeout_s: float | None = None) -> tuple[dict[str, np.ndarray], RenderMeta]:
@@ -331,7 +325,22 @@ def render_in_subprocess(job: RenderJob | dict, timeout_s: float | None = None) 
     return arrays, asdict(meta)
 
 
+def probe_main(out_path: str) -> int:
+    """`python -m v360.render.worker --probe-devices OUT.json`: what this machine's Blender reports
+    (scene.probe_devices) as JSON in OUT.json (v360.render.devices reads it)."""
+    from .scene import probe_devices
+
+    probe = probe_devices()
+    tmp = out_path + ".part"
+    with open(tmp, "w", encoding="utf-8") as fh:
+        json.dump(probe, fh)
+    os.replace(tmp, out_path)
+    return 0
+
+
 if __name__ == "__main__":
+    if sys.argv[1:2] == ["--probe-devices"] and len(sys.argv) == 3:
+        sys.exit(probe_main(sys.argv[2]))
     if sys.argv[1:2] == ["--serve"]:
         sys.exit(serve_main(int(sys.argv[2]), sys.argv[3]))
     sys.exit(worker_main(sys.argv[1:]))

@@ -16,6 +16,7 @@ import numpy as np
 
 from v360 import conventions
 from v360.pipeline import state
+from v360.render.devices import device_words
 from v360.splits import split_of
 from v360.stages.validity import bottom_reason_text
 
@@ -332,6 +333,8 @@ def collect_run_info(store, registry, all_params: dict, buildings: list[Building
                 for key, value in (m.get("facts") or {}).items():
                     if "blender" in key.lower() and "version" in key.lower():
                         versions["blender"][str(value)] += 1
+                    if key == "render_device" and isinstance(value, dict):  # the Cycles device used
+                        versions["render device"][device_words(value)] += 1
                 try:
                     seconds[stage] += float(m.get("seconds") or 0.0)
                     vs = (m.get("identity") or {}).get("views") or [0, 0]
