@@ -95,11 +95,19 @@ def test_cluttered_room_reconstructed_floor_boundary_beats_raw_scan(built):
 
 
 def test_report_written_and_rebuild_is_a_no_op(built):
-    assert (built / "out/360v.zarr.report/index.html").is_file()
+    index = built / "out/360v.zarr.report/index.html"
+    assert index.is_file()
+    assert "render device" in index.read_text(encoding="utf-8")  # the software versions list the device
+    # render.device is not in the task key (docs/conventions.md): `auto` re-renders nothing, says once what it chose
     r = _cli("--buildings", "list.txt", "--out", "out/360v.zarr", "--set", f"render.samples={SAMPLES}",
-             "--workers", "0", "--data-root", f"synthetic={built / 'src'}", cwd=built)
+             "--set", "render.device=auto", "--workers", "0", "--data-root", f"synthetic={built / 'src'}", cwd=built)
     assert r.returncode == 0, r.stderr[-2000:]
-    assert "0 to run" in r.stderr
+    assert "0 to run" in r.stderr and r.stderr.count("v360: note: render.device = 'auto': ") == 1, r.stderr
+    r = _cli("--buildings", "list.txt", "--out", "out/360v.zarr", "--status",
+             "--data-root", f"synthetic={built / 'src'}", cwd=built)
+    assert r.returncode == 0, r.stderr[-2000:]
+    n_render = sum(1 for line in r.stdout.splitlines() if line.strip().startswith("render "))
+    assert n_render == 2 and "render devices: cpu (" in r.stdout and "not in the task key" in r.stdout, r.stdout
 
 
 def _shard_bytes(root: Path, building: str, arrays=("color", "depth", "normal", "matte_label", "matte_coverage")):

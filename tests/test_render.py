@@ -606,6 +606,7 @@ def test_mp3d_box_room_golden(mp3d_box):
     fact = ctx.facts["render"]
     assert fact["blender"].startswith("5.") and len(fact["camera_s"]) == 4 * len(truth.scan_xyz)
     assert all(abs(x) < 2e-3 for x in fact["centre_offset_px"])
+    assert ctx.facts["render_device"] == {"requested": "cpu", "backend": "cpu", "ids": [], "names": []}
     cams = conventions.rig_positions(truth.scan_xyz, 0.26)
     for v in range(len(truth.scan_xyz)):
         for c in range(4):

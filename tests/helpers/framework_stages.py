@@ -129,3 +129,23 @@ def state_registry(double_version: str = "1") -> Registry:
 
 def state_registry_double_v2() -> Registry:
     return state_registry(double_version="2")
+
+
+@dataclass(frozen=True)
+class DeviceGenParams(GenParams):
+    """GenParams with a render device and the dask resource a non-CPU render asks for (test_render_device)."""
+
+    device: str = param("cpu", significant=False)
+    resource: str = param("FAKE_GPU", significant=False)
+
+
+def _device_resources(p: DeviceGenParams) -> dict:
+    return {} if p.device == "cpu" else {p.resource: 1}
+
+
+def device_registry() -> Registry:
+    """framework_registry whose render asks for a dask resource unless render.device is "cpu"."""
+    reg = framework_registry()
+    render = dataclasses.replace(reg.get("render"), params=DeviceGenParams, resources=_device_resources)
+    return Registry([render] + [s for s in reg.stages if s.name != "render"], sources=FakeSources(),
+                    default_config="")

@@ -243,10 +243,12 @@ def _check_render_device(registry, config, stage: str | None, args):
     with --scheduler (the workers' machines are not this one: each render process checks)."""
     if "render" not in registry.names or args.status or stage not in (None, "render"):
         return None
-    params = config.params.get("render")
-    if getattr(params, "device", "cpu") == "cpu":
-        return None
     from v360.render import devices
+    from v360.render.params import RenderParams
+
+    params = config.params.get("render")
+    if not isinstance(params, RenderParams) or params.device == "cpu":  # a test registry's render: no Blender
+        return None
 
     if args.scheduler:
         print(f"v360: note: render.device = {params.device!r} is checked by each render worker of the "

@@ -112,7 +112,9 @@ def build_plan(registry: Registry, config: ResolvedConfig, buildings: list[Build
                         data_root=b.data_root if b else None, report_dir=report_dir,
                         buildings=readable if b is None else (), unreadable=unreadable if b is None else (),
                         identity=e.identity, data_roots=tuple(sorted((data_roots or {}).items())) if b is None else (),
-                        views_per_shard=config.pipeline.views_per_shard)
+                        views_per_shard=config.pipeline.views_per_shard,
+                        resources=tuple(sorted((stage.resources(all_params[e.stage]) or {}).items()))
+                        if stage.resources else ())
         st = states[tid]
         upstream_running = [u for u in ups if u.action in ("run", "blocked")]
         if st.state == state.DONE:

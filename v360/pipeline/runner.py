@@ -127,8 +127,9 @@ class Progress:
 
 
 @contextmanager
-def dask_client(workers: int, scheduler: str | None, quiet: bool = False):
-    """A dask Client: connected to `scheduler`, or on a new loopback-only LocalCluster."""
+def dask_client(workers: int, scheduler: str | None, quiet: bool = False, resources: dict | None = None):
+    """A dask Client: connected to `scheduler`, or on a new loopback-only LocalCluster whose
+    workers each offer `resources` (the ones this run's tasks ask for: all on this machine)."""
     from distributed import Client, LocalCluster
 
     if scheduler:
@@ -147,7 +148,7 @@ def dask_client(workers: int, scheduler: str | None, quiet: bool = False):
     for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
         os.environ.setdefault(var, str(threads))
     cluster = LocalCluster(n_workers=workers, threads_per_worker=1, processes=True, host="127.0.0.1",
-                           dashboard_address="127.0.0.1:0", silence_logs=40)
+                           dashboard_address="127.0.0.1:0", silence_logs=40, resources=resources or None)
     client = Client(cluster)
     try:
         if not quiet:
@@ -173,13 +174,44 @@ def execute_plan(plan: Plan, *, workers: int = 1, scheduler: str | None = None, 
         if workers == 0 and not scheduler:
             _run_inline(todo, result, progress, keep_going)
         else:
-            with dask_client(workers, scheduler, quiet) as client:
+            with dask_client(workers, scheduler, quiet, resources=_resources_needed(todo)) as client:
+                if scheduler:
+                    _check_resources(client, todo, scheduler)
                 _run_dask(client, todo, result, progress, keep_going)
     finally:
         progress.close()
         _sweep_render_temp()
     result.seconds = time.time() - start
     return result
+
+
+def _resources_needed(todo) -> dict:
+    """{dask worker resource: the most one task asks for} over the tasks to run (Stage.resources)."""
+    need: dict = {}
+    for t in todo.values():
+        for name, amount in t.spec.resources:
+            need[name] = max(need.get(name, 0), amount)
+    return need
+
+
+def _check_resources(client, todo, scheduler: str) -> None:
+    """Refuse a run whose tasks ask for a resource no worker of the cluster offers (it would wait
+    forever), naming the resource and the stages that need it."""
+    from v360.errors import ConfigError
+
+    need = _resources_needed(todo)
+    if not need:
+        return
+    offered: dict = {}
+    for w in client.scheduler_info(n_workers=-1)["workers"].values():
+        for name, amount in (w.get("resources") or {}).items():
+            offered[name] = max(offered.get(name, 0), amount)
+    for name, amount in sorted(need.items()):
+        if offered.get(name, 0) < amount:
+            stages = sorted({t.spec.stage for t in todo.values() if dict(t.spec.resources).get(name)})
+            raise ConfigError(f"{', '.join(stages)} tasks need dask worker resource {name}={amount:g}, which no "
+                              f"worker of {scheduler} offers; start those workers with `--resources {name}=1` "
+                              "(README, 'Cluster')")
 
 
 def _sweep_render_temp() -> None:
@@ -288,7 +320,8 @@ def _run_dask(client, todo, result, progress, keep_going) -> None:
             if stop or tid in submitted or tid in result.skipped:
                 continue
             if _ready(t, todo, result):
-                fut = client.submit(execute_task, t.spec, key=f"v360-{run_tag}-{tid}", pure=False, retries=0)
+                fut = client.submit(execute_task, t.spec, key=f"v360-{run_tag}-{tid}", pure=False, retries=0,
+                                    resources=dict(t.spec.resources) or None)
                 submitted[tid] = fut
                 futures.add(fut)
 

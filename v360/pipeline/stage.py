@@ -197,6 +197,8 @@ class Stage:
       is called once per build with a DatasetContext and writes no arrays.
     version: bump when the code changes its outputs; it enters every task key.
     dims: params -> {"H", "W", "K", "baseline"}: the stage that fixes the array sizes (the render).
+    resources: params -> {dask worker resource: amount} each of its tasks needs (e.g. {"GPU": 1}
+      for a GPU render), or None: any worker runs it.
     """
 
     name: str
@@ -209,6 +211,7 @@ class Stage:
     doc: str = ""
     inputs: tuple[str, ...] = ()
     dims: Callable[[Any], dict] | None = None
+    resources: Callable[[Any], dict] | None = None
 
     def __post_init__(self) -> None:
         if self.params is None or self.run is None:

@@ -51,6 +51,7 @@ class TaskSpec:
     identity: dict | None = None  # the slice of data the key covers (state.Expected.identity), kept in the marker
     data_roots: tuple = ()  # dataset-scope: ((source, dir), ...) so the report can judge task state
     views_per_shard: int = 0
+    resources: tuple = ()  # ((dask worker resource, amount), ...) the task needs (Stage.resources)
 
     @property
     def task_id(self) -> str:

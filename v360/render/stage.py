@@ -13,7 +13,7 @@ from v360 import conventions
 from v360.pipeline.stage import ArraySpec, Stage
 from v360.sources.building import UNLABELLED
 
-from .params import OUTPUT_NAMES, RenderParams, render_dims
+from .params import GPU_RESOURCE, OUTPUT_NAMES, RenderParams, render_dims
 from .scene import _render_threads
 from .server import render_shard
 from .worker import RenderJob
@@ -65,6 +65,12 @@ def _report(ctx: Any, views: list[int], meta) -> None:
                           "centre_offset_px": tm.get("centre_offset_px")})
 
 
+def render_resources(p: RenderParams) -> dict:
+    """The dask worker resource a render task needs: one GPU unless render.device is "cpu" (on a
+    cluster, start one worker per GPU with `--resources GPU=1`; see the README)."""
+    return {} if p.device == "cpu" else {GPU_RESOURCE: 1}
+
+
 STAGE = Stage(
     name="render",
     inputs=(),
@@ -84,6 +90,7 @@ STAGE = Stage(
     version="1",
     run=run,
     dims=render_dims,
+    resources=render_resources,
     doc="Blender Cycles unlit render of the 4-camera equirectangular rig: colour, pixel-centre "
         "depth and normals, Cryptomatte material ranks mapped to source labels",
 )
