@@ -87,11 +87,15 @@ def main() -> None:
     ap.add_argument("--threads", type=int, default=0, help="render threads (0 = all cores)")
     ap.add_argument("--fast-rig-s", type=float, default=15.0, help="rig render time of the fast route (s)")
     ap.add_argument("--work", default=os.path.join(tempfile.gettempdir(), "v360-bench"))
+    ap.add_argument("--device", default="cpu", choices=render_params.DEVICES,
+                    help="render.device: on a GPU, cold = the first shard (kernel loading, scene upload), "
+                         "warm = later shards")
     args = ap.parse_args()
 
     src, bid, root, scan = _building(args)
     threads = args.threads or (os.cpu_count() or 1)
-    params = render_params.RenderParams(height=args.height, samples=args.samples, threads=threads)
+    params = render_params.RenderParams(height=args.height, samples=args.samples, threads=threads,
+                                        device=args.device)
     mb_per_view = sum(np.prod(s) * d.itemsize for s, d, _ in shard.output_layout(4, params).values()) / 1e6
     print(f"# {bid}, {2 * args.height}x{args.height}, {args.samples} spp, "
           f"{args.views} views/shard, {threads} threads, {mb_per_view:.1f} MB of arrays per view", flush=True)
@@ -119,12 +123,14 @@ def main() -> None:
         identical &= same
         route = "cold" if k == 0 else "warm"
         rows[route].append((wall, _render_s(meta)))
+        device = meta.device
         print(f"{route} shard {k % args.shards}: wall {wall:.2f} s, render {_render_s(meta):.2f} s, "
               f"identical to fresh: {same}", flush=True)
     server.POOL.close_all()
 
     figures: dict = {"building": bid, "height": args.height, "samples": args.samples, "views_per_shard": args.views,
-                     "threads": threads, "mb_per_view": round(mb_per_view, 2), "identical": bool(identical)}
+                     "threads": threads, "mb_per_view": round(mb_per_view, 2), "identical": bool(identical),
+                     "device": device}
     rig_render = np.mean([r for w, r in rows["fresh"] + rows["warm"]]) / args.views
     print()
     print("| route | fixed s per shard | fixed s per view | per view / rig render (measured) "

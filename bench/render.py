@@ -21,6 +21,11 @@ real source adapters) and the 4 rig cameras of its first scan position, it measu
            `.venv/bin/pip install embreex`), in `--threads` processes; only the ray casts are timed.
 
 Targets at 512 spp on the 1M-face building: ours >= 10x faster than (a), and within 2.5x of (b).
+
+`--device D` (optix, cuda, hip, oneapi, metal or auto; checked at start, status 2 where Blender
+finds no such device) adds, in the same command, our route with `render.device = D`: seconds per
+rig on the GPU beside the CPU route's, their ratio (target on an H100-class card: >= 20x at 512 spp
+on the ~1M-face building) and the paper's 12,213 rigs projected from the measured rig time.
 """
 from __future__ import annotations
 
@@ -210,6 +215,35 @@ def run_embree(vertices, faces, cams, h, spp, workers, jitter_sets=4):
     return end - start, per_cam, float(sum(r[5] for r in res))
 
 
+# ----------------------------------------------------------------------------- --device: the GPU route
+
+PAPER_RIGS = 12_213  # rigs of the paper's dataset (Matterport3D + Stanford2D3D scan positions)
+
+
+def run_device_route(job: dict, params, device: str, cpu_rig_s: float, row: dict) -> None:
+    """Our route with render.device = `device` in a fresh subprocess, beside the CPU route's rig time."""
+    gpu_params = render_params.RenderParams(**{**params.resolved(), "device": device})
+    t0 = time.perf_counter()
+    _, meta = worker.render_in_subprocess(dict(job, params=gpu_params.resolved()))
+    wall = time.perf_counter() - t0
+    tm = meta["timings"]
+    used = meta.get("device") or {}
+    per_cam = [f + c for f, c in zip(tm["full_s"], tm["centre_s"])]
+    rig = sum(per_cam)
+    steady = float(np.mean(per_cam[1:]))
+    names = ", ".join(used.get("names") or []) or "?"
+    print(f"ours on render.device = {device!r} -> {used.get('backend', '?')} ({names}): subprocess {wall:.2f} s "
+          f"= start + load + scene build and upload {wall - rig:.2f} s (scene {tm['scene_s']:.2f}) + rig {rig:.2f} s")
+    print("  cameras: " + ", ".join(f"{conventions.CAMERAS[i]} {t:.2f} s" for i, t in enumerate(per_cam)) +
+          f"; steady-state camera {steady:.2f} s (the first also pays kernel loading and the BVH upload)")
+    print(f"  per rig: CPU route {cpu_rig_s:.2f} s, {used.get('backend', device)} route {rig:.2f} s: "
+          f"{cpu_rig_s / rig:.1f}x   (target >= 20x on an H100-class card, 512 spp, ~1M faces)")
+    print(f"  the paper's {PAPER_RIGS} rigs at this rig time: {PAPER_RIGS * rig / 3600:.1f} h on this device "
+          f"(rig only; target <= 12 h), {PAPER_RIGS * cpu_rig_s / 3600:.1f} h on the CPU route")
+    row.update(device=used, device_rig_s=rig, device_cams_s=per_cam, device_subprocess_s=wall,
+               device_speedup=cpu_rig_s / rig, device_dataset_h=PAPER_RIGS * rig / 3600)
+
+
 # ----------------------------------------------------------------------------- main
 
 def fmt_rate(x: float) -> str:
@@ -227,11 +261,23 @@ def main(argv=None) -> int:
     ap.add_argument("--skip-embree", action="store_true")
     ap.add_argument("--threads", type=int, default=0, help="render threads / Embree processes (0 = all cores)")
     ap.add_argument("--work", default=os.path.join(tempfile.gettempdir(), "v360-bench"))
+    ap.add_argument("--device", default="cpu", choices=render_params.DEVICES,
+                    help="also time our route on this render.device (cpu = the CPU route only)")
     ap.add_argument("--default-worker", nargs=2, help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
     if args.default_worker:
         default_worker(*args.default_worker)
         return 0
+    if args.device != "cpu":
+        from v360.errors import ConfigError
+        from v360.render import devices
+
+        try:
+            choice = devices.check_at_start(render_params.RenderParams(device=args.device))
+        except ConfigError as e:
+            print(f"bench/render.py: error: {e}", file=sys.stderr)
+            return 2
+        print(f"# --device {args.device}: {choice.note or devices.device_words(choice.as_record())}", flush=True)
 
     cores = args.threads or os.cpu_count() or 1
     h, w, spp = args.height, 2 * args.height, args.samples
@@ -275,6 +321,8 @@ def main(argv=None) -> int:
                "ours_cam_s": steady, "ours_cam_cpu_s": steady_cpu, "ours_rig_s": rig, "ours_rig_cpu_s": rig_cpu,
                "ours_cams_s": per_cam, "ours_subprocess_s": wall,
                "hit_fraction": float((arrays["depth"] > 0).mean())}
+        if args.device != "cpu":
+            run_device_route(job, params, args.device, rig, row)
         # (a)
         if args.default_cameras > 0:
             ncam = min(args.default_cameras, 4)

@@ -103,11 +103,11 @@ def test_report_written_and_rebuild_is_a_no_op(built):
              "--set", "render.device=auto", "--workers", "0", "--data-root", f"synthetic={built / 'src'}", cwd=built)
     assert r.returncode == 0, r.stderr[-2000:]
     assert "0 to run" in r.stderr and r.stderr.count("v360: note: render.device = 'auto': ") == 1, r.stderr
-    r = _cli("--buildings", "list.txt", "--out", "out/360v.zarr", "--status",
+    r = _cli("--buildings", "list.txt", "--out", "out/360v.zarr", "--status", "--set", f"render.samples={SAMPLES}",
              "--data-root", f"synthetic={built / 'src'}", cwd=built)
     assert r.returncode == 0, r.stderr[-2000:]
-    n_render = sum(1 for line in r.stdout.splitlines() if line.strip().startswith("render "))
-    assert n_render == 2 and "render devices: cpu (" in r.stdout and "not in the task key" in r.stdout, r.stdout
+    assert "stale" not in r.stdout and "render devices: cpu (2 shards)\n" in r.stdout, r.stdout
+    assert "not in the task key" in r.stdout
 
 
 def _shard_bytes(root: Path, building: str, arrays=("color", "depth", "normal", "matte_label", "matte_coverage")):
