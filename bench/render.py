@@ -236,6 +236,8 @@ def run_device_route(job: dict, params, device: str, cpu_rig_s: float, row: dict
           f"= start + load + scene build and upload {wall - rig:.2f} s (scene {tm['scene_s']:.2f}) + rig {rig:.2f} s")
     print("  cameras: " + ", ".join(f"{conventions.CAMERAS[i]} {t:.2f} s" for i, t in enumerate(per_cam)) +
           f"; steady-state camera {steady:.2f} s (the first also pays kernel loading and the BVH upload)")
+    if used.get("backend") == "cpu":
+        print("  (render.device = 'auto' found no GPU: this is the CPU route again, not a GPU figure)")
     print(f"  per rig: CPU route {cpu_rig_s:.2f} s, {used.get('backend', device)} route {rig:.2f} s: "
           f"{cpu_rig_s / rig:.1f}x   (target >= 20x on an H100-class card, 512 spp, ~1M faces)")
     print(f"  the paper's {PAPER_RIGS} rigs at this rig time: {PAPER_RIGS * rig / 3600:.1f} h on this device "
