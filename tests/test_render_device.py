@@ -180,3 +180,19 @@ def test_bad_gpu_ids_is_a_status_2_error_naming_the_key(tmp_path, capsys, monkey
     rc, err = _build(tmp_path, capsys, monkeypatch, "--set", "render.gpu_ids=[0, 0]", "--set", "render.device=auto")
     assert rc == 2 and "render.gpu_ids = [0, 0]: must be distinct indices >= 0" in err, err
     assert not (tmp_path / "out").exists()
+
+
+def test_dry_run_says_the_device_and_that_it_is_not_keyed(tmp_path, capsys, monkeypatch):
+    """auto on a (described) machine with two NVIDIA GPUs: said once, and the dry run names the device."""
+    monkeypatch.setattr(devices, "probe_in_subprocess", lambda *a, **k: TWO_NVIDIA)
+    (tmp_path / "list.txt").write_text("synthetic/box_room\n")
+    from v360.pipeline.cli import build_main
+
+    monkeypatch.chdir(tmp_path)
+    rc = build_main(["--buildings", "list.txt", "--out", "out/s.zarr", "--data-root", f"synthetic={tmp_path / 'src'}",
+                     "--set", "render.device=auto", "--dry-run"])
+    out, err = capsys.readouterr()
+    assert rc == 0, err
+    assert err.count("v360: note: render.device = 'auto': rendering with optix on 2 device(s): GPU A, GPU B") == 1
+    assert "render device: optix: GPU A, GPU B\n" in out and devices.SIGNIFICANCE in out
+    assert not (tmp_path / "out").exists()

@@ -268,7 +268,11 @@ def _print_render_device(plan, choice) -> None:
         return
     from v360.render import devices
 
-    used = "cpu" if choice is None else devices.device_words(choice.as_record())
+    if choice is not None:
+        used = devices.device_words(choice.as_record())
+    else:  # "cpu", or --scheduler (each render worker resolves render.device on its own machine)
+        requested = getattr(plan.config.params.get("render"), "device", "cpu")
+        used = "cpu" if requested == "cpu" else f"{requested} (resolved by each render worker)"
     recorded = devices.recorded_devices(t.state.marker for t in renders if t.state is not None and t.state.has_data)
     line = f"render device: {used}"
     if recorded:
