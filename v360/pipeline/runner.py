@@ -15,6 +15,7 @@ from contextlib import contextmanager
 from dataclasses import dataclass, field
 
 from .plan import Plan, PlannedTask
+from .resources import check_resources, resources_needed
 from .tasks import execute_task
 
 
@@ -174,44 +175,15 @@ def execute_plan(plan: Plan, *, workers: int = 1, scheduler: str | None = None, 
         if workers == 0 and not scheduler:
             _run_inline(todo, result, progress, keep_going)
         else:
-            with dask_client(workers, scheduler, quiet, resources=_resources_needed(todo)) as client:
+            with dask_client(workers, scheduler, quiet, resources=resources_needed(todo)) as client:
                 if scheduler:
-                    _check_resources(client, todo, scheduler)
+                    check_resources(client, todo, scheduler)
                 _run_dask(client, todo, result, progress, keep_going)
     finally:
         progress.close()
         _sweep_render_temp()
     result.seconds = time.time() - start
     return result
-
-
-def _resources_needed(todo) -> dict:
-    """{dask worker resource: the most one task asks for} over the tasks to run (Stage.resources)."""
-    need: dict = {}
-    for t in todo.values():
-        for name, amount in t.spec.resources:
-            need[name] = max(need.get(name, 0), amount)
-    return need
-
-
-def _check_resources(client, todo, scheduler: str) -> None:
-    """Refuse a run whose tasks ask for a resource no worker of the cluster offers (it would wait
-    forever), naming the resource and the stages that need it."""
-    from v360.errors import ConfigError
-
-    need = _resources_needed(todo)
-    if not need:
-        return
-    offered: dict = {}
-    for w in client.scheduler_info(n_workers=-1)["workers"].values():
-        for name, amount in (w.get("resources") or {}).items():
-            offered[name] = max(offered.get(name, 0), amount)
-    for name, amount in sorted(need.items()):
-        if offered.get(name, 0) < amount:
-            stages = sorted({t.spec.stage for t in todo.values() if dict(t.spec.resources).get(name)})
-            raise ConfigError(f"{', '.join(stages)} tasks need dask worker resource {name}={amount:g}, which no "
-                              f"worker of {scheduler} offers; start those workers with `--resources {name}=1` "
-                              "(README, 'Cluster')")
 
 
 def _sweep_render_temp() -> None:
