@@ -26,6 +26,9 @@ What is rendered (see `shard.render_views`)
   black, denoising off, adaptive sampling off unless `sampling = "adaptive"` (`_apply_sampling`),
   fixed seed, persistent data on, Standard view transform.
   Cycles' Combined pass is scene linear; its sRGB encoding gives back the texture values.
+- Device: the CPU, or the GPUs of one Cycles backend that `render.device` / `render.gpu_ids`
+  resolve to in this process (v360.render.devices; never GPU and CPU together), set through the
+  Cycles preferences after `read_factory_settings` (`_use_device`).
 - Equirectangular PANO camera at rotation (90 deg, 0, 0): Blender's mapping is the one of
   `v360.conventions.pixel_directions` (up to the sample-0 offset cancelled below).
 - Pixel filter: box of width 1 by default (`pixel_filter`, `filter_width`), so colour is the mean
