@@ -1,6 +1,7 @@
 """Render parameters and the render's output arrays (shared by the stage, the worker and the scene)."""
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 from typing import ClassVar
 
@@ -71,6 +72,20 @@ class RenderParams(Params):
         if self.sampling == "adaptive" and self.adaptive_min_samples > self.samples:
             raise ConfigError(f"render.adaptive_min_samples = {self.adaptive_min_samples}: must not exceed "
                               f"render.samples = {self.samples}")
+
+    def significant(self) -> dict:
+        """The task-key values, with the settings that cannot change the output normalised: on the
+        fixed route the adaptive_* values are unused and count as their defaults, and gamma 1.0
+        is no gamma (None). Normalised to the defaults rather than dropped, so the keys of stores
+        written with the defaults do not change."""
+        sig = super().significant()
+        if self.sampling != "adaptive":
+            for f in dataclasses.fields(self):
+                if f.name.startswith("adaptive_"):
+                    sig[f.name] = f.default
+        if sig.get("gamma") == 1.0:
+            sig["gamma"] = None
+        return sig
 
     @property
     def width(self) -> int:
