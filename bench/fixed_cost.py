@@ -3,6 +3,7 @@ persistent process per worker (v360.render.server), in one command.
 
     .venv/bin/python bench/fixed_cost.py                          # ~1M faces, 512x256, 4 views per shard
     .venv/bin/python bench/fixed_cost.py --faces 0 --demo box_room --height 64   # quick
+    .venv/bin/python bench/fixed_cost.py --smoke          # every code path, tiny, fresh temp folder (CI)
 
 A shard's fixed cost = its wall time (job sent -> arrays readable by the caller, plus one read pass
 over them, as the store write does) minus the time Blender spends in its renders (the worker's own
@@ -19,7 +20,7 @@ it prints fixed seconds per shard and per view, and the fixed cost per view as a
 rig's render time: the measured one (at --samples), and --fast-rig-s (default 15 s, issue 11's
 target for the fast sampling route on the ~1M-face building: the route this must stay <= 5% of).
 The arrays of the fresh and warm routes are compared exactly (they must be identical). The last
-line is JSON with every figure.
+line is JSON with every figure. --smoke: the same code paths at tiny sizes (figures mean nothing).
 """
 from __future__ import annotations
 
@@ -76,7 +77,7 @@ def _render_s(meta) -> float:
     return float(sum(t["full_s"]) + sum(t["centre_s"]))
 
 
-def main() -> None:
+def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--faces", type=int, default=1_000_000, help="large building size (0 = use --demo)")
     ap.add_argument("--demo", default="box_room")
@@ -87,7 +88,17 @@ def main() -> None:
     ap.add_argument("--threads", type=int, default=0, help="render threads (0 = all cores)")
     ap.add_argument("--fast-rig-s", type=float, default=15.0, help="rig render time of the fast route (s)")
     ap.add_argument("--work", default=os.path.join(tempfile.gettempdir(), "v360-bench"))
-    args = ap.parse_args()
+    ap.add_argument("--smoke", action="store_true", help="every code path at tiny sizes, fresh temporary work folder (CI)")
+    args = ap.parse_args(argv)
+    if args.smoke:
+        with tempfile.TemporaryDirectory(prefix="v360-bench-fixed-cost-smoke-") as tmp:
+            args.work, args.faces, args.demo, args.height, args.samples = tmp, 0, "box_room", 16, 1
+            args.views, args.shards = 2, 2
+            return run(args)
+    return run(args)
+
+
+def run(args) -> int:
 
     src, bid, root, scan = _building(args)
     threads = args.threads or (os.cpu_count() or 1)
@@ -123,7 +134,7 @@ def main() -> None:
               f"identical to fresh: {same}", flush=True)
     server.POOL.close_all()
 
-    figures: dict = {"building": bid, "height": args.height, "samples": args.samples, "views_per_shard": args.views,
+    figures: dict = {"smoke": bool(args.smoke), "load_avg_1m": round(os.getloadavg()[0], 2), "building": bid, "height": args.height, "samples": args.samples, "views_per_shard": args.views,
                      "threads": threads, "mb_per_view": round(mb_per_view, 2), "identical": bool(identical)}
     rig_render = np.mean([r for w, r in rows["fresh"] + rows["warm"]]) / args.views
     print()
@@ -143,7 +154,8 @@ def main() -> None:
     print(f"\nrig render time (measured, {args.samples} spp): {rig_render:.2f} s; fixed cost fresh/warm: "
           f"{figures['fresh_over_warm_fixed']}x; arrays identical: {identical}")
     print(json.dumps(figures))
+    return 0
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(main())

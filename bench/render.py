@@ -1,7 +1,8 @@
-"""Render-stage benchmark: our unlit Cycles route vs Blender's default path tracing vs raw Embree rays.
+"""Render-stage benchmark: our unlit Cycles route vs Blender's default lit path tracing vs raw Embree rays.
 
     .venv/bin/python bench/render.py                       # 512 spp, 512x256, demo + ~1M-face building
-    .venv/bin/python bench/render.py --samples 64 --default-samples 64 --faces 1000000   # quicker
+    .venv/bin/python bench/render.py --samples 64 --faces 1000000   # quicker
+    .venv/bin/python bench/render.py --smoke               # every code path, tiny (CI)
 
 For each building (a demo building and a generated ~1M-face building, both read back through the
 real source adapters) and the 4 rig cameras of its first scan position, it measures in one command:
@@ -10,17 +11,28 @@ real source adapters) and the 4 rig cameras of its first scan position, it measu
            stage itself keeps one persistent process per worker, see bench/fixed_cost.py) rendering all modalities (colour, depth, normals, Cryptomatte labels) at
            `--samples`. Reported per camera (the full render + the 1-sample normal render) and per
            rig, plus the per-shard fixed costs (process start, building load, scene build).
-  (a)      Blender's default path tracing of the same scene, passes and samples: Principled BSDF
-           materials fed by the same textures, the default grey world as the light, factory light
-           paths (12 bounces, caustics, light tree), emission sampling and persistent data at their
-           defaults. Adaptive sampling and denoising stay off so both do the same number of samples.
-           Slow (~216 s per camera at 512 spp on 1M faces), so only `--default-cameras` cameras are
-           rendered and the rig time is extrapolated (marked "est").
-  (b)      raw primary-ray casting of the same number of rays (W x H x samples per camera, jittered
-           inside each pixel) with Embree through `embreex` (bench-only dependency:
-           `.venv/bin/pip install embreex`), in `--threads` processes; only the ray casts are timed.
+  (a)      Blender default lit path tracing (what the 3D60/Pano3D scripts do): the same scene,
+           passes and samples with Principled BSDF materials fed by the same textures, the default
+           grey world as the light, factory light paths (12 bounces, caustics, light tree),
+           emission sampling and persistent data at their defaults. Adaptive sampling and
+           denoising stay off so both do the same number of samples. Slow (~216 s per camera at
+           512 spp on 1M faces), so only the first `--default-cameras` (2) cameras are rendered and
+           its rig time is extrapolated (marked "est": first camera + 3 x its later cameras' mean).
+  (b)      Embree primary rays (the ray-casting limit): the same number of rays (W x H x samples
+           per camera, jittered inside each pixel) cast with Embree through `embreex` (the `test`
+           and `bench` extras install it), in `--threads` processes.
+
+Timed the same way for all three: every route renders the same 4 cameras of the rig in order
+(a: its first --default-cameras of them). "first camera" is camera 0 and includes the BVH build
+(Cycles builds it in the first render; for (b) the Embree scene build and first ray batch are
+timed and added to camera 0); "later camera" is the mean of the cameras after the first, for every
+route; the rig is the sum of the 4 cameras (the first included), for every route. The ratios
+compare later camera with later camera and rig with rig.
 
 Targets at 512 spp on the 1M-face building: ours >= 10x faster than (a), and within 2.5x of (b).
+
+--smoke: every code path (both buildings, all three routes, the JSON line) at tiny sizes in a
+fresh temporary work folder; its figures mean nothing. The last line printed is JSON.
 """
 from __future__ import annotations
 
@@ -160,8 +172,6 @@ def _embree_worker(rank, n_workers, barrier, queue, cams, h, spp, jitter_sets):
     from embreex import rtcore_scene
     from embreex.mesh_construction import TriangleMesh
 
-    scene = rtcore_scene.EmbreeScene()
-    TriangleMesh(scene, _EMB["vertices"], _EMB["faces"])
     w = 2 * h
     rng = np.random.default_rng(1234 + rank)
     dirs = []
@@ -174,7 +184,13 @@ def _embree_worker(rank, n_workers, barrier, queue, cams, h, spp, jitter_sets):
         lat = np.pi * (0.5 - (v + jv) / h)
         dirs.append(conventions.lon_lat_to_direction(lon, lat).reshape(-1, 3).astype(np.float32))
     origins = [np.broadcast_to(np.asarray(c, np.float32), (h * w, 3)).copy() for c in cams]
-    scene.run(origins[0][:1024], dirs[0][:1024])  # warm up
+    barrier.wait()
+    # the BVH build (the scene and its first ray batch), timed: Cycles' first camera pays its own
+    tb = time.monotonic()
+    scene = rtcore_scene.EmbreeScene()
+    TriangleMesh(scene, _EMB["vertices"], _EMB["faces"])
+    scene.run(origins[0][:1024], dirs[0][:1024])
+    build_s = time.monotonic() - tb
     barrier.wait()
     t0 = time.monotonic()
     c0 = time.process_time()
@@ -186,12 +202,13 @@ def _embree_worker(rank, n_workers, barrier, queue, cams, h, spp, jitter_sets):
             prim = scene.run(origins[ci], dirs[s % jitter_sets])
             hits += int((prim >= 0).sum()) if s == rank else 0
         per_cam.append(time.monotonic() - tc)
-    queue.put((rank, t0, time.monotonic(), per_cam, hits, time.process_time() - c0))
+    queue.put((rank, t0, time.monotonic(), per_cam, hits, time.process_time() - c0, build_s))
 
 
 def run_embree(vertices, faces, cams, h, spp, workers, jitter_sets=4):
     """Cast W*H*spp jittered primary rays per camera with Embree in `workers` processes.
-    Returns (wall seconds for all cameras, [per-camera wall seconds], CPU seconds of all workers)."""
+    Returns ([per-camera wall seconds, the BVH build added to camera 0], CPU seconds of all workers'
+    ray casts, BVH build wall seconds)."""
     _EMB["vertices"] = np.ascontiguousarray(vertices, np.float32)
     _EMB["faces"] = np.ascontiguousarray(faces, np.int32)
     ctx = mp.get_context("fork")
@@ -204,10 +221,10 @@ def run_embree(vertices, faces, cams, h, spp, workers, jitter_sets=4):
     res = [queue.get() for _ in procs]
     for p in procs:
         p.join()
-    start = min(r[1] for r in res)
-    end = max(r[2] for r in res)
-    per_cam = np.max(np.array([r[3] for r in res]), axis=0).tolist()
-    return end - start, per_cam, float(sum(r[5] for r in res))
+    per_cam = np.max(np.array([r[3] for r in res]), axis=0)
+    build_s = max(r[6] for r in res)
+    per_cam[0] += build_s
+    return per_cam.tolist(), float(sum(r[5] for r in res)), build_s
 
 
 # ----------------------------------------------------------------------------- main
@@ -216,27 +233,55 @@ def fmt_rate(x: float) -> str:
     return f"{x / 1e6:.2f} M/s"
 
 
+A_LABEL = "(a) Blender default lit path tracing (what the 3D60/Pano3D scripts do)"
+B_LABEL = "(b) Embree primary rays (the ray-casting limit)"
+
+
+def camera_figures(per_cam: list[float]) -> dict:
+    """first camera (BVH build included), later camera (mean of the others), rig (sum of 4; "est"
+    = first + 3 x later when fewer than 4 cameras were rendered)."""
+    first = float(per_cam[0])
+    later = float(np.mean(per_cam[1:])) if len(per_cam) > 1 else None
+    if len(per_cam) >= 4:
+        rig, est = float(sum(per_cam[:4])), False
+    else:
+        rig, est = (first + 3 * later if later is not None else 4 * first), True
+    return {"cams_s": [float(x) for x in per_cam], "first_cam_s": first, "later_cam_s": later,
+            "rig_s": rig, "rig_estimated": est}
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--height", type=int, default=256)
     ap.add_argument("--samples", type=int, default=512, help="samples per pixel of ours and of (a)")
     ap.add_argument("--faces", type=int, default=1_000_000, help="large building size (0 = skip)")
     ap.add_argument("--demo", default="cluttered_room", help="synthetic demo building ('' = skip)")
-    ap.add_argument("--default-cameras", type=int, default=1,
-                    help="cameras rendered with (a) per building (rig time extrapolated); 0 = skip (a)")
+    ap.add_argument("--default-cameras", type=int, default=2,
+                    help="cameras rendered with (a) per building, the first ones of the rig (rig time "
+                         "extrapolated below 4; 1 = no later camera); 0 = skip (a)")
     ap.add_argument("--skip-embree", action="store_true")
     ap.add_argument("--threads", type=int, default=0, help="render threads / Embree processes (0 = all cores)")
     ap.add_argument("--work", default=os.path.join(tempfile.gettempdir(), "v360-bench"))
+    ap.add_argument("--smoke", action="store_true", help="every code path at tiny sizes, fresh temporary work folder (CI)")
     ap.add_argument("--default-worker", nargs=2, help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
     if args.default_worker:
         default_worker(*args.default_worker)
         return 0
+    if args.smoke:
+        with tempfile.TemporaryDirectory(prefix="v360-bench-render-smoke-") as tmp:
+            args.work, args.height, args.samples, args.faces = tmp, 16, 4, 2000
+            args.demo, args.default_cameras = "box_room", 2
+            return run(args)
+    return run(args)
 
+
+def run(args) -> int:
     cores = args.threads or os.cpu_count() or 1
     h, w, spp = args.height, 2 * args.height, args.samples
     params = render_params.RenderParams(height=h, samples=spp, threads=args.threads)
-    print(f"# v360 render bench: {w}x{h}, {spp} spp, {cores} cores, load avg {os.getloadavg()[0]:.2f}", flush=True)
+    print(f"# v360 render bench{' (SMOKE: tiny sizes, figures mean nothing)' if args.smoke else ''}: "
+          f"{w}x{h}, {spp} spp, {cores} cores, load avg {os.getloadavg()[0]:.2f}", flush=True)
     summary = []
     for label, source, bid, root in prepare_buildings(args):
         from v360.sources import load_building, scan_positions
@@ -251,6 +296,7 @@ def main(argv=None) -> int:
               f"(adapter load {load_s:.1f} s)", flush=True)
         job = {"source": source, "building_id": bid, "data_root": root, "camera_xyz": cams[None].tolist(),
                "params": params.resolved()}
+        rays = w * h * spp
         # ours
         t0 = time.perf_counter()
         arrays, meta = worker.render_in_subprocess(job)
@@ -258,55 +304,60 @@ def main(argv=None) -> int:
         tm = meta["timings"]
         per_cam = [f + c for f, c in zip(tm["full_s"], tm["centre_s"])]
         per_cpu = [f + c for f, c in zip(tm["full_cpu_s"], tm["centre_cpu_s"])]
-        rig, rig_cpu = sum(per_cam), sum(per_cpu)
-        rays = w * h * spp
-        print(f"ours: subprocess {wall:.2f} s = Blender start + adapter load {wall - tm['scene_s'] - rig:.2f} s "
-              f"(load {tm['load_s']:.2f}) + scene build {tm['scene_s']:.2f} s + rig {rig:.2f} s; "
+        ours, ours_cpu = camera_figures(per_cam), camera_figures(per_cpu)
+        print(f"ours: subprocess {wall:.2f} s = Blender start + adapter load {wall - tm['scene_s'] - ours['rig_s']:.2f} s "
+              f"(load {tm['load_s']:.2f}) + scene build {tm['scene_s']:.2f} s + rig {ours['rig_s']:.2f} s; "
               f"sample-0 offset cancelled ({tm['centre_offset_px'][0]:+.6f}, {tm['centre_offset_px'][1]:+.6f}) px")
         for i, name in enumerate(conventions.CAMERAS):
             print(f"  {name:6s}: wall {per_cam[i]:7.2f} s (full {tm['full_s'][i]:.2f} + 1-spp normals "
                   f"{tm['centre_s'][i]:.2f}), cpu {per_cpu[i]:7.2f} s, {fmt_rate(rays / per_cam[i])} samples")
-        steady, steady_cpu = float(np.mean(per_cam[1:])), float(np.mean(per_cpu[1:]))
-        print(f"  rig   : wall {rig:7.2f} s, cpu {rig_cpu:7.2f} s, {fmt_rate(4 * rays / rig)} samples "
-              f"(subprocess incl. fixed costs {wall:.2f} s)")
-        print(f"  steady-state camera (mean of down/up/right; the first also pays the BVH build and the "
-              f"1-spp session reset): wall {steady:.2f} s, cpu {steady_cpu:.2f} s, {fmt_rate(rays / steady)} samples")
+        print(f"  first camera (BVH build included) {ours['first_cam_s']:.2f} s, later camera {ours['later_cam_s']:.2f} s "
+              f"(cpu {ours_cpu['later_cam_s']:.2f} s, {fmt_rate(rays / ours['later_cam_s'])} samples), "
+              f"rig {ours['rig_s']:.2f} s (cpu {ours_cpu['rig_s']:.2f} s)")
         row = {"building": label, "faces": n_faces, "height": h, "samples": spp,
-               "ours_cam_s": steady, "ours_cam_cpu_s": steady_cpu, "ours_rig_s": rig, "ours_rig_cpu_s": rig_cpu,
-               "ours_cams_s": per_cam, "ours_subprocess_s": wall,
+               "ours": {**ours, "cpu": ours_cpu, "subprocess_s": wall},
                "hit_fraction": float((arrays["depth"] > 0).mean())}
         # (a)
         if args.default_cameras > 0:
             ncam = min(args.default_cameras, 4)
             times, cpus = run_default(job, cams[:ncam])
-            a_cam, a_cpu = float(np.mean(times)), float(np.mean(cpus))
-            a_rig, a_rig_cpu = (4 * a_cam, 4 * a_cpu) if ncam < 4 else (float(sum(times)), float(sum(cpus)))
-            est = " (est: 4 x mean)" if ncam < 4 else ""
-            print(f"(a) default path tracing, {ncam} camera(s): " +
+            a, a_cpu = camera_figures(times), camera_figures(cpus)
+            est = " (est: first + 3 x later)" if a["rig_estimated"] else ""
+            print(f"{A_LABEL}, {ncam} camera(s): " +
                   ", ".join(f"{conventions.CAMERAS[i]} wall {t:.2f} s cpu {c:.2f} s"
                             for i, (t, c) in enumerate(zip(times, cpus))) +
-                  f"; {fmt_rate(rays / a_cam)} samples; rig wall {a_rig:.2f} s cpu {a_rig_cpu:.2f} s{est}")
-            print(f"    (a) / ours: per camera {a_cam / steady:.1f}x wall, {a_cpu / steady_cpu:.1f}x cpu; "
-                  f"per rig {a_rig / rig:.1f}x wall, {a_rig_cpu / rig_cpu:.1f}x cpu   (target >= 10x)")
-            row.update(a_cam_s=a_cam, a_cam_cpu_s=a_cpu, a_rig_s=a_rig, a_rig_cpu_s=a_rig_cpu, a_cameras=ncam)
+                  f"; rig wall {a['rig_s']:.2f} s cpu {a_cpu['rig_s']:.2f} s{est}")
+            # ours on the same cameras, its rig by the same formula: both sides timed the same way
+            o, o_cpu = camera_figures(per_cam[:ncam]), camera_figures(per_cpu[:ncam])
+            ratios = {"first_cam": a["first_cam_s"] / o["first_cam_s"], "rig": a["rig_s"] / o["rig_s"],
+                      "rig_cpu": a_cpu["rig_s"] / o_cpu["rig_s"]}
+            if a["later_cam_s"] is not None:
+                ratios["later_cam"] = a["later_cam_s"] / o["later_cam_s"]
+                ratios["later_cam_cpu"] = a_cpu["later_cam_s"] / o_cpu["later_cam_s"]
+            print(f"    (a) / ours on the same {ncam} camera(s)" + (", rigs by the same estimate" if a["rig_estimated"] else "")
+                  + ": " + ", ".join(f"{k} {v:.1f}x" for k, v in ratios.items()) + "   (target >= 10x)")
+            row["a"] = {**a, "cpu": a_cpu, "cameras": ncam, "over_ours": ratios}
         # (b)
         if not args.skip_embree:
             try:
-                b_rig, b_cams, b_cpu = run_embree(b.mesh.vertices, b.mesh.faces, cams, h, spp, cores)
+                b_cams, b_cpu, b_build = run_embree(b.mesh.vertices, b.mesh.faces, cams, h, spp, cores)
             except ImportError:
-                print("(b) embreex not installed: .venv/bin/pip install embreex")
+                print("(b) embreex not installed: .venv/bin/pip install -e '.[bench]'")
             else:
-                print(f"(b) Embree primary rays ({cores} processes): " +
+                bf = camera_figures(b_cams)
+                print(f"{B_LABEL} ({cores} processes): " +
                       ", ".join(f"{conventions.CAMERAS[i]} {t:.2f} s" for i, t in enumerate(b_cams)) +
-                      f"; rig wall {b_rig:.2f} s cpu {b_cpu:.2f} s, {fmt_rate(4 * rays / b_rig)} rays")
-                b_cam = float(np.mean(b_cams))
-                print(f"    ours / (b): per camera {steady / b_cam:.2f}x wall, {steady_cpu / (b_cpu / 4):.2f}x cpu; "
-                      f"per rig {rig / b_rig:.2f}x wall, {rig_cpu / b_cpu:.2f}x cpu   (target <= 2.5x)")
-                row.update(b_cam_s=b_cam, b_rig_s=b_rig, b_rig_cpu_s=b_cpu)
-        print(f"    load avg now {os.getloadavg()[0]:.2f}", flush=True)
+                      f" (BVH build {b_build:.2f} s in the first); later camera {bf['later_cam_s']:.2f} s, "
+                      f"{fmt_rate(rays / bf['later_cam_s'])} rays; rig {bf['rig_s']:.2f} s; cpu of the casts {b_cpu:.2f} s")
+                ratios = {"later_cam": ours["later_cam_s"] / bf["later_cam_s"], "first_cam": ours["first_cam_s"] / bf["first_cam_s"],
+                          "rig": ours["rig_s"] / bf["rig_s"]}
+                print("    ours / (b): " + ", ".join(f"{k} {v:.2f}x" for k, v in ratios.items()) + "   (target <= 2.5x)")
+                row["b"] = {**bf, "build_s": b_build, "cast_cpu_s": b_cpu, "ours_over": ratios}
+        row["load_avg_1m"] = round(os.getloadavg()[0], 2)
+        print(f"    load avg now {row['load_avg_1m']:.2f}", flush=True)
         summary.append(row)
-    print("\n# summary (JSON)")
-    print(json.dumps(summary, indent=1))
+    print(json.dumps({"settings": {"height": h, "samples": spp, "cores": cores, "smoke": bool(args.smoke),
+                                   "a": A_LABEL, "b": B_LABEL}, "buildings": summary}))
     return 0
 
 

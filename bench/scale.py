@@ -4,6 +4,7 @@ positions on N machines.
 
     .venv/bin/python bench/scale.py                                  # demo buildings, 128x64, 32 spp
     .venv/bin/python bench/scale.py --height 256 --samples 512       # the paper's setting (slow)
+    .venv/bin/python bench/scale.py --smoke                          # every code path, tiny (CI)
 
 For each worker count w in --workers (default 1 2), it runs `v360-stage render` on the demo
 building list into a fresh store through the pipeline's local dask cluster with w worker
@@ -16,7 +17,8 @@ store write) is. The scaling ratio is throughput(w=2) / throughput(w=1) at the s
 The projection assumes machines like this one, each running the better of the measured worker
 counts, with throughput adding up across machines (one object store, no shared bottleneck: every
 task writes its own shard objects) and the same mix of scene sizes; it is a projection, not a
-measurement. The last line is JSON with every figure.
+measurement. The last line is JSON with every figure. --smoke: the same code paths on one small
+building at tiny sizes in a fresh temporary work folder (figures mean nothing).
 """
 from __future__ import annotations
 
@@ -65,7 +67,7 @@ def run_once(workers: int, args, work: Path) -> dict:
             "rigs_per_hour": round(3600.0 * rigs / span, 1), "s_per_rig": round(span / rigs, 3)}
 
 
-def main() -> None:
+def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--buildings", default=str(ROOT / "manifests" / "demo.txt"))
     ap.add_argument("--height", type=int, default=64)
@@ -74,7 +76,19 @@ def main() -> None:
     ap.add_argument("--workers", type=int, nargs="+", default=[1, 2])
     ap.add_argument("--machines", type=int, nargs="+", default=[1, 10, 100], help="N for the projection")
     ap.add_argument("--work", default=os.path.join(tempfile.gettempdir(), "v360-bench-scale"))
-    args = ap.parse_args()
+    ap.add_argument("--smoke", action="store_true", help="every code path at tiny sizes, fresh temporary work folder (CI)")
+    args = ap.parse_args(argv)
+    if args.smoke:
+        with tempfile.TemporaryDirectory(prefix="v360-bench-scale-smoke-") as tmp:
+            lst = Path(tmp, "buildings.txt")
+            lst.write_text("synthetic/box_room\n")
+            args.work, args.buildings, args.height, args.samples = tmp, str(lst), 8, 1
+            args.workers, args.machines = [1, 2], [1, 10]
+            return run(args)
+    return run(args)
+
+
+def run(args) -> int:
     work = Path(args.work)
     work.mkdir(parents=True, exist_ok=True)
     cores = os.cpu_count() or 1
@@ -88,7 +102,7 @@ def main() -> None:
         print(f"{w} worker(s) x {res['threads_per_worker']} thread(s): {res['rigs']} rigs in {res['span_s']} s "
               f"-> {res['rigs_per_hour']} rigs/h ({res['scenes_reused']}/{res['tasks']} shards on a kept scene); "
               f"load {res['load_avg_1m']}", flush=True)
-    figures: dict = {"cores": cores, "height": args.height, "samples": args.samples, "runs": results}
+    figures: dict = {"smoke": bool(args.smoke), "cores": cores, "height": args.height, "samples": args.samples, "runs": results}
     by_w = {r["workers"]: r for r in results}
     if 1 in by_w and 2 in by_w:
         figures["scaling_ratio_2_over_1"] = round(by_w[2]["rigs_per_hour"] / by_w[1]["rigs_per_hour"], 3)
@@ -111,7 +125,8 @@ def main() -> None:
         figures["projection"].append({"machines": n, "hours": round(hours, 2)})
         print(f"| {n} | {hours:.1f} | {hours / 24:.2f} |")
     print(json.dumps(figures))
+    return 0
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(main())

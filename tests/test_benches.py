@@ -1,0 +1,133 @@
+"""Every benchmark runs: each bench/*.py (helpers named _*.py aside) is run with --smoke as a
+subprocess, must exit 0, and must end its output with a JSON object. The benches this file knows
+have their JSON's keys and types checked (the values mean nothing at smoke sizes); a bench added
+later is run and its JSON line required without further edits here, and one without --smoke
+fails (argparse refuses the option)."""
+from __future__ import annotations
+
+import importlib.util
+import json
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+BENCHES = sorted(p for p in (ROOT / "bench").glob("*.py") if not p.name.startswith("_"))
+NUM = (int, float)
+
+
+def _num(x) -> bool:
+    return isinstance(x, NUM) and not isinstance(x, bool)
+
+
+def _keys(d: dict, spec: dict, where: str) -> None:
+    """spec: {key: type, or a predicate}."""
+    assert isinstance(d, dict), f"{where}: {d!r} is not an object"
+    for k, t in spec.items():
+        assert k in d, f"{where}: no key {k!r} in {sorted(d)}"
+        ok = t(d[k]) if callable(t) and not isinstance(t, type) else isinstance(d[k], t)
+        assert ok, f"{where}.{k} = {d[k]!r}: not {getattr(t, '__name__', t)}"
+
+
+def _check_sampling(j: dict) -> None:
+    _keys(j, {"speedup_rig": _num, "speedup_rig_cpu": _num, "quality_equivalent": bool, "target_met": bool,
+              "seeds": dict, "settings": dict, "buildings": list, "load_avg_1m": _num}, "sampling")
+    seeds = j["seeds"]
+    assert set(seeds) == {"reference", "(i) fixed", "(ii) fast"} and all(isinstance(v, int) for v in seeds.values())
+    assert seeds["reference"] not in (seeds["(i) fixed"], seeds["(ii) fast"]), seeds
+    assert j["settings"]["smoke"] is True and j["settings"]["seeds"] == seeds
+    textures = [b["textures"] for b in j["buildings"]]
+    assert len(textures) == 3 and textures[0] == "flat" and textures[1] == "white" and \
+        textures[2].startswith("photo"), textures
+    for b in j["buildings"]:
+        _keys(b, {"building": str, "reference": dict, "routes": dict, "checks": dict, "quality_equivalent": bool,
+                  "speedup_rig": _num, "speedup_rig_cpu": _num, "depth_max_abs_diff_m": _num,
+                  "normal_max_abs_diff": _num}, b["building"])
+        _keys(b["reference"], {"cached": bool, "key": str, "seed": int, "code_versions": dict,
+                               "generator_version": lambda v: v is not None, "bpy": str}, "reference")
+        assert b["reference"]["cached"] is False and b["reference"]["seed"] == seeds["reference"]
+        assert set(b["routes"]) == {"(i) fixed", "(ii) fast"}
+        for name, r in b["routes"].items():
+            _keys(r, {k: _num for k in ("color_rmse", "label_disagreement", "coverage_mae", "top_rmse_px",
+                                        "bottom_rmse_px", "rig_s", "rig_cpu_s", "render_s", "fixed_s")}, name)
+            _keys(r, {"boundary_columns": int, "per_camera": list}, name)
+            assert len(r["per_camera"]) == 4
+        assert set(b["checks"]) == {"color_rmse", "label_disagreement", "coverage_mae", "top_rmse_px",
+                                    "bottom_rmse_px", "boundary_columns"}
+        assert all(isinstance(v, bool) for v in b["checks"].values())
+        assert b["quality_equivalent"] == all(b["checks"].values())
+
+
+def _check_render(j: dict) -> None:
+    _keys(j, {"settings": dict, "buildings": list}, "render")
+    assert j["settings"]["smoke"] is True and "3D60/Pano3D" in j["settings"]["a"] and "Embree" in j["settings"]["b"]
+    assert len(j["buildings"]) == 2
+    embree = importlib.util.find_spec("embreex") is not None
+    for b in j["buildings"]:
+        _keys(b, {"building": str, "faces": int, "ours": dict, "a": dict, "hit_fraction": _num}, "render")
+        _keys(b["ours"], {"cams_s": list, "first_cam_s": _num, "later_cam_s": _num, "rig_s": _num, "cpu": dict,
+                          "rig_estimated": bool}, "ours")
+        assert len(b["ours"]["cams_s"]) == 4 and b["ours"]["rig_estimated"] is False
+        _keys(b["a"], {"cams_s": list, "first_cam_s": _num, "later_cam_s": _num, "rig_s": _num, "cameras": int,
+                       "over_ours": dict, "rig_estimated": bool}, "a")
+        assert len(b["a"]["cams_s"]) == b["a"]["cameras"] == 2 and b["a"]["rig_estimated"] is True
+        _keys(b["a"]["over_ours"], {k: _num for k in ("first_cam", "later_cam", "rig", "rig_cpu")}, "a.over_ours")
+        if embree:
+            _keys(b, {"b": dict}, "render")
+            _keys(b["b"], {"cams_s": list, "first_cam_s": _num, "later_cam_s": _num, "rig_s": _num, "build_s": _num,
+                           "ours_over": dict}, "b")
+            assert len(b["b"]["cams_s"]) == 4
+
+
+def _check_fixed_cost(j: dict) -> None:
+    _keys(j, {"smoke": bool, "identical": bool, "rig_render_s": _num, "fresh_over_warm_fixed": _num,
+              "mb_per_view": _num}, "fixed_cost")
+    assert j["smoke"] is True
+    assert j["identical"] is True  # fresh and warm shards give the same arrays, at any size
+    for route in ("fresh", "cold", "warm"):
+        _keys(j[route], {k: _num for k in ("fixed_shard_s", "fixed_view_s", "fraction_of_rig",
+                                           "fraction_of_fast_rig")}, route)
+
+
+def _check_scale(j: dict) -> None:
+    _keys(j, {"smoke": bool, "cores": int, "runs": list, "scaling_ratio_2_over_1": _num, "projection": list},
+          "scale")
+    assert j["smoke"] is True and [r["workers"] for r in j["runs"]] == [1, 2]
+    for r in j["runs"]:
+        _keys(r, {"rigs": int, "tasks": int, "span_s": _num, "rigs_per_hour": _num, "s_per_rig": _num}, "run")
+        assert r["rigs"] > 0
+    assert all(_num(p["hours"]) for p in j["projection"])
+
+
+CHECKS = {"sampling": _check_sampling, "render": _check_render, "fixed_cost": _check_fixed_cost,
+          "scale": _check_scale}
+
+
+def test_the_benches_are_found():
+    assert {p.stem for p in BENCHES} >= set(CHECKS), [p.name for p in BENCHES]
+
+
+@pytest.mark.slow
+@pytest.mark.blender
+@pytest.mark.parametrize("bench", BENCHES, ids=[p.stem for p in BENCHES])
+def test_bench_smoke(bench):
+    t0 = time.perf_counter()
+    r = subprocess.run([sys.executable, str(bench), "--smoke"], cwd=ROOT, capture_output=True, text=True,
+                       timeout=600)
+    took = time.perf_counter() - t0
+    assert r.returncode == 0, f"{bench.name} --smoke exited {r.returncode} after {took:.0f} s:\n" \
+                              f"{r.stdout[-3000:]}\n{r.stderr[-3000:]}"
+    lines = [ln for ln in r.stdout.splitlines() if ln.strip()]
+    assert lines, f"{bench.name} --smoke printed nothing"
+    try:
+        last = json.loads(lines[-1])
+    except json.JSONDecodeError as e:
+        raise AssertionError(f"{bench.name} --smoke: the last line is not JSON ({e}): {lines[-1][:300]!r}")
+    assert isinstance(last, dict) and last, f"{bench.name} --smoke: the last line is not a JSON object"
+    check = CHECKS.get(bench.stem)
+    if check is not None:
+        check(last)
+    print(f"{bench.name} --smoke: {took:.1f} s")
