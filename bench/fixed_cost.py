@@ -45,7 +45,7 @@ def _building(args) -> tuple[str, str, str, np.ndarray]:
     """(source, building_id, data_root, scan position (3,))"""
     from v360.sources import scan_positions, synthetic
 
-    work = Path(args.work)
+    work = Path(args.work) / f"generator-{synthetic.GENERATOR_VERSION}"  # a new generator: new buildings
     if args.faces > 0:
         name, root = f"large_{args.faces}", work / "large"
         if not (root / name).is_dir():

@@ -62,7 +62,7 @@ def prepare_buildings(args) -> list[tuple[str, str, str, str]]:
     """-> [(label, source, building_id, data_root)] generated/cached under args.work."""
     from v360.sources import synthetic
 
-    work = Path(args.work)
+    work = Path(args.work) / f"generator-{synthetic.GENERATOR_VERSION}"  # a new generator: new buildings
     out = []
     if args.demo:
         root = work / "demo"
