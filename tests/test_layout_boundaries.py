@@ -12,6 +12,7 @@ from v360.pipeline.stage import ConfigError
 from v360.stages.bottom_boundary import (CEILING_SUPPORT, FLOOR_DISAGREE, FLOOR_SUPPORT, PLANE_OK,
                                          BottomBoundaryParams, fit_view_plane, plane_status_text,
                                          reconstruct_bottom, view_bottom_boundary)
+from v360.stages.floor_checks import NO_FLOOR_PLANE, NO_WALL_DEPTH
 from v360.stages.edge_scan import (EdgeScanParams, circular_neighbours, edge_scan, unlabelled_walls, reject_outliers,
                                    scan_boundaries)
 from v360.stages.validity import ValidityParams, boundary_validity, depth_validity
@@ -280,11 +281,13 @@ def test_plane_heights_from_the_whole_panorama():
     lay[:, 18:22, :] = 4  # a table top near the nadir is not floor before the fill
     d[:, 22:24, :] = np.nan
     top = np.full((4, 64), 0.7, np.float32)
-    bottom, fit, status = view_bottom_boundary(top, d, lay, normal, rig)
+    bottom, fit, status, col, level = view_bottom_boundary(top, d, lay, normal, rig)
     assert status == PLANE_OK
     np.testing.assert_allclose(fit[:, 0], 1.3 - rig[:, 2], atol=1e-5)
     np.testing.assert_allclose(fit[:, 1], rig[:, 2] + 1.5, atol=1e-5)
-    np.testing.assert_allclose(bottom[0], reconstruct_bottom(top[0], 1.3, 1.5), atol=1e-6)
+    # planes without walls: no column has a wall to measure, so none is reconstructed
+    assert (col == NO_WALL_DEPTH).all() and np.isnan(bottom).all()
+    assert np.isnan(level[:, [2, 4]]).all()  # one floor level, one ceiling level
     # objects at another height labelled floor (a rug on a step): the mode ignores them
     d2 = depth.copy()
     d2[:, 17:20, :] *= 0.8
@@ -303,14 +306,15 @@ def test_plane_support_and_disagreement_invalidate_the_view():
     lay = layout.copy()
     lay[:, 16:] = 4  # the floor is all "other" but half a row per camera: 32 of 1024 pixels
     lay[:, 31, :32] = 3
-    bottom, fit, status = view_bottom_boundary(top, depth, lay, normal, rig)
-    assert status == FLOOR_SUPPORT and np.isnan(bottom).all() and np.isnan(fit[:, :2]).all()
+    bottom, fit, status, col, _ = view_bottom_boundary(top, depth, lay, normal, rig)
+    assert status == FLOOR_SUPPORT and (col == NO_FLOOR_PLANE).all() and np.isnan(bottom).all() and np.isnan(fit[:, 1]).all()
+    np.testing.assert_allclose(fit[:, 0], 1.3 - rig[:, 2], atol=1e-5)  # the ceiling plane itself was fine
     assert plane_status_text(status, fit[0]) == "floor_height: 3% support"
     # one camera's depth is off (wrong rig offsets, a bad depth pass): the cameras disagree
     d = depth.copy()
     _, lat = pixel_lon_lat(32, 64)
     d[2, 16:] += (0.31 / np.abs(np.sin(lat[16:])))[:, None]
-    bottom, fit, status = view_bottom_boundary(top, d, layout, normal, rig)
+    bottom, fit, status, *_ = view_bottom_boundary(top, d, layout, normal, rig)
     assert status == FLOOR_DISAGREE and np.isnan(bottom).all()
     assert plane_status_text(status, fit[0]) == "floor_height: cameras disagree by 0.31 m"
     lay = layout.copy()

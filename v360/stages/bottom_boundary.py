@@ -1,25 +1,30 @@
-"""bottom_boundary: the floor-wall boundary reconstructed from the top boundary (Manhattan room).
+"""bottom_boundary: the floor-wall boundary per column, from the wall's own depth, with checked
+assumptions (issue 15; the per-column checks are in floor_checks.py).
 
-With vertical walls and a horizontal floor and ceiling, the wall seen at column u meets the
-ceiling at zenith angle theta_t and the floor at theta_b with
-    r = h_c * tan(theta_t)                (horizontal distance to that wall)
-    theta_b = pi/2 + atan(h_f / r)
-where h_c is the ceiling height above the camera and h_f the floor depth below it. This is exact
-(no small-angle approximation) for any camera height.
-
-Floor and ceiling heights come from the whole panorama, once per view (issue 8: the nadir alone
-sees table tops and tripod holes). Per camera, every pixel labelled floor (ceiling) *before* the
-CRF fill (crf.layout_unfilled), with a valid depth and a near-vertical normal (|n_z| >=
-`min_normal_z`), gives the height of its surface in the scan-position frame:
-rig_offset_z + depth * sin(latitude). The camera's estimate is the mode of those heights (bins of
-`height_tol_m`) refined by the median of the heights within `height_tol_m` of it; its support is
-the number of such inliers over the pixels of its lower (upper) hemisphere. The four rig cameras
-share one floor and one ceiling plane and their offsets are known, so their estimates must agree:
+Planes (issue 8). Floor and ceiling heights come from the whole panorama, once per view. Per
+camera, every pixel labelled floor (ceiling) *before* the CRF fill (crf.layout_unfilled), with a
+valid depth and a near-vertical normal (|n_z| >= `min_normal_z`), gives the height of its
+surface in the scan-position frame: rig_offset_z + depth * sin(latitude). The camera's estimate
+is the mode of those heights (bins of `height_tol_m`) refined by the median of the heights
+within `height_tol_m` of it; its support is the number of such inliers over the pixels of its
+lower (upper) hemisphere. The four rig cameras' estimates must agree:
 - a camera's support below `min_support` -> status "too little support";
-- estimates spread by more than `max_disagreement_m` -> status "cameras disagree";
-and then the view has no floor boundary (NaN in every camera). Otherwise the view's plane height
-is the median of the cameras' estimates, converted back to each camera's h_c / h_f.
-Columns whose top boundary is NaN (no transition, MAD-rejected) are NaN too.
+- estimates spread by more than `max_disagreement_m` -> status "cameras disagree".
+A floor failure leaves the view without a floor boundary (NaN in every camera). A ceiling
+failure is recorded (validity makes the view unusable for layout) but no longer stops the
+reconstruction, which does not use the ceiling height.
+
+Columns (issue 15). The wall seen at column u is at plan distance r (its pixels' depth *
+cos(latitude), constant on a vertical plane) and the floor-wall line is at
+    theta_b = pi/2 + atan(h_f / r)
+with h_f the camera's height above the floor at the wall's foot: the column's own floor height
+where the raw floor scan shows the floor edge, else the view's floor plane where it is shown to
+apply. This is exact for any ceiling (sloped, vaulted) over vertical walls. A column whose wall
+is not one vertical plane from the top boundary to the floor (soffit, beam, opening), whose
+floor height is not shown, or whose raw floor scan disagrees is NaN, with its reason in
+`column_status` (floor_checks.COLUMN_REASONS). `level_fit` records the view's ceiling top-point
+heights and any second ceiling / floor level (validity's view rules).
+The former view-wide formula r = h_c * tan(theta_t) (`reconstruct_bottom`) stays for reference.
 """
 from __future__ import annotations
 
@@ -30,6 +35,7 @@ import numpy as np
 
 from v360.conventions import BLENDER_DEPTH_MISS, LAYOUT_CEILING, LAYOUT_FLOOR, pixel_lon_lat
 from v360.pipeline.stage import ArraySpec, Params, Stage, TaskContext, param
+from v360.stages.floor_checks import column_floor_boundary, level_heights, second_level
 
 # plane_status codes (per view): the first failing test, floor before ceiling
 PLANE_OK, FLOOR_SUPPORT, FLOOR_DISAGREE, CEILING_SUPPORT, CEILING_DISAGREE = 0, 1, 2, 3, 4
@@ -50,6 +56,22 @@ class BottomBoundaryParams(Params):
                                    "(ceiling) at the estimated height")
     max_disagreement_m: float = param(0.03, gt=0.0,
                                       doc="the cameras' floor (ceiling) heights may differ by at most this (metres)")
+    max_wall_nz: float = param(0.1, ge=0.0, lt=1.0, doc="wall pixels need |normal z| at most this (a vertical surface)")
+    plane_rows: int = param(4, ge=1, le=64,
+                            doc="rows below the top boundary (and below the raw floor scan) that measure the wall's "
+                                "distance (the column's floor height)")
+    plane_tol_m: float = param(0.03, gt=0.0,
+                               doc="a column's wall pixels must lie within this plus plane_tol_rel * r of the "
+                                   "wall's plan distance r (metres)")
+    plane_tol_rel: float = param(0.01, ge=0.0, le=0.5, doc="relative part of the wall-plane tolerance")
+    max_raw_disagreement_px: float = param(2.0, gt=0.0,
+                                           doc="the reconstruction may differ from the raw floor scan by at most "
+                                               "this many rows where both exist")
+    level_tol_m: float = param(0.05, gt=0.0,
+                               doc="floor (ceiling) heights farther than this from the view's plane are another level")
+    min_level_fraction: float = param(0.05, gt=0.0, le=1.0,
+                                      doc="a second floor (ceiling) level needs this share of the view's floor "
+                                          "(ceiling) pixels")
 
 
 def plane_heights(depth: np.ndarray, layout_unfilled: np.ndarray, normal: np.ndarray | None, offset_z: float,
@@ -136,30 +158,57 @@ def reconstruct_bottom(boundary_top: np.ndarray, h_ceiling: float, h_floor: floa
 
 def view_bottom_boundary(boundary_top: np.ndarray, depth: np.ndarray, layout_unfilled: np.ndarray,
                          normal: np.ndarray | None, rig: np.ndarray,
-                         params: BottomBoundaryParams = BottomBoundaryParams()
-                         ) -> tuple[np.ndarray, np.ndarray, int]:
+                         params: BottomBoundaryParams = BottomBoundaryParams(),
+                         boundary_bottom_raw: np.ndarray | None = None, wall_like: np.ndarray | None = None
+                         ) -> tuple[np.ndarray, np.ndarray, int, np.ndarray, np.ndarray]:
     """One view (all its cameras).
 
     boundary_top float32 (C, W), depth float32 (C, H, W), layout_unfilled uint8 (C, H, W), normal
-    float32 (C, H, W, 3) or None, rig float64 (C, 3).
-    Returns (boundary_bottom float32 (C, W), plane_fit float32 (C, 6) with the FIT_FIELDS (heights
-    NaN where the view's planes failed), plane_status int: PLANE_OK or the first failure code).
+    float32 (C, H, W, 3) or None, rig float64 (C, 3), boundary_bottom_raw float32 (C, W) or None
+    (no raw floor scan), wall_like bool (C, H, W) or None (unlabelled vertical faces).
+    Returns (boundary_bottom float32 (C, W), plane_fit float32 (C, 6) with the FIT_FIELDS (a
+    plane's heights NaN where it failed), plane_status int: PLANE_OK or the first failure code,
+    column_status uint8 (C, W) (floor_checks codes), level_fit float32 (C, 6) (floor_checks.LEVEL_FIELDS,
+    the same in every camera)).
     """
     rig = np.asarray(rig, np.float64)
     zc, sc, spc, enough_c, agree_c = fit_view_plane(depth, layout_unfilled, normal, rig, True, params)
     zf, sf, spf, enough_f, agree_f = fit_view_plane(depth, layout_unfilled, normal, rig, False, params)
     status = (FLOOR_SUPPORT if not enough_f else FLOOR_DISAGREE if not agree_f else
               CEILING_SUPPORT if not enough_c else CEILING_DISAGREE if not agree_c else PLANE_OK)
-    n = depth.shape[0]
+    floor_ok, ceiling_ok = enough_f and agree_f, enough_c and agree_c
+    n, w = np.shape(boundary_top)
     fit = np.full((n, 6), np.nan, np.float32)
     fit[:, 2], fit[:, 3], fit[:, 4], fit[:, 5] = sc, sf, spc, spf
-    bottom = np.full(np.shape(boundary_top), np.nan, np.float32)
-    if status == PLANE_OK:
-        for c in range(n):
-            hc, hf = zc - rig[c, 2], rig[c, 2] - zf
-            fit[c, 0], fit[c, 1] = hc, hf
-            bottom[c] = reconstruct_bottom(boundary_top[c], hc, hf).astype(np.float32)
-    return bottom, fit, status
+    if ceiling_ok:
+        fit[:, 0] = zc - rig[:, 2]
+    if floor_ok:
+        fit[:, 1] = rig[:, 2] - zf
+    zf_view = zf if floor_ok else float("nan")
+    nn = lambda a, c: None if a is None else a[c]  # noqa: E731
+    heights = [level_heights(depth[c], layout_unfilled[c], nn(normal, c), float(rig[c, 2]), False,
+                             params.min_normal_z) for c in range(n)]
+    f2, f2_share = second_level(np.concatenate(heights), zf_view, params.level_tol_m, params.height_tol_m,
+                                params.min_level_fraction)
+    heights = [level_heights(depth[c], layout_unfilled[c], nn(normal, c), float(rig[c, 2]), True,
+                             params.min_normal_z) for c in range(n)]
+    c2, c2_share = second_level(np.concatenate(heights), zc if ceiling_ok else float("nan"), params.level_tol_m,
+                                params.height_tol_m, params.min_level_fraction)
+    bottom = np.full((n, w), np.nan, np.float32)
+    col_status = np.zeros((n, w), np.uint8)
+    top_h = np.full((n, w), np.nan)
+    for c in range(n):
+        b, st, th = column_floor_boundary(boundary_top[c], nn(boundary_bottom_raw, c), depth[c], layout_unfilled[c],
+                                          nn(normal, c), nn(wall_like, c), float(rig[c, 2]), zf_view,
+                                          not np.isfinite(f2), params)
+        bottom[c], col_status[c], top_h[c] = b, st, th
+    level = np.full(6, np.nan, np.float32)
+    th = top_h[np.isfinite(top_h)]
+    if th.size and np.isfinite(zf_view):
+        level[0], level[1] = np.percentile(th, 5) - zf_view, np.percentile(th, 95) - zf_view
+    level[2], level[3] = (c2 - zf_view if np.isfinite(zf_view) else np.nan), c2_share
+    level[4], level[5] = f2 - zf_view, f2_share
+    return bottom, fit, status, col_status, np.broadcast_to(level, (n, 6)).copy()
 
 
 def plane_status_text(status: int, plane_fit: np.ndarray) -> str:
@@ -178,44 +227,66 @@ def plane_status_text(status: int, plane_fit: np.ndarray) -> str:
 
 
 def run(ctx: TaskContext) -> None:
-    """Reads edge_scan.boundary_top (V, 4, W), crf.layout_unfilled (V, 4, H, W), render.depth
-    (V, 4, H, W), render.normal (V, 4, H, W, 3) and the rig offsets (ctx.rig, (4, 3)); writes
-    boundary_bottom float32 (V, 4, W), plane_fit float32 (V, 4, 6), plane_status uint8 (V, 4)."""
+    """Reads edge_scan.boundary_top / boundary_bottom_raw (V, 4, W), crf.layout_unfilled (V, 4, H,
+    W), render.depth (V, 4, H, W), render.normal (V, 4, H, W, 3), render.matte_label /
+    matte_coverage (V, 4, H, W, K) (unlabelled vertical faces count as wall) and the rig offsets
+    (ctx.rig, (4, 3)); writes boundary_bottom float32 (V, 4, W), plane_fit float32 (V, 4, 6),
+    plane_status uint8 (V, 4), column_status uint8 (V, 4, W), level_fit float32 (V, 4, 6)."""
+    from v360.stages.edge_scan import unlabelled_walls
+
     top = ctx.read("boundary_top")
+    raw = ctx.read("boundary_bottom_raw")
     unfilled = ctx.read("layout_unfilled")
     depth = ctx.read("depth")
     normal = ctx.read("normal")
+    ml, mc = ctx.read("matte_label"), ctx.read("matte_coverage")
     rig = np.asarray(ctx.rig, np.float64)
     n, cams = top.shape[:2]
     out = np.full(top.shape, np.nan, np.float32)
     fit = np.full((n, cams, 6), np.nan, np.float32)
     status = np.zeros((n, cams), np.uint8)
+    col = np.zeros(top.shape, np.uint8)
+    level = np.full((n, cams, 6), np.nan, np.float32)
     for i in range(n):
-        out[i], fit[i], st = view_bottom_boundary(top[i], depth[i], unfilled[i], normal[i], rig, ctx.params)
+        wl = np.stack([unlabelled_walls(ml[i, c], mc[i, c], normal[i, c], ctx.params.max_wall_nz)
+                       for c in range(cams)])
+        out[i], fit[i], st, col[i], level[i] = view_bottom_boundary(top[i], depth[i], unfilled[i], normal[i], rig,
+                                                                    ctx.params, raw[i], wl)
         status[i] = st
-        if st != PLANE_OK:
+        if st in (FLOOR_SUPPORT, FLOOR_DISAGREE):
             ctx.warn(f"bottom_boundary: {plane_status_text(st, fit[i, 0])}; no floor boundary for this view",
                      view=ctx.views[i])
     ctx.write("boundary_bottom", out)
     ctx.write("plane_fit", fit)
     ctx.write("plane_status", status)
+    ctx.write("column_status", col)
+    ctx.write("level_fit", level)
 
 
 STAGE = Stage(
     name="bottom_boundary",
-    inputs=("boundary_top", "layout_unfilled", "depth", "normal"),
+    inputs=("boundary_top", "boundary_bottom_raw", "layout_unfilled", "depth", "normal", "matte_label",
+            "matte_coverage"),
     outputs=(
         ArraySpec("boundary_bottom", "float32", ("W",), fill=np.nan,
-                  doc="θ of the floor–wall boundary, reconstructed (Manhattan) from the top boundary and the view's floor/ceiling planes (NaN = invalid)"),
+                  doc="θ of the floor–wall boundary, reconstructed per column from the wall's depth and the floor height (NaN = invalid: column_status says why)"),
         ArraySpec("plane_fit", "float32", (6,), fill=np.nan,
                   doc="ceiling height above / floor depth below the camera (m, NaN = not estimated), ceiling / "
                       "floor support (fraction of the hemisphere), ceiling / floor camera spread (m)"),
         ArraySpec("plane_status", "uint8", (), fill=0,
                   doc="per view: 0 planes ok, 1 floor too little support, 2 floor cameras disagree, "
                       "3 ceiling too little support, 4 ceiling cameras disagree"),
+        ArraySpec("column_status", "uint8", ("W",), fill=0,
+                  doc="per column: 0 floor boundary checked, 1 no top boundary, 2 no floor plane, 3 no wall "
+                      "depth, 4 wall not one vertical plane, 5 floor height not shown, 6 raw floor scan "
+                      "disagrees, 7 wall below the floor line"),
+        ArraySpec("level_fit", "float32", (6,), fill=np.nan,
+                  doc="per view: ceiling-wall point heights above the floor (5th, 95th percentile, m), second "
+                      "ceiling level above the floor (m, NaN = none) and its pixel share, second floor level "
+                      "relative to the floor (m, NaN = none) and its share"),
     ),
     params=BottomBoundaryParams,
-    version="2",
+    version="3",
     run=run,
-    doc="exact Manhattan floor boundary from the top boundary and per-view floor/ceiling planes",
+    doc="floor boundary per column from the wall's depth and the floor height, each assumption checked",
 )

@@ -22,7 +22,8 @@ Buildings: box_room, cluttered_room, l_room, two_rooms (Matterport3D format), s2
 s2d3d_box_room (the box_room geometry, markers and scans in the Stanford2D3D format, for the
 golden tests through that adapter), large_room (~1M faces, `generate_large`), scan_like (the
 defects of real scans: rotated, tripod holes, reversed windings, unlabelled wall and ceiling
-patch, furniture bottoms in the floor plane, a view above a table; see scan_like.py).
+patch, furniture bottoms in the floor plane, a view above a table; see scan_like.py), and the rooms of issue 15 (real_rooms.py: sloped_x_room,
+sloped_y_room, vaulted_room, soffit_room, beam_room, platform_room, sunken_room).
 
 Modules: geometry (truth records, mesher), scenes (the scenes and `_build`), scan_like, writers.
 

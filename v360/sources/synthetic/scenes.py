@@ -9,6 +9,7 @@ import numpy as np
 
 from ..building import UNLABELLED
 from ..tables import mp3d_category_index_by_raw, s2d3d_classes
+from .real_rooms import REAL_ROOMS, build_real_room
 from .scan_like import build_scan_like
 from .geometry import (BUILDINGS, DEFAULT_CELL_M, GENERATOR_VERSION, MP3D_RAW, Box, Truth, _Mesher,
                        _outline_edges)
@@ -215,6 +216,9 @@ _SCENES = {"box_room": _box_room, "cluttered_room": _cluttered_room, "l_room": _
            "large_room": _cluttered_room,
            "scan_like": lambda cell: build_scan_like(cell, _mp3d_label_id, _Scene,
                                                      {"wall": WALL, "floor": FLOOR, "ceiling": CEIL})}
+_SCENES.update({n: (lambda cell, n=n: build_real_room(n, cell, _mp3d_label_id, _Scene,
+                                                      {"wall": WALL, "floor": FLOOR, "ceiling": CEIL}))
+                for n in REAL_ROOMS})
 
 
 def _hidden_fraction(sc: _Scene) -> float:

@@ -1,0 +1,183 @@
+"""Per-column floor-wall reconstruction with checked assumptions, and the view's level analysis
+(issue 15: sloped ceilings, soffits, beams, split levels). Pure numpy; bottom_boundary runs it.
+
+Geometry. Every pixel of a column looks along one azimuth, so every pixel of the column that
+lies on one vertical plane has the same horizontal (plan) distance r = depth * cos(latitude).
+The floor-wall line of that wall, seen from a camera h_f above the floor at the wall's foot, is
+at theta_b = pi/2 + atan(h_f / r). Neither the ceiling height nor its slope enters: the top
+boundary only says where the wall starts, the wall's own depth says how far it is.
+
+Per column, with the depth and the pre-fill layout:
+- r: the median plan distance of the wall pixels (pre-fill wall, or an unlabelled face, with a
+  vertical normal) in the `plane_rows` rows just below the top boundary. None -> NO_WALL_DEPTH.
+- One vertical plane: no wall pixel between the top boundary and the floor line farther than r
+  + tol (an opening, or the wall behind a soffit or a beam) or, labelled wall, nearer than
+  r - tol (a wall-labelled occluder), and no ceiling pixel (normal down) below the top boundary
+  (a beam's or soffit's underside with ceiling beyond). tol = plane_tol_m + plane_tol_rel * r.
+  Else NOT_ONE_PLANE: the wall at the top does not reach the floor, or is not the one there.
+- Floor height: where the raw floor scan (edge_scan.boundary_bottom_raw) exists, the floor
+  pixels in the `plane_rows` rows below it give the column's own floor height (a platform, a
+  sunken area); where the floor edge is hidden, the view's floor plane is used only if the
+  view has one floor level and the floor pixels of the column nearest the wall lie on it; else
+  FLOOR_UNKNOWN.
+- Cross-checks: where the raw floor scan exists, the reconstruction must lie within
+  `max_raw_disagreement_px` of it (RAW_DISAGREES); no pixel of the wall plane may lie below the
+  reconstructed floor line by more than a pixel (WALL_BELOW_FLOOR: the floor is lower).
+
+View levels (all cameras of a view, heights in the scan-position frame):
+- ceiling top points: the height of each column's ceiling-wall point, rig_z + r / tan(theta_t);
+  their 5-95 percentile range says whether the ceiling is level where it meets the walls;
+- a second ceiling (floor) level: the largest cluster of pre-fill ceiling (floor) pixel heights
+  more than `level_tol_m` from the view's plane, if it holds `min_level_fraction` of them.
+"""
+from __future__ import annotations
+
+import warnings
+
+import numpy as np
+
+from v360.conventions import BLENDER_DEPTH_MISS, LAYOUT_CEILING, LAYOUT_FLOOR, LAYOUT_WALL, pixel_lon_lat, theta_to_row
+
+# column_status codes (per column)
+COLUMN_OK, NO_TOP, NO_FLOOR_PLANE, NO_WALL_DEPTH, NOT_ONE_PLANE, FLOOR_UNKNOWN, RAW_DISAGREES, WALL_BELOW_FLOOR = range(8)
+COLUMN_REASONS = {
+    NO_TOP: "no top boundary",
+    NO_FLOOR_PLANE: "no floor plane for the view",
+    NO_WALL_DEPTH: "no wall depth under the top boundary",
+    NOT_ONE_PLANE: "wall not one vertical plane (soffit, beam, opening or occluder)",
+    FLOOR_UNKNOWN: "floor height not shown at the wall",
+    RAW_DISAGREES: "raw floor scan disagrees",
+    WALL_BELOW_FLOOR: "wall seen below the floor line",
+}
+# level_fit entries (per view, the same in its cameras)
+LEVEL_FIELDS = ("ceiling_top_low_m", "ceiling_top_high_m", "ceiling_level2_m", "ceiling_level2_fraction",
+                "floor_level2_m", "floor_level2_fraction")
+
+
+def _pixel_geometry(depth, offset_z):
+    h, w = depth.shape
+    _, lat = pixel_lon_lat(h, w)
+    d = np.asarray(depth, np.float64)
+    with np.errstate(invalid="ignore"):
+        good = np.isfinite(d) & (d > 0) & (d < BLENDER_DEPTH_MISS)
+    d = np.where(good, d, np.nan)
+    rho = d * np.cos(lat)[:, None]
+    z = offset_z + d * np.sin(lat)[:, None]
+    return good, rho, z
+
+
+def _masked_median(values, mask):
+    """Per-column median of values (H, W) where mask (H, W); NaN where none."""
+    v = np.where(mask, values, np.nan)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)  # all-NaN columns -> NaN
+        return np.nanmedian(v, axis=0)
+
+
+def column_floor_boundary(boundary_top, boundary_bottom_raw, depth, layout_unfilled, normal, wall_like,
+                          offset_z: float, floor_z: float, one_floor_level: bool, params):
+    """One camera. boundary_top, boundary_bottom_raw float (W,) theta (NaN = none); depth float32
+    (H, W); layout_unfilled uint8 (H, W); normal float32 (H, W, 3) or None; wall_like bool (H, W)
+    or None (unlabelled vertical faces, edge_scan.unlabelled_walls); offset_z: the camera's rig z;
+    floor_z: the view's floor plane in the scan frame (NaN = none); one_floor_level: the view has
+    no second floor level. Returns (boundary_bottom float64 (W,) NaN where the status is not
+    COLUMN_OK, column_status uint8 (W,), top_height float64 (W,): the ceiling-wall point's height in
+    the scan frame, NaN where unknown)."""
+    h, w = depth.shape
+    top = np.asarray(boundary_top, np.float64)
+    raw = np.asarray(boundary_bottom_raw, np.float64) if boundary_bottom_raw is not None else np.full(w, np.nan)
+    unf = np.asarray(layout_unfilled)
+    good, rho, z = _pixel_geometry(depth, offset_z)
+    if normal is not None:
+        nz = np.asarray(normal, np.float64)[..., 2]
+        nz = np.where(np.isfinite(nz), nz, 0.0)
+        vertical = np.abs(nz) <= params.max_wall_nz
+        up, down = nz >= params.min_normal_z, nz <= -params.min_normal_z
+    else:
+        vertical = up = down = np.ones((h, w), bool)
+    wall_lab = good & vertical & (unf == LAYOUT_WALL)
+    wall_any = wall_lab | (good & vertical & wall_like) if wall_like is not None else wall_lab
+    floor_px = good & up & (unf == LAYOUT_FLOOR)
+    ceil_px = good & down & (unf == LAYOUT_CEILING)
+    rows = np.arange(h)[:, None] + 0.5  # row centres
+    k = params.plane_rows
+    with np.errstate(invalid="ignore"):
+        has_top = np.isfinite(top) & (top > 0) & (top < np.pi / 2)
+        y_top = np.where(has_top, theta_to_row(np.where(has_top, top, 0.5), h), np.nan)
+        has_raw = np.isfinite(raw) & (raw > np.pi / 2) & (raw < np.pi)
+        y_raw = np.where(has_raw, theta_to_row(np.where(has_raw, raw, 2.0), h), np.nan)
+        below_top = rows > y_top[None, :]
+        r = _masked_median(rho, wall_any & below_top & (rows < y_top[None, :] + k))
+        tol = params.plane_tol_m + params.plane_tol_rel * r
+        # the floor height of the column: measured below the raw floor scan, else the view's
+        zf_col = _masked_median(z, floor_px & (rows > y_raw[None, :]) & (rows < y_raw[None, :] + k))
+        floor_visible = has_raw & np.isfinite(zf_col)
+        # the floor pixels of the column nearest the wall (the highest rows of floor)
+        first_floor = np.where(floor_px.any(axis=0), np.argmax(floor_px, axis=0), h)
+        near_wall = floor_px & (np.arange(h)[:, None] < first_floor[None, :] + k)
+        zf_near = _masked_median(z, near_wall)
+        zf = np.where(floor_visible, zf_col, floor_z)
+        hf = offset_z - zf
+        ok_h = np.isfinite(hf) & (hf > 0) & np.isfinite(r) & (r > 0)
+        theta_b = np.where(ok_h, np.pi / 2 + np.arctan2(np.where(ok_h, hf, 1.0), np.where(ok_h, r, 1.0)), np.nan)
+        y_b = theta_to_row(theta_b, h)
+        y_end = np.where(has_raw, np.fmin(y_raw, np.where(np.isfinite(y_b), y_b, np.inf)), y_b)
+        # away from the boundaries by a pixel: mixed pixels at a transition are no evidence
+        between = (rows > y_top[None, :] + 1.0) & (rows < y_end[None, :] - 1.0)
+        far = (wall_any & between & (rho > (r + tol)[None, :])).any(axis=0)
+        near = (wall_lab & between & (rho < (r - tol)[None, :])).any(axis=0)
+        ceiling_below = (ceil_px & between).any(axis=0)
+        in_plane = wall_any & (np.abs(rho - r[None, :]) <= tol[None, :])
+        lowest = np.where(in_plane.any(axis=0), h - np.argmax(in_plane[::-1], axis=0) - 0.5, -np.inf)
+        hidden_ok = (one_floor_level & np.isfinite(floor_z)
+                     & (~np.isfinite(zf_near) | (np.abs(zf_near - floor_z) <= params.level_tol_m)))
+        top_height = np.where(np.isfinite(r) & has_top, offset_z + r / np.tan(np.where(has_top, top, 0.5)), np.nan)
+    status = np.full(w, COLUMN_OK, np.uint8)
+    status[~floor_visible & ~hidden_ok] = FLOOR_UNKNOWN
+    status[has_raw & np.isfinite(y_b) & (np.abs(y_b - y_raw) > params.max_raw_disagreement_px)] = RAW_DISAGREES
+    status[np.isfinite(y_b) & (lowest > y_b + 1.0)] = WALL_BELOW_FLOOR
+    status[(status == COLUMN_OK) & ~np.isfinite(y_b)] = FLOOR_UNKNOWN
+    status[far | near | ceiling_below] = NOT_ONE_PLANE
+    status[~np.isfinite(r)] = NO_WALL_DEPTH
+    if not np.isfinite(floor_z):
+        status[:] = NO_FLOOR_PLANE
+    status[~has_top] = NO_TOP
+    return np.where(status == COLUMN_OK, theta_b, np.nan), status, top_height
+
+
+def second_level(z: np.ndarray, main: float, tol: float, bin_m: float, min_fraction: float) -> tuple[float, float]:
+    """The largest cluster of heights z (n,) more than `tol` from `main`: (its median height, its
+    share of all heights); (NaN, share) when it holds less than `min_fraction`. Bins of `bin_m`."""
+    z = np.asarray(z, np.float64)
+    z = z[np.isfinite(z)]
+    if z.size == 0 or not np.isfinite(main):
+        return float("nan"), 0.0
+    off = z[np.abs(z - main) > tol]
+    if off.size == 0:
+        return float("nan"), 0.0
+    lo = float(off.min())
+    bins = np.floor((off - lo) / bin_m).astype(np.int64)
+    ids, counts = np.unique(bins, return_counts=True)
+    # a level is a run of neighbouring bins: count each bin with its two neighbours
+    full = np.zeros(int(ids.max()) + 3)
+    full[ids + 1] = counts
+    window = full[:-2] + full[1:-1] + full[2:]
+    kbin = int(np.argmax(window))
+    centre = lo + (kbin + 0.5) * bin_m
+    near = np.abs(off - centre) <= 1.5 * bin_m
+    share = float(near.sum()) / z.size
+    level = float(np.median(off[near]))
+    return (level, share) if share >= min_fraction else (float("nan"), share)
+
+
+def level_heights(depth, layout_unfilled, normal, offset_z: float, ceiling: bool, min_normal_z: float) -> np.ndarray:
+    """Heights (n,) in the scan frame of one camera's pre-fill ceiling (floor) pixels whose normal
+    faces down (up)."""
+    good, _, z = _pixel_geometry(depth, offset_z)
+    cls = LAYOUT_CEILING if ceiling else LAYOUT_FLOOR
+    ok = good & (np.asarray(layout_unfilled) == cls)
+    if normal is not None:
+        nz = np.asarray(normal, np.float64)[..., 2]
+        with np.errstate(invalid="ignore"):
+            ok &= np.isfinite(nz) & ((-nz if ceiling else nz) >= min_normal_z)
+    return z[ok]
