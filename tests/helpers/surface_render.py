@@ -123,8 +123,27 @@ def _first_transition(S, cam, lon, upper: int, lower: int, top_down: bool, sampl
 
 
 def truth_boundaries(truth, cam, width: int, samples: int = 2048) -> tuple[np.ndarray, np.ndarray]:
-    """(theta_top, theta_floor_line) float64 (W,) of one camera (see the module doc)."""
+    """(theta_top, theta_floor_line) float64 (W,) of one camera (see the module doc).
+
+    The floor line is where the shell's wall (found at the first floor -> wall transition) stands
+    on the floor: its plan distance r from the wall point just above the transition, and the
+    floor height at its foot from a vertical cast 1 mm in front of it, so a floor edge that hides
+    the foot (a platform's edge seen from above a lower floor) does not count as the foot."""
     lon, _ = pixel_lon_lat(width // 2, width)
+    cam = np.asarray(cam, float)
     top = _first_transition(surface_arrays(truth.surfaces), cam, lon, 1, 2, True, samples)
-    bottom = _first_transition(surface_arrays(shell_surfaces(truth)), cam, lon, 3, 2, False, samples)
-    return top, bottom
+    shell = surface_arrays(shell_surfaces(truth))
+    edge = _first_transition(shell, cam, lon, 3, 2, False, samples)
+    ok = np.isfinite(edge)
+    th = np.where(ok, edge - 1e-4, 2.0)  # just above: the wall side
+    d = lon_lat_to_direction(lon, np.pi / 2 - th).reshape(-1, 3)
+    _, t = cast_surfaces(shell, cam, d)
+    r = t * np.cos(np.pi / 2 - th)
+    horiz = np.stack([np.sin(lon), np.cos(lon), np.zeros_like(lon)], 1)
+    foot = cam[None, :] + (r - 1e-3)[:, None] * horiz
+    z = np.full(lon.size, np.nan)
+    for i in np.nonzero(ok & np.isfinite(r))[0]:
+        _, td = cast_surfaces(shell, foot[i], np.array([[0.0, 0.0, -1.0]]))
+        z[i] = foot[i, 2] - td[0]
+    bottom = np.pi / 2 + np.arctan2(cam[2] - z, r)
+    return top, np.where(ok, bottom, np.nan)

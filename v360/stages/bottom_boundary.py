@@ -67,11 +67,13 @@ class BottomBoundaryParams(Params):
     max_raw_disagreement_px: float = param(2.0, gt=0.0,
                                            doc="the reconstruction may differ from the raw floor scan by at most "
                                                "this many rows where both exist")
+    step_columns: int = param(3, ge=0, le=64,
+                              doc="columns this close to one on another floor level are not judged (0 = no such test)")
     level_tol_m: float = param(0.05, gt=0.0,
                                doc="floor (ceiling) heights farther than this from the view's plane are another level")
     min_level_fraction: float = param(0.05, gt=0.0, le=1.0,
-                                      doc="a second floor (ceiling) level needs this share of the view's floor "
-                                          "(ceiling) pixels")
+                                      doc="a second floor (ceiling) level needs this share of the view's seen floor "
+                                          "(ceiling) area")
 
 
 def plane_heights(depth: np.ndarray, layout_unfilled: np.ndarray, normal: np.ndarray | None, offset_z: float,
@@ -186,14 +188,14 @@ def view_bottom_boundary(boundary_top: np.ndarray, depth: np.ndarray, layout_unf
         fit[:, 1] = rig[:, 2] - zf
     zf_view = zf if floor_ok else float("nan")
     nn = lambda a, c: None if a is None else a[c]  # noqa: E731
-    heights = [level_heights(depth[c], layout_unfilled[c], nn(normal, c), float(rig[c, 2]), False,
-                             params.min_normal_z) for c in range(n)]
-    f2, f2_share = second_level(np.concatenate(heights), zf_view, params.level_tol_m, params.height_tol_m,
-                                params.min_level_fraction)
-    heights = [level_heights(depth[c], layout_unfilled[c], nn(normal, c), float(rig[c, 2]), True,
-                             params.min_normal_z) for c in range(n)]
-    c2, c2_share = second_level(np.concatenate(heights), zc if ceiling_ok else float("nan"), params.level_tol_m,
-                                params.height_tol_m, params.min_level_fraction)
+    levels = []
+    for ceiling in (False, True):
+        za = [level_heights(depth[c], layout_unfilled[c], nn(normal, c), float(rig[c, 2]), ceiling,
+                            params.min_normal_z) for c in range(n)]
+        main = (zc if ceiling_ok else float("nan")) if ceiling else zf_view
+        levels.append(second_level(np.concatenate([z for z, _ in za]), np.concatenate([a for _, a in za]), main,
+                                   params.level_tol_m, params.height_tol_m, params.min_level_fraction))
+    (f2, f2_share), (c2, c2_share) = levels
     bottom = np.full((n, w), np.nan, np.float32)
     col_status = np.zeros((n, w), np.uint8)
     top_h = np.full((n, w), np.nan)
@@ -279,7 +281,7 @@ STAGE = Stage(
         ArraySpec("column_status", "uint8", ("W",), fill=0,
                   doc="per column: 0 floor boundary checked, 1 no top boundary, 2 no floor plane, 3 no wall "
                       "depth, 4 wall not one vertical plane, 5 floor height not shown, 6 raw floor scan "
-                      "disagrees, 7 wall below the floor line"),
+                      "disagrees, 7 wall below the floor line, 8 beside a column on another floor level"),
         ArraySpec("level_fit", "float32", (6,), fill=np.nan,
                   doc="per view: ceiling-wall point heights above the floor (5th, 95th percentile, m), second "
                       "ceiling level above the floor (m, NaN = none) and its pixel share, second floor level "

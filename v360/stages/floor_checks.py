@@ -22,7 +22,11 @@ Per column, with the depth and the pre-fill layout:
   FLOOR_UNKNOWN.
 - Cross-checks: where the raw floor scan exists, the reconstruction must lie within
   `max_raw_disagreement_px` of it (RAW_DISAGREES); no pixel of the wall plane may lie below the
-  reconstructed floor line by more than a pixel (WALL_BELOW_FLOOR: the floor is lower).
+  reconstructed floor line by more than a pixel, nor below the floor height measured at the raw
+  scan by more than level_tol_m / 2 (WALL_BELOW_FLOOR: the floor is lower, or the floor edge the
+  raw scan found is an occluding edge in front of the wall's foot); a column within
+  `step_columns` of one on another floor level or of a WALL_BELOW_FLOOR column is NEAR_FLOOR_STEP
+  (the step's edge may hide its foot by less than a pixel shows).
 
 View levels (all cameras of a view, heights in the scan-position frame):
 - ceiling top points: the height of each column's ceiling-wall point, rig_z + r / tan(theta_t);
@@ -39,7 +43,8 @@ import numpy as np
 from v360.conventions import BLENDER_DEPTH_MISS, LAYOUT_CEILING, LAYOUT_FLOOR, LAYOUT_WALL, pixel_lon_lat, theta_to_row
 
 # column_status codes (per column)
-COLUMN_OK, NO_TOP, NO_FLOOR_PLANE, NO_WALL_DEPTH, NOT_ONE_PLANE, FLOOR_UNKNOWN, RAW_DISAGREES, WALL_BELOW_FLOOR = range(8)
+(COLUMN_OK, NO_TOP, NO_FLOOR_PLANE, NO_WALL_DEPTH, NOT_ONE_PLANE, FLOOR_UNKNOWN, RAW_DISAGREES, WALL_BELOW_FLOOR,
+ NEAR_FLOOR_STEP) = range(9)
 COLUMN_REASONS = {
     NO_TOP: "no top boundary",
     NO_FLOOR_PLANE: "no floor plane for the view",
@@ -48,6 +53,7 @@ COLUMN_REASONS = {
     FLOOR_UNKNOWN: "floor height not shown at the wall",
     RAW_DISAGREES: "raw floor scan disagrees",
     WALL_BELOW_FLOOR: "wall seen below the floor line",
+    NEAR_FLOOR_STEP: "beside a column on another floor level",
 }
 # level_fit entries (per view, the same in its cameras)
 LEVEL_FIELDS = ("ceiling_top_low_m", "ceiling_top_high_m", "ceiling_level2_m", "ceiling_level2_fraction",
@@ -128,15 +134,31 @@ def column_floor_boundary(boundary_top, boundary_bottom_raw, depth, layout_unfil
         near = (wall_lab & between & (rho < (r - tol)[None, :])).any(axis=0)
         ceiling_below = (ceil_px & between).any(axis=0)
         in_plane = wall_any & (np.abs(rho - r[None, :]) <= tol[None, :])
-        lowest = np.where(in_plane.any(axis=0), h - np.argmax(in_plane[::-1], axis=0) - 0.5, -np.inf)
+        any_plane = in_plane.any(axis=0)
+        low_row = h - 1 - np.argmax(in_plane[::-1], axis=0)
+        lowest = np.where(any_plane, low_row + 0.5, -np.inf)
+        # the wall's lowest pixel below the floor measured at the raw scan: that floor edge hides
+        # the wall's foot (a platform's edge in front of a lower floor), it is no junction
+        z_low = np.where(any_plane, z[low_row, np.arange(w)], np.nan)
+        occluded_foot = floor_visible & (z_low < zf_col - params.level_tol_m / 2)
         hidden_ok = (one_floor_level & np.isfinite(floor_z)
                      & (~np.isfinite(zf_near) | (np.abs(zf_near - floor_z) <= params.level_tol_m)))
         top_height = np.where(np.isfinite(r) & has_top, offset_z + r / np.tan(np.where(has_top, top, 0.5)), np.nan)
     status = np.full(w, COLUMN_OK, np.uint8)
     status[~floor_visible & ~hidden_ok] = FLOOR_UNKNOWN
     status[has_raw & np.isfinite(y_b) & (np.abs(y_b - y_raw) > params.max_raw_disagreement_px)] = RAW_DISAGREES
-    status[np.isfinite(y_b) & (lowest > y_b + 1.0)] = WALL_BELOW_FLOOR
+    status[(np.isfinite(y_b) & (lowest > y_b + 1.0)) | occluded_foot] = WALL_BELOW_FLOOR
     status[(status == COLUMN_OK) & ~np.isfinite(y_b)] = FLOOR_UNKNOWN
+    # beside a floor step (a neighbour on another level, or whose wall foot a floor edge hides),
+    # the step's edge may hide this column's foot by less than a pixel can show: not judged
+    step = np.zeros(w, bool)
+    for sft in range(1, params.step_columns + 1):
+        for sg in (-sft, sft):
+            other = np.roll(zf, sg)
+            with np.errstate(invalid="ignore"):
+                step |= np.abs(other - zf) > params.level_tol_m
+            step |= np.roll(status == WALL_BELOW_FLOOR, sg)
+    status[(status == COLUMN_OK) & step] = NEAR_FLOOR_STEP
     status[far | near | ceiling_below] = NOT_ONE_PLANE
     status[~np.isfinite(r)] = NO_WALL_DEPTH
     if not np.isfinite(floor_z):
@@ -145,19 +167,25 @@ def column_floor_boundary(boundary_top, boundary_bottom_raw, depth, layout_unfil
     return np.where(status == COLUMN_OK, theta_b, np.nan), status, top_height
 
 
-def second_level(z: np.ndarray, main: float, tol: float, bin_m: float, min_fraction: float) -> tuple[float, float]:
-    """The largest cluster of heights z (n,) more than `tol` from `main`: (its median height, its
-    share of all heights); (NaN, share) when it holds less than `min_fraction`. Bins of `bin_m`."""
-    z = np.asarray(z, np.float64)
-    z = z[np.isfinite(z)]
-    if z.size == 0 or not np.isfinite(main):
+def second_level(z: np.ndarray, area: np.ndarray, main: float, tol: float, bin_m: float,
+                 min_fraction: float) -> tuple[float, float]:
+    """The largest cluster of heights z (n,) more than `tol` from `main`, weighted by the surface
+    area each pixel covers, area (n,): (its median height, its share of the whole area); (NaN,
+    share) when it covers less than `min_fraction`. Bins of `bin_m`. Area, not pixel count: the
+    nadir's many pixels would otherwise hide a platform across the room."""
+    z, area = np.asarray(z, np.float64), np.asarray(area, np.float64)
+    keep = np.isfinite(z) & np.isfinite(area)
+    z, area = z[keep], area[keep]
+    if z.size == 0 or not np.isfinite(main) or area.sum() <= 0:
         return float("nan"), 0.0
-    off = z[np.abs(z - main) > tol]
+    sel = np.abs(z - main) > tol
+    off, w_off = z[sel], area[sel]
     if off.size == 0:
         return float("nan"), 0.0
     lo = float(off.min())
     bins = np.floor((off - lo) / bin_m).astype(np.int64)
-    ids, counts = np.unique(bins, return_counts=True)
+    ids, inv = np.unique(bins, return_inverse=True)
+    counts = np.bincount(inv, weights=w_off)
     # a level is a run of neighbouring bins: count each bin with its two neighbours
     full = np.zeros(int(ids.max()) + 3)
     full[ids + 1] = counts
@@ -165,19 +193,25 @@ def second_level(z: np.ndarray, main: float, tol: float, bin_m: float, min_fract
     kbin = int(np.argmax(window))
     centre = lo + (kbin + 0.5) * bin_m
     near = np.abs(off - centre) <= 1.5 * bin_m
-    share = float(near.sum()) / z.size
+    share = float(w_off[near].sum() / area.sum())
     level = float(np.median(off[near]))
     return (level, share) if share >= min_fraction else (float("nan"), share)
 
 
-def level_heights(depth, layout_unfilled, normal, offset_z: float, ceiling: bool, min_normal_z: float) -> np.ndarray:
+def level_heights(depth, layout_unfilled, normal, offset_z: float, ceiling: bool,
+                  min_normal_z: float) -> tuple[np.ndarray, np.ndarray]:
     """Heights (n,) in the scan frame of one camera's pre-fill ceiling (floor) pixels whose normal
-    faces down (up)."""
+    faces down (up), and the horizontal area (n,) each covers (depth^2 cos(lat) / |sin(lat)|, up
+    to a constant)."""
     good, _, z = _pixel_geometry(depth, offset_z)
+    h, w = np.shape(depth)
+    _, lat = pixel_lon_lat(h, w)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        area = np.asarray(depth, np.float64) ** 2 * (np.cos(lat) / np.maximum(np.abs(np.sin(lat)), 1e-3))[:, None]
     cls = LAYOUT_CEILING if ceiling else LAYOUT_FLOOR
     ok = good & (np.asarray(layout_unfilled) == cls)
     if normal is not None:
         nz = np.asarray(normal, np.float64)[..., 2]
         with np.errstate(invalid="ignore"):
             ok &= np.isfinite(nz) & ((-nz if ceiling else nz) >= min_normal_z)
-    return z[ok]
+    return z[ok], area[ok]
