@@ -31,7 +31,8 @@ def _layout_of_labels(labels: np.ndarray) -> np.ndarray:
 
 
 def _shade(S, o, d):
-    idx, t = cast_surfaces(S, o, d)
+    with np.errstate(invalid="ignore"):  # rays parallel to a surface
+        idx, t = cast_surfaces(S, o, d)
     hit = idx >= 0
     n = np.where(hit[:, None], S["normal"][np.maximum(idx, 0)], 0.0)
     flip = np.sum(n * d, axis=1) > 0
@@ -122,7 +123,7 @@ def _first_transition(S, cam, lon, upper: int, lower: int, top_down: bool, sampl
     return np.where(has, (a + b) / 2, np.nan)
 
 
-def truth_boundaries(truth, cam, width: int, samples: int = 2048) -> tuple[np.ndarray, np.ndarray]:
+def truth_boundaries(truth, cam, width: int, samples: int = 320) -> tuple[np.ndarray, np.ndarray]:
     """(theta_top, theta_floor_line) float64 (W,) of one camera (see the module doc).
 
     The floor line is where the shell's wall (found at the first floor -> wall transition) stands
@@ -141,9 +142,9 @@ def truth_boundaries(truth, cam, width: int, samples: int = 2048) -> tuple[np.nd
     r = t * np.cos(np.pi / 2 - th)
     horiz = np.stack([np.sin(lon), np.cos(lon), np.zeros_like(lon)], 1)
     foot = cam[None, :] + (r - 1e-3)[:, None] * horiz
-    z = np.full(lon.size, np.nan)
-    for i in np.nonzero(ok & np.isfinite(r))[0]:
-        _, td = cast_surfaces(shell, foot[i], np.array([[0.0, 0.0, -1.0]]))
-        z[i] = foot[i, 2] - td[0]
+    down = np.broadcast_to(np.array([0.0, 0.0, -1.0]), foot.shape)
+    with np.errstate(invalid="ignore"):
+        _, td = cast_surfaces(shell, np.where(np.isfinite(foot), foot, 0.0), down)  # one origin per ray
+    z = np.where(ok & np.isfinite(r), foot[:, 2] - td, np.nan)
     bottom = np.pi / 2 + np.arctan2(cam[2] - z, r)
     return top, np.where(ok, bottom, np.nan)

@@ -1,0 +1,133 @@
+"""Golden tests on rooms that break the flat Manhattan box (issue 15): sloped ceilings (each
+axis), a vaulted ceiling, a soffit, a beam, a platform, a sunken area, and a room seen through a
+doorway (two_rooms).
+
+The buildings come from the synthetic generator (v360/sources/synthetic/real_rooms.py), written
+in the Matterport3D formats and read back through the adapter (test_written_files_are_the_truth);
+their truth surfaces are rendered exactly in numpy (helpers/surface_render.py: what a perfect
+renderer of those files sees) at H = 128, pushed through the six label/layout stages, and
+compared with truth found on the same surfaces by ray casting: the top boundary (first
+ceiling -> wall transition) and the floor line of the room wall (soffits and beams removed,
+openings closed, the wall's foot on its own floor level).
+
+Limits (rows of the 128-row panorama): no valid column of either boundary more than 2 px off;
+every invalid floor column has a reason (column_status), every view that is not usable a
+bottom_reason with words; the view rules that must fire per class; coverage where the geometry
+gives a right value (sloped and vaulted ceilings: every column).
+"""
+from __future__ import annotations
+
+import functools
+
+import numpy as np
+import pytest
+
+from helpers.analytic import run_layout_stages
+from helpers.surface_render import render_rig, truth_boundaries
+from v360.conventions import rig_offsets, theta_to_row
+from v360.sources import load_building, synthetic
+from v360.stages.floor_checks import COLUMN_OK, COLUMN_REASONS, NO_TOP
+from v360.stages.validity import CEILING_LEVELS, CEILING_NOT_LEVEL, FLOOR_LEVELS, bottom_reason_text
+
+H = 128
+ROOMS = ("sloped_x_room", "sloped_y_room", "vaulted_room", "soffit_room", "beam_room", "platform_room",
+         "sunken_room", "two_rooms")
+# the view rule every view of the room must trigger (None: none required)
+RULE = {"sloped_x_room": CEILING_NOT_LEVEL, "sloped_y_room": CEILING_NOT_LEVEL, "vaulted_room": CEILING_NOT_LEVEL,
+        "soffit_room": CEILING_LEVELS, "beam_room": None, "platform_room": FLOOR_LEVELS, "sunken_room": FLOOR_LEVELS,
+        "two_rooms": None}
+# floor coverage (valid columns over all columns) the geometry allows and the stages must reach
+MIN_COVERAGE = {"sloped_x_room": 0.99, "sloped_y_room": 0.99, "vaulted_room": 0.99, "soffit_room": 0.5,
+                "beam_room": 0.5, "platform_room": 0.6, "sunken_room": 0.3, "two_rooms": 0.85}
+REPORT: dict[str, float] = {}
+
+
+@functools.lru_cache(maxsize=None)
+def _run(name):
+    truth = synthetic.truth(name)
+    if name == "two_rooms":  # the two views in room A, which look through the doorway
+        truth.scan_xyz = truth.scan_xyz[:2]
+    arrays, cams = render_rig(truth, H)
+    warnings = run_layout_stages(arrays, rig=rig_offsets(0.26))
+    return truth, arrays, cams, warnings
+
+
+@pytest.fixture(scope="module", params=ROOMS)
+def room(request):
+    return (request.param, *_run(request.param))
+
+
+def rows_err(theta, truth):
+    return np.abs(theta_to_row(np.asarray(theta, np.float64), H) - theta_to_row(truth, H))
+
+
+def test_boundaries_right_or_invalid_with_reason(room):
+    name, truth, a, cams, _ = room
+    valid_cols = total = 0
+    for v in range(len(cams)):
+        code = int(a["bottom_reason"][v, 0])
+        text = bottom_reason_text(code, a["plane_fit"][v, 0], a["level_fit"][v, 0], a["column_status"][v])
+        if RULE[name] is not None:
+            assert code == RULE[name], (name, v, code, text)
+        if not a["layout_usable"][v].all():
+            assert code and text, (name, v)  # a view left out says why
+        else:
+            assert code == 0
+        for c in range(4):
+            tt, tb = truth_boundaries(truth, cams[v, c], 2 * H)
+            tv, bv = a["boundary_top_valid"][v, c], a["boundary_bottom_valid"][v, c]
+            st = a["column_status"][v, c]
+            et, eb = rows_err(a["boundary_top"][v, c], tt), rows_err(a["boundary_bottom"][v, c], tb)
+            assert tv.mean() > 0.95, (name, v, c, tv.mean())
+            assert np.isfinite(et[tv]).all() and et[tv].max() <= 2.0, (name, v, c, et[tv].max())
+            if bv.any():
+                assert np.isfinite(eb[bv]).all() and eb[bv].max() <= 2.0, (name, v, c, np.nanmax(eb[bv]))
+                REPORT[f"{name} view {v} cam {c} bottom max px"] = float(eb[bv].max())
+            # every invalid column has its reason; every valid one was checked
+            assert np.all(st[~bv] != COLUMN_OK) and np.all(st[bv] == COLUMN_OK), (name, v, c)
+            assert set(np.unique(st)) <= {COLUMN_OK} | set(COLUMN_REASONS)
+            assert np.all(st[~tv] == NO_TOP)
+            valid_cols += int(bv.sum())
+            total += bv.size
+            for k in np.unique(st[~bv]):
+                REPORT[f"{name} view {v} cam {c} invalid: {COLUMN_REASONS[int(k)]}"] = float((st == k).mean())
+    cover = valid_cols / total
+    REPORT[f"{name} floor coverage"] = cover
+    assert cover >= MIN_COVERAGE[name], (name, cover)
+
+
+def test_reason_texts_carry_the_numbers():
+    """The view rules say what they measured, in the words of the issue."""
+    _, a, _, _ = _run("sloped_x_room")
+    text = bottom_reason_text(int(a["bottom_reason"][0, 0]), a["plane_fit"][0, 0], a["level_fit"][0, 0])
+    lo, hi = a["level_fit"][0, 0, :2]
+    assert text == f"ceiling not level: heights {lo:.2f}–{hi:.2f} m"
+    assert abs(lo - 2.2) < 0.05 and abs(hi - 3.2) < 0.05  # the ceiling runs from 2.2 m to 3.2 m
+    _, a, _, _ = _run("platform_room")
+    text = bottom_reason_text(int(a["bottom_reason"][0, 0]), a["plane_fit"][0, 0], a["level_fit"][0, 0])
+    assert text == "two floor levels: 0.00 m and 0.40 m"
+
+
+def test_written_files_are_the_truth(tmp_path):
+    """The rooms are written in the Matterport3D formats; read back through the adapter, every
+    face lies on the truth surface it was meshed from, with its label: the numpy render of the
+    truth surfaces sees what a renderer of the files sees."""
+    from test_render import surface_arrays
+
+    for name in synthetic.real_rooms.REAL_ROOMS:
+        truth = synthetic.generate(name, tmp_path)
+        b = load_building("matterport3d", name, tmp_path)
+        np.testing.assert_allclose(b.scans.xyz, truth.scan_xyz, atol=1e-6)
+        assert np.array_equal(b.mesh.face_label, truth.face_label), name
+        S = surface_arrays(truth.surfaces)
+        centroid = b.mesh.vertices[b.mesh.faces].mean(axis=1)
+        k = truth.face_surface
+        dist = np.abs(np.sum((centroid - S["origin"][k]) * S["normal"][k], axis=1))
+        assert dist.max() < 1e-5, (name, dist.max())
+
+
+def test_zz_report(capsys):
+    """Print the measured numbers (run with -s to see them)."""
+    with capsys.disabled():
+        for k, v in REPORT.items():
+            print(f"  {k}: {v:.4f}")
