@@ -131,3 +131,27 @@ def test_zz_report(capsys):
     with capsys.disabled():
         for k, v in REPORT.items():
             print(f"  {k}: {v:.4f}")
+
+
+def test_qa_report_counts_what_each_rule_dropped():
+    """The QA report's layout-rules section counts, per building, the views each view rule made
+    unusable and the floor columns each column check invalidated."""
+    from v360.report.collect import count_layout_rules
+    from v360.report.pages import _layout_rules
+    from v360.stages.floor_checks import NOT_ONE_PLANE
+
+    for name, rule in (("beam_room", None), ("soffit_room", "view: two ceiling levels")):
+        _, a, cams, _ = _run(name)
+        counts: dict = {}
+        for v in range(len(cams)):
+            for c in range(4):
+                count_layout_rules(counts, int(a["bottom_reason"][v, c]), a["column_status"][v, c])
+        key = f"column: {COLUMN_REASONS[NOT_ONE_PLANE]}"
+        assert counts[key][1] == int((a["column_status"] == NOT_ONE_PLANE).sum()) > 0
+        if rule:
+            assert counts[rule][0] == int((a["bottom_reason"] > 0).sum()) == 4 * len(cams)
+
+        class B:  # what _layout_rules reads of a BuildingResult
+            building_id, layout_rules = name, counts
+        html = _layout_rules([B], per_building=True)
+        assert name in html and "wall not one vertical plane" in html and str(counts[key][1]) in html

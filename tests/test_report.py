@@ -258,6 +258,9 @@ def test_building_pages_show_views_numbers_warnings(demo_report):
     assert "87.5%" in box and "81.2%" in box  # valid top / bottom columns (7/8 and 13/16 of the columns)
     # why a view has no valid floor boundary (validity.bottom_reason), in the table and the view grid
     assert box.count("floor_height: 3% support") >= 2
+    # issue 15: what each layout rule dropped, counted per building (views per rule, columns per check)
+    assert "Layout rules: what was dropped and why" in box and "view: floor plane: too little support" in box
+    assert "column: wall not one vertical plane" in box
     assert "flagged: " in box and "matte conf" in box and "wall_object" in box and "ceiling" in box
     assert "unknown source labels &lt;id 9999&gt;" in box
     mp = (out / "b" / f"{report.slug_for('matterport3d', '17DRP5sb8fy')}.html").read_text()

@@ -104,16 +104,17 @@ def boundary_rows(theta: np.ndarray, height: int, valid: np.ndarray | None = Non
 
 def sample_corners(sample: dict):
     """Wall corners of one sample (v360.layout.corners.wall_corners on its boundaries, validity and
-    normals): a WallCorners with x (continuous column), theta_top, theta_bottom, occlusion, all (N,).
+    normals; with `column_status` in the sample, soffit / beam / opening columns place no wall): a WallCorners with x (continuous column), theta_top, theta_bottom, occlusion, all (N,).
     Raises v360.layout.corners.CornerError for views whose walls are not Manhattan."""
-    from v360.layout.corners import wall_corners
+    from v360.layout.corners import layout_top_valid, wall_corners
 
     need = ("normal", "boundary_top", "boundary_bottom", "boundary_top_valid", "boundary_bottom_valid")
     missing = [k for k in need if k not in sample]
     if missing:
         raise ReaderError(f"sample_corners needs the arrays {', '.join(need)}; the sample lacks {', '.join(missing)}")
     return wall_corners(sample["boundary_top"], sample["boundary_bottom"], sample["normal"],
-                        sample["boundary_top_valid"], sample["boundary_bottom_valid"])
+                        layout_top_valid(sample["boundary_top_valid"], sample.get("column_status")),
+                        sample["boundary_bottom_valid"])
 
 
 # ============================================================================ the dataset

@@ -126,6 +126,8 @@ def render_view(cam: np.ndarray, h: int = H) -> dict:
         "layout_usable": np.bool_(min(valid_top, valid_bottom) >= 0.5),
         "plane_fit": np.array([ROOM_HI[2] - cam[2], cam[2] - ROOM_LO[2], 0.6, 0.5, 0.0, 0.0], np.float32),
         "plane_status": np.uint8(0), "bottom_reason": np.uint8(0),
+        "column_status": np.where(bottom_valid, 0, 4).astype(np.uint8),
+        "level_fit": np.array([ROOM_HI[2] - ROOM_LO[2]] * 2 + [np.nan, 0.0, np.nan, 0.0], np.float32),
     }
 
 

@@ -14,7 +14,7 @@ import re
 import numpy as np
 
 from v360.export import files as F
-from v360.layout.corners import wall_corners
+from v360.layout.corners import layout_top_valid, wall_corners
 
 NORMALS_SIDECAR = "v360-normals.json"
 INDEX = "v360-index.jsonl"
@@ -205,7 +205,8 @@ class HorizonNet(Format):
     name = "horizonnet"
     cameras = ("center", "down", "up", "right")
     height = 512
-    arrays = ("color", "normal", "boundary_top", "boundary_bottom", "boundary_top_valid", "boundary_bottom_valid")
+    arrays = ("color", "normal", "boundary_top", "boundary_bottom", "boundary_top_valid", "boundary_bottom_valid",
+              "column_status")
     per_view = False
     layout_only = True
     split_folder = {"train": "train", "val": "valid", "test": "test"}
@@ -216,7 +217,8 @@ class HorizonNet(Format):
         s = samples[cam]
         h, w = int(s["height"]), int(s["width"])
         corners = wall_corners(s["boundary_top"], s["boundary_bottom"], s["normal"],
-                               s["boundary_top_valid"], s["boundary_bottom_valid"])
+                               layout_top_valid(s["boundary_top_valid"], s.get("column_status")),
+                               s["boundary_bottom_valid"])
         stem = f"{meta.source}_{safe_name(meta.building_id)}_{view:04d}_{cam}"
         part = self.split_folder.get(meta.split, meta.split)
         # HorizonNet pixel coordinates have pixel centres at integers: x - 0.5, theta * H / pi - 0.5

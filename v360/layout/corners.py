@@ -128,6 +128,19 @@ def _runs(labels: np.ndarray) -> list[list[int]]:
     return out
 
 
+def layout_top_valid(top_valid: np.ndarray, column_status: np.ndarray | None) -> np.ndarray:
+    """The top boundary columns that may place a wall: boundary_top_valid bool (W,) without the
+    columns whose top wall is not the wall at the floor (bottom_boundary.column_status
+    NOT_ONE_PLANE: a soffit's or a beam's face, the wall over an opening), so that a corner always
+    describes a wall that stands on the floor (docs/conventions.md, boundary_top)."""
+    from v360.stages.floor_checks import NOT_ONE_PLANE
+
+    ok = np.asarray(top_valid, bool)
+    if column_status is None:
+        return ok
+    return ok & (np.asarray(column_status) != NOT_ONE_PLANE)
+
+
 def wall_corners(boundary_top: np.ndarray, boundary_bottom: np.ndarray, normal: np.ndarray,
                  top_valid: np.ndarray | None = None, bottom_valid: np.ndarray | None = None) -> WallCorners:
     """Wall corners (see the module docstring) of one panorama.

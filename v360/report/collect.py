@@ -38,6 +38,21 @@ def shard_states(store, registry, all_params: dict, source: str, building_id: st
 # ============================================================================ per-building scan
 
 
+def count_layout_rules(counts: dict, bottom_reason: int, column_status: np.ndarray | None) -> None:
+    """Add one camera's view rule (validity.bottom_reason, 0 = none) and its invalid floor columns
+    per reason (bottom_boundary.column_status (W,), None = not stored) to counts {rule name:
+    [views, columns]} (issue 15: what each rule dropped)."""
+    from v360.stages.floor_checks import COLUMN_OK, COLUMN_REASONS
+    from v360.stages.validity import REASON_NAMES
+
+    if bottom_reason:
+        counts.setdefault(f"view: {REASON_NAMES.get(bottom_reason, bottom_reason)}", [0, 0])[0] += 1
+    if column_status is not None:
+        st = np.asarray(column_status).ravel()
+        for k, n in zip(*np.unique(st[st != COLUMN_OK], return_counts=True)):
+            counts.setdefault(f"column: {COLUMN_REASONS.get(int(k), int(k))}", [0, 0])[1] += int(n)
+
+
 @dataclass
 class CamRecord:
     camera: str
@@ -78,6 +93,8 @@ class BuildingResult:
     flagged: list = field(default_factory=list)  # (view, camera, reasons)
     warnings: list = field(default_factory=list)  # (stage, view, camera, message)
     facts: dict = field(default_factory=dict)  # "stage.key" -> Counter of values
+    # issue 15: layout validity rules -> [views (per camera) they made unusable, columns they invalidated]
+    layout_rules: dict = field(default_factory=dict)
     thumbnail: str | None = None
     error: str | None = None
 
@@ -180,7 +197,7 @@ def collect_building(store, registry, params: ReportParams, all_params: dict, so
             "color", "depth", "normal", "matte_confidence", "semantic", "layout", "boundary_top",
             "boundary_bottom", "boundary_bottom_raw", "boundary_top_valid", "boundary_bottom_valid",
             "depth_valid", "valid_top_fraction", "valid_bottom_fraction", "layout_usable", "bottom_reason",
-            "plane_fit") if available(nm, k)}
+            "plane_fit", "level_fit", "column_status") if available(nm, k)}
         for i, v in enumerate(range(v0, v1)):
             rec = ViewRecord(v, str(scan_names[v]) if v < len(scan_names) else f"view {v}", [])
             for c, cam in enumerate(cameras):
@@ -198,7 +215,9 @@ def collect_building(store, registry, params: ReportParams, all_params: dict, so
                 if get("layout_usable") is not None:
                     cr.usable = bool(get("layout_usable"))
                 if get("bottom_reason") is not None:
-                    cr.bottom_reason = bottom_reason_text(int(get("bottom_reason")), get("plane_fit"))
+                    cr.bottom_reason = bottom_reason_text(int(get("bottom_reason")), get("plane_fit"), get("level_fit"),
+                                                          get("column_status"))
+                    count_layout_rules(res.layout_rules, int(get("bottom_reason")), get("column_status"))
                 if get("matte_confidence") is not None:
                     cr.matte_conf = qa.masked_mean(get("matte_confidence"), depth > 0 if depth is not None else None)
                 if depth is not None:

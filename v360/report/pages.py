@@ -136,6 +136,7 @@ def build_index(run: RunInfo, blds: list[BuildingResult], params: ReportParams, 
     parts.append('<p class="muted">Click a column header to sort. Thumbnails: centre camera of the first view; '
                  f'<span style="color:{qa.rgb_hex(TOP_COLOR)}">■</span> filtered top and reconstructed bottom '
                  f'boundary, <span style="color:{qa.rgb_hex(RAW_COLOR)}">■</span> raw bottom scan.</p>')
+    parts.append(_layout_rules(blds, per_building=True))
     parts.append(_dataset_checks(blds, params, classes))
     parts.append(_params_versions(run, params))
     nav = '<nav><a href="#summary">summary</a><a href="#failures">failures</a><a href="#buildings">buildings</a>' \
@@ -337,6 +338,7 @@ def _building_summary(b: BuildingResult, params: ReportParams, classes: ClassTab
             parts.append(f'<p class="muted">… and {len(warn_rows) - params.max_listed} more.</p>')
     else:
         parts.append('<p class="ok">No warnings.</p>')
+    parts.append(_layout_rules([b], per_building=False))
     # per-view table
     parts.append(f"<h2>Views ({len(b.views)})</h2>")
     per = params.max_views_per_page
@@ -361,6 +363,21 @@ def _building_summary(b: BuildingResult, params: ReportParams, classes: ClassTab
     parts.append('<p class="muted">Means over the four cameras; matte confidence is the mean winner coverage '
                  "over surface pixels, minimum over cameras.</p>")
     return "\n".join(parts)
+
+
+def _layout_rules(blds: list, per_building: bool) -> str:
+    """Issue 15: per building, the views (cameras) each layout rule made unusable and the floor
+    columns each column check invalidated, so what was dropped and why shows at a glance."""
+    rows = []
+    for b in blds:
+        for rule, (views, cols) in sorted(b.layout_rules.items()):
+            row = [(esc(b.building_id), b.building_id)] if per_building else []
+            rows.append(row + [(esc(rule), rule), (str(views), views), (str(cols), cols)])
+    head = '<h2 id="layout-rules">Layout rules: what was dropped and why</h2>'
+    if not rows:
+        return head + '<p class="ok">No view or floor column was invalidated.</p>'
+    cols = (["building"] if per_building else []) + ["rule", "views (cameras) not layout-usable", "floor columns invalid"]
+    return head + qa.table(cols, rows)
 
 
 def _reasons(vr) -> str:
