@@ -20,7 +20,7 @@ import pytest  # noqa: E402
 import yaml  # noqa: E402
 
 from helpers import export_store as ES  # noqa: E402
-from v360.export.cli import main  # noqa: E402
+from v360.export.cli import export, main  # noqa: E402
 from v360.export.files import JOURNAL, MARKER  # noqa: E402
 from v360.layout.corners import WallCorners, corners_to_boundaries  # noqa: E402
 from v360.reader import open_dataset, sample_corners  # noqa: E402
@@ -317,3 +317,31 @@ def test_3d60_absolute_paths(store256, tmp_path, capsys):
     assert main(["--store", str(store256), "--format", "3d60", "--out", str(bad), "--no-progress",
                  "--absolute-paths"]) == 2
     assert "'up'" in capsys.readouterr().err and not bad.exists()
+
+
+def test_horizonnet_labels_round_trip_or_are_left_out_with_reason(tmp_path):
+    """Issue 15: an exported label_cor, rebuilt into 1D boundaries the way HorizonNet's loader
+    does (straight walls between consecutive corners), reproduces every valid stored column to
+    1 px; views facing a free-standing column that the corners cannot represent are left out,
+    counted, with their reason."""
+    store = ES.make_store(tmp_path / "col.zarr", 512,
+                          buildings=(("synthetic", "l_column", "l_column", ((1.8, 2.2, 1.45),), ("scan00",)),))
+    out = tmp_path / "hn"
+    summary = export(store, "horizonnet", out, progress=False)
+    ds = open_dataset(store)
+    recs = _index(out)
+    assert len(recs) + len(summary["excluded"]) == len(ds.index(layout_valid=True)) == 4
+    assert summary["excluded"], "the column's views cannot round-trip: they must be left out, not exported"
+    for _, reason in summary["excluded"]:
+        assert "do not reproduce the stored" in reason
+    for rec in recs:
+        s = ds.sample(f"{rec['source']}/{rec['building_id']}", rec["view"], rec["cameras"][0])
+        with open(out / rec["files"][1]) as f:
+            cor = np.array([line.split() for line in f if line.strip()], np.float64)
+        back = WallCorners(x=cor[0::2, 0] + 0.5, theta_top=(cor[0::2, 1] + 0.5) * np.pi / 512,
+                           theta_bottom=(cor[1::2, 1] + 0.5) * np.pi / 512,
+                           occlusion=np.zeros(len(cor) // 2, bool), axis_deg=0.0)
+        top, bottom = corners_to_boundaries(back, 1024)
+        for rebuilt, name in ((top, "top"), (bottom, "bottom")):
+            valid = s[f"boundary_{name}_valid"]
+            assert np.abs(rebuilt - s[f"boundary_{name}"])[valid].max() * 512 / np.pi <= 1.0, (rec, name)

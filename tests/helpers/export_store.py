@@ -28,6 +28,8 @@ BUILDINGS = (
 def scene(kind: str):
     if kind == "box":
         return A.box_room()[0]
+    if kind == "l_column":  # the L with its free-standing column (issue 15: corner round trip)
+        return A.l_room()[0]
     return A.Scene(rooms=A.l_room()[0].rooms)  # the L of two boxes, walls only
 
 

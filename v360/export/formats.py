@@ -14,7 +14,7 @@ import re
 import numpy as np
 
 from v360.export import files as F
-from v360.layout.corners import layout_top_valid, wall_corners
+from v360.layout.corners import CornerError, WallCorners, corners_to_boundaries, layout_top_valid, wall_corners
 
 NORMALS_SIDECAR = "v360-normals.json"
 INDEX = "v360-index.jsonl"
@@ -196,11 +196,32 @@ class Pano3D(Format):
         return out
 
 
+def check_round_trip(cor: np.ndarray, sample: dict, width: int, height: int, max_px: float = 1.0) -> None:
+    """Raise CornerError unless the label as written, cor float (N, 3) of HorizonNet (x, y_ceiling,
+    y_floor) rows, rebuilt into 1D boundaries the way the loader does (straight walls between
+    consecutive corners, no occlusion flags), reproduces every valid stored column of the sample to
+    `max_px` rows (issue 15: a free-standing column's narrow faces are not representable)."""
+    back = WallCorners(x=cor[:, 0] + 0.5, theta_top=(cor[:, 1] + 0.5) * np.pi / height,
+                       theta_bottom=(cor[:, 2] + 0.5) * np.pi / height, occlusion=np.zeros(len(cor), bool),
+                       axis_deg=0.0)
+    top, bottom = corners_to_boundaries(back, width)
+    for name, rebuilt in (("top", top), ("bottom", bottom)):
+        valid = np.asarray(sample[f"boundary_{name}_valid"], bool)
+        err = np.abs(rebuilt - np.asarray(sample[f"boundary_{name}"], np.float64)) * height / np.pi
+        err = np.where(valid, np.nan_to_num(err, nan=np.inf), 0.0)
+        if err.max() > max_px:
+            u = int(np.argmax(err))
+            raise CornerError(f"the corners do not reproduce the stored {name} boundary (off by "
+                              f"{err[u]:.1f} px at column {u}; {int((err > max_px).sum())} columns): an occluder "
+                              "the corner format cannot represent")
+
+
 class HorizonNet(Format):
     """HorizonNet: `<train|valid|test|demo|...>/img/<stem>.png` (1024 x 512) and
     `.../label_cor/<stem>.txt`: per wall corner a ceiling then a floor line `x y` (pixel coordinates,
     pixel centres at integers), corners ordered by x. Only layout_usable panoramas whose walls give
-    Manhattan corners (v360.layout.corners) are exported."""
+    Manhattan corners (v360.layout.corners) that reproduce every valid stored column to 1 px
+    (check_round_trip) are exported; the others are excluded with their reason."""
 
     name = "horizonnet"
     cameras = ("center", "down", "up", "right")
@@ -224,11 +245,13 @@ class HorizonNet(Format):
         # HorizonNet pixel coordinates have pixel centres at integers: x - 0.5, theta * H / pi - 0.5
         hx = (corners.x - 0.5) % w
         first = int(np.argmin(hx))  # the shift can wrap one corner (pair) past x = 0: rotate, keep the cycle
-        lines = []
+        lines, cor = [], []
         for i in np.roll(np.arange(len(corners)), -first):
-            xs = f"{hx[i]:.4f}"
-            lines.append(f"{xs} {corners.theta_top[i] * h / np.pi - 0.5:.4f}")
-            lines.append(f"{xs} {corners.theta_bottom[i] * h / np.pi - 0.5:.4f}")
+            cor.append((float(f"{hx[i]:.4f}"), float(f"{corners.theta_top[i] * h / np.pi - 0.5:.4f}"),
+                        float(f"{corners.theta_bottom[i] * h / np.pi - 0.5:.4f}")))
+            lines.append(f"{cor[-1][0]:.4f} {cor[-1][1]:.4f}")
+            lines.append(f"{cor[-1][0]:.4f} {cor[-1][2]:.4f}")
+        check_round_trip(np.asarray(cor), s, w, h)
         out = [(f"{part}/img/{stem}.png", F.png_rgb(s["color"])),
                (f"{part}/label_cor/{stem}.txt", F.text("\n".join(lines) + "\n"))]
         return out, {"split": part, "files": [r for r, _ in out], "n_corners": len(corners)}
