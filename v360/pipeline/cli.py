@@ -53,6 +53,8 @@ def _common(p: argparse.ArgumentParser) -> None:
                    help="override one parameter, e.g. --set render.samples=64")
     p.add_argument("--limit", type=int, default=None, metavar="N", help="only the first N buildings of the list")
     p.add_argument("--keep-going", action="store_true", help="a failed building skips only its own downstream tasks")
+    p.add_argument("--max-worker-deaths", type=int, default=3, metavar="N", help="submit a task again after its "
+                   "dask worker died, up to N times, then fail it naming the workers lost (default 3)")
     p.add_argument("--dry-run", action="store_true", help="print the plan and why each task would run")
     p.add_argument("--status", action="store_true", help="print done/stale/failed/pending per building and stage")
     p.add_argument("--quiet", action="store_true", help="no progress output")
@@ -136,6 +138,8 @@ def _run(args, stage: str | None) -> int:
     store_exists = (out_path.exists() if local_out else True)
     if args.workers is not None and args.workers < 0:
         raise ConfigError("--workers must be >= 0")
+    if args.max_worker_deaths < 0:
+        raise ConfigError("--max-worker-deaths must be >= 0")
 
     # Buildings: from the list, or (v360-stage without --buildings) from the store.
     if args.buildings:
@@ -230,7 +234,7 @@ def _run(args, stage: str | None) -> int:
               f"{n_done} already done", file=sys.stderr, flush=True)
     workers = args.workers if args.workers is not None else max(1, min(os.cpu_count() or 1, 8))
     result = execute_plan(plan, workers=workers, scheduler=args.scheduler, keep_going=args.keep_going,
-                          quiet=args.quiet)
+                          quiet=args.quiet, max_worker_deaths=args.max_worker_deaths)
     return _summary(plan, result, bad, args, out, store)
 
 
@@ -265,7 +269,7 @@ def _summary(plan, result, bad, args, out, store) -> int:
         print(f"[v360] {len(failures)} failure(s):", file=stream)
         for b, s, e in failures:
             print(f"  FAILED {b} [{s}]: {e}", file=stream)
-    if result.lost_workers:  # worker death: the scheduler ran their tasks again elsewhere
+    if result.lost_workers:  # worker death: their tasks ran again elsewhere (up to --max-worker-deaths times)
         print(f"[v360] {len(result.lost_workers)} worker(s) lost during the run "
               f"({', '.join(result.lost_workers)}); {len(result.retried)} task(s) retried on other workers"
               + (f": {', '.join(result.retried)}" if result.retried else ""), file=stream)

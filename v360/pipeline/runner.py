@@ -7,6 +7,7 @@ stale input. All state is in the store; the driver only tracks the current run.
 from __future__ import annotations
 
 import os
+import re
 import sys
 import threading
 import time
@@ -146,8 +147,13 @@ def dask_client(workers: int, scheduler: str | None, quiet: bool = False):
     os.environ.setdefault("V360_THREADS_PER_WORKER", str(threads))
     for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
         os.environ.setdefault(var, str(threads))
-    cluster = LocalCluster(n_workers=workers, threads_per_worker=1, processes=True, host="127.0.0.1",
-                           dashboard_address="127.0.0.1:0", silence_logs=40)
+    import dask
+
+    # Every worker death reaches the driver at once as KilledWorker, which counts it against the
+    # task's --max-worker-deaths and submits the task again (the scheduler's own count would stay silent).
+    with dask.config.set({"distributed.scheduler.allowed-failures": 0}):
+        cluster = LocalCluster(n_workers=workers, threads_per_worker=1, processes=True, host="127.0.0.1",
+                               dashboard_address="127.0.0.1:0", silence_logs=40)
     client = Client(cluster)
     try:
         if not quiet:
@@ -160,8 +166,12 @@ def dask_client(workers: int, scheduler: str | None, quiet: bool = False):
 
 
 def execute_plan(plan: Plan, *, workers: int = 1, scheduler: str | None = None, keep_going: bool = False,
-                 quiet: bool = False) -> RunResult:
-    """Run every task of the plan whose action is "run". workers=0 runs them in this process."""
+                 quiet: bool = False, max_worker_deaths: int = 3, affinity: bool = True) -> RunResult:
+    """Run every task of the plan whose action is "run". workers=0 runs them in this process.
+
+    max_worker_deaths: how many times a task whose worker died is submitted again before it fails.
+    affinity: send each building's scene-holding tasks (its renders) to one worker (see
+    `building_placement`)."""
     todo = {t.id: t for t in plan.to_run()}
     result = RunResult()
     if not todo:
@@ -174,7 +184,7 @@ def execute_plan(plan: Plan, *, workers: int = 1, scheduler: str | None = None, 
             _run_inline(todo, result, progress, keep_going)
         else:
             with dask_client(workers, scheduler, quiet) as client:
-                _run_dask(client, todo, result, progress, keep_going)
+                _run_dask(client, todo, result, progress, keep_going, max_worker_deaths, affinity)
     finally:
         progress.close()
         _sweep_render_temp()
@@ -191,149 +201,285 @@ def _sweep_render_temp() -> None:
 
 def _lost_workers(client, since: float, run_tag: str, todo, result: RunResult) -> None:
     """Workers the scheduler removed unexpectedly since `since`, and this run's tasks that were
-    running on them (the scheduler runs those again elsewhere), from the scheduler's event log."""
+    running on them, from the scheduler's event log (a scheduler that reran a task itself, before
+    giving up with KilledWorker, tells the driver nothing else)."""
     try:
         events = client.get_events("all")
     except Exception:  # noqa: BLE001 - the summary only
         return
     prefix = f"v360-{run_tag}-"
+    lost, retried = set(result.lost_workers), set(result.retried)
     for stamp, msg in events:
         if stamp < since or not isinstance(msg, dict) or msg.get("action") != "remove-worker":
             continue
         if msg.get("expected"):
             continue
-        result.lost_workers.append(str(msg.get("worker", "?")))
+        worker = str(msg.get("worker", "?"))
+        if worker not in lost:
+            lost.add(worker)
+            result.lost_workers.append(worker)
         for key in msg.get("processing-tasks") or ():
-            key = str(key)
-            if key.startswith(prefix) and key[len(prefix):] in todo and key[len(prefix):] not in result.retried:
-                result.retried.append(key[len(prefix):])
+            tid = _task_of_key(str(key), prefix)
+            if tid in todo and tid not in retried:
+                retried.add(tid)
+                result.retried.append(tid)
 
 
-def _dependents(todo: dict[str, PlannedTask]) -> dict[str, list[str]]:
-    deps: dict[str, list[str]] = {tid: [] for tid in todo}
-    for tid, t in todo.items():
-        for u in _needs(t, todo):
-            deps[u].append(tid)
-    return deps
-
-
-def _needs(t: PlannedTask, todo: dict[str, PlannedTask]) -> list[str]:
-    return [u for u in t.upstream_ids if u in todo]
+def _task_of_key(key: str, prefix: str) -> str | None:
+    """The task id of a dask key of this run ("v360-<run>-<task id>[-retry<n>]")."""
+    if not key.startswith(prefix):
+        return None
+    return re.sub(r"-retry\d+$", "", key[len(prefix):])
 
 
 def _is_dataset(t: PlannedTask) -> bool:
     return t.spec.source is None
 
 
-def _ready(t: PlannedTask, todo, result: RunResult) -> bool:
-    needs = _needs(t, todo)
-    if _is_dataset(t):
-        # dataset-scope tasks (the report) run once everything else has finished, failures included
-        others = [x for x in todo if x != t.id]
-        return all(x in result.succeeded or x in result.failed or x in result.skipped for x in others)
-    return all(u in result.succeeded for u in needs)
+class _Schedule:
+    """Which tasks may start, kept up to date in time proportional to a finished task's dependents.
+
+    A shard task is ready once every upstream task of this run succeeded (a count per task, counted
+    down by its upstream tasks as they succeed); a dataset-scope task (the report) once every other
+    task has finished, failed or been skipped (one count for the whole run), dataset tasks in plan
+    order. All membership is in sets; results go to `result` as before.
+    """
+
+    def __init__(self, todo: dict[str, PlannedTask], result: RunResult):
+        self.todo, self.result = todo, result
+        self.dependents: dict[str, list[str]] = {tid: [] for tid in todo}
+        self.waiting: dict[str, int] = {}  # shard task -> upstream tasks of this run not yet succeeded
+        self.dataset: list[str] = []  # dataset-scope tasks, in plan order
+        for tid, t in todo.items():
+            if _is_dataset(t):
+                self.dataset.append(tid)
+                continue
+            needs = {u for u in t.upstream_ids if u in todo and not _is_dataset(todo[u])}
+            self.waiting[tid] = len(needs)
+            for u in needs:
+                self.dependents[u].append(tid)
+        self.succeeded: set[str] = set()
+        self.settled: set[str] = set()  # succeeded, failed or skipped
+        self.open_shard_tasks = len(self.waiting)  # shard tasks not yet settled
+        self.next_dataset = 0  # index into self.dataset of the next dataset task to release
+
+    def initial(self) -> list[str]:
+        """The tasks ready before anything ran, in plan order."""
+        out = [tid for tid, n in self.waiting.items() if n == 0]
+        return out + self._dataset_ready()
+
+    def is_ready(self, tid: str) -> bool:
+        if tid in self.waiting:
+            return self.waiting[tid] == 0
+        i = self.dataset.index(tid)
+        return self.open_shard_tasks == 0 and all(d in self.settled for d in self.dataset[:i])
+
+    def _settle(self, tid: str) -> None:
+        self.settled.add(tid)
+        if tid in self.waiting:
+            self.open_shard_tasks -= 1
+
+    def _dataset_ready(self) -> list[str]:
+        """The next dataset task, once every shard task and every earlier dataset task has settled."""
+        if self.open_shard_tasks or self.next_dataset >= len(self.dataset):
+            return []
+        if self.next_dataset and self.dataset[self.next_dataset - 1] not in self.settled:
+            return []
+        tid = self.dataset[self.next_dataset]
+        self.next_dataset += 1
+        return [] if tid in self.settled else [tid]
+
+    def succeed(self, tid: str) -> list[str]:
+        """Record a success; returns the tasks that became ready by it."""
+        self.result.succeeded.append(tid)
+        self.succeeded.add(tid)
+        self._settle(tid)
+        ready = []
+        for d in self.dependents[tid]:
+            self.waiting[d] -= 1
+            if self.waiting[d] == 0 and d not in self.settled:
+                ready.append(d)
+        return ready + self._dataset_ready()
+
+    def fail(self, tid: str, error: str) -> list[str]:
+        """Record a failure and skip what depends on it; returns the tasks that became ready."""
+        self.result.failed[tid] = error
+        self._settle(tid)
+        stack, why = list(self.dependents[tid]), f"upstream {tid} failed"
+        while stack:
+            d = stack.pop()
+            if d in self.settled:
+                continue
+            self.skip(d, why)
+            stack.extend(self.dependents[d])
+        return self._dataset_ready()
+
+    def skip(self, tid: str, why: str) -> None:
+        self.result.skipped[tid] = why
+        self._settle(tid)
 
 
-def _skip_downstream(tid: str, todo, deps, result: RunResult, why: str) -> None:
-    stack = list(deps[tid])
-    while stack:
-        d = stack.pop()
-        if _is_dataset(todo[d]) or d in result.skipped:
-            continue
-        result.skipped[d] = why
-        stack.extend(deps[d])
+_STOPPED = "run stopped after a failure (use --keep-going to continue)"
 
 
 def _run_inline(todo, result, progress, keep_going) -> None:
-    deps = _dependents(todo)
+    sched = _Schedule(todo, result)
     for tid, t in todo.items():  # plan order is topological
-        if tid in result.skipped:
+        if tid in sched.settled:
             continue
         if result.failed and not keep_going:
-            result.skipped[tid] = "run stopped after a failure (use --keep-going to continue)"
+            sched.skip(tid, _STOPPED)
             continue
-        if not _ready(t, todo, result):
-            result.skipped[tid] = "upstream not done"
+        if not sched.is_ready(tid):
+            sched.skip(tid, "upstream not done")
             continue
         progress.update(running=1)
         t0 = time.time()
         try:
             execute_task(t.spec)
         except Exception as e:  # noqa: BLE001 - recorded, reported in the summary
-            result.failed[tid] = f"{type(e).__name__}: {e}"
-            _skip_downstream(tid, todo, deps, result, f"upstream {tid} failed")
+            sched.fail(tid, f"{type(e).__name__}: {e}")
             progress.finished_task(t.spec.stage, None)
             progress.update(failed=1, running=0, last=tid)
         else:
-            result.succeeded.append(tid)
+            sched.succeed(tid)
             progress.finished_task(t.spec.stage, time.time() - t0)
             progress.update(done=1, running=0, last=tid)
 
 
-def _run_dask(client, todo, result, progress, keep_going) -> None:
-    from distributed import as_completed
+def _worker_slots(client) -> dict[str, int]:
+    """{worker address: threads} of the cluster now."""
+    try:
+        info = client.scheduler_info(n_workers=-1)
+    except TypeError:  # older distributed: every worker is listed
+        info = client.scheduler_info()
+    return {addr: int(w.get("nthreads", 1) or 1) for addr, w in info.get("workers", {}).items()}
 
-    deps = _dependents(todo)
-    submitted: dict[str, object] = {}
+
+def building_placement(todo: dict[str, PlannedTask], slots: dict[str, int]) -> dict[str, str]:
+    """{building name: worker address} for the scene-affine tasks (those of source stages, which
+    load a building: the render, whose worker keeps the building's scene between shards).
+
+    Buildings go, largest first, to the worker with the least work per thread so far (views of its
+    tasks), so each worker builds the scenes of its own buildings only; the tasks stay free to run
+    elsewhere (dask's loose restrictions), where work stealing moves them when a worker runs dry.
+    """
+    if len(slots) < 2:
+        return {}
+    work: dict[str, int] = {}
+    for t in todo.values():
+        if _affine(t):
+            work[t.building] = work.get(t.building, 0) + max(1, t.spec.view_stop - t.spec.view_start)
+    load = {addr: 0.0 for addr in slots}
+    out = {}
+    for b in sorted(work, key=lambda b: (-work[b], b)):
+        addr = min(load, key=lambda a: (load[a], a))
+        out[b] = addr
+        load[addr] += work[b] / slots[addr]
+    return out
+
+
+def _affine(t: PlannedTask) -> bool:
+    return not _is_dataset(t) and not t.upstream_ids and t.building is not None
+
+
+def _run_dask(client, todo, result, progress, keep_going, max_worker_deaths: int = 3,
+              affinity: bool = True) -> None:
+    from distributed import KilledWorker, as_completed
+
+    sched = _Schedule(todo, result)
     run_tag = uuid.uuid4().hex[:8]
+    prefix = f"v360-{run_tag}-"
     try:  # event times are the scheduler's clock
         since = float(client.run_on_scheduler(time.time)) - 1.0
     except Exception:  # noqa: BLE001 - the summary only
         since = time.time() - 60.0
+    slots_by_worker = _worker_slots(client)
+    placement = building_placement(todo, slots_by_worker) if affinity else {}
     futures = as_completed([], with_results=False)
+    submitted: set[str] = set()
+    tid_of_key: dict[str, str] = {}
+    attempts: dict[str, int] = {}
+    deaths: dict[str, list[str]] = {}  # task id -> workers that died running it
+    lost, retried = set(result.lost_workers), set(result.retried)
+    in_flight = 0
     stop = False
 
-    def submit_ready() -> None:
-        for tid, t in todo.items():
-            if stop or tid in submitted or tid in result.skipped:
-                continue
-            if _ready(t, todo, result):
-                fut = client.submit(execute_task, t.spec, key=f"v360-{run_tag}-{tid}", pure=False, retries=0)
-                submitted[tid] = fut
-                futures.add(fut)
+    def submit(tid: str) -> None:
+        nonlocal in_flight
+        t = todo[tid]
+        n = attempts.get(tid, 0)
+        key = prefix + tid + (f"-retry{n}" if n else "")
+        where = placement.get(t.building) if _affine(t) else None
+        kw = {"workers": [where], "allow_other_workers": True} if where else {}
+        fut = client.submit(execute_task, t.spec, key=key, pure=False, retries=0, **kw)
+        submitted.add(tid)
+        tid_of_key[key] = tid
+        futures.add(fut)
+        in_flight += 1
 
-    try:
-        slots = sum(w.get("nthreads", 1) for w in client.scheduler_info()["workers"].values()) or 1
-    except Exception:  # noqa: BLE001 - only used for the progress display
-        slots = 1
+    def release(ready: list[str]) -> None:
+        for tid in ready:
+            if not stop and tid not in submitted and tid not in sched.settled:
+                submit(tid)
+
+    slots = sum(slots_by_worker.values()) or 1
     progress.slots = slots
-    submit_ready()
-    progress.update(running=min(slots, len(submitted)))
-    by_key = {}
-    while True:
-        by_key.update({f.key: tid for tid, f in submitted.items()})
-        try:
-            fut = next(futures)
-        except StopIteration:
-            break
-        tid = by_key[fut.key]
-        if fut.status == "finished":
-            result.succeeded.append(tid)
-            done, failed = 1, 0
+    release(sched.initial())
+    progress.update(running=min(slots, in_flight))
+    for batch in futures.batches():
+        finished = [f for f in batch if f.status == "finished"]
+        seconds: dict[str, float | None] = {}
+        if finished:  # one round trip per batch (the results only feed the ETA)
             try:
-                progress.finished_task(todo[tid].spec.stage, fut.result().get("seconds"))
+                for f, r in zip(finished, client.gather(finished)):
+                    seconds[f.key] = r.get("seconds") if isinstance(r, dict) else None
             except Exception:  # noqa: BLE001 - only the ETA depends on it
-                progress.finished_task(todo[tid].spec.stage, None)
-        else:
-            try:
-                exc = fut.exception()
-                err = f"{type(exc).__name__}: {exc}"
-            except Exception as e:  # noqa: BLE001 - e.g. cancelled, lost worker
-                err = f"{type(e).__name__}: {e}"
-            if fut.status == "cancelled":
-                err = "cancelled (worker lost or run stopped)"
-            result.failed[tid] = err
-            progress.finished_task(todo[tid].spec.stage, None)
-            _skip_downstream(tid, todo, deps, result, f"upstream {tid} failed")
-            done, failed = 0, 1
-            if not keep_going:
-                stop = True
-        fut.release()
-        submit_ready()
-        queued = sum(1 for t in submitted if t not in result.succeeded and t not in result.failed)
-        progress.update(done=done, failed=failed, running=min(slots, queued), last=tid)
+                pass
+        for fut in batch:
+            tid = tid_of_key.pop(fut.key)
+            in_flight -= 1
+            stage = todo[tid].spec.stage
+            if fut.status == "finished":
+                progress.finished_task(stage, seconds.get(fut.key))
+                release(sched.succeed(tid))
+                done, failed = 1, 0
+            else:
+                try:
+                    exc = fut.exception()
+                    err = f"{type(exc).__name__}: {exc}"
+                except Exception as e:  # noqa: BLE001 - e.g. cancelled, lost worker
+                    exc, err = e, f"{type(e).__name__}: {e}"
+                if fut.status == "cancelled":
+                    err = "cancelled (worker lost or run stopped)"
+                if isinstance(exc, KilledWorker):
+                    # its worker died while running it: the scheduler gave up after allowed-failures + 1
+                    # deaths (1 on our own cluster); run it again until --max-worker-deaths is spent
+                    worker = str(getattr(getattr(exc, "last_worker", None), "address", "?"))
+                    n_dead = int(getattr(exc, "allowed_failures", 0) or 0) + 1
+                    deaths.setdefault(tid, []).extend([worker] * n_dead)
+                    if worker not in lost:
+                        lost.add(worker)
+                        result.lost_workers.append(worker)
+                    if len(deaths[tid]) <= max_worker_deaths and not stop:
+                        if tid not in retried:
+                            retried.add(tid)
+                            result.retried.append(tid)
+                        attempts[tid] = attempts.get(tid, 0) + 1
+                        fut.release()
+                        submit(tid)
+                        continue
+                    workers_lost = ", ".join(dict.fromkeys(w for w in deaths[tid]))
+                    err = (f"WorkerLost: {len(deaths[tid])} worker(s) died while running this task "
+                           f"({workers_lost}); --max-worker-deaths is {max_worker_deaths}; last error: {err}")
+                progress.finished_task(stage, None)
+                release(sched.fail(tid, err))
+                done, failed = 0, 1
+                if not keep_going:
+                    stop = True
+            fut.release()
+            progress.update(done=done, failed=failed, running=min(slots, in_flight), last=tid)
     for tid in todo:
-        if tid not in submitted and tid not in result.skipped:
-            result.skipped[tid] = ("run stopped after a failure (use --keep-going to continue)" if stop
-                                   else "upstream not done")
+        if tid not in submitted and tid not in sched.settled:
+            sched.skip(tid, _STOPPED if stop else "upstream not done")
     _lost_workers(client, since, run_tag, todo, result)

@@ -328,6 +328,9 @@ def _loc(e: Expected) -> tuple:
 def evaluate(registry, all_params: dict, buildings: list, store) -> tuple[dict[str, Expected], dict[str, TaskState]]:
     """Every task's expected form and its state in `store`, in topological order (see `judge`)."""
     expected = expected_tasks(registry, all_params, buildings)
+    snapshot = getattr(store, "marker_snapshot", None)  # every marker read at once (a Store); else one by one
+    if snapshot is not None:
+        store = snapshot([(b.source, b.building_id) for b in buildings if not b.error])
     states: dict[str, TaskState] = {}
     for tid, e in expected.items():
         cur = _Current(e.stage, e.version, e.significant, e.identity, e.key,

@@ -104,6 +104,51 @@ class _Files:
             return []
         return sorted(n for n in names if n.endswith(".json") and not n.startswith("."))
 
+    def list_tree_json(self, rel: str) -> list[str]:
+        """Paths (relative to the root) of every *.json file anywhere under `rel`, temp files left out:
+        one directory walk locally, one (paged) listing on an object store."""
+        out = []
+        if self.local:
+            top = self._p(rel)
+            for d, _, names in os.walk(top):
+                sub = os.path.relpath(d, self.base).replace(os.sep, "/")
+                out += [f"{sub}/{n}" for n in names if n.endswith(".json") and not n.startswith(".")]
+            return sorted(out)
+        base = self.base_path.rstrip("/") + "/"
+        try:
+            found = self.fs.find(self._p(rel))
+        except (FileNotFoundError, NotADirectoryError):
+            return []
+        under = base + rel.strip("/") + "/"
+        for path in found:
+            name = path.rsplit("/", 1)[-1]
+            if path.startswith(under) and name.endswith(".json") and not name.startswith("."):
+                out.append(path[len(base):])
+        return sorted(out)
+
+    def read_many_json(self, rels: list[str], threads: int = 16) -> dict[str, dict | None]:
+        """{rel: parsed JSON or None} of many small files, read concurrently (an object store's
+        latency is paid once per batch, not once per file)."""
+        if not rels:
+            return {}
+        if self.local:
+            from concurrent.futures import ThreadPoolExecutor
+
+            with ThreadPoolExecutor(max_workers=threads) as pool:
+                return dict(zip(rels, pool.map(self.read_json, rels, chunksize=64)))
+        paths = {self._p(r): r for r in rels}
+        blobs = self.fs.cat(list(paths), on_error="omit")
+        out: dict[str, dict | None] = dict.fromkeys(rels)
+        for path, data in blobs.items():
+            rel = paths.get(path) or paths.get(path.split("://", 1)[-1])
+            if rel is None or not isinstance(data, bytes):
+                continue
+            try:
+                out[rel] = json.loads(data.decode("utf-8"))
+            except (UnicodeDecodeError, json.JSONDecodeError):
+                out[rel] = None  # a torn or foreign file never counts as a marker
+        return out
+
 
 def _json_default(o: Any) -> Any:
     if isinstance(o, (np.integer,)):
@@ -266,6 +311,17 @@ class Store:
     def clear_failure(self, stage, source, building_id, shard) -> None:
         self.files.delete(self.failure_rel(stage, source, building_id, shard))
 
+    def marker_snapshot(self, buildings) -> "MarkerSnapshot":
+        """The markers and failure records of `buildings` ((source, building_id) pairs) and of the
+        dataset-scope tasks, read at once: each building's marker folder listed once, then every file
+        in it read concurrently. Planning and --status judge thousands of tasks from this."""
+        prefixes = [f"{state.MARKERS}/{source}/{bid}" for source, bid in dict.fromkeys(buildings)]
+        prefixes.append(f"{state.MARKERS}/_dataset")
+        listed: list[str] = []
+        for prefix in prefixes:
+            listed += self.files.list_tree_json(prefix)
+        return MarkerSnapshot(self, {p + "/" for p in prefixes}, self.files.read_many_json(listed))
+
     def delete_stage_markers(self, stage: str, source: str, building_id: str) -> None:
         self.files.delete_tree(state.stage_marker_dir(stage, source, building_id))
 
@@ -292,3 +348,26 @@ class Store:
                 for bid, _ in g.groups():
                     out.append((source, bid))
         return sorted(out)
+
+
+class MarkerSnapshot:
+    """Markers and failure records read in one go (Store.marker_snapshot), with the reading methods of
+    a Store; a file under a listed folder that was not listed is absent, anything else is read from
+    the store itself."""
+
+    def __init__(self, store: Store, prefixes: set[str], files: dict[str, dict | None]):
+        self.store, self.prefixes, self.files = store, prefixes, files
+        self.location = store.location
+
+    def _get(self, rel: str) -> dict | None:
+        if rel in self.files:
+            return self.files[rel]
+        if any(rel.startswith(p) for p in self.prefixes):
+            return None
+        return self.store.files.read_json(rel)
+
+    def read_marker(self, stage, source, building_id, shard) -> dict | None:
+        return self._get(state.marker_rel(stage, source, building_id, shard))
+
+    def read_failure(self, stage, source, building_id, shard) -> dict | None:
+        return self._get(state.failure_rel(stage, source, building_id, shard))

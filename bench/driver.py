@@ -1,0 +1,271 @@
+"""Driver benchmark: what the planner, the runner and the store cost per task, at 1k, 5k and 25k tasks.
+
+    .venv/bin/python bench/driver.py                  # ~1,000, 5,000 and 25,000 tasks
+    .venv/bin/python bench/driver.py --smoke          # small sizes, well under a minute (a test runs it)
+
+The real planner, runner and store run on no-op stages (tests/helpers/driver_stages.chain_registry:
+the product's graph shape, seven chained shard stages per shard plus one dataset-scope task, none
+writing arrays; every task still reads its upstream markers and writes its own). Buildings of 40
+views, 4 views per shard: 70 tasks a building.
+
+For each size:
+  inline      `--workers 0`: wall per task, and the driver's overhead = (wall - time inside
+              execute_task) / tasks;
+  dask        a local cluster of 2 worker processes: wall per task, and the driver's overhead =
+              (wall - busy time of the workers / 2) / tasks, busy time from dask's task stream
+              (every task's compute span on its worker);
+  plan        build_plan on the finished store (every task done: every marker read);
+  status, dry-run   `v360-build --status` / `--dry-run` on it, in this process;
+  the same plan / status / dry-run on a copy of the store in a moto S3 server (skipped, and said
+              so, where moto or s3fs is not installed or --no-s3).
+Then a table, then one JSON line: overhead_ms_per_task (dask path, largest size), growth (per-task
+overhead at the largest size over that at the smallest), plan_s and status_s (largest size, local),
+the S3 figures, every row, and whether the targets hold (overhead <= 2 ms, growth <= 1.3, plan and
+status <= 30 s local and <= 120 s on S3, at 25k tasks; the smoke sizes are only checked for form).
+"""
+from __future__ import annotations
+
+import argparse
+import contextlib
+import io
+import json
+import math
+import os
+import shutil
+import socket
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "tests"))  # helpers.driver_stages: the no-op stages
+os.environ["PYTHONPATH"] = os.pathsep.join([str(ROOT / "tests"), os.environ.get("PYTHONPATH", "")]).rstrip(os.pathsep)
+
+REGISTRY = "helpers.driver_stages:chain_registry"
+VIEWS, PER_SHARD = 40, 4
+TASKS_PER_BUILDING = 7 * math.ceil(VIEWS / PER_SHARD)
+BUCKET = "v360-driver-bench"
+
+
+def _building_list(work: Path, tasks: int) -> Path:
+    """A building list of about `tasks` tasks: buildings "b<i>-v40" (driver_stages.ChainSources)."""
+    n = max(1, round((tasks - 1) / TASKS_PER_BUILDING))
+    lst = work / f"buildings-{n}.txt"
+    lst.write_text("".join(f"synthetic/b{i:05d}-v{VIEWS}\n" for i in range(n)))
+    return lst
+
+
+def _plan(store_location: str, lst: Path):
+    """(plan, seconds building it) exactly as v360-build plans."""
+    from v360.pipeline.buildings import inspect_buildings, read_building_list
+    from v360.pipeline.config import resolve_config
+    from v360.pipeline.plan import build_plan
+    from v360.pipeline.registry import load_registry
+    from v360.pipeline.store import Store
+
+    registry = load_registry(REGISTRY)
+    config = resolve_config(registry, [], [f"pipeline.views_per_shard={PER_SHARD}"])
+    t0 = time.perf_counter()
+    store = Store(store_location, create=False)
+    entries = read_building_list(str(lst), registry.sources)
+    infos = inspect_buildings(entries, {}, PER_SHARD, sources=registry.sources)
+    plan = build_plan(registry, config, infos, store, store_location, REGISTRY,
+                      report_dir=store_location + ".report")
+    return plan, time.perf_counter() - t0
+
+
+def _cli_seconds(store_location: str, lst: Path, flag: str) -> float:
+    from v360.pipeline import cli
+
+    t0 = time.perf_counter()
+    with contextlib.redirect_stdout(io.StringIO()):
+        rc = cli.build_main(["--buildings", str(lst), "--out", store_location, "--registry", REGISTRY, "--quiet",
+                             "--set", f"pipeline.views_per_shard={PER_SHARD}", flag])
+    if rc != 0:
+        raise SystemExit(f"v360-build {flag} on {store_location} exited {rc}")
+    return time.perf_counter() - t0
+
+
+def _fresh_plan(work: Path, name: str, lst: Path):
+    """A new store with every building prepared (as v360-build prepares it), and its plan (all to run)."""
+    from v360.pipeline.buildings import inspect_buildings, read_building_list
+    from v360.pipeline.config import resolve_config
+    from v360.pipeline.plan import prepare_store
+    from v360.pipeline.registry import load_registry
+    from v360.pipeline.store import Store
+
+    loc = str(work / f"{name}.zarr")
+    registry = load_registry(REGISTRY)
+    config = resolve_config(registry, [], [f"pipeline.views_per_shard={PER_SHARD}"])
+    store = Store(loc, create=True)
+    infos = inspect_buildings(read_building_list(str(lst), registry.sources), {}, PER_SHARD, sources=registry.sources)
+    prepare_store(store, registry, infos, registry.dims(config.params), PER_SHARD)
+    return loc, _plan(loc, lst)[0]
+
+
+def run_inline(plan) -> dict:
+    from v360.pipeline import runner
+
+    inside = [0.0]
+    real = runner.execute_task
+
+    def timed(spec):
+        t0 = time.perf_counter()
+        try:
+            return real(spec)
+        finally:
+            inside[0] += time.perf_counter() - t0
+
+    runner.execute_task = timed
+    try:
+        t0 = time.perf_counter()
+        result = runner.execute_plan(plan, workers=0, quiet=True)
+        wall = time.perf_counter() - t0
+    finally:
+        runner.execute_task = real
+    n = len(result.succeeded)
+    if not result.ok:
+        raise SystemExit(f"inline run failed: {list(result.failed.items())[:3]}")
+    return {"tasks": n, "wall_s": wall, "ms_per_task": 1000 * wall / n,
+            "overhead_ms_per_task": 1000 * (wall - inside[0]) / n}
+
+
+def run_dask(plan, workers: int = 2) -> dict:
+    from distributed import get_task_stream
+
+    from v360.pipeline import runner
+
+    todo = {t.id: t for t in plan.to_run()}
+    result = runner.RunResult()
+    progress = runner.Progress(len(todo), quiet=True)
+    with runner.dask_client(workers, None, quiet=True) as client:
+        client.wait_for_workers(workers)
+        with get_task_stream(client) as ts:
+            t0 = time.perf_counter()
+            runner._run_dask(client, todo, result, progress, False)
+            wall = time.perf_counter() - t0
+        busy = sum(s["stop"] - s["start"] for rec in ts.data for s in rec.get("startstops", ())
+                   if s.get("action") == "compute")
+    progress.close()
+    if not result.ok:
+        raise SystemExit(f"dask run failed: {list(result.failed.items())[:3]}")
+    n = len(result.succeeded)
+    return {"tasks": n, "wall_s": wall, "ms_per_task": 1000 * wall / n, "busy_s": busy,
+            "overhead_ms_per_task": 1000 * max(0.0, wall - busy / workers) / n}
+
+
+@contextlib.contextmanager
+def moto_server(work: Path):
+    """(s3fs file system, env) of a moto S3 server on 127.0.0.1, or None where moto/s3fs are missing."""
+    try:
+        import moto  # noqa: F401
+        import s3fs
+    except ImportError:
+        yield None
+        return
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    env = {"AWS_ACCESS_KEY_ID": "v360-bench-key", "AWS_SECRET_ACCESS_KEY": "v360-bench-secret",
+           "AWS_DEFAULT_REGION": "us-east-1", "AWS_ENDPOINT_URL": f"http://127.0.0.1:{port}",
+           "AWS_SHARED_CREDENTIALS_FILE": str(work / "no-aws"), "AWS_CONFIG_FILE": str(work / "no-aws")}
+    saved = {k: os.environ.get(k) for k in env}
+    os.environ.update(env)
+    proc = subprocess.Popen([sys.executable, "-m", "moto.server", "-H", "127.0.0.1", "-p", str(port)],
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
+    try:
+        deadline = time.time() + 60
+        while True:
+            with socket.socket() as s:
+                if s.connect_ex(("127.0.0.1", port)) == 0:
+                    break
+            if time.time() > deadline:
+                raise SystemExit("moto server did not start")
+            time.sleep(0.2)
+        fs = s3fs.S3FileSystem(endpoint_url=env["AWS_ENDPOINT_URL"], key=env["AWS_ACCESS_KEY_ID"],
+                               secret=env["AWS_SECRET_ACCESS_KEY"])
+        fs.mkdir(BUCKET)
+        yield fs
+    finally:
+        proc.terminate()
+        proc.wait()
+        for k, v in saved.items():
+            if v is None:
+                os.environ.pop(k, None)
+            else:
+                os.environ[k] = v
+
+
+def measure(tasks: int, work: Path, fs) -> dict:
+    lst = _building_list(work, tasks)
+    row: dict = {}
+    loc, plan = _fresh_plan(work, f"inline-{tasks}", lst)
+    row["tasks"] = len(plan.tasks)
+    row["inline"] = run_inline(plan)
+    _, plan_d = _fresh_plan(work, f"dask-{tasks}", lst)
+    row["dask"] = run_dask(plan_d)
+    shutil.rmtree(work / f"dask-{tasks}.zarr", ignore_errors=True)
+    done_plan, row["plan_s"] = _plan(loc, lst)  # every task done now: every marker is read
+    if any(t.action != "done" for t in done_plan.tasks.values()):
+        raise SystemExit("the finished store still has tasks to run")
+    row["status_s"] = _cli_seconds(loc, lst, "--status")
+    row["dry_run_s"] = _cli_seconds(loc, lst, "--dry-run")
+    if fs is not None:
+        url = f"s3://{BUCKET}/store-{tasks}.zarr"
+        t0 = time.perf_counter()
+        fs.put(loc, url.removeprefix("s3://"), recursive=True)
+        row["s3_upload_s"] = time.perf_counter() - t0
+        row["s3_plan_s"] = _plan(url, lst)[1]
+        row["s3_status_s"] = _cli_seconds(url, lst, "--status")
+        row["s3_dry_run_s"] = _cli_seconds(url, lst, "--dry-run")
+    shutil.rmtree(loc, ignore_errors=True)
+    return row
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--tasks", type=int, nargs="+", default=[1000, 5000, 25000])
+    ap.add_argument("--smoke", action="store_true", help="150 and 450 tasks: the form of the output, in < 60 s")
+    ap.add_argument("--no-s3", action="store_true", help="skip the moto S3 store")
+    args = ap.parse_args(argv)
+    sizes = [150, 450] if args.smoke else sorted(args.tasks)
+    rows = []
+    with tempfile.TemporaryDirectory(prefix="v360-driver-bench-") as tmp:
+        work = Path(tmp)
+        with (contextlib.nullcontext(None) if args.no_s3 else moto_server(work)) as fs:
+            for n in sizes:
+                row = measure(n, work, fs)
+                rows.append(row)
+                print(f"measured {row['tasks']} tasks", file=sys.stderr, flush=True)
+    print(f"{'tasks':>7} {'inline ms/t':>11} {'(overhead)':>10} {'dask ms/t':>9} {'(overhead)':>10} "
+          f"{'plan s':>7} {'status s':>8} {'dry-run s':>9} {'S3 plan':>7} {'S3 status':>9} {'S3 dry':>6}")
+    for r in rows:
+        s3 = [r.get(k) for k in ("s3_plan_s", "s3_status_s", "s3_dry_run_s")]
+        print(f"{r['tasks']:>7} {r['inline']['ms_per_task']:>11.2f} {r['inline']['overhead_ms_per_task']:>10.2f} "
+              f"{r['dask']['ms_per_task']:>9.2f} {r['dask']['overhead_ms_per_task']:>10.2f} {r['plan_s']:>7.2f} "
+              f"{r['status_s']:>8.2f} {r['dry_run_s']:>9.2f} "
+              + " ".join(f"{v:>7.2f}" if v is not None else f"{'-':>7}" for v in s3))
+    big, small = rows[-1], rows[0]
+    growth = big["dask"]["overhead_ms_per_task"] / max(small["dask"]["overhead_ms_per_task"], 1e-9)
+    full = big["tasks"] >= 20000
+    figures = {
+        "tasks": big["tasks"], "overhead_ms_per_task": round(big["dask"]["overhead_ms_per_task"], 3),
+        "inline_overhead_ms_per_task": round(big["inline"]["overhead_ms_per_task"], 3),
+        "growth": round(growth, 3), "plan_s": round(big["plan_s"], 3), "status_s": round(big["status_s"], 3),
+        "dry_run_s": round(big["dry_run_s"], 3),
+        "s3_plan_s": big.get("s3_plan_s"), "s3_status_s": big.get("s3_status_s"),
+        "targets_checked": full,
+        "targets_met": (full and big["dask"]["overhead_ms_per_task"] <= 2.0 and growth <= 1.3
+                        and big["plan_s"] <= 30 and big["status_s"] <= 30
+                        and all(big.get(k) is None or big[k] <= 120 for k in ("s3_plan_s", "s3_status_s"))),
+        "smoke": bool(args.smoke), "rows": rows,
+    }
+    print(json.dumps(figures))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

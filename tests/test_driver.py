@@ -1,0 +1,194 @@
+"""The driver at scale (issue 17): the ready-task bookkeeping, scene-affine scheduling on a local
+dask cluster, lost workers (a task whose worker dies twice), marker snapshots on the store, and
+bench/driver.py --smoke.
+
+Stages: tests/helpers/driver_stages.py (no Blender)."""
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from v360.pipeline import cli
+from v360.pipeline.plan import PlannedTask
+from v360.pipeline.runner import RunResult, _Schedule, building_placement
+from v360.pipeline.store import Store
+from v360.pipeline.tasks import TaskSpec
+
+from helpers.env import env_with_tests
+
+ROOT = Path(__file__).resolve().parents[1]
+SCENE = "helpers.driver_stages:scene_registry"
+CHAIN = "helpers.driver_stages:chain_registry"
+
+
+def _task(stage, building, shard, ups=(), views=(0, 1)) -> PlannedTask:
+    source, bid = (None, None) if building is None else ("synthetic", building)
+    spec = TaskSpec(stage=stage, source=source, building_id=bid, shard=shard, view_start=views[0],
+                    view_stop=views[1], key="k", upstream=(), store="", registry="", params={}, dims={})
+    return PlannedTask(spec=spec, upstream_ids=list(ups), action="run", reason="missing",
+                       building=None if building is None else f"synthetic/{building}")
+
+
+def _chain_todo(buildings=("a", "b"), shards=2) -> dict:
+    todo = {}
+    for b in buildings:
+        for k in range(shards):
+            r = _task("render", b, k)
+            d = _task("double", b, k, ups=[r.id])
+            todo[r.id], todo[d.id] = r, d
+    rep = _task("summary", None, None, ups=[t for t in todo if t.startswith("double")])
+    todo[rep.id] = rep
+    return todo
+
+
+def test_schedule_releases_each_dependent_once_and_the_report_last():
+    todo = _chain_todo()
+    result = RunResult()
+    s = _Schedule(todo, result)
+    first = s.initial()
+    assert first == [t for t in todo if t.startswith("render/")]
+    released = list(first)
+    for tid in list(first):
+        released += s.succeed(tid)
+    assert sorted(released[len(first):]) == sorted(t for t in todo if t.startswith("double/"))
+    doubles = [t for t in todo if t.startswith("double/")]
+    for tid in doubles[:-1]:
+        assert s.succeed(tid) == []  # the report waits for every other task
+    assert s.succeed(doubles[-1]) == ["summary"]
+    assert len(set(released + ["summary"])) == len(todo)
+
+
+def test_schedule_failure_skips_downstream_and_still_releases_the_report():
+    todo = _chain_todo()
+    result = RunResult()
+    s = _Schedule(todo, result)
+    s.initial()
+    assert s.fail("render/synthetic/a/shard-0", "RuntimeError: x") == []
+    assert result.skipped == {"double/synthetic/a/shard-0": "upstream render/synthetic/a/shard-0 failed"}
+    for tid in ("render/synthetic/a/shard-1", "render/synthetic/b/shard-0", "render/synthetic/b/shard-1"):
+        s.succeed(tid)
+    out = []
+    for tid in ("double/synthetic/a/shard-1", "double/synthetic/b/shard-0", "double/synthetic/b/shard-1"):
+        out += s.succeed(tid)
+    assert out == ["summary"]  # failures included: the report runs over partial results
+
+
+def test_building_placement_balances_views_and_keeps_a_building_on_one_worker():
+    todo = {}
+    for b, n in (("big", 5), ("mid", 4), ("s1", 3), ("s2", 2)):
+        for k in range(n):
+            t = _task("render", b, k)
+            todo[t.id] = t
+    place = building_placement(todo, {"w1": 1, "w2": 1})
+    assert place["synthetic/big"] != place["synthetic/mid"]
+    load = {"w1": 0, "w2": 0}
+    for b, n in (("big", 5), ("mid", 4), ("s1", 3), ("s2", 2)):
+        load[place[f"synthetic/{b}"]] += n
+    assert sorted(load.values()) == [7, 7]
+    assert building_placement(todo, {"w1": 1}) == {}  # one worker: nothing to choose
+
+
+def _build(tmp: Path, buildings: list[str], *extra: str) -> subprocess.CompletedProcess:
+    lst = tmp / "list.txt"
+    lst.write_text("".join(f"synthetic/{b}\n" for b in buildings))
+    cmd = [sys.executable, "-c", "import sys; from v360.pipeline.cli import build_main; sys.exit(build_main())",
+           "--buildings", str(lst), "--out", str(tmp / "store.zarr"), "--registry", SCENE, "--report",
+           str(tmp / "report"), "--set", "pipeline.views_per_shard=1", *extra]
+    return subprocess.run(cmd, env=env_with_tests(V360_TEST_DEATHS=str(tmp)), capture_output=True, text=True,
+                          timeout=600)
+
+
+def _render_facts(store: Path) -> list[dict]:
+    out = []
+    for p in sorted((store / "_v360/markers").rglob("render/shard-*.json")):
+        if not p.name.endswith(".failed.json"):
+            out.append(json.loads(p.read_text())["facts"]["render"])
+    return out
+
+
+@pytest.mark.slow
+def test_scene_affinity_builds_each_scene_about_once(tmp_path):
+    """6 buildings of 3 shards on 2 workers: at most buildings + workers shards pay a scene build
+    (spread over workers in plan order, about every shard would)."""
+    buildings = [f"b{i}-v3" for i in range(6)]
+    r = _build(tmp_path, buildings, "--workers", "2", "--quiet", "--set", "render.scene_s=0.3",
+               "--set", "render.shard_s=0.2")
+    assert r.returncode == 0, r.stderr[-3000:]
+    facts = _render_facts(tmp_path / "store.zarr")
+    assert len(facts) == 18
+    builds = sum(1 for f in facts if not f["scene_reused"])
+    assert len({f["pid"] for f in facts}) == 2, "both workers should have rendered"
+    assert builds <= 6 + 2, f"{builds} scene builds for 6 buildings on 2 workers"
+
+
+@pytest.mark.slow
+def test_task_whose_worker_dies_twice_is_resubmitted_then_done(tmp_path):
+    r = _build(tmp_path, ["b0-v2", "b1-v2"], "--workers", "2", "--set", "render.die_building=b0-v2",
+               "--set", "render.die_times=2", "--set", "render.scene_s=0", "--set", "render.shard_s=0")
+    assert r.returncode == 0, r.stderr[-3000:]
+    assert len((tmp_path / "b0-v2-attempts").read_text().split()) == 3  # two deaths, then done
+    assert "2 worker(s) lost during the run" in r.stderr, r.stderr[-3000:]
+    assert "1 task(s) retried on other workers: render/synthetic/b0-v2/shard-0" in r.stderr, r.stderr[-3000:]
+    status = subprocess.run([sys.executable, "-c", "import sys; from v360.pipeline.cli import build_main; "
+                             "sys.exit(build_main())", "--buildings", str(tmp_path / "list.txt"), "--out",
+                             str(tmp_path / "store.zarr"), "--registry", SCENE, "--set",
+                             "pipeline.views_per_shard=1", "--dry-run"], env=env_with_tests(), capture_output=True,
+                            text=True, timeout=120)
+    assert "0 task(s) to run" in status.stdout, status.stdout[-2000:] + status.stderr[-2000:]
+
+
+@pytest.mark.slow
+def test_task_fails_naming_the_lost_workers_past_max_worker_deaths(tmp_path):
+    r = _build(tmp_path, ["b0-v2", "b1-v2"], "--workers", "2", "--keep-going", "--max-worker-deaths", "1",
+               "--set", "render.die_building=b0-v2", "--set", "render.die_times=5", "--set", "render.scene_s=0",
+               "--set", "render.shard_s=0")
+    assert r.returncode == 1, r.stderr[-3000:]
+    assert len((tmp_path / "b0-v2-attempts").read_text().split()) == 2  # first run + one resubmission
+    line = next(x for x in r.stderr.splitlines() if "FAILED synthetic/b0-v2 [render]" in x)
+    assert "2 worker(s) died while running this task (tcp://127.0.0.1:" in line, line
+    assert line.count("tcp://127.0.0.1:") >= 3, line  # two distinct workers named, plus the last error's
+    assert "--max-worker-deaths is 1" in line and "last error: KilledWorker" in line, line
+    assert "2 worker(s) lost during the run" in r.stderr
+    # the other building was built (--keep-going), the failed one's downstream skipped
+    assert "after            done 3, skipped 1" in r.stderr, r.stderr[-3000:]
+
+
+def test_marker_snapshot_equals_one_by_one_reads(tmp_path):
+    lst = tmp_path / "list.txt"
+    lst.write_text("synthetic/b0-v8\nsynthetic/b1-v4\n")
+    out = tmp_path / "s.zarr"
+    assert cli.build_main(["--buildings", str(lst), "--out", str(out), "--workers", "0", "--quiet", "--registry",
+                           CHAIN, "--report", str(tmp_path / "rep"), "--set", "pipeline.views_per_shard=4"]) == 0
+    store = Store(str(out), create=False)
+    (out / "_v360/markers/synthetic/b0-v8/crf/shard-00001.failed.json").write_text('{"error": "x"}')
+    (out / "_v360/markers/synthetic/b0-v8/crf/.shard-00000.json.tmp").write_text("{}")
+    (out / "_v360/markers/synthetic/b1-v4/crf/shard-00000.json").write_text("{torn")
+    snap = store.marker_snapshot([("synthetic", "b0-v8"), ("synthetic", "b1-v4")])
+    from helpers.driver_stages import CHAIN as STAGES
+
+    n = 0
+    for b, shards in (("b0-v8", 2), ("b1-v4", 1)):
+        for stage in STAGES:
+            for k in range(shards + 1):  # one shard beyond the building: absent both ways
+                args = (stage, "synthetic", b, k)
+                assert snap.read_marker(*args) == store.read_marker(*args), args
+                assert snap.read_failure(*args) == store.read_failure(*args), args
+                n += snap.read_marker(*args) is not None
+    assert n == 7 * 3 - 1  # the torn marker counts as absent in both
+    assert snap.read_marker("report", None, None, None) == store.read_marker("report", None, None, None) is not None
+    assert snap.read_failure("crf", "synthetic", "b0-v8", 1) == {"error": "x"}
+
+
+def test_driver_bench_smoke_prints_its_figures():
+    r = subprocess.run([sys.executable, str(ROOT / "bench" / "driver.py"), "--smoke"], capture_output=True,
+                       text=True, timeout=300)
+    assert r.returncode == 0, r.stderr[-3000:]
+    figures = json.loads(r.stdout.strip().splitlines()[-1])
+    for key in ("overhead_ms_per_task", "growth", "plan_s", "status_s", "inline_overhead_ms_per_task"):
+        assert isinstance(figures[key], (int, float)) and figures[key] >= 0, key
+    assert figures["tasks"] > 400 and figures["smoke"] is True and figures["targets_checked"] is False
+    assert len(figures["rows"]) == 2 and figures["rows"][0]["tasks"] < figures["rows"][1]["tasks"]
