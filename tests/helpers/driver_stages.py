@@ -79,7 +79,8 @@ def _render(ctx) -> None:
         with open(tally, "a") as f:
             f.write(f"{os.getpid()}\n")
         if len(tally.read_text().split()) <= p.die_times:
-            os.kill(os.getpid(), signal.SIGKILL)  # the worker dies mid-task
+            time.sleep(2.0)  # mid-task (the worker has reported it as executing)
+            os.kill(os.getpid(), signal.SIGKILL)
     reused = _scene["building"] == (ctx.source, ctx.building_id)
     if not reused:
         time.sleep(p.scene_s)

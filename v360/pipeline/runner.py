@@ -199,9 +199,13 @@ def _sweep_render_temp() -> None:
     procs.sweep_stale()
 
 
-def _lost_workers(client, since: float, run_tag: str, todo, result: RunResult) -> None:
-    """Workers the scheduler removed unexpectedly since `since`, and this run's tasks that were
-    running on them, from the scheduler's event log (a scheduler that reran a task itself, before
+def _allowed_failures(dask_scheduler) -> int:
+    return dask_scheduler.allowed_failures
+
+
+def _lost_workers(client, since: float, run_tag: str, todo, result: RunResult, tasks_too: bool = True) -> None:
+    """Workers the scheduler removed unexpectedly since `since`, and (tasks_too) this run's tasks that
+    were on them, from the scheduler's event log (a scheduler that reran a task itself, before
     giving up with KilledWorker, tells the driver nothing else)."""
     try:
         events = client.get_events("all")
@@ -218,7 +222,7 @@ def _lost_workers(client, since: float, run_tag: str, todo, result: RunResult) -
         if worker not in lost:
             lost.add(worker)
             result.lost_workers.append(worker)
-        for key in msg.get("processing-tasks") or ():
+        for key in (msg.get("processing-tasks") or ()) if tasks_too else ():
             tid = _task_of_key(str(key), prefix)
             if tid in todo and tid not in retried:
                 retried.add(tid)
@@ -394,12 +398,18 @@ def _run_dask(client, todo, result, progress, keep_going, max_worker_deaths: int
         since = float(client.run_on_scheduler(time.time)) - 1.0
     except Exception:  # noqa: BLE001 - the summary only
         since = time.time() - 60.0
+    try:  # 0 on our own cluster: every death reaches the driver, which tells running from queued tasks
+        driver_sees_deaths = client.run_on_scheduler(_allowed_failures) == 0
+    except Exception:  # noqa: BLE001 - then the scheduler's event log names the tasks
+        driver_sees_deaths = False
     slots_by_worker = _worker_slots(client)
+    slots = sum(slots_by_worker.values()) or 1
     placement = building_placement(todo, slots_by_worker) if affinity else {}
     futures = as_completed([], with_results=False)
     submitted: set[str] = set()
     tid_of_key: dict[str, str] = {}
     attempts: dict[str, int] = {}
+    started_at: dict[str, float] = {}
     deaths: dict[str, list[str]] = {}  # task id -> workers that died running it
     lost, retried = set(result.lost_workers), set(result.retried)
     in_flight = 0
@@ -412,6 +422,8 @@ def _run_dask(client, todo, result, progress, keep_going, max_worker_deaths: int
         key = prefix + tid + (f"-retry{n}" if n else "")
         where = placement.get(t.building) if _affine(t) else None
         kw = {"workers": [where], "allow_other_workers": True} if where else {}
+        if in_flight < slots:  # a free slot: it starts now, so its time to completion is its run time
+            started_at[tid] = time.time()
         fut = client.submit(execute_task, t.spec, key=key, pure=False, retries=0, **kw)
         submitted.add(tid)
         tid_of_key[key] = tid
@@ -423,25 +435,21 @@ def _run_dask(client, todo, result, progress, keep_going, max_worker_deaths: int
             if not stop and tid not in submitted and tid not in sched.settled:
                 submit(tid)
 
-    slots = sum(slots_by_worker.values()) or 1
     progress.slots = slots
     release(sched.initial())
     progress.update(running=min(slots, in_flight))
     for batch in futures.batches():
-        finished = [f for f in batch if f.status == "finished"]
-        seconds: dict[str, float | None] = {}
-        if finished:  # one round trip per batch (the results only feed the ETA)
-            try:
-                for f, r in zip(finished, client.gather(finished)):
-                    seconds[f.key] = r.get("seconds") if isinstance(r, dict) else None
-            except Exception:  # noqa: BLE001 - only the ETA depends on it
-                pass
+        now = time.time()
         for fut in batch:
             tid = tid_of_key.pop(fut.key)
             in_flight -= 1
             stage = todo[tid].spec.stage
             if fut.status == "finished":
-                progress.finished_task(stage, seconds.get(fut.key))
+                # Results stay on the workers (fetching them costs a round trip, and one lost with its
+                # worker would be computed again): the ETA takes the time of tasks that started at once.
+                fut.release()
+                t_sub = started_at.pop(tid, None)
+                progress.finished_task(stage, None if t_sub is None else now - t_sub)
                 release(sched.succeed(tid))
                 done, failed = 1, 0
             else:
@@ -453,16 +461,25 @@ def _run_dask(client, todo, result, progress, keep_going, max_worker_deaths: int
                 if fut.status == "cancelled":
                     err = "cancelled (worker lost or run stopped)"
                 if isinstance(exc, KilledWorker):
-                    # its worker died while running it: the scheduler gave up after allowed-failures + 1
-                    # deaths (1 on our own cluster); run it again until --max-worker-deaths is spent
-                    worker = str(getattr(getattr(exc, "last_worker", None), "address", "?"))
-                    n_dead = int(getattr(exc, "allowed_failures", 0) or 0) + 1
-                    deaths.setdefault(tid, []).extend([worker] * n_dead)
+                    # A worker died holding it: the scheduler gave up after allowed-failures + 1 deaths
+                    # (1 on our own cluster). It counts against --max-worker-deaths only if it was
+                    # running there (the dead worker's last report of what it executed; none known:
+                    # counted); tasks only queued there (a building's renders) go again uncounted.
+                    dead = getattr(exc, "last_worker", None)
+                    worker = str(getattr(dead, "address", "?"))
+                    executing = getattr(dead, "executing", None) or {}
                     if worker not in lost:
                         lost.add(worker)
                         result.lost_workers.append(worker)
-                    if len(deaths[tid]) <= max_worker_deaths and not stop:
-                        if tid not in retried:
+                        # no more tasks tied to it: dask never releases a task restricted to a
+                        # vanished worker from "no-worker", even with loose restrictions
+                        placement = {b: w for b, w in placement.items() if w != worker}
+                    running = not executing or fut.key in executing
+                    if running:
+                        n_dead = int(getattr(exc, "allowed_failures", 0) or 0) + 1
+                        deaths.setdefault(tid, []).extend([worker] * n_dead)
+                    if len(deaths.get(tid, ())) <= max_worker_deaths and not stop:
+                        if running and tid not in retried:
                             retried.add(tid)
                             result.retried.append(tid)
                         attempts[tid] = attempts.get(tid, 0) + 1
@@ -482,4 +499,4 @@ def _run_dask(client, todo, result, progress, keep_going, max_worker_deaths: int
     for tid in todo:
         if tid not in submitted and tid not in sched.settled:
             sched.skip(tid, _STOPPED if stop else "upstream not done")
-    _lost_workers(client, since, run_tag, todo, result)
+    _lost_workers(client, since, run_tag, todo, result, tasks_too=not driver_sees_deaths)
