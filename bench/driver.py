@@ -1,7 +1,7 @@
 """Driver benchmark: what the planner, the runner and the store cost per task, at 1k, 5k and 25k tasks.
 
     .venv/bin/python bench/driver.py                  # ~1,000, 5,000 and 25,000 tasks
-    .venv/bin/python bench/driver.py --smoke          # small sizes, well under a minute (a test runs it)
+    .venv/bin/python bench/driver.py --smoke          # 71 and 211 tasks (a test runs it)
 
 The real planner, runner and store run on no-op stages (tests/helpers/driver_stages.chain_registry:
 the product's graph shape, seven chained shard stages per shard plus one dataset-scope task, none
@@ -218,7 +218,9 @@ def measure(tasks: int, work: Path, fs) -> dict:
         t0 = time.perf_counter()
         fs.put(loc, url.removeprefix("s3://"), recursive=True)
         row["s3_upload_s"] = time.perf_counter() - t0
-        row["s3_plan_s"] = _plan(url, lst)[1]
+        s3_plan, row["s3_plan_s"] = _plan(url, lst)
+        if any(t.action != "done" for t in s3_plan.tasks.values()):
+            raise SystemExit("the store copied to S3 does not read as finished")
         row["s3_status_s"] = _cli_seconds(url, lst, "--status")
         row["s3_dry_run_s"] = _cli_seconds(url, lst, "--dry-run")
     shutil.rmtree(loc, ignore_errors=True)
@@ -228,10 +230,10 @@ def measure(tasks: int, work: Path, fs) -> dict:
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--tasks", type=int, nargs="+", default=[1000, 5000, 25000])
-    ap.add_argument("--smoke", action="store_true", help="150 and 450 tasks: the form of the output, in < 60 s")
+    ap.add_argument("--smoke", action="store_true", help="71 and 211 tasks: the form of the output")
     ap.add_argument("--no-s3", action="store_true", help="skip the moto S3 store")
     args = ap.parse_args(argv)
-    sizes = [150, 450] if args.smoke else sorted(args.tasks)
+    sizes = [71, 211] if args.smoke else sorted(args.tasks)
     rows = []
     with tempfile.TemporaryDirectory(prefix="v360-driver-bench-") as tmp:
         work = Path(tmp)

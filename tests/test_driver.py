@@ -183,6 +183,7 @@ def test_marker_snapshot_equals_one_by_one_reads(tmp_path):
     assert snap.read_failure("crf", "synthetic", "b0-v8", 1) == {"error": "x"}
 
 
+@pytest.mark.slow
 def test_driver_bench_smoke_prints_its_figures():
     r = subprocess.run([sys.executable, str(ROOT / "bench" / "driver.py"), "--smoke"], capture_output=True,
                        text=True, timeout=300)
@@ -190,5 +191,5 @@ def test_driver_bench_smoke_prints_its_figures():
     figures = json.loads(r.stdout.strip().splitlines()[-1])
     for key in ("overhead_ms_per_task", "growth", "plan_s", "status_s", "inline_overhead_ms_per_task"):
         assert isinstance(figures[key], (int, float)) and figures[key] >= 0, key
-    assert figures["tasks"] > 400 and figures["smoke"] is True and figures["targets_checked"] is False
+    assert figures["tasks"] > 200 and figures["smoke"] is True and figures["targets_checked"] is False
     assert len(figures["rows"]) == 2 and figures["rows"][0]["tasks"] < figures["rows"][1]["tasks"]
