@@ -3,7 +3,7 @@ and `v360-export` at a tiny size, with what it costs.
 
     .venv/bin/python bench/rehearsal.py                  # the whole dataset (hours on 2 cores)
     .venv/bin/python bench/rehearsal.py --fraction 0.01  # a proportional subset
-    .venv/bin/python bench/rehearsal.py --smoke          # = --fraction 0.01 at 8x16 (a test runs it)
+    .venv/bin/python bench/rehearsal.py --smoke          # one building, 8 views, 8x16: the form only
 
 Buildings: bench/rehearsal_views.tsv gives the real number of views of each building (source of
 the counts written there). Each becomes a synthetic box room in its source's real file format
@@ -14,9 +14,10 @@ view count, with their real view counts.
 
 The chain runs at --height (default 16: 16x32 panoramas), 1 sample per pixel, 4 views a shard, on
 --workers (default 2) local dask workers; then the QA report (part of v360-build), then one export
-(3d60). Reported: wall time and the driver's share of it (wall minus the task time on the workers
-over the worker count), scene builds (render shards that built their scene), plan / status /
-report seconds, the report's size and its index page's size, the store's size and file count.
+(3d60; only at --height 256 or more, the size the export formats need). Reported: wall time and
+the driver's share of it (wall minus the task time on the workers over the worker count), scene
+builds (render shards that built their scene), status / dry-run / report seconds, the report's
+size and its index page's size, the store's size and file count.
 The last line is JSON with every figure.
 """
 from __future__ import annotations
@@ -104,12 +105,15 @@ def main(argv=None) -> int:
     ap.add_argument("--height", type=int, default=16)
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--work", default=None, help="work folder (default: a temporary one, removed)")
-    ap.add_argument("--smoke", action="store_true", help="--fraction 0.01 at height 8")
+    ap.add_argument("--smoke", action="store_true", help="one building, 8 views, height 8 (the form of the run)")
     args = ap.parse_args(argv)
-    if args.smoke:
-        args.fraction, args.height = 0.01, 8
     counts = read_counts()
-    picked = choose(counts, args.fraction)
+    if args.smoke:  # the form of the run only: the smallest building, 8 of its views, 8x16
+        args.height = 8
+        smallest = min(counts, key=lambda c: (c[2], c[1]))
+        picked = [(smallest[0], smallest[1], min(8, smallest[2]))]
+    else:
+        picked = choose(counts, args.fraction)
     tmp = None if args.work else tempfile.TemporaryDirectory(prefix="v360-rehearsal-")
     work = Path(args.work or tmp.name)
     work.mkdir(parents=True, exist_ok=True)
@@ -130,9 +134,11 @@ def main(argv=None) -> int:
     build_s = run(cli + common + ["--workers", str(args.workers), "--quiet"], "v360-build")
     status_s = run(cli + common + ["--status"], "v360-build --status")
     dry_s = run(cli + common + ["--dry-run"], "v360-build --dry-run")
-    export_s = run([sys.executable, "-c", "import sys; from v360.export.cli import main; sys.exit(main())",
-                    "--store", str(store), "--format", "3d60", "--out", str(work / "export-3d60"), "--no-progress"],
-                   "v360-export")
+    export_s = None  # the export formats fix their size (3d60: 512x256): a tiny rehearsal cannot export
+    if args.height >= 256:
+        export_s = run([sys.executable, "-c", "import sys; from v360.export.cli import main; sys.exit(main())",
+                        "--store", str(store), "--format", "3d60", "--out", str(work / "export-3d60"),
+                        "--no-progress"], "v360-export")
 
     markers = []
     for p in (store / "_v360" / "markers").rglob("*.json"):
@@ -147,7 +153,8 @@ def main(argv=None) -> int:
     index = report / "index.html"
     views = sum(n for _, _, n in picked)
     figures = {
-        "fraction": args.fraction, "buildings": len(picked), "views": views, "height": args.height,
+        "fraction": None if args.smoke else args.fraction, "smoke": bool(args.smoke), "buildings": len(picked),
+        "views": views, "height": args.height,
         "workers": args.workers, "tasks": len(markers), "generate_s": round(gen_s, 1),
         "build_wall_s": round(build_s, 1), "task_s": round(task_s, 1),
         "driver_share": round(max(0.0, build_s - task_s / args.workers) / build_s, 3),
@@ -155,13 +162,14 @@ def main(argv=None) -> int:
         "status_s": round(status_s, 2), "dry_run_s": round(dry_s, 2), "report_s": round(float(rep.get("seconds") or 0), 2),
         "report_bytes": report_bytes, "report_files": report_files,
         "index_bytes": index.stat().st_size if index.exists() else None,
-        "store_bytes": store_bytes, "store_files": store_files, "export_3d60_s": round(export_s, 1),
+        "store_bytes": store_bytes, "store_files": store_files,
+        "export_3d60_s": None if export_s is None else round(export_s, 1),
     }
     print(f"{len(picked)} buildings, {views} views, {len(markers)} tasks: build {build_s:.1f} s "
           f"(driver share {figures['driver_share']:.0%}), {scene_builds} scene builds over {len(renders)} render "
           f"shards; status {status_s:.1f} s, dry-run {dry_s:.1f} s, report {figures['report_s']} s "
           f"({report_bytes / 1e6:.1f} MB, index {figures['index_bytes']} B); store {store_bytes / 1e6:.1f} MB in "
-          f"{store_files} files; export {export_s:.1f} s")
+          f"{store_files} files; export " + ("skipped (3d60 needs height 256)" if export_s is None else f"{export_s:.1f} s"))
     print(json.dumps(figures))
     if tmp is not None:
         tmp.cleanup()

@@ -405,6 +405,11 @@ def _run_dask(client, todo, result, progress, keep_going, max_worker_deaths: int
     slots_by_worker = _worker_slots(client)
     slots = sum(slots_by_worker.values()) or 1
     placement = building_placement(todo, slots_by_worker) if affinity else {}
+    rank: dict[str, int] = {}  # a building's turn on its worker (placement lists them in that order)
+    per_worker: dict[str, int] = {}
+    for b, w in placement.items():
+        rank[b] = per_worker.get(w, 0)
+        per_worker[w] = rank[b] + 1
     futures = as_completed([], with_results=False)
     submitted: set[str] = set()
     tid_of_key: dict[str, str] = {}
@@ -415,31 +420,56 @@ def _run_dask(client, todo, result, progress, keep_going, max_worker_deaths: int
     in_flight = 0
     stop = False
 
-    def submit(tid: str) -> None:
+    def submit(tids: list[str]) -> None:
+        """Submit tasks: a batch of dependents in one message; scene-affine tasks one by one, the k-th
+        task of every building before the (k+1)-th (so no worker sits idle while the first
+        building's renders arrive, which work stealing would answer by taking some), each with
+        the priority of its building's turn on its worker (a worker renders one building after
+        another, whatever the order they arrived in)."""
+        affine, rest, turn = [], [], {}
+        for tid in tids:
+            t = todo[tid]
+            where = placement.get(t.building) if _affine(t) else None
+            if where:
+                turn[t.building] = turn.get(t.building, -1) + 1
+                affine.append((turn[t.building], rank[t.building], tid, where))
+            else:
+                rest.append(tid)
+        for _, r, tid, where in sorted(affine):
+            n = attempts.get(tid, 0)
+            key = prefix + tid + (f"-retry{n}" if n else "")
+            if in_flight < slots:  # a free slot: it starts now, so its time to completion is its run time
+                started_at[tid] = time.time()
+            fut = client.submit(execute_task, todo[tid].spec, key=key, pure=False, retries=0, priority=-r,
+                                workers=[where], allow_other_workers=True)
+            _track(tid, key, fut)
+        if rest:
+            keys = [prefix + tid + (f"-retry{attempts[tid]}" if attempts.get(tid) else "") for tid in rest]
+            now = time.time()
+            for i, tid in enumerate(rest):
+                if in_flight + i < slots:
+                    started_at[tid] = now
+            for tid, key, fut in zip(rest, keys, client.map(execute_task, [todo[tid].spec for tid in rest], key=keys,
+                                                            pure=False, retries=0)):
+                _track(tid, key, fut)
+
+    def _track(tid: str, key: str, fut) -> None:
         nonlocal in_flight
-        t = todo[tid]
-        n = attempts.get(tid, 0)
-        key = prefix + tid + (f"-retry{n}" if n else "")
-        where = placement.get(t.building) if _affine(t) else None
-        kw = {"workers": [where], "allow_other_workers": True} if where else {}
-        if in_flight < slots:  # a free slot: it starts now, so its time to completion is its run time
-            started_at[tid] = time.time()
-        fut = client.submit(execute_task, t.spec, key=key, pure=False, retries=0, **kw)
         submitted.add(tid)
         tid_of_key[key] = tid
         futures.add(fut)
         in_flight += 1
 
     def release(ready: list[str]) -> None:
-        for tid in ready:
-            if not stop and tid not in submitted and tid not in sched.settled:
-                submit(tid)
+        if not stop:
+            submit([tid for tid in ready if tid not in submitted and tid not in sched.settled])
 
     progress.slots = slots
     release(sched.initial())
     progress.update(running=min(slots, in_flight))
     for batch in futures.batches():
         now = time.time()
+        ready: list[str] = []
         for fut in batch:
             tid = tid_of_key.pop(fut.key)
             in_flight -= 1
@@ -450,7 +480,7 @@ def _run_dask(client, todo, result, progress, keep_going, max_worker_deaths: int
                 fut.release()
                 t_sub = started_at.pop(tid, None)
                 progress.finished_task(stage, None if t_sub is None else now - t_sub)
-                release(sched.succeed(tid))
+                ready += sched.succeed(tid)
                 done, failed = 1, 0
             else:
                 try:
@@ -484,18 +514,19 @@ def _run_dask(client, todo, result, progress, keep_going, max_worker_deaths: int
                             result.retried.append(tid)
                         attempts[tid] = attempts.get(tid, 0) + 1
                         fut.release()
-                        submit(tid)
+                        submit([tid])
                         continue
                     workers_lost = ", ".join(dict.fromkeys(w for w in deaths[tid]))
                     err = (f"WorkerLost: {len(deaths[tid])} worker(s) died while running this task "
                            f"({workers_lost}); --max-worker-deaths is {max_worker_deaths}; last error: {err}")
                 progress.finished_task(stage, None)
-                release(sched.fail(tid, err))
+                ready += sched.fail(tid, err)
                 done, failed = 0, 1
                 if not keep_going:
                     stop = True
             fut.release()
             progress.update(done=done, failed=failed, running=min(slots, in_flight), last=tid)
+        release(ready)
     for tid in todo:
         if tid not in submitted and tid not in sched.settled:
             sched.skip(tid, _STOPPED if stop else "upstream not done")
