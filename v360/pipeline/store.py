@@ -134,8 +134,14 @@ class _Files:
         if self.local:
             from concurrent.futures import ThreadPoolExecutor
 
-            with ThreadPoolExecutor(max_workers=threads) as pool:
-                return dict(zip(rels, pool.map(self.read_json, rels, chunksize=64)))
+            def read_part(part: list[str]) -> list[tuple[str, dict | None]]:
+                return [(rel, self.read_json(rel)) for rel in part]
+
+            out_local: dict[str, dict | None] = {}
+            with ThreadPoolExecutor(max_workers=threads) as pool:  # one job per thread, not per file
+                for part in pool.map(read_part, [rels[i::threads] for i in range(threads)]):
+                    out_local.update(part)
+            return {rel: out_local[rel] for rel in rels}
         paths = {self._p(r): r for r in rels}
         blobs = self.fs.cat(list(paths), on_error="omit")
         out: dict[str, dict | None] = dict.fromkeys(rels)
