@@ -111,18 +111,58 @@ def test_sweep_removes_only_dead_owners_folders_on_this_host(tmp_path, monkeypat
     dead = subprocess.Popen([sys.executable, "-c", "pass"])
     dead.wait()
     host = procs._host()
-    me = tmp_path / f"{procs.PREFIX}{host}-{os.getpid()}-{procs._start_ticks(os.getpid())}"
-    gone = tmp_path / f"{procs.PREFIX}{host}-{dead.pid}-123"
-    reused = tmp_path / f"{procs.PREFIX}{host}-{os.getpid()}-1"  # my pid, another start time: a dead owner
-    other_host = tmp_path / f"{procs.PREFIX}otherhost-{dead.pid}-123"
+    owners = {"me": f"{host}-{os.getpid()}-{procs._start_ticks(os.getpid())}",
+              "gone": f"{host}-{dead.pid}-123",
+              "reused": f"{host}-{os.getpid()}-1",  # my pid, another start time: a dead owner
+              "other_host": f"otherhost-{dead.pid}-123"}
+    d = {k: tmp_path / f"{procs.PREFIX}{o}-ab12cd" for k, o in owners.items()}
+    for k, o in owners.items():
+        d[k].mkdir()
+        (d[k] / "f").write_text("x")
+        (d[k] / procs.OWNER_MARK).write_text(o + "\n")
     foreign = tmp_path / "v360-render-notes"
-    for d in (me, gone, reused, other_host, foreign):
-        d.mkdir()
-        (d / "f").write_text("x")
+    foreign.mkdir()
+    # a dead owner's name but no owner mark (a planted folder), and a wrong mark: not v360's
+    unmarked = tmp_path / f"{procs.PREFIX}{host}-{dead.pid}-123-zz99"
+    unmarked.mkdir()
+    wrong_mark = tmp_path / f"{procs.PREFIX}{host}-{dead.pid}-123-yy88"
+    wrong_mark.mkdir()
+    (wrong_mark / procs.OWNER_MARK).write_text(owners["me"] + "\n")
+    # a link with a dead owner's name, to a marked folder elsewhere: never followed
+    target = tmp_path / "elsewhere"
+    target.mkdir()
+    (target / procs.OWNER_MARK).write_text(f"{host}-{dead.pid}-123\n")
+    (target / "keep").write_text("x")
+    link = tmp_path / f"{procs.PREFIX}{host}-{dead.pid}-123-ln77"
+    link.symlink_to(target)
     removed = procs.sweep_stale()
-    assert sorted(removed) == sorted([gone, reused])
-    assert me.is_dir() and other_host.is_dir() and foreign.is_dir()
-    assert not gone.exists() and not reused.exists()
+    assert sorted(removed) == sorted([d["gone"], d["reused"]])
+    assert d["me"].is_dir() and d["other_host"].is_dir() and foreign.is_dir()
+    assert not d["gone"].exists() and not d["reused"].exists()
+    assert unmarked.is_dir() and wrong_mark.is_dir() and link.is_symlink() and (target / "keep").is_file()
+
+
+def test_own_dir_is_new_private_and_never_a_planted_one(tmp_path, monkeypatch):
+    """The render temp folder is made by mkdtemp (0700, unpredictable name): a folder or link planted
+    at the old predictable name is not adopted."""
+    monkeypatch.setenv("V360_TMPDIR", str(tmp_path))
+    monkeypatch.setattr(procs, "_own_dir", None)
+    host = procs._host()
+    predictable = tmp_path / f"{procs.PREFIX}{host}-{os.getpid()}-{procs._start_ticks(os.getpid())}"
+    predictable.mkdir(mode=0o777)
+    elsewhere = tmp_path / "elsewhere"
+    elsewhere.mkdir()
+    (tmp_path / f"{predictable.name}-x").symlink_to(elsewhere)
+    mine = procs.own_dir()
+    try:
+        assert mine.parent == tmp_path and mine not in (predictable, elsewhere) and not mine.is_symlink()
+        assert (mine.stat().st_mode & 0o777) == 0o700
+        assert procs._owner(mine.name)[1] == os.getpid()
+        assert list(elsewhere.iterdir()) == [] and list(predictable.iterdir()) == []
+    finally:
+        import shutil
+        shutil.rmtree(mine)
+        monkeypatch.setattr(procs, "_own_dir", None)
 
 
 def test_render_subprocess_dies_with_its_parent(tmp_path):

@@ -49,6 +49,12 @@ class ReaderError(V360Error, LookupError):
     """The store cannot be read as a v360 store, or a requested item does not exist."""
 
 
+class DamagedDataError(ReaderError):
+    """Stored data is damaged: a chunk fails its checksum or cannot be decoded, or a shard or
+    zarr.json that a done task wrote is missing or changed; the message names the array, the
+    building, the view and the shard file. `v360-build --verify` finds these; a build repairs them."""
+
+
 class SourceError(V360Error, ValueError):
     """A building's input files are missing or malformed; the message names the file and the problem."""
 
@@ -66,7 +72,7 @@ class TaskError(V360Error, RuntimeError):
 
 
 _BY_NAME = {c.__name__: c for c in (V360Error, ConfigError, BuildingListError, StoreError, OwnershipError,
-                                    StoreLockedError, ReaderError, SourceError, LabelTableError, RenderError,
+                                    StoreLockedError, ReaderError, DamagedDataError, SourceError, LabelTableError, RenderError,
                                     TaskError)}
 
 

@@ -20,6 +20,7 @@ depth_valid_fraction}. All positions are in the building's world frame (metres, 
 from __future__ import annotations
 
 import functools
+import os
 import warnings
 from dataclasses import dataclass
 from typing import Iterator
@@ -28,7 +29,7 @@ import numpy as np
 
 from v360 import conventions
 from v360.conventions import CAMERAS, depth_to_points, direction_to_pixel, theta_to_row
-from v360.errors import ReaderError
+from v360.errors import DamagedDataError, ReaderError
 from v360.pipeline import state
 from v360.splits import S2D3D_FOLD1_TEST, S2D3D_FOLD1_TRAIN, SPLITS, split_of  # noqa: F401
 
@@ -173,8 +174,18 @@ class V360Dataset:
             for source, g in sorted(self.root.groups()):
                 for bid, bg in sorted(g.groups()):
                     self._meta[f"{source}/{bid}"] = self._read_meta(source, bid, bg)
-        self._done_cache: dict = {}
+        # Buildings with completion markers but no group metadata: damage, named (a build repairs it).
+        self.damaged_buildings: list[str] = [
+            f"{s}/{b}" for s, b in state.buildings_with_markers(self.files) if f"{s}/{b}" not in self._meta]
+        if self.damaged_buildings:
+            warnings.warn(f"store {self.location}: building(s) {', '.join(self.damaged_buildings)} have completion "
+                          "markers but no zarr.json (their metadata is missing; damaged): not listed. Run "
+                          "v360-build --verify, then v360-build to repair them", stacklevel=2)
+        self._chains: dict = {}  # task id -> state.ChainState (the markers alone judge "current")
+        self._problems: dict = {}  # task id -> what is wrong with the outputs its marker vouches for
+        self._owner_has_markers: dict = {}  # (building, stage) -> whether the stage has any marker there
         self._array_cache: dict = {}  # building -> {name: zarr.Array}
+        self.skipped: dict[str, list] = {"unfinished": [], "stale": [], "damaged": []}  # by the last index()
 
     # ---- what is in the store
     @property
@@ -206,35 +217,74 @@ class V360Dataset:
     # ---- one sample
     def sample(self, building, view: int, camera=0, arrays=None, done_only: bool = True) -> dict:
         """Arrays and metadata of one panorama. camera: index or name. arrays: names to read
-        (default: the contract arrays present in the store; "all": every per-view array).
-        done_only: raise ReaderError if a stage writing one of those arrays has not finished this
-        view (its values would be fill values); done_only=False reads whatever is stored."""
+        (default: the contract arrays of the store; "all": every per-view array).
+        done_only (default): serve only a current view: raise ReaderError if a stage writing one of
+        those arrays has not finished this view (its values would be fill values) or is stale (it
+        consumed upstream outputs that were recomputed since), and DamagedDataError if the data its
+        marker vouches for is missing or fails its checksum. The markers are checked again after
+        the read, so a view a build rewrites meanwhile is read again, never served half old, half
+        new. done_only=False reads whatever is stored."""
         meta = self.building(building)
         view = int(view)
         if not 0 <= view < meta.n_views:
             raise ReaderError(f"{meta.name}: view {view} out of range (0..{meta.n_views - 1})")
         c = self._camera_index(meta, camera)
         arrs = self._handles(meta)
-        out: dict = {}
-        names = self._array_names(arrs, arrays)
-        if done_only:
-            unfinished = [a for a in names if not self._done_views(meta, {a})[view]]
-            if unfinished:
-                stages = sorted({_array_stage().get(a, "?") for a in unfinished})
-                raise ReaderError(f"{meta.name}: view {view} is not finished for {', '.join(unfinished)} (stage "
-                                  f"{', '.join(stages)} has no completion marker for it); its values would be "
-                                  "fill values. Finish the build, or pass done_only=False to read them anyway")
-        for name in names:
-            out[name] = np.asarray(arrs[name][view, c])
+        names = self._array_names(arrs, arrays, meta)
+        for _attempt in range(3):
+            if done_only:
+                tids = self._view_tasks(meta, names, view)
+                verdict = self._view_verdict(meta, view, tids)
+                if verdict is not None:
+                    kind, why = verdict
+                    if kind == "damaged":
+                        raise DamagedDataError(f"store {self.location}: {meta.name} view {view}: {why}; run "
+                                               "v360-build --verify, then v360-build to repair it")
+                    if kind == "stale":
+                        raise ReaderError(f"{meta.name}: view {view} is stale: {why}; its arrays would mix old and "
+                                          "new results. Run v360-build, or pass done_only=False to read them anyway")
+                    unfinished = [a for a in names if self._chain(tids[a]).state == state.MISSING]
+                    stages = sorted({state.parse_task_id(tids[a])[0] for a in unfinished})
+                    raise ReaderError(f"{meta.name}: view {view} is not finished for {', '.join(unfinished)} (stage "
+                                      f"{', '.join(stages)} has no completion marker for it); its values would be "
+                                      "fill values. Finish the build, or pass done_only=False to read them anyway")
+                judged = self._signatures(meta, tids)
+            out = {name: self._read(meta, arrs, name, view, c) for name in names}
+            if not done_only or self._signatures(meta, tids, now=True) == judged:
+                break
+            self._forget(meta)  # a task rewrote part of this view while it was read: judge and read again
+        else:
+            raise ReaderError(f"{meta.name}: view {view} kept changing while it was read (a build is rewriting it)")
         out.update(self._metadata(meta, arrs, view, c, out))
         return out
+
+    def _read(self, meta: BuildingMeta, arrs: dict, name: str, view: int, c) -> np.ndarray:
+        """One array of one view (camera c, or a slice), a decoding failure named as damage."""
+        if name not in arrs:
+            raise DamagedDataError(f"store {self.location}: array {name} of building {meta.name}, view {view}: its "
+                                   f"zarr.json is missing (damaged); run v360-build --verify, then v360-build")
+        a = arrs[name]
+        try:
+            return np.asarray(a[view, c])
+        except Exception as e:  # noqa: BLE001 - checksum, zstd or shard index: name the file
+            from v360.pipeline.store import damaged_read
+
+            rel = f"{meta.source}/{meta.building_id}/{name}/"
+            try:
+                rel += a.metadata.encode_chunk_key((view // a.shards[0],) + (0,) * (a.ndim - 1))
+            except Exception:  # noqa: BLE001 - the path is only for the message
+                rel += f"(the shard of view {view})"
+            raise damaged_read(self.location, meta.source, meta.building_id, name, range(view, view + 1), rel,
+                               e) from None
 
     def samples(self, *, source: str | None = None, split: str | None = None, layout_valid: bool = False,
                 buildings=None, cameras=None, arrays=None, done_only: bool = True) -> Iterator[dict]:
         """Iterate samples in store order (building, view, camera), optionally filtered:
         source ("matterport3d", ...), split ("train", "val", "test", "demo"), layout_valid (only
         panoramas with layout_usable), buildings (names), cameras (names or indices), done_only
-        (only views whose stages have completion markers, so no unwritten fill values)."""
+        (default: only current views, see `sample`). Views left out as unfinished, stale or damaged
+        are counted in `self.skipped` {"unfinished" | "stale" | "damaged": [(building, view, why)]};
+        a warning names the stale and damaged ones."""
         for name, view, c in self.index(source=source, split=split, layout_valid=layout_valid, buildings=buildings,
                                         cameras=cameras, arrays=arrays, done_only=done_only):
             yield self.sample(name, view, c, arrays=arrays, done_only=False)  # index() applied done_only
@@ -247,6 +297,9 @@ class V360Dataset:
         if split is not None and split not in SPLITS:
             raise ReaderError(f"unknown split {split!r} (splits: {', '.join(SPLITS)})")
         wanted = None if buildings is None else {self._name(b) for b in buildings}
+        self.skipped = {"unfinished": [], "stale": [], "damaged": []}
+        if done_only and wanted is None:
+            self.skipped["damaged"] += [(b, None, "the building's zarr.json is missing") for b in self.damaged_buildings]
         out = []
         for name, meta in self._meta.items():
             if source is not None and meta.source != source:
@@ -257,15 +310,23 @@ class V360Dataset:
                 continue
             cams = [self._camera_index(meta, c) for c in (cameras if cameras is not None else range(len(meta.cameras)))]
             arrs = self._handles(meta)
-            need = set(self._array_names(arrs, arrays))
+            need = set(self._array_names(arrs, arrays, meta))
             if layout_valid:
                 need.add("layout_usable")
-            done = self._done_views(meta, need) if done_only else np.ones(meta.n_views, bool)
+            done = np.ones(meta.n_views, bool)
+            if done_only:
+                for v in range(meta.n_views):
+                    verdict = self._view_verdict(meta, v, self._view_tasks(meta, need, v))
+                    if verdict is not None:
+                        done[v] = False
+                        self.skipped[verdict[0]].append((name, v, verdict[1]))
             usable = None
             if layout_valid:
-                if "layout_usable" not in arrs:
+                if "layout_usable" not in arrs or not done.any():
                     continue
-                usable = np.asarray(arrs["layout_usable"][:], bool)
+                usable = np.zeros(arrs["layout_usable"].shape, bool)
+                for v in np.flatnonzero(done):  # only current views are read (others may be damaged)
+                    usable[v] = np.asarray(self._read(meta, arrs, "layout_usable", int(v), slice(None)), bool)
             for v in range(meta.n_views):
                 if not done[v]:
                     continue
@@ -273,6 +334,11 @@ class V360Dataset:
                     if usable is not None and not usable[v, c]:
                         continue
                     out.append((name, v, c))
+        bad = self.skipped["stale"] + self.skipped["damaged"]
+        if bad:
+            shown = "; ".join(f"{b}" + (f" view {v}" if v is not None else "") + f": {why}" for b, v, why in bad[:3])
+            warnings.warn(f"store {self.location}: {len(self.skipped['stale'])} stale and {len(self.skipped['damaged'])} "
+                          f"damaged view(s) left out ({shown}{' ...' if len(bad) > 3 else ''})", stacklevel=3)
         return out
 
     def torch_dataset(self, **filters) -> "TorchDataset":
@@ -295,13 +361,20 @@ class V360Dataset:
                 self._array_cache[meta.name] = dict(g.arrays())
         return self._array_cache[meta.name]
 
-    def _array_names(self, present: dict, arrays) -> list[str]:
+    def _array_names(self, present: dict, arrays, meta: BuildingMeta | None = None) -> list[str]:
+        """The arrays to read. An array whose zarr.json is missing while the stage writing it has
+        completion markers is kept (reading it is then damage, named), never silently dropped."""
+        recorded = set()
+        if meta is not None:
+            recorded = {n for n in (CONTRACT_ARRAYS if arrays in (None, "all") else
+                                    ([arrays] if isinstance(arrays, str) else arrays))
+                        if n not in present and self._stage_has_markers(meta, _array_stage().get(n))}
         if arrays is None:
-            return [n for n in CONTRACT_ARRAYS if n in present]
+            return [n for n in CONTRACT_ARRAYS if n in present or n in recorded]
         if arrays == "all":
-            return sorted(present)
+            return sorted(set(present) | recorded)
         names = [arrays] if isinstance(arrays, str) else list(arrays)
-        missing = [n for n in names if n not in present]
+        missing = [n for n in names if n not in present and n not in recorded]
         if missing:
             raise ReaderError(f"store {self.location}: no array {missing[0]!r} (arrays: {', '.join(sorted(present))})")
         return names
@@ -330,27 +403,70 @@ class V360Dataset:
                             width=int(a.get("width", 2 * h)), views_per_shard=max(1, int(a.get("views_per_shard", n or 1))),
                             cameras=tuple(a.get("cameras") or CAMERAS), label_space=a.get("label_space"), attrs=a)
 
-    def _done_views(self, meta: BuildingMeta, arrays: set) -> np.ndarray:
-        """bool (V,): views whose shard has a completion marker for every stage writing `arrays`."""
-        done = np.ones(meta.n_views, bool)
+    def _owner(self, meta: BuildingMeta, a: str, handles: dict | None = None) -> str:
+        handles = self._handles(meta) if handles is None else handles
+        owner = (handles[a].attrs.get("stage") if a in handles else None) or _array_stage().get(a)
+        if owner is None:
+            raise ReaderError(f"store {self.location}: array {a!r} of {meta.name} names no stage that "
+                              "writes it, so its finished views are unknown (pass done_only=False)")
+        return owner
+
+    def _stage_has_markers(self, meta: BuildingMeta, stage: str | None) -> bool:
+        if stage is None:
+            return False
+        key = (meta.name, stage)
+        if key not in self._owner_has_markers:
+            self._owner_has_markers[key] = bool(
+                state.shards_with_marker(self.files, stage, meta.source, meta.building_id))
+        return self._owner_has_markers[key]
+
+    def _view_tasks(self, meta: BuildingMeta, arrays, view: int) -> dict[str, str]:
+        """{array: id of the task that wrote it for `view`}."""
+        shard = view // meta.views_per_shard
         handles = self._handles(meta)
-        stages = set()
-        for a in arrays:
-            owner = (handles[a].attrs.get("stage") if a in handles else None) or _array_stage().get(a)
-            if owner is None:
-                raise ReaderError(f"store {self.location}: array {a!r} of {meta.name} names no stage that "
-                                  "writes it, so its finished views are unknown (pass done_only=False)")
-            stages.add(owner)
-        for stage in sorted(stages):
-            key = (meta.name, stage)
-            if key not in self._done_cache:
-                # the marker layout is state.py's; without a config the reader can tell only whether
-                # a task's outputs are in the store (done or stale), not whether they are current
-                self._done_cache[key] = state.shards_with_marker(self.files, stage, meta.source, meta.building_id)
-            shards = self._done_cache[key]
-            shard_of = np.arange(meta.n_views) // meta.views_per_shard
-            done &= np.isin(shard_of, sorted(shards))
-        return done
+        return {a: state.task_id(self._owner(meta, a, handles), meta.source, meta.building_id, shard) for a in arrays}
+
+    def _chain(self, tid: str) -> "state.ChainState":
+        return state.chain_state(self.files, tid, self._chains)
+
+    def _view_verdict(self, meta: BuildingMeta, view: int, tids: dict) -> tuple[str, str] | None:
+        """None when every task behind these arrays is current and its outputs are as its marker
+        recorded; else ("unfinished" | "stale" | "damaged", why). The judgement is state.py's."""
+        worst = None
+        for tid in sorted(set(tids.values())):
+            ch = self._chain(tid)
+            if ch.state == state.MISSING:
+                return "unfinished", ch.reason
+            if ch.state == state.STALE:
+                worst = worst or ("stale", ch.reason)
+                continue
+            for t, m in ch.markers.items():
+                if t not in self._problems:
+                    self._problems[t] = state.output_problems(self.files, m, quick=True)
+                if self._problems[t]:
+                    return "damaged", self._problems[t][0]
+        return worst
+
+    def _signatures(self, meta: BuildingMeta, tids: dict, now: bool = False) -> list:
+        """Signatures of the completion markers behind a view (local stores: inode, mtime, size),
+        as judged (taken before each marker was read), or `now`. A task that rewrites its shard
+        deletes its marker first and renames a new one into place last, so a read between equal
+        judged and current signatures saw no rewrite. fsspec stores give None (no cheap signature;
+        their markers are judged once per dataset object)."""
+        out = []
+        for tid in sorted(set(tids.values())):
+            ch = self._chain(tid)
+            for t in sorted(ch.markers):
+                out.append(self.files.signature(state.marker_rel(*state.parse_task_id(t))) if now
+                           else ch.signatures.get(t))
+        return out
+
+    def _forget(self, meta: BuildingMeta) -> None:
+        """Drop the cached judgement of a building's tasks (they changed while being read)."""
+        prefix = [f"/{meta.source}/{meta.building_id}/shard-"]
+        for cache in (self._chains, self._problems):
+            for t in [t for t in cache if any(p in t for p in prefix)]:
+                del cache[t]
 
     def _metadata(self, meta: BuildingMeta, present: dict, view: int, c: int, read: dict) -> dict:
         position = meta.scan_xyz[view].copy() if view < len(meta.scan_xyz) else np.full(3, np.nan)

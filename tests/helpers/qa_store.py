@@ -187,7 +187,7 @@ def _marker(stage: str, source: str, bid: str, k: int, views: range, ups: dict, 
         "version": _STAGES[stage].version,
         "params": p.resolved(), "significant": p.significant(),
         "identity": {"source": source, "building_id": bid, "shard": k, "views": [views.start, views.stop]},
-        "inputs": {task_id(u, source, bid, k): {"key": "x", "output_id": ups[u]} for u in UPSTREAM[stage]},
+        "inputs": {task_id(u, source, bid, k): {"key": ups[u][0], "output_id": ups[u][1]} for u in UPSTREAM[stage]},
         "output_id": uuid.uuid4().hex, "warnings": list(warnings), "facts": facts or {},
         "started": now - 2.0, "finished": now, "seconds": 0.5 + 0.1 * k, "host": "test", "pid": 1,
         "versions": software_versions(),
@@ -239,7 +239,7 @@ def write_building(store: Store, source: str, bid: str, n_views: int, problem: s
                                  "view": views.start, "camera": 2})
             m = _marker(stage, source, bid, k, views, ups, warnings, facts)
             store.write_marker(stage, source, bid, k, m)
-            ups[stage] = m["output_id"]
+            ups[stage] = (m["key"], m["output_id"])
 
 
 def make_store(path, buildings=DEMO) -> Store:

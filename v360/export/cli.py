@@ -2,8 +2,8 @@
 
 Exit status: 0 when every selected unit was exported (units the format excludes by rule, e.g.
 HorizonNet's non-Manhattan or not layout_usable views, are listed but are not failures); 1 when
-some unit failed or some view of the selected buildings is not finished in the store (the finished
-ones are still exported);
+some unit failed or some view of the selected buildings is not finished, stale or damaged in the
+store (the current ones are still exported);
 2 when nothing could be exported (bad arguments, unreadable store, refused folder, wrong height,
 empty selection).
 """
@@ -12,6 +12,7 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+import warnings
 from pathlib import Path
 
 from v360.export import files as F
@@ -54,12 +55,19 @@ def main(argv: list[str] | None = None) -> int:
         print(f"v360-export: NOT EXPORTED: {len(summary['unfinished'])} views are not finished in the store "
               f"(run v360-build to finish them): {', '.join(summary['unfinished'][:10])}"
               + (" ..." if len(summary["unfinished"]) > 10 else ""), file=sys.stderr)
+    for kind, hint in (("stale", "their stages consumed results recomputed since; run v360-build to update them"),
+                       ("damaged", "run v360-build --verify, then v360-build to repair them")):
+        views = summary[kind]
+        if views:
+            print(f"v360-export: NOT EXPORTED: {len(views)} views are {kind} ({hint}): {'; '.join(views[:5])}"
+                  + (" ..." if len(views) > 5 else ""), file=sys.stderr)
     c = summary["counts"]
     print(f"v360-export: {summary['exported']} of {summary['selected']} {summary['unit']}s exported as {args.format} "
           f"to {args.out} ({c['written']} files written, {c['skipped']} unchanged); "
           f"{len(summary['excluded'])} excluded, {len(summary['failed'])} failed, "
-          f"{len(summary['unfinished'])} not finished in the store")
-    return 1 if summary["failed"] or summary["unfinished"] else 0
+          f"{len(summary['unfinished'])} not finished in the store, {len(summary['stale'])} stale, "
+          f"{len(summary['damaged'])} damaged")
+    return 1 if summary["failed"] or summary["unfinished"] or summary["stale"] or summary["damaged"] else 0
 
 
 def _units(ds, fmt: Format, split, buildings, layout_valid) -> tuple[list, list]:
@@ -67,8 +75,10 @@ def _units(ds, fmt: Format, split, buildings, layout_valid) -> tuple[list, list]
     from v360.reader import ReaderError
 
     try:
-        idx = ds.index(split=split, buildings=buildings, layout_valid=layout_valid or fmt.layout_only,
-                       cameras=fmt.cameras, arrays=list(fmt.arrays))
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")  # left-out views are reported by _left_out
+            idx = ds.index(split=split, buildings=buildings, layout_valid=layout_valid or fmt.layout_only,
+                           cameras=fmt.cameras, arrays=list(fmt.arrays))
     except ReaderError as e:
         raise F.ExportError(str(e)) from None
     if not fmt.per_view:
@@ -87,13 +97,32 @@ def _units(ds, fmt: Format, split, buildings, layout_valid) -> tuple[list, list]
     return units, left
 
 
-def _unfinished(ds, fmt: Format, split, buildings) -> list[str]:
-    """Views of the selected buildings whose stages have not all finished (so they cannot be exported)."""
-    done = {(b, v) for b, v, _ in ds.index(split=split, buildings=buildings, cameras=fmt.cameras,
-                                           arrays=list(fmt.arrays))}
-    every = {(b, v) for b, v, _ in ds.index(split=split, buildings=buildings, cameras=fmt.cameras,
-                                            arrays=list(fmt.arrays), done_only=False)}
-    return [f"{b} view {v}" for b, v in sorted(every - done)]
+def _left_out(ds, fmt: Format, split, buildings) -> dict[str, list[str]]:
+    """Views of the selected buildings that cannot be exported, by why: "unfinished" (a stage has not
+    run), "stale" (a stage consumed upstream results recomputed since) and "damaged" (data its
+    marker vouches for is missing or changed); the reader judges them (state.py)."""
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # reported by the caller
+        ds.index(split=split, buildings=buildings, cameras=fmt.cameras, arrays=list(fmt.arrays))
+    out = {}
+    for kind in ("unfinished", "stale", "damaged"):
+        seen = dict.fromkeys(f"{b}" + (f" view {v}" if v is not None else "") + (f" ({why})" if kind != "unfinished" else "")
+                             for b, v, why in ds.skipped[kind])
+        out[kind] = list(seen)
+    return out
+
+
+def _refuse_inside_store(location: str, out: Path) -> None:
+    """--out must not be inside the store or its report folder (v360-build owns those)."""
+    from v360.pipeline.ownership import default_report_dir
+
+    if "://" in location and not location.startswith("file://"):
+        return
+    store = Path(location.removeprefix("file://")).resolve()
+    for what, folder in (("store", store), ("report folder", Path(default_report_dir(str(store))).resolve())):
+        if out == folder or folder in out.parents:
+            raise F.ExportError(f"--out {out}: is inside the {what} {folder}, which v360-build owns; "
+                                "choose a folder outside it")
 
 
 def export(store, fmt_name: str, out, *, split=None, buildings=None, layout_valid=False, progress=True,
@@ -113,11 +142,15 @@ def export(store, fmt_name: str, out, *, split=None, buildings=None, layout_vali
             raise F.ExportError(f"{full}: the {fmt.name} loader replaces {word!r} in whole paths, and this "
                                 f"folder's path contains it; choose another --out")
     try:
-        ds = open_dataset(store)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")  # damaged buildings are reported with the left-out views
+            ds = open_dataset(store)
     except ReaderError as e:
         raise F.ExportError(str(e)) from None
+    _refuse_inside_store(ds.location, Path(full))
     units, excluded = _units(ds, fmt, split, buildings, layout_valid)
-    unfinished = _unfinished(ds, fmt, split, buildings)
+    left_out = _left_out(ds, fmt, split, buildings)
+    unfinished = left_out["unfinished"]
     for name in sorted({u[0] for u in units}):
         meta = ds.building(name)
         if meta.height != fmt.height or meta.width != 2 * fmt.height:
@@ -127,7 +160,9 @@ def export(store, fmt_name: str, out, *, split=None, buildings=None, layout_vali
     if not units:
         raise F.ExportError(f"store {ds.location}: nothing to export as {fmt.name} with these filters"
                             + (f" ({len(excluded)} views incomplete)" if excluded else "")
-                            + (f" ({len(unfinished)} views not finished in the store)" if unfinished else ""))
+                            + (f" ({len(unfinished)} views not finished in the store)" if unfinished else "")
+                            + (f" ({len(left_out['stale'])} views stale)" if left_out["stale"] else "")
+                            + (f" ({len(left_out['damaged'])} views damaged)" if left_out["damaged"] else ""))
     folder = F.OwnedFolder(out, fmt.name, ds.location)
     records, failed = [], []
     seen: dict[str, str] = {}  # file -> the unit that wrote it in this run
@@ -170,7 +205,8 @@ def export(store, fmt_name: str, out, *, split=None, buildings=None, layout_vali
             bar.close()
         folder.close()
     return {"selected": len(units), "exported": len(records), "unit": "view" if fmt.per_view else "panorama",
-            "counts": dict(folder.counts), "excluded": excluded, "failed": failed, "unfinished": unfinished}
+            "counts": dict(folder.counts), "excluded": excluded, "failed": failed, "unfinished": unfinished,
+            "stale": left_out["stale"], "damaged": left_out["damaged"]}
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -2,7 +2,7 @@
 
 The exporter writes only into a folder it owns: one it created, or an empty one it claimed, marked
 by `v360-export.json` (MARKER). Every file it writes is first recorded in `v360-export-files.jsonl`
-(JOURNAL, append-only: path and sha256), then written to a temporary name beside it and renamed, so
+(JOURNAL, append-only: path and sha256), then written to a new temp file beside it (unpredictable name, O_EXCL|O_NOFOLLOW: v360/fileio.py) and renamed, so
 an interrupted export leaves no half-written file and every file it wrote is in the journal. A file
 that already holds the same bytes is skipped (resuming); a file it did not write is never
 overwritten (ExportError naming it).
@@ -22,9 +22,10 @@ from pathlib import Path
 
 import numpy as np
 
+from v360.fileio import replace_atomically
+
 MARKER = "v360-export.json"
 JOURNAL = "v360-export-files.jsonl"
-PARTIAL = ".v360-partial"
 
 
 class ExportError(Exception):
@@ -42,6 +43,13 @@ class OwnedFolder:
     """The export folder `out` for format `fmt` (created, or claimed when empty, or reopened when ours)."""
 
     def __init__(self, out, fmt: str, store: str):
+        try:
+            self._open(out, fmt, store)
+        except OSError as e:  # read-only file system, a file on the path, no permission: named
+            where = e.filename or out
+            raise ExportError(f"{where}: cannot write the export folder {out} ({e.strerror or e})") from None
+
+    def _open(self, out, fmt: str, store: str) -> None:
         self.root = Path(out)
         marker = self.root / MARKER
         if self.root.exists() and not self.root.is_dir():
@@ -62,9 +70,7 @@ class OwnedFolder:
                                   f"(no {MARKER}); refusing to write into it")
             self.root.mkdir(parents=True, exist_ok=True)
             info = {"tool": "v360-export", "format": fmt, "store": str(store), "created": time.time()}
-            tmp = self.root / (MARKER + PARTIAL)
-            tmp.write_text(json.dumps(info, indent=1) + "\n", encoding="utf-8")
-            os.replace(tmp, marker)
+            replace_atomically(marker, (json.dumps(info, indent=1) + "\n").encode("utf-8"), sync=False)
         self.written: dict[str, str] = {}
         journal = self.root / JOURNAL
         if journal.is_file():
@@ -96,10 +102,7 @@ class OwnedFolder:
         self._journal.write(json.dumps({"path": rel, "sha256": sha}) + "\n")
         self._journal.flush()
         self.written[rel] = sha
-        tmp = path.with_name(path.name + PARTIAL)
-        with open(tmp, "wb") as f:
-            f.write(data)
-        os.replace(tmp, path)
+        replace_atomically(path, data, sync=False)  # exclusive temp under an unpredictable name
         self.counts["written"] += 1
         return "written"
 

@@ -181,5 +181,8 @@ def parse_data_roots(items: list[str], sources=None) -> dict[str, str]:
             raise ConfigError(f"--data-root {item!r}: expected SOURCE=DIR")
         if source not in KNOWN_SOURCES:
             raise ConfigError(f"--data-root {item!r}: unknown source {source!r} (known: {', '.join(KNOWN_SOURCES)})")
+        if source in roots:
+            raise ConfigError(f"--data-root given twice for {source}: {source}={roots[source]} and {item}; "
+                              "give one")
         roots[source] = path
     return roots

@@ -65,10 +65,34 @@ def _common(p: argparse.ArgumentParser) -> None:
 def build_main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="v360-build", description="Build the 360V dataset: every stage for "
                                 "every listed building, skipping what is already done.")
-    p.add_argument("--buildings", required=True, metavar="LIST", help="file of <source>/<building_id> lines")
+    p.add_argument("--buildings", default=None, metavar="LIST", help="file of <source>/<building_id> lines "
+                   "(required, except with --verify)")
+    p.add_argument("--verify", action="store_true", help="check every done task's shards against its marker "
+                   "(missing, size, sha256, decoding), print what is damaged per building and mark it for the next "
+                   "build; exit 1 when anything is damaged. Takes no lock")
+    p.add_argument("--quick", action="store_true", help="with --verify: check presence and size only")
     _common(p)
     args = p.parse_args(argv)
+    if args.quick and not args.verify:
+        p.error("--quick goes with --verify")
+    if args.verify:
+        return _verify(args)
+    if not args.buildings:
+        p.error("the following arguments are required: --buildings")
     return _main(args, stage=None)
+
+
+def _verify(args) -> int:
+    from .verify import verify_store
+
+    try:
+        return EXIT_FAILED if verify_store(args.out, quick=args.quick) else EXIT_OK
+    except V360Error as e:
+        _err(str(e))
+        return e.exit_code
+    except BrokenPipeError:
+        _quiet_stdout()
+        return EXIT_FAILED
 
 
 def stage_main(argv: list[str] | None = None) -> int:
@@ -94,19 +118,79 @@ def _err(msg: str) -> None:
     print(f"v360: error: {msg}", file=sys.stderr, flush=True)
 
 
+class _Terminated(BaseException):
+    """SIGTERM arrived: unwind like Ctrl-C (locks released, render temp folders removed at exit)."""
+
+
+def _on_sigterm(signum, frame):  # noqa: ARG001 - signal handler signature
+    raise _Terminated()
+
+
 def _main(args, stage: str | None) -> int:
     args.held_lock = None  # the store's build lock, held from before prepare_store to the end of the run
+    import signal
+    import threading
+
+    previous = None
+    if threading.current_thread() is threading.main_thread() and signal.getsignal(signal.SIGTERM) == signal.SIG_DFL:
+        previous = signal.signal(signal.SIGTERM, _on_sigterm)
     try:
         return _run(args, stage)
+    except _Terminated:
+        _err("terminated (SIGTERM); finished tasks are kept, run the same command again to resume")
+        return 143
     except V360Error as e:  # every v360 error names what is wrong; the class gives the exit status
         _err(str(e))
         return e.exit_code
     except KeyboardInterrupt:
         _err("interrupted; finished tasks are kept, run the same command again to resume")
         return 130
+    except BrokenPipeError:  # e.g. `--status | head -1`: the reader of our output left; not an error of ours
+        _quiet_stdout()
+        return EXIT_FAILED
     finally:
+        if previous is not None:
+            signal.signal(signal.SIGTERM, previous)
         if args.held_lock is not None:
             args.held_lock.release()
+
+
+def _quiet_stdout() -> None:
+    """Point stdout at /dev/null, so the interpreter's final flush raises no second BrokenPipeError."""
+    try:
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())
+    except (OSError, ValueError):
+        pass
+
+
+SCHEDULER_TIMEOUT_S = 30
+
+
+def check_scheduler(address: str, timeout_s: float = SCHEDULER_TIMEOUT_S) -> None:
+    """Reach the dask scheduler at `address` (a TCP connection, within `timeout_s`), or raise
+    ConfigError naming it: a bad address, a closed port, an unreachable or unknown host."""
+    import socket
+
+    scheme, sep, rest = address.partition("://")
+    if not sep:
+        scheme, rest = "tcp", address
+    if scheme not in ("tcp", "tls"):
+        return  # other transports (inproc, ucx) are left to dask
+    host, colon, port = rest.rstrip("/").rpartition(":")
+    host = host.strip("[]")
+    if not colon or not host or not port.isdigit() or not 0 < int(port) < 65536:
+        raise ConfigError(f"--scheduler {address}: not an address of the form tcp://HOST:PORT")
+    try:
+        with socket.create_connection((host, int(port)), timeout=timeout_s):
+            pass
+    except socket.timeout:
+        raise ConfigError(f"--scheduler {address}: no answer within {timeout_s:.0f} s (is the scheduler running, "
+                          "and the host reachable?)") from None
+    except socket.gaierror as e:
+        raise ConfigError(f"--scheduler {address}: unknown host {host!r} ({e.strerror or e})") from None
+    except OSError as e:
+        raise ConfigError(f"--scheduler {address}: cannot connect ({e.strerror or e})") from None
 
 
 def _save_hashes(hashes) -> None:
@@ -160,6 +244,8 @@ def _run(args, stage: str | None) -> int:
             raise ConfigError(f"--data-root {src}={root}: {root} is not a directory")
 
     read_only = args.dry_run or args.status
+    if args.scheduler and not read_only:
+        check_scheduler(args.scheduler)  # before the store is touched
     if stage is not None and registry.get(stage).upstream and not store_exists:
         read_only = True  # nothing upstream can be done in a store that does not exist: never create it
     if not read_only:
@@ -206,9 +292,13 @@ def _run(args, stage: str | None) -> int:
 
     if args.status:
         _print_status(plan, registry, verbose=args.verbose)
+        _print_unchecksummed(store, infos)
         return EXIT_OK
     if args.dry_run:
         _print_plan(plan, selected)
+        if infos and len(bad) == len(infos):
+            _err(f"none of the {len(infos)} building(s) can be read; a build would render nothing")
+            return EXIT_FAILED
         return EXIT_OK
     if stage is not None:
         blocked = [t for t in plan.blocked() if t.spec.stage == stage]
@@ -356,6 +446,28 @@ def _print_status(plan, registry, verbose: bool = False) -> None:
     n_warn = sum(len(v) for v in warns.values())
     if n_warn and not verbose:
         print(f"{n_warn} warning(s); --status --verbose prints them")
+
+
+def _print_unchecksummed(store, infos) -> None:
+    """--status: name the arrays whose chunks carry no crc32c (stores written before v360 added it)."""
+    from .store import is_checksummed
+
+    if not hasattr(store, "root"):
+        return
+    names = []
+    for info in infos:
+        if info.error or not store.has_building(info.source, info.building_id):
+            continue
+        import warnings
+
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            arrays = list(store.building_group(info.source, info.building_id).arrays())
+        names += [f"{info.name}/{n}" for n, a in arrays if not is_checksummed(a)]
+    if names:
+        shown = ", ".join(names[:4]) + (" ..." if len(names) > 4 else "")
+        print(f"note: {len(names)} array(s) are unchecksummed (no crc32c on their chunks: written by an older "
+              f"v360; a changed bit there is not detected on read): {shown}")
 
 
 def _print_plan(plan, selected) -> None:

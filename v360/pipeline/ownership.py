@@ -12,11 +12,10 @@ import json
 import os
 import socket
 import time
-import uuid
 from pathlib import Path
 
 from v360.errors import OwnershipError  # noqa: F401 - re-exported
-from v360.fileio import replace_atomically
+from v360.fileio import open_new_temp, replace_atomically
 
 from .state import OWNER_FILE, STATE_DIR
 
@@ -125,9 +124,9 @@ def claim_location(location: str) -> None:
 
 def _create_exclusive(target: Path, data: bytes) -> bool:
     """Write `target` with `data` unless it exists (never replacing it); False if it existed."""
-    tmp = target.with_name(f".{target.name}.{uuid.uuid4().hex}.tmp")
+    tmp, f = open_new_temp(target)
     try:
-        with open(tmp, "wb") as f:
+        with f:
             f.write(data)
             f.flush()
             os.fsync(f.fileno())
@@ -255,8 +254,7 @@ class ReportFolder:
         """Write the report file `rel` (a "/"-separated relative name) atomically; refuse, naming it,
         to replace a file v360 did not write."""
         path = self._target(rel)
-        tmp_rel = f"{rel.rpartition('/')[0] + '/' if '/' in rel else ''}.{path.name}.v360-tmp"
-        new = [r for r in (rel, tmp_rel) if r not in self.owned]
+        new = [r for r in (rel,) if r not in self.owned]
         for r in new:
             q = self._target(r)
             if q.exists() or q.is_symlink():
@@ -267,7 +265,7 @@ class ReportFolder:
             self._journal.flush()
             self.owned.update(new)
         path.parent.mkdir(parents=True, exist_ok=True)
-        replace_atomically(path, self._target(tmp_rel), data, sync=False)
+        replace_atomically(path, data, sync=False)  # an unpredictable, exclusive temp name
         self.written.add(rel)
         return path
 
@@ -294,8 +292,7 @@ class ReportFolder:
                 d = d.parent
         record = {"created_by": "v360", "store": self.store, "files": sorted(self.written)}
         target = self.path / REPORT_MANIFEST
-        replace_atomically(target, self.path / f".{REPORT_MANIFEST}.{uuid.uuid4().hex}.tmp",
-                           json.dumps(record, indent=0).encode("utf-8"), sync=False)
+        replace_atomically(target, json.dumps(record, indent=0).encode("utf-8"), sync=False)
         self.close()
         (self.path / REPORT_JOURNAL).unlink(missing_ok=True)
 

@@ -10,6 +10,11 @@ record. `judge` compares the two and names the first thing that differs, in this
 code version; parameter X (old -> new); input file F; identity (views, scan names, dims); upstream S
 (its key changed, it is not done, or it was recomputed after this task consumed it).
 
+A done task whose outputs are not what its marker recorded (a shard object or zarr.json missing,
+or of another size: `output_problems`) is stale, "damaged: ...". The reader judges a view from the
+markers alone (`chain_state`: no config): current when every marker it depends on exists and
+its recorded upstream keys and output ids equal those of the upstream markers there now.
+
 The input fingerprint of a source task (the sha256 of every file a building is made from) is one
 replaceable piece: `input_identity`, with its per-file hash cache `InputHashes`.
 
@@ -328,6 +333,7 @@ def _loc(e: Expected) -> tuple:
 def evaluate(registry, all_params: dict, buildings: list, store) -> tuple[dict[str, Expected], dict[str, TaskState]]:
     """Every task's expected form and its state in `store`, in topological order (see `judge`)."""
     expected = expected_tasks(registry, all_params, buildings)
+    files = getattr(store, "files", None)
     states: dict[str, TaskState] = {}
     for tid, e in expected.items():
         cur = _Current(e.stage, e.version, e.significant, e.identity, e.key,
@@ -335,8 +341,19 @@ def evaluate(registry, all_params: dict, buildings: list, store) -> tuple[dict[s
         ups = {u_id: states[u_id] for u_id, _ in e.upstream}
         marker = store.read_marker(*_loc(e))
         failure = store.read_failure(*_loc(e)) if marker is None else None  # one read per done task
-        states[tid] = judge(cur, marker, failure, ups)
+        states[tid] = _damaged(judge(cur, marker, failure, ups), files)
     return expected, states
+
+
+def _damaged(st: TaskState, files) -> TaskState:
+    """A done task whose recorded outputs are missing or of another size is stale ("damaged: ...")."""
+    if st.state != DONE or files is None:
+        return st
+    problems = output_problems(files, st.marker, quick=True)
+    if not problems:
+        return st
+    more = f" (+{len(problems) - 1} more)" if len(problems) > 1 else ""
+    return TaskState(STALE, f"{DAMAGED}{problems[0]}{more}", st.marker, None)
 
 
 def building_states(store, registry, all_params: dict, source: str, building_id: str, n_shards: int,
@@ -365,6 +382,121 @@ def building_states(store, registry, all_params: dict, source: str, building_id:
                            [(u, task_id(u, source, building_id, k), None) for u in stage.upstream])
             marker = store.read_marker(stage.name, source, building_id, k)
             failure = store.read_failure(stage.name, source, building_id, k) if marker is None else None
-            row.append(judge(cur, marker, failure, ups))
+            row.append(_damaged(judge(cur, marker, failure, ups), getattr(store, "files", None)))
         out[stage.name] = row
     return out
+
+
+# ============================================================================ what a marker vouches for
+
+DAMAGED = "damaged: "  # reason prefix of a done task whose outputs are not what its marker recorded
+
+
+def output_problems(files, marker: dict, *, quick: bool = True) -> list[str]:
+    """What is wrong with the outputs a completion marker vouches for (empty: nothing found).
+
+    Checked: the building's and each output array's zarr.json exist; each shard object the task
+    wrote exists with the recorded size (a shard recorded as absent, all fill values, must still be
+    absent); unless `quick`, its sha256 equals the recorded one. Markers of older stores record no
+    shard objects: only the zarr.json files are checked for them. files: store.Files-like.
+    """
+    outputs = marker.get("outputs")
+    ident = marker.get("identity") or {}
+    source, bid = ident.get("source"), ident.get("building_id")
+    if source is None:
+        return []
+    problems = []
+    group = f"{source}/{bid}"
+    if not files.exists(f"{group}/zarr.json"):
+        problems.append(f"{group}/zarr.json (the building group's metadata) is missing")
+    for name, rec in sorted((outputs if isinstance(outputs, dict) else {}).items()):
+        if not files.exists(f"{group}/{name}/zarr.json"):
+            problems.append(f"{group}/{name}/zarr.json (array {name}'s metadata) is missing")
+            continue
+        for shard in rec.get("shards") or []:
+            path, want = shard.get("path"), shard.get("size")
+            size = files.size(path)
+            if want is None:
+                if size is not None:
+                    problems.append(f"shard file {path} exists, but the task wrote none there (all fill values)")
+            elif size is None:
+                problems.append(f"shard file {path} of array {name} is missing")
+            elif size != want:
+                problems.append(f"shard file {path} of array {name} has {size} bytes, the task wrote {want}")
+            elif not quick:
+                data = files.read_bytes(path)
+                if data is None:
+                    problems.append(f"shard file {path} of array {name} is missing")
+                elif hashlib.sha256(data).hexdigest() != shard.get("sha256"):
+                    problems.append(f"shard file {path} of array {name} changed since it was written "
+                                    "(sha256 differs)")
+    return problems
+
+
+def unchecksummed_arrays(marker: dict | None) -> list[str]:
+    """Output arrays of a marker whose chunks carry no crc32c (written by an older v360, or unknown)."""
+    outputs = (marker or {}).get("outputs")
+    if not isinstance(outputs, dict):
+        return []
+    return sorted(n for n, rec in outputs.items() if not rec.get("checksummed"))
+
+
+# ============================================================================ the reader's view: current or not
+
+
+@dataclass
+class ChainState:
+    """state: done (the task and every task it depends on are done, and each consumed exactly the
+    upstream outputs that exist now) | stale | missing; reason names the first stage that breaks the
+    chain; markers: {task id: marker} of the chain (done only)."""
+
+    state: str
+    reason: str
+    markers: dict = field(default_factory=dict)
+    signatures: dict = field(default_factory=dict)  # {task id: files.signature of its marker before it was read}
+
+
+def chain_state(files, tid: str, cache: dict | None = None) -> ChainState:
+    """Whether task `tid`'s outputs are current, judged from the markers alone (no config): its
+    marker exists, and for each upstream task it records, that task's marker exists, has the key
+    and output id recorded, and is itself current. This is what the reader serves; a change of code
+    or params that no build has acted on yet is the plan's business (`evaluate`). cache: {task id:
+    ChainState} shared across calls (one marker read per task)."""
+    cache = {} if cache is None else cache
+    if tid in cache:
+        return cache[tid]
+    stage, source, bid, shard = parse_task_id(tid)
+    rel = marker_rel(stage, source, bid, shard)
+    signature = files.signature(rel)  # before the read: a marker replaced meanwhile shows a new one
+    marker = files.read_json(rel)
+    if marker is None:
+        out = ChainState(MISSING, f"stage {stage} has no completion marker (not finished)")
+    else:
+        out = ChainState(DONE, "done", {tid: marker}, {tid: signature})
+        for up_id, rec in sorted((marker.get("inputs") or {}).items()):
+            up_stage = parse_task_id(up_id)[0]
+            up = chain_state(files, up_id, cache)
+            if up.state != DONE:
+                out = ChainState(STALE, f"stage {stage} is stale: its upstream {up_stage} is not current "
+                                        f"({up.reason})")
+                break
+            m = up.markers[up_id]
+            if m.get("key") != rec.get("key") or m.get("output_id") != rec.get("output_id"):
+                out = ChainState(STALE, f"stage {stage} is stale: its upstream {up_stage} was recomputed "
+                                        f"after it ran (run v360-build to update it)")
+                break
+            out.markers.update(up.markers)
+            out.signatures.update(up.signatures)
+    cache[tid] = out
+    return out
+
+
+def buildings_with_markers(files) -> list[tuple[str, str]]:
+    """(source, building_id) of every building with a marker folder (whatever its zarr groups say)."""
+    out = []
+    for source in files.list_dirs(MARKERS):
+        if source.startswith("_"):
+            continue  # _dataset
+        for bid in files.list_dirs(f"{MARKERS}/{source}"):
+            out.append((source, bid))
+    return sorted(out)

@@ -10,8 +10,10 @@ and holds the task key; "done" = marker present and its key (and upstream output
 """
 from __future__ import annotations
 
+import hashlib
 import json
 import os
+import stat as stat_mode
 import uuid
 from pathlib import Path
 from typing import Any
@@ -19,7 +21,7 @@ from typing import Any
 import numpy as np
 import zarr
 
-from v360.errors import StoreError  # noqa: F401 - re-exported
+from v360.errors import DamagedDataError, StoreError  # noqa: F401 - re-exported
 from v360.fileio import replace_atomically
 
 from . import state
@@ -28,6 +30,32 @@ from .stage import ArraySpec
 
 SCHEMA_VERSION = 1
 STATE_DIR = state.STATE_DIR
+
+
+def chunk_compressors() -> tuple:
+    """The bytes-to-bytes codecs of every chunk: zstd (zarr's default), then zarr's own crc32c, so a
+    changed bit in a chunk fails its read instead of changing values (the shard index of a sharded
+    array carries its own crc32c)."""
+    from zarr.codecs import Crc32cCodec, ZstdCodec
+
+    return (ZstdCodec(level=0), Crc32cCodec())
+
+
+def is_checksummed(array) -> bool:
+    """Whether the chunks of a zarr array carry a crc32c (arrays of stores made before it did not)."""
+    from zarr.codecs import Crc32cCodec
+
+    def walk(codecs) -> bool:
+        for c in codecs:
+            if isinstance(c, Crc32cCodec):
+                return True
+            if hasattr(c, "codecs") and walk(c.codecs):
+                return True
+        return False
+
+    codecs = getattr(array.metadata, "codecs", ())
+    inner = [c for c in codecs if hasattr(c, "codecs")]  # the sharding codec: its chunks' codecs
+    return walk(inner[0].codecs) if inner else walk(codecs)
 
 
 def _is_url(location: str) -> bool:
@@ -64,12 +92,57 @@ class _Files:
         except json.JSONDecodeError:
             return None  # a torn or foreign file never counts as a marker
 
+    def read_bytes(self, rel: str) -> bytes | None:
+        """The bytes of the file `rel`, None if there is none."""
+        try:
+            if self.local:
+                return self._p(rel).read_bytes()
+            return self.fs.cat_file(self._p(rel))
+        except (FileNotFoundError, NotADirectoryError, IsADirectoryError):
+            return None
+
+    def size(self, rel: str) -> int | None:
+        """Size in bytes of the file `rel`, None if there is none (or it is not a regular file)."""
+        try:
+            if self.local:
+                st = os.stat(self._p(rel))
+                return st.st_size if stat_mode.S_ISREG(st.st_mode) else None
+            info = self.fs.info(self._p(rel))
+            return int(info["size"]) if info.get("type", "file") == "file" else None
+        except (FileNotFoundError, NotADirectoryError):
+            return None
+
+    def signature(self, rel: str):
+        """(inode, mtime_ns, size) of a local file, None if absent or on fsspec stores: a file
+        replaced by a rename gets a new one."""
+        if not self.local:
+            return None
+        try:
+            st = os.stat(self._p(rel))
+        except OSError:
+            return None
+        return st.st_ino, st.st_mtime_ns, st.st_size
+
+    def list_dirs(self, rel: str) -> list[str]:
+        """Names of the folders directly under `rel` (local: never through a link)."""
+        try:
+            if self.local:
+                with os.scandir(self._p(rel)) as it:
+                    return sorted(e.name for e in it if e.is_dir(follow_symlinks=False))
+            return sorted(p["name"].rstrip("/").rsplit("/", 1)[-1] for p in self.fs.ls(self._p(rel), detail=True)
+                          if p.get("type") == "directory")
+        except (FileNotFoundError, NotADirectoryError):
+            return []
+
+    def exists(self, rel: str) -> bool:
+        return self.size(rel) is not None
+
     def write_json(self, rel: str, obj: Any) -> None:
         data = json.dumps(obj, indent=1, sort_keys=True, default=_json_default).encode("utf-8")
         if self.local:
             path = self._p(rel)
             path.parent.mkdir(parents=True, exist_ok=True)
-            replace_atomically(path, path.with_name(f".{path.name}.{uuid.uuid4().hex}.tmp"), data, sync=True)
+            replace_atomically(path, data, sync=True)
         else:
             self.fs.pipe_file(self._p(rel), data)
 
@@ -117,6 +190,16 @@ def _json_default(o: Any) -> Any:
     return str(o)
 
 
+def damaged_read(location: str, source: str, building_id: str, name: str, views: range, shard_rel: str,
+                 e: BaseException) -> DamagedDataError:
+    """The error for a stored chunk that cannot be decoded (checksum, zstd or shard index)."""
+    what = str(e).splitlines()[0][:200] if str(e) else type(e).__name__
+    v = f"view {views.start}" if len(views) == 1 else f"views {views.start}-{views.stop - 1}"
+    return DamagedDataError(f"store {location}: array {name} of building {source}/{building_id}, {v}: stored "
+                            f"data is damaged (shard file {location.rstrip('/')}/{shard_rel}: {type(e).__name__}: "
+                            f"{what}); run v360-build --verify, then v360-build to repair it")
+
+
 def check_writable(location: str) -> None:
     """Fail early, naming the path, when the output location cannot be written."""
     if _is_url(location):
@@ -157,6 +240,11 @@ class Store:
         except Exception as e:  # zarr raises several types for foreign/corrupt stores
             raise StoreError(f"store {self.location}: cannot be opened as a zarr v3 group ({e})") from None
         schema = self.root.attrs.get("v360_schema")
+        if schema is None and create and self._owned_by_v360():
+            # The root zarr.json was lost (its group was just created bare) but the owner file says
+            # the location is v360's: give the root its attributes back instead of refusing the store.
+            self.root.attrs.update({"v360_schema": SCHEMA_VERSION, "created_by": "v360"})
+            schema = SCHEMA_VERSION
         if schema is None:
             import warnings
 
@@ -172,6 +260,10 @@ class Store:
         elif schema != SCHEMA_VERSION:
             raise StoreError(f"store {self.location}: written with v360 schema {schema}, this v360 reads "
                              f"schema {SCHEMA_VERSION}; use a new --out or the matching v360 version")
+
+    def _owned_by_v360(self) -> bool:
+        owner = self.files.read_json(state.OWNER_FILE)
+        return isinstance(owner, dict) and owner.get("created_by") == "v360"
 
     # ---- building groups and arrays -------------------------------------------------------
     @staticmethod
@@ -216,7 +308,7 @@ class Store:
         except KeyError:
             pass
         g.create_array(spec.name, shape=shape, dtype=spec.dtype, chunks=chunks, shards=shards,
-                       fill_value=spec.fill, overwrite=True,
+                       fill_value=spec.fill, overwrite=True, compressors=chunk_compressors(),
                        dimension_names=(("view", "camera") if spec.per_camera else ("view",))
                        + tuple(str(t) if isinstance(t, str) else f"c{i}" for i, t in enumerate(spec.tail)),
                        attributes={"doc": spec.doc, **({"stage": stage} if stage else {})})
@@ -228,8 +320,19 @@ class Store:
         except KeyError:
             raise StoreError(f"store {self.location}: {source}/{building_id} has no array {name!r}") from None
 
+    def shard_rel(self, source: str, building_id: str, name: str, view: int) -> str:
+        """Path (relative to the store root) of the shard object holding `view` of an array."""
+        a = self.array(source, building_id, name)
+        coords = (view // a.shards[0],) + (0,) * (a.ndim - 1)
+        return f"{self.group_path(source, building_id)}/{name}/{a.metadata.encode_chunk_key(coords)}"
+
     def read_region(self, source: str, building_id: str, name: str, views: range) -> np.ndarray:
-        return self.array(source, building_id, name)[views.start:views.stop]
+        a = self.array(source, building_id, name)
+        try:
+            return a[views.start:views.stop]
+        except Exception as e:  # noqa: BLE001 - a checksum, zstd or shard-index failure: which file, which views
+            raise damaged_read(self.location, source, building_id, name, views,
+                               self.shard_rel(source, building_id, name, views.start), e) from None
 
     def write_region(self, source: str, building_id: str, name: str, views: range, data: np.ndarray) -> None:
         a = self.array(source, building_id, name)
@@ -237,11 +340,28 @@ class Store:
         if tuple(data.shape) != expect:
             raise ValueError(f"{source}/{building_id}/{name}: wrote shape {tuple(data.shape)}, "
                              f"the shard region is {expect}")
+        # A task writes whole shards; the old shard object goes first, so a corrupt or truncated one
+        # is never read (zarr would read it to merge a partial write) and is replaced whole.
+        for start in range(views.start, views.stop, a.shards[0]):
+            self.files.delete(self.shard_rel(source, building_id, name, start))
         try:
             a[views.start:views.stop] = np.ascontiguousarray(data, dtype=a.dtype)
         except OSError as e:  # e.g. disk full: name the array region that could not be written
             raise OSError(e.errno, f"{e.strerror or e} (writing {self.location}/{source}/{building_id}/{name}, "
                           f"views {views.start}-{views.stop - 1})") from None
+
+    def shard_records(self, source: str, building_id: str, name: str, views: range) -> list[dict]:
+        """What a task wrote to one array, read back after the write: per shard object its path,
+        size and sha256 (size None: no object, i.e. every chunk was the fill value), and whether its
+        chunks carry a crc32c. Kept in the task's completion marker (state.check_outputs)."""
+        a = self.array(source, building_id, name)
+        out = []
+        for start in range(views.start, views.stop, a.shards[0]):
+            rel = self.shard_rel(source, building_id, name, start)
+            data = self.files.read_bytes(rel)
+            out.append({"path": rel, "size": None if data is None else len(data),
+                        "sha256": None if data is None else hashlib.sha256(data).hexdigest()})
+        return out
 
     # ---- markers ----------------------------------------------------------------------------
     marker_rel = staticmethod(state.marker_rel)

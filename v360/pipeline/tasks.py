@@ -2,7 +2,8 @@
 
 A task = one stage applied to one shard of one building (or, for dataset-scope stages, to the
 whole store). Execution: delete the old marker, run the stage wrapper, then write the marker
-last and atomically. Nothing about run state is kept outside the store.
+last and atomically. The marker records its upstream tasks' keys and output ids (`inputs`) and, per
+output array, the shard objects written with their size and sha256 (`outputs`, state.check_outputs). Nothing about run state is kept outside the store.
 """
 from __future__ import annotations
 
@@ -25,7 +26,7 @@ from v360.errors import TaskError
 from . import state
 from .ownership import ReportFolder
 from .state import parse_task_id, task_id  # noqa: F401 - task ids live in state
-from .store import Store
+from .store import Store, is_checksummed
 
 
 @dataclass(frozen=True)
@@ -213,12 +214,18 @@ def execute_task(spec: TaskSpec) -> dict:
             raise
         raise e from None
     finished = time.time()
+    outputs = {}
+    if spec.source is not None:  # what the marker vouches for, read back after the write
+        views = range(spec.view_start, spec.view_stop)
+        for a in stage.outputs:
+            outputs[a.name] = {"shards": store.shard_records(spec.source, spec.building_id, a.name, views),
+                               "checksummed": is_checksummed(store.array(spec.source, spec.building_id, a.name))}
     marker = {
         "key": spec.key, "task": spec.task_id, "stage": stage.name, "version": stage.version,
         "params": params.resolved(), "significant": params.significant(),
         "identity": {**(spec.identity or {}), "source": spec.source, "building_id": spec.building_id,
                      "shard": spec.shard, "views": [spec.view_start, spec.view_stop]},
-        "inputs": inputs, "output_id": uuid.uuid4().hex, "warnings": ctx.warnings, "facts": ctx.facts,
+        "inputs": inputs, "outputs": outputs, "output_id": uuid.uuid4().hex, "warnings": ctx.warnings, "facts": ctx.facts,
         "started": started, "finished": finished, "seconds": finished - started,
         "host": socket.gethostname(), "pid": os.getpid(), "versions": software_versions(),
     }

@@ -1,13 +1,15 @@
 """Lifecycle of render subprocesses: where their temp files live, and how they die with their parent.
 
 Temp files. Every process that starts Blender subprocesses (a dask worker, or the driver with
---workers 0) owns one folder, `<base>/v360-render-<host>-<pid>-<start>`, where <base> is
+--workers 0) owns one folder, `<base>/v360-render-<host>-<pid>-<start>-<random>` (made by mkdtemp: new, 0700,
+an unpredictable name; it holds the owner mark `.v360-render-owner`), where <base> is
 $V360_TMPDIR, else /dev/shm where it has 2 GiB free (memory, so the arrays handed back by a
 render never touch a disk; a container's default 64 MiB /dev/shm is not used), else the system
 temp dir, and <start> is the process's start time (clock ticks since boot, from
 /proc) so a reused pid never makes a dead owner look alive. Everything a render writes (job
 files, Blender's EXR, the arrays handed back, logs) goes under it. `sweep_stale()` removes the
-folders of owners on this host that are no longer alive; it runs before every render and at the
+folders of owners on this host that are no longer alive (only folders with v360's owner mark,
+never through a link); it runs before every render and at the
 end of every run, so a folder left by a killed worker is gone by the next render or run.
 
 Death. A Blender subprocess is started (`spawn`) with PR_SET_PDEATHSIG = SIGKILL (Linux), from
@@ -25,6 +27,7 @@ import os
 import shutil
 import signal
 import socket
+import stat
 import subprocess
 import sys
 import tempfile
@@ -34,6 +37,7 @@ from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 PREFIX = "v360-render-"
+OWNER_MARK = ".v360-render-owner"  # inside every folder own_dir() made: "<host>-<pid>-<start>"
 _PR_SET_PDEATHSIG = 1
 _lock = threading.Lock()
 _own_dir: Path | None = None
@@ -85,14 +89,18 @@ def temp_base() -> Path:
 
 
 def own_dir() -> Path:
-    """This process's render temp folder (created on first use, removed at normal exit)."""
+    """This process's render temp folder (created on first use, removed at normal exit and on SIGTERM)."""
     global _own_dir
     with _lock:
         if _own_dir is None or not _own_dir.is_dir():
             base = temp_base()
             base.mkdir(parents=True, exist_ok=True)
-            d = base / f"{PREFIX}{_host()}-{os.getpid()}-{_start_ticks(os.getpid()) or '0'}"
-            d.mkdir(exist_ok=True)
+            owner = f"{_host()}-{os.getpid()}-{_start_ticks(os.getpid()) or '0'}"
+            # mkdtemp: a new folder (never one planted there), mode 0700, under an unpredictable name
+            d = Path(tempfile.mkdtemp(prefix=f"{PREFIX}{owner}-", dir=base))
+            fd = os.open(d / OWNER_MARK, os.O_WRONLY | os.O_CREAT | os.O_EXCL | os.O_NOFOLLOW, 0o600)
+            with os.fdopen(fd, "w") as f:
+                f.write(owner + "\n")
             if _own_dir is None:
                 atexit.register(_remove_own_dir)
             _own_dir = d
@@ -110,19 +118,36 @@ def new_dir(prefix: str) -> Path:
 
 
 def _owner(name: str) -> tuple[str, int, str] | None:
-    """(host, pid, start) from a folder name made by own_dir(), None for any other name."""
+    """(host, pid, start) from a folder name made by own_dir() ("<PREFIX><host>-<pid>-<start>-<random>"),
+    None for any other name."""
     if not name.startswith(PREFIX):
         return None
-    parts = name[len(PREFIX):].rsplit("-", 2)
-    if len(parts) != 3 or not parts[1].isdigit() or not parts[2].isdigit():
+    parts = name[len(PREFIX):].rsplit("-", 3)
+    if len(parts) != 4 or not parts[1].isdigit() or not parts[2].isdigit() or not parts[3]:
         return None
     return parts[0], int(parts[1]), parts[2]
 
 
+def _is_ours(path: Path, owner: tuple[str, int, str]) -> bool:
+    """The folder at `path` was made by own_dir(): a real folder (not a link) of this user, holding
+    a regular OWNER_MARK file (not a link) that names the owner its name gives."""
+    try:
+        st = os.lstat(path)
+        if not stat.S_ISDIR(st.st_mode) or st.st_uid != os.getuid():
+            return False
+        fd = os.open(path / OWNER_MARK, os.O_RDONLY | os.O_NOFOLLOW)
+        with os.fdopen(fd) as f:
+            text = f.read(200).strip()
+    except OSError:
+        return False
+    return text == f"{owner[0]}-{owner[1]}-{owner[2]}"
+
+
 def sweep_stale(base: Path | None = None) -> list[Path]:
     """Remove the render temp folders (under `base`; default: every place temp_base() may pick)
-    whose owner process on this host is gone; returns what was removed. Folders of other hosts
-    (a shared temp dir) and names v360 did not make are left alone."""
+    whose owner process on this host is gone; returns what was removed. Only folders own_dir() made
+    (its name and its owner mark) are removed, never through a link; folders of other hosts (a
+    shared temp dir) and anything else are left alone."""
     if base is None:
         env = os.environ.get("V360_TMPDIR")
         bases = [Path(env)] if env else [Path("/dev/shm"), Path(tempfile.gettempdir())]
@@ -143,8 +168,8 @@ def sweep_stale(base: Path | None = None) -> list[Path]:
         if alive is not None and (alive == start or alive == "0" or start == "0"):
             continue
         path = base / name
-        if path.is_dir() and not path.is_symlink():
-            shutil.rmtree(path, ignore_errors=True)
+        if _is_ours(path, owner):
+            shutil.rmtree(path, ignore_errors=True)  # rmtree never follows links inside
             removed.append(path)
     return removed
 

@@ -186,11 +186,31 @@ def render_mesh_from_obj(obj_path: Path, up: str, warnings: list[str]):
     if (face_material < 0).any():
         face_material[face_material < 0] = len(materials)
         materials.append(Material(name="__default__"))
+    if not obj.raw_material_names:
+        warnings.append(f"{obj_path}: no usemtl statement: every face gets the default grey material "
+                        "(no colour or texture from the .mtl)")
     face_uv = None
     if obj.uv.shape[0]:
         fu = obj.face_uv
         face_uv = obj.uv[np.clip(fu, 0, None)].astype(np.float32)
         face_uv[fu < 0] = 0.0
+        # A face without texture coordinates cannot sample its texture (every corner would read one
+        # texel): it gets its material's flat colour instead, from a copy of the material without texture.
+        no_uv = (fu < 0).any(axis=1)
+        textured = np.array([m.texture is not None for m in materials] + [False], bool)
+        flat_faces = no_uv & textured[face_material]
+        if flat_faces.any():
+            flat_of: dict[int, int] = {}
+            for mi in np.unique(face_material[flat_faces]).tolist():
+                flat_of[mi] = len(materials)
+                src = materials[mi]
+                materials.append(Material(name=src.name, texture=None, color=src.color))
+            remap = np.arange(len(materials), dtype=face_material.dtype)
+            for mi, fi in flat_of.items():
+                remap[mi] = fi
+            face_material = np.where(flat_faces, remap[face_material], face_material)
+            warnings.append(f"{obj_path}: {int(flat_faces.sum())} of {len(flat_faces)} faces with a textured material "
+                            "have no texture coordinates (no vt index); they get the material's flat colour (Kd)")
     mesh = RenderMesh(vertices=obj.vertices, faces=obj.faces, face_material=face_material.astype(np.int32),
                       materials=materials, face_label=np.full(len(obj.faces), UNLABELLED, dtype=np.int32),
                       face_uv=face_uv, color_source="texture")

@@ -97,7 +97,7 @@ def parse_house(path: os.PathLike | str) -> HouseFile:
     fewer/more P lines than the H line's #portals + #panoramas)."""
     path = Path(path)
     try:
-        text = path.read_text(encoding="utf-8", errors="replace")
+        text = path.read_text(encoding="utf-8", errors="replace").removeprefix("\ufeff")  # a BOM is no content
     except FileNotFoundError:
         raise SourceError(f"{path}: file not found") from None
     except OSError as e:

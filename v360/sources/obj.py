@@ -334,7 +334,11 @@ def read_obj(path: os.PathLike | str, *, up: str = "z") -> ObjMesh:
         if ln.startswith(b"mtllib "):
             parts = ln.split(None, 1)
             if len(parts) > 1:
-                mtllibs.append(parts[1].strip().decode("utf-8", errors="replace"))
+                rest = parts[1].strip().decode("utf-8", errors="replace")
+                # The spec allows several file names on one line; a single name with spaces that
+                # exists as a file is kept whole.
+                whole = (path.parent / rest.replace("\\", "/")).is_file()
+                mtllibs.extend([rest] if whole or " " not in rest else rest.split())
     if up == "y":
         verts = y_up_to_z_up(verts)
     return ObjMesh(

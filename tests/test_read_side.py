@@ -1,0 +1,344 @@
+"""The read side: every byte the store serves is checked (issue 16).
+
+One small store is built once per module with the framework's test stages (render -> double ->
+summary, tests/helpers/framework_stages.py; no Blender) and copied per case. Each case damages it
+(a shard deleted, truncated or bit-flipped, a zarr.json deleted, a view made stale) and states what
+the reader, `--status`, `--verify` and a rebuild must do; the rebuilt store equals the clean one.
+"""
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import warnings
+from pathlib import Path
+
+import numpy as np
+import pytest
+import zarr
+
+from v360 import fileio
+from v360.errors import DamagedDataError, ReaderError
+from v360.pipeline import cli
+from v360.pipeline.store import Store, is_checksummed
+from v360.reader import open_dataset
+
+REG = "helpers.framework_stages:framework_registry"
+BUILDING = "synthetic/t5"
+VIEWS_PER_SHARD = 2  # shards: views 0-1, 2-3, 4
+ARRAYS = {"depth": "render", "twice": "double", "colsum": "double"}
+
+
+def _args(store: Path, *extra: str) -> list[str]:
+    return ["--out", str(store), "--workers", "0", "--quiet", "--registry", REG,
+            "--set", f"pipeline.views_per_shard={VIEWS_PER_SHARD}", *extra]
+
+
+def build(store: Path, lst: Path, *extra: str) -> int:
+    return cli.build_main(["--buildings", str(lst), *_args(store, *extra)])
+
+
+def verify(store: Path, *extra: str) -> int:
+    return cli.build_main(["--verify", "--out", str(store), *extra])
+
+
+def arrays(store: Path) -> dict:
+    g = zarr.open_group(str(store), mode="r")[BUILDING]
+    return {name: np.asarray(a[:]) for name, a in g.arrays()}
+
+
+def marker(store: Path, stage: str, shard: int) -> dict | None:
+    p = store / "_v360" / "markers" / BUILDING / stage / f"shard-{shard:05d}.json"
+    return json.loads(p.read_text()) if p.exists() else None
+
+
+def shard_file(store: Path, array: str, shard: int) -> Path:
+    return store / BUILDING / array / "c" / str(shard) / ("0/0/0" if array != "colsum" else "0/0")  # (view, camera, ...)
+
+
+@pytest.fixture(scope="module")
+def built(tmp_path_factory):
+    root = tmp_path_factory.mktemp("clean")
+    lst = root / "buildings.txt"
+    lst.write_text(f"{BUILDING}\n")
+    store = root / "store.zarr"
+    assert build(store, lst) == 0
+    return store, lst, arrays(store)
+
+
+@pytest.fixture
+def copy(built, tmp_path):
+    store, lst, clean = built
+    dst = tmp_path / "store.zarr"
+    shutil.copytree(store, dst, symlinks=True)
+    return dst, lst, clean
+
+
+def _read_all(store: Path, names=("depth", "twice", "colsum")):
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        ds = open_dataset(str(store))
+        got = list(ds.samples(arrays=list(names)))
+    return ds, got
+
+
+def _assert_equal(store: Path, clean: dict) -> None:
+    now = arrays(store)
+    assert now.keys() == clean.keys()
+    for name in clean:
+        np.testing.assert_array_equal(now[name], clean[name], err_msg=name)
+
+
+# ---------------------------------------------------------------- what a clean store records
+def test_markers_vouch_for_the_shards_written_and_chunks_carry_crc32c(built, capsys):
+    store, _, _ = built
+    for array, stage in ARRAYS.items():
+        for k in range(3):
+            rec = marker(store, stage, k)["outputs"][array]
+            assert rec["checksummed"] is True
+            (shard,) = rec["shards"]
+            f = store / shard["path"]
+            assert f == shard_file(store, array, k) and f.stat().st_size == shard["size"]
+            import hashlib
+            assert hashlib.sha256(f.read_bytes()).hexdigest() == shard["sha256"]
+        assert is_checksummed(Store(str(store), create=False).array("synthetic", "t5", array))
+    # the upstream keys a marker records are the keys of the markers that exist
+    m = marker(store, "double", 1)
+    assert m["inputs"] == {"render/synthetic/t5/shard-1": {"key": marker(store, "render", 1)["key"],
+                                                           "output_id": marker(store, "render", 1)["output_id"]}}
+    capsys.readouterr()
+    assert verify(store) == 0
+    out = capsys.readouterr().out
+    assert f"{BUILDING}: ok" in out and "6 done task(s) checked" in out and "0 damaged" in out
+
+
+# ---------------------------------------------------------------- damaged shards
+def _damage(path: Path, how: str) -> None:
+    data = path.read_bytes()
+    if how == "delete":
+        path.unlink()
+    elif how == "truncate":
+        path.write_bytes(data[: len(data) // 2])
+    else:  # one bit inside the first chunk, (first view, camera 0); the shard index sits at the end
+        b = bytearray(data)
+        b[10] ^= 0x10
+        path.write_bytes(bytes(b))
+
+
+@pytest.mark.parametrize("array", sorted(ARRAYS))
+@pytest.mark.parametrize("how", ["delete", "truncate", "bitflip"])
+def test_a_damaged_shard_is_named_by_reader_and_verify_and_a_build_repairs_it(copy, array, how, capsys):
+    store, lst, clean = copy
+    stage = ARRAYS[array]
+    f = shard_file(store, array, 1)  # views 2-3
+    _damage(f, how)
+
+    # the reader: the damaged views raise, naming array, building, view and shard file; the rest read
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        ds = open_dataset(str(store))
+        with pytest.raises(DamagedDataError) as e:
+            ds.sample(BUILDING, 2, 0, arrays=[array])
+        msg = str(e.value)
+        assert array in msg and BUILDING in msg and "view 2" in msg and str(f.relative_to(store)) in msg, msg
+        np.testing.assert_array_equal(ds.sample(BUILDING, 0, 0, arrays=[array])[array], clean[array][0, 0])
+        if how != "bitflip":  # presence and size are checked before the read: samples() leaves them out
+            got = list(ds.samples(arrays=[array]))
+            assert {s["view"] for s in got} == {0, 1, 4}
+            assert {(b, v) for b, v, _ in ds.skipped["damaged"]} == {(BUILDING, 2), (BUILDING, 3)}
+
+    # --status: a missing or cut shard is seen without reading it (a flipped bit needs --verify)
+    capsys.readouterr()
+    assert build(store, lst, "--status") == 0
+    out = capsys.readouterr().out
+    if how != "bitflip":
+        assert "damaged: shard file" in out and f"{stage:16s} done 2, stale 1" in out, out
+
+    # --verify --quick: presence and size; --verify: also sha256 and decoding; it marks the task
+    capsys.readouterr()
+    if how == "bitflip":
+        assert verify(store, "--quick") == 0
+        capsys.readouterr()
+        assert verify(store) == 1
+    else:
+        assert verify(store, "--quick") == 1
+    out = capsys.readouterr().out
+    assert f"{BUILDING}: 1 damaged task(s)" in out and f"{stage} shard 1:" in out, out
+    assert marker(store, stage, 1) is None  # marked: the next build redoes it (and its downstream)
+    assert build(store, lst, "--status") == 0
+    assert "damaged" in capsys.readouterr().out
+
+    # a rebuild repairs it (the damaged shard is rewritten whole, never read) and equals the clean store
+    assert build(store, lst) == 0
+    _assert_equal(store, clean)
+    assert verify(store) == 0
+    _, got = _read_all(store)
+    assert len(got) == 5 * 4
+
+
+def test_a_rerun_rewrites_a_truncated_shard_without_reading_it(copy):
+    store, lst, clean = copy
+    _damage(shard_file(store, "depth", 0), "truncate")
+    assert cli.stage_main(["render", *_args(store, "--rerun", "--downstream")]) == 0
+    _assert_equal(store, clean)
+
+
+# ---------------------------------------------------------------- lost metadata
+def test_a_missing_array_zarr_json_is_damage_not_a_dropped_array(copy, capsys):
+    store, lst, clean = copy
+    (store / BUILDING / "depth" / "zarr.json").unlink()
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        ds = open_dataset(str(store))
+        with pytest.raises(DamagedDataError, match="depth"):
+            ds.sample(BUILDING, 0, 0)  # the default arrays: depth is not silently dropped
+        assert list(ds.samples(arrays=["depth"])) == [] and len(ds.skipped["damaged"]) == 5
+    capsys.readouterr()
+    assert build(store, lst, "--status") == 0
+    assert "depth/zarr.json (array depth's metadata) is missing" in capsys.readouterr().out
+    assert verify(store, "--quick") == 1
+    assert build(store, lst) == 0
+    _assert_equal(store, clean)
+    assert verify(store) == 0
+
+
+def test_a_missing_building_zarr_json_is_named_and_repaired(copy, capsys):
+    store, lst, clean = copy
+    (store / BUILDING / "zarr.json").unlink()
+    with pytest.warns(UserWarning, match="synthetic/t5 have completion markers but no zarr.json"):
+        ds = open_dataset(str(store))
+    assert ds.buildings == [] and ds.damaged_buildings == [BUILDING]
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        assert ds.index() == [] and ds.skipped["damaged"][0][0] == BUILDING
+    capsys.readouterr()
+    assert build(store, lst, "--status") == 0
+    assert "synthetic/t5/zarr.json (the building group's metadata) is missing" in capsys.readouterr().out
+    assert verify(store, "--quick") == 1
+    assert build(store, lst) == 0
+    _assert_equal(store, clean)
+    assert open_dataset(str(store)).buildings == [BUILDING]
+    assert verify(store) == 0
+
+
+def test_a_missing_root_zarr_json_is_repaired_not_refused(copy):
+    store, lst, clean = copy
+    (store / "zarr.json").unlink()
+    assert build(store, lst) == 0
+    _assert_equal(store, clean)
+    assert open_dataset(str(store)).buildings == [BUILDING]
+
+
+def test_a_foreign_bare_group_is_still_refused(tmp_path, built):
+    _, lst, _ = built
+    foreign = tmp_path / "foreign.zarr"
+    zarr.open_group(str(foreign), mode="w").create_group("x")
+    assert build(foreign, lst) == 2
+
+
+# ---------------------------------------------------------------- stale views
+def test_stale_views_are_never_served(copy, capsys):
+    store, lst, clean = copy
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        early = open_dataset(str(store))  # a long-lived reader, judged before the rerun
+        assert len(list(early.samples(arrays=["depth", "twice"]))) == 20
+    assert cli.stage_main(["render", *_args(store, "--rerun", "--set", "render.scale=2")]) == 0
+    for ds in (early, open_dataset(str(store))):
+        with pytest.raises(ReaderError, match="stale.*double"):
+            ds.sample(BUILDING, 0, 0, arrays=["depth", "twice"])
+        # depth alone is current (new); twice alone is stale (it consumed the old depth)
+        old = clean["depth"][0, 0]
+        base = np.arange(old.size, dtype=np.float32).reshape(old.shape)  # the render's pattern at scale 1
+        np.testing.assert_array_equal(ds.sample(BUILDING, 0, 0, arrays=["depth"])["depth"], old + base)
+        with pytest.warns(UserWarning, match="stale"):
+            assert list(ds.samples(arrays=["twice"])) == []
+        assert len(ds.skipped["stale"]) == 5
+        assert ds.sample(BUILDING, 0, 0, arrays=["twice"], done_only=False)["twice"].shape == clean["twice"][0, 0].shape
+    assert build(store, lst, "--set", "render.scale=2") == 0
+    _, got = _read_all(store)
+    assert len(got) == 20
+    for s in got:
+        np.testing.assert_array_equal(s["twice"], 2 * s["depth"])
+
+
+def test_a_view_rewritten_while_it_is_read_is_read_again(copy, monkeypatch):
+    """The markers are checked after the read: a marker replaced in between makes the reader judge
+    and read again, so it never returns the old depth with a new marker (or the reverse)."""
+    store, lst, clean = copy
+    ds = open_dataset(str(store))
+    real = ds._read
+    calls = []
+
+    def read_then_rerun(meta, arrs, name, view, c):
+        out = real(meta, arrs, name, view, c)
+        if not calls:  # a rerun with new params lands between the first read and the check
+            calls.append(1)
+            assert cli.stage_main(["render", *_args(store, "--rerun", "--set", "render.scale=3")]) == 0
+        return out
+
+    monkeypatch.setattr(ds, "_read", read_then_rerun)
+    s = ds.sample(BUILDING, 0, 0, arrays=["depth"])
+    assert calls == [1]
+    expect = np.asarray(zarr.open_group(str(store), mode="r")[BUILDING]["depth"][0, 0])
+    np.testing.assert_array_equal(s["depth"], expect)
+    assert not np.array_equal(expect, clean["depth"][0, 0])
+
+
+# ---------------------------------------------------------------- temp files cannot be aimed
+def test_atomic_replace_never_follows_a_planted_link(tmp_path, monkeypatch):
+    outside = tmp_path / "outside.txt"
+    outside.write_text("precious")
+    folder = tmp_path / "store"
+    folder.mkdir()
+    target = folder / "data.json"
+    # the old predictable names, planted: never used
+    for name in (".data.json.v360-tmp", "data.json.v360-partial"):
+        (folder / name).symlink_to(outside)
+    fileio.replace_atomically(target, b"new", sync=True)
+    assert target.read_bytes() == b"new" and outside.read_text() == "precious"
+    # even a link planted at the (unpredictable) temp name itself is not followed: O_EXCL|O_NOFOLLOW
+    monkeypatch.setattr(fileio.secrets, "token_hex", lambda n: "ab" * n)
+    (folder / f".data.json.{'ab' * 16}.tmp").symlink_to(outside)
+    with pytest.raises(FileExistsError, match="data.json"):
+        fileio.replace_atomically(target, b"newer", sync=False)
+    assert target.read_bytes() == b"new" and outside.read_text() == "precious"
+    assert (folder / f".data.json.{'ab' * 16}.tmp").is_symlink()  # not ours: left alone
+    # a link at the target itself is replaced (the rename), never written through
+    monkeypatch.undo()
+    link = folder / "linked.json"
+    link.symlink_to(outside)
+    fileio.replace_atomically(link, b"mine", sync=False)
+    assert not link.is_symlink() and link.read_bytes() == b"mine" and outside.read_text() == "precious"
+
+
+def test_bom_in_a_building_list_is_accepted(built, tmp_path):
+    store, _, clean = built
+    lst = tmp_path / "bom.txt"
+    lst.write_bytes(b"\xef\xbb\xbf" + f"{BUILDING}\n".encode())
+    dst = tmp_path / "s.zarr"
+    shutil.copytree(store, dst)
+    assert build(dst, lst, "--dry-run") == 0
+
+
+def test_two_data_roots_for_one_source_are_refused(built, tmp_path, capsys):
+    _, lst, _ = built
+    rc = build(tmp_path / "s.zarr", lst, "--data-root", f"synthetic={tmp_path}", "--data-root",
+               f"synthetic={tmp_path / 'b'}")
+    assert rc == 2 and "--data-root given twice for synthetic" in capsys.readouterr().err
+
+
+def test_a_scheduler_that_does_not_answer_is_an_error_before_the_store_is_touched(built, tmp_path, capsys):
+    import socket
+
+    _, lst, _ = built
+    s = socket.socket()
+    s.bind(("127.0.0.1", 0))
+    port = s.getsockname()[1]
+    s.close()  # nothing listens there now
+    out = tmp_path / "never.zarr"
+    for addr in (f"tcp://127.0.0.1:{port}", "tcp://127.0.0.1:notaport"):
+        rc = cli.build_main(["--buildings", str(lst), "--out", str(out), "--scheduler", addr, "--quiet",
+                             "--registry", REG])
+        assert rc == 2 and addr in capsys.readouterr().err
+    assert not out.exists()
