@@ -342,3 +342,55 @@ def test_a_scheduler_that_does_not_answer_is_an_error_before_the_store_is_touche
                              "--registry", REG])
         assert rc == 2 and addr in capsys.readouterr().err
     assert not out.exists()
+
+
+@pytest.fixture(scope="module")
+def export_store(tmp_path_factory):
+    """A store of the product's arrays (tests/helpers/export_store.py), 2 + 1 views at 256 rows."""
+    from helpers import export_store as ES
+
+    path = tmp_path_factory.mktemp("export") / "s.zarr"
+    ES.make_store(path, 256, buildings=(ES.BUILDINGS[2],))
+    # a second building: a copy of the first one's arrays and markers (rendering one costs seconds)
+    shutil.copytree(path / "stanford2d3d" / "area_5a", path / "stanford2d3d" / "area_5b")
+    shutil.copytree(path / "_v360" / "markers" / "stanford2d3d" / "area_5a",
+                    path / "_v360" / "markers" / "stanford2d3d" / "area_5b")
+    return path
+
+
+def test_export_treats_stale_views_like_unfinished_ones(export_store, tmp_path, capsys):
+    """A view whose validity consumed bottom boundaries recomputed since is named and not exported (exit 1)."""
+    from v360.export.cli import main
+
+    shutil.copytree(export_store, tmp_path / "s.zarr")
+    store = Store(str(tmp_path / "s.zarr"), create=False)
+    bb = store.read_marker("bottom_boundary", "stanford2d3d", "area_5b", 0)
+    store.write_marker("bottom_boundary", "stanford2d3d", "area_5b", 0, dict(bb, output_id="new"))
+    v = store.read_marker("validity", "stanford2d3d", "area_5b", 0)
+    store.write_marker("validity", "stanford2d3d", "area_5b", 0, dict(v, inputs={
+        "bottom_boundary/stanford2d3d/area_5b/shard-0": {"key": bb.get("key"), "output_id": "old"}}))
+    args = ["--store", str(tmp_path / "s.zarr"), "--format", "3d60", "--no-progress", "--out", str(tmp_path / "o")]
+    assert main(args) == 1
+    captured = capsys.readouterr()
+    assert "1 views are stale" in captured.err and "stanford2d3d/area_5b view 0" in captured.err, captured.err
+    assert "validity is stale: its upstream bottom_boundary was recomputed" in captured.err
+    assert "1 of 1 views exported" in captured.out  # the current building still is
+    from v360.export.formats import INDEX
+
+    recs = [json.loads(ln) for ln in (tmp_path / "o" / INDEX).read_text().splitlines()]
+    assert [r["building_id"] for r in recs] == ["area_5a"]
+
+
+def test_export_out_inside_the_store_or_its_report_is_refused(export_store, tmp_path, capsys):
+    from v360.export.cli import main
+
+    shutil.copytree(export_store, tmp_path / "s.zarr")
+    for out in (tmp_path / "s.zarr" / "exp", tmp_path / "s.zarr.report" / "exp"):
+        assert main(["--store", str(tmp_path / "s.zarr"), "--format", "3d60", "--no-progress", "--out", str(out)]) == 2
+        assert "which v360-build owns" in capsys.readouterr().err
+        assert not out.exists()
+    below_a_file = tmp_path / "file"
+    below_a_file.write_text("x")
+    assert main(["--store", str(tmp_path / "s.zarr"), "--format", "3d60", "--no-progress",
+                 "--out", str(below_a_file / "exp")]) == 2
+    assert "cannot write the export folder" in capsys.readouterr().err

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import html
 import re
+import warnings
 from pathlib import Path
 
 from v360.pipeline import cli, state
@@ -83,9 +84,11 @@ def _views(tmp: Path, capsys, reg: str, sets: list[str]) -> dict:
         got[t] = ("stale", why) if why else ("done", "done")
     views["report"] = got
 
-    # the reader: outputs present (done or stale) for every view of the shard
+    # the reader: the views it serves (current by their markers) of the shard
     ds = open_dataset(out)
-    listed = {v for _, v, _ in ds.index(buildings=[BUILDING], arrays=["twice"])}
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # stale views left out are named in a warning
+        listed = {v for _, v, _ in ds.index(buildings=[BUILDING], arrays=["twice"])}
     views["reader"] = {t: t.split("/")[0] == "double" and {0, 1} <= listed or t.startswith("render") for t in tids}
     views["_has_data"] = {t: plan.tasks[t].state.has_data for t in tids}
     return views
@@ -98,7 +101,10 @@ def _agree(views: dict, expect_state: str, expect_reason: str) -> None:
     for name in ("dry-run", "status", "report"):
         for tid in ("double/synthetic/t3/shard-0", "render/synthetic/t3/shard-0"):
             assert views[name][tid] == plan[tid], (name, tid, views[name][tid], plan[tid])
-    assert views["reader"]["double/synthetic/t3/shard-0"] == views["_has_data"]["double/synthetic/t3/shard-0"]
+    # the reader serves what is current by the markers alone (state.chain_state): outputs in the store
+    # whose recorded upstream outputs are those there now; a change only the config knows of is the plan's
+    served = views["_has_data"][t] and "was recomputed" not in plan[t][1]
+    assert views["reader"][t] == served, (views["reader"][t], plan[t])
 
 
 def test_five_views_of_task_state_agree(tmp_path, capsys, fake_sources, one_building):

@@ -287,7 +287,14 @@ class V360Dataset:
         a warning names the stale and damaged ones."""
         for name, view, c in self.index(source=source, split=split, layout_valid=layout_valid, buildings=buildings,
                                         cameras=cameras, arrays=arrays, done_only=done_only):
-            yield self.sample(name, view, c, arrays=arrays, done_only=False)  # index() applied done_only
+            try:  # judged again (cached) and checked after the read: a view a build rewrites now is left out
+                s = self.sample(name, view, c, arrays=arrays, done_only=done_only)
+            except DamagedDataError:
+                raise  # never silent: a chunk that fails its checksum stops the iteration, named
+            except ReaderError as e:
+                self.skipped["stale" if "stale" in str(e) else "unfinished"].append((name, view, str(e)))
+                continue
+            yield s
 
     __iter__ = samples
 
@@ -324,9 +331,12 @@ class V360Dataset:
             if layout_valid:
                 if "layout_usable" not in arrs or not done.any():
                     continue
-                usable = np.zeros(arrs["layout_usable"].shape, bool)
-                for v in np.flatnonzero(done):  # only current views are read (others may be damaged)
-                    usable[v] = np.asarray(self._read(meta, arrs, "layout_usable", int(v), slice(None)), bool)
+                try:
+                    usable = np.asarray(arrs["layout_usable"][:], bool)
+                except Exception:  # noqa: BLE001 - a damaged shard: read the current views one by one, named
+                    usable = np.zeros(arrs["layout_usable"].shape, bool)
+                    for v in np.flatnonzero(done):
+                        usable[v] = np.asarray(self._read(meta, arrs, "layout_usable", int(v), slice(None)), bool)
             for v in range(meta.n_views):
                 if not done[v]:
                     continue
@@ -515,6 +525,7 @@ class TorchDataset(_TorchBase):  # type: ignore[misc, valid-type]
             raise ImportError("TorchDataset needs PyTorch (pip install torch); the rest of v360.reader does not")
         self.dataset = dataset
         self.arrays = filters.get("arrays")
+        self.done_only = filters.get("done_only", True)
         self.items = dataset.index(**filters)
 
     def __len__(self) -> int:
@@ -524,6 +535,6 @@ class TorchDataset(_TorchBase):  # type: ignore[misc, valid-type]
         import torch
 
         b, v, c = self.items[i]
-        s = self.dataset.sample(b, v, c, arrays=self.arrays, done_only=False)  # index() applied done_only
+        s = self.dataset.sample(b, v, c, arrays=self.arrays, done_only=self.done_only)  # judged again, cached
         return {k: torch.from_numpy(np.ascontiguousarray(x)) if isinstance(x, np.ndarray) else x
                 for k, x in s.items()}
