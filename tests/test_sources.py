@@ -586,3 +586,33 @@ def test_label_transfer_with_coplanar_furniture_bottoms(tmp_path):
                      and np.allclose(local[:, 2], box.lo[2], atol=1e-6) for _, box in tr.obstacles)
         assert hidden, (f, tr.face_label[f], b.mesh.face_label[f], local)
     assert len(wrong) < 0.03 * len(tr.face_label)
+
+
+def test_obj_faces_without_uv_get_the_flat_colour_and_missing_usemtl_warns(tmp_path):
+    """Faces with no vt index in a textured file use their material's Kd (a copy without texture),
+    counted in a warning; an OBJ without usemtl warns; several mtllib files on one line are read."""
+    import cv2
+
+    from v360.sources.common import render_mesh_from_obj
+
+    cv2.imwrite(str(tmp_path / "t.png"), np.full((4, 4, 3), 200, np.uint8))
+    (tmp_path / "a.mtl").write_text("newmtl tex\nKd 0.2 0.4 0.6\nmap_Kd t.png\n")
+    (tmp_path / "b.mtl").write_text("newmtl flat\nKd 0.9 0.1 0.1\n")
+    (tmp_path / "m.obj").write_text(
+        "mtllib a.mtl b.mtl\n"
+        "v 0 0 0\nv 1 0 0\nv 1 1 0\nv 0 1 0\nvt 0 0\nvt 1 0\nvt 1 1\nvt 0 1\n"
+        "usemtl tex\nf 1/1 2/2 3/3\nf 1 3 4\nf 1 2 4\n"  # one face with uv, two without
+        "usemtl flat\nf 2 3 4\n")
+    warnings: list[str] = []
+    mesh, _ = render_mesh_from_obj(tmp_path / "m.obj", "z", warnings)
+    mats = [mesh.materials[i] for i in mesh.face_material]
+    assert mats[0].texture is not None and mats[0].texture.endswith("t.png")
+    for m in mats[1:3]:
+        assert m.texture is None and m.color == pytest.approx((0.2, 0.4, 0.6)) and m.name == "tex"
+    assert mats[3].texture is None and mats[3].color == pytest.approx((0.9, 0.1, 0.1))  # from the second mtllib
+    assert [w for w in warnings if "2 of 4 faces" in w and "no texture coordinates" in w], warnings
+
+    (tmp_path / "n.obj").write_text("v 0 0 0\nv 1 0 0\nv 1 1 0\nf 1 2 3\n")
+    warnings = []
+    render_mesh_from_obj(tmp_path / "n.obj", "z", warnings)
+    assert [w for w in warnings if "no usemtl" in w], warnings
