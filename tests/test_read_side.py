@@ -394,3 +394,33 @@ def test_export_out_inside_the_store_or_its_report_is_refused(export_store, tmp_
     assert main(["--store", str(tmp_path / "s.zarr"), "--format", "3d60", "--no-progress",
                  "--out", str(below_a_file / "exp")]) == 2
     assert "cannot write the export folder" in capsys.readouterr().err
+
+
+def test_status_into_a_closed_pipe_and_sigterm_are_messages_not_tracebacks(built, tmp_path):
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    from helpers.env import env_with_tests
+
+    store, lst, _ = built
+    cmd = [sys.executable, "-c", "import sys; from v360.pipeline.cli import build_main; sys.exit(build_main())",
+           "--buildings", str(lst), *_args(store, "--status")]
+    p = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, env=env_with_tests())
+    p.stdout.close()  # `| head -0`: the reader is gone before anything is written
+    err = p.stderr.read().decode()
+    assert p.wait() == 1 and "Traceback" not in err and "BrokenPipe" not in err, err
+
+    # SIGTERM during a build (a slow render): a message, exit 143, no traceback
+    dst = tmp_path / "s.zarr"
+    cmd = [sys.executable, "-c", "import sys; from v360.pipeline.cli import build_main; sys.exit(build_main())",
+           "--buildings", str(lst), *_args(dst, "--set", "render.delay=20")]
+    p = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, env=env_with_tests())
+    deadline = time.time() + 60
+    while not (dst / "_v360" / "build.lock").exists() and time.time() < deadline:
+        time.sleep(0.1)
+    time.sleep(1.0)
+    p.send_signal(signal.SIGTERM)
+    out, err = p.communicate(timeout=60)
+    assert p.returncode == 143 and "terminated (SIGTERM)" in err.decode() and "Traceback" not in err.decode(), err

@@ -86,7 +86,9 @@ def _verify(args) -> int:
     from .verify import verify_store
 
     try:
-        return EXIT_FAILED if verify_store(args.out, quick=args.quick) else EXIT_OK
+        rc = EXIT_FAILED if verify_store(args.out, quick=args.quick) else EXIT_OK
+        sys.stdout.flush()
+        return rc
     except V360Error as e:
         _err(str(e))
         return e.exit_code
@@ -135,7 +137,9 @@ def _main(args, stage: str | None) -> int:
     if threading.current_thread() is threading.main_thread() and signal.getsignal(signal.SIGTERM) == signal.SIG_DFL:
         previous = signal.signal(signal.SIGTERM, _on_sigterm)
     try:
-        return _run(args, stage)
+        rc = _run(args, stage)
+        sys.stdout.flush()  # here, not at interpreter exit: a reader that left (| head) is handled below
+        return rc
     except _Terminated:
         _err("terminated (SIGTERM); finished tasks are kept, run the same command again to resume")
         return 143
