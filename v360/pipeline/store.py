@@ -340,10 +340,12 @@ class Store:
         if tuple(data.shape) != expect:
             raise ValueError(f"{source}/{building_id}/{name}: wrote shape {tuple(data.shape)}, "
                              f"the shard region is {expect}")
-        # A task writes whole shards; the old shard object goes first, so a corrupt or truncated one
-        # is never read (zarr would read it to merge a partial write) and is replaced whole.
-        for start in range(views.start, views.stop, a.shards[0]):
-            self.files.delete(self.shard_rel(source, building_id, name, start))
+        # A task writes whole shards; the old object of a shard written whole goes first, so a corrupt
+        # or truncated one is never read (zarr would read it to merge a partial write) and is replaced whole.
+        per = a.shards[0]
+        for first in range(views.start - views.start % per, views.stop, per):
+            if views.start <= first and min(first + per, a.shape[0]) <= views.stop:
+                self.files.delete(self.shard_rel(source, building_id, name, first))
         try:
             a[views.start:views.stop] = np.ascontiguousarray(data, dtype=a.dtype)
         except OSError as e:  # e.g. disk full: name the array region that could not be written
