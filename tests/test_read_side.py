@@ -424,3 +424,32 @@ def test_status_into_a_closed_pipe_and_sigterm_are_messages_not_tracebacks(built
     p.send_signal(signal.SIGTERM)
     out, err = p.communicate(timeout=60)
     assert p.returncode == 143 and "terminated (SIGTERM)" in err.decode() and "Traceback" not in err.decode(), err
+
+
+def test_a_scheduler_address_that_is_not_a_dask_scheduler_is_an_error(built, tmp_path, capsys):
+    import socket
+    import threading
+
+    _, lst, _ = built
+    srv = socket.socket()
+    srv.bind(("127.0.0.1", 0))
+    srv.listen(4)
+
+    def answer_garbage():  # an HTTP-like server: bytes that are no dask frame
+        for _ in range(4):
+            try:
+                conn, _ = srv.accept()
+            except OSError:
+                return
+            conn.sendall(b"HTTP/1.1 400 Bad Request\r\n\r\n" + b"\xff" * 64)
+            conn.close()
+
+    threading.Thread(target=answer_garbage, daemon=True).start()
+    addr = f"tcp://127.0.0.1:{srv.getsockname()[1]}"
+    out = tmp_path / "never.zarr"
+    rc = cli.build_main(["--buildings", str(lst), "--out", str(out), "--scheduler", addr, "--quiet",
+                         "--registry", REG])
+    srv.close()
+    err = capsys.readouterr().err
+    assert rc == 2 and addr in err and "Traceback" not in err, err
+    assert not out.exists()

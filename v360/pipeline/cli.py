@@ -195,6 +195,28 @@ def check_scheduler(address: str, timeout_s: float = SCHEDULER_TIMEOUT_S) -> Non
         raise ConfigError(f"--scheduler {address}: unknown host {host!r} ({e.strerror or e})") from None
     except OSError as e:
         raise ConfigError(f"--scheduler {address}: cannot connect ({e.strerror or e})") from None
+    # Something listens there: is it a dask scheduler? (another server's bytes read as a dask frame
+    # header once asked numpy for exabytes)
+    import asyncio
+
+    async def identity() -> dict:
+        from distributed.comm import connect
+
+        comm = await connect(address, timeout=timeout_s)
+        try:
+            await comm.write({"op": "identity", "reply": True})
+            return await asyncio.wait_for(comm.read(), timeout_s)
+        finally:
+            await comm.close()
+
+    try:
+        reply = asyncio.run(identity())
+        if not isinstance(reply, dict) or reply.get("type") != "Scheduler":
+            raise ValueError(f"it answered as {reply.get('type') if isinstance(reply, dict) else type(reply).__name__}")
+    except Exception as e:  # noqa: BLE001 - whatever dask raises for a peer that is not a scheduler
+        what = str(e).splitlines()[0][:200] if str(e) else ""
+        raise ConfigError(f"--scheduler {address}: not a dask scheduler, or it did not answer within "
+                          f"{timeout_s:.0f} s ({type(e).__name__}{': ' + what if what else ''})") from None
 
 
 def _save_hashes(hashes) -> None:
