@@ -453,3 +453,27 @@ def test_a_scheduler_address_that_is_not_a_dask_scheduler_is_an_error(built, tmp
     err = capsys.readouterr().err
     assert rc == 2 and addr in err and "Traceback" not in err, err
     assert not out.exists()
+
+
+def test_verify_and_repair_on_an_fsspec_store(built, tmp_path, capsys):
+    """The same checks through fsspec (an in-memory file system, in this process)."""
+    import fsspec
+
+    _, lst, clean = built
+    out = "memory://read-side/store.zarr"
+    assert cli.build_main(["--buildings", str(lst), *_args(Path("x"))[2:], "--out", out, "--report", str(tmp_path / "r")]) == 0
+    assert verify(out) == 0
+    fsspec.filesystem("memory").rm_file("/read-side/store.zarr/synthetic/t5/twice/c/2/0/0/0")
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        ds = open_dataset(out)
+        assert {s["view"] for s in ds.samples(arrays=["twice"])} == {0, 1, 2, 3}
+        assert [v for _, v, _ in ds.skipped["damaged"]] == [4]
+    capsys.readouterr()
+    assert verify(out, "--quick") == 1
+    assert "double shard 2: shard file synthetic/t5/twice/c/2/0/0/0 of array twice is missing" in capsys.readouterr().out
+    assert cli.build_main(["--buildings", str(lst), *_args(Path("x"))[2:], "--out", out, "--report", str(tmp_path / "r")]) == 0
+    assert verify(out) == 0
+    g = zarr.open_group(out, mode="r")[BUILDING]
+    np.testing.assert_array_equal(np.asarray(g["twice"][:]), clean["twice"])
+    fsspec.filesystem("memory").rm("/read-side", recursive=True)
