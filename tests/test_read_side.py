@@ -477,3 +477,25 @@ def test_verify_and_repair_on_an_fsspec_store(built, tmp_path, capsys):
     g = zarr.open_group(out, mode="r")[BUILDING]
     np.testing.assert_array_equal(np.asarray(g["twice"][:]), clean["twice"])
     fsspec.filesystem("memory").rm("/read-side", recursive=True)
+
+
+def test_report_folder_temp_files_are_unpredictable_and_leftovers_removed_never_through_links(tmp_path):
+    from v360.pipeline.ownership import ReportFolder
+
+    outside = tmp_path / "outside.html"
+    outside.write_text("precious")
+    rep = ReportFolder(tmp_path / "r", str(tmp_path / "s.zarr"))
+    rep.begin()
+    rep.write_text("index.html", "one")
+    rep.finish()
+    (tmp_path / "r" / ".index.html.v360-tmp").symlink_to(outside)  # the old predictable temp name, planted
+    left = tmp_path / "r" / f".index.html.{'0' * 32}.tmp"  # a temp a killed run left
+    left.write_text("half")
+    link = tmp_path / "r" / f".page.html.{'1' * 32}.tmp"
+    link.symlink_to(outside)
+    rep = ReportFolder(tmp_path / "r", str(tmp_path / "s.zarr"))
+    rep.begin()
+    rep.write_text("index.html", "two")
+    rep.finish()
+    assert (tmp_path / "r" / "index.html").read_text() == "two" and outside.read_text() == "precious"
+    assert not left.exists() and link.is_symlink()

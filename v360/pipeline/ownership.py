@@ -290,11 +290,23 @@ class ReportFolder:
                 except OSError:
                     break
                 d = d.parent
+        self._remove_interrupted_temps()
         record = {"created_by": "v360", "store": self.store, "files": sorted(self.written)}
         target = self.path / REPORT_MANIFEST
         replace_atomically(target, json.dumps(record, indent=0).encode("utf-8"), sync=False)
         self.close()
         (self.path / REPORT_JOURNAL).unlink(missing_ok=True)
+
+    def _remove_interrupted_temps(self) -> None:
+        """Temp files (fileio's unpredictable names) a killed report run left here: regular files
+        only, never through a link (the report runs under the store's build lock: none is in flight)."""
+        from .sweep import V360_TEMP
+
+        for folder, dirs, files in os.walk(self.path):  # os.walk does not follow links by default
+            for name in files:
+                path = Path(folder) / name
+                if V360_TEMP.fullmatch(name) and path.is_file() and not path.is_symlink():
+                    path.unlink(missing_ok=True)
 
     def close(self) -> None:
         if self._journal is not None:

@@ -23,7 +23,7 @@ from pathlib import Path
 from .state import STATE_DIR
 
 ZARR_PARTIAL = re.compile(r".+\.[0-9a-f]{32}\.partial")  # zarr.storage._local._atomic_write (zarr 3.1)
-V360_TEMP = re.compile(r"\..+\.[0-9a-f]{32}\.tmp")  # f".{name}.{uuid4().hex}.tmp"
+V360_TEMP = re.compile(r"\..+\.[0-9a-f]{32}\.tmp")  # fileio.temp_name: f".{name}.{32 hex}.tmp"
 
 
 def _temp_files(folder: str, state_dir: str | None):
