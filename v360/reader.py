@@ -183,7 +183,7 @@ class V360Dataset:
                           "v360-build --verify, then v360-build to repair them", stacklevel=2)
         self._chains: dict = {}  # task id -> state.ChainState (the markers alone judge "current")
         self._problems: dict = {}  # task id -> what is wrong with the outputs its marker vouches for
-        self._owner_has_markers: dict = {}  # (building, stage) -> whether the stage has any marker there
+        self._owner_has_markers: dict = {}  # (building, stage) -> whether it has any marker there
         self._array_cache: dict = {}  # building -> {name: zarr.Array}
         self.skipped: dict[str, list] = {"unfinished": [], "stale": [], "damaged": []}  # by the last index()
 
@@ -217,19 +217,15 @@ class V360Dataset:
     # ---- one sample
     def sample(self, building, view: int, camera=0, arrays=None, done_only: bool = True) -> dict:
         """Arrays and metadata of one panorama. camera: index or name. arrays: names to read
-        (default: the contract arrays of the store; "all": every per-view array).
-        done_only (default): serve only a current view: raise ReaderError if a stage writing one of
-        those arrays has not finished this view (its values would be fill values) or is stale (it
-        consumed upstream outputs that were recomputed since), and DamagedDataError if the data its
-        marker vouches for is missing or fails its checksum. The markers are checked again after
-        the read, so a view a build rewrites meanwhile is read again, never served half old, half
-        new. done_only=False reads whatever is stored."""
-        meta = self.building(building)
-        view = int(view)
+        (default: the contract arrays of the store; "all": every per-view array). done_only
+        (default): serve only a current view, else ReaderError (a stage has not finished it, or is
+        stale: it consumed upstream outputs recomputed since) or DamagedDataError (data its marker
+        vouches for is missing or fails its checksum); the markers are checked again after the read
+        (a view rewritten meanwhile is read again). done_only=False reads whatever is stored."""
+        meta, view = self.building(building), int(view)
         if not 0 <= view < meta.n_views:
             raise ReaderError(f"{meta.name}: view {view} out of range (0..{meta.n_views - 1})")
-        c = self._camera_index(meta, camera)
-        arrs = self._handles(meta)
+        c, arrs = self._camera_index(meta, camera), self._handles(meta)
         names = self._array_names(arrs, arrays, meta)
         for _attempt in range(3):
             if done_only:
@@ -237,7 +233,7 @@ class V360Dataset:
                 verdict = self._view_verdict(meta, view, tids)
                 if verdict is not None:
                     kind, why = verdict
-                    if kind == "damaged":
+                    if kind == "damaged":  # (stale and unfinished: a ReaderError naming the stage)
                         raise DamagedDataError(f"store {self.location}: {meta.name} view {view}: {why}; run "
                                                "v360-build --verify, then v360-build to repair it")
                     if kind == "stale":
@@ -267,15 +263,10 @@ class V360Dataset:
         try:
             return np.asarray(a[view, c])
         except Exception as e:  # noqa: BLE001 - checksum, zstd or shard index: name the file
-            from v360.pipeline.store import damaged_read
+            from v360.pipeline.store import damaged_read, shard_key
 
-            rel = f"{meta.source}/{meta.building_id}/{name}/"
-            try:
-                rel += a.metadata.encode_chunk_key((view // a.shards[0],) + (0,) * (a.ndim - 1))
-            except Exception:  # noqa: BLE001 - the path is only for the message
-                rel += f"(the shard of view {view})"
-            raise damaged_read(self.location, meta.source, meta.building_id, name, range(view, view + 1), rel,
-                               e) from None
+            raise damaged_read(self.location, meta.source, meta.building_id, name, range(view, view + 1),
+                               f"{meta.name}/{name}/{shard_key(a, view)}", e) from None
 
     def samples(self, *, source: str | None = None, split: str | None = None, layout_valid: bool = False,
                 buildings=None, cameras=None, arrays=None, done_only: bool = True) -> Iterator[dict]:
@@ -334,9 +325,8 @@ class V360Dataset:
                 try:
                     usable = np.asarray(arrs["layout_usable"][:], bool)
                 except Exception:  # noqa: BLE001 - a damaged shard: read the current views one by one, named
-                    usable = np.zeros(arrs["layout_usable"].shape, bool)
-                    for v in np.flatnonzero(done):
-                        usable[v] = np.asarray(self._read(meta, arrs, "layout_usable", int(v), slice(None)), bool)
+                    usable = np.stack([np.asarray(self._read(meta, arrs, "layout_usable", v, slice(None)), bool)
+                                       if done[v] else np.zeros(arrs["layout_usable"].shape[1:], bool) for v in range(meta.n_views)])
             for v in range(meta.n_views):
                 if not done[v]:
                     continue
@@ -344,11 +334,11 @@ class V360Dataset:
                     if usable is not None and not usable[v, c]:
                         continue
                     out.append((name, v, c))
-        bad = self.skipped["stale"] + self.skipped["damaged"]
-        if bad:
-            shown = "; ".join(f"{b}" + (f" view {v}" if v is not None else "") + f": {why}" for b, v, why in bad[:3])
+        if self.skipped["stale"] or self.skipped["damaged"]:
+            bad = self.skipped["stale"] + self.skipped["damaged"]
             warnings.warn(f"store {self.location}: {len(self.skipped['stale'])} stale and {len(self.skipped['damaged'])} "
-                          f"damaged view(s) left out ({shown}{' ...' if len(bad) > 3 else ''})", stacklevel=3)
+                          f"damaged view(s) left out ({'; '.join(f'{b} view {v}: {why}' for b, v, why in bad[:3])}"
+                          f"{' ...' if len(bad) > 3 else ''})", stacklevel=3)
         return out
 
     def torch_dataset(self, **filters) -> "TorchDataset":
@@ -374,11 +364,9 @@ class V360Dataset:
     def _array_names(self, present: dict, arrays, meta: BuildingMeta | None = None) -> list[str]:
         """The arrays to read. An array whose zarr.json is missing while the stage writing it has
         completion markers is kept (reading it is then damage, named), never silently dropped."""
-        recorded = set()
-        if meta is not None:
-            recorded = {n for n in (CONTRACT_ARRAYS if arrays in (None, "all") else
-                                    ([arrays] if isinstance(arrays, str) else arrays))
-                        if n not in present and self._stage_has_markers(meta, _array_stage().get(n))}
+        asked = CONTRACT_ARRAYS if arrays in (None, "all") else [arrays] if isinstance(arrays, str) else arrays
+        recorded = {n for n in asked if n not in present and meta is not None
+                    and self._stage_has_markers(meta, _array_stage().get(n))}
         if arrays is None:
             return [n for n in CONTRACT_ARRAYS if n in present or n in recorded]
         if arrays == "all":
@@ -422,19 +410,16 @@ class V360Dataset:
         return owner
 
     def _stage_has_markers(self, meta: BuildingMeta, stage: str | None) -> bool:
-        if stage is None:
-            return False
         key = (meta.name, stage)
-        if key not in self._owner_has_markers:
-            self._owner_has_markers[key] = bool(
-                state.shards_with_marker(self.files, stage, meta.source, meta.building_id))
-        return self._owner_has_markers[key]
+        if stage is not None and key not in self._owner_has_markers:
+            self._owner_has_markers[key] = bool(state.shards_with_marker(self.files, stage, meta.source,
+                                                                         meta.building_id))
+        return stage is not None and self._owner_has_markers[key]
 
     def _view_tasks(self, meta: BuildingMeta, arrays, view: int) -> dict[str, str]:
         """{array: id of the task that wrote it for `view`}."""
-        shard = view // meta.views_per_shard
-        handles = self._handles(meta)
-        return {a: state.task_id(self._owner(meta, a, handles), meta.source, meta.building_id, shard) for a in arrays}
+        h, k = self._handles(meta), view // meta.views_per_shard
+        return {a: state.task_id(self._owner(meta, a, h), meta.source, meta.building_id, k) for a in arrays}
 
     def _chain(self, tid: str) -> "state.ChainState":
         return state.chain_state(self.files, tid, self._chains)
@@ -458,25 +443,18 @@ class V360Dataset:
         return worst
 
     def _signatures(self, meta: BuildingMeta, tids: dict, now: bool = False) -> list:
-        """Signatures of the completion markers behind a view (local stores: inode, mtime, size),
-        as judged (taken before each marker was read), or `now`. A task that rewrites its shard
-        deletes its marker first and renames a new one into place last, so a read between equal
-        judged and current signatures saw no rewrite. fsspec stores give None (no cheap signature;
-        their markers are judged once per dataset object)."""
-        out = []
-        for tid in sorted(set(tids.values())):
-            ch = self._chain(tid)
-            for t in sorted(ch.markers):
-                out.append(self.files.signature(state.marker_rel(*state.parse_task_id(t))) if now
-                           else ch.signatures.get(t))
-        return out
+        """Signatures (files.signature) of the markers behind a view, as judged or `now`. A task that
+        rewrites a shard deletes its marker first and renames a new one in last, so equal signatures
+        around a read mean no rewrite (fsspec stores: None; judged once per dataset object)."""
+        chains = [self._chain(tid) for tid in sorted(set(tids.values()))]
+        return [self.files.signature(state.marker_rel(*state.parse_task_id(t))) if now else ch.signatures.get(t)
+                for ch in chains for t in sorted(ch.markers)]
 
     def _forget(self, meta: BuildingMeta) -> None:
         """Drop the cached judgement of a building's tasks (they changed while being read)."""
-        prefix = [f"/{meta.source}/{meta.building_id}/shard-"]
-        for cache in (self._chains, self._problems):
-            for t in [t for t in cache if any(p in t for p in prefix)]:
-                del cache[t]
+        part = f"/{meta.source}/{meta.building_id}/shard-"
+        self._chains = {t: v for t, v in self._chains.items() if part not in t}
+        self._problems = {t: v for t, v in self._problems.items() if part not in t}
 
     def _metadata(self, meta: BuildingMeta, present: dict, view: int, c: int, read: dict) -> dict:
         position = meta.scan_xyz[view].copy() if view < len(meta.scan_xyz) else np.full(3, np.nan)

@@ -190,6 +190,11 @@ def _json_default(o: Any) -> Any:
     return str(o)
 
 
+def shard_key(array, view: int) -> str:
+    """The key (within the array) of the shard object holding `view` of a v360 array."""
+    return array.metadata.encode_chunk_key((view // array.shards[0],) + (0,) * (array.ndim - 1))
+
+
 def damaged_read(location: str, source: str, building_id: str, name: str, views: range, shard_rel: str,
                  e: BaseException) -> DamagedDataError:
     """The error for a stored chunk that cannot be decoded (checksum, zstd or shard index)."""
@@ -322,9 +327,7 @@ class Store:
 
     def shard_rel(self, source: str, building_id: str, name: str, view: int) -> str:
         """Path (relative to the store root) of the shard object holding `view` of an array."""
-        a = self.array(source, building_id, name)
-        coords = (view // a.shards[0],) + (0,) * (a.ndim - 1)
-        return f"{self.group_path(source, building_id)}/{name}/{a.metadata.encode_chunk_key(coords)}"
+        return f"{self.group_path(source, building_id)}/{name}/{shard_key(self.array(source, building_id, name), view)}"
 
     def read_region(self, source: str, building_id: str, name: str, views: range) -> np.ndarray:
         a = self.array(source, building_id, name)
