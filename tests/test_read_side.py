@@ -499,3 +499,26 @@ def test_report_folder_temp_files_are_unpredictable_and_leftovers_removed_never_
     rep.finish()
     assert (tmp_path / "r" / "index.html").read_text() == "two" and outside.read_text() == "precious"
     assert not left.exists() and link.is_symlink()
+
+
+def test_a_store_without_chunk_checksums_still_reads_and_status_says_so(built, tmp_path, monkeypatch, capsys):
+    """Arrays written before v360 added crc32c (simulated: written without it) read as before."""
+    from zarr.codecs import ZstdCodec
+
+    from v360.pipeline import store as store_mod
+
+    _, lst, clean = built
+    old = tmp_path / "old.zarr"
+    with monkeypatch.context() as m:
+        m.setattr(store_mod, "chunk_compressors", lambda: (ZstdCodec(level=0),))
+        assert build(old, lst) == 0
+    assert not is_checksummed(Store(str(old), create=False).array("synthetic", "t5", "depth"))
+    _assert_equal(old, clean)
+    _, got = _read_all(old)
+    assert len(got) == 20
+    capsys.readouterr()
+    assert build(old, lst, "--status") == 0
+    out = capsys.readouterr().out
+    assert "note: 3 array(s) are unchecksummed" in out and "synthetic/t5/depth" in out, out
+    assert verify(old) == 0
+    assert "carry no chunk checksums" in capsys.readouterr().out
