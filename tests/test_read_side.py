@@ -1,0 +1,524 @@
+"""The read side: every byte the store serves is checked (issue 16).
+
+One small store is built once per module with the framework's test stages (render -> double ->
+summary, tests/helpers/framework_stages.py; no Blender) and copied per case. Each case damages it
+(a shard deleted, truncated or bit-flipped, a zarr.json deleted, a view made stale) and states what
+the reader, `--status`, `--verify` and a rebuild must do; the rebuilt store equals the clean one.
+"""
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import warnings
+from pathlib import Path
+
+import numpy as np
+import pytest
+import zarr
+
+from v360 import fileio
+from v360.errors import DamagedDataError, ReaderError
+from v360.pipeline import cli
+from v360.pipeline.store import Store, is_checksummed
+from v360.reader import open_dataset
+
+REG = "helpers.framework_stages:framework_registry"
+BUILDING = "synthetic/t5"
+VIEWS_PER_SHARD = 2  # shards: views 0-1, 2-3, 4
+ARRAYS = {"depth": "render", "twice": "double", "colsum": "double"}
+
+
+def _args(store: Path, *extra: str) -> list[str]:
+    return ["--out", str(store), "--workers", "0", "--quiet", "--registry", REG,
+            "--set", f"pipeline.views_per_shard={VIEWS_PER_SHARD}", *extra]
+
+
+def build(store: Path, lst: Path, *extra: str) -> int:
+    return cli.build_main(["--buildings", str(lst), *_args(store, *extra)])
+
+
+def verify(store: Path, *extra: str) -> int:
+    return cli.build_main(["--verify", "--out", str(store), *extra])
+
+
+def arrays(store: Path) -> dict:
+    g = zarr.open_group(str(store), mode="r")[BUILDING]
+    return {name: np.asarray(a[:]) for name, a in g.arrays()}
+
+
+def marker(store: Path, stage: str, shard: int) -> dict | None:
+    p = store / "_v360" / "markers" / BUILDING / stage / f"shard-{shard:05d}.json"
+    return json.loads(p.read_text()) if p.exists() else None
+
+
+def shard_file(store: Path, array: str, shard: int) -> Path:
+    return store / BUILDING / array / "c" / str(shard) / ("0/0/0" if array != "colsum" else "0/0")  # (view, camera, ...)
+
+
+@pytest.fixture(scope="module")
+def built(tmp_path_factory):
+    root = tmp_path_factory.mktemp("clean")
+    lst = root / "buildings.txt"
+    lst.write_text(f"{BUILDING}\n")
+    store = root / "store.zarr"
+    assert build(store, lst) == 0
+    return store, lst, arrays(store)
+
+
+@pytest.fixture
+def copy(built, tmp_path):
+    store, lst, clean = built
+    dst = tmp_path / "store.zarr"
+    shutil.copytree(store, dst, symlinks=True)
+    return dst, lst, clean
+
+
+def _read_all(store: Path, names=("depth", "twice", "colsum")):
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        ds = open_dataset(str(store))
+        got = list(ds.samples(arrays=list(names)))
+    return ds, got
+
+
+def _assert_equal(store: Path, clean: dict) -> None:
+    now = arrays(store)
+    assert now.keys() == clean.keys()
+    for name in clean:
+        np.testing.assert_array_equal(now[name], clean[name], err_msg=name)
+
+
+# ---------------------------------------------------------------- what a clean store records
+def test_markers_vouch_for_the_shards_written_and_chunks_carry_crc32c(built, capsys):
+    store, _, _ = built
+    for array, stage in ARRAYS.items():
+        for k in range(3):
+            rec = marker(store, stage, k)["outputs"][array]
+            assert rec["checksummed"] is True
+            (shard,) = rec["shards"]
+            f = store / shard["path"]
+            assert f == shard_file(store, array, k) and f.stat().st_size == shard["size"]
+            import hashlib
+            assert hashlib.sha256(f.read_bytes()).hexdigest() == shard["sha256"]
+        assert is_checksummed(Store(str(store), create=False).array("synthetic", "t5", array))
+    # the upstream keys a marker records are the keys of the markers that exist
+    m = marker(store, "double", 1)
+    assert m["inputs"] == {"render/synthetic/t5/shard-1": {"key": marker(store, "render", 1)["key"],
+                                                           "output_id": marker(store, "render", 1)["output_id"]}}
+    capsys.readouterr()
+    assert verify(store) == 0
+    out = capsys.readouterr().out
+    assert f"{BUILDING}: ok" in out and "6 done task(s) checked" in out and "0 damaged" in out
+
+
+# ---------------------------------------------------------------- damaged shards
+def _damage(path: Path, how: str) -> None:
+    data = path.read_bytes()
+    if how == "delete":
+        path.unlink()
+    elif how == "truncate":
+        path.write_bytes(data[: len(data) // 2])
+    else:  # one bit inside the first chunk, (first view, camera 0); the shard index sits at the end
+        b = bytearray(data)
+        b[10] ^= 0x10
+        path.write_bytes(bytes(b))
+
+
+@pytest.mark.parametrize("array", sorted(ARRAYS))
+@pytest.mark.parametrize("how", ["delete", "truncate", "bitflip"])
+def test_a_damaged_shard_is_named_by_reader_and_verify_and_a_build_repairs_it(copy, array, how, capsys):
+    store, lst, clean = copy
+    stage = ARRAYS[array]
+    f = shard_file(store, array, 1)  # views 2-3
+    _damage(f, how)
+
+    # the reader: the damaged views raise, naming array, building, view and shard file; the rest read
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        ds = open_dataset(str(store))
+        with pytest.raises(DamagedDataError) as e:
+            ds.sample(BUILDING, 2, 0, arrays=[array])
+        msg = str(e.value)
+        assert array in msg and BUILDING in msg and "view 2" in msg and str(f.relative_to(store)) in msg, msg
+        np.testing.assert_array_equal(ds.sample(BUILDING, 0, 0, arrays=[array])[array], clean[array][0, 0])
+        if how != "bitflip":  # presence and size are checked before the read: samples() leaves them out
+            got = list(ds.samples(arrays=[array]))
+            assert {s["view"] for s in got} == {0, 1, 4}
+            assert {(b, v) for b, v, _ in ds.skipped["damaged"]} == {(BUILDING, 2), (BUILDING, 3)}
+
+    # --status: a missing or cut shard is seen without reading it (a flipped bit needs --verify)
+    capsys.readouterr()
+    assert build(store, lst, "--status") == 0
+    out = capsys.readouterr().out
+    if how != "bitflip":
+        assert "damaged: shard file" in out and f"{stage:16s} done 2, stale 1" in out, out
+
+    # --verify --quick: presence and size; --verify: also sha256 and decoding; it marks the task
+    capsys.readouterr()
+    if how == "bitflip":
+        assert verify(store, "--quick") == 0
+        capsys.readouterr()
+        assert verify(store) == 1
+    else:
+        assert verify(store, "--quick") == 1
+    out = capsys.readouterr().out
+    assert f"{BUILDING}: 1 damaged task(s)" in out and f"{stage} shard 1:" in out, out
+    assert marker(store, stage, 1) is None  # marked: the next build redoes it (and its downstream)
+    assert build(store, lst, "--status") == 0
+    assert "damaged" in capsys.readouterr().out
+
+    # a rebuild repairs it (the damaged shard is rewritten whole, never read) and equals the clean store
+    assert build(store, lst) == 0
+    _assert_equal(store, clean)
+    assert verify(store) == 0
+    _, got = _read_all(store)
+    assert len(got) == 5 * 4
+
+
+def test_a_rerun_rewrites_a_truncated_shard_without_reading_it(copy):
+    store, lst, clean = copy
+    _damage(shard_file(store, "depth", 0), "truncate")
+    assert cli.stage_main(["render", *_args(store, "--rerun", "--downstream")]) == 0
+    _assert_equal(store, clean)
+
+
+# ---------------------------------------------------------------- lost metadata
+def test_a_missing_array_zarr_json_is_damage_not_a_dropped_array(copy, capsys):
+    store, lst, clean = copy
+    (store / BUILDING / "depth" / "zarr.json").unlink()
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        ds = open_dataset(str(store))
+        with pytest.raises(DamagedDataError, match="depth"):
+            ds.sample(BUILDING, 0, 0)  # the default arrays: depth is not silently dropped
+        assert list(ds.samples(arrays=["depth"])) == [] and len(ds.skipped["damaged"]) == 5
+    capsys.readouterr()
+    assert build(store, lst, "--status") == 0
+    assert "depth/zarr.json (array depth's metadata) is missing" in capsys.readouterr().out
+    assert verify(store, "--quick") == 1
+    assert build(store, lst) == 0
+    _assert_equal(store, clean)
+    assert verify(store) == 0
+
+
+def test_a_missing_building_zarr_json_is_named_and_repaired(copy, capsys):
+    store, lst, clean = copy
+    (store / BUILDING / "zarr.json").unlink()
+    with pytest.warns(UserWarning, match="synthetic/t5 have completion markers but no zarr.json"):
+        ds = open_dataset(str(store))
+    assert ds.buildings == [] and ds.damaged_buildings == [BUILDING]
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        assert ds.index() == [] and ds.skipped["damaged"][0][0] == BUILDING
+    capsys.readouterr()
+    assert build(store, lst, "--status") == 0
+    assert "synthetic/t5/zarr.json (the building group's metadata) is missing" in capsys.readouterr().out
+    assert verify(store, "--quick") == 1
+    assert build(store, lst) == 0
+    _assert_equal(store, clean)
+    assert open_dataset(str(store)).buildings == [BUILDING]
+    assert verify(store) == 0
+
+
+def test_a_missing_root_zarr_json_is_repaired_not_refused(copy):
+    store, lst, clean = copy
+    (store / "zarr.json").unlink()
+    assert build(store, lst) == 0
+    _assert_equal(store, clean)
+    assert open_dataset(str(store)).buildings == [BUILDING]
+
+
+def test_a_foreign_bare_group_is_still_refused(tmp_path, built):
+    _, lst, _ = built
+    foreign = tmp_path / "foreign.zarr"
+    zarr.open_group(str(foreign), mode="w").create_group("x")
+    assert build(foreign, lst) == 2
+
+
+# ---------------------------------------------------------------- stale views
+def test_stale_views_are_never_served(copy, capsys):
+    store, lst, clean = copy
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        early = open_dataset(str(store))  # a long-lived reader, judged before the rerun
+        assert len(list(early.samples(arrays=["depth", "twice"]))) == 20
+    assert cli.stage_main(["render", *_args(store, "--rerun", "--set", "render.scale=2")]) == 0
+    for ds in (early, open_dataset(str(store))):
+        with pytest.raises(ReaderError, match="stale.*double"):
+            ds.sample(BUILDING, 0, 0, arrays=["depth", "twice"])
+        # depth alone is current (new); twice alone is stale (it consumed the old depth)
+        old = clean["depth"][0, 0]
+        base = np.arange(old.size, dtype=np.float32).reshape(old.shape)  # the render's pattern at scale 1
+        np.testing.assert_array_equal(ds.sample(BUILDING, 0, 0, arrays=["depth"])["depth"], old + base)
+        with pytest.warns(UserWarning, match="stale"):
+            assert list(ds.samples(arrays=["twice"])) == []
+        assert len(ds.skipped["stale"]) == 5
+        assert ds.sample(BUILDING, 0, 0, arrays=["twice"], done_only=False)["twice"].shape == clean["twice"][0, 0].shape
+    assert build(store, lst, "--set", "render.scale=2") == 0
+    _, got = _read_all(store)
+    assert len(got) == 20
+    for s in got:
+        np.testing.assert_array_equal(s["twice"], 2 * s["depth"])
+
+
+def test_a_view_rewritten_while_it_is_read_is_read_again(copy, monkeypatch):
+    """The markers are checked after the read: a marker replaced in between makes the reader judge
+    and read again, so it never returns the old depth with a new marker (or the reverse)."""
+    store, lst, clean = copy
+    ds = open_dataset(str(store))
+    real = ds._read
+    calls = []
+
+    def read_then_rerun(meta, arrs, name, view, c):
+        out = real(meta, arrs, name, view, c)
+        if not calls:  # a rerun with new params lands between the first read and the check
+            calls.append(1)
+            assert cli.stage_main(["render", *_args(store, "--rerun", "--set", "render.scale=3")]) == 0
+        return out
+
+    monkeypatch.setattr(ds, "_read", read_then_rerun)
+    s = ds.sample(BUILDING, 0, 0, arrays=["depth"])
+    assert calls == [1]
+    expect = np.asarray(zarr.open_group(str(store), mode="r")[BUILDING]["depth"][0, 0])
+    np.testing.assert_array_equal(s["depth"], expect)
+    assert not np.array_equal(expect, clean["depth"][0, 0])
+
+
+# ---------------------------------------------------------------- temp files cannot be aimed
+def test_atomic_replace_never_follows_a_planted_link(tmp_path, monkeypatch):
+    outside = tmp_path / "outside.txt"
+    outside.write_text("precious")
+    folder = tmp_path / "store"
+    folder.mkdir()
+    target = folder / "data.json"
+    # the old predictable names, planted: never used
+    for name in (".data.json.v360-tmp", "data.json.v360-partial"):
+        (folder / name).symlink_to(outside)
+    fileio.replace_atomically(target, b"new", sync=True)
+    assert target.read_bytes() == b"new" and outside.read_text() == "precious"
+    # even a link planted at the (unpredictable) temp name itself is not followed: O_EXCL|O_NOFOLLOW
+    monkeypatch.setattr(fileio.secrets, "token_hex", lambda n: "ab" * n)
+    (folder / f".data.json.{'ab' * 16}.tmp").symlink_to(outside)
+    with pytest.raises(FileExistsError, match="data.json"):
+        fileio.replace_atomically(target, b"newer", sync=False)
+    assert target.read_bytes() == b"new" and outside.read_text() == "precious"
+    assert (folder / f".data.json.{'ab' * 16}.tmp").is_symlink()  # not ours: left alone
+    # a link at the target itself is replaced (the rename), never written through
+    monkeypatch.undo()
+    link = folder / "linked.json"
+    link.symlink_to(outside)
+    fileio.replace_atomically(link, b"mine", sync=False)
+    assert not link.is_symlink() and link.read_bytes() == b"mine" and outside.read_text() == "precious"
+
+
+def test_bom_in_a_building_list_is_accepted(built, tmp_path):
+    store, _, clean = built
+    lst = tmp_path / "bom.txt"
+    lst.write_bytes(b"\xef\xbb\xbf" + f"{BUILDING}\n".encode())
+    dst = tmp_path / "s.zarr"
+    shutil.copytree(store, dst)
+    assert build(dst, lst, "--dry-run") == 0
+
+
+def test_two_data_roots_for_one_source_are_refused(built, tmp_path, capsys):
+    _, lst, _ = built
+    rc = build(tmp_path / "s.zarr", lst, "--data-root", f"synthetic={tmp_path}", "--data-root",
+               f"synthetic={tmp_path / 'b'}")
+    assert rc == 2 and "--data-root given twice for synthetic" in capsys.readouterr().err
+
+
+def test_a_scheduler_that_does_not_answer_is_an_error_before_the_store_is_touched(built, tmp_path, capsys):
+    import socket
+
+    _, lst, _ = built
+    s = socket.socket()
+    s.bind(("127.0.0.1", 0))
+    port = s.getsockname()[1]
+    s.close()  # nothing listens there now
+    out = tmp_path / "never.zarr"
+    for addr in (f"tcp://127.0.0.1:{port}", "tcp://127.0.0.1:notaport"):
+        rc = cli.build_main(["--buildings", str(lst), "--out", str(out), "--scheduler", addr, "--quiet",
+                             "--registry", REG])
+        assert rc == 2 and addr in capsys.readouterr().err
+    assert not out.exists()
+
+
+@pytest.fixture(scope="module")
+def export_store(tmp_path_factory):
+    """A store of the product's arrays (tests/helpers/export_store.py), 2 + 1 views at 256 rows."""
+    from helpers import export_store as ES
+
+    path = tmp_path_factory.mktemp("export") / "s.zarr"
+    ES.make_store(path, 256, buildings=(ES.BUILDINGS[2],))
+    # a second building: a copy of the first one's arrays and markers (rendering one costs seconds)
+    shutil.copytree(path / "stanford2d3d" / "area_5a", path / "stanford2d3d" / "area_5b")
+    shutil.copytree(path / "_v360" / "markers" / "stanford2d3d" / "area_5a",
+                    path / "_v360" / "markers" / "stanford2d3d" / "area_5b")
+    return path
+
+
+def test_export_treats_stale_views_like_unfinished_ones(export_store, tmp_path, capsys):
+    """A view whose validity consumed bottom boundaries recomputed since is named and not exported (exit 1)."""
+    from v360.export.cli import main
+
+    shutil.copytree(export_store, tmp_path / "s.zarr")
+    store = Store(str(tmp_path / "s.zarr"), create=False)
+    bb = store.read_marker("bottom_boundary", "stanford2d3d", "area_5b", 0)
+    store.write_marker("bottom_boundary", "stanford2d3d", "area_5b", 0, dict(bb, output_id="new"))
+    v = store.read_marker("validity", "stanford2d3d", "area_5b", 0)
+    store.write_marker("validity", "stanford2d3d", "area_5b", 0, dict(v, inputs={
+        "bottom_boundary/stanford2d3d/area_5b/shard-0": {"key": bb.get("key"), "output_id": "old"}}))
+    args = ["--store", str(tmp_path / "s.zarr"), "--format", "3d60", "--no-progress", "--out", str(tmp_path / "o")]
+    assert main(args) == 1
+    captured = capsys.readouterr()
+    assert "1 views are stale" in captured.err and "stanford2d3d/area_5b view 0" in captured.err, captured.err
+    assert "validity is stale: its upstream bottom_boundary was recomputed" in captured.err
+    assert "1 of 1 views exported" in captured.out  # the current building still is
+    from v360.export.formats import INDEX
+
+    recs = [json.loads(ln) for ln in (tmp_path / "o" / INDEX).read_text().splitlines()]
+    assert [r["building_id"] for r in recs] == ["area_5a"]
+
+
+def test_export_out_inside_the_store_or_its_report_is_refused(export_store, tmp_path, capsys):
+    from v360.export.cli import main
+
+    shutil.copytree(export_store, tmp_path / "s.zarr")
+    for out in (tmp_path / "s.zarr" / "exp", tmp_path / "s.zarr.report" / "exp"):
+        assert main(["--store", str(tmp_path / "s.zarr"), "--format", "3d60", "--no-progress", "--out", str(out)]) == 2
+        assert "which v360-build owns" in capsys.readouterr().err
+        assert not out.exists()
+    below_a_file = tmp_path / "file"
+    below_a_file.write_text("x")
+    assert main(["--store", str(tmp_path / "s.zarr"), "--format", "3d60", "--no-progress",
+                 "--out", str(below_a_file / "exp")]) == 2
+    assert "cannot write the export folder" in capsys.readouterr().err
+
+
+def test_status_into_a_closed_pipe_and_sigterm_are_messages_not_tracebacks(built, tmp_path):
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    from helpers.env import env_with_tests
+
+    store, lst, _ = built
+    cmd = [sys.executable, "-c", "import sys; from v360.pipeline.cli import build_main; sys.exit(build_main())",
+           "--buildings", str(lst), *_args(store, "--status")]
+    p = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, env=env_with_tests())
+    p.stdout.close()  # `| head -0`: the reader is gone before anything is written
+    err = p.stderr.read().decode()
+    assert p.wait() == 1 and "Traceback" not in err and "BrokenPipe" not in err, err
+
+    # SIGTERM during a build (a slow render): a message, exit 143, no traceback
+    dst = tmp_path / "s.zarr"
+    cmd = [sys.executable, "-c", "import sys; from v360.pipeline.cli import build_main; sys.exit(build_main())",
+           "--buildings", str(lst), *_args(dst, "--set", "render.delay=20")]
+    p = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, env=env_with_tests())
+    deadline = time.time() + 60
+    while not (dst / "_v360" / "build.lock").exists() and time.time() < deadline:
+        time.sleep(0.1)
+    time.sleep(1.0)
+    p.send_signal(signal.SIGTERM)
+    out, err = p.communicate(timeout=60)
+    assert p.returncode == 143 and "terminated (SIGTERM)" in err.decode() and "Traceback" not in err.decode(), err
+
+
+def test_a_scheduler_address_that_is_not_a_dask_scheduler_is_an_error(built, tmp_path, capsys):
+    import socket
+    import threading
+
+    _, lst, _ = built
+    srv = socket.socket()
+    srv.bind(("127.0.0.1", 0))
+    srv.listen(4)
+
+    def answer_garbage():  # an HTTP-like server: bytes that are no dask frame
+        for _ in range(4):
+            try:
+                conn, _ = srv.accept()
+            except OSError:
+                return
+            conn.sendall(b"HTTP/1.1 400 Bad Request\r\n\r\n" + b"\xff" * 64)
+            conn.close()
+
+    threading.Thread(target=answer_garbage, daemon=True).start()
+    addr = f"tcp://127.0.0.1:{srv.getsockname()[1]}"
+    out = tmp_path / "never.zarr"
+    rc = cli.build_main(["--buildings", str(lst), "--out", str(out), "--scheduler", addr, "--quiet",
+                         "--registry", REG])
+    srv.close()
+    err = capsys.readouterr().err
+    assert rc == 2 and addr in err and "Traceback" not in err, err
+    assert not out.exists()
+
+
+def test_verify_and_repair_on_an_fsspec_store(built, tmp_path, capsys):
+    """The same checks through fsspec (an in-memory file system, in this process)."""
+    import fsspec
+
+    _, lst, clean = built
+    out = "memory://read-side/store.zarr"
+    assert cli.build_main(["--buildings", str(lst), *_args(Path("x"))[2:], "--out", out, "--report", str(tmp_path / "r")]) == 0
+    assert verify(out) == 0
+    fsspec.filesystem("memory").rm_file("/read-side/store.zarr/synthetic/t5/twice/c/2/0/0/0")
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        ds = open_dataset(out)
+        assert {s["view"] for s in ds.samples(arrays=["twice"])} == {0, 1, 2, 3}
+        assert [v for _, v, _ in ds.skipped["damaged"]] == [4]
+    capsys.readouterr()
+    assert verify(out, "--quick") == 1
+    assert "double shard 2: shard file synthetic/t5/twice/c/2/0/0/0 of array twice is missing" in capsys.readouterr().out
+    assert cli.build_main(["--buildings", str(lst), *_args(Path("x"))[2:], "--out", out, "--report", str(tmp_path / "r")]) == 0
+    assert verify(out) == 0
+    g = zarr.open_group(out, mode="r")[BUILDING]
+    np.testing.assert_array_equal(np.asarray(g["twice"][:]), clean["twice"])
+    fsspec.filesystem("memory").rm("/read-side", recursive=True)
+
+
+def test_report_folder_temp_files_are_unpredictable_and_leftovers_removed_never_through_links(tmp_path):
+    from v360.pipeline.ownership import ReportFolder
+
+    outside = tmp_path / "outside.html"
+    outside.write_text("precious")
+    rep = ReportFolder(tmp_path / "r", str(tmp_path / "s.zarr"))
+    rep.begin()
+    rep.write_text("index.html", "one")
+    rep.finish()
+    (tmp_path / "r" / ".index.html.v360-tmp").symlink_to(outside)  # the old predictable temp name, planted
+    left = tmp_path / "r" / f".index.html.{'0' * 32}.tmp"  # a temp a killed run left
+    left.write_text("half")
+    link = tmp_path / "r" / f".page.html.{'1' * 32}.tmp"
+    link.symlink_to(outside)
+    rep = ReportFolder(tmp_path / "r", str(tmp_path / "s.zarr"))
+    rep.begin()
+    rep.write_text("index.html", "two")
+    rep.finish()
+    assert (tmp_path / "r" / "index.html").read_text() == "two" and outside.read_text() == "precious"
+    assert not left.exists() and link.is_symlink()
+
+
+def test_a_store_without_chunk_checksums_still_reads_and_status_says_so(built, tmp_path, monkeypatch, capsys):
+    """Arrays written before v360 added crc32c (simulated: written without it) read as before."""
+    from zarr.codecs import ZstdCodec
+
+    from v360.pipeline import store as store_mod
+
+    _, lst, clean = built
+    old = tmp_path / "old.zarr"
+    with monkeypatch.context() as m:
+        m.setattr(store_mod, "chunk_compressors", lambda: (ZstdCodec(level=0),))
+        assert build(old, lst) == 0
+    assert not is_checksummed(Store(str(old), create=False).array("synthetic", "t5", "depth"))
+    _assert_equal(old, clean)
+    _, got = _read_all(old)
+    assert len(got) == 20
+    capsys.readouterr()
+    assert build(old, lst, "--status") == 0
+    out = capsys.readouterr().out
+    assert "note: 3 array(s) are unchecksummed" in out and "synthetic/t5/depth" in out, out
+    assert verify(old) == 0
+    assert "carry no chunk checksums" in capsys.readouterr().out
