@@ -1,0 +1,150 @@
+"""What `--status` and `--dry-run` print: per building and stage the task states (as state.py judges
+them), warnings, render devices and unchecksummed arrays; the plan's tasks to run."""
+from __future__ import annotations
+
+from collections import Counter, defaultdict
+
+from . import state
+
+
+def print_render_device(plan, choice) -> None:
+    """--dry-run: the device the render tasks would use, and what that means for done renders."""
+    renders = [t for t in plan.tasks.values() if t.spec.stage == "render"]
+    if not renders:
+        return
+    from v360.render import devices
+
+    if choice is not None:
+        used = devices.device_words(choice.as_record())
+    else:  # "cpu", or --scheduler (each render worker resolves render.device on its own machine)
+        requested = getattr(plan.config.params.get("render"), "device", "cpu")
+        used = "cpu" if requested == "cpu" else f"{requested} (resolved by each render worker)"
+    recorded = devices.recorded_devices(t.state.marker for t in renders if t.state is not None and t.state.has_data)
+    line = f"render device: {used}"
+    if recorded:
+        line += "; done renders were made on " + ", ".join(f"{k} ({n})" for k, n in sorted(recorded.items()))
+    print(line)
+    print(f"  ({devices.SIGNIFICANCE})")
+
+
+def print_recorded_devices(plan) -> None:
+    """--status: the devices the stored renders were made with (the render markers' device fact)."""
+    from v360.render import devices
+
+    renders = [t for t in plan.tasks.values() if t.spec.stage == "render" and t.state is not None and t.state.has_data]
+    recorded = devices.recorded_devices(t.state.marker for t in renders)
+    if recorded:
+        print("render devices: " + ", ".join(f"{k} ({n} shard{'s' if n != 1 else ''})"
+                                             for k, n in sorted(recorded.items())))
+        print(f"  ({devices.SIGNIFICANCE})")
+
+
+def task_warnings(marker: dict | None) -> list[str]:
+    """The warnings a task recorded in its marker, as text ("view V camera C: message" where given)."""
+    out = []
+    for w in (marker or {}).get("warnings") or []:
+        if not isinstance(w, dict):
+            out.append(str(w))
+            continue
+        where = " ".join(f"{k} {w[k]}" for k in ("view", "camera") if w.get(k) is not None)
+        out.append(f"{where}: {w.get('message', '')}" if where else str(w.get("message", "")))
+    return out
+
+
+def task_state(t) -> str:
+    """done / stale / failed / pending of a planned task: its state.py state, or stale where the plan
+    recomputes a done task (--rerun, or its upstream will be recomputed)."""
+    if t.action == "done":
+        return "done"
+    if t.state is not None and t.state.state == state.FAILED:
+        return "failed"
+    if (t.state is not None and t.state.state == state.STALE) or t.reason.startswith("stale") \
+            or t.reason == "rerun requested":
+        return "stale"
+    return "pending"
+
+
+def stale_why(t) -> str:
+    """The reason of a stale task, as state.py gives it (no "stale: " prefix)."""
+    if t.state is not None and t.state.state == state.STALE:
+        return t.state.reason
+    return t.reason.removeprefix("stale: ")
+
+
+def print_status(plan, registry, verbose: bool = False) -> None:
+    """done / stale / failed / pending and warnings per building and stage; verbose: every warning's text."""
+    rows = defaultdict(lambda: defaultdict(Counter))
+    errors = defaultdict(list)
+    whys = defaultdict(list)
+    warns = defaultdict(list)
+    for t in plan.tasks.values():
+        b = t.building or "(dataset)"
+        st = task_state(t)
+        rows[b][t.spec.stage][st] += 1
+        if t.state is not None and t.state.has_data:  # the warnings of the data in the store
+            texts = task_warnings(t.state.marker)
+            rows[b][t.spec.stage]["warnings"] += len(texts)
+            prefix = f"shard {t.spec.shard}: " if t.spec.shard is not None else ""
+            warns[(b, t.spec.stage)] += [prefix + w for w in texts]
+        if st == "failed":
+            errors[(b, t.spec.stage)].append(t.state.reason.removeprefix("failed before: "))
+        elif st == "stale" and stale_why(t) not in whys[(b, t.spec.stage)]:
+            whys[(b, t.spec.stage)].append(stale_why(t))
+    for info in plan.buildings:
+        if info.error:
+            print(f"{info.name}: cannot be read: {info.error}")
+    for b, stages in rows.items():
+        print(b)
+        for s in registry.names:
+            if s not in stages:
+                continue
+            c = stages[s]
+            line = ", ".join(f"{k} {c[k]}" for k in ("done", "stale", "failed", "pending", "warnings") if c[k])
+            print(f"  {s:16s} {line}")
+            for e in errors.get((b, s), [])[:3]:
+                print(f"    error: {e}")
+            for w in whys.get((b, s), [])[:3]:
+                print(f"    why: {w}")
+            for w in warns.get((b, s), []) if verbose else []:
+                print(f"    warning: {w}")
+    print_recorded_devices(plan)
+    n_warn = sum(len(v) for v in warns.values())
+    if n_warn and not verbose:
+        print(f"{n_warn} warning(s); --status --verbose prints them")
+
+
+def print_unchecksummed(store, infos) -> None:
+    """--status: name the arrays whose chunks carry no crc32c (stores written before v360 added it)."""
+    from .store import is_checksummed
+
+    if not hasattr(store, "root"):
+        return
+    names = []
+    for info in infos:
+        if info.error or not store.has_building(info.source, info.building_id):
+            continue
+        import warnings
+
+        with warnings.catchtask_warnings():
+            warnings.simplefilter("ignore")
+            arrays = list(store.building_group(info.source, info.building_id).arrays())
+        names += [f"{info.name}/{n}" for n, a in arrays if not is_checksummed(a)]
+    if names:
+        shown = ", ".join(names[:4]) + (" ..." if len(names) > 4 else "")
+        print(f"note: {len(names)} array(s) are unchecksummed (no crc32c on their chunks: written by an older "
+              f"v360; a changed bit there is not detected on read): {shown}")
+
+
+def print_plan(plan, selected) -> None:
+    n_run = 0
+    for t in plan.tasks.values():
+        if t.action == "done":
+            continue
+        if t.action == "run":
+            n_run += 1
+            print(f"run   {t.id}: {t.reason}")
+        elif selected is not None and t.spec.stage not in selected:
+            print(f"stale {t.id}: {t.reason} (not selected)")
+        else:
+            print(f"block {t.id}: {t.reason}")
+    print(f"{n_run} task(s) to run, {sum(1 for t in plan.tasks.values() if t.action == 'done')} done")
