@@ -102,8 +102,25 @@ def _check_scale(j: dict) -> None:
     assert all(_num(p["hours"]) for p in j["projection"])
 
 
+def _check_driver(j: dict) -> None:
+    _keys(j, {k: _num for k in ("overhead_ms_per_task", "growth", "plan_s", "status_s",
+                                "inline_overhead_ms_per_task")} | {"smoke": bool, "tasks": int, "rows": list,
+                                                                   "targets_checked": bool}, "driver")
+    assert all(j[k] >= 0 for k in ("overhead_ms_per_task", "growth", "plan_s", "status_s"))
+    assert j["smoke"] is True and j["targets_checked"] is False and j["tasks"] > 200
+    assert len(j["rows"]) == 2 and j["rows"][0]["tasks"] < j["rows"][1]["tasks"]
+
+
+def _check_rehearsal(j: dict) -> None:
+    _keys(j, {"smoke": bool, "buildings": int, "views": int, "tasks": int, "build_wall_s": _num, "driver_share": _num,
+              "render_shards": int, "scene_builds": int, "status_s": _num, "dry_run_s": _num, "report_s": _num,
+              "report_bytes": int, "index_bytes": int, "store_bytes": int, "store_files": int}, "rehearsal")
+    assert j["smoke"] is True and j["views"] > 0 and j["tasks"] > 0
+    assert 0 < j["scene_builds"] <= j["render_shards"]
+
+
 CHECKS = {"sampling": _check_sampling, "render": _check_render, "fixed_cost": _check_fixed_cost,
-          "scale": _check_scale}
+          "scale": _check_scale, "driver": _check_driver, "rehearsal": _check_rehearsal}
 
 
 def test_the_benches_are_found():

@@ -1,6 +1,6 @@
 """The driver at scale (issue 17): the ready-task bookkeeping, scene-affine scheduling on a local
-dask cluster, lost workers (a task whose worker dies twice), marker snapshots on the store, and
-bench/driver.py --smoke.
+dask cluster, lost workers (a task whose worker dies twice), marker snapshots on the store
+(bench/driver.py --smoke runs in tests/test_benches.py).
 
 Stages: tests/helpers/driver_stages.py (no Blender)."""
 from __future__ import annotations
@@ -181,15 +181,3 @@ def test_marker_snapshot_equals_one_by_one_reads(tmp_path):
     assert n == 7 * 3 - 1  # the torn marker counts as absent in both
     assert snap.read_marker("report", None, None, None) == store.read_marker("report", None, None, None) is not None
     assert snap.read_failure("crf", "synthetic", "b0-v8", 1) == {"error": "x"}
-
-
-@pytest.mark.slow
-def test_driver_bench_smoke_prints_its_figures():
-    r = subprocess.run([sys.executable, str(ROOT / "bench" / "driver.py"), "--smoke"], capture_output=True,
-                       text=True, timeout=300)
-    assert r.returncode == 0, r.stderr[-3000:]
-    figures = json.loads(r.stdout.strip().splitlines()[-1])
-    for key in ("overhead_ms_per_task", "growth", "plan_s", "status_s", "inline_overhead_ms_per_task"):
-        assert isinstance(figures[key], (int, float)) and figures[key] >= 0, key
-    assert figures["tasks"] > 200 and figures["smoke"] is True and figures["targets_checked"] is False
-    assert len(figures["rows"]) == 2 and figures["rows"][0]["tasks"] < figures["rows"][1]["tasks"]
