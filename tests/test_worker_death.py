@@ -4,6 +4,7 @@ summary says a worker was lost. Plus the pieces: temp-folder sweeping by owner l
 from __future__ import annotations
 
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -97,7 +98,11 @@ def test_killed_worker_mid_render_completes_like_a_clean_run(tmp_path):
             proc.wait()
     assert proc.returncode == 0, stderr[-3000:]
     assert "1 worker(s) lost during the run" in stderr, stderr[-3000:]
-    assert "1 task(s) retried on other workers: render/synthetic/box_room/shard-" in stderr, stderr[-3000:]
+    # Both renders of the building queue on its worker (scene affinity); the dead worker's last
+    # heartbeat may not yet say which one was executing, and then both count as retried.
+    retried = re.search(r"(\d+) task\(s\) retried on other workers: (.*)", stderr)
+    assert retried and int(retried.group(1)) in (1, 2), stderr[-3000:]
+    assert all(t.startswith("render/synthetic/box_room/shard-") for t in retried.group(2).split(", ")), stderr[-3000:]
     assert _render_processes(render_tmp) == {}, "render processes left after the run"
     assert not render_tmp.exists() or list(render_tmp.iterdir()) == [], list(render_tmp.iterdir())
     a, e = _arrays(chaos, "synthetic/box_room"), _arrays(clean, "synthetic/box_room")
