@@ -20,6 +20,8 @@ def print_render_device(plan, choice) -> None:
         requested = getattr(plan.config.params.get("render"), "device", "cpu")
         used = "cpu" if requested == "cpu" else f"{requested} (resolved by each render worker)"
     recorded = devices.recorded_devices(t.state.marker for t in renders if t.state is not None and t.state.has_data)
+    if used == "cpu" and set(recorded) <= {"cpu", devices.NOT_RECORDED}:
+        return  # the CPU, as every done render (renders before devices were recorded were all CPU): nothing to say
     line = f"render device: {used}"
     if recorded:
         line += "; done renders were made on " + ", ".join(f"{k} ({n})" for k, n in sorted(recorded.items()))
@@ -33,7 +35,7 @@ def print_recorded_devices(plan) -> None:
 
     renders = [t for t in plan.tasks.values() if t.spec.stage == "render" and t.state is not None and t.state.has_data]
     recorded = devices.recorded_devices(t.state.marker for t in renders)
-    if recorded:
+    if set(recorded) - {devices.NOT_RECORDED}:  # a store from before devices were recorded: all CPU, nothing to say
         print("render devices: " + ", ".join(f"{k} ({n} shard{'s' if n != 1 else ''})"
                                              for k, n in sorted(recorded.items())))
         print(f"  ({devices.SIGNIFICANCE})")

@@ -144,6 +144,9 @@ SIGNIFICANCE = ("the render device is not in the task key (docs/conventions.md, 
                 "renders made on another device stay done; `v360-stage render --rerun` re-renders them")
 
 
+NOT_RECORDED = "cpu (not recorded)"  # a render marker from before devices were recorded (all rendered on the CPU)
+
+
 def recorded_devices(markers) -> dict[str, int]:
     """{device in words: number of render markers} over render markers (dicts or None); a marker
     written before devices were recorded counts as "cpu (not recorded)"."""
@@ -152,7 +155,7 @@ def recorded_devices(markers) -> dict[str, int]:
         if not m:
             continue
         rec = (m.get("facts") or {}).get("render_device")
-        word = device_words(rec) if isinstance(rec, dict) else "cpu (not recorded)"
+        word = device_words(rec) if isinstance(rec, dict) else NOT_RECORDED
         counts[word] = counts.get(word, 0) + 1
     return counts
 
