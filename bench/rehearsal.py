@@ -66,7 +66,7 @@ def generate(source: str, bid: str, n_views: int, root: Path) -> None:
     fmt = "matterport3d" if source == "matterport3d" else "stanford2d3d"
 
     def scene(cell):
-        sc = scenes._box_room(cell, fmt)
+        sc = scenes.box_room(cell, fmt)
         side = math.ceil(math.sqrt(n_views))
         xs = np.linspace(-0.9, 3.3, side)
         ys = np.linspace(-0.4, 2.8, side)
@@ -74,12 +74,12 @@ def generate(source: str, bid: str, n_views: int, root: Path) -> None:
         sc.scan_xyz, sc.scan_region = grid, [0] * n_views
         return sc
 
-    scenes._SCENES[bid] = scene  # the generator's own path from a scene to files (names, truth)
+    scenes.SCENES[bid] = scene  # the generator's own path from a scene to files (names, truth)
     try:
-        sc, tr = scenes._build(bid, DEFAULT_CELL_M)
+        sc, tr = scenes.build_scene(bid, DEFAULT_CELL_M)
     finally:
-        scenes._SCENES.pop(bid, None)
-    writers._write(sc, tr, root, "flat")
+        scenes.SCENES.pop(bid, None)
+    writers.write_scene(sc, tr, root, "flat")
 
 
 def run(cmd: list[str], what: str) -> float:

@@ -139,7 +139,7 @@ def default_worker(job_path: str, out_path: str) -> None:
     warnings: list[str] = []
     times, cpu = [], []
     try:
-        blender_scene = scene._BlenderScene(building.mesh, params, work, warnings)
+        blender_scene = scene.BlenderScene(building.mesh, params, work, warnings)
         _to_default_path_tracing(blender_scene)
         for xyz in job["camera_xyz"]:
             t0, c0 = time.perf_counter(), time.process_time()
@@ -162,7 +162,7 @@ def run_default(job: dict, cameras: np.ndarray) -> list[float]:
             rc = subprocess.call([sys.executable, __file__, "--default-worker", jp, op], stdout=lf,
                                  stderr=subprocess.STDOUT)
         if rc != 0:
-            raise RuntimeError(f"default path tracing worker failed:\n{worker._log_tail(log)}")
+            raise RuntimeError(f"default path tracing worker failed:\n{worker.log_tail(log)}")
         with open(op) as fh:
             r = json.load(fh)
             return r["times"], r["cpu"]

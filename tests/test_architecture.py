@@ -126,3 +126,89 @@ def test_pyproject_lists_every_package():
     listed = set(tomllib.loads((ROOT / "pyproject.toml").read_text(encoding="utf-8"))["tool"]["setuptools"]["packages"])
     found = {".".join(p.parent.relative_to(ROOT).parts) for p in PACKAGE.rglob("__init__.py")}
     assert found - listed == set(), f"packages missing from pyproject.toml: {sorted(found - listed)}"
+
+
+# --------------------------------------------------------------------------------------------
+# Module contracts: a name that starts with "_" is private to its module
+# --------------------------------------------------------------------------------------------
+def _private(name: str) -> bool:
+    return name.startswith("_") and not (name.startswith("__") and name.endswith("__"))
+
+
+def private_crossings(source: str, name: str, package: str, modules: set[str]) -> list[str]:
+    """`from m import _y` and `m._y` in `source` (module `name`, in `package`) where m is
+    another v360 module: a private name used across a module boundary."""
+    tree = ast.parse(source)
+    aliases: dict[str, str] = {}  # local name -> the v360 module it is bound to
+    found = []
+    for node in ast.walk(tree):
+        if isinstance(node, ast.Import):
+            for a in node.names:
+                if a.name in modules:
+                    aliases[a.asname or a.name.partition(".")[0]] = a.name if a.asname else a.name.partition(".")[0]
+        elif isinstance(node, ast.ImportFrom):
+            if node.level:
+                base = package.split(".")[: len(package.split(".")) - (node.level - 1)]
+                mod = ".".join(base + ([node.module] if node.module else []))
+            else:
+                mod = node.module or ""
+            if mod not in modules or mod == name:
+                continue
+            for a in node.names:
+                if f"{mod}.{a.name}" in modules:
+                    aliases[a.asname or a.name] = f"{mod}.{a.name}"
+                elif _private(a.name):
+                    found.append(f"line {node.lineno}: from {mod} import {a.name}")
+    for node in ast.walk(tree):
+        if isinstance(node, ast.Attribute) and _private(node.attr):
+            # m._y or pkg.m._y, where m is a v360 module other than this one
+            parts, v = [], node.value
+            while isinstance(v, ast.Attribute):
+                parts.append(v.attr)
+                v = v.value
+            if isinstance(v, ast.Name) and v.id in aliases:
+                mod = ".".join([aliases[v.id]] + parts[::-1])
+                if mod in modules and mod != name:
+                    found.append(f"line {node.lineno}: {mod}.{node.attr}")
+    return found
+
+
+def _modules() -> set[str]:
+    return {_module_name(p) for p in PACKAGE.rglob("*.py")}
+
+
+def test_private_crossing_finder_finds_them():
+    mods = {"v360", "v360.a", "v360.b"}
+    src = ("from v360.b import _x, y\nfrom . import b\nimport v360.b\nimport v360.b as bb\n"
+           "b._z\nv360.b._w\nbb._q\nself._ok\nb.__doc__\n")
+    got = private_crossings(src, "v360.a", "v360", mods)
+    assert got == ["line 1: from v360.b import _x", "line 5: v360.b._z", "line 6: v360.b._w", "line 7: v360.b._q"]
+    assert private_crossings("from .a import _x\n", "v360.a", "v360", mods) == []  # its own name
+
+
+def test_no_private_names_cross_modules_in_v360():
+    modules = _modules()
+    bad = []
+    for p in sorted(PACKAGE.rglob("*.py")):
+        name = _module_name(p)
+        package = name if p.name == "__init__.py" else name.rpartition(".")[0]
+        bad += [f"{p.relative_to(ROOT)} {b}" for b in private_crossings(p.read_text(encoding="utf-8"), name,
+                                                                         package, modules)]
+    assert bad == [], "private names used across modules (make them public or keep them inside):\n" + "\n".join(bad)
+
+
+# bench/ measures internals on purpose; each use of a private v360 name is listed with its reason.
+BENCH_PRIVATE_ALLOWED = {
+    # the driver bench times the dask path of the runner without the CLI around it
+    ("bench/driver.py", "v360.pipeline.runner._run_dask"),
+}
+
+
+def test_bench_uses_only_listed_private_names():
+    modules = _modules()
+    bad = []
+    for p in sorted((ROOT / "bench").rglob("*.py")):
+        for b in private_crossings(p.read_text(encoding="utf-8"), "bench", "bench", modules):
+            if (str(p.relative_to(ROOT)), b.split(": ", 1)[1]) not in BENCH_PRIVATE_ALLOWED:
+                bad.append(f"{p.relative_to(ROOT)} {b}")
+    assert bad == [], "\n".join(bad)

@@ -735,14 +735,14 @@ def _killed_writes(store: Path) -> list[Path]:
 
     from zarr.storage._local import _atomic_write
 
-    from v360.pipeline.store import _Files
+    from v360.pipeline.store import Files
 
     before = set(store.rglob("*"))
     with pytest.raises(_Killed), _atomic_write(store / "matterport3d/h2/noise/c/0/0/0/0", "wb") as f:
         f.write(b"half a shard")
         raise _Killed
     with pytest.raises(_Killed), mock.patch("os.fsync", side_effect=_Killed):
-        _Files(str(store)).write_json("_v360/markers/matterport3d/h2/render/shard-00000.json", {"torn": 1})
+        Files(str(store)).write_json("_v360/markers/matterport3d/h2/render/shard-00000.json", {"torn": 1})
     left = sorted(set(store.rglob("*")) - before)
     assert len(left) == 2, left
     return left

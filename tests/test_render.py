@@ -128,7 +128,7 @@ def test_bad_render_mesh_is_a_source_error(kw, match):
     from v360.sources.building import SourceError
 
     with pytest.raises(SourceError, match=match):
-        cryptomatte._check_mesh(_tiny_mesh(**kw))
+        cryptomatte.check_mesh(_tiny_mesh(**kw))
 
 
 # ----------------------------------------------------------------------------- mesh-level box room

@@ -152,7 +152,7 @@ class V360Dataset:
     def __init__(self, location):
         import zarr
 
-        from v360.pipeline.store import SCHEMA_VERSION, Store, _Files
+        from v360.pipeline.store import SCHEMA_VERSION, Store, Files
 
         if isinstance(location, Store):
             self.location = location.location
@@ -164,7 +164,7 @@ class V360Dataset:
                 self.root = zarr.open_group(self.location, mode="r", zarr_format=3)
             except Exception as e:  # noqa: BLE001 - zarr raises several types
                 raise ReaderError(f"store {self.location}: cannot be opened as a zarr v3 group ({e})") from None
-            self.files = _Files(self.location)
+            self.files = Files(self.location)
         schema = self.root.attrs.get("v360_schema")
         if schema != SCHEMA_VERSION:
             raise ReaderError(f"store {self.location}: not a v360 store of schema {SCHEMA_VERSION} "

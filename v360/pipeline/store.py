@@ -62,7 +62,7 @@ def _is_url(location: str) -> bool:
     return "://" in location and not location.startswith("file://")
 
 
-class _Files:
+class Files:
     """Tiny file API over a local directory or an fsspec URL (for markers and the reader); file:// URLs
     are local paths."""
 
@@ -285,7 +285,7 @@ class Store:
         location = str(location)
         # file:// URLs are local paths (zarr's LocalStore creates folders; its fsspec route does not)
         self.location = location[len("file://"):] if location.startswith("file://") else location
-        self.files = _Files(self.location)
+        self.files = Files(self.location)
         if create:
             claim_location(self.location)  # refuses a foreign location (OwnershipError) before anything is written
         try:

@@ -165,7 +165,7 @@ def orient_normals(normal: np.ndarray, hit: np.ndarray, directions: np.ndarray) 
     return n.astype(np.float32)
 
 
-def _check_mesh(mesh: RenderMesh) -> None:
+def check_mesh(mesh: RenderMesh) -> None:
     v = np.asarray(mesh.vertices)
     f = np.asarray(mesh.faces)
     if v.ndim != 2 or v.shape[1] != 3 or f.ndim != 2 or f.shape[1] != 3:

@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import dataclasses
+import os
 from dataclasses import dataclass
 from typing import ClassVar
 
@@ -116,3 +117,13 @@ def render_dims(p: RenderParams) -> dict:
     """Panorama size, matte ranks and rig baseline (the sizes every stage's arrays are made of)."""
     return {"H": p.height, "W": 2 * p.height, "K": p.matte_ranks, "baseline": p.baseline}
 
+
+def render_threads(p: RenderParams) -> int:
+    """Blender render threads: params.threads, else the pipeline's V360_THREADS_PER_WORKER, else 0
+    (Blender's automatic choice: one per core)."""
+    if p.threads > 0:
+        return p.threads
+    try:
+        return max(0, int(os.environ.get("V360_THREADS_PER_WORKER", "0")))
+    except ValueError:
+        return 0

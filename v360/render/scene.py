@@ -23,7 +23,7 @@ What is rendered (see `shard.render_views`)
 - Unlit colour: each material is an Emission shader (strength 1) fed by the material's image texture
   through the mesh UVs, by the mesh's colour attribute (`color_source == "vertex_color"`), or by the
   flat Kd colour. All bounces 0, `emission_sampling = 'NONE'` (no light tree over the mesh), world
-  black, denoising off, adaptive sampling off unless `sampling = "adaptive"` (`_apply_sampling`),
+  black, denoising off, adaptive sampling off unless `sampling = "adaptive"` (`apply_sampling`),
   fixed seed, persistent data on, Standard view transform.
   Cycles' Combined pass is scene linear; its sRGB encoding gives back the texture values.
 - Device: the CPU, or the GPUs of one Cycles backend that `render.device` / `render.gpu_ids`
@@ -43,7 +43,7 @@ Outputs per camera (shapes for one camera; H = params.height, W = 2H, K = params
   along the ray and comes from sample 0 only; 0 where the pixel-centre ray hits nothing (Cycles
   writes 1e10 there). Cycles' sample 0 lands ~5e-4 px from the pixel centre (its filter-table
   centre); that offset is measured once per process and cancelled with the camera shift (see
-  `_BlenderScene._calibrate_centre_offset`), so the rays of sample 0 are the pixel-centre rays.
+  `BlenderScene._calibrate_centre_offset`), so the rays of sample 0 are the pixel-centre rays.
 - normal float32 (H, W, 3): unit world-frame normal of the surface hit by the pixel-centre ray,
   oriented towards the camera (n . d < 0), 0 where nothing is hit. Cycles' Normal pass is averaged
   over the samples (and not renormalised), so it is taken from a second, 1-sample render of each
@@ -72,23 +72,12 @@ from v360.errors import SourceError
 from v360.sources.building import RenderMesh
 
 from .cryptomatte import material_name, cryptomatte_id, face_material_groups
-from .params import GPU_BACKENDS, RenderParams
+from .params import GPU_BACKENDS, RenderParams, render_threads
 
-_LAYER = "v360"  # view layer name (prefix of the EXR channel names)
-
-
-def _render_threads(p: RenderParams) -> int:
-    """Blender render threads: params.threads, else the pipeline's V360_THREADS_PER_WORKER, else 0
-    (Blender's automatic choice: one per core)."""
-    if p.threads > 0:
-        return p.threads
-    try:
-        return max(0, int(os.environ.get("V360_THREADS_PER_WORKER", "0")))
-    except ValueError:
-        return 0
+LAYER = "v360"  # view layer name (prefix of the EXR channel names)
 
 
-def _apply_sampling(cycles: Any, p: RenderParams) -> None:
+def apply_sampling(cycles: Any, p: RenderParams) -> None:
     """Set the sample count and sampling route of `scene.cycles` for the colour + label renders.
 
     'adaptive': Cycles stops sampling a pixel once its colour noise estimate is below
@@ -148,7 +137,7 @@ def _use_device(choice: Any) -> str:
     return "GPU"
 
 
-class _BlenderScene:
+class BlenderScene:
     """The scene of one building in the current Blender process; renders one camera at a time.
     device: the devices.DeviceChoice to render with (None = the CPU)."""
 
@@ -188,7 +177,7 @@ class _BlenderScene:
         r.use_compositing = False
         r.use_sequencer = False
         r.dither_intensity = 0.0
-        threads = _render_threads(p)
+        threads = render_threads(p)
         r.threads_mode = "FIXED" if threads > 0 else "AUTO"
         if threads > 0:
             r.threads = threads
@@ -207,7 +196,7 @@ class _BlenderScene:
 
         c = scene.cycles
         c.device = self.cycles_device
-        _apply_sampling(c, p)
+        apply_sampling(c, p)
         c.use_denoising = False
         c.max_bounces = 0
         for name in ("diffuse_bounces", "glossy_bounces", "transmission_bounces", "volume_bounces",
@@ -228,7 +217,7 @@ class _BlenderScene:
         c.use_light_tree = False
 
         vl = scene.view_layers[0]
-        vl.name = _LAYER
+        vl.name = LAYER
         vl.use_pass_combined = True
         vl.use_pass_z = True
         vl.use_pass_normal = False           # see set_phase: only in the 1-sample renders
@@ -390,7 +379,7 @@ class _BlenderScene:
             with OpenEXR.File(cal.render.filepath, separate_channels=True) as f:
                 ch = {k: np.array(c.pixels, dtype=np.float64) for part in f.parts for k, c in part.channels.items()}
             os.remove(cal.render.filepath)
-            pos = np.stack([ch[f"{_LAYER}.Position.{c}"] for c in "XYZ"], axis=-1)
+            pos = np.stack([ch[f"{LAYER}.Position.{c}"] for c in "XYZ"], axis=-1)
             h, w = p.height, p.width
             u, v = conventions.direction_to_pixel(pos, h, w)
             du = u - np.arange(w)[None, :]

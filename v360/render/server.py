@@ -38,7 +38,7 @@ from v360.errors import RenderError
 
 from . import procs
 from .params import OUTPUT_NAMES, RenderParams
-from .worker import RenderJob, RenderMeta, _log_tail, job_error, subprocess_env
+from .worker import RenderJob, RenderMeta, log_tail, job_error, subprocess_env
 
 _EXIT_GRACE_S = 5.0
 
@@ -118,7 +118,7 @@ class RenderServer:
             except TimeoutError:
                 self.close()
                 raise RenderError(f"render of {job.name} timed out after {timeout_s} s; log tail:\n"
-                                  f"{_log_tail(self.log_path, start=log_from)}") from None
+                                  f"{log_tail(self.log_path, start=log_from)}") from None
             if line is None:
                 self.close()
                 raise job_error(job, self.proc.returncode, None, self.log_path, log_from=log_from)

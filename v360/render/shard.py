@@ -1,7 +1,7 @@
 """Rendering the cameras of a shard with a built scene (v360.render.scene): the output buffers, the
 full renders (colour, depth, Cryptomatte labels), then the 1-sample renders (pixel-centre normals).
 
-No bpy here: everything Blender does goes through `_BlenderScene` (scene.py). What each output
+No bpy here: everything Blender does goes through `BlenderScene` (scene.py). What each output
 holds is described in scene.py's docstring (outputs per camera).
 """
 from __future__ import annotations
@@ -15,14 +15,14 @@ import numpy as np
 from v360 import conventions
 from v360.sources.building import UNLABELLED, Building
 
-from .cryptomatte import _check_mesh, clean_depth, decode_cryptomatte, encode_color, orient_normals
+from .cryptomatte import check_mesh, clean_depth, decode_cryptomatte, encode_color, orient_normals
 from .devices import DeviceChoice, resolve
 from .params import RenderParams
-from .scene import _LAYER, _BlenderScene, _apply_sampling, probe_devices
+from .scene import LAYER, BlenderScene, apply_sampling, probe_devices
 
 
 def _channel(ch: dict, name: str) -> np.ndarray:
-    key = f"{_LAYER}.{name}"
+    key = f"{LAYER}.{name}"
     if key not in ch:
         raise RuntimeError(f"render EXR lacks channel {key}; has {sorted(k for k in ch if k != '__manifest__')}")
     return ch[key]
@@ -55,16 +55,16 @@ def device_choice(params: RenderParams) -> DeviceChoice:
 
 
 def build_scene(building: Building, params: RenderParams, workdir: str,
-                warnings: list[str] | None = None, timings: dict | None = None) -> "_BlenderScene":
+                warnings: list[str] | None = None, timings: dict | None = None) -> "BlenderScene":
     """Build the Blender scene of `building` in this process (replacing any other scene); its
     renders write their EXR into `workdir`. timings receives "scene_s", "scene_cpu_s", "faces",
     "materials", "centre_offset_px" and "device" (DeviceChoice.as_record); warnings the scene build's warnings."""
     warnings = [] if warnings is None else warnings
     timings = {} if timings is None else timings
-    _check_mesh(building.mesh)
+    check_mesh(building.mesh)
     t0, c0 = time.perf_counter(), time.process_time()
     device = device_choice(params)
-    scene = _BlenderScene(building.mesh, params, workdir, warnings, device=device)
+    scene = BlenderScene(building.mesh, params, workdir, warnings, device=device)
     timings["device"] = device.as_record()
     timings["scene_s"] = time.perf_counter() - t0
     timings["scene_cpu_s"] = time.process_time() - c0
@@ -114,7 +114,7 @@ def _check_cameras(cams: np.ndarray) -> None:
         raise ValueError(f"camera_xyz must be finite (..., 3), got shape {cams.shape}")
 
 
-def render_views(scene: "_BlenderScene", flat: np.ndarray, out: dict[str, np.ndarray], *,
+def render_views(scene: "BlenderScene", flat: np.ndarray, out: dict[str, np.ndarray], *,
                  warnings: list[str], timings: dict) -> None:
     """Render the cameras `flat` (float (N, 3), world frame) with a built scene into `out` (the
     buffers of `new_outputs(N, scene.params)`, or memory maps of the same shapes and dtypes; they
@@ -133,7 +133,7 @@ def render_views(scene: "_BlenderScene", flat: np.ndarray, out: dict[str, np.nda
         # back to the state of a new scene: full samples and the sampling route, Cryptomatte on,
         # Normal off, a new Cycles session
         scene.set_phase(params.samples, normal=False, matte=True)
-        _apply_sampling(scene.scene.cycles, params)
+        apply_sampling(scene.scene.cycles, params)
     scene.rendered = True
     id_table = None
     levels = scene.crypto_depth // 2

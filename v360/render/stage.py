@@ -13,8 +13,7 @@ from v360 import conventions
 from v360.pipeline.stage import ArraySpec, Stage
 from v360.sources.building import UNLABELLED
 
-from .params import GPU_RESOURCE, OUTPUT_NAMES, RenderParams, render_dims
-from .scene import _render_threads
+from .params import GPU_RESOURCE, OUTPUT_NAMES, RenderParams, render_dims, render_threads
 from .server import render_shard
 from .worker import RenderJob
 
@@ -29,7 +28,7 @@ def run(ctx: Any) -> None:
     data_root = getattr(ctx, "data_root", None)
     spec = getattr(ctx, "spec", None)
     # threads resolved here: the persistent process keeps the environment it was started with
-    resolved = {**params.resolved(), "threads": _render_threads(params)}
+    resolved = {**params.resolved(), "threads": render_threads(params)}
     job = RenderJob(source=ctx.source, building_id=ctx.building_id,
                     data_root=None if data_root is None else str(data_root),
                     camera_xyz=cams.tolist(), params=resolved,

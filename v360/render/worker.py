@@ -35,7 +35,7 @@ from v360.errors import RenderError, SourceError
 
 from . import procs
 from .procs import subprocess_env  # noqa: F401 - the render subprocesses' environment (server uses it)
-from .params import OUTPUT_NAMES, RenderParams
+from .params import OUTPUT_NAMES, RenderParams, render_threads
 
 _LOG_TAIL_CHARS = 4000
 
@@ -121,7 +121,6 @@ def worker_main(argv: list[str]) -> int:
     job_path, out_path = argv
     procs.start_watchdog()
     try:
-        from .scene import _render_threads
         from .shard import render_building_views
 
         with open(job_path) as fh:
@@ -137,7 +136,7 @@ def worker_main(argv: list[str]) -> int:
         import bpy
 
         meta = RenderMeta(warnings=warnings, timings=timings, blender=bpy.app.version_string,
-                          threads=_render_threads(params), building_warnings=list(building.warnings),
+                          threads=render_threads(params), building_warnings=list(building.warnings),
                           color_source=building.mesh.color_source,
                           flagged_views=[int(v) for v in building.attrs.get("flagged_views", [])],
                           pid=os.getpid(), device=timings.get("device"))
@@ -198,7 +197,6 @@ class _SceneCache:
 def _serve_one(request: dict, cache: _SceneCache) -> dict:
     """Render one shard for the persistent process; the arrays go into memory-mapped .npy files
     under request["out_dir"] (created here, filled with the fill values first)."""
-    from .scene import _render_threads
     from .shard import output_layout, render_views
 
     job = RenderJob.from_dict(request["job"])
@@ -223,7 +221,7 @@ def _serve_one(request: dict, cache: _SceneCache) -> dict:
     import bpy
 
     meta = RenderMeta(warnings=warnings, timings=timings, blender=bpy.app.version_string,
-                      threads=_render_threads(params), building_warnings=list(building.warnings),
+                      threads=render_threads(params), building_warnings=list(building.warnings),
                       color_source=building.mesh.color_source,
                       flagged_views=[int(v) for v in building.attrs.get("flagged_views", [])], pid=os.getpid(),
                       device=timings.get("device"))
@@ -259,7 +257,7 @@ def serve_main(response_fd: int, workdir: str) -> int:
         respond.write(json.dumps(answer, default=str) + "\n")
 
 
-def _log_tail(path: str, n: int = _LOG_TAIL_CHARS, start: int = 0) -> str:
+def log_tail(path: str, n: int = _LOG_TAIL_CHARS, start: int = 0) -> str:
     try:
         with open(path, "rb") as fh:
             fh.seek(0, os.SEEK_END)
@@ -290,7 +288,7 @@ def run_job(job: RenderJob, timeout_s: float | None = None) -> tuple[dict[str, n
             except subprocess.TimeoutExpired as e:
                 procs.kill_tree(proc)
                 raise RenderError(f"render of {job.name} timed out after {timeout_s} s; log tail:\n"
-                                  f"{_log_tail(log_path)}") from e
+                                  f"{log_tail(log_path)}") from e
             except BaseException:
                 procs.kill_tree(proc)
                 raise
@@ -316,7 +314,7 @@ def job_error(job: RenderJob, returncode, record_path: str | None, log_path: str
         return errors.from_record(record)
     what = f": {record.get('type', '')}: {record.get('message', '')}" if record else ""
     return RenderError(f"render subprocess for {job.name} failed (exit {returncode}){what}\n"
-                       f"--- log tail ---\n{_log_tail(log_path, start=log_from)}")
+                       f"--- log tail ---\n{log_tail(log_path, start=log_from)}")
 
 
 def render_in_subprocess(job: RenderJob | dict, timeout_s: float | None = None) -> tuple[dict[str, np.ndarray], dict]:

@@ -25,7 +25,7 @@ defects of real scans: rotated, tripod holes, reversed windings, unlabelled wall
 patch, furniture bottoms in the floor plane, a view above a table; see scan_like.py), and the rooms of issue 15 (real_rooms.py: sloped_x_room,
 sloped_y_room, vaulted_room, soffit_room, beam_room, platform_room, sunken_room).
 
-Modules: geometry (truth records, mesher), scenes (the scenes and `_build`), scan_like, writers.
+Modules: geometry (truth records, mesher), scenes (the scenes and `build_scene`), scan_like, writers.
 
 `generate(name, out_dir) -> Truth` writes a building and returns its analytic truth; `truth(name)`
 returns the truth without writing. The adapters in this package read the files back, so tests
@@ -51,8 +51,8 @@ import numpy as np
 
 from .geometry import (BUILDINGS, DECAL_OFFSET_M, DEFAULT_CELL_M, DEMO_BUILDINGS, FORMATS, GENERATOR_VERSION,
                        MP3D_RAW, TEXTURE_SIZE, Box, Surface, Truth)
-from .scenes import _SCENES, _build, _Scene, truth
-from .writers import _write
+from .scenes import SCENES, build_scene, Scene, truth
+from .writers import write_scene
 
 __all__ = ["BUILDINGS", "DECAL_OFFSET_M", "DEFAULT_CELL_M", "DEMO_BUILDINGS", "FORMATS", "GENERATOR_VERSION",
            "MP3D_RAW", "TEXTURE_SIZE", "Box", "Surface", "Truth", "truth", "generate", "generate_large",
@@ -68,11 +68,11 @@ def generate(name: str, out_dir: os.PathLike | str, *, layout: str = "flat") -> 
     """
     if name == "large_room":
         return generate_large(out_dir, layout=layout)
-    sc, tr = _build(name)
-    return _write(sc, tr, out_dir, layout)
+    sc, tr = build_scene(name)
+    return write_scene(sc, tr, out_dir, layout)
 
 
-def _area(sc: _Scene) -> float:
+def _area(sc: Scene) -> float:
     return float(sum(np.linalg.norm(np.cross(s.u, s.v)) for s in sc.mesher.surfaces))
 
 
@@ -80,10 +80,10 @@ def generate_large(out_dir: os.PathLike | str, n_faces: int = 1_000_000, *, name
                    layout: str = "flat") -> Truth:
     """Write the cluttered room finely subdivided to about `n_faces` triangles (render benchmark) as
     Matterport3D building `name` under `out_dir`. Returns its Truth."""
-    cell = math.sqrt(2.0 * _area(_SCENES["large_room"](DEFAULT_CELL_M)) / max(int(n_faces), 100))
-    sc, tr = _build("large_room", cell=cell)
+    cell = math.sqrt(2.0 * _area(SCENES["large_room"](DEFAULT_CELL_M)) / max(int(n_faces), 100))
+    sc, tr = build_scene("large_room", cell=cell)
     sc.name, tr.name, tr.building_id = name, name, name
-    return _write(sc, tr, out_dir, layout)
+    return write_scene(sc, tr, out_dir, layout)
 
 
 # --------------------------------------------------------------------------------------------

@@ -117,7 +117,7 @@ class Truth:
 # Mesher
 # --------------------------------------------------------------------------------------------
 @dataclass
-class _Inset:
+class Inset:
     name: str
     label: str | None
     color: tuple[int, int, int]
@@ -136,7 +136,7 @@ def _breaks(length: float, cell: float, cuts: list[float]) -> np.ndarray:
     return b
 
 
-class _Mesher:
+class Mesher:
     """Accumulates surfaces and their triangles. Vertices are per surface (not shared across surfaces)."""
 
     def __init__(self, cell: float, label_id):
@@ -156,7 +156,7 @@ class _Mesher:
             self.objects[name] = {"label": label, "region": region, "surfaces": []}
 
     def panel(self, name: str, label: str | None, color, origin, u, v, *, kind: str = "room", obj: str | None = None,
-              region: int = 0, offset: float = 0.0, insets: tuple[_Inset, ...] = (),
+              region: int = 0, offset: float = 0.0, insets: tuple[Inset, ...] = (),
               holes: tuple[tuple[float, float, float, float], ...] = ()) -> None:
         """Mesh the rectangle origin + [0,1] u + [0,1] v (normal u x v), with in-plane insets and holes
         given in metres along u (s) and v (t)."""
@@ -166,7 +166,7 @@ class _Mesher:
         n = np.cross(uh, vh)
         n /= np.linalg.norm(n)
         origin = origin + offset * n
-        rects = list(insets) + [_Inset("", None, (0, 0, 0), *h) for h in holes]
+        rects = list(insets) + [Inset("", None, (0, 0, 0), *h) for h in holes]
         bu = _breaks(U, self.cell, [x for r in rects for x in (r.s0, r.s1)])
         bv = _breaks(V, self.cell, [x for r in rects for x in (r.t0, r.t1)])
         cu, cv = (bu[:-1] + bu[1:]) / 2, (bv[:-1] + bv[1:]) / 2
@@ -241,7 +241,7 @@ class _Mesher:
             s = sorted((abs(a0 - q[axis]), abs(a1 - q[axis])))
             return s[0], s[1]
 
-        ins = tuple(_Inset(n, lab, col, *s_range(a0, a1), zl - z0, zh - z0) for n, lab, col, a0, a1, zl, zh in insets)
+        ins = tuple(Inset(n, lab, col, *s_range(a0, a1), zl - z0, zh - z0) for n, lab, col, a0, a1, zl, zh in insets)
         hol = tuple((*s_range(a0, a1), zl - z0, zh - z0) for a0, a1, zl, zh in holes)
         self.panel(name, label, color, origin, u, v, kind="room", region=region, insets=ins, holes=hol)
 
@@ -271,7 +271,7 @@ class _Mesher:
                 np.concatenate(self.fs), np.concatenate(self.vs))
 
 
-def _outline_edges(lo2, hi2):
+def outline_edges(lo2, hi2):
     """Counter-clockwise outline of a rectangle: edges named by the wall they make."""
     (x0, y0), (x1, y1) = lo2, hi2
     return {"-y": ((x0, y0), (x1, y0)), "+x": ((x1, y0), (x1, y1)), "+y": ((x1, y1), (x0, y1)),

@@ -18,7 +18,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .geometry import Box, _Mesher, _outline_edges
+from .geometry import Box, Mesher, outline_edges
 
 ROOM_LO2, ROOM_HI2 = (0.0, 0.0), (6.0, 5.0)
 WALL_COLORS = {"-y": (200, 190, 175), "+x": (185, 200, 175), "+y": (175, 190, 205), "-x": (205, 180, 195)}
@@ -26,14 +26,14 @@ REAL_ROOMS: tuple[str, ...] = ("sloped_x_room", "sloped_y_room", "vaulted_room",
                                "platform_room", "sunken_room")
 
 
-def _walls(m: _Mesher, z0: float, z1: float) -> list:
-    e = _outline_edges(ROOM_LO2, ROOM_HI2)
+def _walls(m: Mesher, z0: float, z1: float) -> list:
+    e = outline_edges(ROOM_LO2, ROOM_HI2)
     for side, (p, q) in e.items():
         m.wall(f"wall_{side}", p, q, z0, z1, WALL_COLORS[side])
     return [(p, q, z0) for p, q in e.values()]
 
 
-def _sloped_ceiling(m: _Mesher, name: str, x0: float, x1: float, y0: float, y1: float, z_lo: float, z_hi: float,
+def _sloped_ceiling(m: Mesher, name: str, x0: float, x1: float, y0: float, y1: float, z_lo: float, z_hi: float,
                     axis: int, color) -> None:
     """A plane rectangle over [x0, x1] x [y0, y1] rising from z_lo to z_hi along `axis` (0 x, 1 y;
     z_hi > z_lo rises towards +axis, z_hi < z_lo falls). Normal facing down."""
@@ -43,7 +43,7 @@ def _sloped_ceiling(m: _Mesher, name: str, x0: float, x1: float, y0: float, y1: 
         m.panel(name, "ceiling", color, (x0, y0, z_lo), (0.0, y1 - y0, z_hi - z_lo), (x1 - x0, 0.0, 0.0))
 
 
-def _panel_box_faces(m: _Mesher, prefix: str, lo, hi, labels: dict, color) -> None:
+def _panel_box_faces(m: Mesher, prefix: str, lo, hi, labels: dict, color) -> None:
     """Faces of an axis box, each with its own label (labels: side -> label; sides left out are not meshed)."""
     lo, hi = np.asarray(lo, float), np.asarray(hi, float)
     d = hi - lo
@@ -63,8 +63,8 @@ def _panel_box_faces(m: _Mesher, prefix: str, lo, hi, labels: dict, color) -> No
 
 def build_real_room(name: str, cell: float, label_id, scene_cls, colors: dict):
     """The scene `name` (one of REAL_ROOMS). label_id: generator label -> id; scene_cls: the scenes
-    module's _Scene; colors: {"wall", "floor", "ceiling"} sRGB."""
-    m = _Mesher(cell, label_id)
+    module's Scene; colors: {"wall", "floor", "ceiling"} sRGB."""
+    m = Mesher(cell, label_id)
     (x0, y0), (x1, y1) = ROOM_LO2, ROOM_HI2
     fl, ce = colors["floor"], colors["ceiling"]
     z_floor, z_top = 0.0, 2.7
@@ -118,7 +118,7 @@ def build_real_room(name: str, cell: float, label_id, scene_cls, colors: dict):
         raise ValueError(f"unknown real room {name!r}")
     walls = _walls(m, z_floor, z_top)
     lo3, hi3 = np.array([x0, y0, z_floor]), np.array([x1, y1, z_top])
-    e = _outline_edges(ROOM_LO2, ROOM_HI2)
+    e = outline_edges(ROOM_LO2, ROOM_HI2)
     sc = scene_cls(name, "matterport3d", m, [Box(lo3, hi3)],
                    [{"label": "l", "lo": lo3, "hi": hi3, "outline": [e[k][0] for k in ("-y", "+x", "+y", "-x")]}],
                    scans, [0] * len(scans))

@@ -19,7 +19,7 @@ import math
 
 import numpy as np
 
-from .geometry import Box, _Inset, _Mesher, _outline_edges
+from .geometry import Box, Inset, Mesher, outline_edges
 
 ROTATION_DEG = 17.0
 SHIFT = np.array([0.7, -0.4, 0.05])
@@ -41,7 +41,7 @@ def frame_matrix() -> np.ndarray:
     return m
 
 
-def _transform_mesher(m: _Mesher, frame: np.ndarray) -> None:
+def _transform_mesher(m: Mesher, frame: np.ndarray) -> None:
     """Move every vertex and surface of `m` from the local to the world frame (in place)."""
     rot, t = frame[:3, :3], frame[:3, 3]
     m.v = [p @ rot.T + t for p in m.v]
@@ -50,7 +50,7 @@ def _transform_mesher(m: _Mesher, frame: np.ndarray) -> None:
         s.u, s.v, s.normal = rot @ s.u, rot @ s.v, rot @ s.normal
 
 
-def _reverse_some_windings(m: _Mesher, every: int) -> None:
+def _reverse_some_windings(m: Mesher, every: int) -> None:
     """Reverse the vertex order of every `every`-th triangle (counted over the whole mesh)."""
     start = 0
     for k, f in enumerate(m.f):
@@ -63,10 +63,10 @@ def _reverse_some_windings(m: _Mesher, every: int) -> None:
 
 def build_scan_like(cell: float, label_id, scene_cls, colors: dict):
     """The scan_like scene (Matterport3D format). label_id: generator label -> id; scene_cls: the
-    scenes module's _Scene; colors: {"wall", "floor", "ceiling"} sRGB."""
-    m = _Mesher(cell, label_id)
+    scenes module's Scene; colors: {"wall", "floor", "ceiling"} sRGB."""
+    m = Mesher(cell, label_id)
     lo, hi = ROOM_LO, ROOM_HI
-    e = _outline_edges(lo[:2], hi[:2])
+    e = outline_edges(lo[:2], hi[:2])
     for side, (p, q) in e.items():
         m.wall(f"wall_{side}", p, q, lo[2], hi[2], colors["wall"], label=None if side == "-x" else "wall")
     h = TRIPOD_HOLE_M / 2
@@ -75,7 +75,7 @@ def build_scan_like(cell: float, label_id, scene_cls, colors: dict):
             holes=holes)
     # ceiling: origin at (lo x, hi y), u = +x, v = -y; the unlabelled patch is an inset at
     # x in [3.3, 4.3], y in [2.8, 3.6]
-    patch = _Inset("ceiling_patch", None, (225, 225, 215), 3.3, 4.3, hi[1] - 3.6, hi[1] - 2.8)
+    patch = Inset("ceiling_patch", None, (225, 225, 215), 3.3, 4.3, hi[1] - 3.6, hi[1] - 2.8)
     m.panel("ceiling", "ceiling", colors["ceiling"], (lo[0], hi[1], hi[2]), (hi[0] - lo[0], 0, 0),
             (0, lo[1] - hi[1], 0), insets=(patch,))
     z0 = lo[2]

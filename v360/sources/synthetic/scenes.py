@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import hashlib
 from dataclasses import dataclass, field
+from typing import NamedTuple
 
 import numpy as np
 
@@ -11,17 +12,29 @@ from ..building import UNLABELLED
 from ..tables import mp3d_category_index_by_raw, s2d3d_classes
 from .real_rooms import REAL_ROOMS, build_real_room
 from .scan_like import build_scan_like
-from .geometry import (BUILDINGS, DEFAULT_CELL_M, GENERATOR_VERSION, MP3D_RAW, Box, Truth, _Mesher,
-                       _outline_edges)
+from .geometry import (BUILDINGS, DEFAULT_CELL_M, GENERATOR_VERSION, MP3D_RAW, Box, Truth, Mesher,
+                       outline_edges)
 
 # --------------------------------------------------------------------------------------------
 # Scenes
 # --------------------------------------------------------------------------------------------
+class MeshArrays(NamedTuple):
+    """A scene's mesh as arrays (see _mesh_arrays); unpacks as (V, UV, F, FS, VS, surf_mat, colors, perm)."""
+    V: np.ndarray
+    UV: np.ndarray
+    F: np.ndarray
+    FS: np.ndarray
+    VS: np.ndarray
+    surf_mat: np.ndarray
+    colors: dict
+    perm: np.ndarray
+
+
 @dataclass
-class _Scene:
+class Scene:
     name: str
     format: str
-    mesher: _Mesher
+    mesher: Mesher
     rooms: list[Box]
     regions: list[dict]  # {"label", "lo", "hi", "outline" [(x, y)...]}
     scan_xyz: np.ndarray
@@ -34,6 +47,8 @@ class _Scene:
     frame: np.ndarray = field(default_factory=lambda: np.eye(4))  # local -> world of rooms/obstacles/walls
     special_views: dict[str, int] = field(default_factory=dict)
     colour_cell: float | None = None  # textured-OBJ grid cell, when it differs from the PLY's
+    arrays: MeshArrays | None = None  # the house PLY's mesh (set by build_scene)
+    obj_arrays: MeshArrays | None = None  # the textured OBJ's mesh (set by build_scene; may be `arrays`)
 
 
 def _mp3d_label_id(label: str | None) -> int:
@@ -53,10 +68,10 @@ FLOOR = (150, 110, 70)
 CEIL = (235, 235, 228)
 
 
-def _box_room(cell: float, fmt: str = "matterport3d") -> _Scene:
-    m = _Mesher(cell, _mp3d_label_id if fmt == "matterport3d" else _s2d3d_label_id)
+def box_room(cell: float, fmt: str = "matterport3d") -> Scene:
+    m = Mesher(cell, _mp3d_label_id if fmt == "matterport3d" else _s2d3d_label_id)
     lo, hi = np.array([-1.3, -0.8, 0.2]), np.array([3.7, 3.2, 2.9])
-    e = _outline_edges(lo[:2], hi[:2])
+    e = outline_edges(lo[:2], hi[:2])
     colors = {"-y": (190, 210, 170), "+x": (210, 190, 170), "+y": (200, 175, 205), "-x": (170, 190, 210)}
     insets = {"+x": (("marker_+x", "wall", (230, 40, 40), 0.1, 2.3, 0.9, 2.2),),
               "+y": (("marker_+y", "wall", (40, 70, 230), 0.3, 2.9, 0.9, 2.2),)}
@@ -64,7 +79,7 @@ def _box_room(cell: float, fmt: str = "matterport3d") -> _Scene:
         m.wall(f"wall_{side}", p, q, lo[2], hi[2], colors[side], insets=insets.get(side, ()))
     m.floor("floor", lo[:2], hi[:2], lo[2], FLOOR)
     m.ceiling("ceiling", lo[:2], hi[:2], hi[2], CEIL)
-    sc = _Scene("box_room", fmt, m, [Box(lo, hi)],
+    sc = Scene("box_room", fmt, m, [Box(lo, hi)],
                 [{"label": "l" if fmt == "matterport3d" else "office", "lo": lo, "hi": hi,
                   "outline": [e[k][0] for k in ("-y", "+x", "+y", "-x")]}],
                 np.array([[0.9, 0.6, 1.6], [2.4, 1.9, 1.35]]), [0, 0])
@@ -73,10 +88,10 @@ def _box_room(cell: float, fmt: str = "matterport3d") -> _Scene:
     return sc
 
 
-def _cluttered_room(cell: float) -> _Scene:
-    m = _Mesher(cell, _mp3d_label_id)
+def _cluttered_room(cell: float) -> Scene:
+    m = Mesher(cell, _mp3d_label_id)
     lo, hi = np.array([0.5, -1.0, 0.0]), np.array([6.5, 4.0, 2.8])
-    e = _outline_edges(lo[:2], hi[:2])
+    e = outline_edges(lo[:2], hi[:2])
     for side, (p, q) in e.items():
         m.wall(f"wall_{side}", p, q, lo[2], hi[2], WALL)
     m.floor("floor", lo[:2], hi[:2], lo[2], FLOOR)
@@ -99,7 +114,7 @@ def _cluttered_room(cell: float) -> _Scene:
     m.decal("door_0", "door", (150, 100, 60), *e["+x"], 2.6, 3.5, 0.0, 2.1)
     m.decal("window_0", "window", (150, 200, 240), *e["-x"], 2.6, 3.8, 1.0, 2.2)
     m.decal("picture_0", "picture", (200, 60, 160), *e["-y"], 2.0, 3.5, 1.4, 2.1)
-    sc = _Scene("cluttered_room", "matterport3d", m, [Box(lo, hi)],
+    sc = Scene("cluttered_room", "matterport3d", m, [Box(lo, hi)],
                 [{"label": "l", "lo": lo, "hi": hi, "outline": [e[k][0] for k in ("-y", "+x", "+y", "-x")]}],
                 np.array([[2.0, 1.0, 1.5], [4.5, 2.0, 1.55]]), [0, 0])
     sc.obstacles = obst
@@ -107,8 +122,8 @@ def _cluttered_room(cell: float) -> _Scene:
     return sc
 
 
-def _l_room(cell: float) -> _Scene:
-    m = _Mesher(cell, _mp3d_label_id)
+def _l_room(cell: float) -> Scene:
+    m = Mesher(cell, _mp3d_label_id)
     off = np.array([-2.0, 1.0])
     z0, z1 = 0.0, 2.6
     pts = [np.array(p, float) + off for p in ((0, 0), (6, 0), (6, 3), (3, 3), (3, 6), (0, 6))]
@@ -126,7 +141,7 @@ def _l_room(cell: float) -> _Scene:
                 skip=("-z", "+z"))
     beam = m.box("beam_0", "beam", (150, 140, 120), (*(off + (4.3, 0.0)), 2.3), (*(off + (4.6, 3.0)), z1),
                  skip=("+z", "-y", "+y"))
-    sc = _Scene("l_room", "matterport3d", m,
+    sc = Scene("l_room", "matterport3d", m,
                 [Box(np.r_[a, z0], np.r_[b, z1]) for a, b in rects],
                 [{"label": "l", "lo": np.r_[off, z0], "hi": np.r_[off + 6, z1], "outline": [tuple(p) for p in pts]}],
                 np.array([[1.0, 4.5, 1.5], [4.0, 1.5, 1.5], [2.2, 2.2, 1.6]]) + np.r_[off, 0.0], [0, 0, 0])
@@ -135,13 +150,13 @@ def _l_room(cell: float) -> _Scene:
     return sc
 
 
-def _two_rooms(cell: float) -> _Scene:
-    m = _Mesher(cell, _mp3d_label_id)
+def _two_rooms(cell: float) -> Scene:
+    m = Mesher(cell, _mp3d_label_id)
     t = 0.12
     a_lo, a_hi = np.array([0.0, 0.0, 0.0]), np.array([4.0, 3.5, 2.7])
     b_lo, b_hi = np.array([4.0 + t, -0.5, 0.0]), np.array([8.0 + t, 4.0, 2.7])
     y0, y1, zd = 1.2, 2.1, 2.1
-    ea, eb = _outline_edges(a_lo[:2], a_hi[:2]), _outline_edges(b_lo[:2], b_hi[:2])
+    ea, eb = outline_edges(a_lo[:2], a_hi[:2]), outline_edges(b_lo[:2], b_hi[:2])
     for side, (p, q) in ea.items():
         m.wall(f"A_wall_{side}", p, q, 0.0, 2.7, (205, 195, 180), region=0,
                holes=((y0, y1, 0.0, zd),) if side == "+x" else ())
@@ -163,7 +178,7 @@ def _two_rooms(cell: float) -> _Scene:
     m.decal("window_0", "window", (150, 200, 240), *ea["-y"], 1.0, 2.6, 1.0, 2.1, region=0)
     cab = m.box("cabinet_0", "cabinet", (120, 80, 50), (6.5, 3.4, 0.0), (8.0 + t, 4.0, 0.9), skip=("-z", "+y", "+x"),
                 region=1)
-    sc = _Scene("two_rooms", "matterport3d", m, [Box(a_lo, a_hi), Box(b_lo, b_hi)],
+    sc = Scene("two_rooms", "matterport3d", m, [Box(a_lo, a_hi), Box(b_lo, b_hi)],
                 [{"label": "l", "lo": a_lo, "hi": a_hi, "outline": [ea[k][0] for k in ("-y", "+x", "+y", "-x")]},
                  {"label": "o", "lo": b_lo, "hi": b_hi, "outline": [eb[k][0] for k in ("-y", "+x", "+y", "-x")]}],
                 np.array([[1.2, 1.0, 1.5], [2.8, 2.5, 1.5], [5.0, 1.7, 1.5], [5.5, 0.5, 1.55], [6.8, 2.6, 1.5]]),
@@ -176,10 +191,10 @@ def _two_rooms(cell: float) -> _Scene:
     return sc
 
 
-def _s2d3d_office(cell: float) -> _Scene:
-    m = _Mesher(cell, _s2d3d_label_id)
+def _s2d3d_office(cell: float) -> Scene:
+    m = Mesher(cell, _s2d3d_label_id)
     lo, hi = np.array([-3.0, 1.0, -0.1]), np.array([2.5, 5.5, 3.0])
-    e = _outline_edges(lo[:2], hi[:2])
+    e = outline_edges(lo[:2], hi[:2])
     colors = {"-y": (200, 195, 185), "+x": (195, 200, 185), "+y": (185, 195, 200), "-x": (200, 185, 195)}
     for side, (p, q) in e.items():
         m.wall(f"wall_{side}", p, q, lo[2], hi[2], colors[side])
@@ -203,7 +218,7 @@ def _s2d3d_office(cell: float) -> _Scene:
     m.decal("board_0", "board", (245, 245, 245), *e["-x"], 1.8, 3.8, 0.9, 2.0)
     m.decal("door_0", "door", (150, 100, 60), *e["-y"], -2.5, -1.6, z, z + 2.1)
     m.decal("window_0", "window", (150, 200, 240), *e["+x"], 2.5, 4.5, 1.0, 2.2)
-    sc = _Scene("s2d3d_office", "stanford2d3d", m, [Box(lo, hi)],
+    sc = Scene("s2d3d_office", "stanford2d3d", m, [Box(lo, hi)],
                 [{"label": "office", "lo": lo, "hi": hi, "outline": []}],
                 np.array([[-1.8, 2.0, 1.45], [1.2, 3.0, 1.5], [-0.5, 4.6, 1.55]]), [0, 0, 0])
     sc.obstacles = obst
@@ -211,17 +226,17 @@ def _s2d3d_office(cell: float) -> _Scene:
     return sc
 
 
-_SCENES = {"box_room": _box_room, "cluttered_room": _cluttered_room, "l_room": _l_room, "two_rooms": _two_rooms,
-           "s2d3d_office": _s2d3d_office, "s2d3d_box_room": lambda cell: _box_room(cell, "stanford2d3d"),
+SCENES = {"box_room": box_room, "cluttered_room": _cluttered_room, "l_room": _l_room, "two_rooms": _two_rooms,
+           "s2d3d_office": _s2d3d_office, "s2d3d_box_room": lambda cell: box_room(cell, "stanford2d3d"),
            "large_room": _cluttered_room,
-           "scan_like": lambda cell: build_scan_like(cell, _mp3d_label_id, _Scene,
+           "scan_like": lambda cell: build_scan_like(cell, _mp3d_label_id, Scene,
                                                      {"wall": WALL, "floor": FLOOR, "ceiling": CEIL})}
-_SCENES.update({n: (lambda cell, n=n: build_real_room(n, cell, _mp3d_label_id, _Scene,
+SCENES.update({n: (lambda cell, n=n: build_real_room(n, cell, _mp3d_label_id, Scene,
                                                       {"wall": WALL, "floor": FLOOR, "ceiling": CEIL}))
                 for n in REAL_ROOMS})
 
 
-def _hidden_fraction(sc: _Scene) -> float:
+def _hidden_fraction(sc: Scene) -> float:
     """Fraction of the floor-wall boundary covered by boxes standing on the floor flush against a wall."""
     total = covered = 0.0
     for p, q, zf in sc.walls:
@@ -256,11 +271,11 @@ def _uuid(*parts: str) -> str:
     return hashlib.md5(":".join(("v360-synthetic", GENERATOR_VERSION) + parts).encode()).hexdigest()
 
 
-def _mesh_hash(name: str) -> str:
+def mesh_hash(name: str) -> str:
     return hashlib.sha1(f"v360-synthetic-mesh:{name}".encode()).hexdigest()[:32]
 
 
-def _mesh_arrays(sc: _Scene) -> tuple:
+def _mesh_arrays(sc: Scene) -> MeshArrays:
     """(V, UV, F, FS, VS, surf_mat, colors, perm) of a scene's mesher: colour materials are one per
     distinct colour in order of first use; perm is the colour-mesh face order (grouped by material)."""
     m = sc.mesher
@@ -271,24 +286,24 @@ def _mesh_arrays(sc: _Scene) -> tuple:
         colors.setdefault(s.color, len(colors))
     surf_mat = np.array([colors[s.color] for s in m.surfaces], dtype=np.int32)
     perm = np.argsort(surf_mat[FS], kind="stable")
-    return V, UV, F, FS, VS, surf_mat, colors, perm
+    return MeshArrays(V, UV, F, FS, VS, surf_mat, colors, perm)
 
 
-def _build(name: str, cell: float | None = None) -> tuple[_Scene, Truth]:
-    if name not in _SCENES:
+def build_scene(name: str, cell: float | None = None) -> tuple[Scene, Truth]:
+    if name not in SCENES:
         raise ValueError(f"unknown synthetic building {name!r}; known: {', '.join(BUILDINGS)}")
-    sc = _SCENES[name](DEFAULT_CELL_M if cell is None else cell)
+    sc = SCENES[name](DEFAULT_CELL_M if cell is None else cell)
     sc.name = name
     m = sc.mesher
-    sc._arrays = _mesh_arrays(sc)  # type: ignore[attr-defined]
+    sc.arrays = _mesh_arrays(sc)
     # The colour mesh (textured OBJ): the same triangles, or, for scan-like buildings, the same
     # surfaces triangulated on another grid (as Matterport's textured mesh and house PLY differ).
     if sc.colour_cell is not None:
-        sc_obj = _SCENES[name](sc.colour_cell)
-        sc._obj_arrays = _mesh_arrays(sc_obj)  # type: ignore[attr-defined]
+        sc_obj = SCENES[name](sc.colour_cell)
+        sc.obj_arrays = _mesh_arrays(sc_obj)
     else:
-        sc._obj_arrays = sc._arrays  # type: ignore[attr-defined]
-    V, UV, F, FS, VS, surf_mat, colors, perm = sc._obj_arrays  # type: ignore[attr-defined]
+        sc.obj_arrays = sc.arrays
+    V, UV, F, FS, VS, surf_mat, colors, perm = sc.obj_arrays
     label_ids = np.array([s.label_id for s in m.surfaces], dtype=np.int32)
     if sc.format == "matterport3d":
         names = [_uuid(name, "pano", str(i)) for i in range(len(sc.scan_xyz))]
@@ -316,5 +331,5 @@ def _build(name: str, cell: float | None = None) -> tuple[_Scene, Truth]:
 
 def truth(name: str) -> Truth:
     """The analytic truth of a synthetic building, without writing anything."""
-    return _build(name)[1]
+    return build_scene(name)[1]
 

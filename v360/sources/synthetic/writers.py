@@ -12,7 +12,7 @@ from ..obj import write_mtl, write_obj, z_up_to_y_up
 from ..ply import write_house_ply
 from ..tables import mp3d_categories
 from .geometry import GENERATOR_VERSION, TEXTURE_SIZE, Truth
-from .scenes import _mesh_hash, _Scene
+from .scenes import mesh_hash, Scene
 
 # --------------------------------------------------------------------------------------------
 # Writers
@@ -30,7 +30,7 @@ def _fmt(x: float) -> str:
     return f"{x:.6f}"
 
 
-def _write_house(path: Path, sc: _Scene, truth_: Truth, V: np.ndarray) -> None:
+def _write_house(path: Path, sc: Scene, truth_: Truth, V: np.ndarray) -> None:
     m = sc.mesher
     surfaces = m.surfaces
     lo_all, hi_all = V.min(axis=0), V.max(axis=0)
@@ -99,8 +99,8 @@ def _write_house(path: Path, sc: _Scene, truth_: Truth, V: np.ndarray) -> None:
     path.write_text("\n".join(body) + "\n", encoding="ascii")
 
 
-def _write_mp3d(sc: _Scene, truth_: Truth, out_dir: Path, layout: str) -> dict[str, str]:
-    V, UV, F, FS, VS, surf_mat, colors, perm = sc._arrays  # type: ignore[attr-defined]
+def _write_mp3d(sc: Scene, truth_: Truth, out_dir: Path, layout: str) -> dict[str, str]:
+    V, UV, F, FS, VS, surf_mat, colors, perm = sc.arrays
     surfaces = sc.mesher.surfaces
     base = out_dir / sc.name / sc.name if layout == "nested" else out_dir / sc.name
     hs = base / "house_segmentations"
@@ -117,7 +117,7 @@ def _write_mp3d(sc: _Scene, truth_: Truth, out_dir: Path, layout: str) -> dict[s
                     comment=f"v360 synthetic generator {GENERATOR_VERSION}")
     house_path = hs / f"{sc.name}.house"
     _write_house(house_path, sc, truth_, V)
-    h = _mesh_hash(sc.name)
+    h = mesh_hash(sc.name)
     md = base / "matterport_mesh" / h
     md.mkdir(parents=True, exist_ok=True)
     mats = []
@@ -126,7 +126,7 @@ def _write_mp3d(sc: _Scene, truth_: Truth, out_dir: Path, layout: str) -> dict[s
         _write_texture(md / tex, col)
         mats.append((f"{h}_{k:03d}", tuple(c / 255.0 for c in col), tex))
     write_mtl(md / f"{h}.mtl", mats)
-    V, UV, F, FS, VS, surf_mat, colors, perm = sc._obj_arrays  # type: ignore[attr-defined]
+    V, UV, F, FS, VS, surf_mat, colors, perm = sc.obj_arrays
     # Textured OBJ: the same triangles (another grid where sc.colour_cell is set), faces grouped by
     # material, vertices in reverse order.
     n = len(V)
@@ -139,8 +139,8 @@ def _write_mp3d(sc: _Scene, truth_: Truth, out_dir: Path, layout: str) -> dict[s
             "house_dir": str(base)}
 
 
-def _write_s2d3d(sc: _Scene, truth_: Truth, out_dir: Path) -> dict[str, str]:
-    V, UV, F, FS, VS, surf_mat, colors, perm = sc._arrays  # type: ignore[attr-defined]
+def _write_s2d3d(sc: Scene, truth_: Truth, out_dir: Path) -> dict[str, str]:
+    V, UV, F, FS, VS, surf_mat, colors, perm = sc.arrays
     surfaces = sc.mesher.surfaces
     area = out_dir / sc.name
     d3 = area / "3d"
@@ -199,7 +199,7 @@ def _write_s2d3d(sc: _Scene, truth_: Truth, out_dir: Path) -> dict[str, str]:
             "area_dir": str(area)}
 
 
-def _write(sc: _Scene, truth_: Truth, out_dir: os.PathLike | str, layout: str) -> Truth:
+def write_scene(sc: Scene, truth_: Truth, out_dir: os.PathLike | str, layout: str) -> Truth:
     out_dir = Path(out_dir)
     if layout not in ("flat", "nested"):
         raise ValueError("layout must be 'flat' or 'nested'")
