@@ -212,3 +212,35 @@ def test_bench_uses_only_listed_private_names():
             if (str(p.relative_to(ROOT)), b.split(": ", 1)[1]) not in BENCH_PRIVATE_ALLOWED:
                 bad.append(f"{p.relative_to(ROOT)} {b}")
     assert bad == [], "\n".join(bad)
+
+
+# --------------------------------------------------------------------------------------------
+# One error root: every exception class v360 defines is a V360Error
+# --------------------------------------------------------------------------------------------
+# Not user-facing errors (each with its reason); every other exception class defined in v360/ must
+# derive from v360.errors.V360Error, so the CLI's one handler reports it with its exit status.
+ERROR_ROOT_EXCEPTIONS = {
+    "v360.pipeline.cli._Terminated",  # SIGTERM unwinding the run (a BaseException, like KeyboardInterrupt)
+}
+
+
+def exception_classes() -> dict[str, type]:
+    """Every exception class defined in a v360 module (importing a module never starts Blender)."""
+    import importlib
+
+    out = {}
+    for name in sorted(_modules()):
+        mod = importlib.import_module(name)
+        for obj in vars(mod).values():
+            if isinstance(obj, type) and issubclass(obj, BaseException) and obj.__module__ == name:
+                out[f"{name}.{obj.__qualname__}"] = obj
+    return out
+
+
+def test_every_v360_error_derives_from_the_root():
+    from v360.errors import V360Error
+
+    found = exception_classes()
+    assert {"v360.errors.ExportError", "v360.errors.CornerError", "v360.pipeline.cli._Terminated"} <= set(found)
+    bad = sorted(n for n, c in found.items() if not issubclass(c, V360Error) and n not in ERROR_ROOT_EXCEPTIONS)
+    assert bad == [], f"exception classes outside the V360Error root: {bad}"

@@ -71,6 +71,14 @@ class TaskError(V360Error, RuntimeError):
     """A task cannot run (e.g. its upstream task is not done with the expected key)."""
 
 
+class ExportError(V360Error):
+    """The export cannot go on (bad store, refused folder, unsupported store); the message names the path."""
+
+
+class CornerError(V360Error, ValueError):
+    """The view's walls cannot be turned into corners (not Manhattan, or too little valid boundary)."""
+
+
 _BY_NAME = {c.__name__: c for c in (V360Error, ConfigError, BuildingListError, StoreError, OwnershipError,
                                     StoreLockedError, ReaderError, DamagedDataError, SourceError, LabelTableError, RenderError,
                                     TaskError)}

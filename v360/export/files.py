@@ -22,14 +22,11 @@ from pathlib import Path
 
 import numpy as np
 
+from v360.errors import ExportError  # noqa: F401 - raised here; callers catch files.ExportError
 from v360.fileio import replace_atomically
 
 MARKER = "v360-export.json"
 JOURNAL = "v360-export-files.jsonl"
-
-
-class ExportError(Exception):
-    """The export cannot go on (bad store, refused folder, unsupported store); the message names the path."""
 
 
 def _cv2():

@@ -25,6 +25,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from v360.errors import CornerError
+
 __all__ = ["WallCorners", "CornerError", "wall_corners", "corners_to_boundaries", "column_wall_axes"]
 
 MANHATTAN_TOL_DEG = 10.0  # a wall normal further than this from both room axes is not Manhattan
@@ -32,10 +34,6 @@ MAX_NON_MANHATTAN = 0.1   # fraction of wall samples allowed off-axis (pictures'
 MIN_RUN = 3               # columns: shorter runs of one orientation are noise, not walls
 JUMP_REL = 0.15           # relative jump of a wall's plane distance that splits a run (occlusion)
 MEET_TOL_PX = 3.0         # a perpendicular intersection this close to the run transition is a corner
-
-
-class CornerError(ValueError):
-    """The view's walls cannot be turned into corners (not Manhattan, or too little valid boundary)."""
 
 
 @dataclass(frozen=True)

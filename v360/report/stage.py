@@ -29,6 +29,7 @@ import secrets
 from dataclasses import dataclass
 from pathlib import Path
 
+from v360.errors import ConfigError
 from v360.pipeline.ownership import ReportFolder
 from v360.pipeline.stage import Stage
 
@@ -89,7 +90,7 @@ def build_report(store, registry, all_params: dict, buildings: list[tuple[str, s
 def run(ctx) -> None:
     """Stage wrapper (dataset scope): the report of every building of this build."""
     if not ctx.report_dir:
-        raise ValueError("report: no report folder was given (--report DIR)")
+        raise ConfigError("report: no report folder was given (--report DIR)")
     states = ctx.task_states() if hasattr(ctx, "task_states") else None
     res = build_report(ctx.store, ctx.registry, ctx.all_params, list(ctx.buildings), ctx.report_dir, ctx.params,
                        unreadable=getattr(ctx, "unreadable", ()), states=states)

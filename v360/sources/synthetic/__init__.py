@@ -49,6 +49,8 @@ from pathlib import Path
 
 import numpy as np
 
+from v360.errors import SourceError
+
 from .geometry import (BUILDINGS, DECAL_OFFSET_M, DEFAULT_CELL_M, DEMO_BUILDINGS, FORMATS, GENERATOR_VERSION,
                        MP3D_RAW, TEXTURE_SIZE, Box, Surface, Truth)
 from .scenes import SCENES, build_scene, Scene, truth
@@ -100,7 +102,7 @@ def ensure_generated(name: str, root: os.PathLike | str | None = None) -> Path:
     temporary folder inside root and renames it into place, so readers never see a partial building and
     concurrent workers are safe. Returns the data root."""
     if name not in BUILDINGS:
-        raise ValueError(f"unknown synthetic building {name!r}; known: {', '.join(BUILDINGS)}")
+        raise SourceError(f"unknown synthetic building {name!r}; known: {', '.join(BUILDINGS)}")
     root = Path(root) if root is not None else default_cache_dir()
     final = root / name
     stamp = final / "v360_synthetic.json"
@@ -112,7 +114,7 @@ def ensure_generated(name: str, root: os.PathLike | str | None = None) -> Path:
         if generator == GENERATOR_VERSION:
             return root
         if generator is None:  # not written by this generator (the stamp is renamed in with the folder)
-            raise ValueError(f"synthetic building folder {final}: exists but was not written by v360's synthetic "
+            raise SourceError(f"synthetic building folder {final}: exists but was not written by v360's synthetic "
                              f"generator (no valid {stamp.name}); v360 never deletes it: move it away or "
                              "choose another --data-root synthetic=DIR")
         # written by another generator version: move it aside, then regenerate

@@ -8,6 +8,8 @@ from typing import NamedTuple
 
 import numpy as np
 
+from v360.errors import SourceError
+
 from ..building import UNLABELLED
 from ..tables import mp3d_category_index_by_raw, s2d3d_classes
 from .real_rooms import REAL_ROOMS, build_real_room
@@ -291,7 +293,7 @@ def _mesh_arrays(sc: Scene) -> MeshArrays:
 
 def build_scene(name: str, cell: float | None = None) -> tuple[Scene, Truth]:
     if name not in SCENES:
-        raise ValueError(f"unknown synthetic building {name!r}; known: {', '.join(BUILDINGS)}")
+        raise SourceError(f"unknown synthetic building {name!r}; known: {', '.join(BUILDINGS)}")
     sc = SCENES[name](DEFAULT_CELL_M if cell is None else cell)
     sc.name = name
     m = sc.mesher
