@@ -125,7 +125,7 @@ def print_unchecksummed(store, infos) -> None:
             continue
         import warnings
 
-        with warnings.catchtask_warnings():
+        with warnings.catch_warnings():
             warnings.simplefilter("ignore")
             arrays = list(store.building_group(info.source, info.building_id).arrays())
         names += [f"{info.name}/{n}" for n, a in arrays if not is_checksummed(a)]
