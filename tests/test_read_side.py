@@ -522,3 +522,12 @@ def test_a_store_without_chunk_checksums_still_reads_and_status_says_so(built, t
     assert "note: 3 array(s) are unchecksummed" in out and "synthetic/t5/depth" in out, out
     assert verify(old) == 0
     assert "carry no chunk checksums" in capsys.readouterr().out
+
+
+def test_local_path_decides_path_or_url():
+    from v360.fileio import local_path
+
+    assert local_path("out/360v.zarr") == Path("out/360v.zarr")
+    assert local_path(Path("/data/s.zarr")) == Path("/data/s.zarr")
+    assert local_path("file:///data/s.zarr") == Path("/data/s.zarr")
+    assert local_path("s3://bucket/s.zarr") is None and local_path("memory://s.zarr") is None

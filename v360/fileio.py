@@ -1,6 +1,7 @@
-"""File IO in one place: reading a user's text file (building list, config), turning 'missing',
-'unreadable' and 'not UTF-8' into a v360 error naming the file (and, for bad bytes, the line and
-offset); and replacing a file of v360's atomically, leaving no temp file when the write fails."""
+"""File IO in one place: whether a location is a local path or an fsspec URL (`local_path`);
+reading a user's text file (building list, config), turning 'missing', 'unreadable' and 'not UTF-8'
+into a v360 error naming the file (and, for bad bytes, the line and offset); and replacing a file of
+v360's atomically, leaving no temp file when the write fails."""
 from __future__ import annotations
 
 import os
@@ -8,6 +9,15 @@ import secrets
 from pathlib import Path
 
 from .errors import V360Error
+
+
+def local_path(location: str | os.PathLike) -> Path | None:
+    """The local path a location names (a plain path, or a file:// URL), or None for an fsspec URL
+    of any other scheme (an object store: no local file, lock or sweep applies there)."""
+    loc = os.fspath(location)
+    if "://" in loc and not loc.startswith("file://"):
+        return None
+    return Path(loc.removeprefix("file://"))
 
 
 def read_user_text(path: str | Path, what: str, error: type[V360Error], hint: str) -> str:

@@ -16,6 +16,7 @@ import warnings
 from pathlib import Path
 
 from v360.export import files as F
+from v360.fileio import local_path
 from v360.export.formats import FORMATS, INDEX, Format
 from v360.layout.corners import CornerError
 
@@ -116,9 +117,10 @@ def _refuse_inside_store(location: str, out: Path) -> None:
     """--out must not be inside the store or its report folder (v360-build owns those)."""
     from v360.pipeline.ownership import default_report_dir
 
-    if "://" in location and not location.startswith("file://"):
+    local = local_path(location)
+    if local is None:
         return
-    store = Path(location.removeprefix("file://")).resolve()
+    store = local.resolve()
     for what, folder in (("store", store), ("report folder", Path(default_report_dir(str(store))).resolve())):
         if out == folder or folder in out.parents:
             raise F.ExportError(f"--out {out}: is inside the {what} {folder}, which v360-build owns; "

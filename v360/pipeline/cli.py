@@ -14,6 +14,7 @@ from .lock import StoreLock
 from .ownership import ReportFolder, check_location, claim_location, default_report_dir
 from .plan import build_plan, prepare_store
 from v360.errors import V360Error
+from v360.fileio import local_path
 
 from . import state
 from .registry import DEFAULT_REGISTRY, load_registry
@@ -195,8 +196,9 @@ def _run(args, stage: str | None) -> int:
     args.render_device = _check_render_device(registry, config, stage, args)  # before any store work
     data_roots = parse_data_roots(args.data_root, registry.sources)
     out = args.out
-    local_out = "://" not in out or out.startswith("file://")
-    out_path = Path(out.removeprefix("file://")).resolve() if local_out else None
+    out_path = local_path(out)
+    local_out = out_path is not None
+    out_path = out_path.resolve() if out_path is not None else None
     store_exists = (out_path.exists() if local_out else True)
     if args.workers is not None and args.workers < 0:
         raise ConfigError("--workers must be >= 0")

@@ -22,9 +22,9 @@ import os
 import socket
 import sys
 import time
-from pathlib import Path
 
 from v360.errors import StoreLockedError  # noqa: F401 - re-exported
+from v360.fileio import local_path
 
 from .state import LOCK_FILE
 
@@ -40,8 +40,9 @@ class StoreLock:
 
     def __init__(self, location: str):
         self.location = location
-        self.local = not ("://" in location and not location.startswith("file://"))
-        self.path = Path(location.removeprefix("file://")) / LOCK_FILE if self.local else None
+        base = local_path(location)
+        self.local = base is not None
+        self.path = base / LOCK_FILE if base is not None else None
         self.fd: int | None = None
 
     def acquire(self) -> "StoreLock":

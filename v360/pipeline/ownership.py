@@ -15,17 +15,13 @@ import time
 from pathlib import Path
 
 from v360.errors import OwnershipError  # noqa: F401 - re-exported
-from v360.fileio import open_new_temp, replace_atomically
+from v360.fileio import local_path, open_new_temp, replace_atomically
 
 from .state import OWNER_FILE, STATE_DIR
 
 ZARR_V2_FILES = (".zgroup", ".zarray", ".zattrs", ".zmetadata")
 # Files v360 itself may leave in a location while another v360 process is creating the store.
 _OWN_TRANSIENT_PREFIXES = (".v360-write-test-",)
-
-
-def _is_url(location: str) -> bool:
-    return "://" in location and not location.startswith("file://")
 
 
 def _zarr_json_is_v360(text: str) -> bool:
@@ -63,7 +59,8 @@ def _refusal(location: str, names: list[str], read_zarr_json) -> str | None:
 
 def check_location(location: str) -> None:
     """Raise OwnershipError if `location` exists and is not v360's own (reads only)."""
-    if _is_url(location):
+    p = local_path(location)
+    if p is None:
         import fsspec
 
         fs, path = fsspec.core.url_to_fs(location)
@@ -80,7 +77,6 @@ def check_location(location: str) -> None:
             except (FileNotFoundError, IsADirectoryError):
                 return None
     else:
-        p = Path(location.removeprefix("file://"))
         if not p.exists() and not p.is_symlink():
             return
         if not p.is_dir():
@@ -106,7 +102,8 @@ def claim_location(location: str) -> None:
     """
     check_location(location)
     data = json.dumps(_owner_record(), indent=1).encode("utf-8")
-    if _is_url(location):
+    p = local_path(location)
+    if p is None:
         import fsspec
 
         fs, path = fsspec.core.url_to_fs(location)
@@ -115,7 +112,6 @@ def claim_location(location: str) -> None:
             fs.makedirs(f"{path.rstrip('/')}/{STATE_DIR}", exist_ok=True)
             fs.pipe_file(target, data)  # object stores have no exclusive create; last writer wins (same content)
         return
-    p = Path(location.removeprefix("file://"))
     target = p / OWNER_FILE
     if not target.exists():
         target.parent.mkdir(parents=True, exist_ok=True)
@@ -154,16 +150,15 @@ LEGACY_REPORT_MARK = ".v360-report"  # older v360 versions: a mark without a fil
 
 def store_identity(location: str) -> str:
     """How a report folder names its store: the absolute local path, or the URL."""
-    if _is_url(location):
-        return location.rstrip("/")
-    return str(Path(location.removeprefix("file://")).resolve())
+    p = local_path(location)
+    return location.rstrip("/") if p is None else str(p.resolve())
 
 
 def default_report_dir(store_location: str) -> Path:
     """The report folder of a store when --report is not given: `<store>.report` beside a local store
     (`out/360v.zarr` -> `out/360v.zarr.report`), `./<last URL segment>.report` for a URL store. One
     per store name, so two stores in one folder never share a report."""
-    if _is_url(store_location):
+    if local_path(store_location) is None:
         return Path(store_location.rstrip("/").rsplit("/", 1)[-1] + ".report").resolve()
     p = Path(store_identity(store_location))
     return p.with_name(p.name + ".report")

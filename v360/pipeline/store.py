@@ -22,7 +22,7 @@ import numpy as np
 import zarr
 
 from v360.errors import DamagedDataError, StoreError  # noqa: F401 - re-exported
-from v360.fileio import replace_atomically
+from v360.fileio import local_path, replace_atomically
 
 from . import state
 from .ownership import claim_location
@@ -58,19 +58,16 @@ def is_checksummed(array) -> bool:
     return walk(inner[0].codecs) if inner else walk(codecs)
 
 
-def _is_url(location: str) -> bool:
-    return "://" in location and not location.startswith("file://")
-
-
 class Files:
     """Tiny file API over a local directory or an fsspec URL (for markers and the reader); file:// URLs
     are local paths."""
 
     def __init__(self, root: str):
         self.root = root
-        self.local = not _is_url(root)
-        if self.local:
-            self.base = Path(root.removeprefix("file://"))
+        base = local_path(root)
+        self.local = base is not None
+        if base is not None:
+            self.base = base
         else:
             import fsspec
 
@@ -258,9 +255,9 @@ def damaged_read(location: str, source: str, building_id: str, name: str, views:
 
 def check_writable(location: str) -> None:
     """Fail early, naming the path, when the output location cannot be written."""
-    if _is_url(location):
+    p = local_path(location)
+    if p is None:
         return  # remote stores are checked when the root group is opened
-    p = Path(location.removeprefix("file://"))
     probe_dir = p
     while not probe_dir.exists():
         probe_dir = probe_dir.parent
