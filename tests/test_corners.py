@@ -1,6 +1,6 @@
 """Wall corners (v360.layout.corners) on analytic Manhattan rooms, against the analytic corners.
 
-The panoramas come from tests/analytic.py (exact ray casting), the boundaries from the product's
+The panoramas come from tests/helpers/analytic.py (exact ray casting), the boundaries from the product's
 layout stages (run_layout_stages), so "v360's boundaries" are the real stage outputs.
 """
 import numpy as np

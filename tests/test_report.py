@@ -16,7 +16,7 @@ import pytest
 
 from helpers import qa_store
 from v360.conventions import theta_to_row
-from v360.pipeline import cli
+from v360.pipeline import cli, state
 from v360.pipeline.store import Store
 from v360 import report
 from v360.report import qa
@@ -176,25 +176,25 @@ def test_shard_states_done_stale_failed_missing(tmp_path):
     store = qa_store.make_store(tmp_path / "s.zarr", buildings=(("synthetic", "box_room", 4, None),
                                                                 ("synthetic", "broken", 2, "render_fails")))
     reg, params = qa_store.qa_registry(), qa_store.all_params()
-    st = report.shard_states(store, reg, params, "synthetic", "box_room", 2)
+    st = state.building_states(store, reg, params, "synthetic", "box_room", 2)
     assert all(s.state == "done" for sts in st.values() for s in sts)
     # code version of crf changed in shard 1's marker -> crf and everything after it stale there
     m = store.read_marker("crf", "synthetic", "box_room", 1)
     store.write_marker("crf", "synthetic", "box_room", 1, dict(m, version="0"))
-    st = report.shard_states(store, reg, params, "synthetic", "box_room", 2)
+    st = state.building_states(store, reg, params, "synthetic", "box_room", 2)
     assert st["crf"][1].state == "stale" and "code version" in st["crf"][1].reason
     assert st["edge_scan"][1].state == "stale" and st["validity"][1].state == "stale"
     assert st["label_remap"][1].state == "done" and st["crf"][0].state == "done"
     # a param changed -> stale; upstream recomputed (another output id) -> stale
     m = store.read_marker("render", "synthetic", "box_room", 0)
     store.write_marker("render", "synthetic", "box_room", 0, dict(m, output_id="new"))
-    st = report.shard_states(store, reg, params, "synthetic", "box_room", 2)
+    st = state.building_states(store, reg, params, "synthetic", "box_room", 2)
     assert st["render"][0].state == "done" and "recomputed" in st["matte_labels"][0].reason
     other = qa_store.all_params()
     other["render"] = type(other["render"])(height=qa_store.H, matte_ranks=qa_store.K, samples=99)
-    st = report.shard_states(store, reg, other, "synthetic", "box_room", 2)
+    st = state.building_states(store, reg, other, "synthetic", "box_room", 2)
     assert st["render"][1].state == "stale" and "render.samples" in st["render"][1].reason
-    st = report.shard_states(store, reg, params, "synthetic", "broken", 1)
+    st = state.building_states(store, reg, params, "synthetic", "broken", 1)
     assert st["render"][0].state == "failed" and "boom" in st["render"][0].failure["error"]
     assert st["matte_labels"][0].state == "missing"
 

@@ -1,6 +1,6 @@
 """Test-only v360 stores for the export tests, written analytically (no Blender).
 
-Each view of a building is rendered by tests/analytic.py (exact ray casting) and run through the
+Each view of a building is rendered by tests/helpers/analytic.py (exact ray casting) and run through the
 product's layout stages (run_layout_stages), so boundaries, labels and validity are what the
 pipeline computes; colour is a deterministic pattern of the labels and geometry. The arrays are
 written with the product stages' array specs through Store, with completion markers, so

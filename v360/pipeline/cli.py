@@ -47,7 +47,7 @@ def _common(p: argparse.ArgumentParser) -> None:
                    help="where a source's buildings are (matterport3d, stanford2d3d; synthetic: a cache dir)")
     g = p.add_mutually_exclusive_group()
     g.add_argument("--workers", type=int, default=None,
-                   help="local dask worker processes (default: number of cores; 0 = run in this process)")
+                   help="local dask worker processes (default: number of cores, at most 8; 0 = run in this process)")
     g.add_argument("--scheduler", default=None, metavar="ADDR", help="run on an existing dask scheduler, "
                    "e.g. tcp://10.0.0.5:8786")
     p.add_argument("--config", action="append", default=[], metavar="FILE", help="TOML config overriding "

@@ -29,7 +29,6 @@ from .ownership import claim_location
 from .stage import ArraySpec
 
 SCHEMA_VERSION = 1
-STATE_DIR = state.STATE_DIR
 
 
 def chunk_compressors() -> tuple:

@@ -5,16 +5,17 @@ Two routes share the job and meta types:
   v360.render.server; `serve_main`): it reads one JSON request per line on stdin, keeps the
   scene of the building it last rendered, writes each shard's arrays straight into memory-mapped
   .npy files the parent then reads in place, and answers one JSON line on pipe FD;
-- the fresh process per shard, `run_job` (the reference route, and what bench/ compares with):
+- the fresh process per shard, `run_job` (the reference route, and what bench/ and the tests
+  compare with; the pipeline's render stage uses the persistent process, v360.render.server):
 
-`run_job` (in the pipeline worker) writes the job as JSON into a temporary directory and runs
+`run_job` writes the job as JSON into a temporary directory and runs
 `python -m v360.render.worker JOB.json OUT.npz` in a fresh process. That process loads the
 building once, builds the Blender scene once (v360.render.scene), renders every camera of the
 shard and writes OUT.npz: the output arrays plus "__meta__" (RenderMeta as JSON). On failure it
 writes OUT.npz.error.json, an error record (v360.errors.to_record), and exits non-zero; the parent
 raises the same v360 error class (SourceError for bad inputs) or RenderError with the log tail.
-A fresh Blender process per shard is how render workers are recycled: Blender's memory goes back
-to the system when the process exits.
+The persistent process is recycled by the server (render.process_shards, process_max_growth_mb,
+any failure): Blender's memory goes back to the system when a process exits.
 """
 from __future__ import annotations
 

@@ -25,17 +25,6 @@ from .classes import ClassTable, layout_palette
 from .params import RAW_COLOR, TOP_COLOR, ReportParams
 
 
-# ============================================================================ run state (markers)
-
-ShardState = state.TaskState  # the report's per-task state is the pipeline's (v360.pipeline.state)
-
-
-def shard_states(store, registry, all_params: dict, source: str, building_id: str, n_shards: int,
-                 states: dict | None = None) -> dict[str, list[state.TaskState]]:
-    """{stage: [state per shard]} of one building, as state.building_states judges it."""
-    return state.building_states(store, registry, all_params, source, building_id, n_shards, states)
-
-
 # ============================================================================ per-building scan
 
 
@@ -169,7 +158,7 @@ def collect_building(store, registry, params: ReportParams, all_params: dict, so
     res.n_views = n_views
     cameras = list(attrs.get("cameras") or conventions.CAMERAS)
     res.n_cameras = len(cameras)
-    res.states = shard_states(store, registry, all_params, source, building_id, n_shards, states)
+    res.states = state.building_states(store, registry, all_params, source, building_id, n_shards, states)
     _collect_marker_notes(res)
     if not present:
         res.error = "no building group in the store (the building could not be prepared)"
