@@ -80,6 +80,17 @@ def direction_to_pixel(d: np.ndarray, height: int = DEFAULT_HEIGHT, width: int |
     return u, v
 
 
+def column_to_lon(x: np.ndarray, width: int) -> np.ndarray:
+    """Continuous column coordinate x (0 = left edge of column 0; column u's centre is u + 0.5) ->
+    longitude (radians, -pi at x = 0); the inverse of lon_to_column."""
+    return 2.0 * np.pi * (np.asarray(x, np.float64) / width - 0.5)
+
+
+def lon_to_column(lon: np.ndarray, width: int) -> np.ndarray:
+    """Longitude (radians) -> continuous column coordinate x (0 = left edge of column 0)."""
+    return (lon / (2.0 * np.pi) + 0.5) * width
+
+
 def theta_to_row(theta: np.ndarray, height: int = DEFAULT_HEIGHT) -> np.ndarray:
     """Zenith angle theta (radians) -> continuous row coordinate y (0 = top edge of row 0)."""
     return np.asarray(theta, dtype=np.float64) * height / np.pi

@@ -13,6 +13,7 @@ import re
 
 import numpy as np
 
+from v360.conventions import row_to_theta, theta_to_row
 from v360.export import files as F
 from v360.layout.corners import CornerError, WallCorners, corners_to_boundaries, layout_top_valid, wall_corners
 
@@ -65,7 +66,7 @@ def boundary_pixel_rows(theta: np.ndarray, valid: np.ndarray, height: int) -> np
     """float32 (W,): boundary theta -> continuous row y = theta * H / pi (0 = top edge), 0 where invalid."""
     theta = np.asarray(theta, np.float64)
     ok = np.asarray(valid, bool) & np.isfinite(theta)
-    return np.where(ok, theta * height / np.pi, 0.0).astype(np.float32)
+    return np.where(ok, theta_to_row(theta, height), 0.0).astype(np.float32)
 
 
 class Format:
@@ -201,13 +202,13 @@ def check_round_trip(cor: np.ndarray, sample: dict, width: int, height: int, max
     y_floor) rows, rebuilt into 1D boundaries the way the loader does (straight walls between
     consecutive corners, no occlusion flags), reproduces every valid stored column of the sample to
     `max_px` rows (issue 15: a free-standing column's narrow faces are not representable)."""
-    back = WallCorners(x=cor[:, 0] + 0.5, theta_top=(cor[:, 1] + 0.5) * np.pi / height,
-                       theta_bottom=(cor[:, 2] + 0.5) * np.pi / height, occlusion=np.zeros(len(cor), bool),
+    back = WallCorners(x=cor[:, 0] + 0.5, theta_top=row_to_theta(cor[:, 1] + 0.5, height),
+                       theta_bottom=row_to_theta(cor[:, 2] + 0.5, height), occlusion=np.zeros(len(cor), bool),
                        axis_deg=0.0)
     top, bottom = corners_to_boundaries(back, width)
     for name, rebuilt in (("top", top), ("bottom", bottom)):
         valid = np.asarray(sample[f"boundary_{name}_valid"], bool)
-        err = np.abs(rebuilt - np.asarray(sample[f"boundary_{name}"], np.float64)) * height / np.pi
+        err = theta_to_row(np.abs(rebuilt - np.asarray(sample[f"boundary_{name}"], np.float64)), height)
         err = np.where(valid, np.nan_to_num(err, nan=np.inf), 0.0)
         if err.max() > max_px:
             u = int(np.argmax(err))
@@ -247,8 +248,8 @@ class HorizonNet(Format):
         first = int(np.argmin(hx))  # the shift can wrap one corner (pair) past x = 0: rotate, keep the cycle
         lines, cor = [], []
         for i in np.roll(np.arange(len(corners)), -first):
-            cor.append((float(f"{hx[i]:.4f}"), float(f"{corners.theta_top[i] * h / np.pi - 0.5:.4f}"),
-                        float(f"{corners.theta_bottom[i] * h / np.pi - 0.5:.4f}")))
+            cor.append((float(f"{hx[i]:.4f}"), float(f"{theta_to_row(corners.theta_top[i], h) - 0.5:.4f}"),
+                        float(f"{theta_to_row(corners.theta_bottom[i], h) - 0.5:.4f}")))
             lines.append(f"{cor[-1][0]:.4f} {cor[-1][1]:.4f}")
             lines.append(f"{cor[-1][0]:.4f} {cor[-1][2]:.4f}")
         check_round_trip(np.asarray(cor), s, w, h)

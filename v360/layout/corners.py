@@ -13,7 +13,8 @@ each wall's line in the floor plan from the boundaries, and puts a corner where 
 
 Conventions (docs/conventions.md): x is a continuous column coordinate, 0 at the left edge of
 column 0 and column u's centre at u + 0.5 (longitude 2*pi*(x/W - 0.5)); boundaries are theta,
-radians from the zenith, row coordinate y = theta * H / pi. Plan coordinates are camera-relative,
+radians from the zenith, row coordinate y = theta * H / pi (both from v360.conventions:
+column_to_lon, lon_to_column, theta_to_row). Plan coordinates are camera-relative,
 in units of the camera's height below the ceiling (the ceiling plane is at distance 1).
 
 `corners_to_boundaries` turns corners back into 1D boundaries (walls as straight segments between
@@ -25,6 +26,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from v360.conventions import column_to_lon, lon_to_column, theta_to_row
 from v360.errors import CornerError
 
 __all__ = ["WallCorners", "CornerError", "wall_corners", "corners_to_boundaries", "column_wall_axes"]
@@ -56,10 +58,6 @@ class WallCorners:
         return int(self.x.size)
 
 
-def _lon(x, width):
-    return 2.0 * np.pi * (np.asarray(x, np.float64) / width - 0.5)
-
-
 def _plan_dir(lon):
     lon = np.asarray(lon, np.float64)
     return np.stack([np.sin(lon), np.cos(lon)], axis=-1)
@@ -76,8 +74,8 @@ def column_wall_axes(normal: np.ndarray, boundary_top: np.ndarray, boundary_bott
     (radians, in [0, pi/2)); off_axis_fraction float).
     """
     h, w = normal.shape[:2]
-    top_y = np.asarray(boundary_top, np.float64) * h / np.pi
-    bot_y = np.asarray(boundary_bottom, np.float64) * h / np.pi
+    top_y = theta_to_row(boundary_top, h)
+    bot_y = theta_to_row(boundary_bottom, h)
     cols, rows = [], []
     for u in range(w):
         cand = []
@@ -166,7 +164,7 @@ def wall_corners(boundary_top: np.ndarray, boundary_bottom: np.ndarray, normal: 
         raise CornerError("no column has both a valid top and a valid bottom boundary")
     # floor distance / ceiling distance below/above the camera (both boundaries see the same walls)
     ratio = float(np.median(np.tan(top[both]) / np.tan(np.pi - bot[both])))
-    lon = _lon(np.arange(w) + 0.5, w)
+    lon = column_to_lon(np.arange(w) + 0.5, w)
     dirs = _plan_dir(lon)
     r = np.where(np.isfinite(top), np.tan(np.where(np.isfinite(top), top, 0.0)),
                  ratio * np.tan(np.pi - np.where(np.isfinite(bot), bot, np.pi / 4)))
@@ -219,7 +217,7 @@ def wall_corners(boundary_top: np.ndarray, boundary_bottom: np.ndarray, normal: 
     xs, tt, tb, occ = [], [], [], []
 
     def point_on(wl, x):
-        d = _plan_dir(_lon(x, w))
+        d = _plan_dir(column_to_lon(x, w))
         denom = -float(normals[wl["k"]] @ d)
         if denom <= 1e-6:
             raise CornerError(f"wall {wl['k']} is not in front of the camera at column {x:.1f}")
@@ -240,7 +238,7 @@ def wall_corners(boundary_top: np.ndarray, boundary_bottom: np.ndarray, normal: 
             m = np.array([normals[a["k"]], normals[b["k"]]])
             c = np.linalg.solve(m, [-a["D"], -b["D"]])
             lon_c = np.arctan2(c[0], c[1])
-            x_c = (lon_c / (2 * np.pi) + 0.5) * w
+            x_c = lon_to_column(lon_c, w)
             delta = (x_c - x_t + w / 2) % w - w / 2
             if abs(delta) <= MEET_TOL_PX + gap / 2.0:
                 add(x_t + delta, float(np.hypot(*c)), False)
@@ -264,7 +262,7 @@ def corners_to_boundaries(corners: WallCorners, width: int) -> tuple[np.ndarray,
     uc = np.arange(width) + 0.5
     out_t = np.full(width, np.nan)
     out_b = np.full(width, np.nan)
-    d_all = _plan_dir(_lon(uc, width))
+    d_all = _plan_dir(column_to_lon(uc, width))
     for i in range(n):
         j = (i + 1) % n
         x0, x1 = x[i], x[j]
@@ -274,8 +272,8 @@ def corners_to_boundaries(corners: WallCorners, width: int) -> tuple[np.ndarray,
         rel = (uc - x0) % width
         cols = np.nonzero(rel <= span)[0]
         for rad, out, f in ((rt, out_t, lambda t: np.arctan2(t, 1.0)), (rb, out_b, lambda t: np.pi - np.arctan2(t, 1.0))):
-            p = rad[i] * _plan_dir(_lon(x0, width))
-            q = rad[j] * _plan_dir(_lon(x1, width))
+            p = rad[i] * _plan_dir(column_to_lon(x0, width))
+            q = rad[j] * _plan_dir(column_to_lon(x1, width))
             e = q - p
             d = d_all[cols]
             cross_de = d[:, 0] * e[1] - d[:, 1] * e[0]
