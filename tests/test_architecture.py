@@ -126,3 +126,121 @@ def test_pyproject_lists_every_package():
     listed = set(tomllib.loads((ROOT / "pyproject.toml").read_text(encoding="utf-8"))["tool"]["setuptools"]["packages"])
     found = {".".join(p.parent.relative_to(ROOT).parts) for p in PACKAGE.rglob("__init__.py")}
     assert found - listed == set(), f"packages missing from pyproject.toml: {sorted(found - listed)}"
+
+
+# --------------------------------------------------------------------------------------------
+# Module contracts: a name that starts with "_" is private to its module
+# --------------------------------------------------------------------------------------------
+def _private(name: str) -> bool:
+    return name.startswith("_") and not (name.startswith("__") and name.endswith("__"))
+
+
+def private_crossings(source: str, name: str, package: str, modules: set[str]) -> list[str]:
+    """`from m import _y` and `m._y` in `source` (module `name`, in `package`) where m is
+    another v360 module: a private name used across a module boundary."""
+    tree = ast.parse(source)
+    aliases: dict[str, str] = {}  # local name -> the v360 module it is bound to
+    found = []
+    for node in ast.walk(tree):
+        if isinstance(node, ast.Import):
+            for a in node.names:
+                if a.name in modules:
+                    aliases[a.asname or a.name.partition(".")[0]] = a.name if a.asname else a.name.partition(".")[0]
+        elif isinstance(node, ast.ImportFrom):
+            if node.level:
+                base = package.split(".")[: len(package.split(".")) - (node.level - 1)]
+                mod = ".".join(base + ([node.module] if node.module else []))
+            else:
+                mod = node.module or ""
+            if mod not in modules or mod == name:
+                continue
+            for a in node.names:
+                if f"{mod}.{a.name}" in modules:
+                    aliases[a.asname or a.name] = f"{mod}.{a.name}"
+                elif _private(a.name):
+                    found.append(f"line {node.lineno}: from {mod} import {a.name}")
+    for node in ast.walk(tree):
+        if isinstance(node, ast.Attribute) and _private(node.attr):
+            # m._y or pkg.m._y, where m is a v360 module other than this one
+            parts, v = [], node.value
+            while isinstance(v, ast.Attribute):
+                parts.append(v.attr)
+                v = v.value
+            if isinstance(v, ast.Name) and v.id in aliases:
+                mod = ".".join([aliases[v.id]] + parts[::-1])
+                if mod in modules and mod != name:
+                    found.append(f"line {node.lineno}: {mod}.{node.attr}")
+    return found
+
+
+def _modules() -> set[str]:
+    return {_module_name(p) for p in PACKAGE.rglob("*.py")}
+
+
+def test_private_crossing_finder_finds_them():
+    mods = {"v360", "v360.a", "v360.b"}
+    src = ("from v360.b import _x, y\nfrom . import b\nimport v360.b\nimport v360.b as bb\n"
+           "b._z\nv360.b._w\nbb._q\nself._ok\nb.__doc__\n")
+    got = private_crossings(src, "v360.a", "v360", mods)
+    assert got == ["line 1: from v360.b import _x", "line 5: v360.b._z", "line 6: v360.b._w", "line 7: v360.b._q"]
+    assert private_crossings("from .a import _x\n", "v360.a", "v360", mods) == []  # its own name
+
+
+def test_no_private_names_cross_modules_in_v360():
+    modules = _modules()
+    bad = []
+    for p in sorted(PACKAGE.rglob("*.py")):
+        name = _module_name(p)
+        package = name if p.name == "__init__.py" else name.rpartition(".")[0]
+        bad += [f"{p.relative_to(ROOT)} {b}" for b in private_crossings(p.read_text(encoding="utf-8"), name,
+                                                                         package, modules)]
+    assert bad == [], "private names used across modules (make them public or keep them inside):\n" + "\n".join(bad)
+
+
+# bench/ measures internals on purpose; each use of a private v360 name is listed with its reason.
+BENCH_PRIVATE_ALLOWED = {
+    # the driver bench times the dask path of the runner without the CLI around it
+    ("bench/driver.py", "v360.pipeline.runner._run_dask"),
+}
+
+
+def test_bench_uses_only_listed_private_names():
+    modules = _modules()
+    bad = []
+    for p in sorted((ROOT / "bench").rglob("*.py")):
+        for b in private_crossings(p.read_text(encoding="utf-8"), "bench", "bench", modules):
+            if (str(p.relative_to(ROOT)), b.split(": ", 1)[1]) not in BENCH_PRIVATE_ALLOWED:
+                bad.append(f"{p.relative_to(ROOT)} {b}")
+    assert bad == [], "\n".join(bad)
+
+
+# --------------------------------------------------------------------------------------------
+# One error root: every exception class v360 defines is a V360Error
+# --------------------------------------------------------------------------------------------
+# Not user-facing errors (each with its reason); every other exception class defined in v360/ must
+# derive from v360.errors.V360Error, so the CLI's one handler reports it with its exit status.
+ERROR_ROOT_EXCEPTIONS = {
+    "v360.pipeline.cli._Terminated",  # SIGTERM unwinding the run (a BaseException, like KeyboardInterrupt)
+}
+
+
+def exception_classes() -> dict[str, type]:
+    """Every exception class defined in a v360 module (importing a module never starts Blender)."""
+    import importlib
+
+    out = {}
+    for name in sorted(_modules()):
+        mod = importlib.import_module(name)
+        for obj in vars(mod).values():
+            if isinstance(obj, type) and issubclass(obj, BaseException) and obj.__module__ == name:
+                out[f"{name}.{obj.__qualname__}"] = obj
+    return out
+
+
+def test_every_v360_error_derives_from_the_root():
+    from v360.errors import V360Error
+
+    found = exception_classes()
+    assert {"v360.errors.ExportError", "v360.errors.CornerError", "v360.pipeline.cli._Terminated"} <= set(found)
+    bad = sorted(n for n, c in found.items() if not issubclass(c, V360Error) and n not in ERROR_ROOT_EXCEPTIONS)
+    assert bad == [], f"exception classes outside the V360Error root: {bad}"

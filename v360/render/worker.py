@@ -5,16 +5,17 @@ Two routes share the job and meta types:
   v360.render.server; `serve_main`): it reads one JSON request per line on stdin, keeps the
   scene of the building it last rendered, writes each shard's arrays straight into memory-mapped
   .npy files the parent then reads in place, and answers one JSON line on pipe FD;
-- the fresh process per shard, `run_job` (the reference route, and what bench/ compares with):
+- the fresh process per shard, `run_job` (the reference route, and what bench/ and the tests
+  compare with; the pipeline's render stage uses the persistent process, v360.render.server):
 
-`run_job` (in the pipeline worker) writes the job as JSON into a temporary directory and runs
+`run_job` writes the job as JSON into a temporary directory and runs
 `python -m v360.render.worker JOB.json OUT.npz` in a fresh process. That process loads the
 building once, builds the Blender scene once (v360.render.scene), renders every camera of the
 shard and writes OUT.npz: the output arrays plus "__meta__" (RenderMeta as JSON). On failure it
 writes OUT.npz.error.json, an error record (v360.errors.to_record), and exits non-zero; the parent
 raises the same v360 error class (SourceError for bad inputs) or RenderError with the log tail.
-A fresh Blender process per shard is how render workers are recycled: Blender's memory goes back
-to the system when the process exits.
+The persistent process is recycled by the server (render.process_shards, process_max_growth_mb,
+any failure): Blender's memory goes back to the system when a process exits.
 """
 from __future__ import annotations
 
@@ -35,7 +36,7 @@ from v360.errors import RenderError, SourceError
 
 from . import procs
 from .procs import subprocess_env  # noqa: F401 - the render subprocesses' environment (server uses it)
-from .params import OUTPUT_NAMES, RenderParams
+from .params import OUTPUT_NAMES, RenderParams, render_threads
 
 _LOG_TAIL_CHARS = 4000
 
@@ -121,7 +122,6 @@ def worker_main(argv: list[str]) -> int:
     job_path, out_path = argv
     procs.start_watchdog()
     try:
-        from .scene import _render_threads
         from .shard import render_building_views
 
         with open(job_path) as fh:
@@ -137,7 +137,7 @@ def worker_main(argv: list[str]) -> int:
         import bpy
 
         meta = RenderMeta(warnings=warnings, timings=timings, blender=bpy.app.version_string,
-                          threads=_render_threads(params), building_warnings=list(building.warnings),
+                          threads=render_threads(params), building_warnings=list(building.warnings),
                           color_source=building.mesh.color_source,
                           flagged_views=[int(v) for v in building.attrs.get("flagged_views", [])],
                           pid=os.getpid(), device=timings.get("device"))
@@ -198,7 +198,6 @@ class _SceneCache:
 def _serve_one(request: dict, cache: _SceneCache) -> dict:
     """Render one shard for the persistent process; the arrays go into memory-mapped .npy files
     under request["out_dir"] (created here, filled with the fill values first)."""
-    from .scene import _render_threads
     from .shard import output_layout, render_views
 
     job = RenderJob.from_dict(request["job"])
@@ -223,7 +222,7 @@ def _serve_one(request: dict, cache: _SceneCache) -> dict:
     import bpy
 
     meta = RenderMeta(warnings=warnings, timings=timings, blender=bpy.app.version_string,
-                      threads=_render_threads(params), building_warnings=list(building.warnings),
+                      threads=render_threads(params), building_warnings=list(building.warnings),
                       color_source=building.mesh.color_source,
                       flagged_views=[int(v) for v in building.attrs.get("flagged_views", [])], pid=os.getpid(),
                       device=timings.get("device"))
@@ -259,7 +258,7 @@ def serve_main(response_fd: int, workdir: str) -> int:
         respond.write(json.dumps(answer, default=str) + "\n")
 
 
-def _log_tail(path: str, n: int = _LOG_TAIL_CHARS, start: int = 0) -> str:
+def log_tail(path: str, n: int = _LOG_TAIL_CHARS, start: int = 0) -> str:
     try:
         with open(path, "rb") as fh:
             fh.seek(0, os.SEEK_END)
@@ -290,7 +289,7 @@ def run_job(job: RenderJob, timeout_s: float | None = None) -> tuple[dict[str, n
             except subprocess.TimeoutExpired as e:
                 procs.kill_tree(proc)
                 raise RenderError(f"render of {job.name} timed out after {timeout_s} s; log tail:\n"
-                                  f"{_log_tail(log_path)}") from e
+                                  f"{log_tail(log_path)}") from e
             except BaseException:
                 procs.kill_tree(proc)
                 raise
@@ -316,7 +315,7 @@ def job_error(job: RenderJob, returncode, record_path: str | None, log_path: str
         return errors.from_record(record)
     what = f": {record.get('type', '')}: {record.get('message', '')}" if record else ""
     return RenderError(f"render subprocess for {job.name} failed (exit {returncode}){what}\n"
-                       f"--- log tail ---\n{_log_tail(log_path, start=log_from)}")
+                       f"--- log tail ---\n{log_tail(log_path, start=log_from)}")
 
 
 def render_in_subprocess(job: RenderJob | dict, timeout_s: float | None = None) -> tuple[dict[str, np.ndarray], dict]:

@@ -25,7 +25,7 @@ defects of real scans: rotated, tripod holes, reversed windings, unlabelled wall
 patch, furniture bottoms in the floor plane, a view above a table; see scan_like.py), and the rooms of issue 15 (real_rooms.py: sloped_x_room,
 sloped_y_room, vaulted_room, soffit_room, beam_room, platform_room, sunken_room).
 
-Modules: geometry (truth records, mesher), scenes (the scenes and `_build`), scan_like, writers.
+Modules: geometry (truth records, mesher), scenes (the scenes and `build_scene`), scan_like, writers.
 
 `generate(name, out_dir) -> Truth` writes a building and returns its analytic truth; `truth(name)`
 returns the truth without writing. The adapters in this package read the files back, so tests
@@ -49,10 +49,12 @@ from pathlib import Path
 
 import numpy as np
 
+from v360.errors import SourceError
+
 from .geometry import (BUILDINGS, DECAL_OFFSET_M, DEFAULT_CELL_M, DEMO_BUILDINGS, FORMATS, GENERATOR_VERSION,
                        MP3D_RAW, TEXTURE_SIZE, Box, Surface, Truth)
-from .scenes import _SCENES, _build, _Scene, truth
-from .writers import _write
+from .scenes import SCENES, build_scene, Scene, truth
+from .writers import write_scene
 
 __all__ = ["BUILDINGS", "DECAL_OFFSET_M", "DEFAULT_CELL_M", "DEMO_BUILDINGS", "FORMATS", "GENERATOR_VERSION",
            "MP3D_RAW", "TEXTURE_SIZE", "Box", "Surface", "Truth", "truth", "generate", "generate_large",
@@ -68,11 +70,11 @@ def generate(name: str, out_dir: os.PathLike | str, *, layout: str = "flat") -> 
     """
     if name == "large_room":
         return generate_large(out_dir, layout=layout)
-    sc, tr = _build(name)
-    return _write(sc, tr, out_dir, layout)
+    sc, tr = build_scene(name)
+    return write_scene(sc, tr, out_dir, layout)
 
 
-def _area(sc: _Scene) -> float:
+def _area(sc: Scene) -> float:
     return float(sum(np.linalg.norm(np.cross(s.u, s.v)) for s in sc.mesher.surfaces))
 
 
@@ -80,10 +82,10 @@ def generate_large(out_dir: os.PathLike | str, n_faces: int = 1_000_000, *, name
                    layout: str = "flat") -> Truth:
     """Write the cluttered room finely subdivided to about `n_faces` triangles (render benchmark) as
     Matterport3D building `name` under `out_dir`. Returns its Truth."""
-    cell = math.sqrt(2.0 * _area(_SCENES["large_room"](DEFAULT_CELL_M)) / max(int(n_faces), 100))
-    sc, tr = _build("large_room", cell=cell)
+    cell = math.sqrt(2.0 * _area(SCENES["large_room"](DEFAULT_CELL_M)) / max(int(n_faces), 100))
+    sc, tr = build_scene("large_room", cell=cell)
     sc.name, tr.name, tr.building_id = name, name, name
-    return _write(sc, tr, out_dir, layout)
+    return write_scene(sc, tr, out_dir, layout)
 
 
 # --------------------------------------------------------------------------------------------
@@ -100,7 +102,7 @@ def ensure_generated(name: str, root: os.PathLike | str | None = None) -> Path:
     temporary folder inside root and renames it into place, so readers never see a partial building and
     concurrent workers are safe. Returns the data root."""
     if name not in BUILDINGS:
-        raise ValueError(f"unknown synthetic building {name!r}; known: {', '.join(BUILDINGS)}")
+        raise SourceError(f"unknown synthetic building {name!r}; known: {', '.join(BUILDINGS)}")
     root = Path(root) if root is not None else default_cache_dir()
     final = root / name
     stamp = final / "v360_synthetic.json"
@@ -112,7 +114,7 @@ def ensure_generated(name: str, root: os.PathLike | str | None = None) -> Path:
         if generator == GENERATOR_VERSION:
             return root
         if generator is None:  # not written by this generator (the stamp is renamed in with the folder)
-            raise ValueError(f"synthetic building folder {final}: exists but was not written by v360's synthetic "
+            raise SourceError(f"synthetic building folder {final}: exists but was not written by v360's synthetic "
                              f"generator (no valid {stamp.name}); v360 never deletes it: move it away or "
                              "choose another --data-root synthetic=DIR")
         # written by another generator version: move it aside, then regenerate
