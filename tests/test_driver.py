@@ -92,6 +92,21 @@ def test_building_placement_balances_views_and_keeps_a_building_on_one_worker():
     assert building_placement(todo, {"w1": 1}) == {}  # one worker: nothing to choose
 
 
+def test_building_placement_only_on_workers_offering_the_resources_the_renders_ask_for():
+    import dataclasses
+
+    todo = {}
+    for b, n in (("big", 5), ("mid", 4), ("s1", 3)):
+        for k in range(n):
+            t = _task("render", b, k)
+            t.spec = dataclasses.replace(t.spec, resources=(("GPU", 1),))
+            todo[t.id] = t
+    slots = {"cpu1": 1, "gpu1": 1, "cpu2": 1}
+    place = building_placement(todo, slots, {"cpu1": {}, "gpu1": {"GPU": 1.0}, "cpu2": {"OTHER": 1.0}})
+    assert place == {"synthetic/big": "gpu1", "synthetic/mid": "gpu1", "synthetic/s1": "gpu1"}
+    assert building_placement(todo, slots, {"cpu1": {}, "gpu1": {}, "cpu2": {}}) == {}  # nowhere to tie them
+
+
 def _build(tmp: Path, buildings: list[str], *extra: str) -> subprocess.CompletedProcess:
     lst = tmp / "list.txt"
     lst.write_text("".join(f"synthetic/{b}\n" for b in buildings))

@@ -261,33 +261,42 @@ def _run_inline(todo, result, progress, keep_going) -> None:
             progress.update(done=1, running=0, last=tid)
 
 
-def _worker_slots(client) -> dict[str, int]:
-    """{worker address: threads} of the cluster now."""
+def _workers(client) -> dict[str, dict]:
+    """{worker address: dask's info on it (nthreads, resources, ...)} of the cluster now."""
     try:
         info = client.scheduler_info(n_workers=-1)
     except TypeError:  # older distributed: every worker is listed
         info = client.scheduler_info()
-    return {addr: int(w.get("nthreads", 1) or 1) for addr, w in info.get("workers", {}).items()}
+    return dict(info.get("workers", {}))
 
 
-def building_placement(todo: dict[str, PlannedTask], slots: dict[str, int]) -> dict[str, str]:
+def building_placement(todo: dict[str, PlannedTask], slots: dict[str, int],
+                       offered: dict[str, dict] | None = None) -> dict[str, str]:
     """{building name: worker address} for the scene-affine tasks (those of source stages, which
     load a building: the render, whose worker keeps the building's scene between shards).
 
     Buildings go, largest first, to the worker with the least work per thread so far (views of its
     tasks), so each worker builds the scenes of its own buildings only; the tasks stay free to run
     elsewhere (dask's loose restrictions), where work stealing moves them when a worker runs dry.
+    offered: {worker: resources it offers}; a building goes only to a worker that offers what its
+    tasks ask for (render.device on a GPU: the GPU resource), or nowhere in particular if none does.
     """
     if len(slots) < 2:
         return {}
     work: dict[str, int] = {}
+    needs: dict[str, dict] = {}
     for t in todo.values():
         if _affine(t):
             work[t.building] = work.get(t.building, 0) + max(1, t.spec.view_stop - t.spec.view_start)
+            for name, amount in dict(t.spec.resources).items():
+                needs.setdefault(t.building, {})[name] = max(amount, needs.get(t.building, {}).get(name, 0))
     load = {addr: 0.0 for addr in slots}
     out = {}
     for b in sorted(work, key=lambda b: (-work[b], b)):
-        addr = min(load, key=lambda a: (load[a], a))
+        fit = [a for a in load if all((offered or {}).get(a, {}).get(k, 0) >= v for k, v in needs.get(b, {}).items())]
+        if not fit:
+            continue
+        addr = min(fit, key=lambda a: (load[a], a))
         out[b] = addr
         load[addr] += work[b] / slots[addr]
     return out
@@ -312,9 +321,11 @@ def _run_dask(client, todo, result, progress, keep_going, max_worker_deaths: int
         driver_sees_deaths = client.run_on_scheduler(_allowed_failures) == 0
     except Exception:  # noqa: BLE001 - then the scheduler's event log names the tasks
         driver_sees_deaths = False
-    slots_by_worker = _worker_slots(client)
+    workers = _workers(client)
+    slots_by_worker = {addr: int(w.get("nthreads", 1) or 1) for addr, w in workers.items()}
     slots = sum(slots_by_worker.values()) or 1
-    placement = building_placement(todo, slots_by_worker) if affinity else {}
+    offered = {addr: dict(w.get("resources") or {}) for addr, w in workers.items()}
+    placement = building_placement(todo, slots_by_worker, offered) if affinity else {}
     rank: dict[str, int] = {}  # a building's turn on its worker (placement lists them in that order)
     per_worker: dict[str, int] = {}
     for b, w in placement.items():
