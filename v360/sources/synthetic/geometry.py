@@ -136,6 +136,21 @@ def _breaks(length: float, cell: float, cuts: list[float]) -> np.ndarray:
     return b
 
 
+def box_faces(lo, hi) -> dict:
+    """{side: (origin, u, v)} of an axis box's six outward faces ('+x', '-x', '+y', '-y', '+z', '-z')."""
+    lo, hi = np.asarray(lo, float), np.asarray(hi, float)
+    d = hi - lo
+    X, Y, Z = np.eye(3)
+    return {
+        "+x": ((hi[0], lo[1], lo[2]), d[1] * Y, d[2] * Z),
+        "-x": ((lo[0], hi[1], lo[2]), -d[1] * Y, d[2] * Z),
+        "+y": ((hi[0], hi[1], lo[2]), -d[0] * X, d[2] * Z),
+        "-y": ((lo[0], lo[1], lo[2]), d[0] * X, d[2] * Z),
+        "+z": ((lo[0], lo[1], hi[2]), d[0] * X, d[1] * Y),
+        "-z": ((lo[0], hi[1], lo[2]), d[0] * X, -d[1] * Y),
+    }
+
+
 class Mesher:
     """Accumulates surfaces and their triangles. Vertices are per surface (not shared across surfaces)."""
 
@@ -211,17 +226,7 @@ class Mesher:
             region: int = 0) -> Box:
         """An outward-facing box; `skip` lists faces not meshed ('+x', '-x', '+y', '-y', '+z', '-z')."""
         lo, hi = np.asarray(lo, float), np.asarray(hi, float)
-        d = hi - lo
-        X, Y, Z = np.eye(3)
-        faces = {
-            "+x": ((hi[0], lo[1], lo[2]), d[1] * Y, d[2] * Z),
-            "-x": ((lo[0], hi[1], lo[2]), -d[1] * Y, d[2] * Z),
-            "+y": ((hi[0], hi[1], lo[2]), -d[0] * X, d[2] * Z),
-            "-y": ((lo[0], lo[1], lo[2]), d[0] * X, d[2] * Z),
-            "+z": ((lo[0], lo[1], hi[2]), d[0] * X, d[1] * Y),
-            "-z": ((lo[0], hi[1], lo[2]), d[0] * X, -d[1] * Y),
-        }
-        for side, (o, u, v) in faces.items():
+        for side, (o, u, v) in box_faces(lo, hi).items():
             if side not in skip:
                 self.panel(f"{name}{side}", label, color, o, u, v, kind="object", obj=name, region=region)
         return Box(lo, hi)

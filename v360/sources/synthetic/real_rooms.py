@@ -18,7 +18,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .geometry import Box, Mesher, outline_edges
+from .geometry import Box, Mesher, box_faces, outline_edges
 
 ROOM_LO2, ROOM_HI2 = (0.0, 0.0), (6.0, 5.0)
 WALL_COLORS = {"-y": (200, 190, 175), "+x": (185, 200, 175), "+y": (175, 190, 205), "-x": (205, 180, 195)}
@@ -45,17 +45,7 @@ def _sloped_ceiling(m: Mesher, name: str, x0: float, x1: float, y0: float, y1: f
 
 def _panel_box_faces(m: Mesher, prefix: str, lo, hi, labels: dict, color) -> None:
     """Faces of an axis box, each with its own label (labels: side -> label; sides left out are not meshed)."""
-    lo, hi = np.asarray(lo, float), np.asarray(hi, float)
-    d = hi - lo
-    X, Y, Z = np.eye(3)
-    faces = {
-        "+x": ((hi[0], lo[1], lo[2]), d[1] * Y, d[2] * Z),
-        "-x": ((lo[0], hi[1], lo[2]), -d[1] * Y, d[2] * Z),
-        "+y": ((hi[0], hi[1], lo[2]), -d[0] * X, d[2] * Z),
-        "-y": ((lo[0], lo[1], lo[2]), d[0] * X, d[2] * Z),
-        "+z": ((lo[0], lo[1], hi[2]), d[0] * X, d[1] * Y),
-        "-z": ((lo[0], hi[1], lo[2]), d[0] * X, -d[1] * Y),
-    }
+    faces = box_faces(lo, hi)
     for side, label in labels.items():
         o, u, v = faces[side]
         m.panel(f"{prefix}{side}", label, color, o, u, v, kind="object", obj=prefix.rstrip("_"))
