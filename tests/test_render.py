@@ -375,6 +375,31 @@ def test_box_flat_colour_is_texel_value(box_render):
 
 
 @pytest.mark.blender
+def test_rgba_texture_alpha_is_ignored_not_darkening(tmp_path):
+    """Every wall texture as RGBA with alpha 0.5: the colour is the texel's RGB (issue 16: it came
+    out darker, Cycles premultiplies a texture's colour by its alpha)."""
+    building = box_room_building(tmp_path)
+    for path in sorted(tmp_path.glob("wall*.png")):
+        bgr = cv2.imread(str(path), cv2.IMREAD_COLOR)
+        cv2.imwrite(str(path), np.dstack([bgr, np.full(bgr.shape[:2], 128, np.uint8)]))
+    with open(tmp_path / "b.pkl", "wb") as fh:
+        pickle.dump(building, fh)
+    h = 32
+    params = render_params.RenderParams(height=h, samples=4, threads=2)
+    cams = conventions.rig_positions(SCAN[None], params.baseline)[0]
+    job = {"source": "test", "building_id": "box_room", "data_root": None, "camera_xyz": cams[:1].tolist(),
+           "params": params.resolved(), "building_pickle": str(tmp_path / "b.pkl")}
+    arrays, _ = worker.render_in_subprocess(job, timeout_s=300)
+    fmin, fmax = footprint_faces(cams[0], h, half=1.0)
+    img = arrays["color"][0].astype(int)
+    for face in (0, 2, 4):  # the textured faces without a marker
+        sel = (fmin == face) & (fmax == face)
+        assert sel.sum() > 20
+        err = np.abs(img[sel] - np.array(WALL_TEXEL[face])).max()
+        assert err <= 1, (face, err)
+
+
+@pytest.mark.blender
 def test_no_temporary_files_left_and_deterministic(tmp_path, monkeypatch):
     import tempfile
 

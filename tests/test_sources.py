@@ -616,3 +616,34 @@ def test_obj_faces_without_uv_get_the_flat_colour_and_missing_usemtl_warns(tmp_p
     warnings = []
     render_mesh_from_obj(tmp_path / "n.obj", "z", warnings)
     assert [w for w in warnings if "no usemtl" in w], warnings
+
+
+def test_rgba_texture_with_alpha_below_one_warns_naming_the_texture(tmp_path):
+    """The renderer ignores texture alpha; a texture that has alpha < 1 somewhere gets a warning
+    naming it (once, however many materials use it); opaque RGBA, RGB and grey+alpha opaque do not."""
+    import cv2
+
+    from v360.sources.common import render_mesh_from_obj, translucent_texels
+
+    half = np.full((4, 8, 4), 200, np.uint8)
+    half[..., 3] = 255
+    half[:2, :, 3] = 128  # 16 of 32 texels see-through
+    cv2.imwrite(str(tmp_path / "half.png"), half)
+    cv2.imwrite(str(tmp_path / "opaque.png"), np.full((4, 4, 4), 255, np.uint8))
+    cv2.imwrite(str(tmp_path / "rgb.png"), np.full((4, 4, 3), 90, np.uint8))
+    cv2.imwrite(str(tmp_path / "half.tiff"), half)  # not a PNG: decoded to look
+    assert translucent_texels(str(tmp_path / "half.png")) == (16, 32)
+    assert translucent_texels(str(tmp_path / "half.tiff")) == (16, 32)
+    assert translucent_texels(str(tmp_path / "opaque.png")) is None
+    assert translucent_texels(str(tmp_path / "rgb.png")) is None
+    (tmp_path / "m.mtl").write_text("newmtl a\nmap_Kd half.png\nnewmtl b\nmap_Kd half.png\n"
+                                    "newmtl c\nmap_Kd opaque.png\nnewmtl d\nmap_Kd rgb.png\n")
+    (tmp_path / "m.obj").write_text(
+        "mtllib m.mtl\nv 0 0 0\nv 1 0 0\nv 1 1 0\nvt 0 0\nvt 1 0\nvt 1 1\n"
+        + "".join(f"usemtl {m}\nf 1/1 2/2 3/3\n" for m in "abcd"))
+    warnings: list[str] = []
+    mesh, _ = render_mesh_from_obj(tmp_path / "m.obj", "z", warnings)
+    alpha = [w for w in warnings if "alpha" in w]
+    assert len(alpha) == 1 and str(tmp_path / "half.png") in alpha[0] and "16 of 32 texels" in alpha[0], warnings
+    assert "alpha is ignored" in alpha[0]
+    assert mesh.materials[0].texture == str(tmp_path / "half.png")  # still textured: colour taken as is

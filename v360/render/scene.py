@@ -22,7 +22,7 @@ What is rendered (see `shard.render_views`)
   Cryptomatte *material* matte identifies the source label of every sample.
 - Unlit colour: each material is an Emission shader (strength 1) fed by the material's image texture
   through the mesh UVs, by the mesh's colour attribute (`color_source == "vertex_color"`), or by the
-  flat Kd colour. All bounces 0, `emission_sampling = 'NONE'` (no light tree over the mesh), world
+  flat Kd colour. A texture's alpha is ignored (`alpha_mode = 'NONE'`). All bounces 0, `emission_sampling = 'NONE'` (no light tree over the mesh), world
   black, denoising off, adaptive sampling off unless `sampling = "adaptive"` (`apply_sampling`),
   fixed seed, persistent data on, Standard view transform.
   Cycles' Combined pass is scene linear; its sRGB encoding gives back the texture values.
@@ -321,6 +321,9 @@ class BlenderScene:
                         if img.size[0] == 0 or img.size[1] == 0:
                             raise SourceError(f"texture {src.texture}: cannot be read (empty image)")
                         img.colorspace_settings.name = "sRGB"
+                        # Alpha is ignored (the source warns): with alpha, Cycles' Color output is
+                        # premultiplied and an RGBA texel with alpha < 1 would come out darker.
+                        img.alpha_mode = "NONE"
                         images[src.texture] = img
                     tex = nt.nodes.new("ShaderNodeTexImage")
                     tex.image = img

@@ -159,11 +159,13 @@ def flag_scans_outside(names: list[str], xyz: np.ndarray, vertices: np.ndarray,
 
 def materials_from_obj(obj_path: Path, mtllibs: list[str], raw_names: list[str], warnings: list[str]) -> list[Material]:
     """Materials for the OBJ's usemtl names (same order), from its mtllib files. Raises SourceError for a
-    missing .mtl or a missing texture; a usemtl name with no MTL entry gets a grey material + warning."""
+    missing .mtl or a missing texture; a usemtl name with no MTL entry gets a grey material + warning,
+    and so does a texture whose alpha is below 1 somewhere (the renderer ignores alpha)."""
     mats = {}
     for lib in mtllibs:
         mats.update(read_mtl(obj_path.parent / lib.replace("\\", "/")))
     out = []
+    checked: set[str] = set()  # textures already checked for alpha (one warning per texture)
     for name in raw_names:
         m = lookup_material(mats, name)
         if m is None:
@@ -173,8 +175,47 @@ def materials_from_obj(obj_path: Path, mtllibs: list[str], raw_names: list[str],
         if m.map_kd is not None and not Path(m.map_kd).is_file():
             raise SourceError(f"{m.map_kd}: texture of material {name!r} ({obj_path}) not found")
         kd = tuple(float(np.clip(c, 0.0, 1.0)) for c in m.kd)
+        if m.map_kd is not None and m.map_kd not in checked:
+            checked.add(m.map_kd)
+            see_through = translucent_texels(m.map_kd)
+            if see_through:
+                warnings.append(f"{m.map_kd}: texture of material {name!r} ({obj_path}) has alpha below 1 in "
+                                f"{see_through[0]} of {see_through[1]} texels; the alpha is ignored (colour taken as is)")
         out.append(Material(name=name, texture=m.map_kd, color=kd))  # type: ignore[arg-type]
     return out
+
+
+_PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
+_NO_ALPHA_SUFFIXES = (".jpg", ".jpeg", ".jpe")
+
+
+def translucent_texels(path: str) -> tuple[int, int] | None:
+    """(texels with alpha < 1, texels) of an image with an alpha channel, or None when it has none,
+    every texel is opaque, or OpenCV cannot decode it (the renderer then names the file).
+
+    Cheap for the common cases: a JPEG has no alpha, and a PNG says in its header (colour type 4 or
+    6, or a tRNS chunk) whether it has one; only then is the image decoded."""
+    if path.lower().endswith(_NO_ALPHA_SUFFIXES):
+        return None
+    try:
+        with open(path, "rb") as fh:
+            head = fh.read(1 << 16)
+    except OSError:
+        return None
+    if head.startswith(_PNG_SIGNATURE) and len(head) > 25:
+        idat = head.find(b"IDAT")
+        has_trns = b"tRNS" in (head if idat < 0 else head[:idat])
+        if head[25] not in (4, 6) and not has_trns:
+            return None
+    import cv2  # local import: only images that may carry alpha need decoding
+
+    img = cv2.imread(path, cv2.IMREAD_UNCHANGED)
+    if img is None or img.ndim != 3 or img.shape[2] != 4:
+        return None
+    alpha = img[..., 3]
+    opaque = np.iinfo(alpha.dtype).max if alpha.dtype.kind in "ui" else 1.0
+    n = int(np.count_nonzero(alpha < opaque))
+    return (n, int(alpha.size)) if n else None
 
 
 def render_mesh_from_obj(obj_path: Path, up: str, warnings: list[str]):
