@@ -6,6 +6,7 @@ stale input. All state is in the store; the driver only tracks the current run.
 """
 from __future__ import annotations
 
+import logging
 import os
 import re
 import sys
@@ -61,7 +62,9 @@ def dask_client(workers: int, scheduler: str | None, quiet: bool = False, resour
     # task's --max-worker-deaths and submits the task again (the scheduler's own count would stay silent).
     with dask.config.set({"distributed.scheduler.allowed-failures": 0}):
         cluster = LocalCluster(n_workers=workers, threads_per_worker=1, processes=True, host="127.0.0.1",
-                               dashboard_address="127.0.0.1:0", silence_logs=40, resources=resources or None)
+                               dashboard_address="127.0.0.1:0", resources=resources or None,
+                               # v360 reports every failure itself, in one line: no "Compute Failed" block
+                               silence_logs=logging.CRITICAL)
     client = Client(cluster)
     try:
         if not quiet:
