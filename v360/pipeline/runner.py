@@ -64,7 +64,7 @@ def dask_client(workers: int, scheduler: str | None, quiet: bool = False, resour
         cluster = LocalCluster(n_workers=workers, threads_per_worker=1, processes=True, host="127.0.0.1",
                                dashboard_address="127.0.0.1:0", resources=resources or None,
                                # v360 reports every failure itself, in one line: no "Compute Failed" block
-                               silence_logs=logging.CRITICAL)
+                               silence_logs=logging.CRITICAL, preload=["v360.pipeline.worker_setup"])
     client = Client(cluster)
     try:
         if not quiet:
