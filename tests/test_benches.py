@@ -119,8 +119,16 @@ def _check_rehearsal(j: dict) -> None:
     assert 0 < j["scene_builds"] <= j["render_shards"]
 
 
+def _check_reader(j: dict) -> None:
+    _keys(j, {k: _num for k in ("reader_samples_per_s", "raw_zarr_samples_per_s", "reader_over_raw",
+                                "reader_median_samples_per_s", "raw_zarr_median_samples_per_s", "build_s")}
+          | {"smoke": bool, "samples_per_pass": int, "checksummed": bool, "v360": str, "reader_s": list}, "reader")
+    assert j["smoke"] is True and j["samples_per_pass"] == 2 * 4  # box_room: 2 views x 4 cameras
+    assert j["checksummed"] is True and len(j["reader_s"]) == j["passes"] == 1
+
+
 CHECKS = {"sampling": _check_sampling, "render": _check_render, "fixed_cost": _check_fixed_cost,
-          "scale": _check_scale, "driver": _check_driver, "rehearsal": _check_rehearsal}
+          "scale": _check_scale, "driver": _check_driver, "rehearsal": _check_rehearsal, "reader": _check_reader}
 
 
 def test_the_benches_are_found():

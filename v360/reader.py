@@ -20,7 +20,6 @@ depth_valid_fraction}. All positions are in the building's world frame (metres, 
 from __future__ import annotations
 
 import functools
-import os
 import warnings
 from dataclasses import dataclass
 from typing import Iterator
@@ -41,6 +40,7 @@ __all__ = ["open_dataset", "V360Dataset", "split_of", "pixel_to_direction", "dir
 CONTRACT_ARRAYS: tuple[str, ...] = ("color", "depth", "normal", "semantic", "nyu40", "layout", "boundary_top",
                                     "boundary_bottom", "boundary_top_valid", "boundary_bottom_valid", "depth_valid")
 _VALIDITY = ("layout_usable", "valid_top_fraction", "valid_bottom_fraction")
+_SMALL = 4096  # elements per camera up to which a view's array is read for all its cameras at once
 
 
 # ARRAY_STAGE (which stage writes each array) is derived from the product registry on first use.
@@ -80,12 +80,8 @@ def depth_to_point_cloud(depth: np.ndarray, camera_center, valid: np.ndarray | N
     """Points float64 (N, 3) in the building frame of the pixels with valid depth (default depth > 0),
     row-major; with `color` also their colours uint8 (N, 3)."""
     pts = depth_to_points(np.asarray(depth), np.asarray(camera_center, np.float64))
-    mask = np.asarray(depth) > 0
-    if valid is not None:
-        mask &= np.asarray(valid, bool)
-    if color is None:
-        return pts[mask]
-    return pts[mask], np.asarray(color)[mask]
+    mask = (np.asarray(depth) > 0) & (True if valid is None else np.asarray(valid, bool))
+    return pts[mask] if color is None else (pts[mask], np.asarray(color)[mask])
 
 
 def sample_point_cloud(sample: dict, with_color: bool = False):
@@ -98,9 +94,7 @@ def boundary_rows(theta: np.ndarray, height: int, valid: np.ndarray | None = Non
     """Boundary theta (W,) -> continuous row coordinate float64 (W,) (0 = top edge of row 0), NaN where
     invalid; see conventions.theta_to_row."""
     y = theta_to_row(theta, height)
-    if valid is not None:
-        y = np.where(np.asarray(valid, bool), y, np.nan)
-    return y
+    return y if valid is None else np.where(np.asarray(valid, bool), y, np.nan)
 
 
 def sample_corners(sample: dict):
@@ -186,6 +180,7 @@ class V360Dataset:
         self._problems: dict = {}  # task id -> what is wrong with the outputs its marker vouches for
         self._owner_has_markers: dict = {}  # (building, stage) -> whether it has any marker there
         self._array_cache: dict = {}  # building -> {name: zarr.Array}
+        self._small: dict = {}  # array -> ((building, view), its small array for every camera): the last read
         self.skipped: dict[str, list] = {"unfinished": [], "stale": [], "damaged": []}  # by the last index()
 
     # ---- what is in the store
@@ -262,7 +257,13 @@ class V360Dataset:
                                    f"zarr.json is missing (damaged); run v360-build --verify, then v360-build")
         a = arrs[name]
         try:
-            return np.asarray(a[view, c])
+            if not isinstance(c, int) or a.size > _SMALL * a.shape[0] * a.shape[1]:
+                return np.asarray(a[view, c])
+            # small (per column, per view): all cameras of the view in one zarr read, kept for the next
+            key, hit = (meta.name, view), self._small.get(name)
+            if hit is None or hit[0] != key:
+                hit = self._small[name] = (key, np.asarray(a[view]))
+            return hit[1][c].copy()
         except Exception as e:  # noqa: BLE001 - checksum, zstd or shard index: name the file
             from v360.pipeline.store import damaged_read, shard_key
 
@@ -444,28 +445,28 @@ class V360Dataset:
         return worst
 
     def _signatures(self, meta: BuildingMeta, tids: dict, now: bool = False) -> list:
-        """Signatures (files.signature) of the markers behind a view, as judged or `now`. A task that
-        rewrites a shard deletes its marker first and renames a new one in last, so equal signatures
-        around a read mean no rewrite (fsspec stores: None; judged once per dataset object)."""
+        """Signatures of the markers behind a view, as judged or `now`. A rewrite deletes its marker first and
+        renames a new one in last: equal signatures around a read mean no rewrite (fsspec: None, judged once)."""
         chains = [self._chain(tid) for tid in sorted(set(tids.values()))]
         return [self.files.signature(state.marker_rel(*state.parse_task_id(t))) if now else ch.signatures.get(t)
                 for ch in chains for t in sorted(ch.markers)]
 
     def _forget(self, meta: BuildingMeta) -> None:
-        """Drop the cached judgement of a building's tasks (they changed while being read)."""
+        """Drop the cached judgement and small arrays of a building's tasks (they changed while being read)."""
         part = f"/{meta.source}/{meta.building_id}/shard-"
         self._chains = {t: v for t, v in self._chains.items() if part not in t}
         self._problems = {t: v for t, v in self._problems.items() if part not in t}
+        self._small = {a: v for a, v in self._small.items() if v[0][0] != meta.name}
 
     def _metadata(self, meta: BuildingMeta, present: dict, view: int, c: int, read: dict) -> dict:
         position = meta.scan_xyz[view].copy() if view < len(meta.scan_xyz) else np.full(3, np.nan)
         validity = {}
         for name in _VALIDITY:
             if name in present:
-                val = np.asarray(read[name] if name in read else present[name][view, c]).item()
+                val = np.asarray(read[name] if name in read else self._read(meta, present, name, view, c)).item()
                 validity[name] = bool(val) if name == "layout_usable" else float(val)
         if "depth_valid" in present:
-            dv = read["depth_valid"] if "depth_valid" in read else present["depth_valid"][view, c]
+            dv = read["depth_valid"] if "depth_valid" in read else self._read(meta, present, "depth_valid", view, c)
             validity["depth_valid_fraction"] = float(np.mean(np.asarray(dv)))
         return {
             "building": meta.name, "source": meta.source, "building_id": meta.building_id, "split": meta.split,
