@@ -531,3 +531,15 @@ def test_local_path_decides_path_or_url():
     assert local_path(Path("/data/s.zarr")) == Path("/data/s.zarr")
     assert local_path("file:///data/s.zarr") == Path("/data/s.zarr")
     assert local_path("s3://bucket/s.zarr") is None and local_path("memory://s.zarr") is None
+
+
+def test_a_long_lived_reader_never_serves_a_small_array_kept_from_before_a_rebuild(copy):
+    """colsum (W,) is read for all cameras of a view at once and kept for the next camera's sample;
+    a rebuild in between (new markers) drops it: the next camera reads the new values."""
+    store, lst, clean = copy
+    ds = open_dataset(str(store))
+    np.testing.assert_array_equal(ds.sample(BUILDING, 0, 0, arrays=["colsum"])["colsum"], clean["colsum"][0, 0])
+    assert build(store, lst, "--set", "render.scale=2") == 0
+    new = arrays(store)["colsum"]
+    assert not np.array_equal(new[0, 1], clean["colsum"][0, 1])
+    np.testing.assert_array_equal(ds.sample(BUILDING, 0, 1, arrays=["colsum"])["colsum"], new[0, 1])

@@ -257,9 +257,9 @@ class V360Dataset:
                                    f"zarr.json is missing (damaged); run v360-build --verify, then v360-build")
         a = arrs[name]
         try:
-            if not isinstance(c, int) or a.size > _SMALL * a.shape[0] * a.shape[1]:
+            if not isinstance(c, int) or not self.files.local or a.size > _SMALL * a.shape[0] * a.shape[1]:
                 return np.asarray(a[view, c])
-            # small (per column, per view): all cameras of the view in one zarr read, kept for the next
+            # small, local (marker signatures see a rewrite): all cameras of the view in one read, kept
             key, hit = (meta.name, view), self._small.get(name)
             if hit is None or hit[0] != key:
                 hit = self._small[name] = (key, np.asarray(a[view]))
