@@ -189,91 +189,23 @@ def _report_dir(args) -> str:
 
 
 def _run(args, stage: str | None) -> int:
-    registry = load_registry(args.registry)
-    config = resolve_config(registry, args.config, args.set)
-    if stage is not None:
-        registry.get(stage)  # unknown stage: error listing the known ones
-    args.render_device = _check_render_device(registry, config, stage, args)  # before any store work
-    data_roots = parse_data_roots(args.data_root, registry.sources)
-    out = args.out
-    out_path = local_path(out)
-    local_out = out_path is not None
-    out_path = out_path.resolve() if out_path is not None else None
-    store_exists = (out_path.exists() if local_out else True)
-    if args.workers is not None and args.workers < 0:
-        raise ConfigError("--workers must be >= 0")
-    if args.max_worker_deaths < 0:
-        raise ConfigError("--max-worker-deaths must be >= 0")
-
-    # Buildings: from the list, or (v360-stage without --buildings) from the store.
-    if args.buildings:
-        entries = read_building_list(args.buildings, registry.sources, keep_going=args.keep_going)
-    else:
-        if not store_exists:
-            raise StoreError(f"store {out}: does not exist; pass --buildings or run v360-build first")
-        entries = [BuildingEntry(s, b, 0) for s, b in Store(out, create=False).buildings()]
-        if not entries:
-            raise StoreError(f"store {out}: holds no buildings")
-    if args.limit is not None:
-        if args.limit < 1:
-            raise ConfigError("--limit must be >= 1")
-        entries = entries[: args.limit]
-    for src in sorted({e.source for e in entries if not e.error}):
-        if src == "synthetic":
-            continue
-        root = data_roots.get(src)
-        if root is None:
-            raise ConfigError(f"buildings of source {src!r} are listed but no --data-root {src}=DIR was given")
-        if not Path(root).is_dir():
-            raise ConfigError(f"--data-root {src}={root}: {root} is not a directory")
-
+    """One build or stage run: check the arguments, claim and lock the store, inspect the buildings,
+    plan, then print (--status, --dry-run) or execute."""
+    registry, config, target, data_roots, entries = _check_arguments(args, stage)
     read_only = args.dry_run or args.status
     if args.scheduler and not read_only:
         check_scheduler(args.scheduler)  # before the store is touched
-    if stage is not None and registry.get(stage).upstream and not store_exists:
+    if stage is not None and registry.get(stage).upstream and not target.exists:
         read_only = True  # nothing upstream can be done in a store that does not exist: never create it
-    if not read_only:
-        location = str(out_path) if local_out else out
-        stages = registry.names if stage is None else [stage] + (registry.downstream(stage) if args.downstream else [])
-        if any(registry.get(s).scope == "dataset" for s in stages):  # the report will be written
-            ReportFolder(_report_dir(args), location).check()  # a folder with a user's files: refused up front
-        check_location(location)  # before any write, the probe included (OwnershipError: rc 2)
-        check_writable(location)
-        claim_location(location)  # the lock lives in the store's own state folder
-        args.held_lock = StoreLock(location).acquire()  # refuses at once if another run holds it
-        if local_out:  # only under the lock: no other run is writing these temp files
-            n_removed = remove_interrupted_temps(out_path)
-            if n_removed and not args.quiet:
-                print(f"[v360] removed {n_removed} temp file(s) left by an interrupted run", file=sys.stderr,
-                      flush=True)
-        store = Store(out, create=True)
+    if read_only:
+        store = Store(target.out, create=False) if target.exists else _NoStore()
     else:
-        store = Store(out, create=False) if store_exists else _NoStore()
-
-    views_per_shard = config.pipeline.views_per_shard
-    hashes = state.InputHashes(getattr(store, "files", None))  # the store's cache of input file hashes
-    infos = inspect_buildings(entries, data_roots, views_per_shard, sources=registry.sources, hashes=hashes)
-    if not read_only:
-        _save_hashes(hashes)
-    bad = [i for i in infos if i.error]
-    for i in bad:
-        _err(f"{i.name}: {i.error}")
+        store = _claim_and_lock(args, registry, stage, target)
+    infos, bad = _inspect(args, store, entries, data_roots, registry, config, read_only)
     if bad and not args.keep_going and not read_only:
         _err(f"{len(bad)} building(s) cannot be read; nothing was rendered (use --keep-going to build the rest)")
         return EXIT_FAILED
-
-    dims = registry.dims(config.params)
-    if not read_only:
-        prepare_store(store, registry, infos, dims, views_per_shard)
-    selected = None
-    force: set[str] = set()
-    if stage is not None:
-        selected = [stage] + (registry.downstream(stage) if args.downstream else [])
-        if args.rerun:
-            force = {stage}
-    plan = build_plan(registry, config, infos, store, out if not local_out else str(out_path), args.registry,
-                      stages=selected, force=force, report_dir=_report_dir(args), data_roots=data_roots)
-
+    plan, selected = _plan(args, stage, store, target, registry, config, infos, data_roots, read_only)
     if args.status:
         print_status(plan, registry, verbose=args.verbose)
         print_unchecksummed(store, infos)
@@ -286,18 +218,133 @@ def _run(args, stage: str | None) -> int:
             return EXIT_FAILED
         return EXIT_OK
     if stage is not None:
-        blocked = [t for t in plan.blocked() if t.spec.stage == stage]
-        if blocked:
-            for t in blocked[:10]:
-                _err(f"{t.id}: {t.reason}")
-            _err(f"stage {stage!r} cannot run: its upstream is not done for {len(blocked)} task(s); "
-                 f"run v360-build (or v360-stage for the upstream stages) first")
-            lacking = {t.building for t in blocked}
-            if not args.keep_going or read_only or all(t.building in lacking for t in plan.to_run()):
-                return EXIT_FAILED
-            # --keep-going: only the buildings lacking their upstream are refused, the others run.
-            bad = bad + [_Refused(b, f"stage {stage!r}: upstream not done") for b in sorted(lacking)]
+        refused = _refuse_blocked(args, stage, plan, read_only)
+        if refused is None:
+            return EXIT_FAILED
+        bad = bad + refused
+    return _execute(args, plan, infos, bad, target.out, store)
 
+
+class _Target:
+    """Where the store is: `out` as given, its resolved local path (None for a URL), whether it exists."""
+
+    def __init__(self, out: str):
+        self.out = out
+        path = local_path(out)
+        self.local = path is not None
+        self.path = path.resolve() if path is not None else None
+        self.exists = self.path.exists() if self.local else True
+        self.location = str(self.path) if self.local else out  # what ownership and the lock are asked about
+
+
+def _check_arguments(args, stage: str | None):
+    """Everything decided before the store is touched: registry, config, render device, data roots,
+    the building entries; a bad argument is a ConfigError (status 2)."""
+    registry = load_registry(args.registry)
+    config = resolve_config(registry, args.config, args.set)
+    if stage is not None:
+        registry.get(stage)  # unknown stage: error listing the known ones
+    args.render_device = _check_render_device(registry, config, stage, args)  # before any store work
+    data_roots = parse_data_roots(args.data_root, registry.sources)
+    target = _Target(args.out)
+    if args.workers is not None and args.workers < 0:
+        raise ConfigError("--workers must be >= 0")
+    if args.max_worker_deaths < 0:
+        raise ConfigError("--max-worker-deaths must be >= 0")
+
+    # Buildings: from the list, or (v360-stage without --buildings) from the store.
+    if args.buildings:
+        entries = read_building_list(args.buildings, registry.sources, keep_going=args.keep_going)
+    else:
+        if not target.exists:
+            raise StoreError(f"store {target.out}: does not exist; pass --buildings or run v360-build first")
+        entries = [BuildingEntry(s, b, 0) for s, b in Store(target.out, create=False).buildings()]
+        if not entries:
+            raise StoreError(f"store {target.out}: holds no buildings")
+    if args.limit is not None:
+        if args.limit < 1:
+            raise ConfigError("--limit must be >= 1")
+        entries = entries[: args.limit]
+    for src in sorted({e.source for e in entries if not e.error}):
+        if src == "synthetic":
+            continue
+        root = data_roots.get(src)
+        if root is None:
+            raise ConfigError(f"buildings of source {src!r} are listed but no --data-root {src}=DIR was given")
+        if not Path(root).is_dir():
+            raise ConfigError(f"--data-root {src}={root}: {root} is not a directory")
+    return registry, config, target, data_roots, entries
+
+
+def _claim_and_lock(args, registry, stage: str | None, target: _Target) -> Store:
+    """Check the location is v360's own (the report folder too, where it will be written), claim it,
+    take the build lock (held until _main returns) and sweep what an interrupted run left."""
+    location = target.location
+    stages = registry.names if stage is None else [stage] + (registry.downstream(stage) if args.downstream else [])
+    if any(registry.get(s).scope == "dataset" for s in stages):  # the report will be written
+        ReportFolder(_report_dir(args), location).check()  # a folder with a user's files: refused up front
+    check_location(location)  # before any write, the probe included (OwnershipError: rc 2)
+    check_writable(location)
+    claim_location(location)  # the lock lives in the store's own state folder
+    args.held_lock = StoreLock(location).acquire()  # refuses at once if another run holds it
+    if target.local:  # only under the lock: no other run is writing these temp files
+        n_removed = remove_interrupted_temps(target.path)
+        if n_removed and not args.quiet:
+            print(f"[v360] removed {n_removed} temp file(s) left by an interrupted run", file=sys.stderr,
+                  flush=True)
+    return Store(target.out, create=True)
+
+
+def _inspect(args, store, entries, data_roots, registry, config, read_only: bool):
+    """Read every listed building (input hashes cached in the store); returns (infos, the unreadable)."""
+    hashes = state.InputHashes(getattr(store, "files", None))  # the store's cache of input file hashes
+    infos = inspect_buildings(entries, data_roots, config.pipeline.views_per_shard, sources=registry.sources,
+                              hashes=hashes)
+    if not read_only:
+        _save_hashes(hashes)
+    bad = [i for i in infos if i.error]
+    for i in bad:
+        _err(f"{i.name}: {i.error}")
+    return infos, bad
+
+
+def _plan(args, stage: str | None, store, target: _Target, registry, config, infos, data_roots, read_only: bool):
+    """Lay out the store's arrays (not in a read-only run) and plan every task; returns (plan, the stages
+    selected: None for all)."""
+    views_per_shard = config.pipeline.views_per_shard
+    dims = registry.dims(config.params)
+    if not read_only:
+        prepare_store(store, registry, infos, dims, views_per_shard)
+    selected = None
+    force: set[str] = set()
+    if stage is not None:
+        selected = [stage] + (registry.downstream(stage) if args.downstream else [])
+        if args.rerun:
+            force = {stage}
+    plan = build_plan(registry, config, infos, store, target.out if not target.local else str(target.path),
+                      args.registry, stages=selected, force=force, report_dir=_report_dir(args),
+                      data_roots=data_roots)
+    return plan, selected
+
+
+def _refuse_blocked(args, stage: str, plan, read_only: bool):
+    """v360-stage: tasks whose upstream is not done. None: the run fails; else the buildings refused
+    (--keep-going: only those lacking their upstream are refused, the others run)."""
+    blocked = [t for t in plan.blocked() if t.spec.stage == stage]
+    if not blocked:
+        return []
+    for t in blocked[:10]:
+        _err(f"{t.id}: {t.reason}")
+    _err(f"stage {stage!r} cannot run: its upstream is not done for {len(blocked)} task(s); "
+         f"run v360-build (or v360-stage for the upstream stages) first")
+    lacking = {t.building for t in blocked}
+    if not args.keep_going or read_only or all(t.building in lacking for t in plan.to_run()):
+        return None
+    return [_Refused(b, f"stage {stage!r}: upstream not done") for b in sorted(lacking)]
+
+
+def _execute(args, plan, infos, bad, out: str, store) -> int:
+    """Run what the plan says to run, then print the summary."""
     to_run = plan.to_run()
     if not args.quiet:
         n_done = sum(1 for t in plan.tasks.values() if t.action == "done")
