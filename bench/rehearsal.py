@@ -36,6 +36,9 @@ import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
+
+from v360.pipeline import state  # noqa: E402 - after the path insert
+
 VIEWS_FILE = Path(__file__).with_name("rehearsal_views.tsv")
 
 
@@ -142,7 +145,7 @@ def main(argv=None) -> int:
 
     markers = []
     for p in (store / "_v360" / "markers").rglob("*.json"):
-        if not p.name.endswith(".failed.json"):
+        if not state.is_failure_record(p.name):
             markers.append(json.loads(p.read_text()))
     renders = [m for m in markers if m.get("stage") == "render"]
     scene_builds = sum(1 for m in renders if not ((m.get("facts") or {}).get("render") or {}).get("scene_reused"))

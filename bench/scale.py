@@ -34,13 +34,15 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from v360.pipeline import state  # noqa: E402 - after the path insert
+
 PAPER_POSITIONS = 12_213
 
 
 def _markers(store: Path) -> list[dict]:
     out = []
     for p in (store / "_v360" / "markers").rglob("shard-*.json"):
-        if not p.name.endswith(".failed.json"):
+        if state.shard_of_marker_file(p.name) is not None:  # not a failure record
             out.append(json.loads(p.read_text()))
     return out
 

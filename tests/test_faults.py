@@ -20,7 +20,7 @@ import numpy as np
 import pytest
 import zarr
 
-from v360.pipeline import cli, state
+from v360.pipeline import cli, inputs, state
 from v360.sources import synthetic
 from v360.sources.ply import read_house_ply, write_house_ply
 
@@ -957,7 +957,7 @@ def test_disk_full_names_the_path_leaves_nothing_and_resumes(tmp_path, template,
 # ------------------------------------------------------------------------------------------
 def _age(folder: Path, seconds: int = 3600) -> None:
     """Date every file back, as inputs usually are: the hash cache trusts only entries of files
-    that were not changed just before they were hashed (state.InputHashes.RACY_NS)."""
+    that were not changed just before they were hashed (inputs.InputHashes.RACY_NS)."""
     t = time.time_ns() - seconds * 10**9
     for p in folder.rglob("*"):
         if p.is_file():
@@ -966,9 +966,9 @@ def _age(folder: Path, seconds: int = 3600) -> None:
 
 @pytest.fixture
 def hash_calls(monkeypatch) -> list:
-    """Names of the files state.sha256_file reads (every content hash goes through it)."""
-    calls, real = [], state.sha256_file
-    monkeypatch.setattr(state, "sha256_file", lambda p: calls.append(os.path.relpath(p)) or real(p))
+    """Names of the files inputs.sha256_file reads (every content hash goes through it)."""
+    calls, real = [], inputs.sha256_file
+    monkeypatch.setattr(inputs, "sha256_file", lambda p: calls.append(os.path.relpath(p)) or real(p))
     return calls
 
 
@@ -1053,11 +1053,11 @@ def test_input_hash_cache_keys_on_size_mtime_and_inode(tmp_path, hash_calls):
     f = tmp_path / "in.bin"
     f.write_bytes(b"a" * 100)
     _age(tmp_path)
-    first = state.InputHashes(store.files)
+    first = inputs.InputHashes(store.files)
     digest = first.digest(f)
     assert digest == "sha256:" + _sha256(b"a" * 100) and len(hash_calls) == 1
     first.save()
-    again = state.InputHashes(store.files)  # a later run: the saved cache answers
+    again = inputs.InputHashes(store.files)  # a later run: the saved cache answers
     assert again.digest(f) == digest and len(hash_calls) == 1
     # same size and same mtime, but another file (inode): hashed again
     g = tmp_path / "other.bin"

@@ -185,3 +185,61 @@ def test_reader_and_plan_agree_on_missing_outputs(tmp_path, one_building):
     assert has == {0: False, 1: True} and plan.tasks["double/synthetic/t3/shard-0"].state.state == "missing"
     listed = {v for _, v, _ in open_dataset(str(out)).index(buildings=[BUILDING], arrays=["twice"])}
     assert listed == {v for v in range(3) if has[v // 2]}
+
+
+def _reader_vs_evaluate(out: Path, lst: Path) -> tuple[dict, dict]:
+    """Per view of BUILDING: what the reader says of the array `twice` ("served", or the kind it
+    skips the view as) and what the reader should say by evaluate's state of the double task
+    holding that view (done -> served, stale -> stale, missing or failed -> unfinished)."""
+    registry = load_registry(REG)
+    config = resolve_config(registry, [], ["pipeline.views_per_shard=2"])
+    infos = inspect_buildings(read_building_list(lst), {}, 2, registry.sources)
+    states = state.evaluate(registry, config.params, infos, Store(str(out), create=False))[1]
+    ds = open_dataset(str(out))
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # stale views left out are named in a warning
+        served = {v for _, v, _ in ds.index(buildings=[BUILDING], arrays=["twice"])}
+    reader = {v: "served" for v in served}
+    reader.update({v: kind for kind, items in ds.skipped.items() for _, v, _ in items})
+    as_reader = {state.DONE: "served", state.STALE: "stale", state.MISSING: "unfinished", state.FAILED: "unfinished"}
+    expected = {v: as_reader[states[state.task_id("double", "synthetic", "t3", state.shard_of_view(v, 2))].state]
+                for v in range(3)}
+    return reader, expected
+
+
+def test_reader_view_of_a_store_agrees_with_evaluate(tmp_path, one_building):
+    """The reader's judgement of each view (served, stale, unfinished) is evaluate's for the same store,
+    for done, stale (upstream recomputed), failed and missing tasks. Only changes the markers record
+    are made: a code or config change no build has acted on is the plan's alone (the reader has no config)."""
+    out = tmp_path / "s.zarr"
+    argv = ["--buildings", str(one_building), "--out", str(out), "--workers", "0", "--quiet",
+            "--registry", REG, "--report", str(tmp_path / "report"), "--set", "pipeline.views_per_shard=2"]
+    assert cli.build_main(argv) == 0
+    reader, expected = _reader_vs_evaluate(out, one_building)
+    assert reader == expected == {0: "served", 1: "served", 2: "served"}
+
+    # stale: render recomputed after double consumed it (both shards)
+    assert cli.stage_main(["render", "--rerun", *argv]) == 0
+    reader, expected = _reader_vs_evaluate(out, one_building)
+    assert reader == expected == {0: "stale", 1: "stale", 2: "stale"}
+
+    # failed (shard 0: its marker deleted first, then the failure recorded, as a failing task does) and
+    # missing (shard 1: no marker, no failure record)
+    assert cli.build_main(argv) == 0
+    store = Store(str(out), create=False)
+    store.delete_marker("double", "synthetic", "t3", 0)
+    store.write_failure("double", "synthetic", "t3", 0, {"key": "k", "error": "RuntimeError: boom"})
+    store.delete_marker("double", "synthetic", "t3", 1)
+    registry = load_registry(REG)
+    config = resolve_config(registry, [], ["pipeline.views_per_shard=2"])
+    infos = inspect_buildings(read_building_list(one_building), {}, 2, registry.sources)
+    states = state.evaluate(registry, config.params, infos, store)[1]
+    assert [states[f"double/synthetic/t3/shard-{k}"].state for k in (0, 1)] == [state.FAILED, state.MISSING]
+    reader, expected = _reader_vs_evaluate(out, one_building)
+    assert reader == expected == {0: "unfinished", 1: "unfinished", 2: "unfinished"}
+
+    # shard 0 done again, shard 1 missing: the views split by shard
+    assert cli.stage_main(["double", "--buildings", str(one_building), *argv[2:]]) == 0
+    store.delete_marker("double", "synthetic", "t3", 1)
+    reader, expected = _reader_vs_evaluate(out, one_building)
+    assert reader == expected == {0: "served", 1: "served", 2: "unfinished"}

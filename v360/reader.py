@@ -419,7 +419,7 @@ class V360Dataset:
 
     def _view_tasks(self, meta: BuildingMeta, arrays, view: int) -> dict[str, str]:
         """{array: id of the task that wrote it for `view`}."""
-        h, k = self._handles(meta), view // meta.views_per_shard
+        h, k = self._handles(meta), state.shard_of_view(view, meta.views_per_shard)
         return {a: state.task_id(self._owner(meta, a, h), meta.source, meta.building_id, k) for a in arrays}
 
     def _chain(self, tid: str) -> "state.ChainState":
@@ -427,21 +427,8 @@ class V360Dataset:
 
     def _view_verdict(self, meta: BuildingMeta, view: int, tids: dict) -> tuple[str, str] | None:
         """None when every task behind these arrays is current and its outputs are as its marker
-        recorded; else ("unfinished" | "stale" | "damaged", why). The judgement is state.py's."""
-        worst = None
-        for tid in sorted(set(tids.values())):
-            ch = self._chain(tid)
-            if ch.state == state.MISSING:
-                return "unfinished", ch.reason
-            if ch.state == state.STALE:
-                worst = worst or ("stale", ch.reason)
-                continue
-            for t, m in ch.markers.items():
-                if t not in self._problems:
-                    self._problems[t] = state.output_problems(self.files, m, quick=True)
-                if self._problems[t]:
-                    return "damaged", self._problems[t][0]
-        return worst
+        recorded; else ("unfinished" | "stale" | "damaged", why): state.view_verdict."""
+        return state.view_verdict(self.files, tids.values(), self._chains, self._problems)
 
     def _signatures(self, meta: BuildingMeta, tids: dict, now: bool = False) -> list:
         """Signatures (files.signature) of the markers behind a view, as judged or `now`. A task that

@@ -10,6 +10,7 @@ from v360.errors import BuildingListError, ConfigError, SourceError
 from v360.fileio import read_user_text
 
 from . import state
+from .inputs import InputHashes, input_identity
 
 
 @dataclass(frozen=True)
@@ -133,9 +134,9 @@ class BuildingInfo:
 
 
 def inspect_buildings(entries: list[BuildingEntry], data_roots: dict[str, str], views_per_shard: int,
-                      sources=None, hashes: state.InputHashes | None = None) -> list[BuildingInfo]:
+                      sources=None, hashes: InputHashes | None = None) -> list[BuildingInfo]:
     """Read each building's scan positions (cheap; no mesh), fingerprint its input files
-    (state.input_identity; hashes: the store's hash cache) and cut its views into shards.
+    (inputs.input_identity; hashes: the store's hash cache) and cut its views into shards.
 
     sources: object with scan_positions, label_space and (optional) input_paths / input_fingerprint;
     default v360.sources.
@@ -158,7 +159,7 @@ def inspect_buildings(entries: list[BuildingEntry], data_roots: dict[str, str], 
             if len(info.scan_names) == 0:
                 raise ValueError("has no scan positions")
             info.label_space = label_space(e.source, e.building_id)
-            info.fingerprint = state.input_identity(sources, e.source, e.building_id, info.data_root, hashes)
+            info.fingerprint = input_identity(sources, e.source, e.building_id, info.data_root, hashes)
             info.color_source = colour(e.source, e.building_id, info.data_root) if colour else None
         except Exception as ex:  # noqa: BLE001 - reported per building, the run decides what to do
             msg = str(ex).removeprefix(f"{e.name}: ")
@@ -166,7 +167,7 @@ def inspect_buildings(entries: list[BuildingEntry], data_roots: dict[str, str], 
             out.append(info)
             continue
         n = len(info.scan_names)
-        info.shards = [range(a, min(a + views_per_shard, n)) for a in range(0, n, views_per_shard)]
+        info.shards = state.shard_views(n, views_per_shard)
         out.append(info)
     return out
 

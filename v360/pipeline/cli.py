@@ -16,7 +16,7 @@ from .plan import build_plan, prepare_store
 from v360.errors import V360Error
 from v360.fileio import local_path
 
-from . import state
+from .inputs import InputHashes
 from .registry import DEFAULT_REGISTRY, load_registry
 from .runner import execute_plan
 from .stage import ConfigError
@@ -297,7 +297,7 @@ def _claim_and_lock(args, registry, stage: str | None, target: _Target) -> Store
 
 def _inspect(args, store, entries, data_roots, registry, config, read_only: bool):
     """Read every listed building (input hashes cached in the store); returns (infos, the unreadable)."""
-    hashes = state.InputHashes(getattr(store, "files", None))  # the store's cache of input file hashes
+    hashes = InputHashes(getattr(store, "files", None))  # the store's cache of input file hashes
     infos = inspect_buildings(entries, data_roots, config.pipeline.views_per_shard, sources=registry.sources,
                               hashes=hashes)
     if not read_only:

@@ -16,7 +16,7 @@ markers alone (`chain_state`: no config): current when every marker it depends o
 its recorded upstream keys and output ids equal those of the upstream markers there now.
 
 The input fingerprint of a source task (the sha256 of every file a building is made from) is one
-replaceable piece: `input_identity`, with its per-file hash cache `InputHashes`.
+replaceable piece, in pipeline/inputs.py: `input_identity`, with its per-file hash cache `InputHashes`.
 
 Marker layout (relative to the store root):
     _v360/markers/<source>/<building_id>/<stage>/shard-<k>.json         completion marker
@@ -27,10 +27,7 @@ Marker layout (relative to the store root):
 from __future__ import annotations
 
 import hashlib
-import os
 import re
-import stat as stat_mode
-import time
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -44,6 +41,8 @@ OWNER_FILE = f"{STATE_DIR}/owner.json"  # written when v360 creates a store: the
 LOCK_FILE = f"{STATE_DIR}/build.lock"  # flock'ed by the one run writing the store (pipeline/lock.py)
 INPUT_HASHES = f"{STATE_DIR}/input-hashes.json"  # InputHashes' cache
 _SHARD_FILE = re.compile(r"shard-(\d+)\.json")
+_FAILURE_FILE = re.compile(r"shard-(\d+)\.failed\.json")
+FAILURE_SUFFIX = ".failed.json"  # a task's failure record: its marker's name with this suffix
 
 DONE, STALE, MISSING, FAILED = "done", "stale", "missing", "failed"
 
@@ -60,7 +59,12 @@ def marker_rel(stage: str, source: str | None, building_id: str | None, shard: i
 
 def failure_rel(stage: str, source: str | None, building_id: str | None, shard: int | None) -> str:
     """Path of a task's last failure record relative to the store root."""
-    return marker_rel(stage, source, building_id, shard)[: -len(".json")] + ".failed.json"
+    return marker_rel(stage, source, building_id, shard)[: -len(".json")] + FAILURE_SUFFIX
+
+
+def is_failure_record(name: str) -> bool:
+    """Whether a file name in a marker folder is a failure record (else a completion marker)."""
+    return name.endswith(FAILURE_SUFFIX)
 
 
 def stage_marker_dir(stage: str, source: str, building_id: str) -> str:
@@ -73,14 +77,25 @@ def shard_of_marker_file(name: str) -> int | None:
     return int(m.group(1)) if m else None
 
 
-def shards_with_marker(files, stage: str, source: str, building_id: str) -> set[int]:
-    """Shards of one stage of one building that have a completion marker (files: store.Files-like)."""
+def shards_with_marker(files, stage: str, source: str, building_id: str, *, failures: bool = False) -> set[int]:
+    """Shards of one stage of one building that have a completion marker (files: store.Files-like);
+    failures: or a failure record."""
     out = set()
     for name in files.list_json(stage_marker_dir(stage, source, building_id)):
-        k = shard_of_marker_file(name)
-        if k is not None:
-            out.add(k)
+        m = _SHARD_FILE.fullmatch(name) or (_FAILURE_FILE.fullmatch(name) if failures else None)
+        if m is not None:
+            out.add(int(m.group(1)))
     return out
+
+
+def shard_of_view(view: int, views_per_shard: int) -> int:
+    """The shard holding `view` (a building's views are cut into shards of views_per_shard, in order)."""
+    return view // views_per_shard
+
+
+def shard_views(n_views: int, views_per_shard: int) -> list[range]:
+    """The views of each shard of a building of n_views views, shard k at index k."""
+    return [range(a, min(a + views_per_shard, n_views)) for a in range(0, n_views, views_per_shard)]
 
 
 def task_id(stage: str, source: str | None, building_id: str | None, shard: int | None) -> str:
@@ -99,84 +114,6 @@ def parse_task_id(tid: str) -> tuple[str, str | None, str | None, int | None]:
 
 
 # ============================================================================ what a task should be
-
-
-def input_identity(sources, source: str, building_id: str, data_root: str | None,
-                   hashes: "InputHashes | None" = None) -> dict | None:
-    """Identity of a building's input files; enters the keys of source stages (no upstream).
-
-    {file name relative to the building folder: "sha256:<hex>" of its bytes, or None if absent}, for
-    every file `sources.input_paths` names, so any edit of any input (even one that keeps the size)
-    makes that building's source tasks stale, and the reason names the file. hashes: the store's
-    cache (an unchanged file is not read again); None hashes every file. Sources without
-    input_paths but with input_fingerprint (test doubles naming no real files) give that instead;
-    neither -> None.
-    """
-    paths_of = getattr(sources, "input_paths", None)
-    if paths_of is None:
-        fingerprint = getattr(sources, "input_fingerprint", None)
-        return fingerprint(source, building_id, data_root) if fingerprint else None
-    hashes = hashes if hashes is not None else InputHashes(None)
-    return {name: hashes.digest(path) for name, path in sorted(paths_of(source, building_id, data_root).items())}
-
-
-def sha256_file(path) -> str:
-    """"sha256:<hex>" of a file's bytes (read in 1 MiB blocks)."""
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        while block := f.read(1 << 20):
-            h.update(block)
-    return "sha256:" + h.hexdigest()
-
-
-class InputHashes:
-    """sha256 of input files, cached per file (absolute path) by (size, mtime_ns, inode).
-
-    The cache is `_v360/input-hashes.json` of the store (`files`: store.Files-like, or None for no
-    cache); `save` writes it atomically (temp + rename) when an entry changed. Only a run holding the
-    build lock saves; --status and --dry-run use it read-only. An entry is trusted only if its file
-    was last modified more than RACY_NS before it was hashed: a file rewritten within the file
-    system's timestamp granularity of being hashed could keep its (size, mtime_ns, inode), so such an
-    entry is hashed again next time (as git does for "racily clean" files). What the cache cannot
-    see: an edit that restores size, mtime and inode (e.g. `touch -r` afterwards); `--rerun` then.
-    """
-
-    RACY_NS = 2_000_000_000
-
-    def __init__(self, files=None):
-        self.files = files
-        saved = files.read_json(INPUT_HASHES) if files is not None else None
-        ok = isinstance(saved, dict) and saved.get("version") == 1 and isinstance(saved.get("files"), dict)
-        self.entries: dict[str, dict] = dict(saved["files"]) if ok else {}
-        self.changed = False
-
-    def digest(self, path) -> str | None:
-        """"sha256:<hex>" of the file at `path`, or None if it is not a regular file."""
-        key = os.path.abspath(path)
-        try:
-            before = os.stat(key)
-        except (FileNotFoundError, NotADirectoryError):
-            return None
-        if not stat_mode.S_ISREG(before.st_mode):
-            return None
-        sig = [before.st_size, before.st_mtime_ns, before.st_ino]
-        e = self.entries.get(key)
-        if e is not None and e.get("stat") == sig and e.get("hashed_ns", 0) - before.st_mtime_ns > self.RACY_NS:
-            return e["sha256"]
-        hashed_ns = time.time_ns()
-        digest = sha256_file(key)
-        after = os.stat(key)
-        if [after.st_size, after.st_mtime_ns, after.st_ino] == sig:  # not changed while being read
-            self.entries[key] = {"stat": sig, "sha256": digest, "hashed_ns": hashed_ns}
-            self.changed = True
-        return digest
-
-    def save(self) -> None:
-        """Write the cache if an entry changed, dropping entries of files that no longer exist."""
-        if self.changed and self.files is not None:
-            self.entries = {k: e for k, e in self.entries.items() if os.path.exists(k)}
-            self.files.write_json(INPUT_HASHES, {"version": 1, "files": self.entries})
-            self.changed = False
 
 
 @dataclass(frozen=True)
@@ -492,6 +429,35 @@ def chain_state(files, tid: str, cache: dict | None = None) -> ChainState:
             out.signatures.update(up.signatures)
     cache[tid] = out
     return out
+
+
+def view_verdict(files, task_ids, chains: dict, problems: dict) -> tuple[str, str] | None:
+    """The reader's judgement of one view, from the markers alone: None when every task behind it
+    (task_ids) is current (`chain_state`) and its outputs are as its marker recorded (`output_problems`,
+    quick); else ("unfinished" | "stale" | "damaged", why). chains, problems: the caller's caches
+    ({task id: ChainState}, {task id: problems})."""
+    worst = None
+    for tid in sorted(set(task_ids)):
+        ch = chain_state(files, tid, chains)
+        if ch.state == MISSING:
+            return "unfinished", ch.reason
+        if ch.state == STALE:
+            worst = worst or ("stale", ch.reason)
+            continue
+        for t, m in ch.markers.items():
+            if t not in problems:
+                problems[t] = output_problems(files, m, quick=True)
+            if problems[t]:
+                return "damaged", problems[t][0]
+    return worst
+
+
+def upstream_record(marker: dict | None, key: str) -> dict | None:
+    """What a task records of an upstream task it consumes ({"key", "output_id"}), given that task's
+    marker and the key the plan expects of it; None when it is not done with that key."""
+    if marker is None or marker.get("key") != key:
+        return None
+    return {"key": key, "output_id": marker.get("output_id")}
 
 
 def buildings_with_markers(files) -> list[tuple[str, str]]:

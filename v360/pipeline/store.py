@@ -457,7 +457,7 @@ class Store:
         rel = state.stage_marker_dir(stage, source, building_id)
         out = []
         for name in self.files.list_json(rel):
-            if name.endswith(".failed.json"):
+            if state.is_failure_record(name):
                 continue
             m = self.files.read_json(f"{rel}/{name}")
             if m is not None:

@@ -24,6 +24,7 @@ from .stage import Params
 from v360.errors import TaskError
 
 from . import state
+from .inputs import InputHashes
 from .ownership import ReportFolder
 from .state import parse_task_id, task_id  # noqa: F401 - task ids live in state
 from .store import Store, is_checksummed
@@ -169,7 +170,7 @@ class DatasetContext:
 
         entries = [BuildingEntry(s, b, 0) for s, b in self.buildings]
         infos = inspect_buildings(entries, dict(self.spec.data_roots), self.spec.views_per_shard or 1,
-                                  sources=self.registry.sources, hashes=state.InputHashes(self.store.files))
+                                  sources=self.registry.sources, hashes=InputHashes(self.store.files))
         return state.evaluate(self.registry, self.all_params, infos, self.store)[1]
 
 
@@ -185,12 +186,11 @@ def execute_task(spec: TaskSpec) -> dict:
 
     inputs = {}
     for up_id, up_key in spec.upstream:
-        m = store.read_marker(*parse_task_id(up_id))
-        ok = m is not None and m.get("key") == up_key
-        if not ok and spec.source is not None:
+        record = state.upstream_record(store.read_marker(*parse_task_id(up_id)), up_key)
+        if record is None and spec.source is not None:
             raise TaskError(f"{spec.task_id}: upstream task {up_id} is not done with the expected key")
         # Dataset-scope tasks (the report) also run over partial results and say what is missing.
-        inputs[up_id] = {"key": up_key if ok else None, "output_id": m.get("output_id") if ok else None}
+        inputs[up_id] = record or {"key": None, "output_id": None}
 
     # A marker must never vouch for a region this task is about to overwrite.
     store.delete_marker(*loc)

@@ -152,7 +152,8 @@ def collect_building(store, registry, params: ReportParams, all_params: dict, so
     if not n_views and names:
         n_views = int(next(iter(names.values())).shape[0])
     vps = max(1, int(attrs.get("views_per_shard") or max(1, n_views)))
-    n_shards = -(-n_views // vps) if n_views else 0
+    shards = state.shard_views(n_views, vps)
+    n_shards = len(shards)
     if not present:  # no group (never prepared): its markers / failure records may still exist
         n_shards = _shards_on_disk(store, registry, source, building_id)
     res.n_views = n_views
@@ -181,8 +182,8 @@ def collect_building(store, registry, params: ReportParams, all_params: dict, so
             return True
         return res.states[owner][k].has_data
 
-    for k in range(n_shards):
-        v0, v1 = k * vps, min(n_views, (k + 1) * vps)
+    for k, views in enumerate(shards):
+        v0, v1 = views.start, views.stop
         arr = {nm: np.asarray(names[nm][v0:v1]) for nm in (
             "color", "depth", "normal", "matte_confidence", "semantic", "layout", "boundary_top",
             "boundary_bottom", "boundary_bottom_raw", "boundary_top_valid", "boundary_bottom_valid",
@@ -240,9 +241,7 @@ def _shards_on_disk(store, registry, source: str, building_id: str) -> int:
     shards = set()
     for stage in registry.stages:
         if stage.scope == "shard":
-            shards |= state.shards_with_marker(store.files, stage.name, source, building_id)
-            shards |= {int(m.group(1)) for n in store.files.list_json(state.stage_marker_dir(stage.name, source, building_id))
-                       if (m := re.fullmatch(r"shard-(\d+)\.failed\.json", n))}
+            shards |= state.shards_with_marker(store.files, stage.name, source, building_id, failures=True)
     return max(shards) + 1 if shards else 0
 
 
