@@ -5,6 +5,7 @@ v360's atomically, leaving no temp file when the write fails."""
 from __future__ import annotations
 
 import os
+import re
 import secrets
 from pathlib import Path
 
@@ -38,7 +39,8 @@ def read_user_text(path: str | Path, what: str, error: type[V360Error], hint: st
                     f"{e.start}); {hint}") from None
 
 
-TEMP_SUFFIX = ".tmp"  # temp names: f".{target name}.{32 hex}.tmp" (pipeline/sweep.py knows them)
+TEMP_SUFFIX = ".tmp"  # temp names: f".{target name}.{32 hex}.tmp"
+TEMP_NAME = re.compile(r"\..+\.[0-9a-f]{32}\.tmp")  # what temp_name gives (pipeline/sweep.py removes them)
 
 
 def temp_name(target: Path) -> Path:

@@ -165,7 +165,7 @@ def export(store, fmt_name: str, out, *, split=None, buildings=None, layout_vali
                             + (f" ({len(unfinished)} views not finished in the store)" if unfinished else "")
                             + (f" ({len(left_out['stale'])} views stale)" if left_out["stale"] else "")
                             + (f" ({len(left_out['damaged'])} views damaged)" if left_out["damaged"] else ""))
-    folder = F.OwnedFolder(out, fmt.name, ds.location)
+    folder = F.ExportFolder(out, fmt.name, ds.location)
     records, failed = [], []
     seen: dict[str, str] = {}  # file -> the unit that wrote it in this run
     bar = None
@@ -202,10 +202,11 @@ def export(store, fmt_name: str, out, *, split=None, buildings=None, layout_vali
                 folder.write(rel, data)
             index = "".join(json.dumps(r, sort_keys=True) + "\n" for r in records)
             folder.write(INDEX, F.text(index))
+        folder.finish()  # the marker lists every file of the export; the journal is folded into it
     finally:
         if bar is not None:
             bar.close()
-        folder.close()
+        folder.close()  # after an error: the journal keeps what was written, interrupted temps removed
     return {"selected": len(units), "exported": len(records), "unit": "view" if fmt.per_view else "panorama",
             "counts": dict(folder.counts), "excluded": excluded, "failed": failed, "unfinished": unfinished,
             "stale": left_out["stale"], "damaged": left_out["damaged"]}

@@ -1,10 +1,12 @@
 """The export folder and the encoders of the exported files.
 
-The exporter writes only into a folder it owns: one it created, or an empty one it claimed, marked
-by `v360-export.json` (MARKER). Every file it writes is first recorded in `v360-export-files.jsonl`
-(JOURNAL, append-only: path and sha256), then written to a new temp file beside it (unpredictable name, O_EXCL|O_NOFOLLOW: v360/fileio.py) and renamed, so
-an interrupted export leaves no half-written file and every file it wrote is in the journal. A file
-that already holds the same bytes is skipped (resuming); a file it did not write is never
+The exporter writes only into a folder it owns (`ExportFolder`, a pipeline.ownership.OwnedFolder as
+the report folder is): one it created, or an empty one it claimed, marked by `v360-export.json`
+(MARKER, which lists the files it wrote there). Every file it writes is first named in
+`v360-export-files.jsonl` (JOURNAL, append-only; folded into the marker at the end), then written to
+a new temp file beside it (unpredictable name, O_EXCL|O_NOFOLLOW: v360/fileio.py) and renamed, so an
+interrupted export leaves no half-written file and every file it wrote is its own to the next run. A
+file that already holds the same bytes is skipped (resuming); a file it did not write is never
 overwritten (ExportError naming it).
 
 Encoders return the exact bytes of a file, so identical content gives identical bytes (the npz is
@@ -12,18 +14,14 @@ written with fixed zip timestamps for that reason).
 """
 from __future__ import annotations
 
-import hashlib
 import io
-import json
 import os
-import time
 import zipfile
-from pathlib import Path
 
 import numpy as np
 
 from v360.errors import ExportError  # noqa: F401 - raised here; callers catch files.ExportError
-from v360.fileio import replace_atomically
+from v360.pipeline.ownership import OwnedFolder
 
 MARKER = "v360-export.json"
 JOURNAL = "v360-export-files.jsonl"
@@ -36,72 +34,48 @@ def _cv2():
     return cv2
 
 
-class OwnedFolder:
-    """The export folder `out` for format `fmt` (created, or claimed when empty, or reopened when ours)."""
+class ExportFolder(OwnedFolder):
+    """The export folder `out` for format `fmt` (created, or claimed when empty, or reopened when it
+    holds an export of that format): an OwnedFolder whose manifest is MARKER. A file that already
+    holds the same bytes is skipped (resuming); `finish` keeps the files of earlier runs."""
+
+    MANIFEST, JOURNAL, WHAT, CONTENT = MARKER, JOURNAL, "export folder", "an export"
+    error = ExportError
 
     def __init__(self, out, fmt: str, store: str):
+        super().__init__(out, {"tool": "v360-export", "format": fmt, "store": str(store)})
+        self.root, self.fmt = self.path, fmt
+        self.counts = {"written": 0, "skipped": 0}
         try:
-            self._open(out, fmt, store)
+            self.begin()
         except OSError as e:  # read-only file system, a file on the path, no permission: named
             where = e.filename or out
             raise ExportError(f"{where}: cannot write the export folder {out} ({e.strerror or e})") from None
 
-    def _open(self, out, fmt: str, store: str) -> None:
-        self.root = Path(out)
-        marker = self.root / MARKER
-        if self.root.exists() and not self.root.is_dir():
-            raise ExportError(f"{self.root}: exists and is not a folder")
-        if marker.is_file():
-            try:
-                info = json.loads(marker.read_text(encoding="utf-8"))
-            except (OSError, ValueError) as e:
-                raise ExportError(f"{marker}: unreadable export marker ({e}); not writing into {self.root}") from None
-            if info.get("tool") != "v360-export":
-                raise ExportError(f"{marker}: not a v360-export marker; not writing into {self.root}")
-            if info.get("format") != fmt:
-                raise ExportError(f"{self.root}: holds a {info.get('format')!r} export (see {marker}); "
-                                  f"export {fmt!r} into another --out folder")
-        else:
-            if self.root.exists() and any(self.root.iterdir()):
-                raise ExportError(f"{self.root}: exists, is not empty and was not created by v360-export "
-                                  f"(no {MARKER}); refusing to write into it")
-            self.root.mkdir(parents=True, exist_ok=True)
-            info = {"tool": "v360-export", "format": fmt, "store": str(store), "created": time.time()}
-            replace_atomically(marker, (json.dumps(info, indent=1) + "\n").encode("utf-8"), sync=False)
-        self.written: dict[str, str] = {}
-        journal = self.root / JOURNAL
-        if journal.is_file():
-            for line in journal.read_text(encoding="utf-8").splitlines():
-                try:
-                    rec = json.loads(line)
-                    self.written[rec["path"]] = rec["sha256"]
-                except (ValueError, KeyError, TypeError):
-                    continue  # a line cut short by an interrupted run: the file it names was not renamed yet
-        self._journal = open(journal, "a", encoding="utf-8")
-        self.counts = {"written": 0, "skipped": 0}
+    def is_v360_manifest(self, m: dict) -> bool:
+        return m.get("tool") == "v360-export"  # older markers have no created_by
 
-    def close(self) -> None:
-        self._journal.close()
+    def refusal(self, m: dict) -> str | None:
+        if m.get("format") != self.fmt:
+            return (f"holds a {m.get('format')!r} export (see {self.path / MARKER}); export {self.fmt!r} into "
+                    "another --out folder")
+        return None
 
-    def write(self, rel: str, data: bytes) -> str:
+    def foreign_why(self, names: list[str]) -> str:
+        what = f"its {MARKER} is not a v360-export marker" if MARKER in names else f"no {MARKER}"
+        return f"exists, is not empty and was not created by v360-export ({what})"
+
+    def not_ours(self, rel: str) -> str:
+        return f"{self.target(rel)}: exists and was not written by v360-export; not overwriting it"
+
+    def write(self, rel: str, data: bytes, *, skip_same: bool = True) -> str:
         """Write `data` to `<root>/<rel>` unless it already holds exactly that. -> "written" / "skipped"."""
-        path = self.root / rel
-        if path.is_symlink() or (path.exists() and not path.is_file()):
-            raise ExportError(f"{path}: exists and is not a regular file; not overwriting it")
-        if path.is_file():
-            if path.stat().st_size == len(data) and path.read_bytes() == data:
-                self.counts["skipped"] += 1
-                return "skipped"
-            if rel not in self.written:
-                raise ExportError(f"{path}: exists and was not written by v360-export; not overwriting it")
-        path.parent.mkdir(parents=True, exist_ok=True)
-        sha = hashlib.sha256(data).hexdigest()
-        self._journal.write(json.dumps({"path": rel, "sha256": sha}) + "\n")
-        self._journal.flush()
-        self.written[rel] = sha
-        replace_atomically(path, data, sync=False)  # exclusive temp under an unpredictable name
-        self.counts["written"] += 1
-        return "written"
+        done = super().write(rel, data, skip_same=skip_same)
+        self.counts[done] += 1
+        return done
+
+    def finish(self) -> None:
+        super().finish(remove_unwritten=False)
 
 
 # ---------------------------------------------------------------------------- encoders

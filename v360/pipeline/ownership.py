@@ -14,10 +14,11 @@ import socket
 import time
 from pathlib import Path
 
-from v360.errors import OwnershipError  # noqa: F401 - re-exported
+from v360.errors import OwnershipError, V360Error  # noqa: F401 - OwnershipError re-exported
 from v360.fileio import local_path, open_new_temp, replace_atomically
 
 from .state import OWNER_FILE, STATE_DIR
+from .sweep import remove_interrupted_temps
 
 ZARR_V2_FILES = (".zgroup", ".zarray", ".zattrs", ".zmetadata")
 # Files v360 itself may leave in a location while another v360 process is creating the store.
@@ -141,6 +142,211 @@ def _create_exclusive(target: Path, data: bytes) -> bool:
         tmp.unlink(missing_ok=True)
 
 
+# ============================================================================ owned folders
+
+
+class OwnedFolder:
+    """A local folder v360 writes files into (the report, an export), and the only files in it that
+    v360 may replace or delete.
+
+    Owned = holds the subclass's MANIFEST ({"created_by": "v360", ...its identity, "files": [...]},
+    created exclusively when v360 claims a new or empty folder); `refusal` says when a manifest found
+    there is for another use. A run (`begin`, `write`, `finish`) replaces only files v360 wrote
+    (listed in the manifest or the JOURNAL), creates new ones only where nothing exists, and writes
+    each through fileio.replace_atomically (one temp-name convention: fileio.temp_name). A name is
+    appended to the JOURNAL before its file is created, so after a crash the next run knows it as
+    its own. `finish` (remove_unwritten: delete the listed files not written again, and the folders
+    that became empty) and `close` after an error both remove the temp files an interrupted write
+    left (pipeline/sweep.py, never through a link); `finish` folds the journal into the manifest.
+    A user's file anywhere in the folder is never touched. Relative names are validated.
+    """
+
+    MANIFEST = ""
+    JOURNAL = ""
+    WHAT = "folder"  # how messages name it
+    OPTION = "--out"  # the option that chooses it
+    CONTENT = "files"  # what it holds ("a report")
+    error: type[V360Error] = OwnershipError
+
+    def __init__(self, path, identity: dict):
+        self.path = Path(path)
+        self.identity = dict(identity)
+        self.owned: set[str] = set()
+        self.written: set[str] = set()
+        self.skipped: set[str] = set()  # files that already held what write_bytes(skip_same=True) had
+        self._journal = None
+
+    # ---- what the subclass decides
+    def is_v360_manifest(self, m: dict) -> bool:
+        return m.get("created_by") == "v360"
+
+    def refusal(self, m: dict) -> str | None:
+        """Why a v360 manifest found here is not this folder's (None: it is)."""
+        return None
+
+    def foreign_why(self, names: list[str]) -> str:
+        """Why a non-empty folder without a manifest of v360's is refused."""
+        shown = ", ".join(names[:3]) + (", ..." if len(names) > 3 else "")
+        return (f"holds {len(names)} entr{'y' if len(names) == 1 else 'ies'} v360 did not write ({shown}); "
+                f"v360 writes {self.CONTENT} only into a new or empty folder, or its own {self.WHAT}")
+
+    def not_ours(self, rel: str) -> str:
+        """The refusal to replace the file `rel`, which v360 did not write."""
+        return f"{self.WHAT} {self.path}: {rel} exists and was not written by v360; v360 never replaces it: move it away"
+
+    # ---- ownership
+    def manifest(self) -> dict | None:
+        try:
+            m = json.loads((self.path / self.MANIFEST).read_text(encoding="utf-8"))
+        except (OSError, ValueError):
+            return None
+        return m if isinstance(m, dict) and self.is_v360_manifest(m) else None
+
+    def check(self) -> None:
+        """Raise self.error, naming the folder, unless it is absent, empty or this folder of v360's
+        (reads only)."""
+        p = self.path
+        if not p.exists() and not p.is_symlink():
+            return
+        if not p.is_dir():
+            raise self.error(f"{self.WHAT} {p}: is a file, not a folder; choose another {self.OPTION}")
+        m = self.manifest()
+        if m is not None:
+            why = self.refusal(m)
+            if why:
+                raise self.error(f"{self.WHAT} {p}: {why}")
+            return
+        names = sorted(os.listdir(p))
+        if names:
+            raise self.error(f"{self.WHAT} {p}: {self.foreign_why(names)}. Choose another {self.OPTION}, or move "
+                             "it away (nothing was written there)")
+
+    def claim(self) -> None:
+        """check, then create the folder and its manifest if absent (safe against a concurrent claim)."""
+        self.check()
+        target = self.path / self.MANIFEST
+        if target.exists():
+            return
+        self.path.mkdir(parents=True, exist_ok=True)
+        record = {"created_by": "v360", **self.identity, "created": time.time(), "files": []}
+        data = json.dumps(record, indent=1).encode("utf-8")
+        if not _create_exclusive(target, data):
+            self.check()  # another run claimed it first: fine if for the same use
+
+    def begin(self) -> None:
+        """Start writing: claim, and take as v360's own the manifest's and the journal's names."""
+        self.claim()
+        self.owned = set(_file_names((self.manifest() or {}).get("files")))
+        journal = self.path / self.JOURNAL
+        if journal.exists():
+            self.owned |= set(_journal_names(journal.read_text(encoding="utf-8")))
+        self.written, self.skipped = set(), set()
+        self._journal = open(journal, "a", encoding="utf-8")
+
+    # ---- writing
+    def target(self, rel: str) -> Path:
+        """The path of the file `rel` ("/"-separated, inside the folder); ValueError for anything else."""
+        parts = rel.split("/")
+        if rel.startswith("/") or any(x in ("", ".", "..") for x in parts) or rel in (self.MANIFEST, self.JOURNAL):
+            raise ValueError(f"{self.WHAT} {self.path}: {rel!r} is not a file name inside it")
+        return self.path.joinpath(*parts)
+
+    def write(self, rel: str, data: bytes, *, skip_same: bool = False) -> str:
+        """Write the file `rel` atomically -> "written"; refuse (self.error, naming it) to replace a
+        file v360 did not write, or anything but a regular file. skip_same: a file that already holds
+        exactly `data` is left as it is -> "skipped" (resuming)."""
+        path = self.target(rel)
+        if path.is_symlink() or (path.exists() and not path.is_file()):
+            raise self.error(f"{path}: exists and is not a regular file; not overwriting it")
+        if skip_same and path.is_file() and path.stat().st_size == len(data) and path.read_bytes() == data:
+            self.skipped.add(rel)
+            return "skipped"
+        if rel not in self.owned:
+            if path.exists():
+                raise self.error(self.not_ours(rel))
+            self._journal.write(json.dumps({"path": rel}) + "\n")
+            self._journal.flush()
+            self.owned.add(rel)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        replace_atomically(path, data, sync=False)  # an unpredictable, exclusive temp name
+        self.written.add(rel)
+        return "written"
+
+    def write_bytes(self, rel: str, data: bytes) -> Path:
+        self.write(rel, data)
+        return self.target(rel)
+
+    def write_text(self, rel: str, text: str) -> Path:
+        return self.write_bytes(rel, text.encode("utf-8"))
+
+    def finish(self, *, remove_unwritten: bool) -> None:
+        """End a run: with remove_unwritten, delete v360's files of earlier runs not written again;
+        then list the files that are v360's in the manifest and drop the journal."""
+        kept = self.written | self.skipped
+        if remove_unwritten:
+            for rel in sorted(self.owned - kept):
+                self._remove(rel)
+        else:
+            kept |= self.owned
+        remove_interrupted_temps(self.path, zarr_store=False)
+        record = {**(self.manifest() or {}), "created_by": "v360", **self.identity, "files": sorted(kept)}
+        replace_atomically(self.path / self.MANIFEST, json.dumps(record, indent=0).encode("utf-8"), sync=False)
+        self._close_journal()
+        (self.path / self.JOURNAL).unlink(missing_ok=True)
+
+    def _remove(self, rel: str) -> None:
+        path = self.target(rel)
+        try:
+            path.unlink()
+        except FileNotFoundError:
+            pass
+        except OSError:
+            return  # e.g. replaced by a folder: not v360's any more, left alone
+        d = path.parent
+        while d != self.path:  # folders v360 emptied (img/<building>/), never one with files
+            try:
+                d.rmdir()
+            except OSError:
+                break
+            d = d.parent
+
+    def close(self) -> None:
+        """After finish a no-op; after an error, close the journal (it keeps the names written) and
+        remove the temp files an interrupted write left."""
+        if self._journal is not None:
+            self._close_journal()
+            if self.path.is_dir():
+                remove_interrupted_temps(self.path, zarr_store=False)
+
+    def _close_journal(self) -> None:
+        if self._journal is not None:
+            self._journal.close()
+            self._journal = None
+
+
+def _file_names(files) -> list[str]:
+    """The names a manifest lists (a list of names; older export markers list none)."""
+    return [f for f in files if isinstance(f, str)] if isinstance(files, list) else []
+
+
+def _journal_names(text: str) -> list[str]:
+    """The names in a journal: JSON lines {"path": ...} (export journals of older versions add "sha256"),
+    or plain names (report journals of older versions). A line cut short by a crash names no file
+    that was renamed into place yet, and is skipped."""
+    out = []
+    for line in text.splitlines():
+        if line.startswith("{"):
+            try:
+                rec = json.loads(line)
+            except ValueError:
+                continue
+            if isinstance(rec, dict) and isinstance(rec.get("path"), str):
+                out.append(rec["path"])
+        elif line:
+            out.append(line)
+    return out
+
+
 # ============================================================================ the report folder
 
 REPORT_MANIFEST = ".v360-report.json"  # whose report this is, and every file v360 wrote here
@@ -164,146 +370,28 @@ def default_report_dir(store_location: str) -> Path:
     return p.with_name(p.name + ".report")
 
 
-class ReportFolder:
-    """A folder v360 writes a report into, and the only files in it that v360 may replace or delete.
+class ReportFolder(OwnedFolder):
+    """The QA report folder of one store (an OwnedFolder whose manifest names the store). A report run
+    (`begin`, `write_*`, `finish`) deletes at the end the files of earlier reports it did not write
+    again; a user's file in the folder, in `img/` or in `b/` is never touched."""
 
-    Owned = holds REPORT_MANIFEST naming this store (written when v360 claims a new or empty folder).
-    The manifest lists every file v360 wrote there. A report run (`begin`, `write_*`, `finish`)
-    replaces only listed files, creates new ones only where nothing exists, and at the end deletes
-    the listed files it did not write again (and folders that became empty). Everything else stays:
-    a user's file in the folder, in `img/` or in `b/` is never touched. A name is appended to
-    REPORT_JOURNAL before its file is created, so after a crash the next run knows it as its own.
-    """
+    MANIFEST, JOURNAL, WHAT, OPTION, CONTENT = REPORT_MANIFEST, REPORT_JOURNAL, "report folder", "--report", "a report"
 
     def __init__(self, path, store_location: str):
-        self.path = Path(path)
         self.store = store_identity(store_location)
-        self.owned: set[str] = set()
-        self.written: set[str] = set()
-        self._journal = None
+        super().__init__(path, {"store": self.store})
 
-    def _manifest(self) -> dict | None:
-        try:
-            m = json.loads((self.path / REPORT_MANIFEST).read_text(encoding="utf-8"))
-        except (OSError, ValueError):
-            return None
-        return m if isinstance(m, dict) and m.get("created_by") == "v360" else None
+    def refusal(self, m: dict) -> str | None:
+        if m.get("store") != self.store:
+            return (f"holds the report of another store ({m.get('store')}); a report folder belongs to one "
+                    "store. Choose another --report (nothing was written there)")
+        return None
 
-    def check(self) -> None:
-        """Raise OwnershipError, naming the folder, unless it is absent, empty or this store's report
-        folder (reads only)."""
-        p = self.path
-        if not p.exists() and not p.is_symlink():
-            return
-        if not p.is_dir():
-            raise OwnershipError(f"report folder {p}: is a file, not a folder; choose another --report")
-        m = self._manifest()
-        if m is not None:
-            if m.get("store") != self.store:
-                raise OwnershipError(f"report folder {p}: holds the report of another store ({m.get('store')}); "
-                                     "a report folder belongs to one store. Choose another --report "
-                                     "(nothing was written there)")
-            return
-        names = sorted(os.listdir(p))
-        if not names:
-            return
+    def foreign_why(self, names: list[str]) -> str:
         if LEGACY_REPORT_MARK in names:
-            why = (f"holds a report of an older v360 ({LEGACY_REPORT_MARK} without a list of its files), so "
-                   "v360 cannot tell its files from yours")
-        else:
-            shown = ", ".join(names[:3]) + (", ..." if len(names) > 3 else "")
-            why = (f"holds {len(names)} entr{'y' if len(names) == 1 else 'ies'} v360 did not write ({shown}); "
-                   "v360 writes a report only into a new or empty folder, or its own report folder")
-        raise OwnershipError(f"report folder {p}: {why}. Choose another --report, or move it away "
-                             "(nothing was written there)")
-
-    def claim(self) -> None:
-        """check, then create the folder and its manifest if absent (safe against a concurrent claim)."""
-        self.check()
-        target = self.path / REPORT_MANIFEST
-        if target.exists():
-            return
-        self.path.mkdir(parents=True, exist_ok=True)
-        data = json.dumps({"created_by": "v360", "store": self.store, "files": []}, indent=1).encode("utf-8")
-        if not _create_exclusive(target, data):
-            self.check()  # another run claimed it first: fine if for the same store
-
-    def begin(self) -> None:
-        """Start writing a report: claim, and take as v360's own the manifest's and the journal's names."""
-        self.claim()
-        self.owned = set((self._manifest() or {}).get("files") or [])
-        journal = self.path / REPORT_JOURNAL
-        if journal.exists():
-            self.owned |= {ln for ln in journal.read_text(encoding="utf-8").splitlines() if ln}
-        self.written = set()
-        self._journal = open(journal, "a", encoding="utf-8")
-
-    def _target(self, rel: str) -> Path:
-        parts = rel.split("/")
-        if rel.startswith("/") or any(x in ("", ".", "..") for x in parts) or \
-                rel in (REPORT_MANIFEST, REPORT_JOURNAL):
-            raise ValueError(f"report folder {self.path}: {rel!r} is not a file name inside the report")
-        return self.path.joinpath(*parts)
-
-    def write_bytes(self, rel: str, data: bytes) -> Path:
-        """Write the report file `rel` (a "/"-separated relative name) atomically; refuse, naming it,
-        to replace a file v360 did not write."""
-        path = self._target(rel)
-        new = [r for r in (rel,) if r not in self.owned]
-        for r in new:
-            q = self._target(r)
-            if q.exists() or q.is_symlink():
-                raise OwnershipError(f"report folder {self.path}: {r} exists and was not written by v360; v360 "
-                                     "never replaces it: move it away")
-        if new:
-            self._journal.write("".join(r + "\n" for r in new))
-            self._journal.flush()
-            self.owned.update(new)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        replace_atomically(path, data, sync=False)  # an unpredictable, exclusive temp name
-        self.written.add(rel)
-        return path
-
-    def write_text(self, rel: str, text: str) -> Path:
-        return self.write_bytes(rel, text.encode("utf-8"))
+            return (f"holds a report of an older v360 ({LEGACY_REPORT_MARK} without a list of its files), so "
+                    "v360 cannot tell its files from yours")
+        return super().foreign_why(names)
 
     def finish(self) -> None:
-        """End a report run: delete v360's files of earlier runs not written again, then list the
-        files written now as the folder's own."""
-        for rel in sorted(self.owned - self.written):
-            path = self._target(rel)
-            try:
-                path.unlink()
-            except FileNotFoundError:
-                pass
-            except OSError:
-                continue  # e.g. replaced by a folder: not v360's any more, left alone
-            d = path.parent
-            while d != self.path:  # folders v360 emptied (img/<building>/), never one with files
-                try:
-                    d.rmdir()
-                except OSError:
-                    break
-                d = d.parent
-        self._remove_interrupted_temps()
-        record = {"created_by": "v360", "store": self.store, "files": sorted(self.written)}
-        target = self.path / REPORT_MANIFEST
-        replace_atomically(target, json.dumps(record, indent=0).encode("utf-8"), sync=False)
-        self.close()
-        (self.path / REPORT_JOURNAL).unlink(missing_ok=True)
-
-    def _remove_interrupted_temps(self) -> None:
-        """Temp files (fileio's unpredictable names) a killed report run left here: regular files
-        only, never through a link (the report runs under the store's build lock: none is in flight)."""
-        from .sweep import V360_TEMP
-
-        for folder, dirs, files in os.walk(self.path):  # os.walk does not follow links by default
-            for name in files:
-                path = Path(folder) / name
-                if V360_TEMP.fullmatch(name) and path.is_file() and not path.is_symlink():
-                    path.unlink(missing_ok=True)
-
-    def close(self) -> None:
-        if self._journal is not None:
-            self._journal.close()
-            self._journal = None
+        super().finish(remove_unwritten=True)

@@ -6,13 +6,15 @@ the temp file behind. Only two names are v360's or zarr's temps, and only those 
 - zarr's LocalStore: `<stem>.<32 hex>.partial` beside the key it was writing (`Path.with_suffix`
   of the key's file name: `zarr.json` -> `zarr.<hex>.partial`, chunk `0` -> `0.<hex>.partial`), anywhere
   in the zarr hierarchy, i.e. not under v360's state folder `_v360/`, where zarr never writes;
-- v360's own (`store.write_json`, `ownership._create_exclusive`): `.<name>.<32 hex>.tmp`.
+- v360's own (`fileio.temp_name`: `store.write_json`, `ownership._create_exclusive`, every file of
+  an owned folder): `.<name>.<32 hex>.tmp`.
 
 Only regular files are removed (a symlink or folder with such a name is not one of these temps), and
 only in a store that is v360's own, under its build lock, so no other v360 run is writing it (the
 one file another run may write before it asks for the lock, a new store's owner file, tolerates its
 temp file vanishing: `ownership._create_exclusive`).
-fsspec URL stores are not swept.
+fsspec URL stores are not swept. The report and export folders (ownership.OwnedFolder) are swept by
+the same code for v360's temps alone (`zarr_store=False`).
 """
 from __future__ import annotations
 
@@ -20,10 +22,11 @@ import os
 import re
 from pathlib import Path
 
+from v360.fileio import TEMP_NAME  # fileio.temp_name: f".{name}.{32 hex}.tmp"
+
 from .state import STATE_DIR
 
 ZARR_PARTIAL = re.compile(r".+\.[0-9a-f]{32}\.partial")  # zarr.storage._local._atomic_write (zarr 3.1)
-V360_TEMP = re.compile(r"\..+\.[0-9a-f]{32}\.tmp")  # fileio.temp_name: f".{name}.{32 hex}.tmp"
 
 
 def _temp_files(folder: str, state_dir: str | None):
@@ -38,20 +41,23 @@ def _temp_files(folder: str, state_dir: str | None):
             if e.is_dir(follow_symlinks=False):
                 yield from _temp_files(e.path, None if e.path == state_dir else state_dir)
             elif e.is_file(follow_symlinks=False) and (
-                    V360_TEMP.fullmatch(e.name) or (state_dir is not None and ZARR_PARTIAL.fullmatch(e.name))):
+                    TEMP_NAME.fullmatch(e.name) or (state_dir is not None and ZARR_PARTIAL.fullmatch(e.name))):
                 yield e.path
         except OSError:
             continue
 
 
-def remove_interrupted_temps(store_root: Path) -> int:
+def remove_interrupted_temps(store_root: Path, *, zarr_store: bool = True) -> int:
     """Delete the temp files of interrupted writes under the local store `store_root`; returns how many.
+    zarr_store=False: a folder of v360's that is no zarr store (the report, an export): only v360's temps.
 
     The caller must hold the store's build lock (another run's in-flight temp files would be removed
-    otherwise). A file that cannot be removed is left (it is ignored by every reader anyway).
+    otherwise; an owned folder: the one run writing it). A file that cannot be removed is left (it is
+    ignored by every reader anyway).
     """
     removed = 0
-    for path in _temp_files(str(store_root), os.path.join(str(store_root), STATE_DIR)):
+    state_dir = os.path.join(str(store_root), STATE_DIR) if zarr_store else None
+    for path in _temp_files(str(store_root), state_dir):
         try:
             os.unlink(path)
             removed += 1
