@@ -13,6 +13,15 @@ DEFAULT_LABEL_TOLERANCE_M = 0.05
 DEFAULT_SCAN_MARGIN_M = 0.25
 
 
+def check_root_dir(data_root, source: str) -> None:
+    """Raise SourceError naming `data_root` unless it is an existing directory (a source's data root)."""
+    p = Path(data_root)
+    if not p.exists():
+        raise SourceError(f"{p}: {source} data root not found")
+    if not p.is_dir():
+        raise SourceError(f"{p}: {source} data root is not a directory")
+
+
 def face_centroids(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
     """Centroids float64 (M, 3) of triangles `faces` int (M, 3) over `vertices` float (N, 3)."""
     v = np.asarray(vertices, dtype=np.float64)

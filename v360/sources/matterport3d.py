@@ -24,8 +24,8 @@ from pathlib import Path
 import numpy as np
 
 from .building import UNLABELLED, Building, Material, RenderMesh, ScanPositions, SourceError
-from .common import (DEFAULT_LABEL_TOLERANCE_M, DEFAULT_SCAN_MARGIN_M, flag_scans_outside, render_mesh_from_obj,
-                     transfer_face_labels)
+from .common import (DEFAULT_LABEL_TOLERANCE_M, DEFAULT_SCAN_MARGIN_M, check_root_dir, flag_scans_outside,
+                     render_mesh_from_obj, transfer_face_labels)
 from .ply import read_house_ply
 from .tables import mp3d_categories
 
@@ -190,11 +190,7 @@ def parse_house(path: os.PathLike | str) -> HouseFile:
 
 def check_data_root(data_root: os.PathLike | str) -> None:
     """Raise SourceError naming `data_root` unless it is an existing directory."""
-    p = Path(data_root)
-    if not p.exists():
-        raise SourceError(f"{p}: matterport3d data root not found")
-    if not p.is_dir():
-        raise SourceError(f"{p}: matterport3d data root is not a directory")
+    check_root_dir(data_root, SOURCE)
 
 
 def find_house_dir(building_id: str, data_root: os.PathLike | str) -> Path:

@@ -24,8 +24,8 @@ import numpy as np
 from .building import UNLABELLED, Building, ScanPositions, SourceError
 from .obj import read_obj, strip_blender_suffix
 from .tables import s2d3d_classes
-from .common import (DEFAULT_LABEL_TOLERANCE_M, DEFAULT_SCAN_MARGIN_M, flag_scans_outside, render_mesh_from_obj,
-                     transfer_face_labels)
+from .common import (DEFAULT_LABEL_TOLERANCE_M, DEFAULT_SCAN_MARGIN_M, check_root_dir, flag_scans_outside,
+                     render_mesh_from_obj, transfer_face_labels)
 
 SOURCE = "stanford2d3d"
 LABEL_SPACE = "s2d3d_class"
@@ -35,11 +35,7 @@ POSE_SUFFIXES = ("_frame_equirectangular_domain_pose.json", "_pose.json")
 
 def check_data_root(data_root: os.PathLike | str) -> None:
     """Raise SourceError naming `data_root` unless it is an existing directory."""
-    p = Path(data_root)
-    if not p.exists():
-        raise SourceError(f"{p}: stanford2d3d data root not found")
-    if not p.is_dir():
-        raise SourceError(f"{p}: stanford2d3d data root is not a directory")
+    check_root_dir(data_root, SOURCE)
 
 
 def area_dir(building_id: str, data_root: os.PathLike | str) -> Path:
