@@ -164,17 +164,36 @@ def wall_corners(boundary_top: np.ndarray, boundary_bottom: np.ndarray, normal: 
         raise CornerError("no column has both a valid top and a valid bottom boundary")
     # floor distance / ceiling distance below/above the camera (both boundaries see the same walls)
     ratio = float(np.median(np.tan(top[both]) / np.tan(np.pi - bot[both])))
-    lon = column_to_lon(np.arange(w) + 0.5, w)
-    dirs = _plan_dir(lon)
+    normals = np.stack([np.cos(axis + np.arange(4) * np.pi / 2), np.sin(axis + np.arange(4) * np.pi / 2)], 1)
+    dist = _plane_distances(top, bot, cls, normals, ratio)
+    walls = _walls(cls, dist)
+    if len(walls) < 2:
+        raise CornerError("fewer than two walls found")
+    xs, tt, tb, occ = _corners_between(walls, normals, ratio, w)
+    order = np.argsort(np.asarray(xs), kind="stable")
+    return WallCorners(x=np.asarray(xs)[order], theta_top=np.asarray(tt)[order], theta_bottom=np.asarray(tb)[order],
+                       occlusion=np.asarray(occ, bool)[order], axis_deg=float(np.degrees(axis)))
+
+
+def _plane_distances(top: np.ndarray, bot: np.ndarray, cls: np.ndarray, normals: np.ndarray,
+                     ratio: float) -> np.ndarray:
+    """Plan distance float (W,) of each column's wall plane (of its class `cls`) from the camera,
+    from the top boundary, else the bottom one scaled by `ratio`; NaN where unknown."""
+    w = top.size
+    dirs = _plan_dir(column_to_lon(np.arange(w) + 0.5, w))
     r = np.where(np.isfinite(top), np.tan(np.where(np.isfinite(top), top, 0.0)),
                  ratio * np.tan(np.pi - np.where(np.isfinite(bot), bot, np.pi / 4)))
     r[~(np.isfinite(top) | np.isfinite(bot))] = np.nan
-    normals = np.stack([np.cos(axis + np.arange(4) * np.pi / 2), np.sin(axis + np.arange(4) * np.pi / 2)], 1)
-    # plane distance per column for its own class (NaN where unknown)
     dist = np.full(w, np.nan)
     ok = cls >= 0
     dist[ok] = -np.einsum("ij,ij->i", normals[cls[ok]], dirs[ok] * r[ok, None])
-    # split a class run where the plane distance jumps (an occlusion between parallel walls)
+    return dist
+
+
+def _occlusion_segments(cls: np.ndarray, dist: np.ndarray) -> np.ndarray:
+    """Segment number int (W,) per column: a class run is split where the plane distance jumps
+    (an occlusion between parallel walls)."""
+    w = cls.size
     seg = np.zeros(w, np.int64)
     recent: list[float] = []
     s = 0
@@ -189,9 +208,16 @@ def wall_corners(boundary_top: np.ndarray, boundary_bottom: np.ndarray, normal: 
                 recent = []
             recent = (recent + [float(d)])[-5:]
         seg[u] = s
-    labels = np.where(cls >= 0, cls * 100000 + seg, -1)
+    return seg
+
+
+def _walls(cls: np.ndarray, dist: np.ndarray) -> list[dict]:
+    """The walls in column order: {"k": class, "start": column, "n": columns, "D": plane distance},
+    runs of at least MIN_RUN columns, neighbouring runs of the same wall split only by a gap merged
+    (cyclically)."""
+    w = cls.size
+    labels = np.where(cls >= 0, cls * 100000 + _occlusion_segments(cls, dist), -1)
     runs = [rn for rn in _runs(labels) if rn[0] >= 0 and rn[2] >= MIN_RUN]
-    # merge neighbouring runs of the same wall split only by a gap
     walls = []
     for lab, s0, n0 in runs:
         k = lab // 100000
@@ -212,8 +238,12 @@ def wall_corners(boundary_top: np.ndarray, boundary_bottom: np.ndarray, normal: 
             abs(merged[0]["D"] - merged[-1]["D"]) <= JUMP_REL * min(merged[0]["D"], merged[-1]["D"]):
         first = merged.pop(0)
         merged[-1]["n"] = (first["start"] + first["n"] - merged[-1]["start"]) % w or w
-    if len(merged) < 2:
-        raise CornerError("fewer than two walls found")
+    return merged
+
+
+def _corners_between(merged: list[dict], normals: np.ndarray, ratio: float, w: int) -> tuple[list, list, list, list]:
+    """(x, theta_top, theta_bottom, occlusion) of the corners between consecutive walls: where two
+    perpendicular walls meet (within MEET_TOL_PX of their gap), else an occlusion corner on each."""
     xs, tt, tb, occ = [], [], [], []
 
     def point_on(wl, x):
@@ -245,9 +275,7 @@ def wall_corners(boundary_top: np.ndarray, boundary_bottom: np.ndarray, normal: 
                 continue
         add(x_t, point_on(a, x_t), True)
         add(x_t, point_on(b, x_t), True)
-    order = np.argsort(np.asarray(xs), kind="stable")
-    return WallCorners(x=np.asarray(xs)[order], theta_top=np.asarray(tt)[order], theta_bottom=np.asarray(tb)[order],
-                       occlusion=np.asarray(occ, bool)[order], axis_deg=float(np.degrees(axis)))
+    return xs, tt, tb, occ
 
 
 def corners_to_boundaries(corners: WallCorners, width: int) -> tuple[np.ndarray, np.ndarray]:

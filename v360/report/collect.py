@@ -173,56 +173,18 @@ def collect_building(store, registry, params: ReportParams, all_params: dict, so
     pal_sem, pal_lay = classes.palette(), layout_palette(classes)
     show_cams = [cameras.index(c) for c in params.image_cameras if c in cameras]
     colorbar = None
-
-    def available(name: str, k: int) -> bool:
-        if name not in names:
-            return False
-        owner = registry.array_owner.get(name)
-        if owner is None or owner not in res.states:
-            return True
-        return res.states[owner][k].has_data
-
     for k, views in enumerate(shards):
         v0, v1 = views.start, views.stop
-        arr = {nm: np.asarray(names[nm][v0:v1]) for nm in (
-            "color", "depth", "normal", "matte_confidence", "semantic", "layout", "boundary_top",
-            "boundary_bottom", "boundary_bottom_raw", "boundary_top_valid", "boundary_bottom_valid",
-            "depth_valid", "valid_top_fraction", "valid_bottom_fraction", "layout_usable", "bottom_reason",
-            "plane_fit", "level_fit", "column_status") if available(nm, k)}
+        arr = _shard_arrays(names, registry, res.states, k, views)
         for i, v in enumerate(range(v0, v1)):
             rec = ViewRecord(v, str(scan_names[v]) if v < len(scan_names) else f"view {v}", [])
             for c, cam in enumerate(cameras):
                 get = (lambda nm: arr[nm][i, c] if nm in arr else None)
                 cr = CamRecord(cam)
-                depth, dvalid, color = get("depth"), get("depth_valid"), get("color")
+                depth, color = get("depth"), get("color")
                 if H == 0 and depth is not None:
                     H = depth.shape[0]
-                if dvalid is not None:
-                    cr.depth_valid_pct = 100.0 * float(np.mean(dvalid))
-                if get("valid_top_fraction") is not None:
-                    cr.top_pct = 100.0 * float(get("valid_top_fraction"))
-                    cr.bottom_pct = 100.0 * float(get("valid_bottom_fraction")) \
-                        if get("valid_bottom_fraction") is not None else math.nan
-                if get("layout_usable") is not None:
-                    cr.usable = bool(get("layout_usable"))
-                if get("bottom_reason") is not None:
-                    cr.bottom_reason = bottom_reason_text(int(get("bottom_reason")), get("plane_fit"), get("level_fit"),
-                                                          get("column_status"))
-                    count_layout_rules(res.layout_rules, int(get("bottom_reason")), get("column_status"))
-                if get("matte_confidence") is not None:
-                    cr.matte_conf = qa.masked_mean(get("matte_confidence"), depth > 0 if depth is not None else None)
-                if depth is not None:
-                    mask = dvalid if dvalid is not None else depth > 0
-                    near, far = rule.fractions(depth, mask)
-                    cr.near_pct, cr.far_pct = 100 * near, 100 * far
-                    cr.flags = rule.reasons(near, far)
-                    if cr.flags:
-                        res.flagged.append((v, cam, cr.flags))
-                    res.depth_hist += qa.histogram(depth[mask & (depth > 0)], edges)
-                    if color is not None:
-                        res.moments = res.moments.merge(qa.lighting_moments(color, depth, mask))
-                if get("semantic") is not None:
-                    res.class_counts += np.bincount(get("semantic").ravel(), minlength=256)[:256]
+                _camera_numbers(get, cr, res, rule, edges, v)
                 if c in show_cams:
                     if colorbar is None and depth is not None:
                         f = qa.downscale_factor(depth.shape[1], params.image_width)
@@ -235,6 +197,59 @@ def collect_building(store, registry, params: ReportParams, all_params: dict, so
                 rec.cams.append(cr)
             res.views.append(rec)
     return res
+
+
+_SHARD_ARRAYS = ("color", "depth", "normal", "matte_confidence", "semantic", "layout", "boundary_top",
+                 "boundary_bottom", "boundary_bottom_raw", "boundary_top_valid", "boundary_bottom_valid",
+                 "depth_valid", "valid_top_fraction", "valid_bottom_fraction", "layout_usable", "bottom_reason",
+                 "plane_fit", "level_fit", "column_status")  # what the report reads of a shard
+
+
+def _shard_arrays(names: dict, registry, states: dict, k: int, views: range) -> dict:
+    """{name: array of the views of shard k} of the arrays the report reads that hold data there:
+    present, and their stage's task for the shard has outputs in the store (or no known stage)."""
+    def available(name: str) -> bool:
+        if name not in names:
+            return False
+        owner = registry.array_owner.get(name)
+        if owner is None or owner not in states:
+            return True
+        return states[owner][k].has_data
+
+    return {nm: np.asarray(names[nm][views.start:views.stop]) for nm in _SHARD_ARRAYS if available(nm)}
+
+
+def _camera_numbers(get, cr: CamRecord, res: BuildingResult, rule, edges: np.ndarray, v: int) -> None:
+    """The numbers of one camera of view v (into cr) and what it adds to the building's aggregates
+    (res: flagged views, depth histogram, lighting moments, class counts, layout rules).
+    get(name): the camera's array, or None."""
+    depth, dvalid, color = get("depth"), get("depth_valid"), get("color")
+    if dvalid is not None:
+        cr.depth_valid_pct = 100.0 * float(np.mean(dvalid))
+    if get("valid_top_fraction") is not None:
+        cr.top_pct = 100.0 * float(get("valid_top_fraction"))
+        cr.bottom_pct = 100.0 * float(get("valid_bottom_fraction")) \
+            if get("valid_bottom_fraction") is not None else math.nan
+    if get("layout_usable") is not None:
+        cr.usable = bool(get("layout_usable"))
+    if get("bottom_reason") is not None:
+        cr.bottom_reason = bottom_reason_text(int(get("bottom_reason")), get("plane_fit"), get("level_fit"),
+                                              get("column_status"))
+        count_layout_rules(res.layout_rules, int(get("bottom_reason")), get("column_status"))
+    if get("matte_confidence") is not None:
+        cr.matte_conf = qa.masked_mean(get("matte_confidence"), depth > 0 if depth is not None else None)
+    if depth is not None:
+        mask = dvalid if dvalid is not None else depth > 0
+        near, far = rule.fractions(depth, mask)
+        cr.near_pct, cr.far_pct = 100 * near, 100 * far
+        cr.flags = rule.reasons(near, far)
+        if cr.flags:
+            res.flagged.append((v, cr.camera, cr.flags))
+        res.depth_hist += qa.histogram(depth[mask & (depth > 0)], edges)
+        if color is not None:
+            res.moments = res.moments.merge(qa.lighting_moments(color, depth, mask))
+    if get("semantic") is not None:
+        res.class_counts += np.bincount(get("semantic").ravel(), minlength=256)[:256]
 
 
 def _shards_on_disk(store, registry, source: str, building_id: str) -> int:

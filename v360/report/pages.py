@@ -59,13 +59,26 @@ def _bias_text(r: float, limit: float) -> str:
 def build_index(run: RunInfo, blds: list[BuildingResult], params: ReportParams, classes: ClassTable,
                 nonce: str) -> str:
     """The index page (HTML string) from plain records."""
-    n_views = sum(b.n_views for b in blds)
-    cams = max((b.n_cameras for b in blds), default=4)
-    n_pan = sum(b.n_views * b.n_cameras for b in blds)
     parts = ["<h1>360V dataset QA report</h1>",
              f'<p class="muted">store <code>{esc(run.store)}</code> · generated '
              f"{esc(time.strftime('%Y-%m-%d %H:%M:%S', time.localtime(run.generated)))}</p>"]
-    # ---- run summary
+    parts += _run_summary(run, blds)
+    parts += _failures(run, blds)
+    parts += _buildings_table(blds)
+    parts.append(_layout_rules(blds, per_building=True))
+    parts.append(_dataset_checks(blds, params, classes))
+    parts.append(_params_versions(run, params))
+    nav = '<nav><a href="#summary">summary</a><a href="#failures">failures</a><a href="#buildings">buildings</a>' \
+          '<a href="#checks">dataset checks</a><a href="#params">parameters &amp; versions</a></nav>'
+    return qa.page("360V QA report", "\n".join(parts), nonce, nav)
+
+
+def _run_summary(run: RunInfo, blds: list[BuildingResult]) -> list[str]:
+    """The index's run summary: counts, then tasks per stage (done, stale, failed, not run, time)."""
+    n_views = sum(b.n_views for b in blds)
+    cams = max((b.n_cameras for b in blds), default=4)
+    n_pan = sum(b.n_views * b.n_cameras for b in blds)
+    parts: list[str] = []
     by_stage = {s: Counter() for s in run.stages}
     for b in blds:
         for s, c in b.counts().items():
@@ -90,7 +103,12 @@ def build_index(run: RunInfo, blds: list[BuildingResult], params: ReportParams, 
                            "views / minute"], rows))
     parts.append('<p class="muted">Counts are tasks (one shard of one building each). Task time is summed '
                  "over tasks (parallel workers overlap).</p>")
-    # ---- failures
+    return parts
+
+
+def _failures(run: RunInfo, blds: list[BuildingResult]) -> list[str]:
+    """The index's failures: every failed task (building, stage, shard, error and traceback)."""
+    parts: list[str] = []
     fails = [(b, s, k, f) for b in blds for s, k, f in b.failures()]
     parts.append(f'<h2 id="failures">Failures ({len(fails) + len(run.dataset_failures)})</h2>')
     if fails or run.dataset_failures:
@@ -108,7 +126,12 @@ def build_index(run: RunInfo, blds: list[BuildingResult], params: ReportParams, 
         parts.append(qa.table(["building", "stage", "shard", "error"], frows))
     else:
         parts.append('<p class="ok">No failures.</p>')
-    # ---- buildings
+    return parts
+
+
+def _buildings_table(blds: list[BuildingResult]) -> list[str]:
+    """The index's sortable table of buildings (thumbnail, status, validity rates, counts)."""
+    parts: list[str] = []
     parts.append(f'<h2 id="buildings">Buildings ({len(blds)})</h2>')
     brows = []
     for b in blds:
@@ -136,12 +159,7 @@ def build_index(run: RunInfo, blds: list[BuildingResult], params: ReportParams, 
     parts.append('<p class="muted">Click a column header to sort. Thumbnails: centre camera of the first view; '
                  f'<span style="color:{qa.rgb_hex(TOP_COLOR)}">■</span> filtered top and reconstructed bottom '
                  f'boundary, <span style="color:{qa.rgb_hex(RAW_COLOR)}">■</span> raw bottom scan.</p>')
-    parts.append(_layout_rules(blds, per_building=True))
-    parts.append(_dataset_checks(blds, params, classes))
-    parts.append(_params_versions(run, params))
-    nav = '<nav><a href="#summary">summary</a><a href="#failures">failures</a><a href="#buildings">buildings</a>' \
-          '<a href="#checks">dataset checks</a><a href="#params">parameters &amp; versions</a></nav>'
-    return qa.page("360V QA report", "\n".join(parts), nonce, nav)
+    return parts
 
 
 def _dataset_checks(blds: list[BuildingResult], params: ReportParams, classes: ClassTable) -> str:

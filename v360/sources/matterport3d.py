@@ -104,6 +104,23 @@ def parse_house(path: os.PathLike | str) -> HouseFile:
         raise SourceError(f"{path}: cannot read: {e.strerror or e}") from None
     lines = [ln for ln in text.replace("\r", "").split("\n")]
     nonempty = [(i, ln.split()) for i, ln in enumerate(lines) if ln.strip()]
+    h, counts, bbox = _house_header(path, nonempty)
+    p_lines, seen, categories, regions, warnings = _house_records(path, nonempty[2:])
+    n_portals, n_panos = counts["portals"], counts["panoramas"]
+    if len(p_lines) != n_portals + n_panos:
+        raise SourceError(f"{path}: the H line promises {n_portals} portal + {n_panos} panorama P lines, the file "
+                          f"has {len(p_lines)} P lines (truncated or inconsistent file)")
+    names, xyz, region = _house_panoramas(path, p_lines[n_portals:])
+    for t, key in _LINE_COUNTS.items():
+        if seen.get(t, 0) != counts[key]:
+            warnings.append(f"{path}: the H line says {counts[key]} {key}, the file has {seen.get(t, 0)} {t} lines")
+    return HouseFile(path=str(path), name=h[1], label=_label(h[2]), counts=counts, bbox=bbox,
+                     panorama_names=names, panorama_xyz=xyz, panorama_region=region, categories=categories,
+                     regions=regions, warnings=warnings)
+
+
+def _house_header(path: Path, nonempty: list) -> tuple[list[str], dict, np.ndarray | None]:
+    """The `ASCII 1.1` line and the H line: (H tokens, its counts {H_COUNTS name: n}, bbox (2, 3) or None)."""
     if not nonempty:
         raise SourceError(f"{path}: bad .house header: the file is empty")
     first = " ".join(nonempty[0][1])
@@ -128,13 +145,18 @@ def parse_house(path: os.PathLike | str) -> HouseFile:
             bbox = np.array([float(x) for x in h[18:24]]).reshape(2, 3)
         except ValueError:
             bbox = None
+    return h, counts, bbox
 
+
+def _house_records(path: Path, records: list):
+    """The records after the H line: (P lines [(line index, tokens)], count per record type,
+    categories, regions, warnings). Unknown types and malformed C / R lines are warnings."""
     p_lines: list[tuple[int, list[str]]] = []
     seen: dict[str, int] = {}
     categories: list[HouseCategory] = []
     regions: list[HouseRegion] = []
     warnings: list[str] = []
-    for no, tok in nonempty[2:]:
+    for no, tok in records:
         t = tok[0]
         seen[t] = seen.get(t, 0) + 1
         if t not in _KNOWN_RECORDS and seen[t] == 1:  # once per type: a file may hold thousands
@@ -155,15 +177,17 @@ def parse_house(path: os.PathLike | str) -> HouseFile:
                                            np.array(f[3:6]), np.array(f[6:9]), f[9]))
             except ValueError:
                 warnings.append(f"{path}: line {no + 1}: malformed R line ignored")
-    n_portals, n_panos = counts["portals"], counts["panoramas"]
-    if len(p_lines) != n_portals + n_panos:
-        raise SourceError(f"{path}: the H line promises {n_portals} portal + {n_panos} panorama P lines, the file "
-                          f"has {len(p_lines)} P lines (truncated or inconsistent file)")
+    return p_lines, seen, categories, regions, warnings
+
+
+def _house_panoramas(path: Path, p_lines: list) -> tuple[list[str], np.ndarray, list[int]]:
+    """The panorama P lines: (names, positions float (N, 3), region index per panorama); a short,
+    non-numeric or non-finite line, or a duplicate name, is a SourceError naming the line."""
     names: list[str] = []
-    xyz = np.zeros((n_panos, 3))
+    xyz = np.zeros((len(p_lines), 3))
     region: list[int] = []
     first_line: dict[str, int] = {}
-    for j, (no, tok) in enumerate(p_lines[n_portals:]):
+    for j, (no, tok) in enumerate(p_lines):
         if len(tok) < 8:
             raise SourceError(f"{path}: line {no + 1}: panorama P line has {len(tok)} tokens, expected "
                               f"'P name panorama_index region_index 0 px py pz ...'")
@@ -180,12 +204,7 @@ def parse_house(path: os.PathLike | str) -> HouseFile:
                               f"{first_line[tok[1]]}")
         first_line[tok[1]] = no + 1
         names.append(tok[1])
-    for t, key in _LINE_COUNTS.items():
-        if seen.get(t, 0) != counts[key]:
-            warnings.append(f"{path}: the H line says {counts[key]} {key}, the file has {seen.get(t, 0)} {t} lines")
-    return HouseFile(path=str(path), name=h[1], label=_label(h[2]), counts=counts, bbox=bbox,
-                     panorama_names=names, panorama_xyz=xyz, panorama_region=region, categories=categories,
-                     regions=regions, warnings=warnings)
+    return names, xyz, region
 
 
 def check_data_root(data_root: os.PathLike | str) -> None:

@@ -295,17 +295,40 @@ def read_obj(path: os.PathLike | str, *, up: str = "z") -> ObjMesh:
     else:
         ti = np.full(len(ti), -1, dtype=np.int64)
 
-    # Fan triangulation: polygon with corners c0..c(n-1) -> (c0, ci, ci+1), i = 1..n-2.
+    tri_poly, corners = _fan_triangles(counts)
+    faces = vi[corners]
+    face_uv = ti[corners]
+    raw_names, poly_mat = _face_materials(L, um_idx, f_idx)
+    mtllibs = _mtllibs(L, ml_idx, path)
+    if up == "y":
+        verts = y_up_to_z_up(verts)
+    return ObjMesh(
+        vertices=np.ascontiguousarray(verts, dtype=np.float64),
+        uv=uv.reshape(-1, 2),
+        faces=faces.astype(np.int64),
+        face_uv=face_uv.astype(np.int64),
+        face_material=poly_mat[tri_poly].astype(np.int32),
+        material_names=[strip_blender_suffix(n) for n in raw_names],
+        raw_material_names=raw_names,
+        mtllibs=mtllibs,
+        face_polygon=tri_poly.astype(np.int64),
+    )
+
+
+def _fan_triangles(counts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Fan triangulation of polygons of `counts` corners: polygon with corners c0..c(n-1) ->
+    (c0, ci, ci+1), i = 1..n-2. Returns (polygon of each triangle, its three corner indices)."""
     ntri = counts - 2
     start = np.cumsum(counts) - counts
     tri_poly = np.repeat(np.arange(len(counts)), ntri)
     k = np.arange(len(tri_poly)) - np.repeat(np.cumsum(ntri) - ntri, ntri)
     c0 = start[tri_poly]
-    corners = np.stack([c0, c0 + k + 1, c0 + k + 2], axis=1)
-    faces = vi[corners]
-    face_uv = ti[corners]
+    return tri_poly, np.stack([c0, c0 + k + 1, c0 + k + 2], axis=1)
 
-    # Materials: the last usemtl before each f line.
+
+def _face_materials(L: "_Lines", um_idx: np.ndarray, f_idx: np.ndarray) -> tuple[list[str], np.ndarray]:
+    """Materials: the last usemtl before each f line. Returns (material names in order of first
+    use, material index int32 per polygon, -1 before any usemtl)."""
     raw_names: list[str] = []
     name_index: dict[str, int] = {}
     use_mat = np.empty(len(um_idx), dtype=np.int32)
@@ -328,6 +351,11 @@ def read_obj(path: os.PathLike | str, *, up: str = "z") -> ObjMesh:
     poly_mat = np.full(len(f_idx), -1, dtype=np.int32)
     if n_use:
         poly_mat[use_pos >= 0] = use_mat[use_pos[use_pos >= 0]]
+    return raw_names, poly_mat
+
+
+def _mtllibs(L: "_Lines", ml_idx: np.ndarray, path: Path) -> list[str]:
+    """The material library names of the mtllib lines."""
     mtllibs = []
     for i in ml_idx.tolist():
         ln = L.line(i)
@@ -339,19 +367,7 @@ def read_obj(path: os.PathLike | str, *, up: str = "z") -> ObjMesh:
                 # exists as a file is kept whole.
                 whole = (path.parent / rest.replace("\\", "/")).is_file()
                 mtllibs.extend([rest] if whole or " " not in rest else rest.split())
-    if up == "y":
-        verts = y_up_to_z_up(verts)
-    return ObjMesh(
-        vertices=np.ascontiguousarray(verts, dtype=np.float64),
-        uv=uv.reshape(-1, 2),
-        faces=faces.astype(np.int64),
-        face_uv=face_uv.astype(np.int64),
-        face_material=poly_mat[tri_poly].astype(np.int32),
-        material_names=[strip_blender_suffix(n) for n in raw_names],
-        raw_material_names=raw_names,
-        mtllibs=mtllibs,
-        face_polygon=tri_poly.astype(np.int64),
-    )
+    return mtllibs
 
 
 # Options of map_Kd and how many numeric arguments each takes (at most).

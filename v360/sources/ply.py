@@ -183,8 +183,40 @@ def read_house_ply(path: os.PathLike | str) -> PlyMesh:
     if names != ["vertex", "face"]:
         raise _err(path, f"bad PLY header: elements are {names}, expected ['vertex', 'face']")
     (_, n_v, vprops), (_, n_f, fprops) = elements
+    vdtype, fdtype = _element_dtypes(path, vprops, fprops)
 
-    # Vertex dtype, in header order.
+    need = n_v * vdtype.itemsize + n_f * fdtype.itemsize
+    have = size - offset
+    if have < need:
+        raise _err(path, f"truncated: the header promises {n_v} vertices and {n_f} triangles "
+                         f"({need} data bytes), the file has only {have} data bytes")
+    if n_v == 0:
+        raise _err(path, "no vertices (element vertex 0)")
+    if n_f == 0:
+        raise _err(path, "no faces (element face 0)")
+
+    raw = np.fromfile(path, dtype=np.uint8, count=offset + need)
+    if raw.size < offset + need:  # file shrank while reading
+        raise _err(path, "truncated while reading")
+    vert = np.frombuffer(raw, dtype=vdtype, count=n_v, offset=offset)
+    face = np.frombuffer(raw, dtype=fdtype, count=n_f, offset=offset + n_v * vdtype.itemsize)
+
+    xyz, faces = _checked_geometry(path, vert, face, n_v)
+    return PlyMesh(
+        vertices=xyz,
+        normals=np.stack([vert["nx"], vert["ny"], vert["nz"]], axis=1).astype(np.float32),
+        uv=np.stack([vert["tx"], vert["ty"]], axis=1).astype(np.float32),
+        colors=np.stack([vert["red"], vert["green"], vert["blue"]], axis=1).astype(np.uint8),
+        faces=faces,
+        material_id=face["material_id"].astype(np.int32),
+        segment_id=face["segment_id"].astype(np.int32),
+        category_id=face["category_id"].astype(np.int32),
+    )
+
+
+def _element_dtypes(path: Path, vprops: list, fprops: list) -> tuple[np.dtype, np.dtype]:
+    """The numpy dtypes of one vertex and one face record, in header order; a header that is not a
+    Matterport3D house PLY's (properties, types, the face list) is a SourceError."""
     if any(p[0] == "list" for p in vprops):
         raise _err(path, "bad PLY header: list property in element 'vertex'")
     _check_props(path, "vertex", vprops, VERTEX_PROPERTIES)
@@ -205,24 +237,12 @@ def read_house_ply(path: os.PathLike | str) -> PlyMesh:
             fields += [("__count", "<u1"), (p[1], "<i4", (3,))]
         else:
             fields.append((p[1], p[2]))
-    fdtype = np.dtype(fields)
+    return vdtype, np.dtype(fields)
 
-    need = n_v * vdtype.itemsize + n_f * fdtype.itemsize
-    have = size - offset
-    if have < need:
-        raise _err(path, f"truncated: the header promises {n_v} vertices and {n_f} triangles "
-                         f"({need} data bytes), the file has only {have} data bytes")
-    if n_v == 0:
-        raise _err(path, "no vertices (element vertex 0)")
-    if n_f == 0:
-        raise _err(path, "no faces (element face 0)")
 
-    raw = np.fromfile(path, dtype=np.uint8, count=offset + need)
-    if raw.size < offset + need:  # file shrank while reading
-        raise _err(path, "truncated while reading")
-    vert = np.frombuffer(raw, dtype=vdtype, count=n_v, offset=offset)
-    face = np.frombuffer(raw, dtype=fdtype, count=n_f, offset=offset + n_v * vdtype.itemsize)
-
+def _checked_geometry(path: Path, vert: np.ndarray, face: np.ndarray, n_v: int) -> tuple[np.ndarray, np.ndarray]:
+    """(vertex positions float64 (N, 3), faces int64 (M, 3)) once every face is a triangle, every
+    position finite and every index in range (else a SourceError naming the first bad one)."""
     counts = face["__count"]
     bad = np.flatnonzero(counts != 3)
     if bad.size:
@@ -240,16 +260,7 @@ def read_house_ply(path: os.PathLike | str) -> PlyMesh:
         fi = int(np.flatnonzero(oob.any(axis=1))[0])
         raise _err(path, f"vertex index out of range: face {fi} references {faces[fi].tolist()}, "
                          f"the file has {n_v} vertices")
-    return PlyMesh(
-        vertices=xyz,
-        normals=np.stack([vert["nx"], vert["ny"], vert["nz"]], axis=1).astype(np.float32),
-        uv=np.stack([vert["tx"], vert["ty"]], axis=1).astype(np.float32),
-        colors=np.stack([vert["red"], vert["green"], vert["blue"]], axis=1).astype(np.uint8),
-        faces=faces,
-        material_id=face["material_id"].astype(np.int32),
-        segment_id=face["segment_id"].astype(np.int32),
-        category_id=face["category_id"].astype(np.int32),
-    )
+    return xyz, faces
 
 
 def write_house_ply(path: os.PathLike | str, vertices: np.ndarray, faces: np.ndarray, *,
