@@ -214,8 +214,8 @@ def test_resume_skips_identical_files_and_never_overwrites_foreign_ones(store256
     args = ["--store", str(store256), "--format", "3d60", "--out", str(out), "--no-progress",
             "--buildings", "synthetic/box_room"]
     assert main(args) == 0
-    listed = json.loads((out / MARKER).read_text())["files"]  # the marker lists the files; the journal is folded in
-    assert "3d60_demo.txt" in listed and not (out / JOURNAL).exists()
+    assert (out / MARKER).is_file() and (out / JOURNAL).is_file()
+    assert "3d60_demo.txt" in json.loads((out / MARKER).read_text())["files"]  # the marker lists the files too
     capsys.readouterr()
     assert main(args) == 0
     assert "(0 files written" in capsys.readouterr().out
@@ -227,6 +227,8 @@ def test_resume_skips_identical_files_and_never_overwrites_foreign_ones(store256
     ours.write_bytes(b"changed")
     row = rows[0]
     foreign = out / row[3]  # depth Left_Down of the other view
+    journal = (out / JOURNAL).read_text().splitlines()
+    (out / JOURNAL).write_text("\n".join(l for l in journal if row[3] not in l) + "\n")
     marker = json.loads((out / MARKER).read_text())
     marker["files"] = [f for f in marker["files"] if f != row[3]]  # no longer one of ours
     (out / MARKER).write_text(json.dumps(marker))

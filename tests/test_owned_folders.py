@@ -3,6 +3,7 @@ folders written by earlier versions stay v360's own, names are validated, and an
 failed run leaves no temp file and loses no ownership."""
 from __future__ import annotations
 
+import hashlib
 import json
 
 import pytest
@@ -37,7 +38,10 @@ def test_an_export_folder_of_the_previous_format_stays_ours(tmp_path):
     folder.close()
     marker = json.loads((out / MARKER).read_text())
     assert marker["tool"] == "v360-export" and marker["format"] == "3d60" and marker["created"] == 1.0
-    assert marker["files"] == ["a/x.png", "b.txt"] and not (out / JOURNAL).exists()
+    assert marker["files"] == ["a/x.png", "b.txt"]
+    lines = [json.loads(ln) for ln in (out / JOURNAL).read_text().splitlines()[2:]]  # after the old and the torn one
+    assert lines[-2:] == [{"path": "a/x.png", "sha256": hashlib.sha256(b"new").hexdigest()},
+                          {"path": "b.txt", "sha256": hashlib.sha256(b"t").hexdigest()}]
     assert (out / "a" / "y.png").read_bytes() == b"someone's"
     # reopened from the new marker alone: its files are still ours; another format is refused
     again = ExportFolder(out, "3d60", "s.zarr")

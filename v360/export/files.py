@@ -3,7 +3,7 @@
 The exporter writes only into a folder it owns (`ExportFolder`, a pipeline.ownership.OwnedFolder as
 the report folder is): one it created, or an empty one it claimed, marked by `v360-export.json`
 (MARKER, which lists the files it wrote there). Every file it writes is first named in
-`v360-export-files.jsonl` (JOURNAL, append-only; folded into the marker at the end), then written to
+`v360-export-files.jsonl` (JOURNAL, append-only, with its sha256; kept), then written to
 a new temp file beside it (unpredictable name, O_EXCL|O_NOFOLLOW: v360/fileio.py) and renamed, so an
 interrupted export leaves no half-written file and every file it wrote is its own to the next run. A
 file that already holds the same bytes is skipped (resuming); a file it did not write is never
@@ -40,6 +40,7 @@ class ExportFolder(OwnedFolder):
     holds the same bytes is skipped (resuming); `finish` keeps the files of earlier runs."""
 
     MANIFEST, JOURNAL, WHAT, CONTENT = MARKER, JOURNAL, "export folder", "an export"
+    KEEP_JOURNAL = True  # v360-export-files.jsonl: every file written, with its sha256 (docs/conventions.md)
     error = ExportError
 
     def __init__(self, out, fmt: str, store: str):

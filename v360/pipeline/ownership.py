@@ -8,6 +8,7 @@ schema, a plain directory with files, or a file. It never deletes or moves anyth
 """
 from __future__ import annotations
 
+import hashlib
 import json
 import os
 import socket
@@ -154,10 +155,11 @@ class OwnedFolder:
     there is for another use. A run (`begin`, `write`, `finish`) replaces only files v360 wrote
     (listed in the manifest or the JOURNAL), creates new ones only where nothing exists, and writes
     each through fileio.replace_atomically (one temp-name convention: fileio.temp_name). A name is
-    appended to the JOURNAL before its file is created, so after a crash the next run knows it as
-    its own. `finish` (remove_unwritten: delete the listed files not written again, and the folders
-    that became empty) and `close` after an error both remove the temp files an interrupted write
-    left (pipeline/sweep.py, never through a link); `finish` folds the journal into the manifest.
+    appended to the JOURNAL ({"path", "sha256"} lines) before its file is created, so after a crash
+    the next run knows it as its own. `finish` (remove_unwritten: delete the listed files not written
+    again, and the folders that became empty) and `close` after an error both remove the temp files
+    an interrupted write left (pipeline/sweep.py, never through a link); `finish` lists the files in
+    the manifest and drops the journal (unless KEEP_JOURNAL).
     A user's file anywhere in the folder is never touched. Relative names are validated.
     """
 
@@ -166,6 +168,7 @@ class OwnedFolder:
     WHAT = "folder"  # how messages name it
     OPTION = "--out"  # the option that chooses it
     CONTENT = "files"  # what it holds ("a report")
+    KEEP_JOURNAL = False  # keep the journal after finish (the export's documented list of files and sha256)
     error: type[V360Error] = OwnershipError
 
     def __init__(self, path, identity: dict):
@@ -238,10 +241,12 @@ class OwnedFolder:
         self.claim()
         self.owned = set(_file_names((self.manifest() or {}).get("files")))
         journal = self.path / self.JOURNAL
-        if journal.exists():
-            self.owned |= set(_journal_names(journal.read_text(encoding="utf-8")))
+        text = journal.read_text(encoding="utf-8") if journal.exists() else ""
+        self.owned |= set(_journal_names(text))
         self.written, self.skipped = set(), set()
         self._journal = open(journal, "a", encoding="utf-8")
+        if text and not text.endswith("\n"):  # a line cut short by a kill: the next name starts a line
+            self._journal.write("\n")
 
     # ---- writing
     def target(self, rel: str) -> Path:
@@ -261,12 +266,11 @@ class OwnedFolder:
         if skip_same and path.is_file() and path.stat().st_size == len(data) and path.read_bytes() == data:
             self.skipped.add(rel)
             return "skipped"
-        if rel not in self.owned:
-            if path.exists():
-                raise self.error(self.not_ours(rel))
-            self._journal.write(json.dumps({"path": rel}) + "\n")
-            self._journal.flush()
-            self.owned.add(rel)
+        if rel not in self.owned and path.exists():
+            raise self.error(self.not_ours(rel))
+        self._journal.write(json.dumps({"path": rel, "sha256": hashlib.sha256(data).hexdigest()}) + "\n")
+        self._journal.flush()  # before the file exists: after a crash the next run knows it as its own
+        self.owned.add(rel)
         path.parent.mkdir(parents=True, exist_ok=True)
         replace_atomically(path, data, sync=False)  # an unpredictable, exclusive temp name
         self.written.add(rel)
@@ -292,7 +296,8 @@ class OwnedFolder:
         record = {**(self.manifest() or {}), "created_by": "v360", **self.identity, "files": sorted(kept)}
         replace_atomically(self.path / self.MANIFEST, json.dumps(record, indent=0).encode("utf-8"), sync=False)
         self._close_journal()
-        (self.path / self.JOURNAL).unlink(missing_ok=True)
+        if not self.KEEP_JOURNAL:
+            (self.path / self.JOURNAL).unlink(missing_ok=True)
 
     def _remove(self, rel: str) -> None:
         path = self.target(rel)
@@ -330,9 +335,8 @@ def _file_names(files) -> list[str]:
 
 
 def _journal_names(text: str) -> list[str]:
-    """The names in a journal: JSON lines {"path": ...} (export journals of older versions add "sha256"),
-    or plain names (report journals of older versions). A line cut short by a crash names no file
-    that was renamed into place yet, and is skipped."""
+    """The names in a journal: JSON lines {"path", "sha256"}, or plain names (report journals of older
+    versions). A line cut short by a crash names no file that was renamed into place yet, and is skipped."""
     out = []
     for line in text.splitlines():
         if line.startswith("{"):
