@@ -440,9 +440,9 @@ class V360Dataset:
 
     def _forget(self, meta: BuildingMeta) -> None:
         """Drop the cached judgement of a building's tasks (they changed while being read)."""
-        part = f"/{meta.source}/{meta.building_id}/shard-"
-        self._chains = {t: v for t, v in self._chains.items() if part not in t}
-        self._problems = {t: v for t, v in self._problems.items() if part not in t}
+        mine = (meta.source, meta.building_id)
+        self._chains = {t: v for t, v in self._chains.items() if state.parse_task_id(t)[1:3] != mine}
+        self._problems = {t: v for t, v in self._problems.items() if state.parse_task_id(t)[1:3] != mine}
 
     def _metadata(self, meta: BuildingMeta, present: dict, view: int, c: int, read: dict) -> dict:
         position = meta.scan_xyz[view].copy() if view < len(meta.scan_xyz) else np.full(3, np.nan)
