@@ -34,6 +34,8 @@ def test_an_export_folder_of_the_previous_format_stays_ours(tmp_path):
     with pytest.raises(ExportError, match="y.png: exists and was not written by v360-export"):
         folder.write("a/y.png", b"ours?")
     assert folder.write("b.txt", b"t") == "written" and folder.write("b.txt", b"t") == "skipped"
+    (out / "same.txt").write_bytes(b"s")  # a user's file that happens to hold what the export would write
+    assert folder.write("same.txt", b"s") == "skipped"
     folder.finish()
     folder.close()
     marker = json.loads((out / MARKER).read_text())
@@ -43,9 +45,12 @@ def test_an_export_folder_of_the_previous_format_stays_ours(tmp_path):
     assert lines[-2:] == [{"path": "a/x.png", "sha256": hashlib.sha256(b"new").hexdigest()},
                           {"path": "b.txt", "sha256": hashlib.sha256(b"t").hexdigest()}]
     assert (out / "a" / "y.png").read_bytes() == b"someone's"
+    assert "same.txt" not in marker["files"]  # skipped, never adopted
     # reopened from the new marker alone: its files are still ours; another format is refused
     again = ExportFolder(out, "3d60", "s.zarr")
     assert again.write("a/x.png", b"newer") == "written"
+    with pytest.raises(ExportError, match="same.txt: exists and was not written by v360-export"):
+        again.write("same.txt", b"other")
     again.close()
     with pytest.raises(ExportError, match="holds a '3d60' export"):
         ExportFolder(out, "pano3d", "s.zarr")

@@ -286,7 +286,7 @@ class OwnedFolder:
     def finish(self, *, remove_unwritten: bool) -> None:
         """End a run: with remove_unwritten, delete v360's files of earlier runs not written again;
         then list the files that are v360's in the manifest and drop the journal."""
-        kept = self.written | self.skipped
+        kept = self.written | (self.skipped & self.owned)  # a skipped file v360 did not write never becomes its own
         if remove_unwritten:
             for rel in sorted(self.owned - kept):
                 self._remove(rel)
