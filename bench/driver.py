@@ -133,7 +133,7 @@ def run_inline(plan) -> dict:
             "overhead_ms_per_task": 1000 * (wall - inside[0]) / n}
 
 
-def run_dask(plan, workers: int = 2) -> dict:
+def run_dask(plan, workers: int = 2, fuse: bool = True) -> dict:
     from distributed import get_task_stream
 
     from v360.pipeline import runner
@@ -145,7 +145,7 @@ def run_dask(plan, workers: int = 2) -> dict:
         client.wait_for_workers(workers)
         with get_task_stream(client) as ts:
             t0 = time.perf_counter()
-            runner._run_dask(client, todo, result, progress, False)
+            runner._run_dask(client, todo, result, progress, False, fuse=fuse)
             wall = time.perf_counter() - t0
         busy = sum(s["stop"] - s["start"] for rec in ts.data for s in rec.get("startstops", ())
                    if s.get("action") == "compute")
@@ -199,7 +199,7 @@ def moto_server(work: Path):
                 os.environ[k] = v
 
 
-def measure(tasks: int, work: Path, fs) -> dict:
+def measure(tasks: int, work: Path, fs, unfused: bool = True) -> dict:
     lst = _building_list(work, tasks)
     row: dict = {}
     loc, plan = _fresh_plan(work, f"inline-{tasks}", lst)
@@ -208,6 +208,10 @@ def measure(tasks: int, work: Path, fs) -> dict:
     _, plan_d = _fresh_plan(work, f"dask-{tasks}", lst)
     row["dask"] = run_dask(plan_d)
     shutil.rmtree(work / f"dask-{tasks}.zarr", ignore_errors=True)
+    if unfused:  # the baseline: every task its own dask task
+        _, plan_u = _fresh_plan(work, f"dask-unfused-{tasks}", lst)
+        row["dask_unfused"] = run_dask(plan_u, fuse=False)
+        shutil.rmtree(work / f"dask-unfused-{tasks}.zarr", ignore_errors=True)
     done_plan, row["plan_s"] = _plan(loc, lst)  # every task done now: every marker is read
     if any(t.action != "done" for t in done_plan.tasks.values()):
         raise SystemExit("the finished store still has tasks to run")

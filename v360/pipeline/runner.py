@@ -14,10 +14,11 @@ import uuid
 from contextlib import contextmanager
 from dataclasses import dataclass, field
 
+from .placement import building_placement, fusable, is_dataset_task, scene_affine, shard_chain
 from .plan import Plan, PlannedTask
 from .progress import Progress
 from .resources import check_resources, resources_needed
-from .tasks import execute_task
+from .tasks import execute_chain, execute_task
 
 
 @dataclass
@@ -74,12 +75,14 @@ def dask_client(workers: int, scheduler: str | None, quiet: bool = False, resour
 
 
 def execute_plan(plan: Plan, *, workers: int = 1, scheduler: str | None = None, keep_going: bool = False,
-                 quiet: bool = False, max_worker_deaths: int = 3, affinity: bool = True) -> RunResult:
+                 quiet: bool = False, max_worker_deaths: int = 3, affinity: bool = True,
+                 fuse: bool = True) -> RunResult:
     """Run every task of the plan whose action is "run". workers=0 runs them in this process.
 
     max_worker_deaths: how many times a task whose worker died is submitted again before it fails.
     affinity: send each building's scene-holding tasks (its renders) to one worker (see
-    `building_placement`)."""
+    `building_placement`). fuse: on dask, run each shard's ready post-render tasks as one dask task
+    (`shard_chain`; they stay tasks of their own: markers, failures, skips, progress)."""
     todo = {t.id: t for t in plan.to_run()}
     result = RunResult()
     if not todo:
@@ -94,7 +97,7 @@ def execute_plan(plan: Plan, *, workers: int = 1, scheduler: str | None = None, 
             with dask_client(workers, scheduler, quiet, resources=resources_needed(todo)) as client:
                 if scheduler:
                     check_resources(client, todo, scheduler)
-                _run_dask(client, todo, result, progress, keep_going, max_worker_deaths, affinity)
+                _run_dask(client, todo, result, progress, keep_going, max_worker_deaths, affinity, fuse)
     finally:
         progress.close()
         _sweep_render_temp()
@@ -146,10 +149,6 @@ def _task_of_key(key: str, prefix: str) -> str | None:
     return re.sub(r"-retry\d+$", "", key[len(prefix):])
 
 
-def _is_dataset(t: PlannedTask) -> bool:
-    return t.spec.source is None
-
-
 class _Schedule:
     """Which tasks may start, kept up to date in time proportional to a finished task's dependents.
 
@@ -165,10 +164,10 @@ class _Schedule:
         self.waiting: dict[str, int] = {}  # shard task -> upstream tasks of this run not yet succeeded
         self.dataset: list[str] = []  # dataset-scope tasks, in plan order
         for tid, t in todo.items():
-            if _is_dataset(t):
+            if is_dataset_task(t):
                 self.dataset.append(tid)
                 continue
-            needs = {u for u in t.upstream_ids if u in todo and not _is_dataset(todo[u])}
+            needs = {u for u in t.upstream_ids if u in todo and not is_dataset_task(todo[u])}
             self.waiting[tid] = len(needs)
             for u in needs:
                 self.dependents[u].append(tid)
@@ -270,44 +269,8 @@ def _workers(client) -> dict[str, dict]:
     return dict(info.get("workers", {}))
 
 
-def building_placement(todo: dict[str, PlannedTask], slots: dict[str, int],
-                       offered: dict[str, dict] | None = None) -> dict[str, str]:
-    """{building name: worker address} for the scene-affine tasks (those of source stages, which
-    load a building: the render, whose worker keeps the building's scene between shards).
-
-    Buildings go, largest first, to the worker with the least work per thread so far (views of its
-    tasks), so each worker builds the scenes of its own buildings only; the tasks stay free to run
-    elsewhere (dask's loose restrictions), where work stealing moves them when a worker runs dry.
-    offered: {worker: resources it offers}; a building goes only to a worker that offers what its
-    tasks ask for (render.device on a GPU: the GPU resource), or nowhere in particular if none does.
-    """
-    if len(slots) < 2:
-        return {}
-    work: dict[str, int] = {}
-    needs: dict[str, dict] = {}
-    for t in todo.values():
-        if _affine(t):
-            work[t.building] = work.get(t.building, 0) + max(1, t.spec.view_stop - t.spec.view_start)
-            for name, amount in dict(t.spec.resources).items():
-                needs.setdefault(t.building, {})[name] = max(amount, needs.get(t.building, {}).get(name, 0))
-    load = {addr: 0.0 for addr in slots}
-    out = {}
-    for b in sorted(work, key=lambda b: (-work[b], b)):
-        fit = [a for a in load if all((offered or {}).get(a, {}).get(k, 0) >= v for k, v in needs.get(b, {}).items())]
-        if not fit:
-            continue
-        addr = min(fit, key=lambda a: (load[a], a))
-        out[b] = addr
-        load[addr] += work[b] / slots[addr]
-    return out
-
-
-def _affine(t: PlannedTask) -> bool:
-    return not _is_dataset(t) and not t.upstream_ids and t.building is not None
-
-
 def _run_dask(client, todo, result, progress, keep_going, max_worker_deaths: int = 3,
-              affinity: bool = True) -> None:
+              affinity: bool = True, fuse: bool = True) -> None:
     from distributed import KilledWorker, as_completed
 
     sched = _Schedule(todo, result)
@@ -331,9 +294,14 @@ def _run_dask(client, todo, result, progress, keep_going, max_worker_deaths: int
     for b, w in placement.items():
         rank[b] = per_worker.get(w, 0)
         per_worker[w] = rank[b] + 1
+    shard_tasks: dict[tuple, list[str]] = {}  # (source, building, shard) -> its fusable tasks, plan order
+    for tid, t in todo.items():
+        if fuse and fusable(t):
+            shard_tasks.setdefault((t.spec.source, t.spec.building_id, t.spec.shard), []).append(tid)
     futures = as_completed([], with_results=False)
     submitted: set[str] = set()
     tid_of_key: dict[str, str] = {}
+    chains: dict[str, list[str]] = {}  # first task id -> the tasks of its chain (one dask task)
     attempts: dict[str, int] = {}
     started_at: dict[str, float] = {}
     deaths: dict[str, list[str]] = {}  # task id -> workers that died running it
@@ -341,47 +309,65 @@ def _run_dask(client, todo, result, progress, keep_going, max_worker_deaths: int
     in_flight = 0
     stop = False
 
+    def key_of(tid: str) -> str:
+        return prefix + tid + (f"-retry{attempts[tid]}" if attempts.get(tid) else "")
+
     def submit(tids: list[str]) -> None:
-        """Submit tasks: a batch of dependents in one message; scene-affine tasks one by one, the k-th
-        task of every building before the (k+1)-th (so no worker sits idle while the first
-        building's renders arrive, which work stealing would answer by taking some), each with
-        the priority of its building's turn on its worker (a worker renders one building after
-        another, whatever the order they arrived in)."""
-        affine, rest, turn = [], [], {}
+        """Submit tasks: a batch of dependents in one message (fusable ones as chains); scene-affine
+        tasks one by one, the k-th task of every building before the (k+1)-th (so no worker sits idle
+        while the first building's renders arrive, which work stealing would answer by taking some),
+        each with the priority of its building's turn on its worker (a worker renders one building
+        after another, whatever the order they arrived in)."""
+        affine, rest, turn, new_chains, absorbed = [], [], {}, [], set()
         for tid in tids:
             t = todo[tid]
-            where = placement.get(t.building) if _affine(t) else None
-            if where:
+            where = placement.get(t.building) if scene_affine(t) else None
+            if tid in chains:  # a chain submitted again (its worker died)
+                new_chains.append(tid)
+            elif tid in absorbed:  # already in a chain of this batch
+                continue
+            elif where:
                 turn[t.building] = turn.get(t.building, -1) + 1
                 affine.append((turn[t.building], rank[t.building], tid, where))
+            elif fuse and fusable(t):
+                chain = shard_chain(todo, shard_tasks[(t.spec.source, t.spec.building_id, t.spec.shard)], tid,
+                                    sched.succeeded.__contains__, lambda m: m in submitted or m in sched.settled)
+                chains[tid] = chain
+                submitted.update(chain)
+                absorbed.update(chain)
+                new_chains.append(tid)
             else:
                 rest.append(tid)
         for _, r, tid, where in sorted(affine):
-            n = attempts.get(tid, 0)
-            key = prefix + tid + (f"-retry{n}" if n else "")
             if in_flight < slots:  # a free slot: it starts now, so its time to completion is its run time
                 started_at[tid] = time.time()
-            fut = client.submit(execute_task, todo[tid].spec, key=key, pure=False, retries=0, priority=-r,
+            fut = client.submit(execute_task, todo[tid].spec, key=key_of(tid), pure=False, retries=0, priority=-r,
                                 workers=[where], allow_other_workers=True,
                                 resources=dict(todo[tid].spec.resources) or None)
-            _track(tid, key, fut)
+            _track(tid, fut)
+        if new_chains:
+            keys = [key_of(tid) for tid in new_chains]
+            specs = [[todo[m].spec for m in chains[tid]] for tid in new_chains]
+            for tid, fut in zip(new_chains, client.map(execute_chain, specs, [keep_going] * len(specs), key=keys,
+                                                       pure=False, retries=0)):
+                _track(tid, fut)
         by_resources: dict[tuple, list[str]] = {}  # one client.map per resource requirement
         for tid in rest:
             by_resources.setdefault(tuple(sorted(dict(todo[tid].spec.resources).items())), []).append(tid)
         for res, group in by_resources.items():
-            keys = [prefix + tid + (f"-retry{attempts[tid]}" if attempts.get(tid) else "") for tid in group]
             now = time.time()
             for i, tid in enumerate(group):
                 if in_flight + i < slots:
                     started_at[tid] = now
-            for tid, key, fut in zip(group, keys, client.map(execute_task, [todo[tid].spec for tid in group], key=keys,
-                                                             pure=False, retries=0, resources=dict(res) or None)):
-                _track(tid, key, fut)
+            for tid, fut in zip(group, client.map(execute_task, [todo[tid].spec for tid in group],
+                                                  key=[key_of(tid) for tid in group], pure=False, retries=0,
+                                                  resources=dict(res) or None)):
+                _track(tid, fut)
 
-    def _track(tid: str, key: str, fut) -> None:
+    def _track(tid: str, fut) -> None:
         nonlocal in_flight
         submitted.add(tid)
-        tid_of_key[key] = tid
+        tid_of_key[fut.key] = tid
         futures.add(fut)
         in_flight += 1
 
@@ -389,16 +375,41 @@ def _run_dask(client, todo, result, progress, keep_going, max_worker_deaths: int
         if not stop:
             submit([tid for tid in ready if tid not in submitted and tid not in sched.settled])
 
+    def chain_done(tid: str, outcome: list[tuple]) -> list[str]:
+        """Record what a chain's tasks did, one by one as if each had been a dask task of its own."""
+        nonlocal stop
+        ready: list[str] = []
+        for mid, seconds, err in outcome:
+            stage = todo[mid].spec.stage
+            progress.finished_task(stage, seconds)
+            if err is None:
+                ready += sched.succeed(mid)
+            else:
+                ready += sched.fail(mid, err)
+                stop = stop or not keep_going
+            progress.update(done=int(err is None), failed=int(err is not None), running=min(slots, in_flight),
+                            last=mid)
+        for mid in chains.pop(tid):
+            if mid not in sched.settled:  # not run: the chain stopped after a failure
+                sched.skip(mid, _STOPPED if stop else "upstream not done")
+        return ready
+
     progress.slots = slots
     release(sched.initial())
     progress.update(running=min(slots, in_flight))
     for batch in futures.batches():
         now = time.time()
         ready: list[str] = []
+        finished_chains = [f for f in batch if f.status == "finished" and tid_of_key[f.key] in chains]
+        outcomes = dict(zip((f.key for f in finished_chains), client.gather(finished_chains))) if finished_chains else {}
         for fut in batch:
             tid = tid_of_key.pop(fut.key)
             in_flight -= 1
             stage = todo[tid].spec.stage
+            if fut.key in outcomes:
+                fut.release()
+                ready += chain_done(tid, outcomes[fut.key])
+                continue
             if fut.status == "finished":
                 # Results stay on the workers (fetching them costs a round trip, and one lost with its
                 # worker would be computed again): the ETA takes the time of tasks that started at once.
@@ -434,9 +445,10 @@ def _run_dask(client, todo, result, progress, keep_going, max_worker_deaths: int
                         n_dead = int(getattr(exc, "allowed_failures", 0) or 0) + 1
                         deaths.setdefault(tid, []).extend([worker] * n_dead)
                     if len(deaths.get(tid, ())) <= max_worker_deaths and not stop:
-                        if running and tid not in retried:
-                            retried.add(tid)
-                            result.retried.append(tid)
+                        for mid in chains.get(tid, [tid]) if running else ():
+                            if mid not in retried:
+                                retried.add(mid)
+                                result.retried.append(mid)
                         attempts[tid] = attempts.get(tid, 0) + 1
                         fut.release()
                         submit([tid])
@@ -446,6 +458,9 @@ def _run_dask(client, todo, result, progress, keep_going, max_worker_deaths: int
                            f"({workers_lost}); --max-worker-deaths is {max_worker_deaths}; last error: {err}")
                 progress.finished_task(stage, None)
                 ready += sched.fail(tid, err)
+                for mid in chains.pop(tid, [])[1:]:  # the rest of its chain did not run either
+                    if mid not in sched.settled:
+                        ready += sched.fail(mid, err)
                 done, failed = 0, 1
                 if not keep_going:
                     stop = True

@@ -8,6 +8,7 @@ owns paths, zarr, dask, markers and hashing; wrappers never touch them directly.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import typing
 from dataclasses import dataclass, field
 from typing import Any, Callable, ClassVar, Protocol
@@ -40,7 +41,7 @@ class Params:
     stage_name: ClassVar[str] = "?"
 
     def __post_init__(self) -> None:
-        hints = typing.get_type_hints(type(self))
+        hints = _type_hints(type(self))
         for f in dataclasses.fields(self):
             key = f"{self.stage_name}.{f.name}"
             value = getattr(self, f.name)
@@ -66,6 +67,12 @@ class Params:
     def resolved(self) -> dict:
         """All values (JSON-ready), recorded in completion markers."""
         return {f.name: _jsonable(getattr(self, f.name)) for f in dataclasses.fields(self)}
+
+
+@functools.lru_cache(maxsize=None)
+def _type_hints(cls: type) -> dict:
+    """The field types of a Params class (resolving them costs more than checking the values)."""
+    return typing.get_type_hints(cls)
 
 
 def _jsonable(v: Any) -> Any:

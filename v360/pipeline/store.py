@@ -14,7 +14,9 @@ import hashlib
 import json
 import os
 import stat as stat_mode
+import threading
 import uuid
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
@@ -282,6 +284,7 @@ class Store:
         # file:// URLs are local paths (zarr's LocalStore creates folders; its fsspec route does not)
         self.location = location[len("file://"):] if location.startswith("file://") else location
         self.files = Files(self.location)
+        self._task = threading.local()  # arrays opened by the task running on each thread (one_task)
         if create:
             claim_location(self.location)  # refuses a foreign location (OwnershipError) before anything is written
         try:
@@ -366,11 +369,29 @@ class Store:
                        attributes={"doc": spec.doc, **({"stage": stage} if stage else {})})
         return True
 
-    def array(self, source: str, building_id: str, name: str):
+    @contextmanager
+    def one_task(self):
+        """Within it (one task, on this thread) each array is opened once, not once per read, write
+        and shard record: a task's arrays keep their shape while it runs (only planning creates
+        arrays, before any task). Data is never cached, only the opened arrays."""
+        arrays = getattr(self._task, "arrays", None)
+        self._task.arrays = {}
         try:
-            return self.building_group(source, building_id)[name]
+            yield self
+        finally:
+            self._task.arrays = arrays
+
+    def array(self, source: str, building_id: str, name: str):
+        opened = getattr(self._task, "arrays", None)
+        if opened is not None and (source, building_id, name) in opened:
+            return opened[(source, building_id, name)]
+        try:
+            a = self.building_group(source, building_id)[name]
         except KeyError:
             raise StoreError(f"store {self.location}: {source}/{building_id} has no array {name!r}") from None
+        if opened is not None:
+            opened[(source, building_id, name)] = a
+        return a
 
     def shard_rel(self, source: str, building_id: str, name: str, view: int) -> str:
         """Path (relative to the store root) of the shard object holding `view` of an array."""

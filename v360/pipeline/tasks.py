@@ -7,6 +7,7 @@ output array, the shard objects written with their size and sha256 (`outputs`, s
 """
 from __future__ import annotations
 
+import json
 import os
 import platform
 import socket
@@ -69,6 +70,7 @@ def _store(location: str) -> Store:
     return Store(location, create=False)
 
 
+@lru_cache(maxsize=1)
 def software_versions() -> dict:
     import dask
     import zarr
@@ -173,12 +175,31 @@ class DatasetContext:
         return state.evaluate(self.registry, self.all_params, infos, self.store)[1]
 
 
+_PARAMS: dict = {}  # (registry ref, a task's params as JSON) -> {stage name: Params}, per worker process
+
+
+def _all_params(registry, registry_ref: str, params: dict) -> dict:
+    """{stage name: Params} of a task's resolved params: the same for every task of a build, so made
+    once per worker process (Params are frozen; validating them costs more than a no-op task)."""
+    key = (registry_ref, json.dumps(params, sort_keys=True, default=repr))
+    if key not in _PARAMS:
+        if len(_PARAMS) >= 16:
+            _PARAMS.clear()
+        _PARAMS[key] = {name: registry.get(name).params(**vals) for name, vals in params.items()
+                        if name in registry.by_name}
+    return dict(_PARAMS[key])
+
+
 def execute_task(spec: TaskSpec) -> dict:
     """Run one task on this process. Returns a small summary; raises on failure (after recording it)."""
+    with _store(spec.store).one_task():
+        return _execute_task(spec)
+
+
+def _execute_task(spec: TaskSpec) -> dict:
     registry = _registry(spec.registry)
     stage = registry.get(spec.stage)
-    all_params = {name: registry.get(name).params(**vals) for name, vals in spec.params.items()
-                  if name in registry.by_name}
+    all_params = _all_params(registry, spec.registry, spec.params)
     params = all_params[spec.stage]
     store = _store(spec.store)
     loc = (spec.stage, spec.source, spec.building_id, spec.shard)
@@ -228,7 +249,7 @@ def execute_task(spec: TaskSpec) -> dict:
                      "shard": spec.shard, "views": [spec.view_start, spec.view_stop]},
         "inputs": inputs, "outputs": outputs, "output_id": uuid.uuid4().hex, "warnings": ctx.warnings, "facts": ctx.facts,
         "started": started, "finished": finished, "seconds": finished - started,
-        "host": socket.gethostname(), "pid": os.getpid(), "versions": software_versions(),
+        "host": socket.gethostname(), "pid": os.getpid(), "versions": dict(software_versions()),
     }
     store.write_marker(*loc, marker)  # last, atomically: from here the task counts as done
     store.clear_failure(*loc)
@@ -242,3 +263,29 @@ def _with_place(e: BaseException, spec: TaskSpec) -> BaseException:
         return e
     where = spec.report_dir if spec.source is None else f"{spec.store}/{spec.source}/{spec.building_id}"
     return OSError(e.errno, f"{e.strerror or e} (task {spec.task_id}, writing under {where})")
+
+
+def execute_chain(specs: list, keep_going: bool = True) -> list[tuple]:
+    """Run several tasks of one shard one after another in this process (the driver fuses a shard's
+    post-render tasks into one dask task: dask's cost is per dask task). Each is still a task of its
+    own: execute_task, with its own marker and failure record. A task whose upstream task in the chain
+    did not succeed is not run (the driver skips it), nor is anything after a failure unless keep_going.
+
+    Returns one (task id, seconds or None, error or None) per task that ran, in order."""
+    ids = {s.task_id for s in specs}
+    ok: set[str] = set()
+    out = []
+    for spec in specs:
+        if any(u in ids and u not in ok for u, _ in spec.upstream):
+            continue
+        t0 = time.time()
+        try:
+            execute_task(spec)
+        except Exception as e:  # noqa: BLE001 - the driver records it as this task's failure
+            out.append((spec.task_id, None, f"{type(e).__name__}: {e}"))
+            if not keep_going:
+                break
+            continue
+        ok.add(spec.task_id)
+        out.append((spec.task_id, time.time() - t0, None))
+    return out
