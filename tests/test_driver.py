@@ -14,6 +14,8 @@ import pytest
 
 from v360.pipeline import cli
 from v360.pipeline.plan import PlannedTask
+from v360.pipeline import tasks
+from v360.pipeline.placement import shard_chain
 from v360.pipeline.runner import RunResult, _Schedule, building_placement
 from v360.pipeline.store import Store
 from v360.pipeline.tasks import TaskSpec
@@ -105,6 +107,68 @@ def test_building_placement_only_on_workers_offering_the_resources_the_renders_a
     place = building_placement(todo, slots, {"cpu1": {}, "gpu1": {"GPU": 1.0}, "cpu2": {"OTHER": 1.0}})
     assert place == {"synthetic/big": "gpu1", "synthetic/mid": "gpu1", "synthetic/s1": "gpu1"}
     assert building_placement(todo, slots, {"cpu1": {}, "gpu1": {}, "cpu2": {}}) == {}  # nowhere to tie them
+
+
+def test_shard_chain_takes_the_later_tasks_of_the_shard_whose_upstream_is_done_or_in_it():
+    r = _task("render", "a", 0)
+    m = _task("matte", "a", 0, ups=[r.id])
+    c = _task("crf", "a", 0, ups=[m.id])
+    x = _task("cross", "a", 0, ups=[c.id, "other/synthetic/a/shard-1"])  # waits on a task outside the chain
+    v = _task("valid", "a", 0, ups=[c.id])
+    todo = {t.id: t for t in (r, m, c, x, v)}
+    todo["other/synthetic/a/shard-1"] = _task("other", "a", 1)
+    members = [m.id, c.id, x.id, v.id]
+    assert shard_chain(todo, members, m.id, {r.id}.__contains__, lambda t: False) == [m.id, c.id, v.id]
+    done = {r.id, "other/synthetic/a/shard-1"}
+    assert shard_chain(todo, members, m.id, done.__contains__, lambda t: False) == [m.id, c.id, x.id, v.id]
+    assert shard_chain(todo, members, m.id, done.__contains__, {c.id}.__contains__) == [m.id]  # c taken: x, v wait on it
+
+
+def test_execute_chain_runs_each_task_and_skips_what_depends_on_a_failure(monkeypatch):
+    def spec(stage, ups=()):
+        return TaskSpec(stage=stage, source="synthetic", building_id="a", shard=0, view_start=0, view_stop=1, key="k",
+                        upstream=tuple((f"{u}/synthetic/a/shard-0", "k") for u in ups), store="", registry="",
+                        params={}, dims={})
+
+    ran = []
+
+    def fake(s):
+        ran.append(s.stage)
+        if s.stage == "b":
+            raise RuntimeError("b broke")
+
+    monkeypatch.setattr(tasks, "execute_task", fake)
+    chain = [spec("a"), spec("b", ["a"]), spec("c", ["b"]), spec("d", ["a"])]
+    out = tasks.execute_chain(chain, keep_going=True)
+    assert ran == ["a", "b", "d"]  # c waits on the failed b; d does not
+    assert [(t, e) for t, _, e in out] == [("a/synthetic/a/shard-0", None), ("b/synthetic/a/shard-0", "RuntimeError: b broke"),
+                                          ("d/synthetic/a/shard-0", None)]
+    assert all(sec is not None and sec >= 0 for _, sec, e in out if e is None)
+    ran.clear()
+    assert [t for t, _, _ in tasks.execute_chain(chain, keep_going=False)] == ["a/synthetic/a/shard-0", "b/synthetic/a/shard-0"]
+    assert ran == ["a", "b"]  # nothing after a failure without --keep-going
+
+
+@pytest.mark.slow
+def test_failure_inside_a_fused_chain_on_dask_is_that_task_s_own(tmp_path):
+    """crf fails for one building: the tasks of its chains before crf are done, crf failed, those after it
+    skipped; the other building is done and the report runs over the partial results."""
+    lst = tmp_path / "list.txt"
+    lst.write_text("synthetic/b0-v8\nsynthetic/b1-v8\n")
+    store = tmp_path / "store.zarr"
+    cmd = [sys.executable, "-c", "import sys; from v360.pipeline.cli import build_main; sys.exit(build_main())",
+           "--buildings", str(lst), "--out", str(store), "--registry", CHAIN, "--report", str(tmp_path / "report"),
+           "--set", "pipeline.views_per_shard=4", "--workers", "2", "--keep-going"]
+    r = subprocess.run(cmd, env=env_with_tests(V360_TEST_FAIL="crf:b0-v8"), capture_output=True, text=True, timeout=600)
+    assert r.returncode == 1, r.stderr[-3000:]
+    err = r.stderr
+    assert "FAILED synthetic/b0-v8 [crf]: RuntimeError: injected failure of crf for b0-v8" in err, err[-3000:]
+    for stage, line in (("render", "done 4"), ("label_remap", "done 4"), ("crf", "done 2, failed 2"),
+                        ("edge_scan", "done 2, skipped 2"), ("validity", "done 2, skipped 2"), ("report", "done 1")):
+        assert f"{stage:<16} {line}" in err, (stage, err[-3000:])
+    marks = store / "_v360/markers/synthetic/b0-v8"
+    assert (marks / "label_remap/shard-00000.json").is_file() and (marks / "crf/shard-00000.failed.json").is_file()
+    assert not (marks / "edge_scan").exists()
 
 
 def _build(tmp: Path, buildings: list[str], *extra: str) -> subprocess.CompletedProcess:

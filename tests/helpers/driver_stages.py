@@ -34,7 +34,11 @@ CHAIN = ("render", "matte_labels", "label_remap", "crf", "edge_scan", "bottom_bo
 
 
 def _noop(ctx) -> None:
-    return None
+    """Nothing, except where $V360_TEST_FAIL is "<stage>:<building id>": that stage's tasks of that
+    building fail (tests a failure inside a fused chain of a shard's tasks)."""
+    spec = getattr(ctx, "spec", None)
+    if spec is not None and os.environ.get("V360_TEST_FAIL") == f"{spec.stage}:{spec.building_id}":
+        raise RuntimeError(f"injected failure of {spec.stage} for {spec.building_id}")
 
 
 def _params_class(stage: str) -> type[Params]:
