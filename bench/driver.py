@@ -13,14 +13,16 @@ For each size:
               execute_task) / tasks;
   dask        a local cluster of 2 worker processes: wall per task, and the driver's overhead =
               (wall - busy time of the workers / 2) / tasks, busy time from dask's task stream
-              (every task's compute span on its worker);
+              (every task's compute span on its worker); the runner's default: a shard's post-render
+              tasks fused into one dask task (runner.shard_chain);
+  unfused     the same with every task its own dask task (the baseline, in the same command);
   plan        build_plan on the finished store (every task done: every marker read);
   status, dry-run   `v360-build --status` / `--dry-run` on it, in this process;
   the same plan / status / dry-run on a copy of the store in a moto S3 server (skipped, and said
               so, where moto or s3fs is not installed or --no-s3).
 Then a table, then one JSON line: overhead_ms_per_task (dask path, largest size), growth (per-task
 overhead at the largest size over that at the smallest), plan_s and status_s (largest size, local),
-the S3 figures, every row, and whether the targets hold (overhead <= 2 ms, growth <= 1.3, plan and
+fused_speedup (unfused wall over fused wall, largest size), the S3 figures, every row, and whether the targets hold (overhead <= 2 ms, growth <= 1.3, plan and
 status <= 30 s local and <= 120 s on S3, at 25k tasks; the smoke sizes are only checked for form).
 """
 from __future__ import annotations
@@ -247,11 +249,13 @@ def main(argv=None) -> int:
                 rows.append(row)
                 print(f"measured {row['tasks']} tasks", file=sys.stderr, flush=True)
     print(f"{'tasks':>7} {'inline ms/t':>11} {'(overhead)':>10} {'dask ms/t':>9} {'(overhead)':>10} "
+          f"{'unfused':>7} {'(overhead)':>10} "
           f"{'plan s':>7} {'status s':>8} {'dry-run s':>9} {'S3 plan':>7} {'S3 status':>9} {'S3 dry':>6}")
     for r in rows:
         s3 = [r.get(k) for k in ("s3_plan_s", "s3_status_s", "s3_dry_run_s")]
         print(f"{r['tasks']:>7} {r['inline']['ms_per_task']:>11.2f} {r['inline']['overhead_ms_per_task']:>10.2f} "
-              f"{r['dask']['ms_per_task']:>9.2f} {r['dask']['overhead_ms_per_task']:>10.2f} {r['plan_s']:>7.2f} "
+              f"{r['dask']['ms_per_task']:>9.2f} {r['dask']['overhead_ms_per_task']:>10.2f} "
+              f"{r['dask_unfused']['ms_per_task']:>7.2f} {r['dask_unfused']['overhead_ms_per_task']:>10.2f} {r['plan_s']:>7.2f} "
               f"{r['status_s']:>8.2f} {r['dry_run_s']:>9.2f} "
               + " ".join(f"{v:>7.2f}" if v is not None else f"{'-':>7}" for v in s3))
     big, small = rows[-1], rows[0]
@@ -260,7 +264,9 @@ def main(argv=None) -> int:
     figures = {
         "tasks": big["tasks"], "overhead_ms_per_task": round(big["dask"]["overhead_ms_per_task"], 3),
         "inline_overhead_ms_per_task": round(big["inline"]["overhead_ms_per_task"], 3),
-        "growth": round(growth, 3), "plan_s": round(big["plan_s"], 3), "status_s": round(big["status_s"], 3),
+        "growth": round(growth, 3),
+        "fused_speedup": round(big["dask_unfused"]["wall_s"] / big["dask"]["wall_s"], 3),
+        "unfused_overhead_ms_per_task": round(big["dask_unfused"]["overhead_ms_per_task"], 3), "plan_s": round(big["plan_s"], 3), "status_s": round(big["status_s"], 3),
         "dry_run_s": round(big["dry_run_s"], 3),
         "s3_plan_s": big.get("s3_plan_s"), "s3_status_s": big.get("s3_status_s"),
         "targets_checked": full,

@@ -435,3 +435,27 @@ def test_demo_build_report_in_headless_chromium(chromium_exe, tmp_path):
     for needle in ("r(L*, 1/depth) = <b>", "layout-usable", "Depth histogram", "v360"):
         assert needle in text, needle
     print(f"screenshot: {tmp_path / 'demo-index.png'}")
+
+
+def test_report_collected_in_parallel_equals_one_process(demo_store, tmp_path):
+    """Buildings collected in child processes (report.pool) give the same report: the same files, images
+    byte for byte, pages equal but for their CSP nonce and the time they were made; the folder's manifest
+    lists every file."""
+    store = Store(str(demo_store), create=False)
+    outs = {}
+    for n in (1, 3):
+        out = tmp_path / f"r{n}"
+        res = report.build_report(store, qa_store.qa_registry(), qa_store.all_params(), qa_store.building_list(), out,
+                                  processes=n)
+        files = {str(p.relative_to(out)): p.read_bytes() for p in out.rglob("*") if p.is_file()}
+        files.pop(".v360-report.json")
+        nonce = re.search(r"nonce-([0-9a-f]+)", files["index.html"].decode()).group(1)
+        outs[n] = (res, {k: re.sub(rb"generated \d{4}-\d\d-\d\d \d\d:\d\d:\d\d", b"generated (time)",
+                                  v.replace(nonce.encode(), b"NONCE")) for k, v in files.items()})
+        manifest = json.loads((out / ".v360-report.json").read_text())
+        assert sorted(manifest["files"]) == sorted(files), n
+    (r1, f1), (r3, f3) = outs[1], outs[3]
+    assert len(qa_store.building_list()) >= 2 and sum(k.endswith(".png") for k in f1) > 10
+    assert f1.keys() == f3.keys()
+    assert [k for k in f1 if f1[k] != f3[k]] == []
+    assert (r1.images, r1.flagged, r1.failures) == (r3.images, r3.flagged, r3.failures)

@@ -16,7 +16,8 @@ those of them it does not write again: a user's file anywhere in the folder stay
 
 No server, no network: inline CSS, one inline sorting script (CSP allows nothing else), PNG files.
 Every string from the data is HTML-escaped. Cost: one pass over the store, one shard at a time, so
-time grows linearly with the number of views and memory stays that of one shard.
+time grows linearly with the number of views and memory stays that of one shard per process; the
+buildings are collected in parallel, one process per CPU (`pool`).
 
 Parts: `collect` (store -> records, and the PNGs), `pages` (records -> HTML), `qa` (statistics,
 image encoders, plots, HTML helpers), `classes` (structural class names and colours); this module
@@ -35,9 +36,10 @@ from v360.pipeline.stage import Stage
 
 from . import qa
 from .classes import load_class_table
-from .collect import collect_building, collect_run_info
+from .collect import collect_run_info
 from .pages import build_building_pages, build_index
 from .params import ReportParams
+from .pool import collect_buildings, processes_for
 
 # ============================================================================ the store wrapper
 
@@ -54,21 +56,22 @@ class ReportResult:
 
 def build_report(store, registry, all_params: dict, buildings: list[tuple[str, str]], report_dir: str | Path,
                  params: ReportParams | None = None, unreadable: list | tuple = (),
-                 states: dict | None = None) -> ReportResult:
+                 states: dict | None = None, processes: int | None = None) -> ReportResult:
     """Write the whole report folder for `buildings` of `store` into `report_dir`.
 
     unreadable: (building name, error) of listed buildings whose files could not even be inspected
     (they have no group in the store); they are listed among the failures. states: {task id:
     state.TaskState} from state.evaluate (what --status says); tasks not in it are judged from
-    their markers alone."""
+    their markers alone. processes: how many processes collect the buildings (pool.processes_for: one
+    per CPU, at most one per building; 1: this process only)."""
     params = params or all_params.get("report") or ReportParams()
     folder = ReportFolder(report_dir, store.location)
     folder.begin()  # refuses (OwnershipError) a folder that is not this store's report folder
     try:
         classes = load_class_table()
         nonce = secrets.token_hex(12)
-        blds = [collect_building(store, registry, params, all_params, s, b, folder, classes, states)
-                for s, b in buildings]
+        blds = collect_buildings(store, registry, params, all_params, list(buildings), folder, classes, states,
+                                 processes_for(len(buildings)) if processes is None else processes)
         run = collect_run_info(store, registry, all_params, blds)
         run.dataset_failures.extend((f"inspect {name}", str(err), "") for name, err in unreadable)
         pages = []
