@@ -17,7 +17,6 @@ import stat as stat_mode
 import threading
 import uuid
 from contextlib import contextmanager
-from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -371,9 +370,8 @@ class Store:
 
     @contextmanager
     def one_task(self):
-        """Within it (one task, on this thread) each array is opened once, not once per read, write
-        and shard record: a task's arrays keep their shape while it runs (only planning creates
-        arrays, before any task). Data is never cached, only the opened arrays."""
+        """Within it (one task, on this thread) each array is opened once, not per read, write and shard
+        record: arrays keep their shape while a task runs (only planning creates them). Data is never cached."""
         arrays = getattr(self._task, "arrays", None)
         self._task.arrays = {}
         try:
