@@ -238,6 +238,7 @@ def main(argv=None) -> int:
     ap.add_argument("--tasks", type=int, nargs="+", default=[1000, 5000, 25000])
     ap.add_argument("--smoke", action="store_true", help="71 and 211 tasks: the form of the output")
     ap.add_argument("--no-s3", action="store_true", help="skip the moto S3 store")
+    ap.add_argument("--no-unfused", action="store_true", help="skip the unfused dask baseline (it is slow at 25k)")
     args = ap.parse_args(argv)
     sizes = [71, 211] if args.smoke else sorted(args.tasks)
     rows = []
@@ -245,7 +246,7 @@ def main(argv=None) -> int:
         work = Path(tmp)
         with (contextlib.nullcontext(None) if args.no_s3 else moto_server(work)) as fs:
             for n in sizes:
-                row = measure(n, work, fs)
+                row = measure(n, work, fs, unfused=not args.no_unfused)
                 rows.append(row)
                 print(f"measured {row['tasks']} tasks", file=sys.stderr, flush=True)
     print(f"{'tasks':>7} {'inline ms/t':>11} {'(overhead)':>10} {'dask ms/t':>9} {'(overhead)':>10} "
@@ -255,7 +256,8 @@ def main(argv=None) -> int:
         s3 = [r.get(k) for k in ("s3_plan_s", "s3_status_s", "s3_dry_run_s")]
         print(f"{r['tasks']:>7} {r['inline']['ms_per_task']:>11.2f} {r['inline']['overhead_ms_per_task']:>10.2f} "
               f"{r['dask']['ms_per_task']:>9.2f} {r['dask']['overhead_ms_per_task']:>10.2f} "
-              f"{r['dask_unfused']['ms_per_task']:>7.2f} {r['dask_unfused']['overhead_ms_per_task']:>10.2f} {r['plan_s']:>7.2f} "
+              + (f"{r['dask_unfused']['ms_per_task']:>7.2f} {r['dask_unfused']['overhead_ms_per_task']:>10.2f} "
+                 if "dask_unfused" in r else f"{'-':>7} {'-':>10} ") + f"{r['plan_s']:>7.2f} "
               f"{r['status_s']:>8.2f} {r['dry_run_s']:>9.2f} "
               + " ".join(f"{v:>7.2f}" if v is not None else f"{'-':>7}" for v in s3))
     big, small = rows[-1], rows[0]
@@ -265,8 +267,9 @@ def main(argv=None) -> int:
         "tasks": big["tasks"], "overhead_ms_per_task": round(big["dask"]["overhead_ms_per_task"], 3),
         "inline_overhead_ms_per_task": round(big["inline"]["overhead_ms_per_task"], 3),
         "growth": round(growth, 3),
-        "fused_speedup": round(big["dask_unfused"]["wall_s"] / big["dask"]["wall_s"], 3),
-        "unfused_overhead_ms_per_task": round(big["dask_unfused"]["overhead_ms_per_task"], 3), "plan_s": round(big["plan_s"], 3), "status_s": round(big["status_s"], 3),
+        "fused_speedup": round(big["dask_unfused"]["wall_s"] / big["dask"]["wall_s"], 3) if "dask_unfused" in big else None,
+        "unfused_overhead_ms_per_task": round(big["dask_unfused"]["overhead_ms_per_task"], 3) if "dask_unfused" in big
+        else None, "plan_s": round(big["plan_s"], 3), "status_s": round(big["status_s"], 3),
         "dry_run_s": round(big["dry_run_s"], 3),
         "s3_plan_s": big.get("s3_plan_s"), "s3_status_s": big.get("s3_status_s"),
         "targets_checked": full,
