@@ -273,9 +273,11 @@ def main(argv=None) -> int:
         "dry_run_s": round(big["dry_run_s"], 3),
         "s3_plan_s": big.get("s3_plan_s"), "s3_status_s": big.get("s3_status_s"),
         "targets_checked": full,
+        # the local targets, and the S3 ones only where S3 was measured (None: not measured, not met)
         "targets_met": (full and big["dask"]["overhead_ms_per_task"] <= 2.0 and growth <= 1.3
-                        and big["plan_s"] <= 30 and big["status_s"] <= 30
-                        and all(big.get(k) is None or big[k] <= 120 for k in ("s3_plan_s", "s3_status_s"))),
+                        and big["plan_s"] <= 30 and big["status_s"] <= 30),
+        "s3_targets_met": (None if big.get("s3_plan_s") is None or big.get("s3_status_s") is None
+                           else full and big["s3_plan_s"] <= 120 and big["s3_status_s"] <= 120),
         "smoke": bool(args.smoke), "rows": rows,
     }
     print(json.dumps(figures))
