@@ -26,6 +26,7 @@ from v360.errors import DamagedDataError, StoreError  # noqa: F401 - re-exported
 from v360.fileio import local_path, replace_atomically
 
 from . import state
+from .marker_cache import read_marker_files
 from .ownership import claim_location
 from .stage import ArraySpec
 
@@ -460,13 +461,11 @@ class Store:
     def marker_snapshot(self, buildings) -> "MarkerSnapshot":
         """The markers and failure records of `buildings` ((source, building_id) pairs) and of the
         dataset-scope tasks, read at once: each building's marker folder listed once, then every file
-        in it read concurrently. Planning and --status judge thousands of tasks from this."""
+        in it read concurrently (on object stores only those its cache does not hold as listed:
+        marker_cache.py). Planning and --status judge thousands of tasks from this."""
         prefixes = [f"{state.MARKERS}/{source}/{bid}" for source, bid in dict.fromkeys(buildings)]
         prefixes.append(f"{state.MARKERS}/_dataset")
-        listed: list[str] = []
-        for prefix in prefixes:
-            listed += self.files.list_tree_json(prefix)
-        return MarkerSnapshot(self, {p + "/" for p in prefixes}, self.files.read_many_json(listed))
+        return MarkerSnapshot(self, {p + "/" for p in prefixes}, read_marker_files(self.files, prefixes))
 
     def delete_stage_markers(self, stage: str, source: str, building_id: str) -> None:
         self.files.delete_tree(state.stage_marker_dir(stage, source, building_id))

@@ -1,0 +1,191 @@
+"""The marker cache of object stores (pipeline/marker_cache.py), on a moto S3 server: a snapshot read
+through the cache equals the markers read one by one and GETs no marker the cache holds as listed;
+every change since the cache was written (a marker rewritten, added or deleted, a cache object
+corrupted or edited) is seen; a cache that cannot be written is no error; local stores have none."""
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import socket
+import subprocess
+import sys
+import time
+
+import pytest
+
+from v360.pipeline import cli
+from v360.pipeline.marker_cache import CACHE_DIR
+from v360.pipeline.store import Store
+
+s3fs = pytest.importorskip("s3fs")
+pytest.importorskip("moto")
+
+CHAIN = "helpers.driver_stages:chain_registry"
+BUCKET = "v360-marker-cache-test"
+BUILDINGS = [("synthetic", "b0-v8"), ("synthetic", "b1-v4")]
+B0 = "_v360/markers/synthetic/b0-v8"
+
+
+@pytest.fixture(scope="module")
+def s3(tmp_path_factory):
+    """An s3fs file system on a moto server; the AWS_* variables point every other s3fs at it."""
+    work = tmp_path_factory.mktemp("moto")
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    env = {"AWS_ACCESS_KEY_ID": "v360-test-key", "AWS_SECRET_ACCESS_KEY": "v360-test-secret",
+           "AWS_DEFAULT_REGION": "us-east-1", "AWS_ENDPOINT_URL": f"http://127.0.0.1:{port}",
+           "AWS_SHARED_CREDENTIALS_FILE": str(work / "no-aws"), "AWS_CONFIG_FILE": str(work / "no-aws")}
+    saved = {k: os.environ.get(k) for k in env}
+    os.environ.update(env)
+    proc = subprocess.Popen([sys.executable, "-m", "moto.server", "-H", "127.0.0.1", "-p", str(port)],
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
+    try:
+        deadline = time.time() + 60
+        while True:
+            with socket.socket() as s:
+                if s.connect_ex(("127.0.0.1", port)) == 0:
+                    break
+            assert time.time() < deadline, "moto server did not start"
+            time.sleep(0.2)
+        s3fs.S3FileSystem.clear_instance_cache()  # no file system of another test's endpoint
+        fs = s3fs.S3FileSystem(endpoint_url=env["AWS_ENDPOINT_URL"], key=env["AWS_ACCESS_KEY_ID"],
+                               secret=env["AWS_SECRET_ACCESS_KEY"])
+        fs.mkdir(BUCKET)
+        yield fs
+    finally:
+        proc.terminate()
+        proc.wait()
+        s3fs.S3FileSystem.clear_instance_cache()
+        for k, v in saved.items():
+            if v is None:
+                os.environ.pop(k, None)
+            else:
+                os.environ[k] = v
+
+
+@pytest.fixture(scope="module")
+def built(tmp_path_factory):
+    """A finished local store of two buildings (the no-op chain stages: 3 shards, 7 stages each)."""
+    work = tmp_path_factory.mktemp("built")
+    lst = work / "list.txt"
+    lst.write_text("".join(f"{s}/{b}\n" for s, b in BUILDINGS))
+    out = work / "s.zarr"
+    assert cli.build_main(["--buildings", str(lst), "--out", str(out), "--workers", "0", "--quiet", "--registry",
+                           CHAIN, "--report", str(work / "rep"), "--set", "pipeline.views_per_shard=4"]) == 0
+    return out
+
+
+@pytest.fixture
+def store(s3, built, request):
+    """(Store on a fresh copy of `built` in the bucket, its root path in the bucket)."""
+    root = f"{BUCKET}/{request.node.name}.zarr"
+    s3.put(str(built), root, recursive=True)
+    return Store(f"s3://{root}", create=False), root
+
+
+def _truth(store) -> dict:
+    """Every marker file of BUILDINGS and the dataset tasks, read one by one."""
+    rels = [r for s, b in BUILDINGS for r in store.files.list_tree_json(f"_v360/markers/{s}/{b}")]
+    rels += store.files.list_tree_json("_v360/markers/_dataset")
+    return {r: store.files.read_json(r) for r in rels}
+
+
+def _cache(s3, root: str, name: str):
+    return json.loads(s3.cat_file(f"{root}/{CACHE_DIR}/{name}.json"))
+
+
+def _count_marker_gets(monkeypatch, store) -> list:
+    """The marker files the store's file system reads from now on (concurrent reads go through cat)."""
+    got: list = []
+    real = store.files.fs.cat
+
+    def counting(paths, *a, **k):
+        got.extend(p for p in ([paths] if isinstance(paths, str) else paths) if "/_v360/markers/" in p)
+        return real(paths, *a, **k)
+
+    monkeypatch.setattr(store.files.fs, "cat", counting)
+    return got
+
+
+def test_cached_snapshot_equals_uncached_and_reads_no_unchanged_marker(store, s3, monkeypatch):
+    st, root = store
+    truth = _truth(st)
+    assert len(truth) == 7 * 3 + 1 and all(v is not None for v in truth.values())
+    cold = st.marker_snapshot(BUILDINGS)
+    assert cold.files == truth
+    cached = _cache(s3, root, "synthetic/b0-v8")["files"]
+    assert sorted(cached) == sorted(r for r in truth if r.startswith(B0 + "/"))
+    assert sorted(_cache(s3, root, "_dataset")["files"]) == ["_v360/markers/_dataset/report.json"]
+    gets = _count_marker_gets(monkeypatch, st)
+    warm = st.marker_snapshot(BUILDINGS)
+    assert warm.files == truth and gets == []
+    for args in [("crf", "synthetic", "b0-v8", 1), ("render", "synthetic", "b1-v4", 0), ("report", None, None, None)]:
+        assert warm.read_marker(*args) == st.read_marker(*args) is not None, args
+
+
+def test_marker_rewritten_or_added_after_caching_is_read_again(store, s3, monkeypatch):
+    st, root = store
+    st.marker_snapshot(BUILDINGS)  # the cache holds every marker now
+    rel = f"{B0}/crf/shard-00001.json"
+    marker = st.files.read_json(rel)
+    marker["key"] = "rewritten-" + str(marker.get("key"))
+    s3.pipe_file(f"{root}/{rel}", json.dumps(marker).encode())
+    s3.pipe_file(f"{root}/{B0}/crf/shard-00000.failed.json", b'{"error": "new"}')
+    gets = _count_marker_gets(monkeypatch, st)
+    snap = st.marker_snapshot(BUILDINGS)
+    assert snap.read_marker("crf", "synthetic", "b0-v8", 1) == marker
+    assert snap.read_failure("crf", "synthetic", "b0-v8", 0) == {"error": "new"}
+    assert snap.files == _truth(st)
+    read = sorted("_v360/markers/" + p.split("/_v360/markers/", 1)[1] for p in gets)
+    assert read == [f"{B0}/crf/shard-00000.failed.json", rel]  # only the changed files were read
+    assert _cache(s3, root, "synthetic/b0-v8")["files"][rel] == json.dumps(marker)
+
+
+def test_marker_deleted_after_caching_is_missing(store, s3):
+    st, root = store
+    st.marker_snapshot(BUILDINGS)
+    s3.rm_file(f"{root}/{B0}/matte_labels/shard-00000.json")
+    s3.rm_file(f"{root}/_v360/markers/_dataset/report.json")
+    snap = st.marker_snapshot(BUILDINGS)
+    assert snap.read_marker("matte_labels", "synthetic", "b0-v8", 0) is None
+    assert snap.read_marker("report", None, None, None) is None
+    assert snap.read_marker("matte_labels", "synthetic", "b0-v8", 1) is not None
+    assert snap.files == _truth(st)
+
+
+def test_corrupt_or_edited_cache_is_ignored_and_rewritten(store, s3):
+    st, root = store
+    st.marker_snapshot(BUILDINGS)
+    truth = _truth(st)
+    s3.pipe_file(f"{root}/{CACHE_DIR}/synthetic/b0-v8.json", b"{torn")
+    edited = _cache(s3, root, "synthetic/b1-v4")
+    forged = "_v360/markers/synthetic/b1-v4/crf/shard-00000.json"
+    edited["files"][forged] = json.dumps({"key": "forged"})
+    s3.pipe_file(f"{root}/{CACHE_DIR}/synthetic/b1-v4.json", json.dumps(edited).encode())
+    snap = st.marker_snapshot(BUILDINGS)
+    assert snap.files == truth
+    assert snap.read_marker("crf", "synthetic", "b1-v4", 0) == truth[forged] != {"key": "forged"}
+    assert sorted(_cache(s3, root, "synthetic/b0-v8")["files"]) == sorted(r for r in truth if r.startswith(B0 + "/"))
+    assert json.loads(_cache(s3, root, "synthetic/b1-v4")["files"][forged]) == truth[forged]
+
+
+def test_cache_that_cannot_be_written_is_no_error(store, s3, monkeypatch):
+    st, root = store
+
+    def read_only(*a, **k):
+        raise PermissionError("Access Denied")  # what s3fs raises for a PUT the credentials may not make
+
+    monkeypatch.setattr(st.files.fs, "pipe", read_only)
+    for _ in range(2):
+        assert st.marker_snapshot(BUILDINGS).files == _truth(st)
+    assert not s3.exists(f"{root}/{CACHE_DIR}")
+
+
+def test_local_store_has_no_marker_cache(built, tmp_path):
+    copy = tmp_path / "s.zarr"
+    shutil.copytree(built, copy)
+    st = Store(str(copy), create=False)
+    assert st.marker_snapshot(BUILDINGS).files == _truth(st)
+    assert not (copy / CACHE_DIR).exists()

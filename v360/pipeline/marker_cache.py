@@ -1,0 +1,164 @@
+"""Reading every marker file of many buildings at once, with a per-building cache on object stores.
+
+Planning and --status read every completion marker and failure record of the buildings they judge
+(Store.marker_snapshot). Locally that is one folder walk and fast reads. On an object store each file
+is one GET (~13 ms on the moto server the tests use), while the listing of a building's marker folder,
+taken anyway, gives each object's ETag. So each building has a cache object,
+`_v360/marker-cache/<source>/<building_id>.json` (`_v360/marker-cache/_dataset.json` for the
+dataset-scope tasks): {"version": 1, "files": {marker path: its text as last read}}, one GET.
+
+A listed file is taken from the cache only when the MD5 of its cached text equals the ETag the listing
+gives for it now (S3's ETag of an object written in one PUT, as v360 writes markers). Every other file
+(new, rewritten, an ETag that is not a plain MD5: multipart or KMS-encrypted uploads) is read from the
+store as before; a file no longer listed is absent whatever the cache holds. The cache is thus only a
+hint checked on every use: it needs no lock (two writers at once leave one writer's valid entries), a
+corrupt cache object counts as empty and is rewritten, and a cache that cannot be written (read-only
+credentials) is left as it is, silently. Local stores and fsspec stores whose listing gives no ETag
+use no cache. Task states are judged from what this returns, in state.py, as before.
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+
+from .state import MARKERS, STATE_DIR
+
+CACHE_DIR = f"{STATE_DIR}/marker-cache"
+CACHE_VERSION = 1
+
+
+def cache_rel(prefix: str) -> str:
+    """The cache object of a marker folder: _v360/markers/<a>/<b> -> _v360/marker-cache/<a>/<b>.json."""
+    return f"{CACHE_DIR}/{prefix.strip('/')[len(MARKERS) + 1:]}.json"
+
+
+def read_marker_files(files, prefixes: list[str]) -> dict[str, dict | None]:
+    """{path: parsed JSON, or None for a torn or foreign file} of every *.json file (temp files left
+    out) anywhere under each of `prefixes` (marker folders, relative to the store root)."""
+    if files.local:
+        listed: list[str] = []
+        for prefix in prefixes:
+            listed += files.list_tree_json(prefix)
+        return files.read_many_json(listed)
+    _forget_listings(files, prefixes)
+    tags = {prefix: _listed_tags(files, prefix) for prefix in prefixes}  # {prefix: {path: ETag or None}}
+    cached_prefixes = [p for p, t in tags.items() if any(t.values())]
+    caches = _read_caches(files, cached_prefixes)
+    texts: dict[str, str | None] = {}  # path -> the text judged, None where unreadable
+    fetch = []
+    for prefix, listed_tags in tags.items():
+        cached = caches.get(prefix) or {}
+        for rel, tag in listed_tags.items():
+            text = cached.get(rel)
+            if tag is not None and text is not None and _md5(text) == tag:
+                texts[rel] = text
+            else:
+                fetch.append(rel)
+    texts.update(_read_texts(files, fetch))
+    _write_caches(files, {p: {rel: texts[rel] for rel, tag in tags[p].items()  # the files read just as listed
+                              if texts.get(rel) is not None and tag is not None and _md5(texts[rel]) == tag}
+                          for p in cached_prefixes}, caches)
+    return {rel: _parse(text) for rel, text in texts.items()}
+
+
+def _md5(text: str) -> str:
+    return hashlib.md5(text.encode("utf-8"), usedforsecurity=False).hexdigest()
+
+
+def _parse(text: str | None) -> dict | None:
+    if text is None:
+        return None
+    try:
+        return json.loads(text)
+    except json.JSONDecodeError:
+        return None  # a torn or foreign file never counts as a marker
+
+
+def _full(files, rel: str) -> str:
+    return f"{files.base_path.rstrip('/')}/{rel}"
+
+
+def _forget_listings(files, prefixes: list[str]) -> None:
+    """Drop the file system's cached listings of and under `prefixes`. s3fs keeps the listings a find
+    made and never refreshes one it holds; its reads look sizes up there, so a file written since
+    (by another process) would read as missing, and the listing below would not bring it back."""
+    cache = getattr(files.fs, "dircache", None)
+    if not cache:
+        return
+    under = tuple(_full(files, p).rstrip("/") + "/" for p in prefixes)
+    for k in [k for k in cache if k.startswith(under) or k + "/" in under]:
+        cache.pop(k, None)
+    for p in prefixes:
+        files.fs.invalidate_cache(_full(files, p))  # its parents' listings too
+
+
+def _listed_tags(files, prefix: str) -> dict[str, str | None]:
+    """{path: the listing's ETag (quotes off, lower case) or None} of the *.json files under `prefix`:
+    one (paged) listing, as Files.list_tree_json."""
+    base = files.base_path.rstrip("/") + "/"
+    under = base + prefix.strip("/") + "/"
+    try:
+        found = files.fs.find(_full(files, prefix), detail=True)
+    except (FileNotFoundError, NotADirectoryError):
+        return {}
+    out = {}
+    for path, info in sorted(found.items()):
+        name = path.rsplit("/", 1)[-1]
+        if path.startswith(under) and name.endswith(".json") and not name.startswith("."):
+            tag = info.get("ETag") if isinstance(info, dict) else None
+            out[path[len(base):]] = tag.strip('"').lower() if isinstance(tag, str) and tag.strip('"') else None
+    return out
+
+
+def _cat(files, rels: list[str]) -> dict[str, bytes]:
+    """{path: bytes} of those of `rels` that could be read, read concurrently."""
+    if not rels:
+        return {}
+    paths = {_full(files, r): r for r in rels}
+    blobs = files.fs.cat(list(paths), on_error="omit")
+    out = {}
+    for path, data in blobs.items():
+        rel = paths.get(path) or paths.get(path.split("://", 1)[-1])
+        if rel is not None and isinstance(data, bytes):
+            out[rel] = data
+    return out
+
+
+def _read_texts(files, rels: list[str]) -> dict[str, str | None]:
+    blobs = _cat(files, rels)
+    out: dict[str, str | None] = dict.fromkeys(rels)
+    for rel, data in blobs.items():
+        try:
+            out[rel] = data.decode("utf-8")
+        except UnicodeDecodeError:
+            pass  # not text: never a marker, and never cached
+    return out
+
+
+def _read_caches(files, prefixes: list[str]) -> dict[str, dict[str, str] | None]:
+    """{prefix: {path: text}} of each cache object; None where it is absent, unreadable or not ours."""
+    blobs = _cat(files, [cache_rel(p) for p in prefixes])
+    out: dict[str, dict[str, str] | None] = {}
+    for prefix in prefixes:
+        try:
+            saved = json.loads(blobs[cache_rel(prefix)].decode("utf-8"))
+        except (KeyError, UnicodeDecodeError, json.JSONDecodeError):
+            out[prefix] = None
+            continue
+        entries = saved.get("files") if isinstance(saved, dict) and saved.get("version") == CACHE_VERSION else None
+        ok = isinstance(entries, dict) and all(isinstance(k, str) and isinstance(v, str) for k, v in entries.items())
+        out[prefix] = entries if ok else None
+    return out
+
+
+def _write_caches(files, entries: dict[str, dict[str, str]], old: dict[str, dict[str, str] | None]) -> None:
+    """Write the cache objects whose entries changed, one PUT each (concurrently); a failure to
+    write (e.g. read-only credentials) is no error: the next snapshot reads those files again."""
+    blobs = {_full(files, cache_rel(p)): json.dumps({"version": CACHE_VERSION, "files": e}, sort_keys=True).encode()
+             for p, e in entries.items() if e != old.get(p)}
+    if not blobs:
+        return
+    try:
+        files.fs.pipe(blobs)
+    except Exception:  # noqa: BLE001 - the cache is a hint: any failure to write it leaves it stale, never wrong
+        pass
