@@ -19,10 +19,15 @@ For each size:
   plan        build_plan on the finished store (every task done: every marker read);
   status, dry-run   `v360-build --status` / `--dry-run` on it, in this process;
   the same plan / status / dry-run on a copy of the store in a moto S3 server (skipped, and said
-              so, where moto or s3fs is not installed or --no-s3).
+              so, where moto or s3fs is not installed or --no-s3): status first with no marker
+              cache ("cold": every marker GET, the caches written), then status, plan and dry-run
+              with the caches current ("warm": one listing and one cache GET a building), then
+              the caches deleted and plan again (cold).
 Then a table, then one JSON line: overhead_ms_per_task (dask path, largest size), growth (per-task
 overhead at the largest size over that at the smallest), plan_s and status_s (largest size, local),
-fused_speedup (unfused wall over fused wall, largest size), the S3 figures, every row, and whether the targets hold (overhead <= 2 ms, growth <= 1.3, plan and
+fused_speedup (unfused wall over fused wall, largest size), the S3 figures (s3_plan_s and s3_status_s
+warm, s3_plan_cold_s and s3_status_cold_s cold; s3_targets_met judges the warm ones, s3_cold_targets_met
+the cold ones), every row, and whether the targets hold (overhead <= 2 ms, growth <= 1.3, plan and
 status <= 30 s local and <= 120 s on S3, at 25k tasks; the smoke sizes are only checked for form).
 """
 from __future__ import annotations
@@ -50,6 +55,7 @@ REGISTRY = "helpers.driver_stages:chain_registry"
 VIEWS, PER_SHARD = 40, 4
 TASKS_PER_BUILDING = 7 * math.ceil(VIEWS / PER_SHARD)
 BUCKET = "v360-driver-bench"
+CACHE_DIR = "_v360/marker-cache"  # v360.pipeline.marker_cache.CACHE_DIR (imported late: sys.path first)
 
 
 def _building_list(work: Path, tasks: int) -> Path:
@@ -224,11 +230,15 @@ def measure(tasks: int, work: Path, fs, unfused: bool = True) -> dict:
         t0 = time.perf_counter()
         fs.put(loc, url.removeprefix("s3://"), recursive=True)
         row["s3_upload_s"] = time.perf_counter() - t0
+        cache = f"{url.removeprefix('s3://')}/{CACHE_DIR}"
+        row["s3_status_cold_s"] = _cli_seconds(url, lst, "--status")  # no marker cache yet: every marker read
+        row["s3_status_s"] = _cli_seconds(url, lst, "--status")  # the caches the first one wrote
         s3_plan, row["s3_plan_s"] = _plan(url, lst)
         if any(t.action != "done" for t in s3_plan.tasks.values()):
             raise SystemExit("the store copied to S3 does not read as finished")
-        row["s3_status_s"] = _cli_seconds(url, lst, "--status")
         row["s3_dry_run_s"] = _cli_seconds(url, lst, "--dry-run")
+        fs.rm(cache, recursive=True)
+        row["s3_plan_cold_s"] = _plan(url, lst)[1]
     shutil.rmtree(loc, ignore_errors=True)
     return row
 
@@ -251,9 +261,10 @@ def main(argv=None) -> int:
                 print(f"measured {row['tasks']} tasks", file=sys.stderr, flush=True)
     print(f"{'tasks':>7} {'inline ms/t':>11} {'(overhead)':>10} {'dask ms/t':>9} {'(overhead)':>10} "
           f"{'unfused':>7} {'(overhead)':>10} "
-          f"{'plan s':>7} {'status s':>8} {'dry-run s':>9} {'S3 plan':>7} {'S3 status':>9} {'S3 dry':>6}")
+          f"{'plan s':>7} {'status s':>8} {'dry-run s':>9} {'S3 plan':>7} {'S3 status':>9} {'S3 dry':>6} "
+          f"{'S3 plan cold':>12} {'S3 status cold':>14}")
     for r in rows:
-        s3 = [r.get(k) for k in ("s3_plan_s", "s3_status_s", "s3_dry_run_s")]
+        s3 = [r.get(k) for k in ("s3_plan_s", "s3_status_s", "s3_dry_run_s", "s3_plan_cold_s", "s3_status_cold_s")]
         print(f"{r['tasks']:>7} {r['inline']['ms_per_task']:>11.2f} {r['inline']['overhead_ms_per_task']:>10.2f} "
               f"{r['dask']['ms_per_task']:>9.2f} {r['dask']['overhead_ms_per_task']:>10.2f} "
               + (f"{r['dask_unfused']['ms_per_task']:>7.2f} {r['dask_unfused']['overhead_ms_per_task']:>10.2f} "
@@ -271,13 +282,17 @@ def main(argv=None) -> int:
         "unfused_overhead_ms_per_task": round(big["dask_unfused"]["overhead_ms_per_task"], 3) if "dask_unfused" in big
         else None, "plan_s": round(big["plan_s"], 3), "status_s": round(big["status_s"], 3),
         "dry_run_s": round(big["dry_run_s"], 3),
+        # S3: *_cold_s with no marker cache (every marker read), the others with the caches current
         "s3_plan_s": big.get("s3_plan_s"), "s3_status_s": big.get("s3_status_s"),
+        "s3_plan_cold_s": big.get("s3_plan_cold_s"), "s3_status_cold_s": big.get("s3_status_cold_s"),
         "targets_checked": full,
         # the local targets, and the S3 ones only where S3 was measured (None: not measured, not met)
         "targets_met": (full and big["dask"]["overhead_ms_per_task"] <= 2.0 and growth <= 1.3
                         and big["plan_s"] <= 30 and big["status_s"] <= 30),
         "s3_targets_met": (None if big.get("s3_plan_s") is None or big.get("s3_status_s") is None
                            else full and big["s3_plan_s"] <= 120 and big["s3_status_s"] <= 120),
+        "s3_cold_targets_met": (None if big.get("s3_plan_cold_s") is None or big.get("s3_status_cold_s") is None
+                                else full and big["s3_plan_cold_s"] <= 120 and big["s3_status_cold_s"] <= 120),
         "smoke": bool(args.smoke), "rows": rows,
     }
     print(json.dumps(figures))

@@ -16,6 +16,7 @@ import pytest
 
 from v360.pipeline import cli
 from v360.pipeline.marker_cache import CACHE_DIR
+from v360.pipeline.state import output_problems
 from v360.pipeline.store import Store
 
 s3fs = pytest.importorskip("s3fs")
@@ -189,3 +190,21 @@ def test_local_store_has_no_marker_cache(built, tmp_path):
     st = Store(str(copy), create=False)
     assert st.marker_snapshot(BUILDINGS).files == _truth(st)
     assert not (copy / CACHE_DIR).exists()
+
+
+def test_output_sizes_come_from_the_listing_and_see_a_deleted_output(store, s3, monkeypatch):
+    st, root = store
+    group_json = "synthetic/b0-v8/zarr.json"
+    marker = st.read_marker("crf", "synthetic", "b0-v8", 0)
+    heads: list = []
+    real = st.files.size
+    monkeypatch.setattr(st.files, "size", lambda rel: heads.append(rel) or real(rel))
+    snap = st.marker_snapshot(BUILDINGS)
+    assert snap.output_files.size(group_json) == len(s3.cat_file(f"{root}/{group_json}"))
+    assert output_problems(snap.output_files, marker) == [] and heads == []  # nothing asked one by one
+    assert snap.output_files.size("synthetic/b0-v8/none/zarr.json") is None and heads == []
+    assert snap.output_files.size("zarr.json") is not None and heads == ["zarr.json"]  # not listed: asked
+    s3.rm_file(f"{root}/{group_json}")
+    snap = st.marker_snapshot(BUILDINGS)
+    assert output_problems(snap.output_files, marker) == [
+        "synthetic/b0-v8/zarr.json (the building group's metadata) is missing"]

@@ -15,6 +15,11 @@ hint checked on every use: it needs no lock (two writers at once leave one write
 corrupt cache object counts as empty and is rewritten, and a cache that cannot be written (read-only
 credentials) is left as it is, silently. Local stores and fsspec stores whose listing gives no ETag
 use no cache. Task states are judged from what this returns, in state.py, as before.
+
+The damage check of the same judgement asks the size of every output a done marker records (the
+building's and each array's zarr.json, each shard object): one HEAD each on an object store. There,
+`output_files` answers them from one listing of each building's group instead (ListedSizes).
+Listings of different folders run on a few threads.
 """
 from __future__ import annotations
 
@@ -41,7 +46,7 @@ def read_marker_files(files, prefixes: list[str]) -> dict[str, dict | None]:
             listed += files.list_tree_json(prefix)
         return files.read_many_json(listed)
     _forget_listings(files, prefixes)
-    tags = {prefix: _listed_tags(files, prefix) for prefix in prefixes}  # {prefix: {path: ETag or None}}
+    tags = dict(zip(prefixes, _each(lambda p: _listed_tags(files, p), prefixes)))  # {prefix: {path: ETag or None}}
     cached_prefixes = [p for p, t in tags.items() if any(t.values())]
     caches = _read_caches(files, cached_prefixes)
     texts: dict[str, str | None] = {}  # path -> the text judged, None where unreadable
@@ -59,6 +64,59 @@ def read_marker_files(files, prefixes: list[str]) -> dict[str, dict | None]:
                               if texts.get(rel) is not None and tag is not None and _md5(texts[rel]) == tag}
                           for p in cached_prefixes}, caches)
     return {rel: _parse(text) for rel, text in texts.items()}
+
+
+class ListedSizes:
+    """Files-like `size`/`exists` of the objects under some folders of an object store, answered from
+    one listing a folder (the damage check of planning and --status asks the size of every output
+    shard and zarr.json of every done task: one HEAD each otherwise); any other path is asked of the
+    store's files. A path under a listed folder that the listing lacks is absent."""
+
+    def __init__(self, files, folders: list[str]):
+        self.files, self.local = files, files.local
+        self.under = tuple(f.strip("/") + "/" for f in folders)
+        self.sizes: dict[str, int] = {}
+        _forget_listings(files, folders)
+        for listed in _each(lambda f: _listed_sizes(files, f), folders):
+            self.sizes.update(listed)
+
+    def size(self, rel: str) -> int | None:
+        if rel in self.sizes:
+            return self.sizes[rel]
+        return None if rel.startswith(self.under) else self.files.size(rel)
+
+    def exists(self, rel: str) -> bool:
+        return self.size(rel) is not None
+
+    def read_bytes(self, rel: str) -> bytes | None:
+        return self.files.read_bytes(rel)
+
+
+def output_files(files, folders: list[str]):
+    """What the damage check asks sizes of: `files` itself on a local store (a stat is cheap), else a
+    ListedSizes of `folders` (the buildings' groups)."""
+    return files if files.local else ListedSizes(files, folders)
+
+
+def _each(fn, items: list) -> list:
+    """[fn(item) for item in items], run on a few threads (each call waits on the object store)."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    if len(items) <= 1:
+        return [fn(i) for i in items]
+    with ThreadPoolExecutor(max_workers=min(8, len(items))) as pool:
+        return list(pool.map(fn, items))
+
+
+def _listed_sizes(files, folder: str) -> dict[str, int]:
+    base = files.base_path.rstrip("/") + "/"
+    try:
+        found = files.fs.find(_full(files, folder), detail=True)
+    except (FileNotFoundError, NotADirectoryError):
+        return {}
+    return {path[len(base):]: int(info["size"]) for path, info in found.items()
+            if path.startswith(base) and isinstance(info, dict) and info.get("type", "file") == "file"
+            and info.get("size") is not None}
 
 
 def _md5(text: str) -> str:

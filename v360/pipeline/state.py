@@ -274,6 +274,7 @@ def evaluate(registry, all_params: dict, buildings: list, store) -> tuple[dict[s
     snapshot = getattr(store, "marker_snapshot", None)  # every marker read at once (a Store); else one by one
     if snapshot is not None:
         store = snapshot([(b.source, b.building_id) for b in buildings if not b.error])
+        files = getattr(store, "output_files", files)  # object stores: sizes from one listing a building
     states: dict[str, TaskState] = {}
     for tid, e in expected.items():
         cur = _Current(e.stage, e.version, e.significant, e.identity, e.key,

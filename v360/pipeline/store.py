@@ -26,7 +26,7 @@ from v360.errors import DamagedDataError, StoreError  # noqa: F401 - re-exported
 from v360.fileio import local_path, replace_atomically
 
 from . import state
-from .marker_cache import read_marker_files
+from .marker_cache import output_files, read_marker_files
 from .ownership import claim_location
 from .stage import ArraySpec
 
@@ -461,11 +461,13 @@ class Store:
     def marker_snapshot(self, buildings) -> "MarkerSnapshot":
         """The markers and failure records of `buildings` ((source, building_id) pairs) and of the
         dataset-scope tasks, read at once: each building's marker folder listed once, then every file
-        in it read concurrently (on object stores only those its cache does not hold as listed:
-        marker_cache.py). Planning and --status judge thousands of tasks from this."""
+        in it read concurrently (object stores: see marker_cache.py). Planning and --status judge
+        thousands of tasks from this."""
         prefixes = [f"{state.MARKERS}/{source}/{bid}" for source, bid in dict.fromkeys(buildings)]
         prefixes.append(f"{state.MARKERS}/_dataset")
-        return MarkerSnapshot(self, {p + "/" for p in prefixes}, read_marker_files(self.files, prefixes))
+        groups = [self.group_path(source, bid) for source, bid in dict.fromkeys(buildings)]
+        return MarkerSnapshot(self, {p + "/" for p in prefixes}, read_marker_files(self.files, prefixes),
+                              output_files(self.files, groups))
 
     def delete_stage_markers(self, stage: str, source: str, building_id: str) -> None:
         self.files.delete_tree(state.stage_marker_dir(stage, source, building_id))
@@ -500,8 +502,8 @@ class MarkerSnapshot:
     a Store; a file under a listed folder that was not listed is absent, anything else is read from
     the store itself."""
 
-    def __init__(self, store: Store, prefixes: set[str], files: dict[str, dict | None]):
-        self.store, self.prefixes, self.files = store, prefixes, files
+    def __init__(self, store: Store, prefixes: set[str], files: dict[str, dict | None], output_files=None):
+        self.store, self.prefixes, self.files, self.output_files = store, prefixes, files, output_files or store.files
         self.location = store.location
 
     def _get(self, rel: str) -> dict | None:
