@@ -207,16 +207,17 @@ def moto_server(work: Path):
                 os.environ[k] = v
 
 
-def measure(tasks: int, work: Path, fs, unfused: bool = True) -> dict:
+def measure(tasks: int, work: Path, fs, unfused: bool = True, dask: bool = True) -> dict:
     lst = _building_list(work, tasks)
     row: dict = {}
     loc, plan = _fresh_plan(work, f"inline-{tasks}", lst)
     row["tasks"] = len(plan.tasks)
     row["inline"] = run_inline(plan)
-    _, plan_d = _fresh_plan(work, f"dask-{tasks}", lst)
-    row["dask"] = run_dask(plan_d)
-    shutil.rmtree(work / f"dask-{tasks}.zarr", ignore_errors=True)
-    if unfused:  # the baseline: every task its own dask task
+    if dask:
+        _, plan_d = _fresh_plan(work, f"dask-{tasks}", lst)
+        row["dask"] = run_dask(plan_d)
+        shutil.rmtree(work / f"dask-{tasks}.zarr", ignore_errors=True)
+    if unfused and dask:  # the baseline: every task its own dask task
         _, plan_u = _fresh_plan(work, f"dask-unfused-{tasks}", lst)
         row["dask_unfused"] = run_dask(plan_u, fuse=False)
         shutil.rmtree(work / f"dask-unfused-{tasks}.zarr", ignore_errors=True)
@@ -249,6 +250,8 @@ def main(argv=None) -> int:
     ap.add_argument("--smoke", action="store_true", help="71 and 211 tasks: the form of the output")
     ap.add_argument("--no-s3", action="store_true", help="skip the moto S3 store")
     ap.add_argument("--no-unfused", action="store_true", help="skip the unfused dask baseline (it is slow at 25k)")
+    ap.add_argument("--no-dask", action="store_true", help="skip the dask runs (plan, status and S3 figures only; "
+                    "the dask figures are then null and no target is met)")
     args = ap.parse_args(argv)
     sizes = [71, 211] if args.smoke else sorted(args.tasks)
     rows = []
@@ -256,7 +259,7 @@ def main(argv=None) -> int:
         work = Path(tmp)
         with (contextlib.nullcontext(None) if args.no_s3 else moto_server(work)) as fs:
             for n in sizes:
-                row = measure(n, work, fs, unfused=not args.no_unfused)
+                row = measure(n, work, fs, unfused=not args.no_unfused, dask=not args.no_dask)
                 rows.append(row)
                 print(f"measured {row['tasks']} tasks", file=sys.stderr, flush=True)
     print(f"{'tasks':>7} {'inline ms/t':>11} {'(overhead)':>10} {'dask ms/t':>9} {'(overhead)':>10} "
@@ -266,18 +269,21 @@ def main(argv=None) -> int:
     for r in rows:
         s3 = [r.get(k) for k in ("s3_plan_s", "s3_status_s", "s3_dry_run_s", "s3_plan_cold_s", "s3_status_cold_s")]
         print(f"{r['tasks']:>7} {r['inline']['ms_per_task']:>11.2f} {r['inline']['overhead_ms_per_task']:>10.2f} "
-              f"{r['dask']['ms_per_task']:>9.2f} {r['dask']['overhead_ms_per_task']:>10.2f} "
+              + (f"{r['dask']['ms_per_task']:>9.2f} {r['dask']['overhead_ms_per_task']:>10.2f} " if "dask" in r
+                 else f"{'-':>9} {'-':>10} ")
               + (f"{r['dask_unfused']['ms_per_task']:>7.2f} {r['dask_unfused']['overhead_ms_per_task']:>10.2f} "
                  if "dask_unfused" in r else f"{'-':>7} {'-':>10} ") + f"{r['plan_s']:>7.2f} "
               f"{r['status_s']:>8.2f} {r['dry_run_s']:>9.2f} "
               + " ".join(f"{v:>7.2f}" if v is not None else f"{'-':>7}" for v in s3))
     big, small = rows[-1], rows[0]
-    growth = big["dask"]["overhead_ms_per_task"] / max(small["dask"]["overhead_ms_per_task"], 1e-9)
+    dask = "dask" in big
+    growth = (big["dask"]["overhead_ms_per_task"] / max(small["dask"]["overhead_ms_per_task"], 1e-9) if dask
+              else None)
     full = big["tasks"] >= 20000
     figures = {
-        "tasks": big["tasks"], "overhead_ms_per_task": round(big["dask"]["overhead_ms_per_task"], 3),
+        "tasks": big["tasks"], "overhead_ms_per_task": round(big["dask"]["overhead_ms_per_task"], 3) if dask else None,
         "inline_overhead_ms_per_task": round(big["inline"]["overhead_ms_per_task"], 3),
-        "growth": round(growth, 3),
+        "growth": round(growth, 3) if dask else None,
         "fused_speedup": round(big["dask_unfused"]["wall_s"] / big["dask"]["wall_s"], 3) if "dask_unfused" in big else None,
         "unfused_overhead_ms_per_task": round(big["dask_unfused"]["overhead_ms_per_task"], 3) if "dask_unfused" in big
         else None, "plan_s": round(big["plan_s"], 3), "status_s": round(big["status_s"], 3),
@@ -287,7 +293,7 @@ def main(argv=None) -> int:
         "s3_plan_cold_s": big.get("s3_plan_cold_s"), "s3_status_cold_s": big.get("s3_status_cold_s"),
         "targets_checked": full,
         # the local targets, and the S3 ones only where S3 was measured (None: not measured, not met)
-        "targets_met": (full and big["dask"]["overhead_ms_per_task"] <= 2.0 and growth <= 1.3
+        "targets_met": (full and dask and big["dask"]["overhead_ms_per_task"] <= 2.0 and growth <= 1.3
                         and big["plan_s"] <= 30 and big["status_s"] <= 30),
         "s3_targets_met": (None if big.get("s3_plan_s") is None or big.get("s3_status_s") is None
                            else full and big["s3_plan_s"] <= 120 and big["s3_status_s"] <= 120),

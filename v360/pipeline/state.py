@@ -23,6 +23,7 @@ Marker layout (relative to the store root):
     _v360/markers/<source>/<building_id>/<stage>/shard-<k>.failed.json  last failure record
     _v360/markers/_dataset/<stage>.json                                 dataset-scope tasks
     _v360/input-hashes.json                                             input file hash cache
+    _v360/marker-cache/<source>/<building_id>.json    object stores: markers as last read (marker_cache.py)
 """
 from __future__ import annotations
 
