@@ -109,6 +109,8 @@ def _check_driver(j: dict) -> None:
     assert all(j[k] >= 0 for k in ("overhead_ms_per_task", "growth", "plan_s", "status_s"))
     assert j["smoke"] is True and j["targets_checked"] is False and j["tasks"] > 200
     assert len(j["rows"]) == 2 and j["rows"][0]["tasks"] < j["rows"][1]["tasks"]
+    s3 = ("s3_plan_s", "s3_status_s", "s3_plan_cold_s", "s3_status_cold_s")  # warm and cold: all or none
+    assert all(_num(j[k]) for k in s3) or all(j[k] is None for k in s3), {k: j[k] for k in s3}
 
 
 def _check_rehearsal(j: dict) -> None:
