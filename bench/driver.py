@@ -39,8 +39,6 @@ import json
 import math
 import os
 import shutil
-import socket
-import subprocess
 import sys
 import tempfile
 import time
@@ -167,44 +165,17 @@ def run_dask(plan, workers: int = 2, fuse: bool = True) -> dict:
 
 @contextlib.contextmanager
 def moto_server(work: Path):
-    """(s3fs file system, env) of a moto S3 server on 127.0.0.1, or None where moto/s3fs are missing."""
+    """An s3fs file system on a moto S3 server on 127.0.0.1, or None where moto/s3fs are missing."""
     try:
         import moto  # noqa: F401
-        import s3fs
+        import s3fs  # noqa: F401
     except ImportError:
         yield None
         return
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        port = s.getsockname()[1]
-    env = {"AWS_ACCESS_KEY_ID": "v360-bench-key", "AWS_SECRET_ACCESS_KEY": "v360-bench-secret",
-           "AWS_DEFAULT_REGION": "us-east-1", "AWS_ENDPOINT_URL": f"http://127.0.0.1:{port}",
-           "AWS_SHARED_CREDENTIALS_FILE": str(work / "no-aws"), "AWS_CONFIG_FILE": str(work / "no-aws")}
-    saved = {k: os.environ.get(k) for k in env}
-    os.environ.update(env)
-    proc = subprocess.Popen([sys.executable, "-m", "moto.server", "-H", "127.0.0.1", "-p", str(port)],
-                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
-    try:
-        deadline = time.time() + 60
-        while True:
-            with socket.socket() as s:
-                if s.connect_ex(("127.0.0.1", port)) == 0:
-                    break
-            if time.time() > deadline:
-                raise SystemExit("moto server did not start")
-            time.sleep(0.2)
-        fs = s3fs.S3FileSystem(endpoint_url=env["AWS_ENDPOINT_URL"], key=env["AWS_ACCESS_KEY_ID"],
-                               secret=env["AWS_SECRET_ACCESS_KEY"])
-        fs.mkdir(BUCKET)
+    from helpers.moto_s3 import moto_s3
+
+    with moto_s3(work, BUCKET, key="v360-bench") as fs:
         yield fs
-    finally:
-        proc.terminate()
-        proc.wait()
-        for k, v in saved.items():
-            if v is None:
-                os.environ.pop(k, None)
-            else:
-                os.environ[k] = v
 
 
 def measure(tasks: int, work: Path, fs, unfused: bool = True, dask: bool = True) -> dict:

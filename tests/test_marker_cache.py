@@ -5,15 +5,11 @@ corrupted or edited) is seen; a cache that cannot be written is no error; local 
 from __future__ import annotations
 
 import json
-import os
 import shutil
-import socket
-import subprocess
-import sys
-import time
 
 import pytest
 
+from helpers.moto_s3 import moto_s3
 from v360.pipeline import cli
 from v360.pipeline.marker_cache import CACHE_DIR
 from v360.pipeline.state import output_problems
@@ -31,39 +27,8 @@ B0 = "_v360/markers/synthetic/b0-v8"
 @pytest.fixture(scope="module")
 def s3(tmp_path_factory):
     """An s3fs file system on a moto server; the AWS_* variables point every other s3fs at it."""
-    work = tmp_path_factory.mktemp("moto")
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        port = s.getsockname()[1]
-    env = {"AWS_ACCESS_KEY_ID": "v360-test-key", "AWS_SECRET_ACCESS_KEY": "v360-test-secret",
-           "AWS_DEFAULT_REGION": "us-east-1", "AWS_ENDPOINT_URL": f"http://127.0.0.1:{port}",
-           "AWS_SHARED_CREDENTIALS_FILE": str(work / "no-aws"), "AWS_CONFIG_FILE": str(work / "no-aws")}
-    saved = {k: os.environ.get(k) for k in env}
-    os.environ.update(env)
-    proc = subprocess.Popen([sys.executable, "-m", "moto.server", "-H", "127.0.0.1", "-p", str(port)],
-                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
-    try:
-        deadline = time.time() + 60
-        while True:
-            with socket.socket() as s:
-                if s.connect_ex(("127.0.0.1", port)) == 0:
-                    break
-            assert time.time() < deadline, "moto server did not start"
-            time.sleep(0.2)
-        s3fs.S3FileSystem.clear_instance_cache()  # no file system of another test's endpoint
-        fs = s3fs.S3FileSystem(endpoint_url=env["AWS_ENDPOINT_URL"], key=env["AWS_ACCESS_KEY_ID"],
-                               secret=env["AWS_SECRET_ACCESS_KEY"])
-        fs.mkdir(BUCKET)
+    with moto_s3(tmp_path_factory.mktemp("moto"), BUCKET) as fs:
         yield fs
-    finally:
-        proc.terminate()
-        proc.wait()
-        s3fs.S3FileSystem.clear_instance_cache()
-        for k, v in saved.items():
-            if v is None:
-                os.environ.pop(k, None)
-            else:
-                os.environ[k] = v
 
 
 @pytest.fixture(scope="module")
