@@ -5,14 +5,13 @@ from __future__ import annotations
 
 import json
 import os
-import signal
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import pytest
 
+from helpers import cluster
 from helpers.env import env_with_tests
 from v360.pipeline import cli
 from v360.pipeline.buildings import BuildingEntry, inspect_buildings
@@ -56,24 +55,8 @@ def _markers(store: Path, stage: str) -> list[dict]:
 @pytest.fixture(scope="module")
 def gpu_and_cpu_worker(tmp_path_factory):
     """A `dask scheduler`, one worker offering FAKE_GPU=1 and one offering nothing (tests on PYTHONPATH)."""
-    tmp = tmp_path_factory.mktemp("cluster")
-    sched_file = tmp / "scheduler.json"
-    env = env_with_tests()
-    quiet = dict(env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
-    procs = [subprocess.Popen([sys.executable, "-m", "distributed.cli.dask_scheduler", "--host", "127.0.0.1",
-                               "--port", "0", "--dashboard-address", "127.0.0.1:0", "--scheduler-file",
-                               str(sched_file)], **quiet)]
-    try:
-        deadline = time.time() + 60
-        while not sched_file.exists() and time.time() < deadline:
-            time.sleep(0.2)
-        assert sched_file.exists(), "dask scheduler did not start"
-        time.sleep(0.5)
-        address = json.loads(sched_file.read_text())["address"]
-        worker = [sys.executable, "-m", "distributed.cli.dask_worker", address, "--nthreads", "1",
-                  "--host", "127.0.0.1", "--no-dashboard"]
-        procs.append(subprocess.Popen(worker + ["--resources", "FAKE_GPU=1", "--name", "gpu0"], **quiet))
-        procs.append(subprocess.Popen(worker + ["--name", "cpu0"], **quiet))
+    workers = [["--resources", "FAKE_GPU=1", "--name", "gpu0"], ["--name", "cpu0"]]
+    with cluster.dask_cluster(tmp_path_factory.mktemp("cluster"), workers) as address:
         from distributed import Client
 
         with Client(address, timeout="30s") as c:
@@ -83,13 +66,6 @@ def gpu_and_cpu_worker(tmp_path_factory):
             by_name = {w["name"]: pids[addr] for addr, w in info.items()}
             assert info[next(a for a, w in info.items() if w["name"] == "gpu0")]["resources"] == {"FAKE_GPU": 1}
         yield address, by_name
-    finally:
-        for p in procs:
-            try:
-                os.killpg(p.pid, signal.SIGKILL)
-            except ProcessLookupError:
-                pass
-            p.wait()
 
 
 def _build_cmd(lst: Path, out: Path, *extra: str) -> list[str]:

@@ -23,6 +23,7 @@ from v360.pipeline.plan import BuildingListError, read_building_list
 from v360.pipeline.stage import ConfigError
 from v360.pipeline.store import Store, StoreError
 
+from helpers import cluster
 from helpers.env import env_with_tests
 REG = "helpers.framework_stages:framework_registry"
 
@@ -347,26 +348,7 @@ def test_kill_9_then_resume_equals_uninterrupted(tmp_path):
 @pytest.fixture(scope="module")
 def dask_cluster(tmp_path_factory):
     """A real `dask scheduler` and two `dask worker` processes on 127.0.0.1 (tests on PYTHONPATH)."""
-    tmp = tmp_path_factory.mktemp("cluster")
-    sched_file = tmp / "scheduler.json"
-    env = env_with_tests()
-    procs = [subprocess.Popen([sys.executable, "-m", "distributed.cli.dask_scheduler", "--host", "127.0.0.1",
-                               "--port", "0", "--dashboard-address", "127.0.0.1:0", "--scheduler-file",
-                               str(sched_file)], env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
-                              start_new_session=True)]
-    try:
-        deadline = time.time() + 60
-        while not sched_file.exists() and time.time() < deadline:
-            time.sleep(0.2)
-        assert sched_file.exists(), "dask scheduler did not start"
-        time.sleep(0.5)
-        address = json.loads(sched_file.read_text())["address"]
-        assert address.startswith("tcp://127.0.0.1:")
-        for _ in range(2):
-            procs.append(subprocess.Popen([sys.executable, "-m", "distributed.cli.dask_worker", address,
-                                           "--nthreads", "1", "--host", "127.0.0.1", "--no-dashboard"], env=env,
-                                          stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
-                                          start_new_session=True))
+    with cluster.dask_cluster(tmp_path_factory.mktemp("cluster"), [[], []]) as address:
         from distributed import Client
 
         with Client(address, timeout="30s") as c:
@@ -375,13 +357,6 @@ def dask_cluster(tmp_path_factory):
             assert len(workers) == 2
             pids = set(c.run(os.getpid).values())
         yield address, pids
-    finally:
-        for p in procs:
-            try:
-                os.killpg(p.pid, signal.SIGKILL)
-            except ProcessLookupError:
-                pass
-            p.wait()
 
 
 def _worker_pids(store: Path) -> set:
