@@ -25,17 +25,13 @@ from v360.sources import synthetic
 from v360.sources.ply import read_house_ply, write_house_ply
 
 from helpers.env import env_with_tests
+from helpers.store_files import building_arrays
 FAULT_REG = "helpers.fault_stages:fault_registry"
 FRAME_REG = "helpers.framework_stages:framework_registry"
 
 
 def run_build(*args: str, registry: str = FAULT_REG) -> int:
     return cli.build_main([*args, "--workers", "0", "--registry", registry])
-
-
-def arrays(store_path, building: str) -> dict:
-    g = zarr.open_group(str(store_path), mode="r")[building]
-    return {name: np.asarray(a[:]) for name, a in g.arrays()}
 
 
 def snapshot(folder: Path) -> dict:
@@ -256,7 +252,7 @@ def test_bad_inputs_fail_alone_with_exact_errors(corpus):
 
 def test_good_buildings_in_the_same_list_are_built(corpus):
     for name in ("good", "good_warn"):
-        a = arrays(corpus["out"], f"matterport3d/{name}")
+        a = building_arrays(corpus["out"], f"matterport3d/{name}")
         assert a["n_faces"].tolist() == [888, 888]
         assert a["noise"].shape == (2, 4, 8, 16) and (a["noise"] >= 888).all()
     bad_in_store = {b for b in zarr.open_group(str(corpus["out"]), mode="r")["matterport3d"].group_keys()}
@@ -617,7 +613,7 @@ def two_houses(tmp_path, template):
 
 def _same_as(store: Path, ref: Path) -> None:
     for b in ("matterport3d/h1", "matterport3d/h2"):
-        a, e = arrays(store, b), arrays(ref, b)
+        a, e = building_arrays(store, b), building_arrays(ref, b)
         assert a.keys() == e.keys()
         for name in e:
             np.testing.assert_array_equal(a[name], e[name], err_msg=f"{b}/{name}")
@@ -946,7 +942,7 @@ def test_disk_full_names_the_path_leaves_nothing_and_resumes(tmp_path, template,
     assert run_build(*common, "--out", str(out)) == 0
     err = capsys.readouterr().err
     assert f"[v360] QA report: {small_disk / 's.zarr.report' / 'index.html'}" in err
-    a, e = arrays(out, "matterport3d/h1"), arrays(ref, "matterport3d/h1")
+    a, e = building_arrays(out, "matterport3d/h1"), building_arrays(ref, "matterport3d/h1")
     for name in e:
         np.testing.assert_array_equal(a[name], e[name], err_msg=name)
     assert leftovers(small_disk) == []

@@ -25,6 +25,7 @@ from v360.pipeline.store import Store, StoreError
 
 from helpers import cluster
 from helpers.env import env_with_tests
+from helpers.store_files import building_arrays
 REG = "helpers.framework_stages:framework_registry"
 
 
@@ -46,8 +47,7 @@ def stage(tmp: Path, name: str, *extra: str) -> int:
 
 
 def arrays(store_path, building="synthetic/t5") -> dict:
-    g = zarr.open_group(str(store_path), mode="r")[building]
-    return {name: np.asarray(a[:]) for name, a in g.arrays()}
+    return building_arrays(store_path, building)
 
 
 def shard_file_bytes(store_path: Path, building: str, array: str) -> dict:

@@ -18,6 +18,7 @@ import pytest
 import zarr
 
 from v360 import fileio
+from helpers.store_files import building_arrays, task_marker
 from v360.errors import DamagedDataError, ReaderError
 from v360.pipeline import cli
 from v360.pipeline.store import Store, is_checksummed
@@ -43,13 +44,11 @@ def verify(store: Path, *extra: str) -> int:
 
 
 def arrays(store: Path) -> dict:
-    g = zarr.open_group(str(store), mode="r")[BUILDING]
-    return {name: np.asarray(a[:]) for name, a in g.arrays()}
+    return building_arrays(store, BUILDING)
 
 
 def marker(store: Path, stage: str, shard: int) -> dict | None:
-    p = store / "_v360" / "markers" / BUILDING / stage / f"shard-{shard:05d}.json"
-    return json.loads(p.read_text()) if p.exists() else None
+    return task_marker(store, BUILDING, stage, shard)
 
 
 def shard_file(store: Path, array: str, shard: int) -> Path:

@@ -9,7 +9,6 @@ framework's test stages; v360-export needs 256 rows, so its damage case is there
 """
 from __future__ import annotations
 
-import json
 import shutil
 import warnings
 from pathlib import Path
@@ -18,6 +17,7 @@ import numpy as np
 import pytest
 import zarr
 
+from helpers.store_files import building_arrays, task_marker
 from v360.errors import DamagedDataError
 from v360.pipeline import cli
 from v360.reader import open_dataset
@@ -45,22 +45,26 @@ def _args(store: Path, src: Path, lst: Path, *extra: str) -> list[str]:
 
 
 def arrays(store: Path) -> dict:
-    g = zarr.open_group(str(store), mode="r")[BUILDING]
-    return {name: np.asarray(a[:]) for name, a in g.arrays()}
+    return building_arrays(store, BUILDING)
 
 
 def marker(store: Path, stage: str, shard: int) -> dict | None:
-    p = store / "_v360" / "markers" / BUILDING / stage / f"shard-{shard:05d}.json"
-    return json.loads(p.read_text()) if p.exists() else None
+    return task_marker(store, BUILDING, stage, shard)
+
+
+def _build(root: Path, height: int) -> tuple[Path, Path, Path, list[str]]:
+    """The building built into root/store.zarr at `height` rows: (store, sources, list, build args)."""
+    lst = root / "buildings.txt"
+    lst.write_text(f"{BUILDING}\n")
+    store, src = root / "store.zarr", root / "src"
+    args = [a.replace("render.height=32", f"render.height={height}") for a in _args(store, src, lst)]
+    assert cli.build_main(args) == 0
+    return store, src, lst, args
 
 
 @pytest.fixture(scope="module")
 def built(tmp_path_factory):
-    root = tmp_path_factory.mktemp("product")
-    lst = root / "buildings.txt"
-    lst.write_text(f"{BUILDING}\n")
-    store, src = root / "store.zarr", root / "src"
-    assert cli.build_main(_args(store, src, lst)) == 0
+    store, src, lst, _ = _build(tmp_path_factory.mktemp("product"), 32)
     return store, src, lst, arrays(store)
 
 
@@ -174,12 +178,7 @@ def test_a_lost_zarr_json_of_the_product_store_is_named_and_repaired(built, tmp_
 @pytest.fixture(scope="module")
 def built256(tmp_path_factory):
     """The same building at 256 rows, the size v360-export's 3d60 layout takes."""
-    root = tmp_path_factory.mktemp("product256")
-    lst = root / "buildings.txt"
-    lst.write_text(f"{BUILDING}\n")
-    store, src = root / "store.zarr", root / "src"
-    args = [a.replace("render.height=32", "render.height=256") for a in _args(store, src, lst)]
-    assert cli.build_main(args) == 0
+    store, _, _, args = _build(tmp_path_factory.mktemp("product256"), 256)
     return store, args
 
 
