@@ -168,22 +168,8 @@ def _listed_tags(files, prefix: str) -> dict[str, str | None]:
     return out
 
 
-def _cat(files, rels: list[str]) -> dict[str, bytes]:
-    """{path: bytes} of those of `rels` that could be read, read concurrently."""
-    if not rels:
-        return {}
-    paths = {_full(files, r): r for r in rels}
-    blobs = files.fs.cat(list(paths), on_error="omit")
-    out = {}
-    for path, data in blobs.items():
-        rel = paths.get(path) or paths.get(path.split("://", 1)[-1])
-        if rel is not None and isinstance(data, bytes):
-            out[rel] = data
-    return out
-
-
 def _read_texts(files, rels: list[str]) -> dict[str, str | None]:
-    blobs = _cat(files, rels)
+    blobs = files.read_many_bytes(rels)
     out: dict[str, str | None] = dict.fromkeys(rels)
     for rel, data in blobs.items():
         try:
@@ -195,7 +181,7 @@ def _read_texts(files, rels: list[str]) -> dict[str, str | None]:
 
 def _read_caches(files, prefixes: list[str]) -> dict[str, dict[str, str] | None]:
     """{prefix: {path: text}} of each cache object; None where it is absent, unreadable or not ours."""
-    blobs = _cat(files, [cache_rel(p) for p in prefixes])
+    blobs = files.read_many_bytes([cache_rel(p) for p in prefixes])
     out: dict[str, dict[str, str] | None] = {}
     for prefix in prefixes:
         try:

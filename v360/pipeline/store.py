@@ -13,9 +13,11 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+import shutil
 import stat as stat_mode
 import threading
 import uuid
+import warnings
 from contextlib import contextmanager
 from typing import Any
 
@@ -155,8 +157,6 @@ class Files:
 
     def delete_tree(self, rel: str) -> None:
         if self.local:
-            import shutil
-
             shutil.rmtree(self._p(rel), ignore_errors=True)
         else:
             try:
@@ -213,18 +213,20 @@ class Files:
                 for part in pool.map(read_part, [rels[i::threads] for i in range(threads)]):
                     out_local.update(part)
             return {rel: out_local[rel] for rel in rels}
-        paths = {self._p(r): r for r in rels}
-        blobs = self.fs.cat(list(paths), on_error="omit")
         out: dict[str, dict | None] = dict.fromkeys(rels)
-        for path, data in blobs.items():
-            rel = paths.get(path) or paths.get(path.split("://", 1)[-1])
-            if rel is None or not isinstance(data, bytes):
-                continue
+        for rel, data in self.read_many_bytes(rels).items():
             try:
                 out[rel] = json.loads(data.decode("utf-8"))
             except (UnicodeDecodeError, json.JSONDecodeError):
                 out[rel] = None  # a torn or foreign file never counts as a marker
         return out
+
+    def read_many_bytes(self, rels: list[str]) -> dict[str, bytes]:
+        """{rel: bytes} of those of `rels` that could be read, fetched concurrently (object stores)."""
+        paths = {self._p(r): r for r in rels}
+        blobs = self.fs.cat(list(paths), on_error="omit") if rels else {}
+        found = {paths.get(path) or paths.get(path.split("://", 1)[-1]): data for path, data in blobs.items()}
+        return {rel: data for rel, data in found.items() if rel is not None and isinstance(data, bytes)}
 
 
 def _json_default(o: Any) -> Any:
@@ -301,8 +303,6 @@ class Store:
             self.root.attrs.update({"v360_schema": SCHEMA_VERSION, "created_by": "v360"})
             schema = SCHEMA_VERSION
         if schema is None:
-            import warnings
-
             with warnings.catch_warnings():
                 warnings.simplefilter("ignore")
                 foreign = any(True for _ in self.root.members(max_depth=0))
@@ -486,8 +486,6 @@ class Store:
 
     def buildings(self) -> list[tuple[str, str]]:
         """(source, building_id) of every building group in the store."""
-        import warnings
-
         out = []
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")  # zarr notes our _v360 state folder is not a zarr node
