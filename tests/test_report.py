@@ -344,7 +344,14 @@ def test_report_cost_is_per_shard(demo_store, tmp_path, monkeypatch):
         shapes.append(np.shape(out)[0] if np.ndim(out) else 0)
         return out
 
+    real_region = Store.read_region
+
+    def spy_region(self, source, building_id, name, views, array=None):
+        shapes.append(len(views))
+        return real_region(self, source, building_id, name, views, array=array)
+
     monkeypatch.setattr(zarr.Array, "__getitem__", spy)
+    monkeypatch.setattr(Store, "read_region", spy_region)
     report.build_report(store, qa_store.qa_registry(), qa_store.all_params(), [("synthetic", "box_room")],
                         tmp_path / "r", report.ReportParams(image_cameras=("center",)))
     assert shapes and max(shapes) <= qa_store.VPS

@@ -13,8 +13,6 @@ from __future__ import annotations
 import hashlib
 import json
 import os
-import shutil
-import stat as stat_mode
 import threading
 import uuid
 import warnings
@@ -25,11 +23,13 @@ import numpy as np
 import zarr
 
 from v360.errors import DamagedDataError, StoreError  # noqa: F401 - re-exported
-from v360.fileio import local_path, replace_atomically
+from v360.fileio import local_path
 
 from . import state
 from .marker_cache import output_files, read_marker_files
+from .files import Files, json_default  # noqa: F401 - Files re-exported (tests, reader)
 from .ownership import claim_location
+from .shards import ShardFormat, decode_shard, encode_shard
 from .stage import ArraySpec
 
 SCHEMA_VERSION = 1
@@ -59,186 +59,6 @@ def is_checksummed(array) -> bool:
     codecs = getattr(array.metadata, "codecs", ())
     inner = [c for c in codecs if hasattr(c, "codecs")]  # the sharding codec: its chunks' codecs
     return walk(inner[0].codecs) if inner else walk(codecs)
-
-
-class Files:
-    """Tiny file API over a local directory or an fsspec URL (for markers and the reader); file:// URLs
-    are local paths."""
-
-    def __init__(self, root: str):
-        self.root = root
-        base = local_path(root)
-        self.local = base is not None
-        if base is not None:
-            self.base = base
-        else:
-            import fsspec
-
-            self.fs, self.base_path = fsspec.core.url_to_fs(root)
-
-    def _p(self, rel: str):
-        return self.base / rel if self.local else f"{self.base_path.rstrip('/')}/{rel}"
-
-    def read_json(self, rel: str) -> dict | None:
-        try:
-            if self.local:
-                text = self._p(rel).read_text(encoding="utf-8")
-            else:
-                text = self.fs.cat_file(self._p(rel)).decode("utf-8")
-        except (FileNotFoundError, NotADirectoryError):
-            return None
-        try:
-            return json.loads(text)
-        except json.JSONDecodeError:
-            return None  # a torn or foreign file never counts as a marker
-
-    def read_bytes(self, rel: str) -> bytes | None:
-        """The bytes of the file `rel`, None if there is none."""
-        try:
-            if self.local:
-                return self._p(rel).read_bytes()
-            return self.fs.cat_file(self._p(rel))
-        except (FileNotFoundError, NotADirectoryError, IsADirectoryError):
-            return None
-
-    def size(self, rel: str) -> int | None:
-        """Size in bytes of the file `rel`, None if there is none (or it is not a regular file)."""
-        try:
-            if self.local:
-                st = os.stat(self._p(rel))
-                return st.st_size if stat_mode.S_ISREG(st.st_mode) else None
-            info = self.fs.info(self._p(rel))
-            return int(info["size"]) if info.get("type", "file") == "file" else None
-        except (FileNotFoundError, NotADirectoryError):
-            return None
-
-    def signature(self, rel: str):
-        """(inode, mtime_ns, size) of a local file, None if absent or on fsspec stores: a file
-        replaced by a rename gets a new one."""
-        if not self.local:
-            return None
-        try:
-            st = os.stat(self._p(rel))
-        except OSError:
-            return None
-        return st.st_ino, st.st_mtime_ns, st.st_size
-
-    def list_dirs(self, rel: str) -> list[str]:
-        """Names of the folders directly under `rel` (local: never through a link)."""
-        try:
-            if self.local:
-                with os.scandir(self._p(rel)) as it:
-                    return sorted(e.name for e in it if e.is_dir(follow_symlinks=False))
-            return sorted(p["name"].rstrip("/").rsplit("/", 1)[-1] for p in self.fs.ls(self._p(rel), detail=True)
-                          if p.get("type") == "directory")
-        except (FileNotFoundError, NotADirectoryError):
-            return []
-
-    def exists(self, rel: str) -> bool:
-        return self.size(rel) is not None
-
-    def write_json(self, rel: str, obj: Any) -> None:
-        data = json.dumps(obj, indent=1, sort_keys=True, default=_json_default).encode("utf-8")
-        if self.local:
-            path = self._p(rel)
-            path.parent.mkdir(parents=True, exist_ok=True)
-            replace_atomically(path, data, sync=True)
-        else:
-            self.fs.pipe_file(self._p(rel), data)
-
-    def delete(self, rel: str) -> None:
-        try:
-            if self.local:
-                self._p(rel).unlink()
-            else:
-                self.fs.rm_file(self._p(rel))
-        except FileNotFoundError:
-            pass
-
-    def delete_tree(self, rel: str) -> None:
-        if self.local:
-            shutil.rmtree(self._p(rel), ignore_errors=True)
-        else:
-            try:
-                self.fs.rm(self._p(rel), recursive=True)
-            except FileNotFoundError:
-                pass
-
-    def list_json(self, rel: str) -> list[str]:
-        """Names of the *.json files directly under `rel` (no temp files)."""
-        try:
-            if self.local:
-                names = os.listdir(self._p(rel))
-            else:
-                names = [p.rsplit("/", 1)[-1] for p in self.fs.ls(self._p(rel), detail=False)]
-        except (FileNotFoundError, NotADirectoryError):
-            return []
-        return sorted(n for n in names if n.endswith(".json") and not n.startswith("."))
-
-    def list_tree_json(self, rel: str) -> list[str]:
-        """Paths (relative to the root) of every *.json file anywhere under `rel`, temp files left out:
-        one directory walk locally, one (paged) listing on an object store."""
-        out = []
-        if self.local:
-            top = self._p(rel)
-            for d, _, names in os.walk(top):
-                sub = os.path.relpath(d, self.base).replace(os.sep, "/")
-                out += [f"{sub}/{n}" for n in names if n.endswith(".json") and not n.startswith(".")]
-            return sorted(out)
-        base = self.base_path.rstrip("/") + "/"
-        try:
-            found = self.fs.find(self._p(rel))
-        except (FileNotFoundError, NotADirectoryError):
-            return []
-        under = base + rel.strip("/") + "/"
-        for path in found:
-            name = path.rsplit("/", 1)[-1]
-            if path.startswith(under) and name.endswith(".json") and not name.startswith("."):
-                out.append(path[len(base):])
-        return sorted(out)
-
-    def read_many_json(self, rels: list[str], threads: int = 16) -> dict[str, dict | None]:
-        """{rel: parsed JSON or None} of many small files, read concurrently (an object store's
-        latency is paid once per batch, not once per file)."""
-        if not rels:
-            return {}
-        if self.local:
-            from concurrent.futures import ThreadPoolExecutor
-
-            def read_part(part: list[str]) -> list[tuple[str, dict | None]]:
-                return [(rel, self.read_json(rel)) for rel in part]
-
-            out_local: dict[str, dict | None] = {}
-            with ThreadPoolExecutor(max_workers=threads) as pool:  # one job per thread, not per file
-                for part in pool.map(read_part, [rels[i::threads] for i in range(threads)]):
-                    out_local.update(part)
-            return {rel: out_local[rel] for rel in rels}
-        out: dict[str, dict | None] = dict.fromkeys(rels)
-        for rel, data in self.read_many_bytes(rels).items():
-            try:
-                out[rel] = json.loads(data.decode("utf-8"))
-            except (UnicodeDecodeError, json.JSONDecodeError):
-                out[rel] = None  # a torn or foreign file never counts as a marker
-        return out
-
-    def read_many_bytes(self, rels: list[str]) -> dict[str, bytes]:
-        """{rel: bytes} of those of `rels` that could be read, fetched concurrently (object stores)."""
-        paths = {self._p(r): r for r in rels}
-        blobs = self.fs.cat(list(paths), on_error="omit") if rels else {}
-        found = {paths.get(path) or paths.get(path.split("://", 1)[-1]): data for path, data in blobs.items()}
-        return {rel: data for rel, data in found.items() if rel is not None and isinstance(data, bytes)}
-
-
-def _json_default(o: Any) -> Any:
-    if isinstance(o, (np.integer,)):
-        return int(o)
-    if isinstance(o, (np.floating,)):
-        return float(o)
-    if isinstance(o, np.ndarray):
-        return o.tolist()
-    if isinstance(o, (set, tuple)):
-        return list(o)
-    return str(o)
 
 
 def shard_key(array, view: int) -> str:
@@ -342,8 +162,8 @@ class Store:
         except KeyError:
             g = self.root.require_group(path)
         old = dict(g.attrs)
-        if {k: old.get(k) for k in attrs} != json.loads(json.dumps(attrs, default=_json_default)):
-            g.attrs.update(json.loads(json.dumps(attrs, default=_json_default)))
+        if {k: old.get(k) for k in attrs} != json.loads(json.dumps(attrs, default=json_default)):
+            g.attrs.update(json.loads(json.dumps(attrs, default=json_default)))
         return g
 
     def ensure_array(self, source: str, building_id: str, spec: ArraySpec, n_views: int, dims: dict,
@@ -385,7 +205,7 @@ class Store:
         if opened is not None and (source, building_id, name) in opened:
             return opened[(source, building_id, name)]
         try:
-            a = self.building_group(source, building_id)[name]
+            a = self.root[f"{self.group_path(source, building_id)}/{name}"]
         except KeyError:
             raise StoreError(f"store {self.location}: {source}/{building_id} has no array {name!r}") from None
         if opened is not None:
@@ -396,13 +216,31 @@ class Store:
         """Path (relative to the store root) of the shard object holding `view` of an array."""
         return f"{self.group_path(source, building_id)}/{name}/{shard_key(self.array(source, building_id, name), view)}"
 
-    def read_region(self, source: str, building_id: str, name: str, views: range) -> np.ndarray:
-        a = self.array(source, building_id, name)
+    def _whole_shards(self, a, views: range):
+        """(format, first shard, shard count) when `views` are whole shards of an array in the format
+        of shards.py (then a region is read or written as whole shard objects, not through zarr), else None."""
+        fmt = ShardFormat.of(a)
+        per = a.shards[0] if fmt is not None else 1
+        if (fmt is None or not 0 <= views.start < views.stop <= a.shape[0] or views.start % per
+                or (views.stop % per and views.stop != a.shape[0])):
+            return None
+        return fmt, views.start // per, -(-len(views) // per)
+
+    def read_region(self, source: str, building_id: str, name: str, views: range, array=None) -> np.ndarray:
+        """The views `views` of an array (`array`: that zarr array, already open)."""
+        a = self.array(source, building_id, name) if array is None else array
+        whole, rel = self._whole_shards(a, views), self.shard_rel(source, building_id, name, views.start)
         try:
-            return a[views.start:views.stop]
+            if whole is None:
+                return a[views.start:views.stop]
+            fmt, first, n = whole
+            parts = []
+            for k in range(first, first + n):
+                rel = self.shard_rel(source, building_id, name, k * fmt.shard_shape[0])
+                parts.append(decode_shard(fmt, self.files.read_bytes(rel), fmt.views_in(k)))
+            return np.concatenate(parts) if n > 1 else parts[0]
         except Exception as e:  # noqa: BLE001 - a checksum, zstd or shard-index failure: which file, which views
-            raise damaged_read(self.location, source, building_id, name, views,
-                               self.shard_rel(source, building_id, name, views.start), e) from None
+            raise damaged_read(self.location, source, building_id, name, views, rel, e) from None
 
     def write_region(self, source: str, building_id: str, name: str, views: range, data: np.ndarray) -> None:
         a = self.array(source, building_id, name)
@@ -410,16 +248,23 @@ class Store:
         if tuple(data.shape) != expect:
             raise ValueError(f"{source}/{building_id}/{name}: wrote shape {tuple(data.shape)}, "
                              f"the shard region is {expect}")
-        # A task writes whole shards; the old object of a shard written whole goes first, so a corrupt
-        # or truncated one is never read (zarr would read it to merge a partial write) and is replaced whole.
-        per = a.shards[0]
-        for first in range(views.start - views.start % per, views.stop, per):
-            if views.start <= first and min(first + per, a.shape[0]) <= views.stop:
-                self.files.delete(self.shard_rel(source, building_id, name, first))
+        data, whole, per = np.ascontiguousarray(data, dtype=a.dtype), self._whole_shards(a, views), a.shards[0]
         try:
-            a[views.start:views.stop] = np.ascontiguousarray(data, dtype=a.dtype)
+            if whole is not None:  # each shard object replaced whole (or removed: all fill value)
+                for k in range(whole[1], whole[1] + whole[2]):
+                    rel = self.shard_rel(source, building_id, name, k * per)
+                    blob = encode_shard(whole[0], data[k * per - views.start:(k + 1) * per - views.start])
+                    self.files.delete(rel) if blob is None else self.files.write_bytes(rel, blob, sync=False)
+                return
+            # A shard written whole through zarr: its old object goes first, so a corrupt or truncated
+            # one is never read (zarr would read it to merge a partial write) and is replaced whole.
+            for first in range(views.start - views.start % per, views.stop, per):
+                if views.start <= first and min(first + per, a.shape[0]) <= views.stop:
+                    self.files.delete(self.shard_rel(source, building_id, name, first))
+            a[views.start:views.stop] = data
         except OSError as e:  # e.g. disk full: name the array region that could not be written
-            raise OSError(e.errno, f"{e.strerror or e} (writing {self.location}/{source}/{building_id}/{name}, "
+            why = os.strerror(e.errno) if e.errno else (e.strerror or e)
+            raise OSError(e.errno, f"{why} (writing {self.location}/{source}/{building_id}/{name}, "
                           f"views {views.start}-{views.stop - 1})") from None
 
     def shard_records(self, source: str, building_id: str, name: str, views: range) -> list[dict]:

@@ -175,7 +175,7 @@ def collect_building(store, registry, params: ReportParams, all_params: dict, so
     colorbar = None
     for k, views in enumerate(shards):
         v0, v1 = views.start, views.stop
-        arr = _shard_arrays(names, registry, res.states, k, views)
+        arr = _shard_arrays(store, source, building_id, names, registry, res.states, k, views)
         for i, v in enumerate(range(v0, v1)):
             rec = ViewRecord(v, str(scan_names[v]) if v < len(scan_names) else f"view {v}", [])
             for c, cam in enumerate(cameras):
@@ -205,7 +205,8 @@ _SHARD_ARRAYS = ("color", "depth", "normal", "matte_confidence", "semantic", "la
                  "plane_fit", "level_fit", "column_status")  # what the report reads of a shard
 
 
-def _shard_arrays(names: dict, registry, states: dict, k: int, views: range) -> dict:
+def _shard_arrays(store, source: str, building_id: str, names: dict, registry, states: dict, k: int,
+                  views: range) -> dict:
     """{name: array of the views of shard k} of the arrays the report reads that hold data there:
     present, and their stage's task for the shard has outputs in the store (or no known stage)."""
     def available(name: str) -> bool:
@@ -216,7 +217,8 @@ def _shard_arrays(names: dict, registry, states: dict, k: int, views: range) -> 
             return True
         return states[owner][k].has_data
 
-    return {nm: np.asarray(names[nm][views.start:views.stop]) for nm in _SHARD_ARRAYS if available(nm)}
+    return {nm: store.read_region(source, building_id, nm, views, array=names[nm])
+            for nm in _SHARD_ARRAYS if available(nm)}
 
 
 def _camera_numbers(get, cr: CamRecord, res: BuildingResult, rule, edges: np.ndarray, v: int) -> None:

@@ -1,0 +1,196 @@
+"""Tiny file API over a local directory or an fsspec URL: what the store, its markers and the reader
+read and write besides zarr's own objects."""
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import stat as stat_mode
+from typing import Any
+
+import numpy as np
+
+from v360.fileio import local_path, replace_atomically
+
+
+class Files:
+    """Tiny file API over a local directory or an fsspec URL (for markers and the reader); file:// URLs
+    are local paths."""
+
+    def __init__(self, root: str):
+        self.root = root
+        base = local_path(root)
+        self.local = base is not None
+        if base is not None:
+            self.base = base
+        else:
+            import fsspec
+
+            self.fs, self.base_path = fsspec.core.url_to_fs(root)
+
+    def _p(self, rel: str):
+        return self.base / rel if self.local else f"{self.base_path.rstrip('/')}/{rel}"
+
+    def read_json(self, rel: str) -> dict | None:
+        try:
+            if self.local:
+                text = self._p(rel).read_text(encoding="utf-8")
+            else:
+                text = self.fs.cat_file(self._p(rel)).decode("utf-8")
+        except (FileNotFoundError, NotADirectoryError):
+            return None
+        try:
+            return json.loads(text)
+        except json.JSONDecodeError:
+            return None  # a torn or foreign file never counts as a marker
+
+    def read_bytes(self, rel: str) -> bytes | None:
+        """The bytes of the file `rel`, None if there is none."""
+        try:
+            if self.local:
+                return self._p(rel).read_bytes()
+            return self.fs.cat_file(self._p(rel))
+        except (FileNotFoundError, NotADirectoryError, IsADirectoryError):
+            return None
+
+    def size(self, rel: str) -> int | None:
+        """Size in bytes of the file `rel`, None if there is none (or it is not a regular file)."""
+        try:
+            if self.local:
+                st = os.stat(self._p(rel))
+                return st.st_size if stat_mode.S_ISREG(st.st_mode) else None
+            info = self.fs.info(self._p(rel))
+            return int(info["size"]) if info.get("type", "file") == "file" else None
+        except (FileNotFoundError, NotADirectoryError):
+            return None
+
+    def signature(self, rel: str):
+        """(inode, mtime_ns, size) of a local file, None if absent or on fsspec stores: a file
+        replaced by a rename gets a new one."""
+        if not self.local:
+            return None
+        try:
+            st = os.stat(self._p(rel))
+        except OSError:
+            return None
+        return st.st_ino, st.st_mtime_ns, st.st_size
+
+    def list_dirs(self, rel: str) -> list[str]:
+        """Names of the folders directly under `rel` (local: never through a link)."""
+        try:
+            if self.local:
+                with os.scandir(self._p(rel)) as it:
+                    return sorted(e.name for e in it if e.is_dir(follow_symlinks=False))
+            return sorted(p["name"].rstrip("/").rsplit("/", 1)[-1] for p in self.fs.ls(self._p(rel), detail=True)
+                          if p.get("type") == "directory")
+        except (FileNotFoundError, NotADirectoryError):
+            return []
+
+    def exists(self, rel: str) -> bool:
+        return self.size(rel) is not None
+
+    def write_json(self, rel: str, obj: Any) -> None:
+        self.write_bytes(rel, json.dumps(obj, indent=1, sort_keys=True, default=json_default).encode("utf-8"))
+
+    def write_bytes(self, rel: str, data: bytes, sync: bool = True) -> None:
+        """Replace the file `rel` whole: a temp file renamed over it locally, one PUT on object stores."""
+        if self.local:
+            path = self._p(rel)
+            path.parent.mkdir(parents=True, exist_ok=True)
+            replace_atomically(path, data, sync=sync)
+        else:
+            self.fs.pipe_file(self._p(rel), data)
+
+    def delete(self, rel: str) -> None:
+        try:
+            if self.local:
+                self._p(rel).unlink()
+            else:
+                self.fs.rm_file(self._p(rel))
+        except FileNotFoundError:
+            pass
+
+    def delete_tree(self, rel: str) -> None:
+        if self.local:
+            shutil.rmtree(self._p(rel), ignore_errors=True)
+        else:
+            try:
+                self.fs.rm(self._p(rel), recursive=True)
+            except FileNotFoundError:
+                pass
+
+    def list_json(self, rel: str) -> list[str]:
+        """Names of the *.json files directly under `rel` (no temp files)."""
+        try:
+            if self.local:
+                names = os.listdir(self._p(rel))
+            else:
+                names = [p.rsplit("/", 1)[-1] for p in self.fs.ls(self._p(rel), detail=False)]
+        except (FileNotFoundError, NotADirectoryError):
+            return []
+        return sorted(n for n in names if n.endswith(".json") and not n.startswith("."))
+
+    def list_tree_json(self, rel: str) -> list[str]:
+        """Paths (relative to the root) of every *.json file anywhere under `rel`, temp files left out:
+        one directory walk locally, one (paged) listing on an object store."""
+        out = []
+        if self.local:
+            top = self._p(rel)
+            for d, _, names in os.walk(top):
+                sub = os.path.relpath(d, self.base).replace(os.sep, "/")
+                out += [f"{sub}/{n}" for n in names if n.endswith(".json") and not n.startswith(".")]
+            return sorted(out)
+        base = self.base_path.rstrip("/") + "/"
+        try:
+            found = self.fs.find(self._p(rel))
+        except (FileNotFoundError, NotADirectoryError):
+            return []
+        under = base + rel.strip("/") + "/"
+        for path in found:
+            name = path.rsplit("/", 1)[-1]
+            if path.startswith(under) and name.endswith(".json") and not name.startswith("."):
+                out.append(path[len(base):])
+        return sorted(out)
+
+    def read_many_json(self, rels: list[str], threads: int = 16) -> dict[str, dict | None]:
+        """{rel: parsed JSON or None} of many small files, read concurrently (an object store's
+        latency is paid once per batch, not once per file)."""
+        if not rels:
+            return {}
+        if self.local:
+            from concurrent.futures import ThreadPoolExecutor
+
+            def read_part(part: list[str]) -> list[tuple[str, dict | None]]:
+                return [(rel, self.read_json(rel)) for rel in part]
+
+            out_local: dict[str, dict | None] = {}
+            with ThreadPoolExecutor(max_workers=threads) as pool:  # one job per thread, not per file
+                for part in pool.map(read_part, [rels[i::threads] for i in range(threads)]):
+                    out_local.update(part)
+            return {rel: out_local[rel] for rel in rels}
+        out: dict[str, dict | None] = dict.fromkeys(rels)
+        for rel, data in self.read_many_bytes(rels).items():
+            try:
+                out[rel] = json.loads(data.decode("utf-8"))
+            except (UnicodeDecodeError, json.JSONDecodeError):
+                out[rel] = None  # a torn or foreign file never counts as a marker
+        return out
+
+    def read_many_bytes(self, rels: list[str]) -> dict[str, bytes]:
+        """{rel: bytes} of those of `rels` that could be read, fetched concurrently (object stores)."""
+        paths = {self._p(r): r for r in rels}
+        blobs = self.fs.cat(list(paths), on_error="omit") if rels else {}
+        found = {paths.get(path) or paths.get(path.split("://", 1)[-1]): data for path, data in blobs.items()}
+        return {rel: data for rel, data in found.items() if rel is not None and isinstance(data, bytes)}
+
+
+def json_default(o: Any) -> Any:
+    if isinstance(o, (np.integer,)):
+        return int(o)
+    if isinstance(o, (np.floating,)):
+        return float(o)
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    if isinstance(o, (set, tuple)):
+        return list(o)
+    return str(o)
