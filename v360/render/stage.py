@@ -61,7 +61,7 @@ def _report(ctx: Any, views: list[int], meta) -> None:
                           "scene_s": tm.get("scene_s"), "load_s": tm.get("load_s"),
                           "scene_reused": tm.get("scene_reused"),
                           "camera_s": [round(a + b, 3) for a, b in zip(tm.get("full_s", []), tm.get("centre_s", []))],
-                          "centre_offset_px": tm.get("centre_offset_px")})
+                          "centre_offset_px": tm.get("centre_offset_px"), "cpus": tm.get("cpus")})
 
 
 def render_resources(p: RenderParams) -> dict:

@@ -35,6 +35,7 @@ from v360 import errors
 from v360.errors import RenderError, SourceError
 
 from . import procs
+from .cpus import hold_render_cpus
 from .procs import subprocess_env  # noqa: F401 - the render subprocesses' environment (server uses it)
 from .params import OUTPUT_NAMES, RenderParams, render_threads
 
@@ -127,10 +128,11 @@ def worker_main(argv: list[str]) -> int:
         with open(job_path) as fh:
             job = RenderJob.from_dict(json.load(fh))
         params = RenderParams(**job.params)
+        cpus = hold_render_cpus(params.threads)
         t0 = time.perf_counter()
         building = _load_job_building(job)
         warnings: list[str] = []
-        timings: dict = {"load_s": time.perf_counter() - t0}
+        timings: dict = {"load_s": time.perf_counter() - t0, "cpus": cpus}
         out = render_building_views(building, np.asarray(job.camera_xyz, dtype=np.float64), params,
                                     warnings=warnings, timings=timings,
                                     workdir=os.path.dirname(os.path.abspath(out_path)))
@@ -202,7 +204,7 @@ def _serve_one(request: dict, cache: _SceneCache) -> dict:
 
     job = RenderJob.from_dict(request["job"])
     params = RenderParams(**job.params)
-    timings: dict = {}
+    timings: dict = {"cpus": hold_render_cpus(params.threads)}  # before Blender loads (first job)
     building, scene = cache.get(job, params, timings)
     cams = np.asarray(job.camera_xyz, dtype=np.float64)
     lead = cams.shape[:-1]
