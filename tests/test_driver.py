@@ -136,16 +136,18 @@ def test_execute_chain_runs_each_task_and_skips_what_depends_on_a_failure(monkey
         ran.append(s.stage)
         if s.stage == "b":
             raise RuntimeError("b broke")
+        return {"marker": f"text of {s.stage}"}
 
     monkeypatch.setattr(tasks, "execute_task", fake)
     chain = [spec("a"), spec("b", ["a"]), spec("c", ["b"]), spec("d", ["a"])]
     out = tasks.execute_chain(chain, keep_going=True)
     assert ran == ["a", "b", "d"]  # c waits on the failed b; d does not
-    assert [(t, e) for t, _, e in out] == [("a/synthetic/a/shard-0", None), ("b/synthetic/a/shard-0", "RuntimeError: b broke"),
-                                          ("d/synthetic/a/shard-0", None)]
-    assert all(sec is not None and sec >= 0 for _, sec, e in out if e is None)
+    assert [(t, e, m) for t, _, e, m in out] == [("a/synthetic/a/shard-0", None, "text of a"),
+                                             ("b/synthetic/a/shard-0", "RuntimeError: b broke", None),
+                                             ("d/synthetic/a/shard-0", None, "text of d")]
+    assert all(sec is not None and sec >= 0 for _, sec, e, _ in out if e is None)
     ran.clear()
-    assert [t for t, _, _ in tasks.execute_chain(chain, keep_going=False)] == ["a/synthetic/a/shard-0", "b/synthetic/a/shard-0"]
+    assert [t for t, *_ in tasks.execute_chain(chain, keep_going=False)] == ["a/synthetic/a/shard-0", "b/synthetic/a/shard-0"]
     assert ran == ["a", "b"]  # nothing after a failure without --keep-going
 
 

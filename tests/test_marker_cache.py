@@ -173,3 +173,27 @@ def test_output_sizes_come_from_the_listing_and_see_a_deleted_output(store, s3, 
     snap = st.marker_snapshot(BUILDINGS)
     assert output_problems(snap.output_files, marker) == [
         "synthetic/b0-v8/zarr.json (the building group's metadata) is missing"]
+
+
+@pytest.mark.parametrize("workers", [0, 1])
+def test_build_leaves_every_marker_it_wrote_in_the_cache(s3, tmp_path, monkeypatch, workers):
+    """A build on an object store puts the markers its tasks wrote into the marker cache (inline, and
+    on dask: fused chains and single tasks), so the first snapshot after it GETs no marker; a marker
+    changed after the build is still read again."""
+    lst = tmp_path / "list.txt"
+    lst.write_text("".join(f"{s}/{b}\n" for s, b in BUILDINGS))
+    root = f"{BUCKET}/built-by-{workers}.zarr"
+    assert cli.build_main(["--buildings", str(lst), "--out", f"s3://{root}", "--workers", str(workers), "--quiet",
+                           "--registry", CHAIN, "--report", str(tmp_path / "rep"),
+                           "--set", "pipeline.views_per_shard=4"]) == 0
+    st = Store(f"s3://{root}", create=False)
+    truth = _truth(st)
+    assert len(truth) == 7 * 3 + 1
+    assert sorted(_cache(s3, root, "synthetic/b0-v8")["files"]) == sorted(r for r in truth if r.startswith(B0 + "/"))
+    assert sorted(_cache(s3, root, "_dataset")["files"]) == ["_v360/markers/_dataset/report.json"]
+    gets = _count_marker_gets(monkeypatch, st)
+    assert st.marker_snapshot(BUILDINGS).files == truth and gets == []
+    rel = f"{B0}/crf/shard-00001.json"
+    changed = {**truth[rel], "key": "changed"}
+    s3.pipe_file(f"{root}/{rel}", json.dumps(changed).encode())
+    assert st.marker_snapshot(BUILDINGS).files[rel] == changed and gets == [f"{root}/{rel}"]

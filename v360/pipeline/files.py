@@ -89,8 +89,11 @@ class Files:
     def exists(self, rel: str) -> bool:
         return self.size(rel) is not None
 
-    def write_json(self, rel: str, obj: Any) -> None:
-        self.write_bytes(rel, json.dumps(obj, indent=1, sort_keys=True, default=json_default).encode("utf-8"))
+    def write_json(self, rel: str, obj: Any) -> bytes:
+        """Write `obj` as JSON (write_bytes); returns the bytes written."""
+        data = json.dumps(obj, indent=1, sort_keys=True, default=json_default).encode("utf-8")
+        self.write_bytes(rel, data)
+        return data
 
     def write_bytes(self, rel: str, data: bytes, sync: bool = True) -> None:
         """Replace the file `rel` whole: a temp file renamed over it locally, one PUT on object stores."""

@@ -66,6 +66,39 @@ def read_marker_files(files, prefixes: list[str]) -> dict[str, dict | None]:
     return {rel: _parse(text) for rel, text in texts.items()}
 
 
+def remember_markers(files, texts: dict[str, str]) -> int:
+    """After a build on an object store: put the marker texts the build's tasks wrote ({path: text},
+    as each task returned it) into their buildings' cache objects, so the next plan or --status
+    reads none of them again. Per building: one listing (the ETags now), one GET of the cache, one
+    PUT. Only a text whose MD5 is the listed ETag is kept (a marker rewritten since, by another run,
+    is not); the cache's other entries stay where they are still valid. Returns the entries written."""
+    if files.local or not texts:
+        return 0
+    by_prefix: dict[str, dict[str, str]] = {}
+    for rel, text in texts.items():
+        by_prefix.setdefault(marker_prefix(rel), {})[rel] = text
+    prefixes = sorted(by_prefix)
+    _forget_listings(files, prefixes)
+    tags = dict(zip(prefixes, _each(lambda p: _listed_tags(files, p), prefixes)))
+    old = _read_caches(files, prefixes)
+    entries, n = {}, 0
+    for p in prefixes:
+        listed = tags[p]
+        kept = {rel: t for rel, t in (old.get(p) or {}).items() if listed.get(rel) and _md5(t) == listed[rel]}
+        new = {rel: t for rel, t in by_prefix[p].items() if listed.get(rel) and _md5(t) == listed[rel]}
+        entries[p] = {**kept, **new}
+        n += len(new)
+    _write_caches(files, entries, old)
+    return n
+
+
+def marker_prefix(rel: str) -> str:
+    """The marker folder a cache object covers, of a marker path: _v360/markers/<source>/<building_id>
+    (or _v360/markers/_dataset), as Store.marker_snapshot lists them."""
+    parts = rel[len(MARKERS) + 1:].split("/")
+    return f"{MARKERS}/{parts[0]}" if parts[0] == "_dataset" else f"{MARKERS}/{parts[0]}/{parts[1]}"
+
+
 class ListedSizes:
     """Files-like `size`/`exists` of the objects under some folders of an object store, answered from
     one listing a folder (the damage check of planning and --status asks the size of every output

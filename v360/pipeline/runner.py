@@ -15,6 +15,8 @@ import uuid
 from contextlib import contextmanager
 from dataclasses import dataclass, field
 
+from v360.fileio import local_path
+
 from .placement import building_placement, fusable, is_dataset_task, scene_affine, shard_chain
 from .plan import Plan, PlannedTask
 from .progress import Progress
@@ -30,6 +32,7 @@ class RunResult:
     seconds: float = 0.0
     lost_workers: list[str] = field(default_factory=list)  # dask workers that died during the run
     retried: list[str] = field(default_factory=list)  # task ids rescheduled because their worker died
+    markers: dict[str, str] = field(default_factory=dict)  # task id -> its marker's text (object stores)
 
     @property
     def ok(self) -> bool:
@@ -238,6 +241,27 @@ class _Schedule:
 _STOPPED = "run stopped after a failure (use --keep-going to continue)"
 
 
+def _keep_marker(result: RunResult, tid: str, summary: dict | None) -> None:
+    """Keep the text of a task's marker that execute_task returned (object stores only)."""
+    text = (summary or {}).get("marker") if isinstance(summary, dict) else None
+    if isinstance(text, str):
+        result.markers[tid] = text
+
+
+def _gather_summaries(client, futures: list) -> dict:
+    """{future key: execute_task's summary} of finished tasks, fetched in one round trip (object
+    stores only: the summaries carry marker texts for the marker cache). One that cannot be fetched
+    (its worker gone) is left out: its building's cache then misses it, which costs a read, never a
+    wrong state."""
+    if not futures:
+        return {}
+    try:
+        results = client.gather(futures, errors="skip")
+    except Exception:  # noqa: BLE001 - the cache is a hint
+        return {}
+    return dict(zip((f.key for f in futures), results)) if len(results) == len(futures) else {}
+
+
 def _run_inline(todo, result, progress, keep_going) -> None:
     sched = _Schedule(todo, result)
     for tid, t in todo.items():  # plan order is topological
@@ -252,13 +276,14 @@ def _run_inline(todo, result, progress, keep_going) -> None:
         progress.update(running=1)
         t0 = time.time()
         try:
-            execute_task(t.spec)
+            summary = execute_task(t.spec)
         except Exception as e:  # noqa: BLE001 - recorded, reported in the summary
             sched.fail(tid, f"{type(e).__name__}: {e}")
             progress.finished_task(t.spec.stage, None)
             progress.update(failed=1, running=0, last=tid)
         else:
             sched.succeed(tid)
+            _keep_marker(result, tid, summary)
             progress.finished_task(t.spec.stage, time.time() - t0)
             progress.update(done=1, running=0, last=tid)
 
@@ -277,6 +302,7 @@ def _run_dask(client, todo, result, progress, keep_going, max_worker_deaths: int
     from distributed import KilledWorker, as_completed
 
     sched = _Schedule(todo, result)
+    keep_markers = any(local_path(t.spec.store) is None for t in todo.values())  # an object store
     run_tag = uuid.uuid4().hex[:8]
     prefix = f"v360-{run_tag}-"
     try:  # event times are the scheduler's clock
@@ -382,11 +408,12 @@ def _run_dask(client, todo, result, progress, keep_going, max_worker_deaths: int
         """Record what a chain's tasks did, one by one as if each had been a dask task of its own."""
         nonlocal stop
         ready: list[str] = []
-        for mid, seconds, err in outcome:
+        for mid, seconds, err, marker in outcome:
             stage = todo[mid].spec.stage
             progress.finished_task(stage, seconds)
             if err is None:
                 ready += sched.succeed(mid)
+                _keep_marker(result, mid, {"marker": marker})
             else:
                 ready += sched.fail(mid, err)
                 stop = stop or not keep_going
@@ -405,6 +432,8 @@ def _run_dask(client, todo, result, progress, keep_going, max_worker_deaths: int
         ready: list[str] = []
         finished_chains = [f for f in batch if f.status == "finished" and tid_of_key[f.key] in chains]
         outcomes = dict(zip((f.key for f in finished_chains), client.gather(finished_chains))) if finished_chains else {}
+        summaries = _gather_summaries(client, [f for f in batch if f.status == "finished" and f.key not in outcomes]) \
+            if keep_markers else {}
         for fut in batch:
             tid = tid_of_key.pop(fut.key)
             in_flight -= 1
@@ -420,6 +449,7 @@ def _run_dask(client, todo, result, progress, keep_going, max_worker_deaths: int
                 t_sub = started_at.pop(tid, None)
                 progress.finished_task(stage, None if t_sub is None else now - t_sub)
                 ready += sched.succeed(tid)
+                _keep_marker(result, tid, summaries.get(fut.key))
                 done, failed = 1, 0
             else:
                 try:

@@ -286,8 +286,9 @@ class Store:
     def read_marker(self, stage, source, building_id, shard) -> dict | None:
         return self.files.read_json(self.marker_rel(stage, source, building_id, shard))
 
-    def write_marker(self, stage, source, building_id, shard, marker: dict) -> None:
-        self.files.write_json(self.marker_rel(stage, source, building_id, shard), marker)
+    def write_marker(self, stage, source, building_id, shard, marker: dict) -> bytes:
+        """Write a completion marker (last, atomically); returns its bytes."""
+        return self.files.write_json(self.marker_rel(stage, source, building_id, shard), marker)
 
     def delete_marker(self, stage, source, building_id, shard) -> None:
         self.files.delete(self.marker_rel(stage, source, building_id, shard))

@@ -251,9 +251,12 @@ def _execute_task(spec: TaskSpec) -> dict:
         "started": started, "finished": finished, "seconds": finished - started,
         "host": socket.gethostname(), "pid": os.getpid(), "versions": dict(software_versions()),
     }
-    store.write_marker(*loc, marker)  # last, atomically: from here the task counts as done
+    written = store.write_marker(*loc, marker)  # last, atomically: from here the task counts as done
     store.clear_failure(*loc)
-    return {"task": spec.task_id, "seconds": finished - started, "warnings": len(ctx.warnings)}
+    # On an object store the driver keeps the marker's text for the building's marker cache
+    # (marker_cache.remember_markers): the first plan or --status after a build reads no marker again.
+    return {"task": spec.task_id, "seconds": finished - started, "warnings": len(ctx.warnings),
+            "marker": None if store.files.local else written.decode("utf-8")}
 
 
 def _with_place(e: BaseException, spec: TaskSpec) -> BaseException:
@@ -271,7 +274,8 @@ def execute_chain(specs: list, keep_going: bool = True) -> list[tuple]:
     own: execute_task, with its own marker and failure record. A task whose upstream task in the chain
     did not succeed is not run (the driver skips it), nor is anything after a failure unless keep_going.
 
-    Returns one (task id, seconds or None, error or None) per task that ran, in order."""
+    Returns one (task id, seconds or None, error or None, marker text or None) per task that ran, in
+    order (the marker text: execute_task's, object stores only)."""
     ids = {s.task_id for s in specs}
     ok: set[str] = set()
     out = []
@@ -280,12 +284,12 @@ def execute_chain(specs: list, keep_going: bool = True) -> list[tuple]:
             continue
         t0 = time.time()
         try:
-            execute_task(spec)
+            summary = execute_task(spec)
         except Exception as e:  # noqa: BLE001 - the driver records it as this task's failure
-            out.append((spec.task_id, None, f"{type(e).__name__}: {e}"))
+            out.append((spec.task_id, None, f"{type(e).__name__}: {e}", None))
             if not keep_going:
                 break
             continue
         ok.add(spec.task_id)
-        out.append((spec.task_id, time.time() - t0, None))
+        out.append((spec.task_id, time.time() - t0, None, summary.get("marker")))
     return out
