@@ -19,10 +19,12 @@ For each size:
   plan        build_plan on the finished store (every task done: every marker read);
   status, dry-run   `v360-build --status` / `--dry-run` on it, in this process;
   the same plan / status / dry-run on a copy of the store in a moto S3 server (skipped, and said
-              so, where moto or s3fs is not installed or --no-s3): status first with no marker
-              cache ("cold": every marker GET, the caches written), then status, plan and dry-run
-              with the caches current ("warm": one listing and one cache GET a building), then
-              the caches deleted and plan again (cold).
+              so, where moto or s3fs is not installed or --no-s3): first the marker caches as a
+              build on S3 leaves them (marker_cache.remember_markers with the markers' texts, what
+              the driver does at the end of a build; timed as s3_refresh_s), then status, plan and
+              dry-run with the caches current ("warm": one listing and one cache GET a building),
+              then, up to --s3-cold-max tasks, status and plan with the caches deleted ("cold":
+              every marker one GET; moto answers ~50-90 a second, which bounds it).
 Then a table, then one JSON line: overhead_ms_per_task (dask path, largest size), growth (per-task
 overhead at the largest size over that at the smallest), plan_s and status_s (largest size, local),
 fused_speedup (unfused wall over fused wall, largest size), the S3 figures (s3_plan_s and s3_status_s
@@ -178,7 +180,21 @@ def moto_server(work: Path):
         yield fs
 
 
-def measure(tasks: int, work: Path, fs, unfused: bool = True, dask: bool = True) -> dict:
+def _refresh_caches(loc: str, url: str) -> float:
+    """The marker caches of the S3 copy as a build on S3 leaves them: every marker's text, as its
+    task returned it, through marker_cache.remember_markers (what cli._execute does after a build)."""
+    from v360.pipeline.files import Files
+    from v360.pipeline.marker_cache import remember_markers
+
+    base = Path(loc)
+    texts = {p.relative_to(base).as_posix(): p.read_text(encoding="utf-8")
+             for p in (base / "_v360" / "markers").rglob("*.json") if not p.name.startswith(".")}
+    t0 = time.perf_counter()
+    remember_markers(Files(url), texts)
+    return time.perf_counter() - t0
+
+
+def measure(tasks: int, work: Path, fs, unfused: bool = True, dask: bool = True, s3_cold_max: int = 10**9) -> dict:
     lst = _building_list(work, tasks)
     row: dict = {}
     loc, plan = _fresh_plan(work, f"inline-{tasks}", lst)
@@ -203,14 +219,18 @@ def measure(tasks: int, work: Path, fs, unfused: bool = True, dask: bool = True)
         fs.put(loc, url.removeprefix("s3://"), recursive=True)
         row["s3_upload_s"] = time.perf_counter() - t0
         cache = f"{url.removeprefix('s3://')}/{CACHE_DIR}"
-        row["s3_status_cold_s"] = _cli_seconds(url, lst, "--status")  # no marker cache yet: every marker read
-        row["s3_status_s"] = _cli_seconds(url, lst, "--status")  # the caches the first one wrote
+        row["s3_refresh_s"] = _refresh_caches(loc, url)
+        row["s3_status_s"] = _cli_seconds(url, lst, "--status")  # the caches as the build left them
         s3_plan, row["s3_plan_s"] = _plan(url, lst)
         if any(t.action != "done" for t in s3_plan.tasks.values()):
             raise SystemExit("the store copied to S3 does not read as finished")
         row["s3_dry_run_s"] = _cli_seconds(url, lst, "--dry-run")
-        fs.rm(cache, recursive=True)
-        row["s3_plan_cold_s"] = _plan(url, lst)[1]
+        row["s3_status_cold_s"] = row["s3_plan_cold_s"] = None
+        if row["tasks"] <= s3_cold_max:
+            fs.rm(cache, recursive=True)
+            row["s3_status_cold_s"] = _cli_seconds(url, lst, "--status")  # no cache: every marker read
+            fs.rm(cache, recursive=True)
+            row["s3_plan_cold_s"] = _plan(url, lst)[1]
     shutil.rmtree(loc, ignore_errors=True)
     return row
 
@@ -221,6 +241,8 @@ def main(argv=None) -> int:
     ap.add_argument("--smoke", action="store_true", help="71 and 211 tasks: the form of the output")
     ap.add_argument("--no-s3", action="store_true", help="skip the moto S3 store")
     ap.add_argument("--no-unfused", action="store_true", help="skip the unfused dask baseline (it is slow at 25k)")
+    ap.add_argument("--s3-cold-max", type=int, default=10**9, metavar="N",
+                    help="measure S3 cold (no marker cache) only up to N tasks (moto's GET rate makes it long)")
     ap.add_argument("--no-dask", action="store_true", help="skip the dask runs (plan, status and S3 figures only; "
                     "the dask figures are then null and no target is met)")
     args = ap.parse_args(argv)
@@ -230,7 +252,8 @@ def main(argv=None) -> int:
         work = Path(tmp)
         with (contextlib.nullcontext(None) if args.no_s3 else moto_server(work)) as fs:
             for n in sizes:
-                row = measure(n, work, fs, unfused=not args.no_unfused, dask=not args.no_dask)
+                row = measure(n, work, fs, unfused=not args.no_unfused, dask=not args.no_dask,
+                              s3_cold_max=args.s3_cold_max)
                 rows.append(row)
                 print(f"measured {row['tasks']} tasks", file=sys.stderr, flush=True)
     print(f"{'tasks':>7} {'inline ms/t':>11} {'(overhead)':>10} {'dask ms/t':>9} {'(overhead)':>10} "
@@ -262,6 +285,7 @@ def main(argv=None) -> int:
         # S3: *_cold_s with no marker cache (every marker read), the others with the caches current
         "s3_plan_s": big.get("s3_plan_s"), "s3_status_s": big.get("s3_status_s"),
         "s3_plan_cold_s": big.get("s3_plan_cold_s"), "s3_status_cold_s": big.get("s3_status_cold_s"),
+        "s3_refresh_s": big.get("s3_refresh_s"),
         "targets_checked": full,
         # the local targets, and the S3 ones only where S3 was measured (None: not measured, not met)
         "targets_met": (full and dask and big["dask"]["overhead_ms_per_task"] <= 2.0 and growth <= 1.3

@@ -16,7 +16,8 @@ The chain runs at --height (default 16: 16x32 panoramas), 1 sample per pixel, 4 
 --workers (default 2) local dask workers; then the QA report (part of v360-build), then one export
 (3d60; only at --height 256 or more, the size the export formats need). Reported: wall time and
 the driver's share of it (wall minus the task time on the workers over the worker count), scene
-builds (render shards that built their scene), status / dry-run / report seconds, the report's
+builds (render shards that built their scene), the CPU sets the render processes were held to
+(render/cpus.py), status / dry-run / report seconds, the report's
 size and its index page's size, the store's size and file count.
 The last line is JSON with every figure.
 """
@@ -25,7 +26,6 @@ from __future__ import annotations
 import argparse
 import json
 import math
-import os
 import subprocess
 import sys
 import tempfile
@@ -148,7 +148,9 @@ def main(argv=None) -> int:
         if not state.is_failure_record(p.name):
             markers.append(json.loads(p.read_text()))
     renders = [m for m in markers if m.get("stage") == "render"]
-    scene_builds = sum(1 for m in renders if not ((m.get("facts") or {}).get("render") or {}).get("scene_reused"))
+    facts = [((m.get("facts") or {}).get("render") or {}) for m in renders]
+    scene_builds = sum(1 for f in facts if not f.get("scene_reused"))
+    cpu_sets = sorted({tuple(f["cpus"]) for f in facts if f.get("cpus")})  # render/cpus.py
     task_s = sum(float(m.get("seconds") or 0) for m in markers)
     rep = next((m for m in markers if m.get("stage") == "report"), {})
     store_bytes, store_files = tree_size(store)
@@ -161,7 +163,7 @@ def main(argv=None) -> int:
         "workers": args.workers, "tasks": len(markers), "generate_s": round(gen_s, 1),
         "build_wall_s": round(build_s, 1), "task_s": round(task_s, 1),
         "driver_share": round(max(0.0, build_s - task_s / args.workers) / build_s, 3),
-        "render_shards": len(renders), "scene_builds": scene_builds,
+        "render_shards": len(renders), "scene_builds": scene_builds, "render_cpu_sets": [list(c) for c in cpu_sets],
         "status_s": round(status_s, 2), "dry_run_s": round(dry_s, 2), "report_s": round(float(rep.get("seconds") or 0), 2),
         "report_bytes": report_bytes, "report_files": report_files,
         "index_bytes": index.stat().st_size if index.exists() else None,

@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import importlib.util
 import json
+import os
 import subprocess
 import sys
 import time
@@ -158,3 +159,32 @@ def test_bench_smoke(bench):
     if check is not None:
         check(last)
     print(f"{bench.name} --smoke: {took:.1f} s")
+
+
+@pytest.mark.slow
+@pytest.mark.blender
+def test_rehearsal_one_percent_end_to_end():
+    """bench/rehearsal.py --fraction 0.01: one building of median size (the real view count), the
+    whole chain through v360-build on 2 workers, the report, --status and --dry-run, and its figures:
+    every task done, scene builds within buildings + workers, each worker's Blender on CPUs of its own
+    (render/cpus.py) where there are 2 CPUs."""
+    sys.path.insert(0, str(ROOT / "bench"))
+    try:
+        import rehearsal
+    finally:
+        sys.path.remove(str(ROOT / "bench"))
+    picked = rehearsal.choose(rehearsal.read_counts(), 0.01)
+    r = subprocess.run([sys.executable, str(ROOT / "bench" / "rehearsal.py"), "--fraction", "0.01"], cwd=ROOT,
+                       capture_output=True, text=True, timeout=900)
+    assert r.returncode == 0, f"rehearsal exited {r.returncode}:\n{r.stdout[-3000:]}\n{r.stderr[-3000:]}"
+    j = json.loads(r.stdout.strip().splitlines()[-1])
+    _check_rehearsal({**j, "smoke": True})
+    views = sum(n for _, _, n in picked)
+    shards = -(-views // 4)
+    assert (j["buildings"], j["views"], j["render_shards"]) == (len(picked), views, shards)
+    assert j["tasks"] == 7 * shards + 1  # 7 shard stages and the report, every one done
+    assert j["scene_builds"] <= j["buildings"] + j["workers"] + (shards // 16) * j["buildings"]  # + recycling
+    if hasattr(os, "sched_getaffinity") and len(os.sched_getaffinity(0)) >= 2:
+        sets = [set(c) for c in j["render_cpu_sets"]]
+        assert len(sets) == 2 and not sets[0] & sets[1], j["render_cpu_sets"]
+    assert j["report_files"] > views and j["index_bytes"] > 0 and j["store_files"] > 0
