@@ -130,7 +130,18 @@ def _check_reader(j: dict) -> None:
     assert j["checksummed"] is True and len(j["reader_s"]) == j["passes"] == 1
 
 
-CHECKS = {"sampling": _check_sampling, "render": _check_render, "fixed_cost": _check_fixed_cost,
+def _check_report_browser(j: dict) -> None:
+    assert j["smoke"] is True
+    if j["usable"] is None:  # no Chromium here: said so
+        assert j["why"]
+        return
+    _keys(j, {"index_open_s": _num, "sort_ms": _num, "rows": int, "index_links": int, "building_pages": list},
+          "report_browser")
+    assert j["usable"] is True, j
+    assert j["rows"] == 1 and j["index_links"] > 0 and len(j["building_pages"]) == 1
+
+
+CHECKS = {"report_browser": _check_report_browser, "sampling": _check_sampling, "render": _check_render, "fixed_cost": _check_fixed_cost,
           "scale": _check_scale, "driver": _check_driver, "rehearsal": _check_rehearsal, "reader": _check_reader}
 
 
