@@ -5,6 +5,7 @@ corrupted or edited) is seen; a cache that cannot be written is no error; local 
 from __future__ import annotations
 
 import json
+import re
 import shutil
 
 import pytest
@@ -43,10 +44,20 @@ def built(tmp_path_factory):
     return out
 
 
+@pytest.fixture(params=["per-folder", "parent"])
+def listing(request, monkeypatch):
+    """Both ways of listing: one listing per folder, and one of their common parent (what many
+    buildings get, marker_cache.LIST_PARENT_OVER)."""
+    from v360.pipeline import marker_cache
+
+    monkeypatch.setattr(marker_cache, "LIST_PARENT_OVER", 8 if request.param == "per-folder" else 0)
+    return request.param
+
+
 @pytest.fixture
 def store(s3, built, request):
     """(Store on a fresh copy of `built` in the bucket, its root path in the bucket)."""
-    root = f"{BUCKET}/{request.node.name}.zarr"
+    root = f"{BUCKET}/{re.sub(r'[^A-Za-z0-9_-]', '-', request.node.name)}.zarr"  # no glob characters
     s3.put(str(built), root, recursive=True)
     return Store(f"s3://{root}", create=False), root
 
@@ -75,6 +86,7 @@ def _count_marker_gets(monkeypatch, store) -> list:
     return got
 
 
+@pytest.mark.usefixtures("listing")
 def test_cached_snapshot_equals_uncached_and_reads_no_unchanged_marker(store, s3, monkeypatch):
     st, root = store
     truth = _truth(st)
@@ -91,6 +103,7 @@ def test_cached_snapshot_equals_uncached_and_reads_no_unchanged_marker(store, s3
         assert warm.read_marker(*args) == st.read_marker(*args) is not None, args
 
 
+@pytest.mark.usefixtures("listing")
 def test_marker_rewritten_or_added_after_caching_is_read_again(store, s3, monkeypatch):
     st, root = store
     st.marker_snapshot(BUILDINGS)  # the cache holds every marker now
@@ -109,6 +122,7 @@ def test_marker_rewritten_or_added_after_caching_is_read_again(store, s3, monkey
     assert _cache(s3, root, "synthetic/b0-v8")["files"][rel] == json.dumps(marker)
 
 
+@pytest.mark.usefixtures("listing")
 def test_marker_deleted_after_caching_is_missing(store, s3):
     st, root = store
     st.marker_snapshot(BUILDINGS)
@@ -157,6 +171,7 @@ def test_local_store_has_no_marker_cache(built, tmp_path):
     assert not (copy / CACHE_DIR).exists()
 
 
+@pytest.mark.usefixtures("listing")
 def test_output_sizes_come_from_the_listing_and_see_a_deleted_output(store, s3, monkeypatch):
     st, root = store
     group_json = "synthetic/b0-v8/zarr.json"

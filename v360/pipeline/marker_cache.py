@@ -45,8 +45,7 @@ def read_marker_files(files, prefixes: list[str]) -> dict[str, dict | None]:
         for prefix in prefixes:
             listed += files.list_tree_json(prefix)
         return files.read_many_json(listed)
-    _forget_listings(files, prefixes)
-    tags = dict(zip(prefixes, _each(lambda p: _listed_tags(files, p), prefixes)))  # {prefix: {path: ETag or None}}
+    tags = _listed_tags_each(files, prefixes)  # {prefix: {path: ETag or None}}
     cached_prefixes = [p for p, t in tags.items() if any(t.values())]
     caches = _read_caches(files, cached_prefixes)
     texts: dict[str, str | None] = {}  # path -> the text judged, None where unreadable
@@ -78,8 +77,7 @@ def remember_markers(files, texts: dict[str, str]) -> int:
     for rel, text in texts.items():
         by_prefix.setdefault(marker_prefix(rel), {})[rel] = text
     prefixes = sorted(by_prefix)
-    _forget_listings(files, prefixes)
-    tags = dict(zip(prefixes, _each(lambda p: _listed_tags(files, p), prefixes)))
+    tags = _listed_tags_each(files, prefixes)
     old = _read_caches(files, prefixes)
     entries, n = {}, 0
     for p in prefixes:
@@ -109,9 +107,8 @@ class ListedSizes:
         self.files, self.local = files, files.local
         self.under = tuple(f.strip("/") + "/" for f in folders)
         self.sizes: dict[str, int] = {}
-        _forget_listings(files, folders)
-        for listed in _each(lambda f: _listed_sizes(files, f), folders):
-            self.sizes.update(listed)
+        for found in _find_each(files, folders).values():
+            self.sizes.update(_sizes(files, found))
 
     def size(self, rel: str) -> int | None:
         if rel in self.sizes:
@@ -141,15 +138,58 @@ def _each(fn, items: list) -> list:
         return list(pool.map(fn, items))
 
 
-def _listed_sizes(files, folder: str) -> dict[str, int]:
+def _sizes(files, found: dict) -> dict[str, int]:
     base = files.base_path.rstrip("/") + "/"
-    try:
-        found = files.fs.find(_full(files, folder), detail=True)
-    except (FileNotFoundError, NotADirectoryError):
-        return {}
     return {path[len(base):]: int(info["size"]) for path, info in found.items()
             if path.startswith(base) and isinstance(info, dict) and info.get("type", "file") == "file"
             and info.get("size") is not None}
+
+
+LIST_PARENT_OVER = 8  # more folders than this: one listing of their common parent instead of one each
+
+
+def _find_each(files, folders: list[str]) -> dict[str, dict]:
+    """{folder: {full path: info}} of every object under each folder (relative to the store root),
+    cached listings dropped first (_forget_listings). Up to LIST_PARENT_OVER folders: one (paged)
+    listing each, on a few threads; more: one listing of their common parent, split by folder. The
+    requests are the same on S3 (1,000 keys a page), but a server that scans the whole bucket per
+    request (moto does) is asked once, not once a building (planning 25k tasks: 357 buildings)."""
+    folders = [f.strip("/") for f in folders]
+    if len(folders) <= LIST_PARENT_OVER:
+        _forget_listings(files, folders)
+        return dict(zip(folders, _each(lambda f: _find(files, f), folders)))
+    parent = "/".join(_common_parts([f.split("/") for f in folders]))
+    _forget_listings(files, [parent] if parent else folders)
+    found = _find(files, parent)
+    base = files.base_path.rstrip("/") + "/"
+    out: dict[str, dict] = {f: {} for f in folders}
+    depths = sorted({f.count("/") + 1 for f in folders})
+    for path, info in found.items():
+        parts = path[len(base):].split("/") if path.startswith(base) else []
+        for d in depths:  # the folder is the path's first d parts (folders are not nested in each other)
+            key = "/".join(parts[:d])
+            if len(parts) > d and key in out:
+                out[key][path] = info
+                break
+    return out
+
+
+def _common_parts(split: list[list[str]]) -> list[str]:
+    common = split[0]
+    for parts in split[1:]:
+        n = 0
+        while n < min(len(common), len(parts)) and common[n] == parts[n]:
+            n += 1
+        common = common[:n]
+    return common
+
+
+def _find(files, folder: str) -> dict:
+    try:
+        found = files.fs.find(_full(files, folder) if folder else files.base_path, detail=True)
+    except (FileNotFoundError, NotADirectoryError):
+        return {}
+    return found if isinstance(found, dict) else {}
 
 
 def _md5(text: str) -> str:
@@ -183,21 +223,22 @@ def _forget_listings(files, prefixes: list[str]) -> None:
         files.fs.invalidate_cache(_full(files, p))  # its parents' listings too
 
 
-def _listed_tags(files, prefix: str) -> dict[str, str | None]:
-    """{path: the listing's ETag (quotes off, lower case) or None} of the *.json files under `prefix`:
-    one (paged) listing, as Files.list_tree_json."""
+def _listed_tags_each(files, prefixes: list[str]) -> dict[str, dict[str, str | None]]:
+    """{prefix: {path: the listing's ETag (quotes off, lower case) or None}} of the *.json files under
+    each prefix (temp files left out, as Files.list_tree_json)."""
     base = files.base_path.rstrip("/") + "/"
-    under = base + prefix.strip("/") + "/"
-    try:
-        found = files.fs.find(_full(files, prefix), detail=True)
-    except (FileNotFoundError, NotADirectoryError):
-        return {}
     out = {}
-    for path, info in sorted(found.items()):
-        name = path.rsplit("/", 1)[-1]
-        if path.startswith(under) and name.endswith(".json") and not name.startswith("."):
-            tag = info.get("ETag") if isinstance(info, dict) else None
-            out[path[len(base):]] = tag.strip('"').lower() if isinstance(tag, str) and tag.strip('"') else None
+    found_each = _find_each(files, prefixes)
+    for prefix in prefixes:
+        found = found_each[prefix.strip("/")]
+        under = base + prefix.strip("/") + "/"
+        tags = {}
+        for path, info in sorted(found.items()):
+            name = path.rsplit("/", 1)[-1]
+            if path.startswith(under) and name.endswith(".json") and not name.startswith("."):
+                tag = info.get("ETag") if isinstance(info, dict) else None
+                tags[path[len(base):]] = tag.strip('"').lower() if isinstance(tag, str) and tag.strip('"') else None
+        out[prefix] = tags
     return out
 
 
