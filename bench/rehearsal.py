@@ -1,7 +1,7 @@
 """Full-scale rehearsal: the paper's whole dataset (96 buildings, 12,213 views) through `v360-build`
 and `v360-export` at a tiny size, with what it costs.
 
-    .venv/bin/python bench/rehearsal.py                  # the whole dataset (hours on 2 cores)
+    .venv/bin/python bench/rehearsal.py                  # the whole dataset (~27 min on 2 cores)
     .venv/bin/python bench/rehearsal.py --fraction 0.01  # a proportional subset
     .venv/bin/python bench/rehearsal.py --smoke          # one building, 8 views, 8x16: the form only
 

@@ -243,16 +243,16 @@ _STOPPED = "run stopped after a failure (use --keep-going to continue)"
 
 def _keep_marker(result: RunResult, tid: str, summary: dict | None) -> None:
     """Keep the text of a task's marker that execute_task returned (object stores only)."""
-    text = (summary or {}).get("marker") if isinstance(summary, dict) else None
+    text = summary.get("marker") if isinstance(summary, dict) else None
     if isinstance(text, str):
         result.markers[tid] = text
 
 
 def _gather_summaries(client, futures: list) -> dict:
     """{future key: execute_task's summary} of finished tasks, fetched in one round trip (object
-    stores only: the summaries carry marker texts for the marker cache). One that cannot be fetched
-    (its worker gone) is left out: its building's cache then misses it, which costs a read, never a
-    wrong state."""
+    stores only: the summaries carry marker texts for the marker cache). Where one cannot be fetched
+    (its worker gone), the batch's are left out: the caches then miss those markers, which costs
+    reads at the next plan, never a wrong state."""
     if not futures:
         return {}
     try:
