@@ -60,8 +60,7 @@ def test_ctrl_c_to_the_process_group_is_v360s_message_and_a_rerun_resumes(tmp_pa
     130, no traceback from the worker; the finished tasks verify, and a rerun does only the rest."""
     lst = _list(tmp_path)
     store = tmp_path / "s.zarr"
-    # 3 s a render: SIGINT comes after 2 renders, with 3 still to go (a loaded machine polls late)
-    p = subprocess.Popen(_cmd(lst, store, "--workers", "1", "--set", "render.delay=3.0"),
+    p = subprocess.Popen(_cmd(lst, store, "--workers", "1", "--set", "render.delay=1.5"),
                          stdout=subprocess.PIPE, stderr=subprocess.PIPE, env=env_with_tests(),
                          start_new_session=True)
     try:
