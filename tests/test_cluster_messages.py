@@ -60,9 +60,12 @@ def test_ctrl_c_to_the_process_group_is_v360s_message_and_a_rerun_resumes(tmp_pa
     130, no traceback from the worker; the finished tasks verify, and a rerun does only the rest."""
     lst = _list(tmp_path)
     store = tmp_path / "s.zarr"
+    # SIGINT back to its default in the build: a test run started in the background of a
+    # non-interactive shell ignores SIGINT, and an ignored signal is inherited (Python then never
+    # installs its KeyboardInterrupt handler)
     p = subprocess.Popen(_cmd(lst, store, "--workers", "1", "--set", "render.delay=1.5"),
                          stdout=subprocess.PIPE, stderr=subprocess.PIPE, env=env_with_tests(),
-                         start_new_session=True)
+                         start_new_session=True, preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     try:
         deadline = time.time() + 240
         while len([m for m in _markers(store) if m.startswith(f"{BUILDING}/render/")]) < 2:
