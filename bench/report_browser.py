@@ -25,20 +25,6 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "tests"))  # helpers.chromium
 
-SORT_JS = r"""
-(() => {
-  const t = document.querySelector('#buildings + table, h2#buildings ~ table');
-  const col = Array.from(t.tHead.rows[0].cells).findIndex(c => c.textContent.trim() === 'views');
-  const vals = () => Array.from(t.tBodies[0].rows).map(r => parseFloat(r.cells[col].dataset.v));
-  const t0 = performance.now();
-  t.tHead.rows[0].cells[col].click();
-  const asc = vals(), t1 = performance.now();
-  t.tHead.rows[0].cells[col].click();
-  const desc = vals(), t2 = performance.now();
-  return {asc: asc, desc: desc, asc_ms: t1 - t0, desc_ms: t2 - t1, rows: asc.length};
-})()
-"""
-
 
 def _open(browser, path: Path) -> dict:
     t0 = time.perf_counter()
@@ -57,7 +43,7 @@ def check_report(report: Path, exe: str, work: Path) -> dict:
         browser.screenshot(work / "index.png")
         local = [h.split("#")[0] for h in res["links"] if not re.match(r"^[a-z]+:", h) and h.split("#")[0]]
         missing = sorted({h for h in local if not (report / h).is_file()})
-        sort = browser.evaluate(SORT_JS)
+        sort = browser.evaluate(chromium.SORT_BY_VIEWS_JS)
         out.update({"index_open_s": round(res["open_s"], 2), "index_images": res["images"],
                     "index_broken": res["broken"], "index_errors": res["errors"], "index_links": len(local),
                     "missing_links": missing, "rows": sort["rows"],

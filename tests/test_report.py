@@ -373,19 +373,6 @@ def chromium_exe():
     return exe
 
 
-SORT_CHECK_JS = r"""
-(() => {
-  const t = document.querySelector('#buildings + table, h2#buildings ~ table');
-  const col = Array.from(t.tHead.rows[0].cells).findIndex(c => c.textContent.trim() === 'views');
-  const vals = () => Array.from(t.tBodies[0].rows).map(r => parseFloat(r.cells[col].dataset.v));
-  t.tHead.rows[0].cells[col].click();
-  const asc = vals();
-  t.tHead.rows[0].cells[col].click();
-  return {asc: asc, desc: vals()};
-})()
-"""
-
-
 def test_report_in_headless_chromium(chromium_exe, demo_report, tmp_path):
     from helpers import chromium
 
@@ -399,7 +386,7 @@ def test_report_in_headless_chromium(chromium_exe, demo_report, tmp_path):
         for source, bid, _, _ in qa_store.DEMO:
             assert bid in res["text"], bid  # rendered as text, not markup
             assert f"b/{report.slug_for(source, bid)}.html" in res["links"]
-        sort = browser.evaluate(SORT_CHECK_JS)
+        sort = browser.evaluate(chromium.SORT_BY_VIEWS_JS)
         assert sort["asc"] == sorted(sort["asc"]) and sort["desc"] == sorted(sort["desc"], reverse=True)
         for source, bid, _, _ in qa_store.DEMO:
             page = browser.open((out / "b" / f"{report.slug_for(source, bid)}.html").as_uri())

@@ -46,6 +46,22 @@ CHECK_JS = r"""
 """
 
 
+# The QA index's buildings table sorted by its "views" column, ascending then descending (a click
+# on the header each): the values in each order, the milliseconds each sort took, the row count.
+SORT_BY_VIEWS_JS = r"""
+(() => {
+  const t = document.querySelector('#buildings + table, h2#buildings ~ table');
+  const col = Array.from(t.tHead.rows[0].cells).findIndex(c => c.textContent.trim() === 'views');
+  const vals = () => Array.from(t.tBodies[0].rows).map(r => parseFloat(r.cells[col].dataset.v));
+  const t0 = performance.now();
+  t.tHead.rows[0].cells[col].click();
+  const asc = vals(), t1 = performance.now();
+  t.tHead.rows[0].cells[col].click();
+  const desc = vals(), t2 = performance.now();
+  return {asc: asc, desc: desc, asc_ms: t1 - t0, desc_ms: t2 - t1, rows: asc.length};
+})()
+"""
+
 def find_or_install_chromium(timeout_s: float = 900) -> tuple[str | None, str]:
     """(path to a Chromium binary, "") or (None, why not)."""
     for name in BROWSER_NAMES:

@@ -131,7 +131,7 @@ class Files:
                 names = [p.rsplit("/", 1)[-1] for p in self.fs.ls(self._p(rel), detail=False)]
         except (FileNotFoundError, NotADirectoryError):
             return []
-        return sorted(n for n in names if n.endswith(".json") and not n.startswith("."))
+        return sorted(n for n in names if is_state_json(n))
 
     def list_tree_json(self, rel: str) -> list[str]:
         """Paths (relative to the root) of every *.json file anywhere under `rel`, temp files left out:
@@ -141,7 +141,7 @@ class Files:
             top = self._p(rel)
             for d, _, names in os.walk(top):
                 sub = os.path.relpath(d, self.base).replace(os.sep, "/")
-                out += [f"{sub}/{n}" for n in names if n.endswith(".json") and not n.startswith(".")]
+                out += [f"{sub}/{n}" for n in names if is_state_json(n)]
             return sorted(out)
         base = self.base_path.rstrip("/") + "/"
         try:
@@ -151,7 +151,7 @@ class Files:
         under = base + rel.strip("/") + "/"
         for path in found:
             name = path.rsplit("/", 1)[-1]
-            if path.startswith(under) and name.endswith(".json") and not name.startswith("."):
+            if path.startswith(under) and is_state_json(name):
                 out.append(path[len(base):])
         return sorted(out)
 
@@ -185,6 +185,12 @@ class Files:
         blobs = self.fs.cat(list(paths), on_error="omit") if rels else {}
         found = {paths.get(path) or paths.get(path.split("://", 1)[-1]): data for path, data in blobs.items()}
         return {rel: data for rel, data in found.items() if rel is not None and isinstance(data, bytes)}
+
+
+def is_state_json(name: str) -> bool:
+    """Whether a file name is a state file to read (a marker, a failure record): *.json, not a temp
+    or hidden file (fileio.TEMP_NAME and every dot file are left out)."""
+    return name.endswith(".json") and not name.startswith(".")
 
 
 def json_default(o: Any) -> Any:

@@ -25,7 +25,9 @@ from __future__ import annotations
 
 import hashlib
 import json
+import posixpath
 
+from .files import is_state_json
 from .state import MARKERS, STATE_DIR
 
 CACHE_DIR = f"{STATE_DIR}/marker-cache"
@@ -158,7 +160,7 @@ def _find_each(files, folders: list[str]) -> dict[str, dict]:
     if len(folders) <= LIST_PARENT_OVER:
         _forget_listings(files, folders)
         return dict(zip(folders, _each(lambda f: _find(files, f), folders)))
-    parent = "/".join(_common_parts([f.split("/") for f in folders]))
+    parent = posixpath.commonpath(folders)  # "" when they share no folder: the store root
     _forget_listings(files, [parent] if parent else folders)
     found = _find(files, parent)
     base = files.base_path.rstrip("/") + "/"
@@ -172,16 +174,6 @@ def _find_each(files, folders: list[str]) -> dict[str, dict]:
                 out[key][path] = info
                 break
     return out
-
-
-def _common_parts(split: list[list[str]]) -> list[str]:
-    common = split[0]
-    for parts in split[1:]:
-        n = 0
-        while n < min(len(common), len(parts)) and common[n] == parts[n]:
-            n += 1
-        common = common[:n]
-    return common
 
 
 def _find(files, folder: str) -> dict:
@@ -235,7 +227,7 @@ def _listed_tags_each(files, prefixes: list[str]) -> dict[str, dict[str, str | N
         tags = {}
         for path, info in sorted(found.items()):
             name = path.rsplit("/", 1)[-1]
-            if path.startswith(under) and name.endswith(".json") and not name.startswith("."):
+            if path.startswith(under) and is_state_json(name):
                 tag = info.get("ETag") if isinstance(info, dict) else None
                 tags[path[len(base):]] = tag.strip('"').lower() if isinstance(tag, str) and tag.strip('"') else None
         out[prefix] = tags

@@ -212,9 +212,11 @@ class Store:
             opened[(source, building_id, name)] = a
         return a
 
-    def shard_rel(self, source: str, building_id: str, name: str, view: int) -> str:
-        """Path (relative to the store root) of the shard object holding `view` of an array."""
-        return f"{self.group_path(source, building_id)}/{name}/{shard_key(self.array(source, building_id, name), view)}"
+    def shard_rel(self, source: str, building_id: str, name: str, view: int, array=None) -> str:
+        """Path (relative to the store root) of the shard object holding `view` of an array
+        (`array`: that zarr array, already open)."""
+        a = self.array(source, building_id, name) if array is None else array
+        return f"{self.group_path(source, building_id)}/{name}/{shard_key(a, view)}"
 
     def _whole_shards(self, a, views: range):
         """(format, first shard, shard count) when `views` are whole shards of an array in the format
@@ -229,14 +231,14 @@ class Store:
     def read_region(self, source: str, building_id: str, name: str, views: range, array=None) -> np.ndarray:
         """The views `views` of an array (`array`: that zarr array, already open)."""
         a = self.array(source, building_id, name) if array is None else array
-        whole, rel = self._whole_shards(a, views), self.shard_rel(source, building_id, name, views.start)
+        whole, rel = self._whole_shards(a, views), self.shard_rel(source, building_id, name, views.start, a)
         try:
             if whole is None:
                 return a[views.start:views.stop]
             fmt, first, n = whole
             parts = []
             for k in range(first, first + n):
-                rel = self.shard_rel(source, building_id, name, k * fmt.shard_shape[0])
+                rel = self.shard_rel(source, building_id, name, k * fmt.shard_shape[0], a)
                 parts.append(decode_shard(fmt, self.files.read_bytes(rel), fmt.views_in(k)))
             return np.concatenate(parts) if n > 1 else parts[0]
         except Exception as e:  # noqa: BLE001 - a checksum, zstd or shard-index failure: which file, which views
@@ -252,7 +254,7 @@ class Store:
         try:
             if whole is not None:  # each shard object replaced whole (or removed: all fill value)
                 for k in range(whole[1], whole[1] + whole[2]):
-                    rel = self.shard_rel(source, building_id, name, k * per)
+                    rel = self.shard_rel(source, building_id, name, k * per, a)
                     blob = encode_shard(whole[0], data[k * per - views.start:(k + 1) * per - views.start])
                     self.files.delete(rel) if blob is None else self.files.write_bytes(rel, blob, sync=False)
                 return
@@ -260,7 +262,7 @@ class Store:
             # one is never read (zarr would read it to merge a partial write) and is replaced whole.
             for first in range(views.start - views.start % per, views.stop, per):
                 if views.start <= first and min(first + per, a.shape[0]) <= views.stop:
-                    self.files.delete(self.shard_rel(source, building_id, name, first))
+                    self.files.delete(self.shard_rel(source, building_id, name, first, a))
             a[views.start:views.stop] = data
         except OSError as e:  # e.g. disk full: name the array region that could not be written
             why = os.strerror(e.errno) if e.errno else (e.strerror or e)
