@@ -17,6 +17,7 @@ from v360.pipeline.plan import PlannedTask
 from v360.pipeline import tasks
 from v360.pipeline.placement import shard_chain
 from v360.pipeline.runner import RunResult, _Schedule, building_placement
+from v360.pipeline.state import BadMarker
 from v360.pipeline.store import Store
 from v360.pipeline.tasks import TaskSpec
 
@@ -259,6 +260,8 @@ def test_marker_snapshot_equals_one_by_one_reads(tmp_path):
                 assert snap.read_marker(*args) == store.read_marker(*args), args
                 assert snap.read_failure(*args) == store.read_failure(*args), args
                 n += snap.read_marker(*args) is not None
-    assert n == 7 * 3 - 1  # the torn marker counts as absent in both
+    assert n == 7 * 3  # the torn marker is damage in both (a BadMarker), never absent
+    torn = snap.read_marker("crf", "synthetic", "b1-v4", 0)
+    assert isinstance(torn, BadMarker) and "is not valid JSON" in torn.why, torn
     assert snap.read_marker("report", None, None, None) == store.read_marker("report", None, None, None) is not None
     assert snap.read_failure("crf", "synthetic", "b0-v8", 1) == {"error": "x"}

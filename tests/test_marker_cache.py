@@ -13,7 +13,7 @@ import pytest
 from helpers.moto_s3 import moto_s3
 from v360.pipeline import cli
 from v360.pipeline.marker_cache import CACHE_DIR
-from v360.pipeline.state import output_problems
+from v360.pipeline.state import Marker, output_problems
 from v360.pipeline.store import Store
 
 s3fs = pytest.importorskip("s3fs")
@@ -114,7 +114,7 @@ def test_marker_rewritten_or_added_after_caching_is_read_again(store, s3, monkey
     s3.pipe_file(f"{root}/{B0}/crf/shard-00000.failed.json", b'{"error": "new"}')
     gets = _count_marker_gets(monkeypatch, st)
     snap = st.marker_snapshot(BUILDINGS)
-    assert snap.read_marker("crf", "synthetic", "b0-v8", 1) == marker
+    assert snap.read_marker("crf", "synthetic", "b0-v8", 1) == Marker.from_json(marker)
     assert snap.read_failure("crf", "synthetic", "b0-v8", 0) == {"error": "new"}
     assert snap.files == _truth(st)
     read = sorted("_v360/markers/" + p.split("/_v360/markers/", 1)[1] for p in gets)
@@ -146,7 +146,8 @@ def test_corrupt_or_edited_cache_is_ignored_and_rewritten(store, s3):
     s3.pipe_file(f"{root}/{CACHE_DIR}/synthetic/b1-v4.json", json.dumps(edited).encode())
     snap = st.marker_snapshot(BUILDINGS)
     assert snap.files == truth
-    assert snap.read_marker("crf", "synthetic", "b1-v4", 0) == truth[forged] != {"key": "forged"}
+    assert snap.read_marker("crf", "synthetic", "b1-v4", 0) == Marker.from_json(truth[forged])
+    assert truth[forged] != {"key": "forged"}
     assert sorted(_cache(s3, root, "synthetic/b0-v8")["files"]) == sorted(r for r in truth if r.startswith(B0 + "/"))
     assert json.loads(_cache(s3, root, "synthetic/b1-v4")["files"][forged]) == truth[forged]
 

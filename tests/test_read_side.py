@@ -7,6 +7,7 @@ the reader, `--status`, `--verify` and a rebuild must do; the rebuilt store equa
 """
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import shutil
@@ -20,7 +21,7 @@ import zarr
 from v360 import fileio
 from helpers.store_files import building_arrays, task_marker
 from v360.errors import DamagedDataError, ReaderError
-from v360.pipeline import cli
+from v360.pipeline import cli, state
 from v360.pipeline.store import Store, is_checksummed
 from v360.reader import open_dataset
 
@@ -350,10 +351,8 @@ def export_store(tmp_path_factory):
 
     path = tmp_path_factory.mktemp("export") / "s.zarr"
     ES.make_store(path, 256, buildings=(ES.BUILDINGS[2],))
-    # a second building: a copy of the first one's arrays and markers (rendering one costs seconds)
-    shutil.copytree(path / "stanford2d3d" / "area_5a", path / "stanford2d3d" / "area_5b")
-    shutil.copytree(path / "_v360" / "markers" / "stanford2d3d" / "area_5a",
-                    path / "_v360" / "markers" / "stanford2d3d" / "area_5b")
+    # a second building: a copy of the first one's arrays, with markers of its own (rendering one costs seconds)
+    ES.copy_building(path, "stanford2d3d", "area_5a", "area_5b")
     return path
 
 
@@ -364,10 +363,10 @@ def test_export_treats_stale_views_like_unfinished_ones(export_store, tmp_path, 
     shutil.copytree(export_store, tmp_path / "s.zarr")
     store = Store(str(tmp_path / "s.zarr"), create=False)
     bb = store.read_marker("bottom_boundary", "stanford2d3d", "area_5b", 0)
-    store.write_marker("bottom_boundary", "stanford2d3d", "area_5b", 0, dict(bb, output_id="new"))
+    store.write_marker("bottom_boundary", "stanford2d3d", "area_5b", 0, dataclasses.replace(bb, output_id="new"))
     v = store.read_marker("validity", "stanford2d3d", "area_5b", 0)
-    store.write_marker("validity", "stanford2d3d", "area_5b", 0, dict(v, inputs={
-        "bottom_boundary/stanford2d3d/area_5b/shard-0": {"key": bb.get("key"), "output_id": "old"}}))
+    store.write_marker("validity", "stanford2d3d", "area_5b", 0, dataclasses.replace(v, inputs={
+        "bottom_boundary/stanford2d3d/area_5b/shard-0": state.InputRecord(bb.key, "old")}))
     args = ["--store", str(tmp_path / "s.zarr"), "--format", "3d60", "--no-progress", "--out", str(tmp_path / "o")]
     assert main(args) == 1
     captured = capsys.readouterr()

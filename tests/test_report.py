@@ -2,6 +2,7 @@
 the CLI path (`v360-stage report --rerun`), and the generated pages in headless Chromium."""
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import os
@@ -180,14 +181,14 @@ def test_shard_states_done_stale_failed_missing(tmp_path):
     assert all(s.state == "done" for sts in st.values() for s in sts)
     # code version of crf changed in shard 1's marker -> crf and everything after it stale there
     m = store.read_marker("crf", "synthetic", "box_room", 1)
-    store.write_marker("crf", "synthetic", "box_room", 1, dict(m, version="0"))
+    store.write_marker("crf", "synthetic", "box_room", 1, dataclasses.replace(m, version="0"))
     st = state.building_states(store, reg, params, "synthetic", "box_room", 2)
     assert st["crf"][1].state == "stale" and "code version" in st["crf"][1].reason
     assert st["edge_scan"][1].state == "stale" and st["validity"][1].state == "stale"
     assert st["label_remap"][1].state == "done" and st["crf"][0].state == "done"
     # a param changed -> stale; upstream recomputed (another output id) -> stale
     m = store.read_marker("render", "synthetic", "box_room", 0)
-    store.write_marker("render", "synthetic", "box_room", 0, dict(m, output_id="new"))
+    store.write_marker("render", "synthetic", "box_room", 0, dataclasses.replace(m, output_id="new"))
     st = state.building_states(store, reg, params, "synthetic", "box_room", 2)
     assert st["render"][0].state == "done" and "recomputed" in st["matte_labels"][0].reason
     other = qa_store.all_params()
@@ -346,9 +347,9 @@ def test_report_cost_is_per_shard(demo_store, tmp_path, monkeypatch):
 
     real_region = Store.read_region
 
-    def spy_region(self, source, building_id, name, views, array=None):
+    def spy_region(self, source, building_id, name, views, array=None, vouched=None):
         shapes.append(len(views))
-        return real_region(self, source, building_id, name, views, array=array)
+        return real_region(self, source, building_id, name, views, array=array, vouched=vouched)
 
     monkeypatch.setattr(zarr.Array, "__getitem__", spy)
     monkeypatch.setattr(Store, "read_region", spy_region)

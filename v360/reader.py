@@ -40,7 +40,6 @@ __all__ = ["open_dataset", "V360Dataset", "split_of", "pixel_to_direction", "dir
 CONTRACT_ARRAYS: tuple[str, ...] = ("color", "depth", "normal", "semantic", "nyu40", "layout", "boundary_top",
                                     "boundary_bottom", "boundary_top_valid", "boundary_bottom_valid", "depth_valid")
 _VALIDITY = ("layout_usable", "valid_top_fraction", "valid_bottom_fraction")
-_SMALL = 4096  # elements per camera up to which a view's array is read for all its cameras at once
 
 
 # ARRAY_STAGE (which stage writes each array) is derived from the product registry on first use.
@@ -180,7 +179,8 @@ class V360Dataset:
         self._problems: dict = {}  # task id -> what is wrong with the outputs its marker vouches for
         self._owner_has_markers: dict = {}  # (building, stage) -> whether it has any marker there
         self._array_cache: dict = {}  # building -> {name: zarr.Array}
-        self._small: dict = {}  # array -> ((building, view), its small array for every camera): the last read
+        self._formats: dict = {}  # (building, array) -> its shards.ShardFormat (None: read through zarr)
+        self._shards: dict = {}  # array -> ((building, shard path, what vouches for it), the decoded shard): the last read
         self.skipped: dict[str, list] = {"unfinished": [], "stale": [], "damaged": []}  # by the last index()
 
     # ---- what is in the store
@@ -216,7 +216,8 @@ class V360Dataset:
         (default: the contract arrays of the store; "all": every per-view array). done_only
         (default): serve only a current view, else ReaderError (a stage has not finished it, or is
         stale: it consumed upstream outputs recomputed since) or DamagedDataError (data its marker
-        vouches for is missing or fails its checksum); the markers are checked again after the read
+        vouches for is missing, is not the object its marker records, or fails its checksum; a marker
+        that does not validate or is another task's); the markers are checked again after the read
         (a view rewritten meanwhile is read again). done_only=False reads whatever is stored."""
         meta, view = self.building(building), int(view)
         if not 0 <= view < meta.n_views:
@@ -241,7 +242,15 @@ class V360Dataset:
                                       f"{', '.join(stages)} has no completion marker for it); its values would be "
                                       "fill values. Finish the build, or pass done_only=False to read them anyway")
                 judged = self._signatures(meta, tids)
-            out = {name: self._read(meta, arrs, name, view, c) for name in names}
+            try:
+                out = {name: self._read(meta, arrs, name, view, c) for name in names}
+            except DamagedDataError:
+                # judged from markers read earlier (a long-lived reader, or a build rewrote the view in
+                # between): damage is reported only as the markers in the store now judge it
+                if not done_only or (_attempt and self._signatures(meta, tids, now=True) == judged):
+                    raise
+                self._forget(meta)
+                continue
             if not done_only or self._signatures(meta, tids, now=True) == judged:
                 break
             self._forget(meta)  # a task rewrote part of this view while it was read: judge and read again
@@ -251,24 +260,64 @@ class V360Dataset:
         return out
 
     def _read(self, meta: BuildingMeta, arrs: dict, name: str, view: int, c) -> np.ndarray:
-        """One array of one view (camera c, or a slice), a decoding failure named as damage."""
+        """One array of one view (camera c, or a slice): the whole shard object's bytes are read, checked
+        against the marker of the task that wrote them where it is known (its digest: a shard swapped in
+        from another view or building is damage), then decoded; any failure is damage, named."""
         if name not in arrs:
             raise DamagedDataError(f"store {self.location}: array {name} of building {meta.name}, view {view}: its "
                                    f"zarr.json is missing (damaged); run v360-build --verify, then v360-build")
-        a = arrs[name]
-        try:
-            if not isinstance(c, int) or not self.files.local or a.size > _SMALL * a.shape[0] * a.shape[1]:
-                return np.asarray(a[view, c])
-            # small, local (marker signatures see a rewrite): all cameras of the view in one read, kept
-            key, hit = (meta.name, view), self._small.get(name)
-            if hit is None or hit[0] != key:
-                hit = self._small[name] = (key, np.asarray(a[view]))
-            return hit[1][c].copy()
-        except Exception as e:  # noqa: BLE001 - checksum, zstd or shard index: name the file
-            from v360.pipeline.store import damaged_read, shard_key
+        from v360.pipeline.store import check_vouched, damaged_read, shard_key
 
-            raise damaged_read(self.location, meta.source, meta.building_id, name, range(view, view + 1),
-                               f"{meta.name}/{name}/{shard_key(a, view)}", e) from None
+        a = arrs[name]
+        rel = f"{meta.name}/{name}/{shard_key(a, view)}"
+        try:
+            vouched = self._vouching_marker(meta, name, view, arrs)
+            fmt = self._format(meta, name, a)
+            if fmt is None:  # another codec chain (an older store): zarr decodes, after the bytes are checked
+                if vouched is not None:
+                    check_vouched(self.files.read_bytes(rel), rel, name, vouched)
+                return np.asarray(a[view, c])
+            shard = self._decoded_shard(meta, name, rel, fmt, view // fmt.shard_shape[0], vouched)
+            return shard[view % fmt.shard_shape[0]][c].copy()
+        except Exception as e:  # noqa: BLE001 - digest, checksum, zstd or shard index: name the file
+            raise damaged_read(self.location, meta.source, meta.building_id, name, range(view, view + 1), rel,
+                               e) from None
+
+    def _vouching_marker(self, meta: BuildingMeta, name: str, view: int, arrs: dict):
+        """The marker of the task that wrote `name` for `view`, where the reader has judged it current
+        (the shard's bytes are checked against it); None otherwise (done_only=False reads)."""
+        tid = state.task_id(self._owner(meta, name, arrs), meta.source, meta.building_id,
+                            state.shard_of_view(view, meta.views_per_shard))
+        ch = self._chains.get(tid)
+        return ch.markers.get(tid) if ch is not None and ch.state == state.DONE else None
+
+    def _format(self, meta: BuildingMeta, name: str, a):
+        """The shard layout of an array (pipeline/shards.py), None for another codec chain; once per array."""
+        from v360.pipeline.shards import ShardFormat
+
+        key = (meta.name, name)
+        if key not in self._formats:
+            self._formats[key] = ShardFormat.of(a)
+        return self._formats[key]
+
+    def _decoded_shard(self, meta: BuildingMeta, name: str, rel: str, fmt, k: int, vouched) -> np.ndarray:
+        """Shard k of an array, decoded from bytes checked against `vouched` (a marker, or None). The
+        last shard of each array is kept for the next sample, keyed by what vouches for it: the
+        marker's record of the object (a rewrite records another), else the file's signature (local)."""
+        from v360.pipeline.shards import decode_shard
+        from v360.pipeline.store import check_vouched
+
+        rec = vouched.shard_record(name, rel) if vouched is not None else None
+        token = ("record", rec) if isinstance(rec, state.ShardRecord) else ("file", self.files.signature(rel))
+        hit = self._shards.get(name)
+        if hit is not None and hit[0] == (meta.name, rel, token) and token[1] is not None:
+            return hit[1]
+        data = self.files.read_bytes(rel)
+        if vouched is not None:
+            check_vouched(data, rel, name, vouched)
+        decoded = decode_shard(fmt, data, fmt.views_in(k))
+        self._shards[name] = ((meta.name, rel, token), decoded)
+        return decoded
 
     def samples(self, *, source: str | None = None, split: str | None = None, layout_valid: bool = False,
                 buildings=None, cameras=None, arrays=None, done_only: bool = True) -> Iterator[dict]:
@@ -324,11 +373,9 @@ class V360Dataset:
             if layout_valid:
                 if "layout_usable" not in arrs or not done.any():
                     continue
-                try:
-                    usable = np.asarray(arrs["layout_usable"][:], bool)
-                except Exception:  # noqa: BLE001 - a damaged shard: read the current views one by one, named
-                    usable = np.stack([np.asarray(self._read(meta, arrs, "layout_usable", v, slice(None)), bool)
-                                       if done[v] else np.zeros(arrs["layout_usable"].shape[1:], bool) for v in range(meta.n_views)])
+                # the current views only, each shard checked against its marker (a damaged one: named)
+                usable = np.stack([np.asarray(self._read(meta, arrs, "layout_usable", v, slice(None)), bool)
+                                   if done[v] else np.zeros(arrs["layout_usable"].shape[1:], bool) for v in range(meta.n_views)])
             for v in range(meta.n_views):
                 if not done[v]:
                     continue
@@ -429,7 +476,9 @@ class V360Dataset:
     def _view_verdict(self, meta: BuildingMeta, view: int, tids: dict) -> tuple[str, str] | None:
         """None when every task behind these arrays is current and its outputs are as its marker
         recorded; else ("unfinished" | "stale" | "damaged", why): state.view_verdict."""
-        return state.view_verdict(self.files, tids.values(), self._chains, self._problems)
+        k = state.shard_of_view(view, meta.views_per_shard)
+        views = range(k * meta.views_per_shard, min((k + 1) * meta.views_per_shard, meta.n_views))
+        return state.view_verdict(self.files, tids.values(), self._chains, self._problems, views)
 
     def _signatures(self, meta: BuildingMeta, tids: dict, now: bool = False) -> list:
         """Signatures of the markers behind a view, as judged or `now`. A rewrite deletes its marker first and
@@ -443,7 +492,7 @@ class V360Dataset:
         mine = (meta.source, meta.building_id)
         self._chains = {t: v for t, v in self._chains.items() if state.parse_task_id(t)[1:3] != mine}
         self._problems = {t: v for t, v in self._problems.items() if state.parse_task_id(t)[1:3] != mine}
-        self._small = {a: v for a, v in self._small.items() if v[0][0] != meta.name}
+        self._shards = {k: v for k, v in self._shards.items() if v[0][0] != meta.name}
 
     def _metadata(self, meta: BuildingMeta, present: dict, view: int, c: int, read: dict) -> dict:
         position = meta.scan_xyz[view].copy() if view < len(meta.scan_xyz) else np.full(3, np.nan)

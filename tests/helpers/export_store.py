@@ -69,6 +69,37 @@ def make_store(path, height: int = 256, buildings=BUILDINGS) -> Store:
                 store.ensure_array(source, bid, spec, n, dims, n)
                 store.write_region(source, bid, spec.name, range(n),
                                    np.concatenate([pv[spec.name] for pv in per_view]))
-            store.write_marker(st.name, source, bid, 0, {"stage": st.name, "version": st.version,
-                                                          "identity": {"shard": 0, "views": [0, n]}})
+            store.write_marker(st.name, source, bid, 0, stage_marker(store, st, source, bid, n))
     return store
+
+
+def stage_marker(store: Store, st, source: str, bid: str, n: int):
+    """A completion marker of one stage's task for a building of n views written in one shard: its
+    own identity, and the shard objects as written (what the reader checks each read against)."""
+    import uuid
+
+    from v360.pipeline import state
+    from v360.pipeline.store import is_checksummed
+
+    outputs = {spec.name: state.OutputRecord(tuple(store.shard_records(source, bid, spec.name, range(n))),
+                                             is_checksummed(store.array(source, bid, spec.name)))
+               for spec in st.outputs}
+    return state.Marker(key=f"test-{st.name}-{source}-{bid}", task=state.task_id(st.name, source, bid, 0),
+                        stage=st.name, version=st.version, params={}, significant={},
+                        identity={"source": source, "building_id": bid, "shard": 0, "views": [0, n]},
+                        inputs={}, outputs=outputs, output_id=uuid.uuid4().hex, warnings=(), facts={},
+                        started=0.0, finished=0.0, seconds=0.0, host="test", pid=0, versions={})
+
+
+def copy_building(path, source: str, bid: str, new_bid: str) -> None:
+    """A second building of a store: a copy of one building's arrays, with markers of its own (a copied
+    marker is another task's: damage). Rendering a building costs seconds; copying it does not."""
+    import shutil
+    from pathlib import Path
+
+    shutil.copytree(Path(path) / source / bid, Path(path) / source / new_bid)
+    store = Store(str(path), create=False)
+    n = int(store.building_group(source, new_bid).attrs["n_views"])
+    store.ensure_building(source, new_bid, {"building_id": new_bid})
+    for st in (s for s in default_registry().stages if s.scope == "shard"):
+        store.write_marker(st.name, source, new_bid, 0, stage_marker(store, st, source, new_bid, n))

@@ -13,6 +13,35 @@ import numpy as np
 from v360.fileio import local_path, replace_atomically
 
 
+class Unparsable:
+    """A state file that is there but is no JSON (torn, truncated, foreign bytes): read_state_json's
+    answer for it, so a caller can call it damage instead of mistaking it for an absent file."""
+
+    __slots__ = ("problem",)
+
+    def __init__(self, problem: str):
+        self.problem = problem
+
+    def __eq__(self, other) -> bool:
+        return isinstance(other, Unparsable) and other.problem == self.problem
+
+    def __repr__(self) -> str:
+        return f"Unparsable({self.problem!r})"
+
+
+def parse_state_json(data: bytes | str):
+    """The JSON value of a state file's bytes, or Unparsable saying why it is none."""
+    try:
+        text = data.decode("utf-8") if isinstance(data, bytes) else data
+    except UnicodeDecodeError as e:
+        return Unparsable(f"is not UTF-8 text ({e.reason} at byte {e.start})")
+    try:
+        return json.loads(text)
+    except json.JSONDecodeError as e:
+        what = "is empty" if not text.strip() else f"is not valid JSON ({e.msg} at line {e.lineno} column {e.colno})"
+        return Unparsable(what)
+
+
 class Files:
     """Tiny file API over a local directory or an fsspec URL (for markers and the reader); file:// URLs
     are local paths."""
@@ -43,6 +72,11 @@ class Files:
             return json.loads(text)
         except json.JSONDecodeError:
             return None  # a torn or foreign file never counts as a marker
+
+    def read_state_json(self, rel: str):
+        """A state file's JSON value (any type), None if there is no file, Unparsable if it is no JSON."""
+        data = self.read_bytes(rel)
+        return None if data is None else parse_state_json(data)
 
     def read_bytes(self, rel: str) -> bytes | None:
         """The bytes of the file `rel`, None if there is none."""
@@ -155,28 +189,26 @@ class Files:
                 out.append(path[len(base):])
         return sorted(out)
 
-    def read_many_json(self, rels: list[str], threads: int = 16) -> dict[str, dict | None]:
-        """{rel: parsed JSON or None} of many small files, read concurrently (an object store's
-        latency is paid once per batch, not once per file)."""
+    def read_many_json(self, rels: list[str], threads: int = 16) -> dict:
+        """{rel: its JSON value, None where the file is gone, Unparsable where it is no JSON} of many
+        small state files, read concurrently (an object store's latency is paid once per batch, not
+        once per file)."""
         if not rels:
             return {}
         if self.local:
             from concurrent.futures import ThreadPoolExecutor
 
-            def read_part(part: list[str]) -> list[tuple[str, dict | None]]:
-                return [(rel, self.read_json(rel)) for rel in part]
+            def read_part(part: list[str]) -> list[tuple[str, object]]:
+                return [(rel, self.read_state_json(rel)) for rel in part]
 
             out_local: dict[str, dict | None] = {}
             with ThreadPoolExecutor(max_workers=threads) as pool:  # one job per thread, not per file
                 for part in pool.map(read_part, [rels[i::threads] for i in range(threads)]):
                     out_local.update(part)
             return {rel: out_local[rel] for rel in rels}
-        out: dict[str, dict | None] = dict.fromkeys(rels)
+        out: dict = dict.fromkeys(rels)
         for rel, data in self.read_many_bytes(rels).items():
-            try:
-                out[rel] = json.loads(data.decode("utf-8"))
-            except (UnicodeDecodeError, json.JSONDecodeError):
-                out[rel] = None  # a torn or foreign file never counts as a marker
+            out[rel] = parse_state_json(data)
         return out
 
     def read_many_bytes(self, rels: list[str]) -> dict[str, bytes]:

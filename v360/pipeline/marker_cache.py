@@ -27,7 +27,7 @@ import hashlib
 import json
 import posixpath
 
-from .files import is_state_json
+from .files import Unparsable, is_state_json, parse_state_json
 from .state import MARKERS, STATE_DIR
 
 CACHE_DIR = f"{STATE_DIR}/marker-cache"
@@ -39,9 +39,10 @@ def cache_rel(prefix: str) -> str:
     return f"{CACHE_DIR}/{prefix.strip('/')[len(MARKERS) + 1:]}.json"
 
 
-def read_marker_files(files, prefixes: list[str]) -> dict[str, dict | None]:
-    """{path: parsed JSON, or None for a torn or foreign file} of every *.json file (temp files left
-    out) anywhere under each of `prefixes` (marker folders, relative to the store root)."""
+def read_marker_files(files, prefixes: list[str]) -> dict:
+    """{path: its JSON value (any type: state.py validates it), Unparsable for a torn or foreign file,
+    None for one gone since the listing} of every *.json file (temp files left out) anywhere under
+    each of `prefixes` (marker folders, relative to the store root)."""
     if files.local:
         listed: list[str] = []
         for prefix in prefixes:
@@ -50,7 +51,7 @@ def read_marker_files(files, prefixes: list[str]) -> dict[str, dict | None]:
     tags = _listed_tags_each(files, prefixes)  # {prefix: {path: ETag or None}}
     cached_prefixes = [p for p, t in tags.items() if any(t.values())]
     caches = _read_caches(files, cached_prefixes)
-    texts: dict[str, str | None] = {}  # path -> the text judged, None where unreadable
+    texts: dict = {}  # path -> the text judged; None where gone, Unparsable where not text
     fetch = []
     for prefix, listed_tags in tags.items():
         cached = caches.get(prefix) or {}
@@ -62,7 +63,7 @@ def read_marker_files(files, prefixes: list[str]) -> dict[str, dict | None]:
                 fetch.append(rel)
     texts.update(_read_texts(files, fetch))
     _write_caches(files, {p: {rel: texts[rel] for rel, tag in tags[p].items()  # the files read just as listed
-                              if texts.get(rel) is not None and tag is not None and _md5(texts[rel]) == tag}
+                              if isinstance(texts.get(rel), str) and tag is not None and _md5(texts[rel]) == tag}
                           for p in cached_prefixes}, caches)
     return {rel: _parse(text) for rel, text in texts.items()}
 
@@ -188,13 +189,9 @@ def _md5(text: str) -> str:
     return hashlib.md5(text.encode("utf-8"), usedforsecurity=False).hexdigest()
 
 
-def _parse(text: str | None) -> dict | None:
-    if text is None:
-        return None
-    try:
-        return json.loads(text)
-    except json.JSONDecodeError:
-        return None  # a torn or foreign file never counts as a marker
+def _parse(text):
+    """A marker file's JSON value from its text; None (gone) and Unparsable (not text) pass through."""
+    return text if text is None or isinstance(text, Unparsable) else parse_state_json(text)
 
 
 def _full(files, rel: str) -> str:
@@ -234,14 +231,16 @@ def _listed_tags_each(files, prefixes: list[str]) -> dict[str, dict[str, str | N
     return out
 
 
-def _read_texts(files, rels: list[str]) -> dict[str, str | None]:
+def _read_texts(files, rels: list[str]) -> dict:
+    """{rel: its text, None where it could not be read, Unparsable where it is not UTF-8 (damage,
+    never cached)}."""
     blobs = files.read_many_bytes(rels)
-    out: dict[str, str | None] = dict.fromkeys(rels)
+    out: dict = dict.fromkeys(rels)
     for rel, data in blobs.items():
         try:
             out[rel] = data.decode("utf-8")
         except UnicodeDecodeError:
-            pass  # not text: never a marker, and never cached
+            out[rel] = parse_state_json(data)  # Unparsable, saying why
     return out
 
 

@@ -32,8 +32,12 @@ import re
 from dataclasses import dataclass, field
 from typing import Any
 
+import google_crc32c
 import numpy as np
 
+from v360.errors import V360Error
+
+from .files import Unparsable
 from .keys import task_key
 
 STATE_DIR = "_v360"
@@ -114,6 +118,310 @@ def parse_task_id(tid: str) -> tuple[str, str | None, str | None, int | None]:
     return stage, source, "/".join(parts[2:-1]), shard
 
 
+# ============================================================================ the completion marker, typed
+
+MARKER_SCHEMA = 2  # 1: markers without a "schema" field (before issue 26); 2: a crc32c beside each shard's size
+
+
+class MarkerError(V360Error, ValueError):
+    """A completion marker that does not parse or validate; the message names the file and the field."""
+
+
+@dataclass(frozen=True)
+class ShardRecord:
+    """One shard object a task wrote: its path (relative to the store root), size and digests. size None:
+    no object (every chunk was the fill value). crc32c None: a schema-1 marker (its sha256 is checked)."""
+
+    path: str
+    size: int | None
+    sha256: str | None
+    crc32c: int | None = None
+
+    def to_json(self) -> dict:
+        return {"path": self.path, "size": self.size, "sha256": self.sha256, "crc32c": self.crc32c}
+
+
+@dataclass(frozen=True)
+class OutputRecord:
+    """What a task wrote to one output array: its shard objects, and whether their chunks carry a crc32c."""
+
+    shards: tuple  # (ShardRecord, ...)
+    checksummed: bool
+
+    def to_json(self) -> dict:
+        return {"shards": [s.to_json() for s in self.shards], "checksummed": self.checksummed}
+
+
+@dataclass(frozen=True)
+class InputRecord:
+    """What a task recorded of an upstream task it consumed (None: the dataset task ran without it)."""
+
+    key: str | None
+    output_id: str | None
+
+    def to_json(self) -> dict:
+        return {"key": self.key, "output_id": self.output_id}
+
+
+_NUMBER = (int, float)
+
+
+@dataclass(frozen=True)
+class Marker:
+    """A task's completion marker: written last, atomically, by the task (tasks.py); read only through
+    `Marker.from_json`, which checks every field's type and shape. The JSON keys are the field names."""
+
+    key: str
+    task: str
+    stage: str
+    version: str
+    params: dict
+    significant: dict
+    identity: dict  # source, building_id, shard, views [start, stop]; scan_names, scan_xyz, dims, input; buildings
+    inputs: dict  # {upstream task id: InputRecord}
+    outputs: dict  # {array: OutputRecord}; {} in markers of stores older than issue 16
+    output_id: str
+    warnings: tuple  # ({"message", "view", "camera"}, ...) or older plain strings
+    facts: dict
+    started: float
+    finished: float
+    seconds: float
+    host: str
+    pid: int
+    versions: dict
+    schema: int = MARKER_SCHEMA
+
+    @property
+    def source(self) -> str | None:
+        return self.identity.get("source")
+
+    @property
+    def building_id(self) -> str | None:
+        return self.identity.get("building_id")
+
+    @property
+    def shard(self) -> int | None:
+        return self.identity.get("shard")
+
+    @property
+    def views(self) -> range:
+        a, b = self.identity.get("views") or (0, 0)
+        return range(a, b)
+
+    def shard_record(self, array: str, path: str) -> "ShardRecord | None | str":
+        """The record of the shard object at `path` of `array`: a ShardRecord; None when the marker
+        records no shard objects of that array (older stores: nothing to check against); else the
+        text of what is wrong (the marker vouches for the array but not for that object)."""
+        out = self.outputs.get(array)
+        if out is None:
+            return None
+        for rec in out.shards:
+            if rec.path == path:
+                return rec
+        return f"its marker ({self.task}) records no shard object {path}"
+
+    def to_json(self) -> dict:
+        return {"schema": self.schema, "key": self.key, "task": self.task, "stage": self.stage,
+                "version": self.version, "params": self.params, "significant": self.significant,
+                "identity": self.identity, "inputs": {k: v.to_json() for k, v in self.inputs.items()},
+                "outputs": {k: v.to_json() for k, v in self.outputs.items()}, "output_id": self.output_id,
+                "warnings": list(self.warnings), "facts": self.facts, "started": self.started,
+                "finished": self.finished, "seconds": self.seconds, "host": self.host, "pid": self.pid,
+                "versions": self.versions}
+
+    @classmethod
+    def from_json(cls, data: Any, where: str = "completion marker") -> "Marker":
+        """The marker a JSON value describes; MarkerError naming `where` and the first field that is wrong."""
+        v = _Validate(where)
+        d = v.obj(data, "the marker")
+        schema = d.get("schema", 1)
+        if type(schema) is not int or not 1 <= schema <= MARKER_SCHEMA:
+            v.fail("schema", schema, f"a marker schema this v360 reads (1..{MARKER_SCHEMA})")
+        ident = v.obj(v.need(d, "identity"), "identity")
+        source, bid, shard = ident.get("source"), ident.get("building_id"), ident.get("shard")
+        for name, val in (("identity.source", source), ("identity.building_id", bid)):
+            v.check(val is None or (isinstance(val, str) and val != ""), name, val, "a name or null")
+        v.check(shard is None or (type(shard) is int and shard >= 0), "identity.shard", shard,
+                "a shard number or null")
+        v.check((source is None) == (bid is None) == (shard is None), "identity", ident,
+                "source, building_id and shard all set (a shard task) or all null (a dataset task)")
+        views = v.need(ident, "views", "identity.")
+        v.check(isinstance(views, list) and len(views) == 2 and all(type(x) is int for x in views)
+                and 0 <= views[0] <= views[1], "identity.views", views, "[first view, stop] (integers)")
+        if "scan_names" in ident:
+            v.check(isinstance(ident["scan_names"], list) and all(isinstance(x, str) for x in ident["scan_names"]),
+                    "identity.scan_names", ident["scan_names"], "a list of names")
+        if "scan_xyz" in ident:
+            xyz = ident["scan_xyz"]
+            v.check(isinstance(xyz, list) and all(isinstance(p, list) and len(p) == 3 and all(
+                isinstance(x, _NUMBER) and not isinstance(x, bool) for x in p) for p in xyz),
+                "identity.scan_xyz", xyz, "a list of [x, y, z]")
+        if "dims" in ident:
+            v.check(isinstance(ident["dims"], dict) and all(type(x) is int for x in ident["dims"].values()),
+                    "identity.dims", ident["dims"], "an object of integers")
+        if "buildings" in ident:
+            v.check(isinstance(ident["buildings"], list) and all(isinstance(x, str) for x in ident["buildings"]),
+                    "identity.buildings", ident["buildings"], "a list of building names")
+        stage = v.text(d, "stage")
+        task = v.text(d, "task")
+        v.check(task == task_id(stage, source, bid, shard), "task", task,
+                f"the id of its stage and identity ({task_id(stage, source, bid, shard)})")
+        inputs = {}
+        for up_id, rec in v.obj(v.need(d, "inputs"), "inputs").items():
+            r = v.obj(rec, f"inputs[{up_id!r}]")
+            key, oid = r.get("key"), r.get("output_id")
+            v.check(key is None or isinstance(key, str), f"inputs[{up_id!r}].key", key, "a task key or null")
+            v.check(oid is None or isinstance(oid, str), f"inputs[{up_id!r}].output_id", oid, "an id or null")
+            inputs[up_id] = InputRecord(key, oid)
+        outputs = {}
+        for name, rec in v.obj(d.get("outputs", {}), "outputs").items():
+            r = v.obj(rec, f"outputs[{name!r}]")
+            shards = v.need(r, "shards", f"outputs[{name!r}].")
+            v.check(isinstance(shards, list), f"outputs[{name!r}].shards", shards, "a list")
+            checked = r.get("checksummed", False)
+            v.check(isinstance(checked, bool), f"outputs[{name!r}].checksummed", checked, "true or false")
+            outputs[name] = OutputRecord(tuple(v.shard(s, f"outputs[{name!r}].shards[{i}]", schema,
+                                                       f"{source}/{bid}/{name}/")
+                                               for i, s in enumerate(shards)), checked)
+        warns = v.need(d, "warnings")
+        v.check(isinstance(warns, list) and all(isinstance(w, (dict, str)) for w in warns), "warnings", warns,
+                "a list of warnings")
+        pid = v.need(d, "pid")
+        v.check(type(pid) is int, "pid", pid, "a process id")
+        return cls(key=v.text(d, "key"), task=task, stage=stage, version=v.text(d, "version"),
+                   params=v.obj(v.need(d, "params"), "params"),
+                   significant=v.obj(v.need(d, "significant"), "significant"), identity=ident, inputs=inputs,
+                   outputs=outputs, output_id=v.text(d, "output_id"), warnings=tuple(warns),
+                   facts=v.obj(v.need(d, "facts"), "facts"), started=v.number(d, "started"),
+                   finished=v.number(d, "finished"), seconds=v.number(d, "seconds"),
+                   host=v.text(d, "host", empty=True), pid=pid, versions=v.obj(v.need(d, "versions"), "versions"),
+                   schema=schema)
+
+
+class _Validate:
+    """Marker.from_json's checks; each failure is one MarkerError naming the file and the field."""
+
+    def __init__(self, where: str):
+        self.where = where
+
+    def fail(self, name: str, value, expected: str):
+        shown = repr(value)
+        shown = shown if len(shown) <= 60 else shown[:57] + "..."
+        raise MarkerError(f"{self.where}: {name} is {type(value).__name__} {shown}, expected {expected}")
+
+    def check(self, ok: bool, name: str, value, expected: str) -> None:
+        if not ok:
+            self.fail(name, value, expected)
+
+    def need(self, d: dict, key: str, prefix: str = ""):
+        if key not in d:
+            raise MarkerError(f"{self.where}: {prefix}{key} is missing")
+        return d[key]
+
+    def obj(self, value, name: str) -> dict:
+        if not isinstance(value, dict) or not all(isinstance(k, str) for k in value):
+            self.fail(name, value, "a JSON object")
+        return value
+
+    def text(self, d: dict, key: str, empty: bool = False) -> str:
+        value = self.need(d, key)
+        self.check(isinstance(value, str) and (empty or value != ""), key, value, "a non-empty string")
+        return value
+
+    def number(self, d: dict, key: str) -> float:
+        value = self.need(d, key)
+        self.check(isinstance(value, _NUMBER) and not isinstance(value, bool), key, value, "a number")
+        return value
+
+    def shard(self, s, name: str, schema: int, under: str) -> ShardRecord:
+        r = self.obj(s, name)
+        path, size, sha, crc = self.need(r, "path", name + "."), r.get("size"), r.get("sha256"), r.get("crc32c")
+        # the path is read: it must be this array's own object (never "..", absolute or another array's)
+        self.check(isinstance(path, str) and path.startswith(under) and ".." not in path.split("/")
+                   and "\\" not in path, f"{name}.path", path, f"a shard object under {under}")
+        self.check(size is None or (type(size) is int and size >= 0), f"{name}.size", size, "a byte count or null")
+        self.check(sha is None or (isinstance(sha, str) and re.fullmatch(r"[0-9a-f]{64}", sha) is not None),
+                   f"{name}.sha256", sha, "64 hex digits or null")
+        self.check(crc is None or (type(crc) is int and 0 <= crc < 2**32), f"{name}.crc32c", crc,
+                   "a 32-bit integer or null")
+        if size is None:
+            self.check(sha is None and crc is None, name, r, "no digests for an object that was not written")
+        elif schema >= 2:
+            self.check(crc is not None, f"{name}.crc32c", crc, "the object's crc32c (marker schema 2)")
+        else:
+            self.check(sha is not None, f"{name}.sha256", sha, "the object's sha256")
+        return ShardRecord(path, size, sha, crc)
+
+
+@dataclass(frozen=True)
+class BadMarker:
+    """A completion marker file that is there but does not parse or validate: damage (the task is
+    redone by the next build). why: the sentence naming the file and what is wrong."""
+
+    path: str
+    why: str
+
+
+def load_marker(raw: Any, rel: str) -> "Marker | BadMarker | None":
+    """A marker file's JSON value (Files.read_state_json, read_many_json) as a Marker; None where
+    there is no file; BadMarker where it is no JSON or does not validate."""
+    if raw is None:
+        return None
+    if isinstance(raw, Unparsable):
+        return BadMarker(rel, f"completion marker {rel} {raw.problem}")
+    try:
+        return Marker.from_json(raw, f"completion marker {rel}")
+    except MarkerError as e:
+        return BadMarker(rel, str(e))
+
+
+def load_failure(raw: Any) -> dict | None:
+    """A failure record's JSON value as a dict with a text "error" (one that is not a JSON object is
+    still the record of a failure: its text says so); None where there is none."""
+    if raw is None:
+        return None
+    if not isinstance(raw, dict):
+        return {"error": "(its failure record is unreadable)"}
+    out = dict(raw)
+    if not isinstance(out.get("error"), str):
+        out["error"] = str(out.get("error", "?"))
+    return out
+
+
+def not_its_task(marker: Marker, tid: str, views: range | None = None) -> str:
+    """'' when a marker is task `tid`'s own (stage, building, shard, and `views` where given); else
+    why not: a marker copied or moved onto another task vouches for nothing there."""
+    if marker.task != tid:
+        return f"completion marker of task {tid} is task {marker.task}'s (copied or moved there)"
+    if views is not None and marker.views != views:
+        return (f"completion marker of task {tid} records views {marker.views.start}-{marker.views.stop - 1}, "
+                f"the task holds views {views.start}-{views.stop - 1} (copied or moved there)")
+    return ""
+
+
+def shard_mismatch(data: bytes | None, rec: ShardRecord) -> str:
+    """'' when `data` (a whole shard object's bytes, None: no object) is the object `rec` records;
+    else what differs. Checked: presence, size, then the crc32c (schema-1 markers: the sha256). Pure,
+    and separate from decoding, so a reader may decode all or part of the bytes it checked."""
+    if rec.size is None:
+        return "" if data is None else "exists, but the task wrote none there (all fill values)"
+    if data is None:
+        return "is missing"
+    if len(data) != rec.size:
+        return f"has {len(data)} bytes, the task wrote {rec.size}"
+    if rec.crc32c is not None:
+        if google_crc32c.value(data) != rec.crc32c:
+            return "is not the object the task wrote (its crc32c differs: swapped, replaced or changed)"
+    elif rec.sha256 is not None and hashlib.sha256(data).hexdigest() != rec.sha256:
+        return "is not the object the task wrote (its sha256 differs: swapped, replaced or changed)"
+    return ""
+
+
+def shard_crc32c(data: bytes) -> int:
+    """The digest a marker records of a shard object (crc32c over its bytes)."""
+    return google_crc32c.value(data)
+
+
 # ============================================================================ what a task should be
 
 
@@ -178,17 +486,24 @@ def expected_tasks(registry, all_params: dict, buildings: list) -> dict[str, Exp
 @dataclass
 class TaskState:
     """state: done | stale | missing | failed; reason: why (names what changed); marker / failure:
-    the records read from the store (None if absent)."""
+    the records read from the store (None if absent, and for a marker that is damage: unparsable,
+    invalid or another task's)."""
 
     state: str
     reason: str = ""
-    marker: dict | None = None
+    marker: Marker | None = None
     failure: dict | None = None
 
     @property
     def has_data(self) -> bool:
-        """The task's outputs are in the store (maybe from older code, params or inputs)."""
-        return self.state in (DONE, STALE)
+        """The task's outputs are in the store, vouched for by its marker (maybe from older code,
+        params or inputs)."""
+        return self.state in (DONE, STALE) and self.marker is not None
+
+    @property
+    def damaged(self) -> bool:
+        """Its outputs or its marker are not what the task wrote (the reason says what)."""
+        return self.state == STALE and self.reason.startswith(DAMAGED)
 
 
 @dataclass
@@ -203,7 +518,7 @@ class _Current:
     upstream: list = field(default_factory=list)  # [(stage name, task id, key or None)]
 
 
-def judge(cur: _Current, marker: dict | None, failure: dict | None, upstream_states: dict) -> TaskState:
+def judge(cur: _Current, marker: Marker | None, failure: dict | None, upstream_states: dict) -> TaskState:
     """The state of one task. upstream_states: {task id: TaskState} of its upstream tasks."""
     if marker is None:
         if failure is not None:
@@ -214,30 +529,28 @@ def judge(cur: _Current, marker: dict | None, failure: dict | None, upstream_sta
     return TaskState(STALE if reason else DONE, reason or "done", marker, None)
 
 
-def _changed(cur: _Current, m: dict, upstream_states: dict) -> str:
-    if m.get("version") != cur.version:
-        return f"code version of {cur.stage} changed ({m.get('version')} -> {cur.version})"
-    old = m.get("significant")
-    if cur.significant is not None and old is not None:
+def _changed(cur: _Current, m: Marker, upstream_states: dict) -> str:
+    if m.version != cur.version:
+        return f"code version of {cur.stage} changed ({m.version} -> {cur.version})"
+    old = m.significant
+    if cur.significant is not None:
         changed = [k for k in sorted(set(old) | set(cur.significant)) if old.get(k) != cur.significant.get(k)]
         if changed:
             k = changed[0]
             more = f" (+{len(changed) - 1} more)" if len(changed) > 1 else ""
             return f"param {cur.stage}.{k} changed ({old.get(k)!r} -> {cur.significant.get(k)!r}){more}"
     if cur.identity is not None:
-        why = _identity_changed(m.get("identity") or {}, cur.identity)
+        why = _identity_changed(m.identity, cur.identity)
         if why:
             return why
-    recorded = m.get("inputs") or {}
     for up_stage, up_id, up_key in cur.upstream:
-        rec = recorded.get(up_id, {})
+        rec = m.inputs.get(up_id, InputRecord(None, None))
         u = upstream_states.get(up_id)
         if u is not None and u.state != DONE:
             return f"upstream {up_stage} will be recomputed (it is {u.state})"
-        if (u is not None and rec.get("output_id") != u.marker.get("output_id")) or \
-                (up_key is not None and rec.get("key") != up_key):
+        if (u is not None and rec.output_id != u.marker.output_id) or (up_key is not None and rec.key != up_key):
             return f"upstream {up_stage} was recomputed"
-    if cur.key is not None and m.get("key") != cur.key:
+    if cur.key is not None and m.key != cur.key:
         return "task key changed (marker written by another v360 version)"
     return ""
 
@@ -268,6 +581,19 @@ def _loc(e: Expected) -> tuple:
     return e.stage, e.source, e.building_id, e.shard
 
 
+def _judge_read(cur: _Current, marker, failure, ups: dict, tid: str, views: range | None, files) -> TaskState:
+    """judge, after what a marker read from the store may be instead: BadMarker (no JSON, invalid) or
+    a marker of another task. Both are damage ("damaged: ..."): stale, vouching for nothing, redone
+    by the next build."""
+    if isinstance(marker, BadMarker):
+        return TaskState(STALE, f"{DAMAGED}{marker.why}")
+    if marker is not None:
+        why = not_its_task(marker, tid, views)
+        if why:
+            return TaskState(STALE, f"{DAMAGED}{why}")
+    return _damaged(judge(cur, marker, failure, ups), files)
+
+
 def evaluate(registry, all_params: dict, buildings: list, store) -> tuple[dict[str, Expected], dict[str, TaskState]]:
     """Every task's expected form and its state in `store`, in topological order (see `judge`)."""
     expected = expected_tasks(registry, all_params, buildings)
@@ -283,7 +609,8 @@ def evaluate(registry, all_params: dict, buildings: list, store) -> tuple[dict[s
         ups = {u_id: states[u_id] for u_id, _ in e.upstream}
         marker = store.read_marker(*_loc(e))
         failure = store.read_failure(*_loc(e)) if marker is None else None  # one read per done task
-        states[tid] = _damaged(judge(cur, marker, failure, ups), files)
+        views = e.views if e.source is not None else None
+        states[tid] = _judge_read(cur, marker, failure, ups, tid, views, files)
     return expected, states
 
 
@@ -324,7 +651,7 @@ def building_states(store, registry, all_params: dict, source: str, building_id:
                            [(u, task_id(u, source, building_id, k), None) for u in stage.upstream])
             marker = store.read_marker(stage.name, source, building_id, k)
             failure = store.read_failure(stage.name, source, building_id, k) if marker is None else None
-            row.append(_damaged(judge(cur, marker, failure, ups), getattr(store, "files", None)))
+            row.append(_judge_read(cur, marker, failure, ups, tid, None, getattr(store, "files", None)))
         out[stage.name] = row
     return out
 
@@ -334,29 +661,27 @@ def building_states(store, registry, all_params: dict, source: str, building_id:
 DAMAGED = "damaged: "  # reason prefix of a done task whose outputs are not what its marker recorded
 
 
-def output_problems(files, marker: dict, *, quick: bool = True) -> list[str]:
+def output_problems(files, marker: Marker, *, quick: bool = True) -> list[str]:
     """What is wrong with the outputs a completion marker vouches for (empty: nothing found).
 
     Checked: the building's and each output array's zarr.json exist; each shard object the task
     wrote exists with the recorded size (a shard recorded as absent, all fill values, must still be
-    absent); unless `quick`, its sha256 equals the recorded one. Markers of older stores record no
-    shard objects: only the zarr.json files are checked for them. files: store.Files-like.
+    absent); unless `quick`, its bytes are the recorded object (crc32c, and sha256). Markers of older
+    stores record no shard objects: only the zarr.json files are checked for them. files: store.Files-like.
     """
-    outputs = marker.get("outputs")
-    ident = marker.get("identity") or {}
-    source, bid = ident.get("source"), ident.get("building_id")
+    source, bid = marker.source, marker.building_id
     if source is None:
         return []
     problems = []
     group = f"{source}/{bid}"
     if not files.exists(f"{group}/zarr.json"):
         problems.append(f"{group}/zarr.json (the building group's metadata) is missing")
-    for name, rec in sorted((outputs if isinstance(outputs, dict) else {}).items()):
+    for name, rec in sorted(marker.outputs.items()):
         if not files.exists(f"{group}/{name}/zarr.json"):
             problems.append(f"{group}/{name}/zarr.json (array {name}'s metadata) is missing")
             continue
-        for shard in rec.get("shards") or []:
-            path, want = shard.get("path"), shard.get("size")
+        for shard in rec.shards:
+            path, want = shard.path, shard.size
             size = files.size(path)
             if want is None:
                 if size is not None:
@@ -367,30 +692,33 @@ def output_problems(files, marker: dict, *, quick: bool = True) -> list[str]:
                 problems.append(f"shard file {path} of array {name} has {size} bytes, the task wrote {want}")
             elif not quick:
                 data = files.read_bytes(path)
-                if data is None:
-                    problems.append(f"shard file {path} of array {name} is missing")
-                elif hashlib.sha256(data).hexdigest() != shard.get("sha256"):
-                    problems.append(f"shard file {path} of array {name} changed since it was written "
-                                    "(sha256 differs)")
+                why = shard_mismatch(data, shard)
+                if not why and shard.sha256 is not None and shard.crc32c is not None \
+                        and hashlib.sha256(data).hexdigest() != shard.sha256:
+                    why = "changed since it was written (sha256 differs)"
+                if why:
+                    problems.append(f"shard file {path} of array {name} {why}")
     return problems
 
 
-def unchecksummed_arrays(marker: dict | None) -> list[str]:
+def unchecksummed_arrays(marker: Marker | None) -> list[str]:
     """Output arrays of a marker whose chunks carry no crc32c (written by an older v360, or unknown)."""
-    outputs = (marker or {}).get("outputs")
-    if not isinstance(outputs, dict):
+    if not isinstance(marker, Marker):
         return []
-    return sorted(n for n, rec in outputs.items() if not rec.get("checksummed"))
+    return sorted(n for n, rec in marker.outputs.items() if not rec.checksummed)
 
 
 # ============================================================================ the reader's view: current or not
+
+DAMAGED_CHAIN = "damaged"  # ChainState.state of a chain with a marker that is damage (BadMarker, another task's)
 
 
 @dataclass
 class ChainState:
     """state: done (the task and every task it depends on are done, and each consumed exactly the
-    upstream outputs that exist now) | stale | missing; reason names the first stage that breaks the
-    chain; markers: {task id: marker} of the chain (done only)."""
+    upstream outputs that exist now) | stale | missing | damaged (a marker in the chain does not parse,
+    validate or belong to its task); reason names the first stage that breaks the chain; markers:
+    {task id: Marker} of the chain (done only)."""
 
     state: str
     reason: str
@@ -398,32 +726,44 @@ class ChainState:
     signatures: dict = field(default_factory=dict)  # {task id: files.signature of its marker before it was read}
 
 
+def read_marker_file(files, rel: str) -> "Marker | BadMarker | None":
+    """The marker file `rel` of a store (files: store.Files-like), typed (load_marker)."""
+    return load_marker(files.read_state_json(rel), rel)
+
+
 def chain_state(files, tid: str, cache: dict | None = None) -> ChainState:
     """Whether task `tid`'s outputs are current, judged from the markers alone (no config): its
-    marker exists, and for each upstream task it records, that task's marker exists, has the key
-    and output id recorded, and is itself current. This is what the reader serves; a change of code
-    or params that no build has acted on yet is the plan's business (`evaluate`). cache: {task id:
-    ChainState} shared across calls (one marker read per task)."""
+    marker exists, is valid and is its own, and for each upstream task it records, that task's marker
+    exists, has the key and output id recorded, and is itself current. This is what the reader serves;
+    a change of code or params that no build has acted on yet is the plan's business (`evaluate`).
+    cache: {task id: ChainState} shared across calls (one marker read per task)."""
     cache = {} if cache is None else cache
     if tid in cache:
         return cache[tid]
     stage, source, bid, shard = parse_task_id(tid)
     rel = marker_rel(stage, source, bid, shard)
     signature = files.signature(rel)  # before the read: a marker replaced meanwhile shows a new one
-    marker = files.read_json(rel)
+    marker = read_marker_file(files, rel)
     if marker is None:
         out = ChainState(MISSING, f"stage {stage} has no completion marker (not finished)")
+    elif isinstance(marker, BadMarker):
+        out = ChainState(DAMAGED_CHAIN, marker.why)
+    elif not_its_task(marker, tid):
+        out = ChainState(DAMAGED_CHAIN, not_its_task(marker, tid))
     else:
         out = ChainState(DONE, "done", {tid: marker}, {tid: signature})
-        for up_id, rec in sorted((marker.get("inputs") or {}).items()):
+        for up_id, rec in sorted(marker.inputs.items()):
             up_stage = parse_task_id(up_id)[0]
             up = chain_state(files, up_id, cache)
+            if up.state == DAMAGED_CHAIN:
+                out = ChainState(DAMAGED_CHAIN, f"its upstream {up_stage} is damaged: {up.reason}")
+                break
             if up.state != DONE:
                 out = ChainState(STALE, f"stage {stage} is stale: its upstream {up_stage} is not current "
                                         f"({up.reason})")
                 break
             m = up.markers[up_id]
-            if m.get("key") != rec.get("key") or m.get("output_id") != rec.get("output_id"):
+            if m.key != rec.key or m.output_id != rec.output_id:
                 out = ChainState(STALE, f"stage {stage} is stale: its upstream {up_stage} was recomputed "
                                         f"after it ran (run v360-build to update it)")
                 break
@@ -433,14 +773,17 @@ def chain_state(files, tid: str, cache: dict | None = None) -> ChainState:
     return out
 
 
-def view_verdict(files, task_ids, chains: dict, problems: dict) -> tuple[str, str] | None:
+def view_verdict(files, task_ids, chains: dict, problems: dict, views: range | None = None) -> tuple[str, str] | None:
     """The reader's judgement of one view, from the markers alone: None when every task behind it
-    (task_ids) is current (`chain_state`) and its outputs are as its marker recorded (`output_problems`,
-    quick); else ("unfinished" | "stale" | "damaged", why). chains, problems: the caller's caches
-    ({task id: ChainState}, {task id: problems})."""
+    (task_ids) is current (`chain_state`), its markers are its own (views: the shard's views, where
+    known) and its outputs are as its marker recorded (`output_problems`, quick); else ("unfinished" |
+    "stale" | "damaged", why). chains, problems: the caller's caches ({task id: ChainState}, {task id:
+    problems})."""
     worst = None
     for tid in sorted(set(task_ids)):
         ch = chain_state(files, tid, chains)
+        if ch.state == DAMAGED_CHAIN:
+            return "damaged", ch.reason
         if ch.state == MISSING:
             return "unfinished", ch.reason
         if ch.state == STALE:
@@ -448,18 +791,19 @@ def view_verdict(files, task_ids, chains: dict, problems: dict) -> tuple[str, st
             continue
         for t, m in ch.markers.items():
             if t not in problems:
-                problems[t] = output_problems(files, m, quick=True)
+                why = not_its_task(m, t, views)
+                problems[t] = [why] if why else output_problems(files, m, quick=True)
             if problems[t]:
                 return "damaged", problems[t][0]
     return worst
 
 
-def upstream_record(marker: dict | None, key: str) -> dict | None:
+def upstream_record(marker, key: str) -> dict | None:
     """What a task records of an upstream task it consumes ({"key", "output_id"}), given that task's
     marker and the key the plan expects of it; None when it is not done with that key."""
-    if marker is None or marker.get("key") != key:
+    if not isinstance(marker, Marker) or marker.key != key:
         return None
-    return {"key": key, "output_id": marker.get("output_id")}
+    return {"key": key, "output_id": marker.output_id}
 
 
 def buildings_with_markers(files) -> list[tuple[str, str]]:

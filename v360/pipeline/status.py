@@ -41,10 +41,11 @@ def print_recorded_devices(plan) -> None:
         print(f"  ({devices.SIGNIFICANCE})")
 
 
-def task_warnings(marker: dict | None) -> list[str]:
-    """The warnings a task recorded in its marker, as text ("view V camera C: message" where given)."""
+def task_warnings(marker) -> list[str]:
+    """The warnings a task recorded in its marker (a state.Marker; anything else has none), as text
+    ("view V camera C: message" where given)."""
     out = []
-    for w in (marker or {}).get("warnings") or []:
+    for w in marker.warnings if isinstance(marker, state.Marker) else ():
         if not isinstance(w, dict):
             out.append(str(w))
             continue

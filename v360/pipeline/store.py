@@ -22,7 +22,7 @@ from typing import Any
 import numpy as np
 import zarr
 
-from v360.errors import DamagedDataError, StoreError  # noqa: F401 - re-exported
+from v360.errors import DamagedDataError, StoreError, V360Error  # noqa: F401 - re-exported
 from v360.fileio import local_path
 
 from . import state
@@ -64,6 +64,25 @@ def is_checksummed(array) -> bool:
 def shard_key(array, view: int) -> str:
     """The key (within the array) of the shard object holding `view` of a v360 array."""
     return array.metadata.encode_chunk_key((view // array.shards[0],) + (0,) * (array.ndim - 1))
+
+
+class ShardMismatchError(V360Error, ValueError):
+    """A shard object's bytes are not the object its task's marker records (size or digest)."""
+
+
+def check_vouched(data: bytes | None, rel: str, name: str, marker) -> bytes | None:
+    """`data` (the bytes read of shard object `rel` of array `name`; None: no object) if they are the
+    object `marker` records there, else ShardMismatchError saying what differs. The check is over the
+    whole object's bytes, apart from decoding: any decoder (whole shard, or a few chunks) may follow."""
+    rec = marker.shard_record(name, rel)
+    if rec is None:
+        return data  # the marker records no shard objects of this array (a store older than issue 16)
+    if isinstance(rec, str):
+        raise ShardMismatchError(rec)
+    why = state.shard_mismatch(data, rec)
+    if why:
+        raise ShardMismatchError(f"the shard object {why}")
+    return data
 
 
 def damaged_read(location: str, source: str, building_id: str, name: str, views: range, shard_rel: str,
@@ -228,21 +247,37 @@ class Store:
             return None
         return fmt, views.start // per, -(-len(views) // per)
 
-    def read_region(self, source: str, building_id: str, name: str, views: range, array=None) -> np.ndarray:
-        """The views `views` of an array (`array`: that zarr array, already open)."""
+    def read_region(self, source: str, building_id: str, name: str, views: range, array=None,
+                    vouched: "state.Marker | None" = None) -> np.ndarray:
+        """The views `views` of an array (`array`: that zarr array, already open). vouched: the marker
+        of the task that wrote them; each shard object read is then checked against its record
+        (state.shard_mismatch: size and crc32c) before it is decoded, so a shard swapped in from
+        another view or building, of the same size and with valid chunk checksums, is damage."""
         a = self.array(source, building_id, name) if array is None else array
         whole, rel = self._whole_shards(a, views), self.shard_rel(source, building_id, name, views.start, a)
         try:
             if whole is None:
+                if vouched is not None:  # zarr decodes (another codec chain, a partial region): check first
+                    per = a.shards[0] if a.shards else 1
+                    for first in range(views.start - views.start % per, views.stop, per):
+                        rel = self.shard_rel(source, building_id, name, first, a)
+                        self.vouched_bytes(rel, name, vouched)
                 return a[views.start:views.stop]
             fmt, first, n = whole
             parts = []
             for k in range(first, first + n):
                 rel = self.shard_rel(source, building_id, name, k * fmt.shard_shape[0], a)
-                parts.append(decode_shard(fmt, self.files.read_bytes(rel), fmt.views_in(k)))
+                data = self.vouched_bytes(rel, name, vouched) if vouched is not None else self.files.read_bytes(rel)
+                parts.append(decode_shard(fmt, data, fmt.views_in(k)))
             return np.concatenate(parts) if n > 1 else parts[0]
-        except Exception as e:  # noqa: BLE001 - a checksum, zstd or shard-index failure: which file, which views
+        except Exception as e:  # noqa: BLE001 - a digest, checksum, zstd or shard-index failure: which file, which views
             raise damaged_read(self.location, source, building_id, name, views, rel, e) from None
+
+    def vouched_bytes(self, rel: str, name: str, marker: "state.Marker") -> bytes | None:
+        """The bytes of the shard object `rel` of array `name`, checked against what `marker` records
+        of it (ShardMismatchError if they are not the object it wrote; a marker recording no shards of
+        the array, from an older store, checks nothing)."""
+        return check_vouched(self.files.read_bytes(rel), rel, name, marker)
 
     def write_region(self, source: str, building_id: str, name: str, views: range, data: np.ndarray) -> None:
         a = self.array(source, building_id, name)
@@ -269,28 +304,34 @@ class Store:
             raise OSError(e.errno, f"{why} (writing {self.location}/{source}/{building_id}/{name}, "
                           f"views {views.start}-{views.stop - 1})") from None
 
-    def shard_records(self, source: str, building_id: str, name: str, views: range) -> list[dict]:
+    def shard_records(self, source: str, building_id: str, name: str, views: range) -> list["state.ShardRecord"]:
         """What a task wrote to one array, read back after the write: per shard object its path,
-        size and sha256 (size None: no object, i.e. every chunk was the fill value), and whether its
-        chunks carry a crc32c. Kept in the task's completion marker (state.check_outputs)."""
+        size, sha256 and crc32c (size None: no object, i.e. every chunk was the fill value). Kept in
+        the task's completion marker (state.output_problems, state.shard_mismatch check them)."""
         a = self.array(source, building_id, name)
         out = []
         for start in range(views.start, views.stop, a.shards[0]):
             rel = self.shard_rel(source, building_id, name, start)
             data = self.files.read_bytes(rel)
-            out.append({"path": rel, "size": None if data is None else len(data),
-                        "sha256": None if data is None else hashlib.sha256(data).hexdigest()})
+            out.append(state.ShardRecord(rel, None, None, None) if data is None else
+                       state.ShardRecord(rel, len(data), hashlib.sha256(data).hexdigest(), state.shard_crc32c(data)))
         return out
 
     # ---- markers ----------------------------------------------------------------------------
     marker_rel = staticmethod(state.marker_rel)
 
-    def read_marker(self, stage, source, building_id, shard) -> dict | None:
-        return self.files.read_json(self.marker_rel(stage, source, building_id, shard))
+    def read_marker(self, stage, source, building_id, shard) -> "state.Marker | state.BadMarker | None":
+        """A task's completion marker, typed (state.load_marker): None where it has none, a
+        BadMarker where the file is no JSON or does not validate."""
+        return state.read_marker_file(self.files, self.marker_rel(stage, source, building_id, shard))
 
-    def write_marker(self, stage, source, building_id, shard, marker: dict) -> bytes:
-        """Write a completion marker (last, atomically); returns its bytes."""
-        return self.files.write_json(self.marker_rel(stage, source, building_id, shard), marker)
+    def write_marker(self, stage, source, building_id, shard, marker: "state.Marker | dict") -> bytes:
+        """Write a completion marker (last, atomically); returns its bytes. A dict is validated first
+        (state.Marker.from_json), so nothing writes a marker no reader accepts."""
+        rel = self.marker_rel(stage, source, building_id, shard)
+        if not isinstance(marker, state.Marker):
+            marker = state.Marker.from_json(marker, f"completion marker {rel} (being written)")
+        return self.files.write_json(rel, marker.to_json())
 
     def delete_marker(self, stage, source, building_id, shard) -> None:
         self.files.delete(self.marker_rel(stage, source, building_id, shard))
@@ -298,7 +339,7 @@ class Store:
     failure_rel = staticmethod(state.failure_rel)
 
     def read_failure(self, stage, source, building_id, shard) -> dict | None:
-        return self.files.read_json(self.failure_rel(stage, source, building_id, shard))
+        return state.load_failure(self.files.read_state_json(self.failure_rel(stage, source, building_id, shard)))
 
     def write_failure(self, stage, source, building_id, shard, record: dict) -> None:
         self.files.write_json(self.failure_rel(stage, source, building_id, shard), record)
@@ -320,18 +361,6 @@ class Store:
     def delete_stage_markers(self, stage: str, source: str, building_id: str) -> None:
         self.files.delete_tree(state.stage_marker_dir(stage, source, building_id))
 
-    def stage_markers(self, stage: str, source: str, building_id: str) -> list[dict]:
-        """All completion markers (not failures) of one stage of one building."""
-        rel = state.stage_marker_dir(stage, source, building_id)
-        out = []
-        for name in self.files.list_json(rel):
-            if state.is_failure_record(name):
-                continue
-            m = self.files.read_json(f"{rel}/{name}")
-            if m is not None:
-                out.append(m)
-        return out
-
     def buildings(self) -> list[tuple[str, str]]:
         """(source, building_id) of every building group in the store."""
         out = []
@@ -348,19 +377,24 @@ class MarkerSnapshot:
     a Store; a file under a listed folder that was not listed is absent, anything else is read from
     the store itself."""
 
-    def __init__(self, store: Store, prefixes: set[str], files: dict[str, dict | None], output_files=None):
+    def __init__(self, store: Store, prefixes: set[str], files: dict, output_files=None):
         self.store, self.prefixes, self.files, self.output_files = store, prefixes, files, output_files or store.files
         self.location = store.location
+        self._typed: dict = {}  # rel -> its Marker / BadMarker / None (validated once)
 
-    def _get(self, rel: str) -> dict | None:
+    def _get(self, rel: str):
+        """The JSON value of a state file (None: absent, Unparsable: no JSON), as read at once."""
         if rel in self.files:
             return self.files[rel]
         if any(rel.startswith(p) for p in self.prefixes):
             return None
-        return self.store.files.read_json(rel)
+        return self.store.files.read_state_json(rel)
 
-    def read_marker(self, stage, source, building_id, shard) -> dict | None:
-        return self._get(state.marker_rel(stage, source, building_id, shard))
+    def read_marker(self, stage, source, building_id, shard) -> "state.Marker | state.BadMarker | None":
+        rel = state.marker_rel(stage, source, building_id, shard)
+        if rel not in self._typed:
+            self._typed[rel] = state.load_marker(self._get(rel), rel)
+        return self._typed[rel]
 
     def read_failure(self, stage, source, building_id, shard) -> dict | None:
-        return self._get(state.failure_rel(stage, source, building_id, shard))
+        return state.load_failure(self._get(state.failure_rel(stage, source, building_id, shard)))

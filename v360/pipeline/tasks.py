@@ -85,8 +85,9 @@ def software_versions() -> dict:
 class ShardContext:
     """TaskContext implementation for one shard of one building (see stage.TaskContext)."""
 
-    def __init__(self, spec: TaskSpec, store: Store, params: Params, all_params: dict):
+    def __init__(self, spec: TaskSpec, store: Store, params: Params, all_params: dict, upstream_markers=None):
         self.spec = spec
+        self.upstream_markers = dict(upstream_markers or {})  # {task id: state.Marker} of its upstream tasks
         self.store = store
         self.source = spec.source
         self.building_id = spec.building_id
@@ -122,7 +123,10 @@ class ShardContext:
         if name not in stage.inputs:
             raise ValueError(f"stage {stage.name!r} read {name!r}, which is not one of its declared inputs "
                              f"({', '.join(stage.inputs) or 'none'}); declare it in Stage(inputs=...)")
-        return self.store.read_region(self.source, self.building_id, name, self.views)
+        # the shards were written by an upstream task: each is checked against that task's marker
+        owner = _registry(self.spec.registry).array_owner.get(name)
+        vouched = self.upstream_markers.get(task_id(owner, self.source, self.building_id, self.shard))
+        return self.store.read_region(self.source, self.building_id, name, self.views, vouched=vouched)
 
     def write(self, name: str, data: np.ndarray) -> None:
         stage = _registry(self.spec.registry).get(self.spec.stage)
@@ -205,13 +209,17 @@ def _execute_task(spec: TaskSpec) -> dict:
     store = _store(spec.store)
     loc = (spec.stage, spec.source, spec.building_id, spec.shard)
 
-    inputs = {}
+    inputs, upstream_markers = {}, {}
     for up_id, up_key in spec.upstream:
-        record = state.upstream_record(store.read_marker(*parse_task_id(up_id)), up_key)
+        up = store.read_marker(*parse_task_id(up_id))
+        record = state.upstream_record(up, up_key)
         if record is None and spec.source is not None:
-            raise TaskError(f"{spec.task_id}: upstream task {up_id} is not done with the expected key")
+            why = f" ({up.why})" if isinstance(up, state.BadMarker) else ""
+            raise TaskError(f"{spec.task_id}: upstream task {up_id} is not done with the expected key{why}")
         # Dataset-scope tasks (the report) also run over partial results and say what is missing.
-        inputs[up_id] = record or {"key": None, "output_id": None}
+        inputs[up_id] = state.InputRecord(**(record or {"key": None, "output_id": None}))
+        if record is not None:
+            upstream_markers[up_id] = up
 
     # A marker must never vouch for a region this task is about to overwrite.
     store.delete_marker(*loc)
@@ -219,7 +227,7 @@ def _execute_task(spec: TaskSpec) -> dict:
     if spec.source is None:
         ctx: Any = DatasetContext(spec, store, params, all_params, registry)
     else:
-        ctx = ShardContext(spec, store, params, all_params)
+        ctx = ShardContext(spec, store, params, all_params, upstream_markers)
     try:
         if spec.source is None and spec.report_dir:
             ReportFolder(spec.report_dir, spec.store).claim()  # dataset stages write there: it must be ours
@@ -240,17 +248,17 @@ def _execute_task(spec: TaskSpec) -> dict:
     if spec.source is not None:  # what the marker vouches for, read back after the write
         views = range(spec.view_start, spec.view_stop)
         for a in stage.outputs:
-            outputs[a.name] = {"shards": store.shard_records(spec.source, spec.building_id, a.name, views),
-                               "checksummed": is_checksummed(store.array(spec.source, spec.building_id, a.name))}
-    marker = {
-        "key": spec.key, "task": spec.task_id, "stage": stage.name, "version": stage.version,
-        "params": params.resolved(), "significant": params.significant(),
-        "identity": {**(spec.identity or {}), "source": spec.source, "building_id": spec.building_id,
-                     "shard": spec.shard, "views": [spec.view_start, spec.view_stop]},
-        "inputs": inputs, "outputs": outputs, "output_id": uuid.uuid4().hex, "warnings": ctx.warnings, "facts": ctx.facts,
-        "started": started, "finished": finished, "seconds": finished - started,
-        "host": socket.gethostname(), "pid": os.getpid(), "versions": dict(software_versions()),
-    }
+            outputs[a.name] = state.OutputRecord(
+                tuple(store.shard_records(spec.source, spec.building_id, a.name, views)),
+                is_checksummed(store.array(spec.source, spec.building_id, a.name)))
+    marker = state.Marker(
+        key=spec.key, task=spec.task_id, stage=stage.name, version=stage.version,
+        params=params.resolved(), significant=params.significant(),
+        identity={**(spec.identity or {}), "source": spec.source, "building_id": spec.building_id,
+                  "shard": spec.shard, "views": [spec.view_start, spec.view_stop]},
+        inputs=inputs, outputs=outputs, output_id=uuid.uuid4().hex, warnings=tuple(ctx.warnings), facts=ctx.facts,
+        started=started, finished=finished, seconds=finished - started,
+        host=socket.gethostname(), pid=os.getpid(), versions=dict(software_versions()))
     written = store.write_marker(*loc, marker)  # last, atomically: from here the task counts as done
     store.clear_failure(*loc)
     # On an object store the driver keeps the marker's text for the building's marker cache

@@ -1,8 +1,11 @@
 """`v360-build --verify [--quick]`: check every done task's outputs against what its marker recorded.
 
-Per done task (a completion marker): the building's and each output array's zarr.json exist, each
-shard object it wrote exists with the recorded size and (not --quick) sha256, and (not --quick)
-every chunk of its region decodes (zarr's crc32c on stores that have it). A damaged task is marked
+Per completion marker file: it parses and validates (state.Marker.from_json) and is its task's own
+(stage, building, shard, views); the building's and each output array's zarr.json exist, each
+shard object it wrote exists with the recorded size and (not --quick) crc32c and sha256, and (not
+--quick) every chunk of its region decodes (zarr's crc32c on stores that have it), each shard checked
+against the marker as it is read. A marker file that is torn, invalid or another task's is damage
+too (never skipped: "0 damaged" means every marker file was checked). A damaged task is marked
 for the next build: its marker is replaced by a failure record "damaged: ..." (only if the marker
 is still the one checked, so a build running meanwhile loses nothing), so the next build runs it
 again and, through the upstream keys, everything downstream. No lock is taken: it only reads,
@@ -21,11 +24,12 @@ from . import state
 from .store import Store, is_checksummed
 
 
-def _decode_problems(store: Store, source: str, bid: str, arrays: list[str], views: range) -> list[str]:
+def _decode_problems(store: Store, source: str, bid: str, arrays: list[str], views: range,
+                     marker: state.Marker) -> list[str]:
     out = []
     for name in arrays:
         try:
-            store.read_region(source, bid, name, views)
+            store.read_region(source, bid, name, views, vouched=marker)
         except V360Error as e:
             out.append(str(e))
         except Exception as e:  # noqa: BLE001 - anything else zarr raises is damage too
@@ -47,6 +51,17 @@ def _stage_arrays(store: Store, source: str, bid: str) -> dict[str, list[str]]:
     return out
 
 
+def _shard_views(store: Store, source: str, bid: str):
+    """shard -> its views, from the building's attributes (None where they cannot be read: the views
+    are then not compared)."""
+    try:
+        attrs = dict(store.building_group(source, bid).attrs)
+        n, per = int(attrs["n_views"]), int(attrs["views_per_shard"])
+    except Exception:  # noqa: BLE001 - a missing group or attribute: output_problems names the group
+        return lambda shard: None
+    return lambda shard: range(shard * per, min((shard + 1) * per, n)) if per > 0 else None
+
+
 def verify_store(location: str, *, quick: bool = False, stream=None) -> int:
     """Check the store; print per building what is damaged. Returns the number of damaged tasks."""
     stream = stream or sys.stdout
@@ -57,6 +72,7 @@ def verify_store(location: str, *, quick: bool = False, stream=None) -> int:
     for source, bid in state.buildings_with_markers(files):
         name = f"{source}/{bid}"
         arrays_of = _stage_arrays(store, source, bid)
+        views_of = _shard_views(store, source, bid)
         damaged: list[tuple[str, int, list[str]]] = []
         for stage in files.list_dirs(f"{state.MARKERS}/{source}/{bid}"):
             for fname in files.list_json(state.stage_marker_dir(stage, source, bid)):
@@ -65,11 +81,17 @@ def verify_store(location: str, *, quick: bool = False, stream=None) -> int:
                     continue
                 marker = store.read_marker(stage, source, bid, shard)
                 if marker is None:
-                    continue
+                    continue  # gone since the listing (a build replacing it)
                 n_checked += 1
+                tid = state.task_id(stage, source, bid, shard)
+                if isinstance(marker, state.BadMarker) or state.not_its_task(marker, tid, views_of(shard)):
+                    why = marker.why if isinstance(marker, state.BadMarker) else \
+                        state.not_its_task(marker, tid, views_of(shard))
+                    damaged.append((stage, shard, [why]))
+                    _mark_damaged(store, stage, source, bid, shard, marker, [why])
+                    continue
                 problems = state.output_problems(files, marker, quick=quick)
-                outputs = marker.get("outputs")
-                arrays = sorted(outputs) if isinstance(outputs, dict) else arrays_of.get(stage, [])
+                arrays = sorted(marker.outputs) or arrays_of.get(stage, [])
                 for a in arrays:
                     try:
                         if not is_checksummed(store.array(source, bid, a)):
@@ -77,8 +99,7 @@ def verify_store(location: str, *, quick: bool = False, stream=None) -> int:
                     except V360Error:
                         pass  # its zarr.json is missing: output_problems names it
                 if not problems and not quick:
-                    v = (marker.get("identity") or {}).get("views") or [0, 0]
-                    problems = _decode_problems(store, source, bid, arrays, range(int(v[0]), int(v[1])))
+                    problems = _decode_problems(store, source, bid, arrays, marker.views, marker)
                 if problems:
                     damaged.append((stage, shard, problems))
                     _mark_damaged(store, stage, source, bid, shard, marker, problems)
@@ -103,14 +124,16 @@ def verify_store(location: str, *, quick: bool = False, stream=None) -> int:
     return n_damaged
 
 
-def _mark_damaged(store: Store, stage: str, source: str, bid: str, shard: int, marker: dict,
-                  problems: list[str]) -> None:
-    """Replace the marker by a failure record, unless a build replaced the marker meanwhile."""
+def _mark_damaged(store: Store, stage: str, source: str, bid: str, shard: int, marker, problems: list[str]) -> None:
+    """Replace the marker (a Marker, or a BadMarker) by a failure record, unless a build replaced the
+    marker meanwhile."""
+    tid = state.task_id(stage, source, bid, shard)
     store.write_failure(stage, source, bid, shard, {
-        "key": marker.get("key"), "task": marker.get("task"), "time": time.time(),
+        "key": marker.key if isinstance(marker, state.Marker) and marker.task == tid else None, "task": tid,
+        "time": time.time(),
         "error": f"damaged: {problems[0]}" + (f" (+{len(problems) - 1} more)" if len(problems) > 1 else "")})
     now = store.read_marker(stage, source, bid, shard)
-    if now is not None and now.get("output_id") == marker.get("output_id"):
+    if now is not None and now == marker:
         store.delete_marker(stage, source, bid, shard)
     else:  # rewritten by a build meanwhile: the new marker stands; the record would only mislead
         store.clear_failure(stage, source, bid, shard)

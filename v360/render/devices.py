@@ -148,13 +148,16 @@ NOT_RECORDED = "cpu (not recorded)"  # a render marker from before devices were 
 
 
 def recorded_devices(markers) -> dict[str, int]:
-    """{device in words: number of render markers} over render markers (dicts or None); a marker
-    written before devices were recorded counts as "cpu (not recorded)"."""
+    """{device in words: number of render markers} over render markers (pipeline.state.Marker; None
+    and anything else are left out); a marker written before devices were recorded counts as "cpu
+    (not recorded)"."""
+    from v360.pipeline.state import Marker
+
     counts: dict[str, int] = {}
     for m in markers:
-        if not m:
+        if not isinstance(m, Marker):
             continue
-        rec = (m.get("facts") or {}).get("render_device")
+        rec = m.facts.get("render_device")
         word = device_words(rec) if isinstance(rec, dict) else NOT_RECORDED
         counts[word] = counts.get(word, 0) + 1
     return counts

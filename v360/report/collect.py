@@ -209,16 +209,23 @@ def _shard_arrays(store, source: str, building_id: str, names: dict, registry, s
                   views: range) -> dict:
     """{name: array of the views of shard k} of the arrays the report reads that hold data there:
     present, and their stage's task for the shard has outputs in the store (or no known stage)."""
-    def available(name: str) -> bool:
+    def vouched(name: str):
+        """(readable, the marker its shards are checked against): present, and its task's outputs are
+        in the store and not damaged (the page names damaged tasks; their data is not shown)."""
         if name not in names:
-            return False
+            return False, None
         owner = registry.array_owner.get(name)
         if owner is None or owner not in states:
-            return True
-        return states[owner][k].has_data
+            return True, None
+        st = states[owner][k]
+        return st.has_data and not st.damaged, st.marker
 
-    return {nm: store.read_region(source, building_id, nm, views, array=names[nm])
-            for nm in _SHARD_ARRAYS if available(nm)}
+    out = {}
+    for nm in _SHARD_ARRAYS:
+        ok, marker = vouched(nm)
+        if ok:
+            out[nm] = store.read_region(source, building_id, nm, views, array=names[nm], vouched=marker)
+    return out
 
 
 def _camera_numbers(get, cr: CamRecord, res: BuildingResult, rule, edges: np.ndarray, v: int) -> None:
@@ -268,12 +275,12 @@ def _collect_marker_notes(res: BuildingResult) -> None:
             if not st.has_data:
                 continue
             m = st.marker
-            for w in m.get("warnings") or []:
+            for w in m.warnings:
                 if isinstance(w, dict):
                     res.warnings.append((stage, w.get("view"), w.get("camera"), str(w.get("message", ""))))
                 else:
                     res.warnings.append((stage, None, None, str(w)))
-            for key, value in (m.get("facts") or {}).items():
+            for key, value in m.facts.items():
                 text = value if isinstance(value, str) else json.dumps(value, sort_keys=True, default=str)
                 res.facts.setdefault(f"{stage}.{key}", Counter())[text] += 1
 
@@ -351,24 +358,20 @@ def collect_run_info(store, registry, all_params: dict, buildings: list[Building
                 if not st.has_data:
                     continue
                 m = st.marker
-                recorded[stage][json.dumps(m.get("params") or {}, sort_keys=True, default=str)] += 1
-                for name, value in (m.get("versions") or {}).items():
+                recorded[stage][json.dumps(m.params, sort_keys=True, default=str)] += 1
+                for name, value in m.versions.items():
                     versions[name][str(value)] += 1
-                for key, value in (m.get("facts") or {}).items():
+                for key, value in m.facts.items():
                     if "blender" in key.lower() and "version" in key.lower():
                         versions["blender"][str(value)] += 1
                     if key == "render_device" and isinstance(value, dict):  # the Cycles device used
                         versions["render device"][device_words(value)] += 1
-                try:
-                    seconds[stage] += float(m.get("seconds") or 0.0)
-                    vs = (m.get("identity") or {}).get("views") or [0, 0]
-                    views_done[stage] += int(vs[1]) - int(vs[0])
-                    if m.get("started"):
-                        starts.append(float(m["started"]))
-                    if m.get("finished"):
-                        ends.append(float(m["finished"]))
-                except (TypeError, ValueError, IndexError):
-                    pass
+                seconds[stage] += float(m.seconds)  # Marker.from_json checked the types
+                views_done[stage] += len(m.views)
+                if m.started:
+                    starts.append(float(m.started))
+                if m.finished:
+                    ends.append(float(m.finished))
     ds_fail = []
     dataset_stages = [s.name for s in registry.stages if s.scope != "shard"]
     for name in dataset_stages:

@@ -323,7 +323,7 @@ def _building_summary(b: BuildingResult, params: ReportParams, classes: ClassTab
     for s, sts in b.states.items():
         c = Counter(st.state for st in sts)
         why = sorted({st.reason for st in sts if st.state == "stale"})
-        secs = sum(float(st.marker.get("seconds") or 0) for st in sts if st.has_data)
+        secs = sum(float(st.marker.seconds or 0) for st in sts if st.has_data)
         rows.append([(esc(s), s), (_state_cell(c), c["done"]), (fmt(secs, 1), secs),
                      (esc("; ".join(why)), "; ".join(why))])
     parts.append("<h2>Stages</h2>" + qa.table(["stage", "tasks", "task time (s)", "stale because"], rows))
