@@ -541,3 +541,276 @@ def test_a_long_lived_reader_never_serves_a_small_array_kept_from_before_a_rebui
     new = arrays(store)["colsum"]
     assert not np.array_equal(new[0, 1], clean["colsum"][0, 1])
     np.testing.assert_array_equal(ds.sample(BUILDING, 0, 1, arrays=["colsum"])["colsum"], new[0, 1])
+
+
+# ================================================================================================
+# issue 26 (branch i26-marker): every shard read is checked against its marker's digest; one typed
+# marker (state.Marker): a marker that does not parse, validate or belong to its task is damage.
+# Each case states what the reader, --status, --verify and a rebuild do; the rebuilt store equals a clean one.
+# ================================================================================================
+from v360.pipeline import shards as shards_mod  # noqa: E402
+
+SWAP_BUILDINGS = ("synthetic/t6", "synthetic/t7")
+
+
+@pytest.fixture(scope="module")
+def built_flat(tmp_path_factory):
+    """Two buildings rendered at scale 0: each camera's depth is one value, so the shard objects of
+    views 2-3 and 4-5 (of either building) have the same size and different content."""
+    root = tmp_path_factory.mktemp("flat")
+    lst = root / "buildings.txt"
+    lst.write_text("".join(f"{b}\n" for b in SWAP_BUILDINGS))
+    store = root / "store.zarr"
+    assert build(store, lst, "--set", "render.scale=0") == 0
+    return store, lst, {b: building_arrays(store, b) for b in SWAP_BUILDINGS}
+
+
+@pytest.fixture
+def flat(built_flat, tmp_path):
+    store, lst, clean = built_flat
+    dst = tmp_path / "store.zarr"
+    shutil.copytree(store, dst, symlinks=True)
+    return dst, lst, clean
+
+
+def _flat_build(store: Path, lst: Path, *extra: str) -> int:
+    return build(store, lst, "--set", "render.scale=0", *extra)
+
+
+def _flat_shard(store: Path, building: str, array: str, shard: int) -> Path:
+    return store / building / array / "c" / str(shard) / ("0/0/0" if array != "colsum" else "0/0")
+
+
+def _swap(a: Path, b: Path) -> None:
+    da, db = a.read_bytes(), b.read_bytes()
+    assert len(da) == len(db) and da != db  # same size, other content, and each a valid shard object
+    a.write_bytes(db)
+    b.write_bytes(da)
+
+
+def _read_flat(store: Path):
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        return list(open_dataset(str(store)).samples(arrays=["depth", "twice", "colsum"]))
+
+
+@pytest.mark.parametrize("array", ["depth", "twice", "colsum"])
+@pytest.mark.parametrize("between", ["views", "buildings"])
+def test_i26_a_same_size_shard_swapped_in_is_named_by_the_reader_and_verify_and_repaired(flat, array, between,
+                                                                                         capsys):
+    store, lst, clean = flat
+    b0, b1 = SWAP_BUILDINGS if between == "buildings" else (SWAP_BUILDINGS[0],) * 2
+    a, b = _flat_shard(store, b0, array, 1), _flat_shard(store, b1, array, 2)  # views 2-3 and 4-5
+    _swap(a, b)
+    stage = ARRAYS[array]
+
+    # the reader: each swapped view raises, naming array, building, view and shard file; the rest read
+    ds = open_dataset(str(store))
+    for building, view, f in ((b0, 2, a), (b1, 4, b)):
+        with pytest.raises(DamagedDataError) as e:
+            ds.sample(building, view, 1, arrays=[array])
+        msg = str(e.value)
+        assert (array in msg and building in msg and f"view {view}" in msg and str(f.relative_to(store)) in msg
+                and "crc32c differs" in msg), msg
+    np.testing.assert_array_equal(ds.sample(b0, 0, 1, arrays=[array])[array], clean[b0][array][0, 1])
+    with pytest.raises(DamagedDataError):  # never silent: iterating stops at the swapped shard, named
+        _read_flat(store)
+
+    # --status judges presence and size without reading shards: a same-size swap is found by reading
+    capsys.readouterr()
+    assert _flat_build(store, lst, "--status") == 0
+    assert "damaged" not in capsys.readouterr().out
+
+    # --verify --quick: presence and size only; --verify: each shard against its marker's digest
+    assert verify(store, "--quick") == 0
+    capsys.readouterr()
+    assert verify(store) == 1
+    out = capsys.readouterr().out
+    assert f"{stage} shard 1: shard file {a.relative_to(store)} of array {array} is not the object the task " \
+           "wrote (its sha256 differs" in out, out
+    assert f"{stage} shard 2: shard file {b.relative_to(store)}" in out and "2 damaged" in out, out
+
+    # a rebuild redoes the two tasks (and their downstream) and equals the clean store
+    assert _flat_build(store, lst) == 0
+    for building in SWAP_BUILDINGS:
+        now = building_arrays(store, building)
+        for name in clean[building]:
+            np.testing.assert_array_equal(now[name], clean[building][name], err_msg=f"{building} {name}")
+    assert verify(store) == 0
+    assert len(_read_flat(store)) == (6 + 7) * 4
+
+
+def test_i26_a_stage_reading_a_swapped_upstream_shard_fails_naming_it(flat):
+    """Every stage checks what it reads: double, rerun over a depth shard swapped in from another view,
+    fails naming the shard and the digest (never computes twice from the wrong depth)."""
+    store, lst, clean = flat
+    b = SWAP_BUILDINGS[0]
+    _swap(_flat_shard(store, b, "depth", 1), _flat_shard(store, b, "depth", 2))
+    assert cli.stage_main(["double", *_args(store, "--rerun", "--set", "render.scale=0")]) == 1
+    fail = json.loads((store / "_v360/markers" / b / "double/shard-00001.failed.json").read_text())
+    assert "DamagedDataError" in fail["error"] and "array depth" in fail["error"] and "crc32c differs" in fail["error"], fail
+    assert "run v360-build --verify, then v360-build" in fail["error"]
+    np.testing.assert_array_equal(building_arrays(store, b)["twice"], clean[b]["twice"])  # nothing rewritten
+    assert verify(store) == 1  # marks render shards 1 and 2; the build then redoes them and double
+    assert _flat_build(store, lst) == 0
+    np.testing.assert_array_equal(building_arrays(store, b)["depth"], clean[b]["depth"])
+    np.testing.assert_array_equal(building_arrays(store, b)["twice"], clean[b]["twice"])
+
+
+def _marker_path(store: Path, stage: str, shard: int) -> Path:
+    return store / "_v360" / "markers" / BUILDING / stage / f"shard-{shard:05d}.json"
+
+
+_MALFORMED = {
+    "a JSON list": (lambda text: json.dumps([json.loads(text)]), "the marker is list"),
+    "inputs as a string": (lambda text: json.dumps({**json.loads(text), "inputs": "render/synthetic/t5/shard-1"}),
+                           "inputs is str"),
+    "outputs of the wrong shape": (lambda text: json.dumps({**json.loads(text), "outputs": {"twice": [1]}}),
+                                   "outputs['twice'] is list"),
+    "truncated": (lambda text: text[: len(text) // 2], "is not valid JSON"),
+    "not JSON": (lambda text: "\x00garbage\xff", "is not valid JSON"),
+    "empty": (lambda text: "", "is empty"),
+}
+
+
+@pytest.mark.parametrize("case", sorted(_MALFORMED))
+def test_i26_a_malformed_marker_is_damage_named_everywhere_and_redone(copy, case, capsys):
+    store, lst, clean = copy
+    damage, says = _MALFORMED[case]
+    p = _marker_path(store, "double", 1)
+    p.write_text(damage(p.read_text()), encoding="utf-8", errors="surrogateescape")
+    rel = str(p.relative_to(store))
+
+    # the reader: the views of that task are damage (named), never a traceback; render's depth still reads
+    ds = open_dataset(str(store))
+    with pytest.raises(DamagedDataError) as e:
+        ds.sample(BUILDING, 2, 0, arrays=["twice"])
+    assert rel in str(e.value) and says in str(e.value), str(e.value)
+    np.testing.assert_array_equal(ds.sample(BUILDING, 2, 0, arrays=["depth"])["depth"], clean["depth"][2, 0])
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        assert {s["view"] for s in ds.samples(arrays=["twice"])} == {0, 1, 4}
+    assert {v for _, v, _ in ds.skipped["damaged"]} == {2, 3}
+
+    # --status: the task is stale, damaged, naming the file and what is wrong
+    capsys.readouterr()
+    assert build(store, lst, "--status") == 0
+    out = capsys.readouterr().out
+    assert "double           done 2, stale 1" in out and f"why: damaged: completion marker {rel}" in out \
+        and says in out, out
+
+    # --verify (even --quick) names it: "0 damaged" would be wrong; it marks the task for the next build
+    capsys.readouterr()
+    assert verify(store, "--quick") == 1
+    out = capsys.readouterr().out
+    assert f"double shard 1: completion marker {rel}" in out and "6 done task(s) checked" in out \
+        and ": 1 damaged" in out, out
+    assert not p.exists() and p.with_name("shard-00001.failed.json").exists()
+
+    # the rebuild redoes it and equals the clean store
+    assert build(store, lst) == 0
+    _assert_equal(store, clean)
+    assert verify(store) == 0
+
+
+def test_i26_a_malformed_marker_is_redone_by_a_build_without_verify(copy):
+    store, lst, clean = copy
+    for stage, shard in (("render", 0), ("double", 2)):
+        p = _marker_path(store, stage, shard)
+        p.write_text(json.dumps({**json.loads(p.read_text()), "inputs": "x"}))
+    assert build(store, lst) == 0
+    _assert_equal(store, clean)
+    assert verify(store) == 0
+    _, got = _read_all(store)
+    assert len(got) == 20
+
+
+@pytest.mark.parametrize("donor", ["double/0", "render/1"])
+def test_i26_a_marker_copied_onto_a_task_that_never_ran_is_damage(copy, donor, capsys):
+    """double shard 1 never ran (no marker, no outputs: fill values); a marker of another task is copied
+    there. The reader must not serve the fill values as valid, and --status, --verify and the build agree."""
+    store, lst, clean = copy
+    for array in ("twice", "colsum"):
+        shard_file(store, array, 1).unlink()
+    target = _marker_path(store, "double", 1)
+    stage, shard = donor.split("/")
+    shutil.copyfile(_marker_path(store, stage, int(shard)), target)
+
+    ds = open_dataset(str(store))
+    with pytest.raises(DamagedDataError) as e:
+        ds.sample(BUILDING, 2, 0, arrays=["twice"])
+    donor_tid = f"{stage}/synthetic/t5/shard-{shard}"
+    assert f"completion marker of task double/synthetic/t5/shard-1 is task {donor_tid}'s" in str(e.value), str(e.value)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        assert {s["view"] for s in ds.samples(arrays=["twice"])} == {0, 1, 4}
+
+    capsys.readouterr()
+    assert build(store, lst, "--status") == 0
+    out = capsys.readouterr().out
+    assert f"why: damaged: completion marker of task double/synthetic/t5/shard-1 is task {donor_tid}'s" in out, out
+    assert verify(store, "--quick") == 1
+    assert "double shard 1: completion marker of task double/synthetic/t5/shard-1" in capsys.readouterr().out
+    assert build(store, lst) == 0
+    _assert_equal(store, clean)
+    assert verify(store) == 0
+
+
+def _forge_same_size(path: Path, fmt, region: np.ndarray) -> None:
+    """Replace a shard object by another valid one of the same size holding `region` (every chunk with
+    a valid crc32c): the encoded shard, padded between its chunks and its index up to the old size."""
+    old = path.stat().st_size
+    blob = shards_mod.encode_shard(fmt, region)
+    n_index = int(np.prod(fmt.grid)) * 16 + 4
+    assert len(blob) <= old, (len(blob), old)
+    path.write_bytes(blob[:-n_index] + b"\0" * (old - len(blob)) + blob[-n_index:])
+
+
+def test_i26_schema_1_markers_stay_done_and_their_shards_are_checked_by_sha256(copy, capsys):
+    """Markers written before issue 26 (no "schema", no crc32c) keep their tasks done: the reader checks
+    each shard against the marker's sha256 instead. A same-size forged shard is still damage."""
+    store, lst, clean = copy
+    for p in (store / "_v360" / "markers").rglob("shard-*.json"):
+        m = json.loads(p.read_text())
+        m.pop("schema")
+        for rec in m["outputs"].values():
+            for s in rec["shards"]:
+                s.pop("crc32c")
+        p.write_text(json.dumps(m))
+    capsys.readouterr()
+    assert build(store, lst, "--dry-run") == 0
+    assert "0 task(s) to run" in capsys.readouterr().out
+    _, got = _read_all(store)
+    assert len(got) == 20
+
+    f = shard_file(store, "twice", 1)
+    fmt = shards_mod.ShardFormat.of(Store(str(store), create=False).array("synthetic", "t5", "twice"))
+    _forge_same_size(f, fmt, np.zeros_like(clean["twice"][2:4]) + 1.0)
+    with pytest.raises(DamagedDataError, match="sha256 differs"):
+        open_dataset(str(store)).sample(BUILDING, 3, 0, arrays=["twice"])
+    assert np.asarray(zarr.open_group(str(store), mode="r")[BUILDING]["twice"][3, 0]).max() == 1.0  # zarr decodes it
+    capsys.readouterr()
+    assert verify(store) == 1 and "double shard 1" in capsys.readouterr().out
+    assert build(store, lst) == 0
+    _assert_equal(store, clean)
+    assert verify(store) == 0
+
+
+def test_i26_the_export_names_a_forged_same_size_shard(export_store, tmp_path, capsys):
+    """The export reads through the reader: a shard replaced by another valid object of the same size
+    (valid chunk checksums) is a failed view, named, and exit 1; the other building still exports."""
+    from v360.export.cli import main
+
+    shutil.copytree(export_store, tmp_path / "s.zarr")
+    store = Store(str(tmp_path / "s.zarr"), create=False)
+    a = store.array("stanford2d3d", "area_5b", "depth")
+    fmt = shards_mod.ShardFormat.of(a)
+    f = tmp_path / "s.zarr" / store.shard_rel("stanford2d3d", "area_5b", "depth", 0)
+    region = np.asarray(a[:])
+    region[:, 1:] = 0  # the other cameras all fill value: a smaller object, padded to the old size
+    _forge_same_size(f, fmt, region)
+    args = ["--store", str(tmp_path / "s.zarr"), "--format", "3d60", "--no-progress", "--out", str(tmp_path / "o")]
+    assert main(args) == 1
+    captured = capsys.readouterr()
+    assert "area_5b" in captured.err and "crc32c differs" in captured.err, captured.err
+    assert "1 of 2 views exported" in captured.out, captured.out

@@ -93,11 +93,15 @@ def test_cpu_asks_blender_nothing(monkeypatch):
 
 
 def test_recorded_devices_in_words():
-    gpu = {"facts": {"render_device": {"backend": "optix", "names": ["GPU A"]}}}
-    cpu = {"facts": {"render_device": {"backend": "cpu", "names": []}}}
-    old = {"facts": {}}  # a marker from before devices were recorded
-    assert devices.recorded_devices([gpu, cpu, gpu, old, None]) == {"optix: GPU A": 2, "cpu": 1,
-                                                                    "cpu (not recorded)": 1}
+    from helpers.store_files import marker_json
+    from v360.pipeline.state import BadMarker, Marker
+
+    gpu = Marker.from_json(marker_json(facts={"render_device": {"backend": "optix", "names": ["GPU A"]}}))
+    cpu = Marker.from_json(marker_json(facts={"render_device": {"backend": "cpu", "names": []}}))
+    old = Marker.from_json(marker_json(facts={}))  # a marker from before devices were recorded
+    bad = BadMarker("m.json", "completion marker m.json is empty")  # damage: no device to count
+    assert devices.recorded_devices([gpu, cpu, gpu, old, None, bad]) == {"optix: GPU A": 2, "cpu": 1,
+                                                                         "cpu (not recorded)": 1}
 
 
 # ----------------------------------------------------------------------------- Cycles preferences

@@ -139,3 +139,23 @@ def test_store_regions_use_whole_shards(tmp_path):
     shard.write_bytes(shard.read_bytes()[:-3])
     with pytest.raises(DamagedDataError, match=r"array depth .*views 8-9.*c/2/0/0/0"):
         st.read_region("synthetic", "b", "depth", range(8, 10))
+
+
+def test_the_content_digest_sees_what_a_whole_object_crc32c_cannot(tmp_path):
+    """Two shards of equal chunk sizes and other content: their whole-object crc32c agree (a CRC over a
+    piece followed by its own CRC is a constant, and every zarr chunk and index carries one), so the
+    marker's digest (content_crc32c) leaves those CRCs out, and tells them apart."""
+    import google_crc32c
+
+    from v360.pipeline.shards import content_crc32c
+
+    a = _array(tmp_path, "float32", 0.0, (8, 16), n_views=2, per=2)
+    fmt = ShardFormat.of(a)
+    one = encode_shard(fmt, np.full((2, 4, 8, 16), 1.0, np.float32))
+    two = encode_shard(fmt, np.full((2, 4, 8, 16), 2.0, np.float32))
+    assert len(one) == len(two) and one != two
+    assert google_crc32c.value(one) == google_crc32c.value(two)  # blind to the content
+    assert content_crc32c(one, fmt) != content_crc32c(two, fmt)
+    assert content_crc32c(one, fmt) == content_crc32c(bytes(one), fmt)
+    assert content_crc32c(one[:10], fmt) is None  # no index: not a shard object
+    assert content_crc32c(one, None) == google_crc32c.value(one)  # another codec chain: the whole object

@@ -243,3 +243,137 @@ def test_reader_view_of_a_store_agrees_with_evaluate(tmp_path, one_building):
     store.delete_marker("double", "synthetic", "t3", 1)
     reader, expected = _reader_vs_evaluate(out, one_building)
     assert reader == expected == {0: "served", 1: "served", 2: "unfinished"}
+
+
+# ============================================================================ the typed marker (issue 26)
+import hashlib  # noqa: E402
+
+import google_crc32c  # noqa: E402
+import pytest  # noqa: E402
+
+from helpers.store_files import marker_json  # noqa: E402
+from v360.pipeline.files import Unparsable  # noqa: E402
+from v360.pipeline.state import BadMarker, Marker, MarkerError, ShardRecord  # noqa: E402
+
+
+def test_marker_round_trips_and_keeps_its_json_keys():
+    raw = marker_json(warnings=[{"message": "w", "view": 0, "camera": 1}], facts={"render_device": {"backend": "cpu"}})
+    m = Marker.from_json(raw)
+    assert m.to_json() == raw  # the same keys and values as the JSON it was read from
+    assert Marker.from_json(m.to_json()) == m
+    assert (m.source, m.building_id, m.shard, m.views) == ("synthetic", "b", 0, range(0, 2))
+    rec = m.shard_record("depth", "synthetic/b/depth/c/0/0/0/0")
+    assert rec == ShardRecord("synthetic/b/depth/c/0/0/0/0", 10, "a" * 64, 12345)
+    assert m.shard_record("color", "synthetic/b/color/c/0/0/0/0") is None  # records nothing of color
+    assert "records no shard object" in m.shard_record("depth", "synthetic/b/depth/c/1/0/0/0")
+    with pytest.raises(Exception):
+        m.key = "x"  # frozen
+
+
+def test_schema_1_markers_are_read_and_their_shards_checked_by_sha256():
+    raw = marker_json()
+    del raw["schema"]
+    del raw["outputs"]["depth"]["shards"][0]["crc32c"]
+    m = Marker.from_json(raw)
+    assert m.schema == 1 and m.outputs["depth"].shards[0].crc32c is None
+    pre16 = marker_json()
+    del pre16["schema"], pre16["outputs"]  # markers older than issue 16 record no shard objects
+    assert Marker.from_json(pre16).outputs == {}
+    # schema 2 must carry the crc32c of every object it wrote
+    no_crc = marker_json()
+    del no_crc["outputs"]["depth"]["shards"][0]["crc32c"]
+    with pytest.raises(MarkerError, match=r"outputs\['depth'\].shards\[0\].crc32c"):
+        Marker.from_json(no_crc)
+
+
+@pytest.mark.parametrize("change, field", [
+    (lambda d: [d], "the marker is list"),
+    (lambda d: {**d, "inputs": "render/synthetic/b/shard-0"}, "inputs is str"),
+    (lambda d: {**d, "inputs": {"render/x": {"key": 3}}}, "inputs['render/x'].key is int"),
+    (lambda d: {**d, "outputs": []}, "outputs is list"),
+    (lambda d: {**d, "identity": {**d["identity"], "views": "0-2"}}, "identity.views is str"),
+    (lambda d: {**d, "identity": {**d["identity"], "views": [2, 1]}}, "identity.views"),
+    (lambda d: {**d, "identity": {**d["identity"], "shard": None}}, "identity is dict"),
+    (lambda d: {**d, "task": "render/synthetic/b/shard-7"}, "task is str"),
+    (lambda d: {**d, "pid": "1"}, "pid is str"),
+    (lambda d: {**d, "seconds": True}, "seconds is bool"),
+    (lambda d: {**d, "schema": 9}, "schema is int 9"),
+    (lambda d: {k: v for k, v in d.items() if k != "key"}, "key is missing"),
+    (lambda d: {**d, "warnings": {"a": 1}}, "warnings is dict"),
+    (lambda d: {**d, "outputs": {"depth": {"checksummed": True, "shards": [
+        {"path": "synthetic/b/depth/../../../etc/passwd", "size": 1, "sha256": None, "crc32c": 1}]}}}, ".path"),
+    (lambda d: {**d, "outputs": {"depth": {"checksummed": True, "shards": [
+        {"path": "synthetic/b/color/c/0/0/0/0", "size": 1, "sha256": None, "crc32c": 1}]}}}, ".path"),
+    (lambda d: {**d, "outputs": {"depth": {"checksummed": True, "shards": [
+        {"path": "synthetic/b/depth/c/0/0/0/0", "size": 1, "sha256": "xyz", "crc32c": 1}]}}}, ".sha256"),
+    (lambda d: {**d, "outputs": {"depth": {"checksummed": True, "shards": [
+        {"path": "synthetic/b/depth/c/0/0/0/0", "size": None, "sha256": None, "crc32c": 1}]}}}, "shards[0] is dict"),
+])
+def test_marker_from_json_says_what_is_wrong(change, field):
+    with pytest.raises(MarkerError) as e:
+        Marker.from_json(change(marker_json()), "completion marker M.json")
+    assert str(e.value).startswith("completion marker M.json: ") and field in str(e.value), str(e.value)
+
+
+def test_load_marker_makes_damage_of_what_does_not_parse_or_validate():
+    assert state.load_marker(None, "m.json") is None
+    torn = state.load_marker(Unparsable("is not valid JSON (Expecting value at line 1 column 1)"), "m.json")
+    assert torn == BadMarker("m.json", "completion marker m.json is not valid JSON (Expecting value at line 1 column 1)")
+    bad = state.load_marker({**marker_json(), "inputs": "x"}, "m.json")
+    assert isinstance(bad, BadMarker) and "inputs is str" in bad.why
+    assert isinstance(state.load_marker(marker_json(), "m.json"), Marker)
+    # a failure record that is no object is still a failure, with a text error
+    assert state.load_failure([1]) == {"error": "(its failure record is unreadable)"}
+    assert state.load_failure({"error": 3}) == {"error": "3"}
+
+
+def test_a_marker_is_its_own_task_only():
+    m = Marker.from_json(marker_json(views=(0, 2)))
+    assert state.not_its_task(m, "render/synthetic/b/shard-0", range(0, 2)) == ""
+    assert "is task render/synthetic/b/shard-0's" in state.not_its_task(m, "render/synthetic/b/shard-1")
+    assert "is task render/synthetic/b/shard-0's" in state.not_its_task(m, "render/synthetic/c/shard-0")
+    assert "is task render/synthetic/b/shard-0's" in state.not_its_task(m, "double/synthetic/b/shard-0")
+    assert "records views 0-1, the task holds views 0-2" in state.not_its_task(m, "render/synthetic/b/shard-0",
+                                                                                range(0, 3))
+
+
+def test_shard_mismatch_checks_presence_size_and_digest():
+    data, other = b"x" * 100, b"y" * 100
+    rec = ShardRecord("p", 100, hashlib.sha256(data).hexdigest(), google_crc32c.value(data))
+    crc = google_crc32c.value  # the digest function of the array (shards.content_crc32c for v360's shards)
+    assert state.shard_mismatch(data, rec, crc) == ""
+    assert "crc32c differs" in state.shard_mismatch(other, rec, crc)  # same size, another object: a swap
+    assert state.shard_mismatch(None, rec, crc) == "is missing"
+    assert state.shard_mismatch(data[:50], rec, crc) == "has 50 bytes, the task wrote 100"
+    assert "sha256 differs" in state.shard_mismatch(other, rec)  # no digest function given: the sha256
+    old = ShardRecord("p", 100, rec.sha256, None)  # schema 1: the sha256 decides
+    assert state.shard_mismatch(data, old, crc) == "" and "sha256 differs" in state.shard_mismatch(other, old, crc)
+    absent = ShardRecord("p", None, None, None)
+    assert state.shard_mismatch(None, absent) == "" and "wrote none there" in state.shard_mismatch(data, absent)
+
+
+def test_adding_the_digest_changes_no_task_key(tmp_path, one_building):
+    """The key covers what a task is (stage, version, params, upstream keys, identity), never what it
+    wrote: markers of schema 1 (no crc32c) stay done, with the same keys as a fresh build's."""
+    import json
+
+    out = tmp_path / "s.zarr"
+    argv = ["--buildings", str(one_building), "--out", str(out), "--workers", "0", "--quiet",
+            "--registry", REG, "--report", str(tmp_path / "report"), "--set", "pipeline.views_per_shard=2"]
+    assert cli.build_main(argv) == 0
+    keys = {}
+    for p in (out / "_v360/markers/synthetic/t3").rglob("shard-*.json"):
+        m = json.loads(p.read_text())
+        keys[p.name, p.parent.name] = m["key"]
+        del m["schema"]  # as written before issue 26
+        for rec in m["outputs"].values():
+            for s in rec["shards"]:
+                s.pop("crc32c")
+        p.write_text(json.dumps(m))
+    registry = load_registry(REG)
+    config = resolve_config(registry, [], ["pipeline.views_per_shard=2"])
+    infos = inspect_buildings(read_building_list(one_building), {}, 2, registry.sources)
+    expected, states = state.evaluate(registry, config.params, infos, Store(str(out), create=False))
+    shard_tasks = {t: s for t, s in states.items() if expected[t].source is not None}
+    assert shard_tasks and all(s.state == state.DONE and s.marker.schema == 1 for s in shard_tasks.values())
+    assert sorted(keys.values()) == sorted(expected[t].key for t in shard_tasks)

@@ -275,7 +275,7 @@ class V360Dataset:
             fmt = self._format(meta, name, a)
             if fmt is None:  # another codec chain (an older store): zarr decodes, after the bytes are checked
                 if vouched is not None:
-                    check_vouched(self.files.read_bytes(rel), rel, name, vouched)
+                    check_vouched(self.files.read_bytes(rel), rel, name, vouched, None)
                 return np.asarray(a[view, c])
             shard = self._decoded_shard(meta, name, rel, fmt, view // fmt.shard_shape[0], vouched)
             return shard[view % fmt.shard_shape[0]][c].copy()
@@ -314,7 +314,7 @@ class V360Dataset:
             return hit[1]
         data = self.files.read_bytes(rel)
         if vouched is not None:
-            check_vouched(data, rel, name, vouched)
+            check_vouched(data, rel, name, vouched, fmt)
         decoded = decode_shard(fmt, data, fmt.views_in(k))
         self._shards[name] = ((meta.name, rel, token), decoded)
         return decoded

@@ -184,3 +184,27 @@ def decode_shard(fmt: ShardFormat, data: bytes | None, n_views: int) -> np.ndarr
         out[tuple(slice(a, a + c) for a, c in zip(lo, fmt.chunk_shape))] = \
             np.frombuffer(values, dtype=fmt.dtype).reshape(fmt.chunk_shape)
     return out
+
+
+def content_crc32c(data: bytes, fmt: "ShardFormat | None") -> int | None:
+    """The digest a completion marker records of a shard object (and its readers check): crc32c over
+    what the object holds, i.e. each stored chunk's compressed bytes (in index order) and then the
+    index, leaving out the crc32c that each of them carries. Why not a crc32c of the whole object: a
+    CRC over a piece followed by that piece's own CRC is a constant, so over zarr's self-checksummed
+    chunks it would depend on their lengths alone, and two shards of equal chunk sizes but other
+    content (a swap) would agree. fmt None (an array of another codec chain): crc32c of the whole
+    object. None when the object's index does not parse (it is then not the object recorded)."""
+    if fmt is None:
+        return google_crc32c.value(data)
+    n_index = int(np.prod(fmt.grid)) * 16 + 4
+    if len(data) < n_index:
+        return None
+    raw = data[-n_index:-4]
+    limit, view, crc = len(data) - n_index, memoryview(data), 0
+    for start, length in np.frombuffer(raw, dtype="<u8").reshape(-1, 2).tolist():
+        if start == EMPTY and length == EMPTY:
+            continue
+        if length < 4 or start + length > limit:
+            return None
+        crc = google_crc32c.extend(crc, view[start:start + length - 4])
+    return google_crc32c.extend(crc, raw)

@@ -32,7 +32,6 @@ import re
 from dataclasses import dataclass, field
 from typing import Any
 
-import google_crc32c
 import numpy as np
 
 from v360.errors import V360Error
@@ -399,27 +398,24 @@ def not_its_task(marker: Marker, tid: str, views: range | None = None) -> str:
     return ""
 
 
-def shard_mismatch(data: bytes | None, rec: ShardRecord) -> str:
+def shard_mismatch(data: bytes | None, rec: ShardRecord, crc32c_of=None) -> str:
     """'' when `data` (a whole shard object's bytes, None: no object) is the object `rec` records;
-    else what differs. Checked: presence, size, then the crc32c (schema-1 markers: the sha256). Pure,
-    and separate from decoding, so a reader may decode all or part of the bytes it checked."""
+    else what differs. Checked: presence, size, then the digest: the crc32c (crc32c_of: the array's
+    digest function, shards.content_crc32c with its format), or the sha256 where the record has no
+    crc32c (schema-1 markers) or no crc32c_of is given. Pure, and separate from decoding, so a reader
+    may decode all or part of the bytes it checked."""
     if rec.size is None:
         return "" if data is None else "exists, but the task wrote none there (all fill values)"
     if data is None:
         return "is missing"
     if len(data) != rec.size:
         return f"has {len(data)} bytes, the task wrote {rec.size}"
-    if rec.crc32c is not None:
-        if google_crc32c.value(data) != rec.crc32c:
+    if rec.crc32c is not None and crc32c_of is not None:
+        if crc32c_of(data) != rec.crc32c:
             return "is not the object the task wrote (its crc32c differs: swapped, replaced or changed)"
     elif rec.sha256 is not None and hashlib.sha256(data).hexdigest() != rec.sha256:
         return "is not the object the task wrote (its sha256 differs: swapped, replaced or changed)"
     return ""
-
-
-def shard_crc32c(data: bytes) -> int:
-    """The digest a marker records of a shard object (crc32c over its bytes)."""
-    return google_crc32c.value(data)
 
 
 # ============================================================================ what a task should be
@@ -690,12 +686,8 @@ def output_problems(files, marker: Marker, *, quick: bool = True) -> list[str]:
                 problems.append(f"shard file {path} of array {name} is missing")
             elif size != want:
                 problems.append(f"shard file {path} of array {name} has {size} bytes, the task wrote {want}")
-            elif not quick:
-                data = files.read_bytes(path)
-                why = shard_mismatch(data, shard)
-                if not why and shard.sha256 is not None and shard.crc32c is not None \
-                        and hashlib.sha256(data).hexdigest() != shard.sha256:
-                    why = "changed since it was written (sha256 differs)"
+            elif not quick:  # the sha256 (--verify then decodes each shard, checking its crc32c as it reads)
+                why = shard_mismatch(files.read_bytes(path), shard)
                 if why:
                     problems.append(f"shard file {path} of array {name} {why}")
     return problems

@@ -29,7 +29,7 @@ from . import state
 from .marker_cache import output_files, read_marker_files
 from .files import Files, json_default  # noqa: F401 - Files re-exported (tests, reader)
 from .ownership import claim_location
-from .shards import ShardFormat, decode_shard, encode_shard
+from .shards import ShardFormat, content_crc32c, decode_shard, encode_shard
 from .stage import ArraySpec
 
 SCHEMA_VERSION = 1
@@ -70,16 +70,17 @@ class ShardMismatchError(V360Error, ValueError):
     """A shard object's bytes are not the object its task's marker records (size or digest)."""
 
 
-def check_vouched(data: bytes | None, rel: str, name: str, marker) -> bytes | None:
-    """`data` (the bytes read of shard object `rel` of array `name`; None: no object) if they are the
-    object `marker` records there, else ShardMismatchError saying what differs. The check is over the
-    whole object's bytes, apart from decoding: any decoder (whole shard, or a few chunks) may follow."""
+def check_vouched(data: bytes | None, rel: str, name: str, marker, fmt: ShardFormat | None) -> bytes | None:
+    """`data` (the bytes read of shard object `rel` of array `name`, of shard format `fmt`; None: no
+    object) if they are the object `marker` records there, else ShardMismatchError saying what differs.
+    The check is over the whole object's bytes, apart from decoding: any decoder (whole shard, or a few
+    chunks) may follow."""
     rec = marker.shard_record(name, rel)
     if rec is None:
         return data  # the marker records no shard objects of this array (a store older than issue 16)
     if isinstance(rec, str):
         raise ShardMismatchError(rec)
-    why = state.shard_mismatch(data, rec)
+    why = state.shard_mismatch(data, rec, lambda b: content_crc32c(b, fmt))
     if why:
         raise ShardMismatchError(f"the shard object {why}")
     return data
@@ -261,23 +262,19 @@ class Store:
                     per = a.shards[0] if a.shards else 1
                     for first in range(views.start - views.start % per, views.stop, per):
                         rel = self.shard_rel(source, building_id, name, first, a)
-                        self.vouched_bytes(rel, name, vouched)
+                        check_vouched(self.files.read_bytes(rel), rel, name, vouched, ShardFormat.of(a))
                 return a[views.start:views.stop]
             fmt, first, n = whole
             parts = []
             for k in range(first, first + n):
                 rel = self.shard_rel(source, building_id, name, k * fmt.shard_shape[0], a)
-                data = self.vouched_bytes(rel, name, vouched) if vouched is not None else self.files.read_bytes(rel)
+                data = self.files.read_bytes(rel)
+                if vouched is not None:
+                    check_vouched(data, rel, name, vouched, fmt)
                 parts.append(decode_shard(fmt, data, fmt.views_in(k)))
             return np.concatenate(parts) if n > 1 else parts[0]
         except Exception as e:  # noqa: BLE001 - a digest, checksum, zstd or shard-index failure: which file, which views
             raise damaged_read(self.location, source, building_id, name, views, rel, e) from None
-
-    def vouched_bytes(self, rel: str, name: str, marker: "state.Marker") -> bytes | None:
-        """The bytes of the shard object `rel` of array `name`, checked against what `marker` records
-        of it (ShardMismatchError if they are not the object it wrote; a marker recording no shards of
-        the array, from an older store, checks nothing)."""
-        return check_vouched(self.files.read_bytes(rel), rel, name, marker)
 
     def write_region(self, source: str, building_id: str, name: str, views: range, data: np.ndarray) -> None:
         a = self.array(source, building_id, name)
@@ -309,12 +306,12 @@ class Store:
         size, sha256 and crc32c (size None: no object, i.e. every chunk was the fill value). Kept in
         the task's completion marker (state.output_problems, state.shard_mismatch check them)."""
         a = self.array(source, building_id, name)
-        out = []
+        fmt, out = ShardFormat.of(a), []
         for start in range(views.start, views.stop, a.shards[0]):
             rel = self.shard_rel(source, building_id, name, start)
             data = self.files.read_bytes(rel)
             out.append(state.ShardRecord(rel, None, None, None) if data is None else
-                       state.ShardRecord(rel, len(data), hashlib.sha256(data).hexdigest(), state.shard_crc32c(data)))
+                       state.ShardRecord(rel, len(data), hashlib.sha256(data).hexdigest(), content_crc32c(data, fmt)))
         return out
 
     # ---- markers ----------------------------------------------------------------------------
