@@ -10,8 +10,11 @@ record. `judge` compares the two and names the first thing that differs, in this
 code version; parameter X (old -> new); input file F; identity (views, scan names, dims); upstream S
 (its key changed, it is not done, or it was recomputed after this task consumed it).
 
-A done task whose outputs are not what its marker recorded (a shard object or zarr.json missing,
-or of another size: `output_problems`) is stale, "damaged: ...". The reader judges a view from the
+A completion marker is a `Marker` (typed, validated by `Marker.from_json`); a marker file that does
+not parse or validate is a `BadMarker`, and one whose identity is not its task's (`not_its_task`) is
+another task's: both are damage. A done task whose outputs are not what its marker recorded (a shard
+object or zarr.json missing, or of another size: `output_problems`) is stale, "damaged: ...". Every
+shard read is checked against its marker's record of it (`shard_mismatch`) before it is decoded. The reader judges a view from the
 markers alone (`chain_state`: no config): current when every marker it depends on exists and
 its recorded upstream keys and output ids equal those of the upstream markers there now.
 
