@@ -278,6 +278,7 @@ def test_horizonnet_excludes_views_without_manhattan_corners(tmp_path, capsys):
     normal[0, 0, ..., 0] = np.where(wall, np.cos(lon)[None], normal[0, 0, ..., 0])  # walls turning everywhere
     normal[0, 0, ..., 1] = np.where(wall, np.sin(lon)[None], normal[0, 0, ..., 1])
     store.write_region("synthetic", "box_room", "normal", range(0, 1), normal)
+    ES.rewrite_markers(store, "synthetic", "box_room")  # the edit, vouched for (else it is damage)
     out = tmp_path / "h"
     assert main(["--store", str(tmp_path / "s.zarr"), "--format", "horizonnet", "--out", str(out), "--no-progress"]) == 0
     captured = capsys.readouterr()

@@ -103,3 +103,11 @@ def copy_building(path, source: str, bid: str, new_bid: str) -> None:
     store.ensure_building(source, new_bid, {"building_id": new_bid})
     for st in (s for s in default_registry().stages if s.scope == "shard"):
         store.write_marker(st.name, source, new_bid, 0, stage_marker(store, st, source, new_bid, n))
+
+
+def rewrite_markers(store: Store, source: str, bid: str) -> None:
+    """After a test edits a building's arrays in place: markers that record what is there now (each
+    read is checked against its marker, so an edit behind the markers' back would be damage)."""
+    n = int(store.building_group(source, bid).attrs["n_views"])
+    for st in (s for s in default_registry().stages if s.scope == "shard"):
+        store.write_marker(st.name, source, bid, 0, stage_marker(store, st, source, bid, n))
