@@ -30,6 +30,7 @@ from v360 import conventions
 from v360.conventions import CAMERAS, depth_to_points, direction_to_pixel, theta_to_row
 from v360.errors import DamagedDataError, ReaderError
 from v360.pipeline import state
+from v360.pipeline.vouched import LastShards, check_vouched
 from v360.splits import S2D3D_FOLD1_TEST, S2D3D_FOLD1_TRAIN, SPLITS, split_of  # noqa: F401
 
 __all__ = ["open_dataset", "V360Dataset", "split_of", "pixel_to_direction", "direction_to_pixel",
@@ -179,8 +180,7 @@ class V360Dataset:
         self._problems: dict = {}  # task id -> what is wrong with the outputs its marker vouches for
         self._owner_has_markers: dict = {}  # (building, stage) -> whether it has any marker there
         self._array_cache: dict = {}  # building -> {name: zarr.Array}
-        self._formats: dict = {}  # (building, array) -> its shards.ShardFormat (None: read through zarr)
-        self._shards: dict = {}  # array -> ((building, shard path, what vouches for it), the decoded shard): the last read
+        self._last = LastShards(self.files)  # the last decoded shard of each array, checked against its marker
         self.skipped: dict[str, list] = {"unfinished": [], "stale": [], "damaged": []}  # by the last index()
 
     # ---- what is in the store
@@ -199,8 +199,7 @@ class V360Dataset:
         return CAMERAS
 
     def building(self, building) -> BuildingMeta:
-        name = self._name(building)
-        return self._meta[name]
+        return self._meta[self._name(building)]
 
     def __len__(self) -> int:
         """Panoramas in the store (views x cameras), built or not."""
@@ -244,9 +243,8 @@ class V360Dataset:
                 judged = self._signatures(meta, tids)
             try:
                 out = {name: self._read(meta, arrs, name, view, c) for name in names}
-            except DamagedDataError:
-                # judged from markers read earlier (a long-lived reader, or a build rewrote the view in
-                # between): damage is reported only as the markers in the store now judge it
+            except DamagedDataError:  # judged from markers read earlier (a long-lived reader, a rewrite
+                # in between): damage is reported only as the markers in the store now judge it
                 if not done_only or (_attempt and self._signatures(meta, tids, now=True) == judged):
                     raise
                 self._forget(meta)
@@ -260,64 +258,32 @@ class V360Dataset:
         return out
 
     def _read(self, meta: BuildingMeta, arrs: dict, name: str, view: int, c) -> np.ndarray:
-        """One array of one view (camera c, or a slice): the whole shard object's bytes are read, checked
-        against the marker of the task that wrote them where it is known (its digest: a shard swapped in
-        from another view or building is damage), then decoded; any failure is damage, named."""
+        """One array of one view (camera c, or a slice): its whole shard object is read, checked against its
+        writer's marker where judged (a shard swapped in is damage), then decoded; any failure: damage, named."""
         if name not in arrs:
             raise DamagedDataError(f"store {self.location}: array {name} of building {meta.name}, view {view}: its "
                                    f"zarr.json is missing (damaged); run v360-build --verify, then v360-build")
-        from v360.pipeline.store import check_vouched, damaged_read, shard_key
-
+        from v360.pipeline.store import damaged_read, shard_key
         a = arrs[name]
         rel = f"{meta.name}/{name}/{shard_key(a, view)}"
         try:
             vouched = self._vouching_marker(meta, name, view, arrs)
-            fmt = self._format(meta, name, a)
-            if fmt is None:  # another codec chain (an older store): zarr decodes, after the bytes are checked
+            shard = self._last.decoded(meta.name, name, rel, a, view, vouched)
+            if shard is None:  # another codec chain (an older store): zarr decodes, after the bytes are checked
                 if vouched is not None:
                     check_vouched(self.files.read_bytes(rel), rel, name, vouched, None)
                 return np.asarray(a[view, c])
-            shard = self._decoded_shard(meta, name, rel, fmt, view // fmt.shard_shape[0], vouched)
-            return shard[view % fmt.shard_shape[0]][c].copy()
+            return shard[view % a.shards[0]][c].copy()
         except Exception as e:  # noqa: BLE001 - digest, checksum, zstd or shard index: name the file
             raise damaged_read(self.location, meta.source, meta.building_id, name, range(view, view + 1), rel,
                                e) from None
 
     def _vouching_marker(self, meta: BuildingMeta, name: str, view: int, arrs: dict):
-        """The marker of the task that wrote `name` for `view`, where the reader has judged it current
-        (the shard's bytes are checked against it); None otherwise (done_only=False reads)."""
+        """The marker of the task that wrote `name` for `view` if judged current (reads are checked against it)."""
         tid = state.task_id(self._owner(meta, name, arrs), meta.source, meta.building_id,
                             state.shard_of_view(view, meta.views_per_shard))
         ch = self._chains.get(tid)
         return ch.markers.get(tid) if ch is not None and ch.state == state.DONE else None
-
-    def _format(self, meta: BuildingMeta, name: str, a):
-        """The shard layout of an array (pipeline/shards.py), None for another codec chain; once per array."""
-        from v360.pipeline.shards import ShardFormat
-
-        key = (meta.name, name)
-        if key not in self._formats:
-            self._formats[key] = ShardFormat.of(a)
-        return self._formats[key]
-
-    def _decoded_shard(self, meta: BuildingMeta, name: str, rel: str, fmt, k: int, vouched) -> np.ndarray:
-        """Shard k of an array, decoded from bytes checked against `vouched` (a marker, or None). The
-        last shard of each array is kept for the next sample, keyed by what vouches for it: the
-        marker's record of the object (a rewrite records another), else the file's signature (local)."""
-        from v360.pipeline.shards import decode_shard
-        from v360.pipeline.store import check_vouched
-
-        rec = vouched.shard_record(name, rel) if vouched is not None else None
-        token = ("record", rec) if isinstance(rec, state.ShardRecord) else ("file", self.files.signature(rel))
-        hit = self._shards.get(name)
-        if hit is not None and hit[0] == (meta.name, rel, token) and token[1] is not None:
-            return hit[1]
-        data = self.files.read_bytes(rel)
-        if vouched is not None:
-            check_vouched(data, rel, name, vouched, fmt)
-        decoded = decode_shard(fmt, data, fmt.views_in(k))
-        self._shards[name] = ((meta.name, rel, token), decoded)
-        return decoded
 
     def samples(self, *, source: str | None = None, split: str | None = None, layout_valid: bool = False,
                 buildings=None, cameras=None, arrays=None, done_only: bool = True) -> Iterator[dict]:
@@ -373,7 +339,6 @@ class V360Dataset:
             if layout_valid:
                 if "layout_usable" not in arrs or not done.any():
                     continue
-                # the current views only, each shard checked against its marker (a damaged one: named)
                 usable = np.stack([np.asarray(self._read(meta, arrs, "layout_usable", v, slice(None)), bool)
                                    if done[v] else np.zeros(arrs["layout_usable"].shape[1:], bool) for v in range(meta.n_views)])
             for v in range(meta.n_views):
@@ -474,8 +439,7 @@ class V360Dataset:
         return state.chain_state(self.files, tid, self._chains)
 
     def _view_verdict(self, meta: BuildingMeta, view: int, tids: dict) -> tuple[str, str] | None:
-        """None when every task behind these arrays is current and its outputs are as its marker
-        recorded; else ("unfinished" | "stale" | "damaged", why): state.view_verdict."""
+        """None when the tasks behind these arrays are current, their own and undamaged: state.view_verdict."""
         k = state.shard_of_view(view, meta.views_per_shard)
         views = range(k * meta.views_per_shard, min((k + 1) * meta.views_per_shard, meta.n_views))
         return state.view_verdict(self.files, tids.values(), self._chains, self._problems, views)
@@ -492,7 +456,7 @@ class V360Dataset:
         mine = (meta.source, meta.building_id)
         self._chains = {t: v for t, v in self._chains.items() if state.parse_task_id(t)[1:3] != mine}
         self._problems = {t: v for t, v in self._problems.items() if state.parse_task_id(t)[1:3] != mine}
-        self._shards = {k: v for k, v in self._shards.items() if v[0][0] != meta.name}
+        self._last.forget(meta.name)
 
     def _metadata(self, meta: BuildingMeta, present: dict, view: int, c: int, read: dict) -> dict:
         position = meta.scan_xyz[view].copy() if view < len(meta.scan_xyz) else np.full(3, np.nan)

@@ -1,4 +1,5 @@
-"""Content-hash task keys: sha256 over canonical JSON (sorted keys, no whitespace, UTF-8)."""
+"""Task ids ("stage/source/building/shard-k") and content-hash task keys: sha256 over canonical JSON
+(sorted keys, no whitespace, UTF-8)."""
 from __future__ import annotations
 
 import hashlib
@@ -17,3 +18,10 @@ def task_key(stage: str, version: str, params: dict, upstream_keys: list[str], i
     payload = {"stage": stage, "version": version, "params": params,
                "upstream": list(upstream_keys), "identity": identity}
     return hashlib.sha256(canonical_json(payload).encode("utf-8")).hexdigest()
+
+
+def task_id(stage: str, source: str | None, building_id: str | None, shard: int | None) -> str:
+    """The id of one task: "<stage>/<source>/<building_id>/shard-<k>", the stage name for dataset tasks."""
+    if source is None:
+        return stage
+    return f"{stage}/{source}/{building_id}/shard-{shard}"

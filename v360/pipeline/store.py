@@ -22,7 +22,7 @@ from typing import Any
 import numpy as np
 import zarr
 
-from v360.errors import DamagedDataError, StoreError, V360Error  # noqa: F401 - re-exported
+from v360.errors import DamagedDataError, StoreError  # noqa: F401 - re-exported
 from v360.fileio import local_path
 
 from . import state
@@ -31,6 +31,7 @@ from .files import Files, json_default  # noqa: F401 - Files re-exported (tests,
 from .ownership import claim_location
 from .shards import ShardFormat, content_crc32c, decode_shard, encode_shard
 from .stage import ArraySpec
+from .vouched import ShardMismatchError, check_vouched  # noqa: F401 - re-exported
 
 SCHEMA_VERSION = 1
 
@@ -64,26 +65,6 @@ def is_checksummed(array) -> bool:
 def shard_key(array, view: int) -> str:
     """The key (within the array) of the shard object holding `view` of a v360 array."""
     return array.metadata.encode_chunk_key((view // array.shards[0],) + (0,) * (array.ndim - 1))
-
-
-class ShardMismatchError(V360Error, ValueError):
-    """A shard object's bytes are not the object its task's marker records (size or digest)."""
-
-
-def check_vouched(data: bytes | None, rel: str, name: str, marker, fmt: ShardFormat | None) -> bytes | None:
-    """`data` (the bytes read of shard object `rel` of array `name`, of shard format `fmt`; None: no
-    object) if they are the object `marker` records there, else ShardMismatchError saying what differs.
-    The check is over the whole object's bytes, apart from decoding: any decoder (whole shard, or a few
-    chunks) may follow."""
-    rec = marker.shard_record(name, rel)
-    if rec is None:
-        return data  # the marker records no shard objects of this array (a store older than issue 16)
-    if isinstance(rec, str):
-        raise ShardMismatchError(rec)
-    why = state.shard_mismatch(data, rec, lambda b: content_crc32c(b, fmt))
-    if why:
-        raise ShardMismatchError(f"the shard object {why}")
-    return data
 
 
 def damaged_read(location: str, source: str, building_id: str, name: str, views: range, shard_rel: str,
