@@ -55,6 +55,14 @@ class DamagedDataError(ReaderError):
     building, the view and the shard file. `v360-build --verify` finds these; a build repairs them."""
 
 
+class StoreLinkError(DamagedDataError):
+    """A folder or file inside a local store (a building, array or `_v360` folder, a shard, a marker)
+    is a symbolic link: damage, which v360 never reads, writes or deletes through; the message names
+    the link and its target. The user moves the data into the store in its place and runs again."""
+
+    exit_code = 2
+
+
 class SourceError(V360Error, ValueError):
     """A building's input files are missing or malformed; the message names the file and the problem."""
 
@@ -80,8 +88,8 @@ class CornerError(V360Error, ValueError):
 
 
 _BY_NAME = {c.__name__: c for c in (V360Error, ConfigError, BuildingListError, StoreError, OwnershipError,
-                                    StoreLockedError, ReaderError, DamagedDataError, SourceError, LabelTableError, RenderError,
-                                    TaskError)}
+                                    StoreLockedError, ReaderError, DamagedDataError, StoreLinkError, SourceError,
+                                    LabelTableError, RenderError, TaskError)}
 
 
 def to_record(e: BaseException) -> dict:

@@ -41,6 +41,7 @@ CONTRACT_ARRAYS: tuple[str, ...] = ("color", "depth", "normal", "semantic", "nyu
                                     "boundary_bottom", "boundary_top_valid", "boundary_bottom_valid", "depth_valid")
 _VALIDITY = ("layout_usable", "valid_top_fraction", "valid_bottom_fraction")
 _SMALL = 4096  # elements per camera up to which a view's array is read for all its cameras at once
+MAX_VIEWS, MAX_HEIGHT = 1_000_000, 65_536  # a building attribute beyond these is damage, not an allocation
 
 
 # ARRAY_STAGE (which stage writes each array) is derived from the product registry on first use.
@@ -143,10 +144,12 @@ class BuildingMeta:
 class V360Dataset:
     """A read-only view of a v360 store (see the module docstring)."""
 
-    def __init__(self, location):
+    def __init__(self, location, registry=None):
+        """registry: the stage registry whose declarations each array's zarr.json must match (default:
+        the product's; arrays it does not declare are not judged)."""
         import zarr
 
-        from v360.pipeline.store import SCHEMA_VERSION, Store, Files
+        from v360.pipeline.store import SCHEMA_VERSION, Files, Store, root_damage
 
         if isinstance(location, Store):
             self.location = location.location
@@ -154,28 +157,36 @@ class V360Dataset:
             self.files = location.files
         else:
             self.location = str(location)
+            self.files = Files(self.location)
+            damage = root_damage(self.files)
+            if damage is not None:
+                raise DamagedDataError(f"store {self.location}: is damaged: {damage}; run v360-build to repair it "
+                                       "(its data and completion markers are still there)")
             try:
                 self.root = zarr.open_group(self.location, mode="r", zarr_format=3)
             except Exception as e:  # noqa: BLE001 - zarr raises several types
                 raise ReaderError(f"store {self.location}: cannot be opened as a zarr v3 group ({e})") from None
-            self.files = Files(self.location)
         schema = self.root.attrs.get("v360_schema")
         if schema != SCHEMA_VERSION:
             raise ReaderError(f"store {self.location}: not a v360 store of schema {SCHEMA_VERSION} "
                               f"(v360_schema = {schema!r})")
+        self._registry = registry
         self._meta: dict[str, BuildingMeta] = {}
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore")
-            for source, g in sorted(self.root.groups()):
-                for bid, bg in sorted(g.groups()):
-                    self._meta[f"{source}/{bid}"] = self._read_meta(source, bid, bg)
+        self._damaged: dict[str, str] = {}  # building -> why it is not listed (damaged metadata, a link)
+        self._read_buildings()
         # Buildings with completion markers but no group metadata: damage, named (a build repairs it).
-        self.damaged_buildings: list[str] = [
-            f"{s}/{b}" for s, b in state.buildings_with_markers(self.files) if f"{s}/{b}" not in self._meta]
-        if self.damaged_buildings:
-            warnings.warn(f"store {self.location}: building(s) {', '.join(self.damaged_buildings)} have completion "
+        missing = [f"{s}/{b}" for s, b in state.buildings_with_markers(self.files)
+                   if f"{s}/{b}" not in self._meta and f"{s}/{b}" not in self._damaged]
+        if missing:
+            warnings.warn(f"store {self.location}: building(s) {', '.join(missing)} have completion "
                           "markers but no zarr.json (their metadata is missing; damaged): not listed. Run "
                           "v360-build --verify, then v360-build to repair them", stacklevel=2)
+        if self._damaged:
+            warnings.warn(f"store {self.location}: building(s) not listed: "
+                          + "; ".join(f"{b}: {why}" for b, why in self._damaged.items()), stacklevel=2)
+        self._damaged.update(dict.fromkeys(missing, "the building's zarr.json is missing"))
+        self.damaged_buildings: list[str] = sorted(self._damaged)
+        self._bad_arrays: dict = {}  # building -> {array: what is wrong with its zarr.json}
         self._chains: dict = {}  # task id -> state.ChainState (the markers alone judge "current")
         self._problems: dict = {}  # task id -> what is wrong with the outputs its marker vouches for
         self._owner_has_markers: dict = {}  # (building, stage) -> whether it has any marker there
@@ -223,6 +234,10 @@ class V360Dataset:
             raise ReaderError(f"{meta.name}: view {view} out of range (0..{meta.n_views - 1})")
         c, arrs = self._camera_index(meta, camera), self._handles(meta)
         names = self._array_names(arrs, arrays, meta)
+        bad = self._bad_array(meta, names)
+        if bad is not None:  # served neither as done nor with done_only=False: its values would be misread
+            raise DamagedDataError(f"store {self.location}: {meta.name} view {view}: {bad[1]}; run v360-build "
+                                   "--verify, then v360-build to repair it")
         for _attempt in range(3):
             if done_only:
                 tids = self._view_tasks(meta, names, view)
@@ -299,7 +314,7 @@ class V360Dataset:
         wanted = None if buildings is None else {self._name(b) for b in buildings}
         self.skipped = {"unfinished": [], "stale": [], "damaged": []}
         if done_only and wanted is None:
-            self.skipped["damaged"] += [(b, None, "the building's zarr.json is missing") for b in self.damaged_buildings]
+            self.skipped["damaged"] += [(b, None, why) for b, why in self._damaged.items()]
         out = []
         for name, meta in self._meta.items():
             if source is not None and meta.source != source:
@@ -314,7 +329,11 @@ class V360Dataset:
             if layout_valid:
                 need.add("layout_usable")
             done = np.ones(meta.n_views, bool)
-            if done_only:
+            bad = self._bad_array(meta, sorted(need))
+            if bad is not None:
+                done[:] = False
+                self.skipped["damaged"] += [(name, v, bad[1]) for v in range(meta.n_views)]
+            elif done_only:
                 for v in range(meta.n_views):
                     verdict = self._view_verdict(meta, v, self._view_tasks(meta, need, v))
                     if verdict is not None:
@@ -350,29 +369,99 @@ class V360Dataset:
     # ---- internals
     def _name(self, building) -> str:
         name = "/".join(building) if isinstance(building, (tuple, list)) else str(building)
+        if name in self._damaged:
+            raise DamagedDataError(f"store {self.location}: building {name} is damaged: {self._damaged[name]}; run "
+                                   "v360-build --verify, then v360-build to repair it")
         if name not in self._meta:
             raise ReaderError(f"store {self.location}: no building {name!r}")
         return name
 
+    def _read_buildings(self) -> None:
+        """Every building group: its metadata (BuildingMeta), or why it is damaged (a zarr.json that is no
+        group's, attributes of the wrong type or range, a link on the way): never read through a link."""
+        from v360.pipeline.store import group_problem
+
+        for source in self.files.list_dirs(""):
+            if source == state.STATE_DIR:
+                continue
+            try:
+                if not self.files.exists(f"{source}/zarr.json"):
+                    continue  # not a zarr group: nothing of v360's
+                bids = self.files.list_dirs(source)
+            except DamagedDataError as e:  # a link (StoreLinkError)
+                self._damaged[f"{source}/*"] = str(e)
+                continue
+            for bid in bids:
+                name = f"{source}/{bid}"
+                try:
+                    data = self.files.read_bytes(f"{name}/zarr.json")
+                    if data is None:
+                        continue  # no group (markers without one are named by __init__)
+                    problem = group_problem(data, f"{name}/zarr.json")
+                    if problem is not None:
+                        raise DamagedDataError(problem)
+                    with warnings.catch_warnings():
+                        warnings.simplefilter("ignore")
+                        self._meta[name] = self._read_meta(source, bid, self.root[name])
+                except DamagedDataError as e:
+                    self._damaged[name] = str(e)
+
     def _handles(self, meta: BuildingMeta) -> dict:
-        """The building's arrays {name: zarr.Array}, opened once (metadata is read once per array)."""
+        """The building's arrays {name: zarr.Array} whose zarr.json is the one their stage declares,
+        opened once (metadata is read once per array); the others are kept in _bad_arrays with why."""
         if meta.name not in self._array_cache:
-            g = self.root[f"{meta.source}/{meta.building_id}"]
-            with warnings.catch_warnings():
-                warnings.simplefilter("ignore")
-                self._array_cache[meta.name] = dict(g.arrays())
+            from v360.pipeline.store import metadata_problems
+
+            group = f"{meta.source}/{meta.building_id}"
+            bad = metadata_problems(self.files, group, self._declarations(), meta.n_views,
+                                    {"H": meta.height, "W": meta.width}, meta.views_per_shard)
+            handles = {}
+            for name in self.files.list_dirs(group):
+                if name in bad:
+                    continue
+                try:
+                    if not self.files.exists(f"{group}/{name}/zarr.json"):
+                        continue
+                    with warnings.catch_warnings():
+                        warnings.simplefilter("ignore")
+                        a = self.root[f"{group}/{name}"]
+                except DamagedDataError as e:  # a link
+                    bad[name] = str(e)
+                    continue
+                except Exception as e:  # noqa: BLE001 - not JSON, or not an array's metadata
+                    bad[name] = f"{group}/{name}/zarr.json (array {name}'s metadata) cannot be read ({type(e).__name__})"
+                    continue
+                if hasattr(a, "shape"):
+                    handles[name] = a
+            self._bad_arrays[meta.name] = bad
+            self._array_cache[meta.name] = handles
         return self._array_cache[meta.name]
+
+    def _declarations(self):
+        """The registry the arrays' zarr.json are judged against (default: the product's)."""
+        if self._registry is None:
+            from v360.pipeline.registry import default_registry
+
+            self._registry = default_registry()
+        return self._registry
+
+    def _bad_array(self, meta: BuildingMeta, names) -> tuple[str, str] | None:
+        """(array, why) of the first of `names` whose zarr.json is damaged, None if none is."""
+        self._handles(meta)
+        bad = self._bad_arrays.get(meta.name, {})
+        return next(((n, bad[n]) for n in names if n in bad), None)
 
     def _array_names(self, present: dict, arrays, meta: BuildingMeta | None = None) -> list[str]:
         """The arrays to read. An array whose zarr.json is missing while the stage writing it has
         completion markers is kept (reading it is then damage, named), never silently dropped."""
         asked = CONTRACT_ARRAYS if arrays in (None, "all") else [arrays] if isinstance(arrays, str) else arrays
+        bad = self._bad_arrays.get(meta.name, {}) if meta is not None else {}
         recorded = {n for n in asked if n not in present and meta is not None
-                    and self._stage_has_markers(meta, _array_stage().get(n))}
+                    and (n in bad or self._stage_has_markers(meta, _array_stage().get(n)))}
         if arrays is None:
             return [n for n in CONTRACT_ARRAYS if n in present or n in recorded]
         if arrays == "all":
-            return sorted(set(present) | recorded)
+            return sorted(set(present) | recorded | set(bad))
         names = [arrays] if isinstance(arrays, str) else list(arrays)
         missing = [n for n in names if n not in present and n not in recorded]
         if missing:
@@ -391,17 +480,50 @@ class V360Dataset:
 
     @staticmethod
     def _read_meta(source: str, bid: str, g) -> BuildingMeta:
+        """The building's metadata from its group's attributes, each checked for type and range
+        (DamagedDataError naming the attribute: never a MemoryError from an absurd view count)."""
         a = dict(g.attrs)
-        xyz = np.asarray(a.get("scan_xyz") or np.zeros((0, 3)), np.float64).reshape(-1, 3)
-        n = int(a.get("n_views", len(xyz)))
-        baseline = float(a.get("baseline_m", conventions.DEFAULT_BASELINE_M))
-        rig = np.asarray(a.get("rig_offsets") or conventions.rig_offsets(baseline), np.float64).reshape(-1, 3)
-        h = int(a.get("height", 0))
-        return BuildingMeta(source=source, building_id=bid, n_views=n,
-                            scan_names=tuple(a.get("scan_names") or (f"view {i}" for i in range(n))),
-                            scan_xyz=xyz, rig_offsets=rig, baseline_m=baseline, height=h,
-                            width=int(a.get("width", 2 * h)), views_per_shard=max(1, int(a.get("views_per_shard", n or 1))),
-                            cameras=tuple(a.get("cameras") or CAMERAS), label_space=a.get("label_space"), attrs=a)
+        where = f"{source}/{bid}/zarr.json"
+
+        def number(key, default, lo, hi, kind=int):
+            v = a.get(key, default)
+            ok = isinstance(v, (int, float)) and not isinstance(v, bool) and (kind is float or float(v).is_integer())
+            if not ok or not lo <= v <= hi:
+                raise DamagedDataError(f"{where}: attribute {key} = {str(v)[:80]!r} is not "
+                                       f"{'a number' if kind is float else 'an integer'} in [{lo}, {hi}]")
+            return kind(v)
+
+        def listed(key, default, n, width=None):
+            v = a.get(key) or default
+            arr = np.asarray(v, np.float64) if width else v
+            if not isinstance(v, (list, tuple)) or len(v) != n or (width and arr.shape != (n, width)) \
+                    or (width and not np.isfinite(arr).all()):
+                what = f"{n} x {width} finite numbers" if width else f"a list of {n}"
+                raise DamagedDataError(f"{where}: attribute {key} is not {what}")
+            return arr
+
+        try:
+            xyz_attr = a.get("scan_xyz") or []
+            n = number("n_views", len(xyz_attr) if isinstance(xyz_attr, list) else -1, 0, MAX_VIEWS)
+            xyz = listed("scan_xyz", [], n, 3) if "scan_xyz" in a else np.zeros((0, 3))
+            baseline = number("baseline_m", conventions.DEFAULT_BASELINE_M, 0.0, 10.0, float)
+            rig = listed("rig_offsets", conventions.rig_offsets(baseline).tolist(), 4, 3)
+            h = number("height", 0, 0, MAX_HEIGHT)
+            w = number("width", 2 * h, 0, 2 * MAX_HEIGHT)
+            vps = number("views_per_shard", max(n, 1), 1, MAX_VIEWS)
+            names = a.get("scan_names") or [f"view {i}" for i in range(n)]
+            if not isinstance(names, list) or len(names) != n:
+                raise DamagedDataError(f"{where}: attribute scan_names is not a list of {n} names")
+            cameras = a.get("cameras") or list(CAMERAS)
+            if not isinstance(cameras, list) or not all(isinstance(c, str) for c in cameras) or len(cameras) != 4:
+                raise DamagedDataError(f"{where}: attribute cameras is not a list of 4 camera names")
+        except (TypeError, ValueError) as e:
+            raise DamagedDataError(f"{where}: attributes of the wrong type ({type(e).__name__}: {e})") from None
+        label_space = a.get("label_space")
+        return BuildingMeta(source=source, building_id=bid, n_views=n, scan_names=tuple(names), scan_xyz=xyz,
+                            rig_offsets=rig, baseline_m=baseline, height=h, width=w, views_per_shard=vps,
+                            cameras=tuple(cameras), label_space=label_space if isinstance(label_space, str) else None,
+                            attrs=a)
 
     def _owner(self, meta: BuildingMeta, a: str, handles: dict | None = None) -> str:
         handles = self._handles(meta) if handles is None else handles
@@ -428,8 +550,12 @@ class V360Dataset:
 
     def _view_verdict(self, meta: BuildingMeta, view: int, tids: dict) -> tuple[str, str] | None:
         """None when every task behind these arrays is current and its outputs are as its marker
-        recorded; else ("unfinished" | "stale" | "damaged", why): state.view_verdict."""
-        return state.view_verdict(self.files, tids.values(), self._chains, self._problems)
+        recorded; else ("unfinished" | "stale" | "damaged", why): state.view_verdict. A marker read
+        through a link is damage (StoreLinkError), named."""
+        try:
+            return state.view_verdict(self.files, tids.values(), self._chains, self._problems)
+        except DamagedDataError as e:
+            return "damaged", str(e)
 
     def _signatures(self, meta: BuildingMeta, tids: dict, now: bool = False) -> list:
         """Signatures of the markers behind a view, as judged or `now`. A rewrite deletes its marker first and

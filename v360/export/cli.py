@@ -39,8 +39,18 @@ def _parser() -> argparse.ArgumentParser:
     return p
 
 
+def _on_sigterm(signum, frame):  # noqa: ARG001 - signal handler signature
+    raise KeyboardInterrupt("SIGTERM")  # unwinds like Ctrl-C: the export folder's journal is closed, temps removed
+
+
 def main(argv: list[str] | None = None) -> int:
+    import signal
+    import threading
+
     args = _parser().parse_args(argv)
+    previous = None
+    if threading.current_thread() is threading.main_thread() and signal.getsignal(signal.SIGTERM) == signal.SIG_DFL:
+        previous = signal.signal(signal.SIGTERM, _on_sigterm)
     try:
         summary = export(args.store, args.format, args.out, split=args.split, buildings=args.buildings,
                          layout_valid=args.layout_valid, progress=not args.no_progress,
@@ -48,6 +58,14 @@ def main(argv: list[str] | None = None) -> int:
     except F.ExportError as e:
         print(f"v360-export: error: {e}", file=sys.stderr)
         return 2
+    except KeyboardInterrupt as e:
+        term = e.args == ("SIGTERM",)
+        print(f"v360-export: {'terminated (SIGTERM)' if term else 'interrupted'}; the files written so far are kept, "
+              "run the same command again to finish the export", file=sys.stderr)
+        return 143 if term else 130
+    finally:
+        if previous is not None:
+            signal.signal(signal.SIGTERM, previous)
     for unit, reason in summary["excluded"]:
         print(f"v360-export: excluded {unit}: {reason}", file=sys.stderr)
     for unit, reason in summary["failed"]:

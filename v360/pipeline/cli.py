@@ -6,6 +6,7 @@ import os
 import sys
 from collections import Counter, defaultdict
 from concurrent.futures import ThreadPoolExecutor
+from contextlib import contextmanager
 from pathlib import Path
 
 from .config import resolve_config
@@ -21,7 +22,8 @@ from .registry import DEFAULT_REGISTRY, load_registry
 from .runner import execute_plan
 from .stage import ConfigError
 from .store import Store, StoreError, check_writable
-from .status import print_plan, print_render_device, print_status, print_unchecksummed, task_warnings
+from .status import (print_metadata_damage, print_plan, print_render_device, print_status, print_unchecksummed,
+                     task_warnings)
 from .sweep import remove_interrupted_temps
 from .connect import check_scheduler
 
@@ -91,9 +93,17 @@ def _verify(args) -> int:
     from .verify import verify_store
 
     try:
-        rc = EXIT_FAILED if verify_store(args.out, quick=args.quick) else EXIT_OK
-        sys.stdout.flush()
+        with _sigterm_unwinds():
+            registry = load_registry(args.registry)
+            rc = EXIT_FAILED if verify_store(args.out, quick=args.quick, registry=registry) else EXIT_OK
+            sys.stdout.flush()
         return rc
+    except _Terminated:
+        _err("terminated (SIGTERM) during --verify; the damage it marked stays marked, run it again to check the rest")
+        return 143
+    except KeyboardInterrupt:
+        _err("interrupted during --verify; the damage it marked stays marked, run it again to check the rest")
+        return 130
     except V360Error as e:
         _err(str(e))
         return e.exit_code
@@ -133,8 +143,9 @@ def _on_sigterm(signum, frame):  # noqa: ARG001 - signal handler signature
     raise _Terminated()
 
 
-def _main(args, stage: str | None) -> int:
-    args.held_lock = None  # the store's build lock, held from before prepare_store to the end of the run
+@contextmanager
+def _sigterm_unwinds():
+    """Within it (on the main thread, where SIGTERM is not handled already) SIGTERM raises _Terminated."""
     import signal
     import threading
 
@@ -142,8 +153,18 @@ def _main(args, stage: str | None) -> int:
     if threading.current_thread() is threading.main_thread() and signal.getsignal(signal.SIGTERM) == signal.SIG_DFL:
         previous = signal.signal(signal.SIGTERM, _on_sigterm)
     try:
-        rc = _run(args, stage)
-        sys.stdout.flush()  # here, not at interpreter exit: a reader that left (| head) is handled below
+        yield
+    finally:
+        if previous is not None:
+            signal.signal(signal.SIGTERM, previous)
+
+
+def _main(args, stage: str | None) -> int:
+    args.held_lock = None  # the store's build lock, held from before prepare_store to the end of the run
+    try:
+        with _sigterm_unwinds():
+            rc = _run(args, stage)
+            sys.stdout.flush()  # here, not at interpreter exit: a reader that left (| head) is handled below
         return rc
     except _Terminated:
         _err("terminated (SIGTERM); finished tasks are kept, run the same command again to resume")
@@ -158,8 +179,6 @@ def _main(args, stage: str | None) -> int:
         _quiet_stdout()
         return EXIT_FAILED
     finally:
-        if previous is not None:
-            signal.signal(signal.SIGTERM, previous)
         if args.held_lock is not None:
             args.held_lock.release()
 
@@ -208,6 +227,7 @@ def _run(args, stage: str | None) -> int:
     plan, selected = _plan(args, stage, store, target, registry, config, infos, data_roots, read_only)
     if args.status:
         print_status(plan, registry, verbose=args.verbose)
+        print_metadata_damage(store, registry, infos, registry.dims(config.params), config.pipeline.views_per_shard)
         print_unchecksummed(store, infos)
         return EXIT_OK
     if args.dry_run:

@@ -10,12 +10,14 @@ from typing import Any
 
 import numpy as np
 
+from v360.errors import StoreLinkError
 from v360.fileio import local_path, replace_atomically
 
 
 class Files:
     """Tiny file API over a local directory or an fsspec URL (for markers and the reader); file:// URLs
-    are local paths."""
+    are local paths. Locally, no path is read, written, deleted or listed through a symbolic link
+    below the root (StoreLinkError, naming it: `refuse_link`)."""
 
     def __init__(self, root: str):
         self.root = root
@@ -29,7 +31,39 @@ class Files:
             self.fs, self.base_path = fsspec.core.url_to_fs(root)
 
     def _p(self, rel: str):
-        return self.base / rel if self.local else f"{self.base_path.rstrip('/')}/{rel}"
+        if self.local:
+            self.refuse_link(rel)
+            return self.base / rel
+        return f"{self.base_path.rstrip('/')}/{rel}"
+
+    def link_below(self, rel: str) -> tuple[str, str] | None:
+        """(path relative to the root, its target) of the first folder or file on the path `rel`
+        (`rel` itself included) that is a symbolic link; None when none is (object stores have none).
+        One lstat per path component, never following one."""
+        if not self.local:
+            return None
+        path, parts = str(self.base), [p for p in rel.split("/") if p]
+        for i, part in enumerate(parts):
+            path = os.path.join(path, part)
+            try:
+                st = os.lstat(path)
+            except OSError:  # absent from here on: nothing below it can be a link
+                return None
+            if stat_mode.S_ISLNK(st.st_mode):
+                try:
+                    target = os.readlink(path)
+                except OSError:
+                    target = "?"
+                return "/".join(parts[:i + 1]), target
+            if not stat_mode.S_ISDIR(st.st_mode):
+                return None
+        return None
+
+    def refuse_link(self, rel: str) -> None:
+        """Raise StoreLinkError, naming the link and its target, when the path `rel` goes through one."""
+        link = self.link_below(rel)
+        if link is not None:
+            raise StoreLinkError(link_message(self.root, *link))
 
     def read_json(self, rel: str) -> dict | None:
         try:
@@ -76,11 +110,11 @@ class Files:
         return st.st_ino, st.st_mtime_ns, st.st_size
 
     def list_dirs(self, rel: str) -> list[str]:
-        """Names of the folders directly under `rel` (local: never through a link)."""
+        """Names of the folders directly under `rel`, and locally of the links there (never followed)."""
         try:
             if self.local:
-                with os.scandir(self._p(rel)) as it:
-                    return sorted(e.name for e in it if e.is_dir(follow_symlinks=False))
+                with os.scandir(self._p(rel)) as it:  # a link is listed: using it names it (refuse_link)
+                    return sorted(e.name for e in it if e.is_dir(follow_symlinks=False) or e.is_symlink())
             return sorted(p["name"].rstrip("/").rsplit("/", 1)[-1] for p in self.fs.ls(self._p(rel), detail=True)
                           if p.get("type") == "directory")
         except (FileNotFoundError, NotADirectoryError):
@@ -139,8 +173,10 @@ class Files:
         out = []
         if self.local:
             top = self._p(rel)
-            for d, _, names in os.walk(top):
+            for d, dirs, names in os.walk(top):  # never into a link: a linked folder is named
                 sub = os.path.relpath(d, self.base).replace(os.sep, "/")
+                for name in dirs:
+                    self.refuse_link(f"{sub}/{name}")
                 out += [f"{sub}/{n}" for n in names if is_state_json(n)]
             return sorted(out)
         base = self.base_path.rstrip("/") + "/"
@@ -185,6 +221,21 @@ class Files:
         blobs = self.fs.cat(list(paths), on_error="omit") if rels else {}
         found = {paths.get(path) or paths.get(path.split("://", 1)[-1]): data for path, data in blobs.items()}
         return {rel: data for rel, data in found.items() if rel is not None and isinstance(data, bytes)}
+
+
+def link_message(root: str, rel: str, target: str) -> str:
+    """What is said of a link inside a store, by the build, --status, --verify and the reader."""
+    return (f"store {root}: {rel} is a symbolic link (to {target}): damaged. v360 never reads, writes or "
+            f"deletes through a link inside its store; move what it points to into the store in its place "
+            f"(remove the link, move {target} to {root.rstrip('/')}/{rel}), then run v360-build again")
+
+
+def link_problems(files, rels) -> list[str]:
+    """The links (link_message, each once) on the paths `rels` of a Files-like object (object stores:
+    none)."""
+    below = getattr(files, "link_below", None)
+    found = dict.fromkeys(link for link in map(below, rels) if link is not None) if below else {}
+    return [link_message(files.root, *link) for link in found]
 
 
 def is_state_json(name: str) -> bool:

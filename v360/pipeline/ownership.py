@@ -18,6 +18,7 @@ from pathlib import Path
 from v360.errors import OwnershipError, V360Error  # noqa: F401 - OwnershipError re-exported
 from v360.fileio import local_path, open_new_temp, replace_atomically
 
+from .files import Files
 from .state import OWNER_FILE, STATE_DIR
 from .sweep import remove_interrupted_temps
 
@@ -114,6 +115,7 @@ def claim_location(location: str) -> None:
             fs.makedirs(f"{path.rstrip('/')}/{STATE_DIR}", exist_ok=True)
             fs.pipe_file(target, data)  # object stores have no exclusive create; last writer wins (same content)
         return
+    Files(str(p)).refuse_link(OWNER_FILE)  # the state folder a link: nothing is written through it
     target = p / OWNER_FILE
     if not target.exists():
         target.parent.mkdir(parents=True, exist_ok=True)

@@ -34,6 +34,7 @@ from typing import Any
 
 import numpy as np
 
+from .files import link_problems
 from .keys import task_key
 
 STATE_DIR = "_v360"
@@ -337,7 +338,8 @@ DAMAGED = "damaged: "  # reason prefix of a done task whose outputs are not what
 def output_problems(files, marker: dict, *, quick: bool = True) -> list[str]:
     """What is wrong with the outputs a completion marker vouches for (empty: nothing found).
 
-    Checked: the building's and each output array's zarr.json exist; each shard object the task
+    Checked: no folder or file on the way to them is a symbolic link (named with its target:
+    files.link_problems); the building's and each output array's zarr.json exist; each shard object the task
     wrote exists with the recorded size (a shard recorded as absent, all fill values, must still be
     absent); unless `quick`, its sha256 equals the recorded one. Markers of older stores record no
     shard objects: only the zarr.json files are checked for them. files: store.Files-like.
@@ -347,11 +349,16 @@ def output_problems(files, marker: dict, *, quick: bool = True) -> list[str]:
     source, bid = ident.get("source"), ident.get("building_id")
     if source is None:
         return []
-    problems = []
     group = f"{source}/{bid}"
+    arrays = sorted((outputs if isinstance(outputs, dict) else {}).items())
+    linked = link_problems(files, [f"{group}/zarr.json"] + [p for name, rec in arrays for p in (
+        f"{group}/{name}/zarr.json", *(sh.get("path") for sh in rec.get("shards") or [])) if isinstance(p, str)])
+    if linked:  # a link on the way to an output: damage, never followed (files.Files.refuse_link)
+        return linked
+    problems = []
     if not files.exists(f"{group}/zarr.json"):
         problems.append(f"{group}/zarr.json (the building group's metadata) is missing")
-    for name, rec in sorted((outputs if isinstance(outputs, dict) else {}).items()):
+    for name, rec in arrays:
         if not files.exists(f"{group}/{name}/zarr.json"):
             problems.append(f"{group}/{name}/zarr.json (array {name}'s metadata) is missing")
             continue

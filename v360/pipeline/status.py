@@ -117,6 +117,8 @@ def print_status(plan, registry, verbose: bool = False) -> None:
 
 def print_unchecksummed(store, infos) -> None:
     """--status: name the arrays whose chunks carry no crc32c (stores written before v360 added it)."""
+    from v360.errors import V360Error
+
     from .store import is_checksummed
 
     if not hasattr(store, "root"):
@@ -125,16 +127,41 @@ def print_unchecksummed(store, infos) -> None:
     for info in infos:
         if info.error or not store.has_building(info.source, info.building_id):
             continue
-        import warnings
-
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore")
-            arrays = list(store.building_group(info.source, info.building_id).arrays())
-        names += [f"{info.name}/{n}" for n, a in arrays if not is_checksummed(a)]
+        for name in store.files.list_dirs(store.group_path(info.source, info.building_id)):
+            try:
+                if not is_checksummed(store.array(info.source, info.building_id, name)):
+                    names.append(f"{info.name}/{name}")
+            except V360Error:
+                continue  # damaged or not an array: print_metadata_damage names it
     if names:
         shown = ", ".join(names[:4]) + (" ..." if len(names) > 4 else "")
         print(f"note: {len(names)} array(s) are unchecksummed (no crc32c on their chunks: written by an older "
               f"v360; a changed bit there is not detected on read): {shown}")
+
+
+def print_metadata_damage(store, registry, infos, dims: dict, views_per_shard: int) -> None:
+    """--status: each building's zarr.json and each array's, judged against the registry's declaration
+    (store.metadata_problems); a build rewrites what is damaged, then checks the shards under it."""
+    from v360.errors import StoreLinkError
+
+    from .store import group_doc_problem, metadata_problems
+
+    if not hasattr(store, "root"):
+        return
+    array_dims = {k: v for k, v in dims.items() if k in ("H", "W", "K")}
+    for info in infos:
+        if info.error:
+            continue
+        group = store.group_path(info.source, info.building_id)
+        try:
+            problem = group_doc_problem(store.files, group)
+            found = {"": problem} if problem else metadata_problems(
+                store.files, group, registry, len(info.scan_names), array_dims, views_per_shard)
+        except StoreLinkError as e:
+            found = {"": str(e)}
+        for why in found.values():
+            print(f"damaged: {why}; v360-build rewrites it from the stage declarations, then checks the shards under it"
+                  if "symbolic link" not in why else f"damaged: {why}")
 
 
 def print_plan(plan, selected) -> None:

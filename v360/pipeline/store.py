@@ -10,6 +10,7 @@ and holds the task key; "done" = marker present and its key (and upstream output
 """
 from __future__ import annotations
 
+import functools
 import hashlib
 import json
 import os
@@ -17,12 +18,13 @@ import threading
 import uuid
 import warnings
 from contextlib import contextmanager
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 import zarr
 
-from v360.errors import DamagedDataError, StoreError  # noqa: F401 - re-exported
+from v360.errors import DamagedDataError, StoreError, StoreLinkError  # noqa: F401 - re-exported
 from v360.fileio import local_path
 
 from . import state
@@ -76,6 +78,197 @@ def damaged_read(location: str, source: str, building_id: str, name: str, views:
                             f"{what}); run v360-build --verify, then v360-build to repair it")
 
 
+def owned_by_v360(files: Files) -> bool:
+    """Whether `_v360/owner.json` says the location is v360's (ownership.claim_location wrote it)."""
+    owner = files.read_json(state.OWNER_FILE)
+    return isinstance(owner, dict) and owner.get("created_by") == "v360"
+
+
+def _doc(data: bytes | None):
+    """A zarr.json's parsed document; None if absent; ValueError if not a JSON object."""
+    if data is None:
+        return None
+    doc = json.loads(data.decode("utf-8"))  # UnicodeDecodeError and JSONDecodeError are ValueErrors
+    if not isinstance(doc, dict):
+        raise ValueError(f"a JSON {type(doc).__name__}, not an object")
+    return doc
+
+
+def group_problem(data: bytes | None, rel: str) -> str | None:
+    try:
+        doc = _doc(data)
+    except ValueError as e:
+        return f"{rel} is not valid JSON ({str(e)[:120]})"
+    if doc is not None and (doc.get("node_type") != "group" or doc.get("zarr_format") != 3
+                            or not isinstance(doc.get("attributes", {}), dict)):
+        return f"{rel} is not the metadata of a zarr v3 group"
+    return None
+
+
+def group_doc_problem(files: Files, group: str) -> str | None:
+    """What is wrong with a building group's zarr.json (None: fine, or absent)."""
+    return group_problem(files.read_bytes(f"{group}/zarr.json"), f"{group}/zarr.json")
+
+
+def root_damage(files: Files) -> str | None:
+    """Why the root zarr.json of a store that `_v360/owner.json` says is v360's is unusable (missing,
+    not JSON, not a group's), else None (also for a location that is not v360's: refused elsewhere)."""
+    if not owned_by_v360(files):
+        return None
+    data = files.read_bytes("zarr.json")
+    if data is None:
+        return "its root zarr.json is missing"
+    why = group_problem(data, "root zarr.json")
+    return None if why is None else f"its {why}"
+
+
+@dataclass(frozen=True)
+class DeclaredArray:
+    """The zarr.json v360 writes for an array (`doc`; as bytes: `data`), how zarr is asked to create
+    it (`kwargs`), and the documents an older v360 wrote for the same declaration (`legacy`: chunks
+    without crc32c), which stay valid."""
+
+    doc: dict
+    kwargs: dict
+    legacy: tuple = ()
+
+    @property
+    def data(self) -> bytes:
+        return json.dumps(self.doc, indent=2).encode("utf-8")  # zarr's own layout (tests/test_read_side_links.py)
+
+
+# what a stored zarr.json is compared on: every field but the attributes' doc line
+_COMPARED = ("zarr_format", "node_type", "shape", "data_type", "chunk_grid", "chunk_key_encoding", "codecs",
+             "fill_value", "dimension_names", "storage_transformers")
+
+
+def _compared(doc: dict) -> dict:
+    out = {k: doc.get(k) for k in _COMPARED}
+    attrs = doc.get("attributes")
+    out["stage"] = attrs.get("stage") if isinstance(attrs, dict) else None
+    return out
+
+
+def declared_array(spec: ArraySpec, n_views: int, dims: dict, views_per_shard: int,
+                   stage: str | None = None) -> DeclaredArray:
+    """The zarr.json of an array as the stage registry declares it (`spec`, the building's view count,
+    dims and views per shard): made by zarr itself, in memory, once per shard shape (cached), with
+    the building's view count put in."""
+    compressors = chunk_compressors()
+    used = tuple(sorted((t, int(dims[t])) for t in spec.tail if isinstance(t, str)))
+    per = min(views_per_shard, n_views)
+    template = _declared_template(spec, used, per, stage, repr(compressors), compressors)
+    docs = [dict(doc, shape=[n_views] + doc["shape"][1:]) for doc in (template.doc, *template.legacy)]
+    kwargs = dict(template.kwargs, shape=(n_views,) + tuple(template.kwargs["shape"][1:]))
+    return DeclaredArray(docs[0], kwargs, tuple(docs[1:]))
+
+
+@functools.lru_cache(maxsize=256)
+def _declared_template(spec: ArraySpec, dims: tuple, per: int, stage: str | None, _key: str,
+                       compressors: tuple) -> DeclaredArray:
+    """declared_array of `per` views (one shard); _key: the compressors' repr (the cache key)."""
+    shape = spec.shape(per, dict(dims))
+    lead = 2 if spec.per_camera else 1
+    kwargs = dict(shape=shape, dtype=spec.dtype, chunks=(1,) * lead + shape[lead:],
+                  shards=(per,) + shape[1:lead] + shape[lead:], fill_value=spec.fill,
+                  dimension_names=(("view", "camera") if spec.per_camera else ("view",))
+                  + tuple(str(t) if isinstance(t, str) else f"c{i}" for i, t in enumerate(spec.tail)),
+                  attributes={"doc": spec.doc, **({"stage": stage} if stage else {})})
+    docs = [_metadata_bytes(dict(kwargs, compressors=c)) for c in (compressors, compressors[:-1])]
+    return DeclaredArray(json.loads(docs[0]), dict(kwargs, compressors=compressors), (json.loads(docs[1]),))
+
+
+def _metadata_bytes(kwargs: dict) -> bytes:
+    from zarr.core.buffer import default_buffer_prototype
+    from zarr.storage import MemoryStore
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        a = zarr.create_array(MemoryStore(), zarr_format=3, **kwargs)
+    return a.metadata.to_buffer_dict(default_buffer_prototype())["zarr.json"].to_bytes()
+
+
+def array_problem(data: bytes | None, declared: DeclaredArray, path: str) -> str | None:
+    """What differs between an array's stored zarr.json (`data`; None: absent, not judged here) and
+    its declaration: the first field that does (dtype, shape, chunk or shard grid, codecs ...), or
+    that it is no JSON object. None: as declared (or as an older v360 wrote it)."""
+    rel = f"{path}/zarr.json"
+    try:
+        doc = _doc(data)
+    except ValueError as e:
+        return f"{rel} (array {path.rsplit('/', 1)[-1]}'s metadata) is not valid JSON ({str(e)[:120]})"
+    if doc is None:
+        return None
+    got = _compared(doc)
+    if got["stage"] is None:  # arrays made without a stage name (test stores): the reader asks the registry
+        got["stage"] = _compared(declared.doc)["stage"]
+    if any(got == _compared(d) for d in (declared.doc, *declared.legacy)):
+        return None
+    want = _compared(declared.doc)
+    key = next(k for k in want if got[k] != want[k])
+    words = {"data_type": "dtype", "chunk_grid": "chunk and shard grid", "codecs": "codecs (shards, chunk codecs)"}
+    shown = lambda v: (json.dumps(v, sort_keys=True)[:160])  # noqa: E731
+    return (f"{rel} (array {path.rsplit('/', 1)[-1]}'s metadata) is not what its stage declares: "
+            f"{words.get(key, key)} is {shown(got[key])}, declared {shown(want[key])}")
+
+
+def metadata_problems(files: Files, group: str, registry, n_views: int, dims: dict,
+                      views_per_shard: int) -> dict[str, str]:
+    """{array: what is wrong with its zarr.json} of one building, each array judged against the
+    declaration of the registry stage writing it (`declared_array`; absent ones are not judged here:
+    state.output_problems names those a marker vouches for). dims: {"H", "W", ...}; a symbol it lacks
+    (the reader and --verify know no config) is taken from the stored shape."""
+    out = {}
+    for stage in registry.stages:
+        if stage.scope != "shard":
+            continue
+        for spec in stage.outputs:
+            path = f"{group}/{spec.name}"
+            try:
+                data = files.read_bytes(f"{path}/zarr.json")
+            except StoreLinkError as e:
+                out[spec.name] = str(e)
+                continue
+            if data is None:
+                continue
+            known = dict(dims)
+            lead = 2 if spec.per_camera else 1
+            try:
+                shape = (_doc(data) or {}).get("shape")
+                for i, t in enumerate(spec.tail):
+                    if isinstance(t, str) and t not in known and isinstance(shape, list) and len(shape) > lead + i:
+                        known[t] = int(shape[lead + i])
+            except (ValueError, TypeError):
+                pass  # not JSON: array_problem says so
+            try:
+                declared = declared_array(spec, n_views, known, views_per_shard, stage.name)
+            except (KeyError, ValueError, TypeError) as e:  # a dim unknown or absurd: nothing to compare with
+                out[spec.name] = f"{path}/zarr.json: its declared shape cannot be worked out ({type(e).__name__}: {e})"
+                continue
+            problem = array_problem(data, declared, path)
+            if problem is not None:
+                out[spec.name] = problem
+    return out
+
+
+def _other_grid(data: bytes, declared: DeclaredArray) -> bool:
+    """Whether a stored zarr.json (valid JSON) declares another shape or chunk/shard grid: the array is
+    then another one (e.g. more views), created anew, not repaired."""
+    try:
+        doc = _doc(data)
+    except ValueError:
+        return False
+    return doc.get("shape") != declared.doc["shape"] or _shard_shape(doc) != _shard_shape(declared.doc)
+
+
+def _shard_shape(doc: dict):
+    grid = doc.get("chunk_grid")
+    outer = grid.get("configuration", {}).get("chunk_shape") if isinstance(grid, dict) else None
+    inner = [c.get("configuration", {}).get("chunk_shape") for c in doc.get("codecs") or []
+             if isinstance(c, dict) and c.get("name") == "sharding_indexed"]
+    return outer, inner
+
+
 def check_writable(location: str) -> None:
     """Fail early, naming the path, when the output location cannot be written."""
     p = local_path(location)
@@ -109,6 +302,12 @@ class Store:
         self._task = threading.local()  # arrays opened by the task running on each thread (one_task)
         if create:
             claim_location(self.location)  # refuses a foreign location (OwnershipError) before anything is written
+        damage = root_damage(self.files)
+        if damage is not None and not create:
+            raise StoreError(f"store {self.location}: is damaged: {damage}; v360-build repairs it "
+                             "(its data and completion markers are still there)")
+        if damage is not None:  # v360's own store: the root metadata is written again, as if it were missing
+            self.files.delete("zarr.json")
         try:
             mode = "a" if create else "r+"
             self.root = zarr.open_group(self.location, mode=mode, zarr_format=3)
@@ -137,8 +336,7 @@ class Store:
                              f"schema {SCHEMA_VERSION}; use a new --out or the matching v360 version")
 
     def _owned_by_v360(self) -> bool:
-        owner = self.files.read_json(state.OWNER_FILE)
-        return isinstance(owner, dict) and owner.get("created_by") == "v360"
+        return owned_by_v360(self.files)
 
     # ---- building groups and arrays -------------------------------------------------------
     @staticmethod
@@ -146,17 +344,29 @@ class Store:
         return f"{source}/{building_id}"
 
     def building_group(self, source: str, building_id: str):
-        return self.root[self.group_path(source, building_id)]
+        """The building's zarr group (KeyError: none; StoreLinkError: its folder is a link;
+        DamagedDataError: its zarr.json is not a group's)."""
+        path = self.group_path(source, building_id)
+        self.files.refuse_link(f"{path}/zarr.json")
+        problem = group_doc_problem(self.files, path)
+        if problem is not None:
+            raise DamagedDataError(f"store {self.location}: {problem}; v360-build rewrites it")
+        return self.root[path]
 
     def has_building(self, source: str, building_id: str) -> bool:
         try:
             self.building_group(source, building_id)
             return True
-        except KeyError:
+        except (KeyError, DamagedDataError):
             return False
 
     def ensure_building(self, source: str, building_id: str, attrs: dict) -> Any:
+        """Create the building's group or give it `attrs`; a zarr.json that is no valid group
+        document is written again (the arrays under it are kept). Never through a link."""
         path = self.group_path(source, building_id)
+        self.files.refuse_link(f"{path}/zarr.json")
+        if group_doc_problem(self.files, path) is not None:
+            self.files.delete(f"{path}/zarr.json")
         try:
             g = self.root[path]
         except KeyError:
@@ -168,26 +378,35 @@ class Store:
 
     def ensure_array(self, source: str, building_id: str, spec: ArraySpec, n_views: int, dims: dict,
                      views_per_shard: int, stage: str | None = None) -> bool:
-        """Create the array if missing or of another shape/dtype/sharding. Returns True if (re)created.
+        """Make the array's zarr.json the one `spec` declares (`declared_array`). Missing, or of
+        another shape or chunk/shard grid: (re)created, empty; returns True (its stage's markers are
+        then void). Otherwise damaged (not JSON; another dtype, codecs, fill value ...: `array_problem`):
+        only its zarr.json is written again, and each task of `stage` whose shards are not what its
+        marker recorded (sha256) loses its marker, so the build redoes it. Never through a link.
         stage: the stage writing it, kept in the array's attrs (the reader's completeness check)."""
+        path = f"{self.group_path(source, building_id)}/{spec.name}"
+        self.files.refuse_link(f"{path}/zarr.json")
+        declared = declared_array(spec, n_views, dims, views_per_shard, stage)
+        stored = self.files.read_bytes(f"{path}/zarr.json")
+        problem = array_problem(stored, declared, path)
+        if stored is not None and problem is None:
+            return False
+        if stored is not None and not _other_grid(stored, declared):
+            self.files.write_bytes(f"{path}/zarr.json", declared.data)
+            if stage is not None:
+                self._drop_unverified_markers(stage, source, building_id)
+            return False
         g = self.building_group(source, building_id)
-        shape = spec.shape(n_views, dims)
-        lead = 2 if spec.per_camera else 1
-        chunks = (1,) * lead + shape[lead:]
-        shards = (min(views_per_shard, n_views),) + shape[1:lead] + shape[lead:]
-        try:
-            a = g[spec.name]
-            if (a.shape == shape and a.dtype == np.dtype(spec.dtype) and tuple(a.chunks) == chunks
-                    and tuple(a.shards or ()) == shards):
-                return False
-        except KeyError:
-            pass
-        g.create_array(spec.name, shape=shape, dtype=spec.dtype, chunks=chunks, shards=shards,
-                       fill_value=spec.fill, overwrite=True, compressors=chunk_compressors(),
-                       dimension_names=(("view", "camera") if spec.per_camera else ("view",))
-                       + tuple(str(t) if isinstance(t, str) else f"c{i}" for i, t in enumerate(spec.tail)),
-                       attributes={"doc": spec.doc, **({"stage": stage} if stage else {})})
+        g.create_array(spec.name, overwrite=True, **declared.kwargs)
         return True
+
+    def _drop_unverified_markers(self, stage: str, source: str, building_id: str) -> None:
+        """Delete the markers of `stage` whose shards differ from what they recorded (after its array's
+        metadata was rewritten: the data under it is checked before it is trusted again)."""
+        for k in state.shards_with_marker(self.files, stage, source, building_id):
+            m = self.read_marker(stage, source, building_id, k)
+            if isinstance(m, dict) and state.output_problems(self.files, m, quick=False):
+                self.delete_marker(stage, source, building_id, k)
 
     @contextmanager
     def one_task(self):
@@ -204,10 +423,15 @@ class Store:
         opened = getattr(self._task, "arrays", None)
         if opened is not None and (source, building_id, name) in opened:
             return opened[(source, building_id, name)]
+        path = f"{self.group_path(source, building_id)}/{name}"
+        self.files.refuse_link(f"{path}/zarr.json")
         try:
-            a = self.root[f"{self.group_path(source, building_id)}/{name}"]
+            a = self.root[path]
         except KeyError:
             raise StoreError(f"store {self.location}: {source}/{building_id} has no array {name!r}") from None
+        except Exception as e:  # noqa: BLE001 - a zarr.json that is not JSON, or not an array's
+            raise DamagedDataError(f"store {self.location}: {path}/zarr.json (array {name}'s metadata) cannot be "
+                                   f"read ({type(e).__name__}: {str(e)[:200]}): damaged; v360-build rewrites it") from None
         if opened is not None:
             opened[(source, building_id, name)] = a
         return a
@@ -261,6 +485,7 @@ class Store:
             # A shard written whole through zarr: its old object goes first, so a corrupt or truncated
             # one is never read (zarr would read it to merge a partial write) and is replaced whole.
             for first in range(views.start - views.start % per, views.stop, per):
+                self.files.refuse_link(self.shard_rel(source, building_id, name, first, a))  # zarr would follow it
                 if views.start <= first and min(first + per, a.shape[0]) <= views.stop:
                     self.files.delete(self.shard_rel(source, building_id, name, first, a))
             a[views.start:views.stop] = data

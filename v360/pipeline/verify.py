@@ -12,13 +12,12 @@ from __future__ import annotations
 
 import sys
 import time
-import warnings
 from collections import defaultdict
 
-from v360.errors import V360Error
+from v360.errors import DamagedDataError, StoreLinkError, V360Error
 
 from . import state
-from .store import Store, is_checksummed
+from .store import Store, group_doc_problem, is_checksummed, metadata_problems
 
 
 def _decode_problems(store: Store, source: str, bid: str, arrays: list[str], views: range) -> list[str]:
@@ -34,36 +33,76 @@ def _decode_problems(store: Store, source: str, bid: str, arrays: list[str], vie
 
 
 def _stage_arrays(store: Store, source: str, bid: str) -> dict[str, list[str]]:
-    """{stage: its arrays} of one building, from the arrays' own attrs (no config needed)."""
+    """{stage: its arrays} of one building, from the arrays' own attrs (no config needed); an array
+    whose zarr.json cannot be read is left out (its problem is named by _metadata_damage)."""
     out = defaultdict(list)
     try:
-        g = store.building_group(source, bid)
-    except KeyError:
+        store.building_group(source, bid)
+    except (KeyError, DamagedDataError):
         return out
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        for name, a in g.arrays():
-            out[a.attrs.get("stage") or "?"].append(name)
+    for name in store.files.list_dirs(Store.group_path(source, bid)):
+        try:
+            out[store.array(source, bid, name).attrs.get("stage") or "?"].append(name)
+        except V360Error:
+            continue
     return out
 
 
-def verify_store(location: str, *, quick: bool = False, stream=None) -> int:
-    """Check the store; print per building what is damaged. Returns the number of damaged tasks."""
+def _metadata_damage(store: Store, registry, source: str, bid: str) -> dict[str, str]:
+    """{array or "": what is wrong} with a building's metadata: its group's zarr.json, each array's
+    zarr.json against the registry's declaration (dims and views from the building's attrs)."""
+    group = Store.group_path(source, bid)
+    problem = group_doc_problem(store.files, group)
+    if problem is not None:
+        return {"": problem}
+    if registry is None:
+        return {}
+    try:
+        attrs = dict(store.building_group(source, bid).attrs)
+        n, h = int(attrs["n_views"]), int(attrs["height"])
+        dims = {"H": h, "W": int(attrs.get("width", 2 * h))}
+        vps = int(attrs.get("views_per_shard", n or 1))
+    except (KeyError, TypeError, ValueError, DamagedDataError) as e:
+        return {"": f"{group}/zarr.json: the building's attributes cannot be read ({type(e).__name__}: {e})"}
+    return metadata_problems(store.files, group, registry, n, dims, vps)
+
+
+def verify_store(location: str, *, quick: bool = False, stream=None, registry=None) -> int:
+    """Check the store; print per building what is damaged. Returns the number of damaged tasks and
+    metadata files. registry: the stage registry whose declarations the arrays' zarr.json must match
+    (None: not checked)."""
     stream = stream or sys.stdout
     store = Store(location, create=False)
     files = store.files
-    n_checked = n_damaged = 0
+    n_checked = n_damaged = n_meta = 0
     unchecksummed: set[str] = set()
     for source, bid in state.buildings_with_markers(files):
         name = f"{source}/{bid}"
-        arrays_of = _stage_arrays(store, source, bid)
-        damaged: list[tuple[str, int, list[str]]] = []
-        for stage in files.list_dirs(f"{state.MARKERS}/{source}/{bid}"):
-            for fname in files.list_json(state.stage_marker_dir(stage, source, bid)):
+        damaged: list[tuple[str, int | None, list[str]]] = []
+        try:
+            arrays_of = _stage_arrays(store, source, bid)
+            meta = _metadata_damage(store, registry, source, bid)
+        except StoreLinkError:
+            arrays_of, meta = {}, {}  # the tasks' outputs go through the link: output_problems names it
+        try:
+            stages = files.list_dirs(f"{state.MARKERS}/{source}/{bid}")
+        except StoreLinkError as e:
+            stages, damaged = [], [("markers", None, [str(e)])]
+        for stage in stages:
+            try:
+                names = files.list_json(state.stage_marker_dir(stage, source, bid))
+            except StoreLinkError as e:
+                damaged.append((stage, None, [str(e)]))
+                continue
+            for fname in names:
                 shard = state.shard_of_marker_file(fname)
                 if shard is None:
                     continue
-                marker = store.read_marker(stage, source, bid, shard)
+                try:
+                    marker = store.read_marker(stage, source, bid, shard)
+                except StoreLinkError as e:
+                    damaged.append((stage, shard, [str(e)]))
+                    continue
                 if marker is None:
                     continue
                 n_checked += 1
@@ -75,18 +114,25 @@ def verify_store(location: str, *, quick: bool = False, stream=None) -> int:
                         if not is_checksummed(store.array(source, bid, a)):
                             unchecksummed.add(f"{name}/{a}")
                     except V360Error:
-                        pass  # its zarr.json is missing: output_problems names it
+                        pass  # its zarr.json is missing or damaged: named above
                 if not problems and not quick:
                     v = (marker.get("identity") or {}).get("views") or [0, 0]
-                    problems = _decode_problems(store, source, bid, arrays, range(int(v[0]), int(v[1])))
+                    readable = [a for a in arrays if a not in meta]  # a damaged zarr.json is rewritten, not its shards
+                    problems = _decode_problems(store, source, bid, readable, range(int(v[0]), int(v[1])))
                 if problems:
                     damaged.append((stage, shard, problems))
                     _mark_damaged(store, stage, source, bid, shard, marker, problems)
-        n_damaged += len(damaged)
-        if damaged:
-            print(f"{name}: {len(damaged)} damaged task(s)", file=stream)
+        n_damaged += sum(1 for _, shard, _ in damaged if shard is not None)
+        n_meta += len(meta) + sum(1 for _, shard, _ in damaged if shard is None)
+        if damaged or meta:
+            print(f"{name}: {len(damaged)} damaged task(s)" + (f", {len(meta)} damaged metadata file(s)" if meta
+                                                             else ""), file=stream)
+            for problem in meta.values():
+                print(f"  metadata: {problem} (v360-build rewrites it from the declaration, then checks the "
+                      "shards under it)", file=stream)
             for stage, shard, problems in damaged:
-                print(f"  {stage} shard {shard}: {problems[0]}"
+                where = f"{stage} shard {shard}" if shard is not None else stage
+                print(f"  {where}: {problems[0]}"
                       + (f" (+{len(problems) - 1} more)" if len(problems) > 1 else ""), file=stream)
         else:
             print(f"{name}: ok", file=stream)
@@ -98,9 +144,12 @@ def verify_store(location: str, *, quick: bool = False, stream=None) -> int:
               f"size and sha256 where their markers record them): {shown}", file=stream)
     what = "presence and size" if quick else "presence, size, sha256 and decoding"
     print(f"verify: {n_checked} done task(s) checked ({what}): {n_damaged} damaged"
-          + ("; the next v360-build redoes them and their downstream" if n_damaged else ""), file=stream)
+          + (f", {n_meta} metadata file(s) or marker folder(s) damaged" if n_meta else "")
+          + ("; the next v360-build redoes them and their downstream" if n_damaged else "")
+          + ("; v360-build rewrites damaged metadata and refuses to go through a link (move the data it points "
+             "to into the store)" if n_meta else ""), file=stream)
     stream.flush()
-    return n_damaged
+    return n_damaged + n_meta
 
 
 def _mark_damaged(store: Store, stage: str, source: str, bid: str, shard: int, marker: dict,
