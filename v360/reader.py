@@ -438,12 +438,11 @@ class V360Dataset:
         return self._array_cache[meta.name]
 
     def _declarations(self):
-        """The registry the arrays' zarr.json are judged against (default: the product's)."""
-        if self._registry is None:
-            from v360.pipeline.registry import default_registry
+        """What the arrays' zarr.json are judged against: the registry's declarations, by default the
+        product's as shipped (no stage is imported)."""
+        from v360.pipeline.store import registry_declarations, shipped_declarations
 
-            self._registry = default_registry()
-        return self._registry
+        return shipped_declarations() if self._registry is None else registry_declarations(self._registry)
 
     def _bad_array(self, meta: BuildingMeta, names) -> tuple[str, str] | None:
         """(array, why) of the first of `names` whose zarr.json is damaged, None if none is."""
@@ -590,9 +589,10 @@ class V360Dataset:
         }
 
 
-def open_dataset(store) -> V360Dataset:
-    """Open a v360 store (a path, an fsspec URL, or a v360.pipeline.store.Store) for reading."""
-    return V360Dataset(store)
+def open_dataset(store, registry=None) -> V360Dataset:
+    """Open a v360 store (a path, an fsspec URL, or a v360.pipeline.store.Store) for reading.
+    registry: the stage registry its arrays' zarr.json are checked against (default: the product's)."""
+    return V360Dataset(store, registry)
 
 
 # ============================================================================ PyTorch adapter

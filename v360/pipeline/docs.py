@@ -1,7 +1,7 @@
 """Docs derived from the stage registry: the array table of docs/conventions.md and the stage
 table (reads / writes) of docs/labels-and-layout.md.
 
-    python -m v360.pipeline.docs          # rewrite both tables between their markers
+    python -m v360.pipeline.docs          # rewrite both tables between their markers, and manifests/arrays.json
 
 The array table lists every array a shard stage writes (name, dtype and per-view shape,
 `ArraySpec.doc`, the stage), in registry order; tests/test_architecture.py checks both files.
@@ -52,6 +52,20 @@ def stage_table(registry, stages=("matte_labels", "label_remap", "crf", "edge_sc
     return "\n".join(lines)
 
 
+DECLARATIONS = "manifests/arrays.json"  # what the reader checks each array's zarr.json against
+
+
+def array_declarations(registry) -> str:
+    """manifests/arrays.json: every shard-stage output array's declaration (store.shipped_declarations)."""
+    import json
+
+    arrays = [{"name": a.name, "stage": stage.name, "dtype": a.dtype, "tail": list(a.tail), "fill": a.fill,
+               "doc": a.doc, "per_camera": a.per_camera}
+              for stage in registry.stages if stage.scope == "shard" for a in stage.outputs]
+    note = "generated from the stage registry by `python -m v360.pipeline.docs`; do not edit"
+    return json.dumps({"note": note, "arrays": arrays}, indent=1, default=float) + "\n"
+
+
 def table_in(text: str, begin: str = BEGIN, end: str = END) -> str:
     """The generated table as it stands in a document (between the markers)."""
     if begin not in text or end not in text:
@@ -79,6 +93,11 @@ def main(argv: list[str] | None = None) -> int:
     for rel, begin, end, func in TABLES:
         changed = rewrite(root / rel, globals()[func](registry), begin, end)
         print(f"{rel}: {'rewritten' if changed else 'up to date'}")
+    path, text = root / DECLARATIONS, array_declarations(registry)
+    changed = not path.exists() or path.read_text(encoding="utf-8") != text
+    if changed:
+        path.write_text(text, encoding="utf-8")
+    print(f"{DECLARATIONS}: {'rewritten' if changed else 'up to date'}")
     return 0
 
 

@@ -144,7 +144,7 @@ def print_metadata_damage(store, registry, infos, dims: dict, views_per_shard: i
     (store.metadata_problems); a build rewrites what is damaged, then checks the shards under it."""
     from v360.errors import StoreLinkError
 
-    from .store import group_doc_problem, metadata_problems
+    from .store import group_doc_problem, metadata_problems, registry_declarations
 
     if not hasattr(store, "root"):
         return
@@ -156,7 +156,7 @@ def print_metadata_damage(store, registry, infos, dims: dict, views_per_shard: i
         try:
             problem = group_doc_problem(store.files, group)
             found = {"": problem} if problem else metadata_problems(
-                store.files, group, registry, len(info.scan_names), array_dims, views_per_shard)
+                store.files, group, registry_declarations(registry), len(info.scan_names), array_dims, views_per_shard)
         except StoreLinkError as e:
             found = {"": str(e)}
         for why in found.values():

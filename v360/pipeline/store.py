@@ -212,43 +212,58 @@ def array_problem(data: bytes | None, declared: DeclaredArray, path: str) -> str
             f"{words.get(key, key)} is {shown(got[key])}, declared {shown(want[key])}")
 
 
-def metadata_problems(files: Files, group: str, registry, n_views: int, dims: dict,
+def metadata_problems(files: Files, group: str, declarations, n_views: int, dims: dict,
                       views_per_shard: int) -> dict[str, str]:
-    """{array: what is wrong with its zarr.json} of one building, each array judged against the
-    declaration of the registry stage writing it (`declared_array`; absent ones are not judged here:
+    """{array: what is wrong with its zarr.json} of one building, each array judged against its
+    declaration (`declarations`: (stage name, ArraySpec) pairs: `registry_declarations`, or the
+    product's as shipped, `shipped_declarations`; absent arrays are not judged here:
     state.output_problems names those a marker vouches for). dims: {"H", "W", ...}; a symbol it lacks
     (the reader and --verify know no config) is taken from the stored shape."""
     out = {}
-    for stage in registry.stages:
-        if stage.scope != "shard":
+    for stage, spec in declarations:
+        path = f"{group}/{spec.name}"
+        try:
+            data = files.read_bytes(f"{path}/zarr.json")
+        except StoreLinkError as e:
+            out[spec.name] = str(e)
             continue
-        for spec in stage.outputs:
-            path = f"{group}/{spec.name}"
-            try:
-                data = files.read_bytes(f"{path}/zarr.json")
-            except StoreLinkError as e:
-                out[spec.name] = str(e)
-                continue
-            if data is None:
-                continue
-            known = dict(dims)
-            lead = 2 if spec.per_camera else 1
-            try:
-                shape = (_doc(data) or {}).get("shape")
-                for i, t in enumerate(spec.tail):
-                    if isinstance(t, str) and t not in known and isinstance(shape, list) and len(shape) > lead + i:
-                        known[t] = int(shape[lead + i])
-            except (ValueError, TypeError):
-                pass  # not JSON: array_problem says so
-            try:
-                declared = declared_array(spec, n_views, known, views_per_shard, stage.name)
-            except (KeyError, ValueError, TypeError) as e:  # a dim unknown or absurd: nothing to compare with
-                out[spec.name] = f"{path}/zarr.json: its declared shape cannot be worked out ({type(e).__name__}: {e})"
-                continue
-            problem = array_problem(data, declared, path)
-            if problem is not None:
-                out[spec.name] = problem
+        if data is None:
+            continue
+        known = dict(dims)
+        lead = 2 if spec.per_camera else 1
+        try:
+            shape = (_doc(data) or {}).get("shape")
+            for i, t in enumerate(spec.tail):
+                if isinstance(t, str) and t not in known and isinstance(shape, list) and len(shape) > lead + i:
+                    known[t] = int(shape[lead + i])
+        except (ValueError, TypeError):
+            pass  # not JSON: array_problem says so
+        try:
+            declared = declared_array(spec, n_views, known, views_per_shard, stage)
+        except (KeyError, ValueError, TypeError) as e:  # a dim unknown or absurd: nothing to compare with
+            out[spec.name] = f"{path}/zarr.json: its declared shape cannot be worked out ({type(e).__name__}: {e})"
+            continue
+        problem = array_problem(data, declared, path)
+        if problem is not None:
+            out[spec.name] = problem
     return out
+
+
+def registry_declarations(registry) -> list[tuple[str, ArraySpec]]:
+    """(stage name, ArraySpec) of every array a shard stage of `registry` writes."""
+    return [(stage.name, spec) for stage in registry.stages if stage.scope == "shard" for spec in stage.outputs]
+
+
+@functools.lru_cache(maxsize=1)
+def shipped_declarations() -> tuple[tuple[str, ArraySpec], ...]:
+    """The product registry's declarations as shipped in manifests/arrays.json (written by
+    `python -m v360.pipeline.docs`, checked against the registry by tests/test_read_side_links.py):
+    the reader judges arrays without importing the stages (the render's would bring Blender's worker)."""
+    import importlib.resources
+
+    text = (importlib.resources.files("v360.manifests") / "arrays.json").read_text(encoding="utf-8")
+    return tuple((d["stage"], ArraySpec(d["name"], d["dtype"], tuple(d["tail"]), d["fill"], d["doc"], d["per_camera"]))
+                 for d in json.loads(text)["arrays"])
 
 
 def _other_grid(data: bytes, declared: DeclaredArray) -> bool:

@@ -17,7 +17,7 @@ from collections import defaultdict
 from v360.errors import DamagedDataError, StoreLinkError, V360Error
 
 from . import state
-from .store import Store, group_doc_problem, is_checksummed, metadata_problems
+from .store import Store, group_doc_problem, is_checksummed, metadata_problems, registry_declarations
 
 
 def _decode_problems(store: Store, source: str, bid: str, arrays: list[str], views: range) -> list[str]:
@@ -64,7 +64,7 @@ def _metadata_damage(store: Store, registry, source: str, bid: str) -> dict[str,
         vps = int(attrs.get("views_per_shard", n or 1))
     except (KeyError, TypeError, ValueError, DamagedDataError) as e:
         return {"": f"{group}/zarr.json: the building's attributes cannot be read ({type(e).__name__}: {e})"}
-    return metadata_problems(store.files, group, registry, n, dims, vps)
+    return metadata_problems(store.files, group, registry_declarations(registry), n, dims, vps)
 
 
 def verify_store(location: str, *, quick: bool = False, stream=None, registry=None) -> int:
