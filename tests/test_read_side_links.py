@@ -340,7 +340,7 @@ def test_the_shipped_array_declarations_are_the_registrys(repo_root):
     what the product registry declares (`python -m v360.pipeline.docs` rewrites it)."""
     from v360.pipeline import docs
     from v360.pipeline.registry import default_registry
-    from v360.pipeline.store import registry_declarations, shipped_declarations
+    from v360.pipeline.metadata import registry_declarations, shipped_declarations
 
     text = (repo_root / docs.DECLARATIONS).read_text(encoding="utf-8")
     assert text == docs.array_declarations(default_registry()), "run python -m v360.pipeline.docs"

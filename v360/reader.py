@@ -41,7 +41,6 @@ CONTRACT_ARRAYS: tuple[str, ...] = ("color", "depth", "normal", "semantic", "nyu
                                     "boundary_bottom", "boundary_top_valid", "boundary_bottom_valid", "depth_valid")
 _VALIDITY = ("layout_usable", "valid_top_fraction", "valid_bottom_fraction")
 _SMALL = 4096  # elements per camera up to which a view's array is read for all its cameras at once
-MAX_VIEWS, MAX_HEIGHT = 1_000_000, 65_536  # a building attribute beyond these is damage, not an allocation
 
 
 # ARRAY_STAGE (which stage writes each array) is derived from the product registry on first use.
@@ -145,11 +144,11 @@ class V360Dataset:
     """A read-only view of a v360 store (see the module docstring)."""
 
     def __init__(self, location, registry=None):
-        """registry: the stage registry whose declarations each array's zarr.json must match (default:
-        the product's; arrays it does not declare are not judged)."""
+        """registry: whose declarations each array's zarr.json must match (default: the product's)."""
         import zarr
 
-        from v360.pipeline.store import SCHEMA_VERSION, Files, Store, root_damage
+        from v360.pipeline.metadata import root_damage
+        from v360.pipeline.store import SCHEMA_VERSION, Files, Store
 
         if isinstance(location, Store):
             self.location = location.location
@@ -158,10 +157,8 @@ class V360Dataset:
         else:
             self.location = str(location)
             self.files = Files(self.location)
-            damage = root_damage(self.files)
-            if damage is not None:
-                raise DamagedDataError(f"store {self.location}: is damaged: {damage}; run v360-build to repair it "
-                                       "(its data and completion markers are still there)")
+            if (damage := root_damage(self.files)) is not None:  # the data and markers are still there
+                raise DamagedDataError(f"store {self.location}: is damaged: {damage}; run v360-build to repair it")
             try:
                 self.root = zarr.open_group(self.location, mode="r", zarr_format=3)
             except Exception as e:  # noqa: BLE001 - zarr raises several types
@@ -171,26 +168,11 @@ class V360Dataset:
             raise ReaderError(f"store {self.location}: not a v360 store of schema {SCHEMA_VERSION} "
                               f"(v360_schema = {schema!r})")
         self._registry = registry
-        self._meta: dict[str, BuildingMeta] = {}
-        self._damaged: dict[str, str] = {}  # building -> why it is not listed (damaged metadata, a link)
-        self._read_buildings()
-        # Buildings with completion markers but no group metadata: damage, named (a build repairs it).
-        missing = [f"{s}/{b}" for s, b in state.buildings_with_markers(self.files)
-                   if f"{s}/{b}" not in self._meta and f"{s}/{b}" not in self._damaged]
-        if missing:
-            warnings.warn(f"store {self.location}: building(s) {', '.join(missing)} have completion "
-                          "markers but no zarr.json (their metadata is missing; damaged): not listed. Run "
-                          "v360-build --verify, then v360-build to repair them", stacklevel=2)
-        if self._damaged:
-            warnings.warn(f"store {self.location}: building(s) not listed: "
-                          + "; ".join(f"{b}: {why}" for b, why in self._damaged.items()), stacklevel=2)
-        self._damaged.update(dict.fromkeys(missing, "the building's zarr.json is missing"))
-        self.damaged_buildings: list[str] = sorted(self._damaged)
-        self._bad_arrays: dict = {}  # building -> {array: what is wrong with its zarr.json}
+        self._read_buildings()  # _meta, and _damaged: building -> why it is not listed (metadata, a link)
         self._chains: dict = {}  # task id -> state.ChainState (the markers alone judge "current")
         self._problems: dict = {}  # task id -> what is wrong with the outputs its marker vouches for
         self._owner_has_markers: dict = {}  # (building, stage) -> whether it has any marker there
-        self._array_cache: dict = {}  # building -> {name: zarr.Array}
+        self._array_cache, self._bad_arrays = {}, {}  # building -> {name: zarr.Array}, {name: why it is damaged}
         self._small: dict = {}  # array -> ((building, view), its small array for every camera): the last read
         self.skipped: dict[str, list] = {"unfinished": [], "stale": [], "damaged": []}  # by the last index()
 
@@ -234,10 +216,8 @@ class V360Dataset:
             raise ReaderError(f"{meta.name}: view {view} out of range (0..{meta.n_views - 1})")
         c, arrs = self._camera_index(meta, camera), self._handles(meta)
         names = self._array_names(arrs, arrays, meta)
-        bad = self._bad_array(meta, names)
-        if bad is not None:  # served neither as done nor with done_only=False: its values would be misread
-            raise DamagedDataError(f"store {self.location}: {meta.name} view {view}: {bad[1]}; run v360-build "
-                                   "--verify, then v360-build to repair it")
+        if (bad := self._bad_array(meta, names)) is not None:  # never served, done_only or not: values misread
+            raise DamagedDataError(f"store {self.location}: {meta.name} view {view}: {bad[1]}; v360-build repairs it")
         for _attempt in range(3):
             if done_only:
                 tids = self._view_tasks(meta, names, view)
@@ -329,8 +309,7 @@ class V360Dataset:
             if layout_valid:
                 need.add("layout_usable")
             done = np.ones(meta.n_views, bool)
-            bad = self._bad_array(meta, sorted(need))
-            if bad is not None:
+            if (bad := self._bad_array(meta, sorted(need))) is not None:
                 done[:] = False
                 self.skipped["damaged"] += [(name, v, bad[1]) for v in range(meta.n_views)]
             elif done_only:
@@ -377,77 +356,33 @@ class V360Dataset:
         return name
 
     def _read_buildings(self) -> None:
-        """Every building group: its metadata (BuildingMeta), or why it is damaged (a zarr.json that is no
-        group's, attributes of the wrong type or range, a link on the way): never read through a link."""
-        from v360.pipeline.store import group_problem
+        """Every building group's BuildingMeta, or why it is damaged (metadata.building_groups)."""
+        from v360.pipeline.metadata import building_groups
 
-        for source in self.files.list_dirs(""):
-            if source == state.STATE_DIR:
-                continue
-            try:
-                if not self.files.exists(f"{source}/zarr.json"):
-                    continue  # not a zarr group: nothing of v360's
-                bids = self.files.list_dirs(source)
-            except DamagedDataError as e:  # a link (StoreLinkError)
-                self._damaged[f"{source}/*"] = str(e)
-                continue
-            for bid in bids:
-                name = f"{source}/{bid}"
-                try:
-                    data = self.files.read_bytes(f"{name}/zarr.json")
-                    if data is None:
-                        continue  # no group (markers without one are named by __init__)
-                    problem = group_problem(data, f"{name}/zarr.json")
-                    if problem is not None:
-                        raise DamagedDataError(problem)
-                    with warnings.catch_warnings():
-                        warnings.simplefilter("ignore")
-                        self._meta[name] = self._read_meta(source, bid, self.root[name])
-                except DamagedDataError as e:
-                    self._damaged[name] = str(e)
+        self._meta, self._damaged, missing = building_groups(self.files, self.root, BuildingMeta)
+        if missing or self._damaged:
+            warnings.warn(f"store {self.location}: building(s) not listed: " + "; ".join(
+                [f"{', '.join(missing)} have completion markers but no zarr.json (their metadata is missing; "
+                 "damaged)"] * bool(missing) + [f"{b}: {why}" for b, why in self._damaged.items()])
+                + ". Run v360-build --verify, then v360-build to repair them", stacklevel=3)
+        self._damaged.update(dict.fromkeys(missing, "the building's zarr.json is missing"))
+        self.damaged_buildings: list[str] = sorted(self._damaged)
 
     def _handles(self, meta: BuildingMeta) -> dict:
-        """The building's arrays {name: zarr.Array} whose zarr.json is the one their stage declares,
-        opened once (metadata is read once per array); the others are kept in _bad_arrays with why."""
+        """The building's arrays {name: zarr.Array} whose zarr.json is as declared (the registry's, by default
+        the product's as shipped), opened once; the others are in _bad_arrays, with why (metadata.array_handles)."""
         if meta.name not in self._array_cache:
-            from v360.pipeline.store import metadata_problems
+            from v360.pipeline.metadata import array_handles, registry_declarations, shipped_declarations
 
-            group = f"{meta.source}/{meta.building_id}"
-            bad = metadata_problems(self.files, group, self._declarations(), meta.n_views,
-                                    {"H": meta.height, "W": meta.width}, meta.views_per_shard)
-            handles = {}
-            for name in self.files.list_dirs(group):
-                if name in bad:
-                    continue
-                try:
-                    if not self.files.exists(f"{group}/{name}/zarr.json"):
-                        continue
-                    with warnings.catch_warnings():
-                        warnings.simplefilter("ignore")
-                        a = self.root[f"{group}/{name}"]
-                except DamagedDataError as e:  # a link
-                    bad[name] = str(e)
-                    continue
-                except Exception as e:  # noqa: BLE001 - not JSON, or not an array's metadata
-                    bad[name] = f"{group}/{name}/zarr.json (array {name}'s metadata) cannot be read ({type(e).__name__})"
-                    continue
-                if hasattr(a, "shape"):
-                    handles[name] = a
-            self._bad_arrays[meta.name] = bad
-            self._array_cache[meta.name] = handles
+            declared = shipped_declarations() if self._registry is None else registry_declarations(self._registry)
+            self._array_cache[meta.name], self._bad_arrays[meta.name] = array_handles(
+                self.root, self.files, f"{meta.source}/{meta.building_id}", declared, meta.n_views,
+                {"H": meta.height, "W": meta.width}, meta.views_per_shard)
         return self._array_cache[meta.name]
-
-    def _declarations(self):
-        """What the arrays' zarr.json are judged against: the registry's declarations, by default the
-        product's as shipped (no stage is imported)."""
-        from v360.pipeline.store import registry_declarations, shipped_declarations
-
-        return shipped_declarations() if self._registry is None else registry_declarations(self._registry)
 
     def _bad_array(self, meta: BuildingMeta, names) -> tuple[str, str] | None:
         """(array, why) of the first of `names` whose zarr.json is damaged, None if none is."""
-        self._handles(meta)
-        bad = self._bad_arrays.get(meta.name, {})
+        bad = self._bad_arrays[meta.name] if self._handles(meta) is not None else {}
         return next(((n, bad[n]) for n in names if n in bad), None)
 
     def _array_names(self, present: dict, arrays, meta: BuildingMeta | None = None) -> list[str]:
@@ -477,53 +412,6 @@ class V360Dataset:
             raise ReaderError(f"unknown camera {camera!r} (cameras: {', '.join(meta.cameras)})")
         return list(meta.cameras).index(camera)
 
-    @staticmethod
-    def _read_meta(source: str, bid: str, g) -> BuildingMeta:
-        """The building's metadata from its group's attributes, each checked for type and range
-        (DamagedDataError naming the attribute: never a MemoryError from an absurd view count)."""
-        a = dict(g.attrs)
-        where = f"{source}/{bid}/zarr.json"
-
-        def number(key, default, lo, hi, kind=int):
-            v = a.get(key, default)
-            ok = isinstance(v, (int, float)) and not isinstance(v, bool) and (kind is float or float(v).is_integer())
-            if not ok or not lo <= v <= hi:
-                raise DamagedDataError(f"{where}: attribute {key} = {str(v)[:80]!r} is not "
-                                       f"{'a number' if kind is float else 'an integer'} in [{lo}, {hi}]")
-            return kind(v)
-
-        def listed(key, default, n, width=None):
-            v = a.get(key) or default
-            arr = np.asarray(v, np.float64) if width else v
-            if not isinstance(v, (list, tuple)) or len(v) != n or (width and arr.shape != (n, width)) \
-                    or (width and not np.isfinite(arr).all()):
-                what = f"{n} x {width} finite numbers" if width else f"a list of {n}"
-                raise DamagedDataError(f"{where}: attribute {key} is not {what}")
-            return arr
-
-        try:
-            xyz_attr = a.get("scan_xyz") or []
-            n = number("n_views", len(xyz_attr) if isinstance(xyz_attr, list) else -1, 0, MAX_VIEWS)
-            xyz = listed("scan_xyz", [], n, 3) if "scan_xyz" in a else np.zeros((0, 3))
-            baseline = number("baseline_m", conventions.DEFAULT_BASELINE_M, 0.0, 10.0, float)
-            rig = listed("rig_offsets", conventions.rig_offsets(baseline).tolist(), 4, 3)
-            h = number("height", 0, 0, MAX_HEIGHT)
-            w = number("width", 2 * h, 0, 2 * MAX_HEIGHT)
-            vps = number("views_per_shard", max(n, 1), 1, MAX_VIEWS)
-            names = a.get("scan_names") or [f"view {i}" for i in range(n)]
-            if not isinstance(names, list) or len(names) != n:
-                raise DamagedDataError(f"{where}: attribute scan_names is not a list of {n} names")
-            cameras = a.get("cameras") or list(CAMERAS)
-            if not isinstance(cameras, list) or not all(isinstance(c, str) for c in cameras) or len(cameras) != 4:
-                raise DamagedDataError(f"{where}: attribute cameras is not a list of 4 camera names")
-        except (TypeError, ValueError) as e:
-            raise DamagedDataError(f"{where}: attributes of the wrong type ({type(e).__name__}: {e})") from None
-        label_space = a.get("label_space")
-        return BuildingMeta(source=source, building_id=bid, n_views=n, scan_names=tuple(names), scan_xyz=xyz,
-                            rig_offsets=rig, baseline_m=baseline, height=h, width=w, views_per_shard=vps,
-                            cameras=tuple(cameras), label_space=label_space if isinstance(label_space, str) else None,
-                            attrs=a)
-
     def _owner(self, meta: BuildingMeta, a: str, handles: dict | None = None) -> str:
         handles = self._handles(meta) if handles is None else handles
         owner = (handles[a].attrs.get("stage") if a in handles else None) or _array_stage().get(a)
@@ -549,8 +437,7 @@ class V360Dataset:
 
     def _view_verdict(self, meta: BuildingMeta, view: int, tids: dict) -> tuple[str, str] | None:
         """None when every task behind these arrays is current and its outputs are as its marker
-        recorded; else ("unfinished" | "stale" | "damaged", why): state.view_verdict. A marker read
-        through a link is damage (StoreLinkError), named."""
+        recorded; else ("unfinished" | "stale" | "damaged", why: a marker read through a link too)."""
         try:
             return state.view_verdict(self.files, tids.values(), self._chains, self._problems)
         except DamagedDataError as e:
@@ -590,8 +477,7 @@ class V360Dataset:
 
 
 def open_dataset(store, registry=None) -> V360Dataset:
-    """Open a v360 store (a path, an fsspec URL, or a v360.pipeline.store.Store) for reading.
-    registry: the stage registry its arrays' zarr.json are checked against (default: the product's)."""
+    """Open a v360 store (a path, an fsspec URL, or a v360.pipeline.store.Store) for reading (registry: see V360Dataset)."""
     return V360Dataset(store, registry)
 
 

@@ -144,7 +144,7 @@ def print_metadata_damage(store, registry, infos, dims: dict, views_per_shard: i
     (store.metadata_problems); a build rewrites what is damaged, then checks the shards under it."""
     from v360.errors import StoreLinkError
 
-    from .store import group_doc_problem, metadata_problems, registry_declarations
+    from .metadata import group_doc_problem, metadata_problems, registry_declarations
 
     if not hasattr(store, "root"):
         return

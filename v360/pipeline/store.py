@@ -10,7 +10,6 @@ and holds the task key; "done" = marker present and its key (and upstream output
 """
 from __future__ import annotations
 
-import functools
 import hashlib
 import json
 import os
@@ -18,7 +17,6 @@ import threading
 import uuid
 import warnings
 from contextlib import contextmanager
-from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -29,21 +27,14 @@ from v360.fileio import local_path
 
 from . import state
 from .marker_cache import output_files, read_marker_files
+from .metadata import (array_problem, chunk_compressors, declared_array, group_doc_problem, other_grid,  # noqa: F401
+                       owned_by_v360, root_damage)
 from .files import Files, json_default  # noqa: F401 - Files re-exported (tests, reader)
 from .ownership import claim_location
 from .shards import ShardFormat, decode_shard, encode_shard
 from .stage import ArraySpec
 
 SCHEMA_VERSION = 1
-
-
-def chunk_compressors() -> tuple:
-    """The bytes-to-bytes codecs of every chunk: zstd (zarr's default), then zarr's own crc32c, so a
-    changed bit in a chunk fails its read instead of changing values (the shard index of a sharded
-    array carries its own crc32c)."""
-    from zarr.codecs import Crc32cCodec, ZstdCodec
-
-    return (ZstdCodec(level=0), Crc32cCodec())
 
 
 def is_checksummed(array) -> bool:
@@ -76,212 +67,6 @@ def damaged_read(location: str, source: str, building_id: str, name: str, views:
     return DamagedDataError(f"store {location}: array {name} of building {source}/{building_id}, {v}: stored "
                             f"data is damaged (shard file {location.rstrip('/')}/{shard_rel}: {type(e).__name__}: "
                             f"{what}); run v360-build --verify, then v360-build to repair it")
-
-
-def owned_by_v360(files: Files) -> bool:
-    """Whether `_v360/owner.json` says the location is v360's (ownership.claim_location wrote it)."""
-    owner = files.read_json(state.OWNER_FILE)
-    return isinstance(owner, dict) and owner.get("created_by") == "v360"
-
-
-def _doc(data: bytes | None):
-    """A zarr.json's parsed document; None if absent; ValueError if not a JSON object."""
-    if data is None:
-        return None
-    doc = json.loads(data.decode("utf-8"))  # UnicodeDecodeError and JSONDecodeError are ValueErrors
-    if not isinstance(doc, dict):
-        raise ValueError(f"a JSON {type(doc).__name__}, not an object")
-    return doc
-
-
-def group_problem(data: bytes | None, rel: str) -> str | None:
-    try:
-        doc = _doc(data)
-    except ValueError as e:
-        return f"{rel} is not valid JSON ({str(e)[:120]})"
-    if doc is not None and (doc.get("node_type") != "group" or doc.get("zarr_format") != 3
-                            or not isinstance(doc.get("attributes", {}), dict)):
-        return f"{rel} is not the metadata of a zarr v3 group"
-    return None
-
-
-def group_doc_problem(files: Files, group: str) -> str | None:
-    """What is wrong with a building group's zarr.json (None: fine, or absent)."""
-    return group_problem(files.read_bytes(f"{group}/zarr.json"), f"{group}/zarr.json")
-
-
-def root_damage(files: Files) -> str | None:
-    """Why the root zarr.json of a store that `_v360/owner.json` says is v360's is unusable (missing,
-    not JSON, not a group's), else None (also for a location that is not v360's: refused elsewhere)."""
-    if not owned_by_v360(files):
-        return None
-    data = files.read_bytes("zarr.json")
-    if data is None:
-        return "its root zarr.json is missing"
-    why = group_problem(data, "root zarr.json")
-    return None if why is None else f"its {why}"
-
-
-@dataclass(frozen=True)
-class DeclaredArray:
-    """The zarr.json v360 writes for an array (`doc`; as bytes: `data`), how zarr is asked to create
-    it (`kwargs`), and the documents an older v360 wrote for the same declaration (`legacy`: chunks
-    without crc32c), which stay valid."""
-
-    doc: dict
-    kwargs: dict
-    legacy: tuple = ()
-
-    @property
-    def data(self) -> bytes:
-        return json.dumps(self.doc, indent=2).encode("utf-8")  # zarr's own layout (tests/test_read_side_links.py)
-
-
-# what a stored zarr.json is compared on: every field but the attributes' doc line
-_COMPARED = ("zarr_format", "node_type", "shape", "data_type", "chunk_grid", "chunk_key_encoding", "codecs",
-             "fill_value", "dimension_names", "storage_transformers")
-
-
-def _compared(doc: dict) -> dict:
-    out = {k: doc.get(k) for k in _COMPARED}
-    attrs = doc.get("attributes")
-    out["stage"] = attrs.get("stage") if isinstance(attrs, dict) else None
-    return out
-
-
-def declared_array(spec: ArraySpec, n_views: int, dims: dict, views_per_shard: int,
-                   stage: str | None = None) -> DeclaredArray:
-    """The zarr.json of an array as the stage registry declares it (`spec`, the building's view count,
-    dims and views per shard): made by zarr itself, in memory, once per shard shape (cached), with
-    the building's view count put in."""
-    compressors = chunk_compressors()
-    used = tuple(sorted((t, int(dims[t])) for t in spec.tail if isinstance(t, str)))
-    per = min(views_per_shard, n_views)
-    template = _declared_template(spec, used, per, stage, repr(compressors), compressors)
-    docs = [dict(doc, shape=[n_views] + doc["shape"][1:]) for doc in (template.doc, *template.legacy)]
-    kwargs = dict(template.kwargs, shape=(n_views,) + tuple(template.kwargs["shape"][1:]))
-    return DeclaredArray(docs[0], kwargs, tuple(docs[1:]))
-
-
-@functools.lru_cache(maxsize=256)
-def _declared_template(spec: ArraySpec, dims: tuple, per: int, stage: str | None, _key: str,
-                       compressors: tuple) -> DeclaredArray:
-    """declared_array of `per` views (one shard); _key: the compressors' repr (the cache key)."""
-    shape = spec.shape(per, dict(dims))
-    lead = 2 if spec.per_camera else 1
-    kwargs = dict(shape=shape, dtype=spec.dtype, chunks=(1,) * lead + shape[lead:],
-                  shards=(per,) + shape[1:lead] + shape[lead:], fill_value=spec.fill,
-                  dimension_names=(("view", "camera") if spec.per_camera else ("view",))
-                  + tuple(str(t) if isinstance(t, str) else f"c{i}" for i, t in enumerate(spec.tail)),
-                  attributes={"doc": spec.doc, **({"stage": stage} if stage else {})})
-    docs = [_metadata_bytes(dict(kwargs, compressors=c)) for c in (compressors, compressors[:-1])]
-    return DeclaredArray(json.loads(docs[0]), dict(kwargs, compressors=compressors), (json.loads(docs[1]),))
-
-
-def _metadata_bytes(kwargs: dict) -> bytes:
-    from zarr.core.buffer import default_buffer_prototype
-    from zarr.storage import MemoryStore
-
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        a = zarr.create_array(MemoryStore(), zarr_format=3, **kwargs)
-    return a.metadata.to_buffer_dict(default_buffer_prototype())["zarr.json"].to_bytes()
-
-
-def array_problem(data: bytes | None, declared: DeclaredArray, path: str) -> str | None:
-    """What differs between an array's stored zarr.json (`data`; None: absent, not judged here) and
-    its declaration: the first field that does (dtype, shape, chunk or shard grid, codecs ...), or
-    that it is no JSON object. None: as declared (or as an older v360 wrote it)."""
-    rel = f"{path}/zarr.json"
-    try:
-        doc = _doc(data)
-    except ValueError as e:
-        return f"{rel} (array {path.rsplit('/', 1)[-1]}'s metadata) is not valid JSON ({str(e)[:120]})"
-    if doc is None:
-        return None
-    got = _compared(doc)
-    if got["stage"] is None:  # arrays made without a stage name (test stores): the reader asks the registry
-        got["stage"] = _compared(declared.doc)["stage"]
-    if any(got == _compared(d) for d in (declared.doc, *declared.legacy)):
-        return None
-    want = _compared(declared.doc)
-    key = next(k for k in want if got[k] != want[k])
-    words = {"data_type": "dtype", "chunk_grid": "chunk and shard grid", "codecs": "codecs (shards, chunk codecs)"}
-    shown = lambda v: (json.dumps(v, sort_keys=True)[:160])  # noqa: E731
-    return (f"{rel} (array {path.rsplit('/', 1)[-1]}'s metadata) is not what its stage declares: "
-            f"{words.get(key, key)} is {shown(got[key])}, declared {shown(want[key])}")
-
-
-def metadata_problems(files: Files, group: str, declarations, n_views: int, dims: dict,
-                      views_per_shard: int) -> dict[str, str]:
-    """{array: what is wrong with its zarr.json} of one building, each array judged against its
-    declaration (`declarations`: (stage name, ArraySpec) pairs: `registry_declarations`, or the
-    product's as shipped, `shipped_declarations`; absent arrays are not judged here:
-    state.output_problems names those a marker vouches for). dims: {"H", "W", ...}; a symbol it lacks
-    (the reader and --verify know no config) is taken from the stored shape."""
-    out = {}
-    for stage, spec in declarations:
-        path = f"{group}/{spec.name}"
-        try:
-            data = files.read_bytes(f"{path}/zarr.json")
-        except StoreLinkError as e:
-            out[spec.name] = str(e)
-            continue
-        if data is None:
-            continue
-        known = dict(dims)
-        lead = 2 if spec.per_camera else 1
-        try:
-            shape = (_doc(data) or {}).get("shape")
-            for i, t in enumerate(spec.tail):
-                if isinstance(t, str) and t not in known and isinstance(shape, list) and len(shape) > lead + i:
-                    known[t] = int(shape[lead + i])
-        except (ValueError, TypeError):
-            pass  # not JSON: array_problem says so
-        try:
-            declared = declared_array(spec, n_views, known, views_per_shard, stage)
-        except (KeyError, ValueError, TypeError) as e:  # a dim unknown or absurd: nothing to compare with
-            out[spec.name] = f"{path}/zarr.json: its declared shape cannot be worked out ({type(e).__name__}: {e})"
-            continue
-        problem = array_problem(data, declared, path)
-        if problem is not None:
-            out[spec.name] = problem
-    return out
-
-
-def registry_declarations(registry) -> list[tuple[str, ArraySpec]]:
-    """(stage name, ArraySpec) of every array a shard stage of `registry` writes."""
-    return [(stage.name, spec) for stage in registry.stages if stage.scope == "shard" for spec in stage.outputs]
-
-
-@functools.lru_cache(maxsize=1)
-def shipped_declarations() -> tuple[tuple[str, ArraySpec], ...]:
-    """The product registry's declarations as shipped in manifests/arrays.json (written by
-    `python -m v360.pipeline.docs`, checked against the registry by tests/test_read_side_links.py):
-    the reader judges arrays without importing the stages (the render's would bring Blender's worker)."""
-    import importlib.resources
-
-    text = (importlib.resources.files("v360.manifests") / "arrays.json").read_text(encoding="utf-8")
-    return tuple((d["stage"], ArraySpec(d["name"], d["dtype"], tuple(d["tail"]), d["fill"], d["doc"], d["per_camera"]))
-                 for d in json.loads(text)["arrays"])
-
-
-def _other_grid(data: bytes, declared: DeclaredArray) -> bool:
-    """Whether a stored zarr.json (valid JSON) declares another shape or chunk/shard grid: the array is
-    then another one (e.g. more views), created anew, not repaired."""
-    try:
-        doc = _doc(data)
-    except ValueError:
-        return False
-    return doc.get("shape") != declared.doc["shape"] or _shard_shape(doc) != _shard_shape(declared.doc)
-
-
-def _shard_shape(doc: dict):
-    grid = doc.get("chunk_grid")
-    outer = grid.get("configuration", {}).get("chunk_shape") if isinstance(grid, dict) else None
-    inner = [c.get("configuration", {}).get("chunk_shape") for c in doc.get("codecs") or []
-             if isinstance(c, dict) and c.get("name") == "sharding_indexed"]
-    return outer, inner
 
 
 def check_writable(location: str) -> None:
@@ -401,12 +186,12 @@ class Store:
         stage: the stage writing it, kept in the array's attrs (the reader's completeness check)."""
         path = f"{self.group_path(source, building_id)}/{spec.name}"
         self.files.refuse_link(f"{path}/zarr.json")
-        declared = declared_array(spec, n_views, dims, views_per_shard, stage)
+        declared = declared_array(spec, n_views, dims, views_per_shard, stage, chunk_compressors())
         stored = self.files.read_bytes(f"{path}/zarr.json")
         problem = array_problem(stored, declared, path)
         if stored is not None and problem is None:
             return False
-        if stored is not None and not _other_grid(stored, declared):
+        if stored is not None and not other_grid(stored, declared):
             self.files.write_bytes(f"{path}/zarr.json", declared.data)
             if stage is not None:
                 self._drop_unverified_markers(stage, source, building_id)

@@ -17,7 +17,8 @@ from collections import defaultdict
 from v360.errors import DamagedDataError, StoreLinkError, V360Error
 
 from . import state
-from .store import Store, group_doc_problem, is_checksummed, metadata_problems, registry_declarations
+from .metadata import group_doc_problem, metadata_problems, registry_declarations
+from .store import Store, is_checksummed
 
 
 def _decode_problems(store: Store, source: str, bid: str, arrays: list[str], views: range) -> list[str]:
