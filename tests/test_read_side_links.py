@@ -143,9 +143,15 @@ def test_a_linked_state_folder_is_refused_before_anything_is_written(copy, tmp_p
     assert build(store, lst) == 2
     err = capsys.readouterr().err
     assert f"_v360 is a symbolic link (to {outside})" in err and "Traceback" not in err, err
+    for rc, out in (_status(store, lst, capsys), _verify(store, capsys)):
+        assert rc == 2 and f"_v360 is a symbolic link (to {outside})" in out and "Traceback" not in out, out
     assert tree_digest(outside) == before
     with pytest.raises(StoreLinkError, match="_v360 is a symbolic link"):
         _open(store)
+    (store / "_v360").unlink()
+    shutil.move(str(outside), str(store / "_v360"))
+    assert build(store, lst) == 0
+    _assert_equal(store, clean)
 
 
 def test_no_file_operation_goes_through_a_link(tmp_path):
@@ -258,7 +264,7 @@ def test_a_building_zarr_json_that_is_not_json_is_named_and_repaired(copy, capsy
     ("scan_xyz", [[0, 0]], "attribute scan_xyz is not 5 x 3 finite numbers"),
 ])
 def test_absurd_building_attributes_are_a_reader_error_never_a_memory_error_and_a_build_repairs_them(
-        copy, attr, value, said):
+        copy, attr, value, said, capsys):
     store, lst, clean = copy
     _edit_json(store / BUILDING / "zarr.json", lambda d: d["attributes"].update({attr: value}))
     with pytest.warns(UserWarning, match="not listed"):
@@ -267,6 +273,10 @@ def test_absurd_building_attributes_are_a_reader_error_never_a_memory_error_and_
     with pytest.raises(ReaderError) as e:
         ds.sample(BUILDING, 0, 0)
     assert said in str(e.value) and isinstance(e.value, DamagedDataError), str(e.value)
+    rc, out = _status(store, lst, capsys)
+    assert rc == 0 and said in out and "Traceback" not in out, out
+    rc, out = _verify(store, capsys)
+    assert rc == 1 and said in out and "Traceback" not in out, out
     assert build(store, lst) == 0  # the build writes the attributes it declares
     _assert_equal(store, clean)
     assert _open(store).buildings == [BUILDING]

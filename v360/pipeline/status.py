@@ -144,7 +144,9 @@ def print_metadata_damage(store, registry, infos, dims: dict, views_per_shard: i
     (store.metadata_problems); a build rewrites what is damaged, then checks the shards under it."""
     from v360.errors import StoreLinkError
 
-    from .metadata import group_doc_problem, metadata_problems, registry_declarations
+    from v360.errors import DamagedDataError
+
+    from .metadata import building_fields, group_doc_problem, metadata_problems, registry_declarations
 
     if not hasattr(store, "root"):
         return
@@ -155,9 +157,13 @@ def print_metadata_damage(store, registry, infos, dims: dict, views_per_shard: i
         group = store.group_path(info.source, info.building_id)
         try:
             problem = group_doc_problem(store.files, group)
+            if problem is None and store.has_building(info.source, info.building_id):
+                building_fields(dict(store.building_group(info.source, info.building_id).attrs), f"{group}/zarr.json")
             found = {"": problem} if problem else metadata_problems(
                 store.files, group, registry_declarations(registry), len(info.scan_names), array_dims, views_per_shard)
         except StoreLinkError as e:
+            found = {"": str(e)}
+        except DamagedDataError as e:  # the building's attributes (metadata.building_fields)
             found = {"": str(e)}
         for why in found.values():
             print(f"damaged: {why}; v360-build rewrites it from the stage declarations, then checks the shards under it"

@@ -1,6 +1,9 @@
 """`v360-build --verify [--quick]`: check every done task's outputs against what its marker recorded.
 
-Per done task (a completion marker): the building's and each output array's zarr.json exist, each
+Per building: its zarr.json is a group's and each array's is as the registry declares
+(pipeline/metadata.py; a damaged one is named, not marked: the build rewrites it and checks the
+shards under it). Per done task (a completion marker): no path to its outputs goes through a
+symbolic link (named with its target), the building's and each output array's zarr.json exist, each
 shard object it wrote exists with the recorded size and (not --quick) sha256, and (not --quick)
 every chunk of its region decodes (zarr's crc32c on stores that have it). A damaged task is marked
 for the next build: its marker is replaced by a failure record "damaged: ..." (only if the marker
@@ -17,7 +20,7 @@ from collections import defaultdict
 from v360.errors import DamagedDataError, StoreLinkError, V360Error
 
 from . import state
-from .metadata import group_doc_problem, metadata_problems, registry_declarations
+from .metadata import building_fields, group_doc_problem, metadata_problems, registry_declarations
 from .store import Store, is_checksummed
 
 
@@ -59,13 +62,11 @@ def _metadata_damage(store: Store, registry, source: str, bid: str) -> dict[str,
     if registry is None:
         return {}
     try:
-        attrs = dict(store.building_group(source, bid).attrs)
-        n, h = int(attrs["n_views"]), int(attrs["height"])
-        dims = {"H": h, "W": int(attrs.get("width", 2 * h))}
-        vps = int(attrs.get("views_per_shard", n or 1))
-    except (KeyError, TypeError, ValueError, DamagedDataError) as e:
-        return {"": f"{group}/zarr.json: the building's attributes cannot be read ({type(e).__name__}: {e})"}
-    return metadata_problems(store.files, group, registry_declarations(registry), n, dims, vps)
+        f = building_fields(dict(store.building_group(source, bid).attrs), f"{group}/zarr.json")
+    except DamagedDataError as e:  # attributes of the wrong type or range (the reader's check)
+        return {"": str(e)}
+    return metadata_problems(store.files, group, registry_declarations(registry), f["n_views"],
+                             {"H": f["height"], "W": f["width"]}, f["views_per_shard"])
 
 
 def verify_store(location: str, *, quick: bool = False, stream=None, registry=None) -> int:
