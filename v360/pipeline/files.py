@@ -176,7 +176,8 @@ class Files:
             for d, dirs, names in os.walk(top):  # never into a link: a linked folder is named
                 sub = os.path.relpath(d, self.base).replace(os.sep, "/")
                 for name in dirs:
-                    self.refuse_link(f"{sub}/{name}")
+                    if os.path.islink(os.path.join(d, name)):
+                        self.refuse_link(f"{sub}/{name}")
                 out += [f"{sub}/{n}" for n in names if is_state_json(n)]
             return sorted(out)
         base = self.base_path.rstrip("/") + "/"

@@ -47,7 +47,8 @@ def prepare_store(store: Store, registry: Registry, buildings: list[BuildingInfo
             if stage.scope != "shard":
                 continue
             recreated = [store.ensure_array(info.source, info.building_id, spec, len(info.scan_names),
-                                            array_dims, views_per_shard, stage.name) for spec in stage.outputs]
+                                            array_dims, views_per_shard, stage.name, stage.version)
+                         for spec in stage.outputs]
             if any(recreated):
                 store.delete_stage_markers(stage.name, info.source, info.building_id)
 

@@ -140,17 +140,17 @@ def print_unchecksummed(store, infos) -> None:
 
 
 def print_metadata_damage(store, registry, infos, dims: dict, views_per_shard: int) -> None:
-    """--status: each building's zarr.json and each array's, judged against the registry's declaration
-    (store.metadata_problems); a build rewrites what is damaged, then checks the shards under it."""
-    from v360.errors import StoreLinkError
-
-    from v360.errors import DamagedDataError
+    """--status: each building's zarr.json (and attributes) and each array's, judged against the
+    registry's declarations (pipeline/metadata.py); a build rewrites what is damaged, then checks the
+    shards under it. A link on the way is named as it is (the build refuses it)."""
+    from v360.errors import DamagedDataError, StoreLinkError
 
     from .metadata import building_fields, group_doc_problem, metadata_problems, registry_declarations
 
     if not hasattr(store, "root"):
         return
     array_dims = {k: v for k, v in dims.items() if k in ("H", "W", "K")}
+    repair = "; v360-build rewrites it from the stage declarations, then checks the shards under it"
     for info in infos:
         if info.error:
             continue
@@ -159,15 +159,15 @@ def print_metadata_damage(store, registry, infos, dims: dict, views_per_shard: i
             problem = group_doc_problem(store.files, group)
             if problem is None and store.has_building(info.source, info.building_id):
                 building_fields(dict(store.building_group(info.source, info.building_id).attrs), f"{group}/zarr.json")
-            found = {"": problem} if problem else metadata_problems(
-                store.files, group, registry_declarations(registry), len(info.scan_names), array_dims, views_per_shard)
+            found = [problem] if problem else list(metadata_problems(
+                store.files, group, registry_declarations(registry), len(info.scan_names), array_dims,
+                views_per_shard).values())
         except StoreLinkError as e:
-            found = {"": str(e)}
+            found = [str(e)]
         except DamagedDataError as e:  # the building's attributes (metadata.building_fields)
-            found = {"": str(e)}
-        for why in found.values():
-            print(f"damaged: {why}; v360-build rewrites it from the stage declarations, then checks the shards under it"
-                  if "symbolic link" not in why else f"damaged: {why}")
+            found = [str(e)]
+        for why in found:
+            print(f"damaged: {why}" + ("" if "is a symbolic link (to " in why else repair))
 
 
 def print_plan(plan, selected) -> None:

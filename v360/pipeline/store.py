@@ -177,13 +177,15 @@ class Store:
         return g
 
     def ensure_array(self, source: str, building_id: str, spec: ArraySpec, n_views: int, dims: dict,
-                     views_per_shard: int, stage: str | None = None) -> bool:
+                     views_per_shard: int, stage: str | None = None, version: str | None = None) -> bool:
         """Make the array's zarr.json the one `spec` declares (`declared_array`). Missing, or of
         another shape or chunk/shard grid: (re)created, empty; returns True (its stage's markers are
         then void). Otherwise damaged (not JSON; another dtype, codecs, fill value ...: `array_problem`):
         only its zarr.json is written again, and each task of `stage` whose shards are not what its
-        marker recorded (sha256) loses its marker, so the build redoes it. Never through a link.
-        stage: the stage writing it, kept in the array's attrs (the reader's completeness check)."""
+        marker recorded (sha256), or whose marker is of another code `version` than the stage's now
+        (its shards may follow an older declaration), loses its marker, so the build redoes it. Never
+        through a link. stage: the stage writing it, kept in the array's attrs (the reader's
+        completeness check)."""
         path = f"{self.group_path(source, building_id)}/{spec.name}"
         self.files.refuse_link(f"{path}/zarr.json")
         declared = declared_array(spec, n_views, dims, views_per_shard, stage, chunk_compressors())
@@ -194,18 +196,20 @@ class Store:
         if stored is not None and not other_grid(stored, declared):
             self.files.write_bytes(f"{path}/zarr.json", declared.data)
             if stage is not None:
-                self._drop_unverified_markers(stage, source, building_id)
+                self._drop_unverified_markers(stage, source, building_id, version)
             return False
         g = self.building_group(source, building_id)
         g.create_array(spec.name, overwrite=True, **declared.kwargs)
         return True
 
-    def _drop_unverified_markers(self, stage: str, source: str, building_id: str) -> None:
-        """Delete the markers of `stage` whose shards differ from what they recorded (after its array's
-        metadata was rewritten: the data under it is checked before it is trusted again)."""
+    def _drop_unverified_markers(self, stage: str, source: str, building_id: str, version: str | None) -> None:
+        """Delete the markers of `stage` whose shards differ from what they recorded or that another code
+        version wrote (after its array's metadata was rewritten: the data under it is checked before it
+        is trusted again)."""
         for k in state.shards_with_marker(self.files, stage, source, building_id):
             m = self.read_marker(stage, source, building_id, k)
-            if isinstance(m, dict) and state.output_problems(self.files, m, quick=False):
+            if isinstance(m, dict) and ((version is not None and m.get("version") != version)
+                                        or state.output_problems(self.files, m, quick=False)):
                 self.delete_marker(stage, source, building_id, k)
 
     @contextmanager

@@ -63,6 +63,8 @@ def _metadata_damage(store: Store, registry, source: str, bid: str) -> dict[str,
         return {}
     try:
         f = building_fields(dict(store.building_group(source, bid).attrs), f"{group}/zarr.json")
+    except KeyError:
+        return {}  # no zarr.json: state.output_problems names it for every task
     except DamagedDataError as e:  # attributes of the wrong type or range (the reader's check)
         return {"": str(e)}
     return metadata_problems(store.files, group, registry_declarations(registry), f["n_views"],
