@@ -143,10 +143,12 @@ class BuildingMeta:
 class V360Dataset:
     """A read-only view of a v360 store (see the module docstring)."""
 
-    def __init__(self, location):
+    def __init__(self, location, registry=None):
+        """registry: whose declarations each array's zarr.json must match (default: the product's)."""
         import zarr
 
-        from v360.pipeline.store import SCHEMA_VERSION, Store, Files
+        from v360.pipeline.metadata import root_damage
+        from v360.pipeline.store import SCHEMA_VERSION, Files, Store
 
         if isinstance(location, Store):
             self.location = location.location
@@ -154,32 +156,23 @@ class V360Dataset:
             self.files = location.files
         else:
             self.location = str(location)
+            self.files = Files(self.location)
+            if (damage := root_damage(self.files)) is not None:  # the data and markers are still there
+                raise DamagedDataError(f"store {self.location}: is damaged: {damage}; run v360-build to repair it")
             try:
                 self.root = zarr.open_group(self.location, mode="r", zarr_format=3)
             except Exception as e:  # noqa: BLE001 - zarr raises several types
                 raise ReaderError(f"store {self.location}: cannot be opened as a zarr v3 group ({e})") from None
-            self.files = Files(self.location)
         schema = self.root.attrs.get("v360_schema")
         if schema != SCHEMA_VERSION:
             raise ReaderError(f"store {self.location}: not a v360 store of schema {SCHEMA_VERSION} "
                               f"(v360_schema = {schema!r})")
-        self._meta: dict[str, BuildingMeta] = {}
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore")
-            for source, g in sorted(self.root.groups()):
-                for bid, bg in sorted(g.groups()):
-                    self._meta[f"{source}/{bid}"] = self._read_meta(source, bid, bg)
-        # Buildings with completion markers but no group metadata: damage, named (a build repairs it).
-        self.damaged_buildings: list[str] = [
-            f"{s}/{b}" for s, b in state.buildings_with_markers(self.files) if f"{s}/{b}" not in self._meta]
-        if self.damaged_buildings:
-            warnings.warn(f"store {self.location}: building(s) {', '.join(self.damaged_buildings)} have completion "
-                          "markers but no zarr.json (their metadata is missing; damaged): not listed. Run "
-                          "v360-build --verify, then v360-build to repair them", stacklevel=2)
+        self._registry = registry
+        self._read_buildings()  # _meta, and _damaged: building -> why it is not listed (metadata, a link)
         self._chains: dict = {}  # task id -> state.ChainState (the markers alone judge "current")
         self._problems: dict = {}  # task id -> what is wrong with the outputs its marker vouches for
         self._owner_has_markers: dict = {}  # (building, stage) -> whether it has any marker there
-        self._array_cache: dict = {}  # building -> {name: zarr.Array}
+        self._array_cache, self._bad_arrays = {}, {}  # building -> {name: zarr.Array}, {name: why it is damaged}
         self._last = LastShards(self.files)  # the last decoded shard of each array, checked against its marker
         self.skipped: dict[str, list] = {"unfinished": [], "stale": [], "damaged": []}  # by the last index()
 
@@ -223,6 +216,8 @@ class V360Dataset:
             raise ReaderError(f"{meta.name}: view {view} out of range (0..{meta.n_views - 1})")
         c, arrs = self._camera_index(meta, camera), self._handles(meta)
         names = self._array_names(arrs, arrays, meta)
+        if (bad := self._bad_array(meta, names)) is not None:  # never served, done_only or not: values misread
+            raise DamagedDataError(f"store {self.location}: {meta.name} view {view}: {bad[1]}; v360-build repairs it")
         for _attempt in range(3):
             if done_only:
                 tids = self._view_tasks(meta, names, view)
@@ -314,7 +309,7 @@ class V360Dataset:
         wanted = None if buildings is None else {self._name(b) for b in buildings}
         self.skipped = {"unfinished": [], "stale": [], "damaged": []}
         if done_only and wanted is None:
-            self.skipped["damaged"] += [(b, None, "the building's zarr.json is missing") for b in self.damaged_buildings]
+            self.skipped["damaged"] += [(b, None, why) for b, why in self._damaged.items()]
         out = []
         for name, meta in self._meta.items():
             if source is not None and meta.source != source:
@@ -329,7 +324,10 @@ class V360Dataset:
             if layout_valid:
                 need.add("layout_usable")
             done = np.ones(meta.n_views, bool)
-            if done_only:
+            if (bad := self._bad_array(meta, sorted(need))) is not None:
+                done[:] = False
+                self.skipped["damaged"] += [(name, v, bad[1]) for v in range(meta.n_views)]
+            elif done_only:
                 for v in range(meta.n_views):
                     verdict = self._view_verdict(meta, v, self._view_tasks(meta, need, v))
                     if verdict is not None:
@@ -362,29 +360,54 @@ class V360Dataset:
     # ---- internals
     def _name(self, building) -> str:
         name = "/".join(building) if isinstance(building, (tuple, list)) else str(building)
+        if name in self._damaged:
+            raise DamagedDataError(f"store {self.location}: building {name} is damaged: {self._damaged[name]}; run "
+                                   "v360-build --verify, then v360-build to repair it")
         if name not in self._meta:
             raise ReaderError(f"store {self.location}: no building {name!r}")
         return name
 
+    def _read_buildings(self) -> None:
+        """Every building group's BuildingMeta, or why it is damaged (metadata.building_groups)."""
+        from v360.pipeline.metadata import building_groups
+
+        self._meta, self._damaged, missing = building_groups(self.files, self.root, BuildingMeta)
+        if missing or self._damaged:
+            warnings.warn(f"store {self.location}: building(s) not listed: " + "; ".join(
+                [f"{', '.join(missing)} have completion markers but no zarr.json (their metadata is missing; "
+                 "damaged)"] * bool(missing) + [f"{b}: {why}" for b, why in self._damaged.items()])
+                + ". Run v360-build --verify, then v360-build to repair them", stacklevel=3)
+        self._damaged.update(dict.fromkeys(missing, "the building's zarr.json is missing"))
+        self.damaged_buildings: list[str] = sorted(self._damaged)
+
     def _handles(self, meta: BuildingMeta) -> dict:
-        """The building's arrays {name: zarr.Array}, opened once (metadata is read once per array)."""
+        """The building's arrays {name: zarr.Array} whose zarr.json is as declared (the registry's, by default
+        the product's as shipped), opened once; the others are in _bad_arrays, with why (metadata.array_handles)."""
         if meta.name not in self._array_cache:
-            g = self.root[f"{meta.source}/{meta.building_id}"]
-            with warnings.catch_warnings():
-                warnings.simplefilter("ignore")
-                self._array_cache[meta.name] = dict(g.arrays())
+            from v360.pipeline.metadata import array_handles, registry_declarations, shipped_declarations
+
+            declared = shipped_declarations() if self._registry is None else registry_declarations(self._registry)
+            self._array_cache[meta.name], self._bad_arrays[meta.name] = array_handles(
+                self.root, self.files, f"{meta.source}/{meta.building_id}", declared, meta.n_views,
+                {"H": meta.height, "W": meta.width}, meta.views_per_shard)
         return self._array_cache[meta.name]
+
+    def _bad_array(self, meta: BuildingMeta, names) -> tuple[str, str] | None:
+        """(array, why) of the first of `names` whose zarr.json is damaged, None if none is."""
+        bad = self._bad_arrays[meta.name] if self._handles(meta) is not None else {}
+        return next(((n, bad[n]) for n in names if n in bad), None)
 
     def _array_names(self, present: dict, arrays, meta: BuildingMeta | None = None) -> list[str]:
         """The arrays to read. An array whose zarr.json is missing while the stage writing it has
         completion markers is kept (reading it is then damage, named), never silently dropped."""
         asked = CONTRACT_ARRAYS if arrays in (None, "all") else [arrays] if isinstance(arrays, str) else arrays
+        bad = self._bad_arrays.get(meta.name, {}) if meta is not None else {}
         recorded = {n for n in asked if n not in present and meta is not None
-                    and self._stage_has_markers(meta, _array_stage().get(n))}
+                    and (n in bad or self._stage_has_markers(meta, _array_stage().get(n)))}
         if arrays is None:
             return [n for n in CONTRACT_ARRAYS if n in present or n in recorded]
         if arrays == "all":
-            return sorted(set(present) | recorded)
+            return sorted(set(present) | recorded | set(bad))
         names = [arrays] if isinstance(arrays, str) else list(arrays)
         missing = [n for n in names if n not in present and n not in recorded]
         if missing:
@@ -400,20 +423,6 @@ class V360Dataset:
         if camera not in meta.cameras:
             raise ReaderError(f"unknown camera {camera!r} (cameras: {', '.join(meta.cameras)})")
         return list(meta.cameras).index(camera)
-
-    @staticmethod
-    def _read_meta(source: str, bid: str, g) -> BuildingMeta:
-        a = dict(g.attrs)
-        xyz = np.asarray(a.get("scan_xyz") or np.zeros((0, 3)), np.float64).reshape(-1, 3)
-        n = int(a.get("n_views", len(xyz)))
-        baseline = float(a.get("baseline_m", conventions.DEFAULT_BASELINE_M))
-        rig = np.asarray(a.get("rig_offsets") or conventions.rig_offsets(baseline), np.float64).reshape(-1, 3)
-        h = int(a.get("height", 0))
-        return BuildingMeta(source=source, building_id=bid, n_views=n,
-                            scan_names=tuple(a.get("scan_names") or (f"view {i}" for i in range(n))),
-                            scan_xyz=xyz, rig_offsets=rig, baseline_m=baseline, height=h,
-                            width=int(a.get("width", 2 * h)), views_per_shard=max(1, int(a.get("views_per_shard", n or 1))),
-                            cameras=tuple(a.get("cameras") or CAMERAS), label_space=a.get("label_space"), attrs=a)
 
     def _owner(self, meta: BuildingMeta, a: str, handles: dict | None = None) -> str:
         handles = self._handles(meta) if handles is None else handles
@@ -439,10 +448,14 @@ class V360Dataset:
         return state.chain_state(self.files, tid, self._chains)
 
     def _view_verdict(self, meta: BuildingMeta, view: int, tids: dict) -> tuple[str, str] | None:
-        """None when the tasks behind these arrays are current, their own and undamaged: state.view_verdict."""
+        """None when the tasks behind these arrays are current, their own and undamaged: state.view_verdict
+        (a marker read through a link is damage too)."""
         k = state.shard_of_view(view, meta.views_per_shard)
         views = range(k * meta.views_per_shard, min((k + 1) * meta.views_per_shard, meta.n_views))
-        return state.view_verdict(self.files, tids.values(), self._chains, self._problems, views)
+        try:
+            return state.view_verdict(self.files, tids.values(), self._chains, self._problems, views)
+        except DamagedDataError as e:
+            return "damaged", str(e)
 
     def _signatures(self, meta: BuildingMeta, tids: dict, now: bool = False) -> list:
         """Signatures of the markers behind a view, as judged or `now`. A rewrite deletes its marker first and
@@ -477,9 +490,9 @@ class V360Dataset:
         }
 
 
-def open_dataset(store) -> V360Dataset:
-    """Open a v360 store (a path, an fsspec URL, or a v360.pipeline.store.Store) for reading."""
-    return V360Dataset(store)
+def open_dataset(store, registry=None) -> V360Dataset:
+    """Open a v360 store (a path, an fsspec URL, or a v360.pipeline.store.Store) for reading (registry: see V360Dataset)."""
+    return V360Dataset(store, registry)
 
 
 # ============================================================================ PyTorch adapter

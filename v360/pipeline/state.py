@@ -36,6 +36,7 @@ from typing import Any
 
 import numpy as np
 
+from .files import link_problems
 from .keys import task_id, task_key
 from .marker import (MARKER_SCHEMA, BadMarker, InputRecord, Marker, MarkerError, OutputRecord,  # noqa: F401
                      ShardRecord, load_failure, load_marker, not_its_task, shard_mismatch)
@@ -354,7 +355,8 @@ DAMAGED = "damaged: "  # reason prefix of a done task whose outputs are not what
 def output_problems(files, marker: Marker, *, quick: bool = True) -> list[str]:
     """What is wrong with the outputs a completion marker vouches for (empty: nothing found).
 
-    Checked: the building's and each output array's zarr.json exist; each shard object the task
+    Checked: no folder or file on the way to them is a symbolic link (named with its target:
+    files.link_problems); the building's and each output array's zarr.json exist; each shard object the task
     wrote exists with the recorded size (a shard recorded as absent, all fill values, must still be
     absent); unless `quick`, its bytes are the recorded object (crc32c, and sha256). Markers of older
     stores record no shard objects: only the zarr.json files are checked for them. files: store.Files-like.
@@ -362,11 +364,16 @@ def output_problems(files, marker: Marker, *, quick: bool = True) -> list[str]:
     source, bid = marker.source, marker.building_id
     if source is None:
         return []
-    problems = []
     group = f"{source}/{bid}"
+    arrays = sorted(marker.outputs.items())
+    linked = link_problems(files, [f"{group}/zarr.json"] + [p for name, rec in arrays for p in (
+        f"{group}/{name}/zarr.json", *(sh.path for sh in rec.shards))])
+    if linked:  # a link on the way to an output: damage, never followed (files.Files.refuse_link)
+        return linked
+    problems = []
     if not files.exists(f"{group}/zarr.json"):
         problems.append(f"{group}/zarr.json (the building group's metadata) is missing")
-    for name, rec in sorted(marker.outputs.items()):
+    for name, rec in arrays:
         if not files.exists(f"{group}/{name}/zarr.json"):
             problems.append(f"{group}/{name}/zarr.json (array {name}'s metadata) is missing")
             continue

@@ -22,11 +22,13 @@ from typing import Any
 import numpy as np
 import zarr
 
-from v360.errors import DamagedDataError, StoreError  # noqa: F401 - re-exported
+from v360.errors import DamagedDataError, StoreError, StoreLinkError  # noqa: F401 - re-exported
 from v360.fileio import local_path
 
 from . import state
 from .marker_cache import output_files, read_marker_files
+from .metadata import (array_problem, chunk_compressors, declared_array, group_doc_problem, other_grid,  # noqa: F401
+                       owned_by_v360, root_damage)
 from .files import Files, json_default  # noqa: F401 - Files re-exported (tests, reader)
 from .ownership import claim_location
 from .shards import ShardFormat, content_crc32c, decode_shard, encode_shard
@@ -34,15 +36,6 @@ from .stage import ArraySpec
 from .vouched import ShardMismatchError, check_vouched  # noqa: F401 - re-exported
 
 SCHEMA_VERSION = 1
-
-
-def chunk_compressors() -> tuple:
-    """The bytes-to-bytes codecs of every chunk: zstd (zarr's default), then zarr's own crc32c, so a
-    changed bit in a chunk fails its read instead of changing values (the shard index of a sharded
-    array carries its own crc32c)."""
-    from zarr.codecs import Crc32cCodec, ZstdCodec
-
-    return (ZstdCodec(level=0), Crc32cCodec())
 
 
 def is_checksummed(array) -> bool:
@@ -110,6 +103,12 @@ class Store:
         self._task = threading.local()  # arrays opened by the task running on each thread (one_task)
         if create:
             claim_location(self.location)  # refuses a foreign location (OwnershipError) before anything is written
+        damage = root_damage(self.files)
+        if damage is not None and not create:
+            raise StoreError(f"store {self.location}: is damaged: {damage}; v360-build repairs it "
+                             "(its data and completion markers are still there)")
+        if damage is not None:  # v360's own store: the root metadata is written again, as if it were missing
+            self.files.delete("zarr.json")
         try:
             mode = "a" if create else "r+"
             self.root = zarr.open_group(self.location, mode=mode, zarr_format=3)
@@ -138,8 +137,7 @@ class Store:
                              f"schema {SCHEMA_VERSION}; use a new --out or the matching v360 version")
 
     def _owned_by_v360(self) -> bool:
-        owner = self.files.read_json(state.OWNER_FILE)
-        return isinstance(owner, dict) and owner.get("created_by") == "v360"
+        return owned_by_v360(self.files)
 
     # ---- building groups and arrays -------------------------------------------------------
     @staticmethod
@@ -147,17 +145,29 @@ class Store:
         return f"{source}/{building_id}"
 
     def building_group(self, source: str, building_id: str):
-        return self.root[self.group_path(source, building_id)]
+        """The building's zarr group (KeyError: none; StoreLinkError: its folder is a link;
+        DamagedDataError: its zarr.json is not a group's)."""
+        path = self.group_path(source, building_id)
+        self.files.refuse_link(f"{path}/zarr.json")
+        problem = group_doc_problem(self.files, path)
+        if problem is not None:
+            raise DamagedDataError(f"store {self.location}: {problem}; v360-build rewrites it")
+        return self.root[path]
 
     def has_building(self, source: str, building_id: str) -> bool:
         try:
             self.building_group(source, building_id)
             return True
-        except KeyError:
+        except (KeyError, DamagedDataError):
             return False
 
     def ensure_building(self, source: str, building_id: str, attrs: dict) -> Any:
+        """Create the building's group or give it `attrs`; a zarr.json that is no valid group
+        document is written again (the arrays under it are kept). Never through a link."""
         path = self.group_path(source, building_id)
+        self.files.refuse_link(f"{path}/zarr.json")
+        if group_doc_problem(self.files, path) is not None:
+            self.files.delete(f"{path}/zarr.json")
         try:
             g = self.root[path]
         except KeyError:
@@ -168,27 +178,40 @@ class Store:
         return g
 
     def ensure_array(self, source: str, building_id: str, spec: ArraySpec, n_views: int, dims: dict,
-                     views_per_shard: int, stage: str | None = None) -> bool:
-        """Create the array if missing or of another shape/dtype/sharding. Returns True if (re)created.
-        stage: the stage writing it, kept in the array's attrs (the reader's completeness check)."""
+                     views_per_shard: int, stage: str | None = None, version: str | None = None) -> bool:
+        """Make the array's zarr.json the one `spec` declares (`declared_array`). Missing, or of
+        another shape or chunk/shard grid: (re)created, empty; returns True (its stage's markers are
+        then void). Otherwise damaged (not JSON; another dtype, codecs, fill value ...: `array_problem`):
+        only its zarr.json is written again, and each task of `stage` whose shards are not what its
+        marker recorded (sha256), or whose marker is of another code `version` than the stage's now
+        (its shards may follow an older declaration), loses its marker, so the build redoes it. Never
+        through a link. stage: the stage writing it, kept in the array's attrs (the reader's
+        completeness check)."""
+        path = f"{self.group_path(source, building_id)}/{spec.name}"
+        self.files.refuse_link(f"{path}/zarr.json")
+        declared = declared_array(spec, n_views, dims, views_per_shard, stage, chunk_compressors())
+        stored = self.files.read_bytes(f"{path}/zarr.json")
+        problem = array_problem(stored, declared, path)
+        if stored is not None and problem is None:
+            return False
+        if stored is not None and not other_grid(stored, declared):
+            self.files.write_bytes(f"{path}/zarr.json", declared.data)
+            if stage is not None:
+                self._drop_unverified_markers(stage, source, building_id, version)
+            return False
         g = self.building_group(source, building_id)
-        shape = spec.shape(n_views, dims)
-        lead = 2 if spec.per_camera else 1
-        chunks = (1,) * lead + shape[lead:]
-        shards = (min(views_per_shard, n_views),) + shape[1:lead] + shape[lead:]
-        try:
-            a = g[spec.name]
-            if (a.shape == shape and a.dtype == np.dtype(spec.dtype) and tuple(a.chunks) == chunks
-                    and tuple(a.shards or ()) == shards):
-                return False
-        except KeyError:
-            pass
-        g.create_array(spec.name, shape=shape, dtype=spec.dtype, chunks=chunks, shards=shards,
-                       fill_value=spec.fill, overwrite=True, compressors=chunk_compressors(),
-                       dimension_names=(("view", "camera") if spec.per_camera else ("view",))
-                       + tuple(str(t) if isinstance(t, str) else f"c{i}" for i, t in enumerate(spec.tail)),
-                       attributes={"doc": spec.doc, **({"stage": stage} if stage else {})})
+        g.create_array(spec.name, overwrite=True, **declared.kwargs)
         return True
+
+    def _drop_unverified_markers(self, stage: str, source: str, building_id: str, version: str | None) -> None:
+        """Delete the markers of `stage` whose shards differ from what they recorded or that another code
+        version wrote (after its array's metadata was rewritten: the data under it is checked before it
+        is trusted again)."""
+        for k in state.shards_with_marker(self.files, stage, source, building_id):
+            m = self.read_marker(stage, source, building_id, k)
+            if isinstance(m, state.Marker) and ((version is not None and m.version != version)
+                                        or state.output_problems(self.files, m, quick=False)):
+                self.delete_marker(stage, source, building_id, k)
 
     @contextmanager
     def one_task(self):
@@ -205,10 +228,15 @@ class Store:
         opened = getattr(self._task, "arrays", None)
         if opened is not None and (source, building_id, name) in opened:
             return opened[(source, building_id, name)]
+        path = f"{self.group_path(source, building_id)}/{name}"
+        self.files.refuse_link(f"{path}/zarr.json")
         try:
-            a = self.root[f"{self.group_path(source, building_id)}/{name}"]
+            a = self.root[path]
         except KeyError:
             raise StoreError(f"store {self.location}: {source}/{building_id} has no array {name!r}") from None
+        except Exception as e:  # noqa: BLE001 - a zarr.json that is not JSON, or not an array's
+            raise DamagedDataError(f"store {self.location}: {path}/zarr.json (array {name}'s metadata) cannot be "
+                                   f"read ({type(e).__name__}: {str(e)[:200]}): damaged; v360-build rewrites it") from None
         if opened is not None:
             opened[(source, building_id, name)] = a
         return a
@@ -274,6 +302,7 @@ class Store:
             # A shard written whole through zarr: its old object goes first, so a corrupt or truncated
             # one is never read (zarr would read it to merge a partial write) and is replaced whole.
             for first in range(views.start - views.start % per, views.stop, per):
+                self.files.refuse_link(self.shard_rel(source, building_id, name, first, a))  # zarr would follow it
                 if views.start <= first and min(first + per, a.shape[0]) <= views.stop:
                     self.files.delete(self.shard_rel(source, building_id, name, first, a))
             a[views.start:views.stop] = data
