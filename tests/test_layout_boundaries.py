@@ -281,7 +281,7 @@ def test_plane_heights_from_the_whole_panorama():
     lay[:, 18:22, :] = 4  # a table top near the nadir is not floor before the fill
     d[:, 22:24, :] = np.nan
     top = np.full((4, 64), 0.7, np.float32)
-    bottom, fit, status, col, level = view_bottom_boundary(top, d, lay, normal, rig)
+    bottom, fit, status, col, level, _ = view_bottom_boundary(top, d, lay, normal, rig)
     assert status == PLANE_OK
     np.testing.assert_allclose(fit[:, 0], 1.3 - rig[:, 2], atol=1e-5)
     np.testing.assert_allclose(fit[:, 1], rig[:, 2] + 1.5, atol=1e-5)
@@ -306,7 +306,7 @@ def test_plane_support_and_disagreement_invalidate_the_view():
     lay = layout.copy()
     lay[:, 16:] = 4  # the floor is all "other" but half a row per camera: 32 of 1024 pixels
     lay[:, 31, :32] = 3
-    bottom, fit, status, col, _ = view_bottom_boundary(top, depth, lay, normal, rig)
+    bottom, fit, status, col, *_ = view_bottom_boundary(top, depth, lay, normal, rig)
     assert status == FLOOR_SUPPORT and (col == NO_FLOOR_PLANE).all() and np.isnan(bottom).all() and np.isnan(fit[:, 1]).all()
     np.testing.assert_allclose(fit[:, 0], 1.3 - rig[:, 2], atol=1e-5)  # the ceiling plane itself was fine
     assert plane_status_text(status, fit[0]) == "floor_height: 3% support"

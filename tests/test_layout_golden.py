@@ -107,7 +107,7 @@ def test_reconstruction_exact_for_all_rig_heights(box):
     scene, scan, a, _ = box
     for c, (tt, tb) in enumerate(truths(scene, scan)):
         tops = np.stack([tt] * 4)
-        bbs, fit, status, col, _ = view_bottom_boundary(tops, a["depth"][0], a["layout_unfilled"][0], a["normal"][0],
+        bbs, fit, status, col, *_ = view_bottom_boundary(tops, a["depth"][0], a["layout_unfilled"][0], a["normal"][0],
                                                         rig_offsets(0.26), boundary_bottom_raw=a["boundary_bottom_raw"][0])
         assert status == 0 and (col[c] == 0).all()
         bb, hc, hf = bbs[c], fit[c, 0], fit[c, 1]

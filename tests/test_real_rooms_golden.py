@@ -23,10 +23,11 @@ import numpy as np
 import pytest
 
 from helpers.analytic import run_layout_stages
-from helpers.surface_render import render_rig, truth_boundaries
+from helpers.surface_render import render_rig
+from helpers.visible_recall import room_truth_boundaries as truth_boundaries, visible_recall
 from v360.conventions import rig_offsets, theta_to_row
 from v360.sources import load_building, synthetic
-from v360.stages.floor_checks import COLUMN_OK, COLUMN_REASONS, NO_TOP
+from v360.stages.floor_checks import COLUMN_OK, COLUMN_REASONS, NO_TOP, SOURCE_NONE, SOURCE_SEEN
 from v360.stages.validity import CEILING_LEVELS, CEILING_NOT_LEVEL, FLOOR_LEVELS, bottom_reason_text
 
 H = 128
@@ -63,7 +64,7 @@ def rows_err(theta, truth):
 
 def test_boundaries_right_or_invalid_with_reason(room):
     name, truth, a, cams, _ = room
-    valid_cols = total = 0
+    valid_cols = total = seen_cols = plain_t = plain_b = hit_t = hit_b = 0
     for v in range(len(cams)):
         code = int(a["bottom_reason"][v, 0])
         text = bottom_reason_text(code, a["plane_fit"][v, 0], a["level_fit"][v, 0], a["column_status"][v])
@@ -83,17 +84,31 @@ def test_boundaries_right_or_invalid_with_reason(room):
             if bv.any():
                 assert np.isfinite(eb[bv]).all() and eb[bv].max() <= 2.0, (name, v, c, np.nanmax(eb[bv]))
                 REPORT[f"{name} view {v} cam {c} bottom max px"] = float(eb[bv].max())
-            # every invalid column has its reason; every valid one was checked
+            # every invalid column has its reason; every valid one was checked, seen or reconstructed
             assert np.all(st[~bv] != COLUMN_OK) and np.all(st[bv] == COLUMN_OK), (name, v, c)
             assert set(np.unique(st)) <= {COLUMN_OK} | set(COLUMN_REASONS)
-            assert np.all(st[~tv] == NO_TOP)
+            assert np.all(st[~tv & ~bv] == NO_TOP)
+            src = a["bottom_source"][v, c]
+            assert np.all((src != SOURCE_NONE) == bv), (name, v, c)
             valid_cols += int(bv.sum())
+            seen_cols += int((src == SOURCE_SEEN).sum())
             total += bv.size
+            vt, vb, rt, rb = visible_recall(truth, cams[v, c], tv, bv, H)
+            plain_t += int(vt.sum())
+            plain_b += int(vb.sum())
+            hit_t += int((tv & vt).sum())
+            hit_b += int((bv & vb).sum())
             for k in np.unique(st[~bv]):
                 REPORT[f"{name} view {v} cam {c} invalid: {COLUMN_REASONS[int(k)]}"] = float((st == k).mean())
     cover = valid_cols / total
     REPORT[f"{name} floor coverage"] = cover
+    REPORT[f"{name} floor seen share of valid"] = seen_cols / max(valid_cols, 1)
+    REPORT[f"{name} recall top (plain view {plain_t})"] = hit_t / max(plain_t, 1)
+    REPORT[f"{name} recall floor (plain view {plain_b})"] = hit_b / max(plain_b, 1)
     assert cover >= MIN_COVERAGE[name], (name, cover)
+    # issue 25: a boundary in plain view is valid on at least 90 % of its columns
+    assert plain_t and hit_t / plain_t >= 0.9, (name, hit_t / max(plain_t, 1))
+    assert plain_b and hit_b / plain_b >= 0.9, (name, hit_b / max(plain_b, 1))
 
 
 def test_reason_texts_carry_the_numbers():

@@ -25,6 +25,18 @@ floor height is not shown, or whose raw floor scan disagrees is NaN, with its re
 `column_status` (floor_checks.COLUMN_REASONS). `level_fit` records the view's ceiling top-point
 heights and any second ceiling / floor level (validity's view rules).
 The former view-wide formula r = h_c * tan(theta_t) (`reconstruct_bottom`) stays for reference.
+
+Seen edges (issue 25). Where a column shows the floor-wall edge itself (the raw floor scan),
+the edge is taken from what is seen at it and checked there (floor_checks.observed_floor_edge):
+the wall plane right above it, the floor plane right below it, one floor height, the two
+planes meeting within `observed_max_px` of the raw edge, no wall seen below that floor, and
+another camera of the rig seeing the same edge point within `rig_max_px` (`rig_agreement`).
+Its value is the line where those two measured planes meet (exact on clean planes, and the
+clean planes' corner on a rounded fused edge). A failed reconstruction (soffit, beam, no top
+boundary under a ceiling hole) does not veto it; an edge seen behind the wall at the top through
+an opening in that wall (a doorway: the wall's plane reaches the floor in another column) is
+another room's and is not taken. The reconstruction stays for columns where the edge is hidden.
+`bottom_source` says which of the two each valid column is.
 """
 from __future__ import annotations
 
@@ -33,9 +45,11 @@ from typing import ClassVar
 
 import numpy as np
 
-from v360.conventions import BLENDER_DEPTH_MISS, LAYOUT_CEILING, LAYOUT_FLOOR, pixel_lon_lat
+from v360.conventions import (BLENDER_DEPTH_MISS, LAYOUT_CEILING, LAYOUT_FLOOR, lon_to_column, pixel_lon_lat,
+                              theta_to_row)
 from v360.pipeline.stage import ArraySpec, Params, Stage, TaskContext, param
-from v360.stages.floor_checks import column_floor_boundary, level_heights, second_level
+from v360.stages.floor_checks import (COLUMN_OK, SOURCE_NONE, SOURCE_RECONSTRUCTED, SOURCE_SEEN,
+                                      column_floor_boundary, level_heights, second_level)
 
 # plane_status codes (per view): the first failing test, floor before ceiling
 PLANE_OK, FLOOR_SUPPORT, FLOOR_DISAGREE, CEILING_SUPPORT, CEILING_DISAGREE = 0, 1, 2, 3, 4
@@ -71,6 +85,12 @@ class BottomBoundaryParams(Params):
                               doc="columns this close to one on another floor level are not judged (0 = no such test)")
     level_tol_m: float = param(0.05, gt=0.0,
                                doc="floor (ceiling) heights farther than this from the view's plane are another level")
+    observed_max_px: float = param(1.0, gt=0.0,
+                                   doc="a seen floor edge: the wall and floor planes measured at it must meet within "
+                                       "this many rows of the raw floor scan")
+    rig_max_px: float = param(2.0, gt=0.0,
+                              doc="a seen floor edge must be seen by another camera of the rig within this many rows "
+                                  "(0 cameras besides: no such test)")
     min_level_fraction: float = param(0.05, gt=0.0, le=1.0,
                                       doc="a second floor (ceiling) level needs this share of the view's seen floor "
                                           "(ceiling) area")
@@ -171,7 +191,8 @@ def view_bottom_boundary(boundary_top: np.ndarray, depth: np.ndarray, layout_unf
     Returns (boundary_bottom float32 (C, W), plane_fit float32 (C, 6) with the FIT_FIELDS (a
     plane's heights NaN where it failed), plane_status int: PLANE_OK or the first failure code,
     column_status uint8 (C, W) (floor_checks codes), level_fit float32 (C, 6) (floor_checks.LEVEL_FIELDS,
-    the same in every camera)).
+    the same in every camera), bottom_source uint8 (C, W) (floor_checks.SOURCE_*: seen, reconstructed,
+    none)).
     """
     rig = np.asarray(rig, np.float64)
     zc, sc, spc, enough_c, agree_c = fit_view_plane(depth, layout_unfilled, normal, rig, True, params)
@@ -198,19 +219,67 @@ def view_bottom_boundary(boundary_top: np.ndarray, depth: np.ndarray, layout_unf
     (f2, f2_share), (c2, c2_share) = levels
     bottom = np.full((n, w), np.nan, np.float32)
     col_status = np.zeros((n, w), np.uint8)
+    source = np.zeros((n, w), np.uint8)
     top_h = np.full((n, w), np.nan)
+    seen = []
     for c in range(n):
-        b, st, th = column_floor_boundary(boundary_top[c], nn(boundary_bottom_raw, c), depth[c], layout_unfilled[c],
-                                          nn(normal, c), nn(wall_like, c), float(rig[c, 2]), zf_view,
-                                          not np.isfinite(f2), params)
+        b, st, th, obs = column_floor_boundary(boundary_top[c], nn(boundary_bottom_raw, c), depth[c],
+                                               layout_unfilled[c], nn(normal, c), nn(wall_like, c), float(rig[c, 2]),
+                                               zf_view, not np.isfinite(f2), params)
         bottom[c], col_status[c], top_h[c] = b, st, th
+        seen.append(obs)
+    raw_all = (np.full((n, w), np.nan) if boundary_bottom_raw is None
+               else np.asarray(boundary_bottom_raw, np.float64))
+    agree = rig_agreement(seen, raw_all, rig, depth.shape[1], params.rig_max_px)
+    for c in range(n):
+        ok = seen[c]["ok"] & agree[c]
+        source[c] = np.where(ok, SOURCE_SEEN, np.where(col_status[c] == COLUMN_OK, SOURCE_RECONSTRUCTED, SOURCE_NONE))
+        bottom[c] = np.where(ok, seen[c]["theta"], bottom[c])
+        col_status[c] = np.where(ok, COLUMN_OK, col_status[c])
     level = np.full(6, np.nan, np.float32)
     th = top_h[np.isfinite(top_h)]
     if th.size and np.isfinite(zf_view):
         level[0], level[1] = np.percentile(th, 5) - zf_view, np.percentile(th, 95) - zf_view
     level[2], level[3] = (c2 - zf_view if np.isfinite(zf_view) else np.nan), c2_share
     level[4], level[5] = f2 - zf_view, f2_share
-    return bottom, fit, status, col_status, np.broadcast_to(level, (n, 6)).copy()
+    return bottom, fit, status, col_status, np.broadcast_to(level, (n, 6)).copy(), source
+
+
+def rig_agreement(seen: list, raw: np.ndarray, rig: np.ndarray, height: int, max_px: float) -> np.ndarray:
+    """Rig agreement of the seen floor edges (issue 25). seen: per camera the dict of
+    floor_checks.observed_floor_edge; raw float64 (C, W) the raw floor scans (theta); rig (C, 3).
+    A seen edge point (plan distance r, floor height z in the scan frame) is projected into every
+    other camera; it agrees when at least one other camera's raw floor scan at that column is
+    within max_px rows of it, and no other camera whose own seen edge passed its checks there
+    puts it more than max_px away. A single camera: every seen edge agrees. -> bool (C, W)."""
+    n, w = raw.shape
+    out = np.ones((n, w), bool)
+    if n < 2:
+        return out
+    lon, _ = pixel_lon_lat(height, w)
+    hor = np.stack([np.sin(lon), np.cos(lon)], 1)  # (W, 2)
+    for c in range(n):
+        ok = seen[c]["ok"]
+        if not ok.any():
+            continue
+        j = np.flatnonzero(ok)
+        p = rig[c, :2][None, :] + seen[c]["r"][j, None] * hor[j]  # plan points in the scan frame
+        zf = seen[c]["z"][j]
+        confirmed = np.zeros(j.size, bool)
+        contradicted = np.zeros(j.size, bool)
+        for c2 in range(n):
+            if c2 == c:
+                continue
+            d = p - rig[c2, :2][None, :]
+            rho = np.hypot(d[:, 0], d[:, 1])
+            theta = np.pi / 2 + np.arctan2(rig[c2, 2] - zf, rho)
+            col = np.floor(lon_to_column(np.arctan2(d[:, 0], d[:, 1]), w)).astype(np.int64) % w
+            y = theta_to_row(theta, height)
+            with np.errstate(invalid="ignore"):
+                confirmed |= np.abs(theta_to_row(raw[c2, col], height) - y) <= max_px
+                contradicted |= seen[c2]["ok"][col] & (np.abs(theta_to_row(seen[c2]["theta"][col], height) - y) > max_px)
+        out[c, j] = confirmed & ~contradicted
+    return out
 
 
 def plane_status_text(status: int, plane_fit: np.ndarray) -> str:
@@ -233,7 +302,8 @@ def run(ctx: TaskContext) -> None:
     W), render.depth (V, 4, H, W), render.normal (V, 4, H, W, 3), render.matte_label /
     matte_coverage (V, 4, H, W, K) (unlabelled vertical faces count as wall) and the rig offsets
     (ctx.rig, (4, 3)); writes boundary_bottom float32 (V, 4, W), plane_fit float32 (V, 4, 6),
-    plane_status uint8 (V, 4), column_status uint8 (V, 4, W), level_fit float32 (V, 4, 6)."""
+    plane_status uint8 (V, 4), column_status uint8 (V, 4, W), level_fit float32 (V, 4, 6), bottom_source
+    uint8 (V, 4, W)."""
     from v360.stages.edge_scan import unlabelled_walls
 
     top = ctx.read("boundary_top")
@@ -249,11 +319,12 @@ def run(ctx: TaskContext) -> None:
     status = np.zeros((n, cams), np.uint8)
     col = np.zeros(top.shape, np.uint8)
     level = np.full((n, cams, 6), np.nan, np.float32)
+    source = np.zeros(top.shape, np.uint8)
     for i in range(n):
         wl = np.stack([unlabelled_walls(ml[i, c], mc[i, c], normal[i, c], ctx.params.max_wall_nz)
                        for c in range(cams)])
-        out[i], fit[i], st, col[i], level[i] = view_bottom_boundary(top[i], depth[i], unfilled[i], normal[i], rig,
-                                                                    ctx.params, raw[i], wl)
+        out[i], fit[i], st, col[i], level[i], source[i] = view_bottom_boundary(top[i], depth[i], unfilled[i],
+                                                                               normal[i], rig, ctx.params, raw[i], wl)
         status[i] = st
         if st in (FLOOR_SUPPORT, FLOOR_DISAGREE):
             ctx.warn(f"bottom_boundary: {plane_status_text(st, fit[i, 0])}; no floor boundary for this view",
@@ -263,6 +334,7 @@ def run(ctx: TaskContext) -> None:
     ctx.write("plane_status", status)
     ctx.write("column_status", col)
     ctx.write("level_fit", level)
+    ctx.write("bottom_source", source)
 
 
 STAGE = Stage(
@@ -271,7 +343,7 @@ STAGE = Stage(
             "matte_coverage"),
     outputs=(
         ArraySpec("boundary_bottom", "float32", ("W",), fill=np.nan,
-                  doc="θ of the floor–wall boundary, reconstructed per column from the wall's depth and the floor height (NaN = invalid: column_status says why)"),
+                  doc="θ of the floor–wall boundary per column: where the edge is seen, the line where the wall and floor planes measured at it meet; where hidden, reconstructed from the wall's depth and the floor height (NaN = invalid: column_status says why; bottom_source says which)"),
         ArraySpec("plane_fit", "float32", (6,), fill=np.nan,
                   doc="ceiling height above / floor depth below the camera (m, NaN = not estimated), ceiling / "
                       "floor support (fraction of the hemisphere), ceiling / floor camera spread (m)"),
@@ -286,9 +358,13 @@ STAGE = Stage(
                   doc="per view: ceiling-wall point heights above the floor (5th, 95th percentile, m), second "
                       "ceiling level above the floor (m, NaN = none) and its pixel share, second floor level "
                       "relative to the floor (m, NaN = none) and its share"),
+        ArraySpec("bottom_source", "uint8", ("W",), fill=0,
+                  doc="per column: where boundary_bottom comes from: 0 none (invalid), 1 the floor edge seen in "
+                      "the column and checked there, 2 reconstructed from the wall under the top boundary (the "
+                      "edge hidden)"),
     ),
     params=BottomBoundaryParams,
-    version="3",
+    version="4",
     run=run,
     doc="floor boundary per column from the wall's depth and the floor height, each assumption checked",
 )

@@ -25,6 +25,15 @@ normal is that of a vertical surface (|n_z| <= `max_vertical_nz`; labelled furni
 not count). A transition the CRF fill alone supports (beside an unlabelled
 wall, inside an unlabelled ceiling patch) is no boundary (issue 8).
 
+Continuity (issue 25): a filled pixel only extends a surface its depth continues. The filled
+ceiling (floor) pixels between the run's last pre-fill ceiling (floor) pixel and the transition
+must lie on the line (plan distance, height) traced by the run's last `continuity_rows`
+pre-fill pixels (a flat or sloped ceiling is a line in a column's vertical plane), and the
+filled wall pixels between the transition and the first pre-fill wall pixel at that wall's plan
+distance, within `continuity_tol_m` + `continuity_tol_rel` * depth. A handrail, curtain rail or
+pendant lamp under the ceiling line (filled as ceiling by its downward underside, as wall by
+its front) fails: the column has no boundary rather than one moved onto the object.
+
 Filtering (top only): per column, the median of its valid neighbours in a circular window of
 `median_window` columns (the column itself excluded; NaN neighbours: no transition, no
 evidence, are left out) and the MAD of those neighbours around it; the column is rejected if it
@@ -43,7 +52,7 @@ from typing import ClassVar
 
 import numpy as np
 
-from v360.conventions import LAYOUT_CEILING, LAYOUT_FLOOR, LAYOUT_WALL, row_to_theta
+from v360.conventions import BLENDER_DEPTH_MISS, LAYOUT_CEILING, LAYOUT_FLOOR, LAYOUT_WALL, pixel_lon_lat, row_to_theta
 from v360.labels.tables import tables_for
 from v360.pipeline.stage import ArraySpec, ConfigError, Params, Stage, TaskContext, param
 
@@ -67,6 +76,17 @@ class EdgeScanParams(Params):
     max_vertical_nz: float = param(0.1, ge=0.0, lt=1.0,
                                    doc="an unlabelled face with |normal z| up to this right at the transition "
                                        "is wall evidence (0 = only wall labels are)")
+
+    floor_transitions: int = param(3, ge=1, le=16,
+                                   doc="floor -> wall transitions judged per column bottom-up: one without evidence "
+                                       "or at a step's riser gives way to the next (1 = the first only)")
+    continuity_rows: int = param(4, ge=0, le=64,
+                                 doc="pre-fill ceiling (floor, wall) pixels next to the filled ones at a transition "
+                                     "that the filled ones must continue (0 = no continuity test)")
+    continuity_tol_m: float = param(0.03, gt=0.0,
+                                    doc="a filled pixel continues a surface within this plus continuity_tol_rel * "
+                                        "its depth (metres)")
+    continuity_tol_rel: float = param(0.01, ge=0.0, le=0.5, doc="relative part of the continuity tolerance")
 
     def check(self) -> None:
         if self.median_window % 2 != 1:
@@ -108,38 +128,97 @@ def unlabelled_walls(matte_label: np.ndarray, matte_coverage: np.ndarray, normal
                 & np.isfinite(nz) & (np.abs(nz) <= max_nz) & (np.abs(np.asarray(normal)).sum(-1) > 0))
 
 
+def _continues(layout, unfilled, geo, v, upper, lower, params, wall_like=None, columns=None) -> np.ndarray:
+    """bool (W,): the filled pixels at the transition below row v (W,) continue the surfaces they
+    were filled as (issue 25): the filled `upper` pixels between the last pre-fill `upper` pixel of
+    the run and the transition lie on the line (plan distance, height) that the run's last
+    `continuity_rows` pre-fill pixels trace in the column (a ceiling, flat or sloped, is a line in
+    the column's vertical plane), and the filled `lower` (wall) pixels between the transition and
+    the first pre-fill wall pixel lie at that wall's plan distance (a vertical plane). A handrail,
+    curtain rail or lamp under the ceiling line, filled as ceiling by its downward underside or
+    as wall by its front, continues neither: its column gets no boundary. geo: (rho, z) float64
+    (H, W) plan distance and height relative to the camera (NaN = no depth)."""
+    rho, z = geo
+    h, w = layout.shape
+    ok = np.ones(w, bool)
+    m = params.continuity_rows
+    for j in (range(w) if columns is None else columns):
+        vj = int(v[j])
+        pre_up = unfilled[: vj + 1, j] == upper
+        if not pre_up.any():
+            continue
+        last = int(np.flatnonzero(pre_up)[-1])
+        tol_of = lambda d: params.continuity_tol_m + params.continuity_tol_rel * d  # noqa: E731
+        if last < vj:  # filled upper pixels end the run
+            ref = np.flatnonzero(pre_up[: last + 1])[-m:]
+            ref = ref[np.isfinite(z[ref, j])]
+            if ref.size == 0:
+                ok[j] = False
+                continue
+            rr, zz = rho[ref, j], z[ref, j]
+            fill = np.arange(last + 1, vj + 1)
+            if ref.size >= 3 and np.ptp(rr) > 1e-6:
+                b, a = np.polyfit(rr, zz, 1)
+                pred = a + b * rho[fill, j]
+            else:
+                pred = np.full(fill.size, zz[-1])
+            d = np.hypot(rho[fill, j], z[fill, j])
+            with np.errstate(invalid="ignore"):
+                if not np.all(np.abs(z[fill, j] - pred) <= tol_of(d)):
+                    ok[j] = False
+                    continue
+        if lower != LAYOUT_WALL:
+            continue
+        below = np.arange(vj + 1, min(h, vj + 1 + params.local_evidence_rows))
+        if below.size == 0:
+            continue
+        pre_lo = unfilled[below, j] == lower
+        if wall_like is not None:
+            pre_lo |= wall_like[below, j]
+        if not pre_lo.any():
+            continue
+        first = int(below[np.flatnonzero(pre_lo)[0]])
+        if first == vj + 1:
+            continue
+        refs = np.arange(first, min(h, first + m))
+        refs = refs[(unfilled[refs, j] == lower) & np.isfinite(rho[refs, j])]
+        if refs.size == 0:
+            continue
+        r_w = float(np.median(rho[refs, j]))
+        fill = np.arange(vj + 1, first)
+        with np.errstate(invalid="ignore"):
+            if not np.all(np.abs(rho[fill, j] - r_w) <= tol_of(r_w)):
+                ok[j] = False
+    return ok
+
+
 def _scan_down(layout: np.ndarray, unfilled: np.ndarray | None, frac: np.ndarray | None,
-               upper: int, lower: int, params: EdgeScanParams, wall_like: np.ndarray | None = None) -> np.ndarray:
+               upper: int, lower: int, params: EdgeScanParams, wall_like: np.ndarray | None = None,
+               geo: tuple | None = None, tries: int = 1) -> np.ndarray:
     """First upper -> lower transition scanning top-down. wall_like bool (H, W) or None
-    (unlabelled_walls). -> y float64 (W,), NaN = none."""
+    (unlabelled_walls); geo: (rho, z) (H, W) of the pixels or None (no continuity test); tries:
+    transitions judged per column (the floor scan: a transition without evidence, or at a step's
+    riser, whose lower run ends in the upper class again, gives way to the next one).
+    -> y float64 (W,), NaN = none."""
     h, w = layout.shape
     if h < 2:
         return np.full(w, np.nan)
     up = layout == upper
     trans = up[:-1] & (layout[1:] == lower)
-    has = trans.any(axis=0)
+    any_t = trans.any(axis=0)
     v = np.argmax(trans, axis=0)  # last row of the upper run
     cols = np.arange(w)
+    has = any_t & _judge(layout, unfilled, geo, v, upper, lower, params, wall_like, steps=tries > 1)
+    for _ in range(tries - 1):
+        retry = any_t & ~has
+        if not retry.any():
+            break
+        trans[v[retry], cols[retry]] = False
+        any_t = trans.any(axis=0)
+        v = np.where(retry, np.argmax(trans, axis=0), v)
+        again = any_t & _judge(layout, unfilled, geo, v, upper, lower, params, wall_like, steps=True)
+        has = np.where(retry, again, has)
     y = (v + 1).astype(np.float64)
-    if unfilled is not None and params.min_evidence_px > 0:
-        rows = np.arange(h)[:, None]
-        last_non = np.maximum.accumulate(np.where(~up, rows, -1), axis=0)
-        start = last_non[v, cols] + 1
-        ev = np.cumsum(unfilled == upper, axis=0)
-        count = ev[v, cols] - np.where(start > 0, ev[np.maximum(start - 1, 0), cols], 0)
-        has &= count >= params.min_evidence_px
-    if unfilled is not None and params.local_evidence_rows > 0:
-        r = params.local_evidence_rows
-        above = v[None, :] - np.arange(r)[:, None]  # rows v, v-1, ... (the upper side)
-        below = v[None, :] + 1 + np.arange(r)[:, None]  # rows v+1, ... (the lower side)
-        up_ok = ((above >= 0) & (unfilled[np.clip(above, 0, h - 1), cols[None, :]] == upper)).any(axis=0)
-        lo_ok = ((below < h) & (unfilled[np.clip(below, 0, h - 1), cols[None, :]] == lower)).any(axis=0)
-        if wall_like is not None:
-            # an unlabelled wall: right at the transition, pre-fill ceiling (floor) meets an
-            # unlabelled surface whose normal says it is vertical
-            nxt = np.minimum(v + 1, h - 1)
-            lo_ok |= (unfilled[v, cols] == upper) & wall_like[nxt, cols] & (v + 1 < h)
-        has &= up_ok & lo_ok
     if frac is not None and params.subpixel:
         r = params.refine_half_window
         a = v + 1 - r
@@ -154,16 +233,55 @@ def _scan_down(layout: np.ndarray, unfilled: np.ndarray | None, frac: np.ndarray
     return np.where(has, y, np.nan)
 
 
+def _judge(layout, unfilled, geo, v, upper, lower, params, wall_like, steps: bool) -> np.ndarray:
+    """bool (W,): the transition below row v (W,) of each column has its evidence (module doc),
+    its filled pixels continue their surfaces (_continues) and, with `steps`, its lower run does
+    not end in the upper class again (a step's riser between two floors)."""
+    h, w = layout.shape
+    cols = np.arange(w)
+    up = layout == upper
+    ok = np.ones(w, bool)
+    if unfilled is not None and params.min_evidence_px > 0:
+        rows = np.arange(h)[:, None]
+        last_non = np.maximum.accumulate(np.where(~up, rows, -1), axis=0)
+        start = last_non[v, cols] + 1
+        ev = np.cumsum(unfilled == upper, axis=0)
+        count = ev[v, cols] - np.where(start > 0, ev[np.maximum(start - 1, 0), cols], 0)
+        ok &= count >= params.min_evidence_px
+    if unfilled is not None and params.local_evidence_rows > 0:
+        r = params.local_evidence_rows
+        above = v[None, :] - np.arange(r)[:, None]  # rows v, v-1, ... (the upper side)
+        below = v[None, :] + 1 + np.arange(r)[:, None]  # rows v+1, ... (the lower side)
+        up_ok = ((above >= 0) & (unfilled[np.clip(above, 0, h - 1), cols[None, :]] == upper)).any(axis=0)
+        lo_ok = ((below < h) & (unfilled[np.clip(below, 0, h - 1), cols[None, :]] == lower)).any(axis=0)
+        if wall_like is not None:
+            # an unlabelled wall: right at the transition, pre-fill ceiling (floor) meets an
+            # unlabelled surface whose normal says it is vertical
+            nxt = np.minimum(v + 1, h - 1)
+            lo_ok |= (unfilled[v, cols] == upper) & wall_like[nxt, cols] & (v + 1 < h)
+        ok &= up_ok & lo_ok
+    if steps and unfilled is not None:  # with the evidence tests (without: the plain first transition)
+        rows = np.arange(h)[:, None]
+        after = (rows > v[None, :]) & (layout != lower)
+        end = np.where(after.any(axis=0), np.argmax(after, axis=0), h - 1)
+        ok &= ~(after.any(axis=0) & (layout[end, cols] == upper))
+    if unfilled is not None and geo is not None and params.continuity_rows > 0:
+        ok &= _continues(layout, unfilled, geo, v, upper, lower, params, wall_like, np.flatnonzero(ok))
+    return ok
+
+
 def scan_boundaries(layout: np.ndarray, layout_unfilled: np.ndarray | None = None,
                     fractions: np.ndarray | None = None,
                     params: EdgeScanParams = EdgeScanParams(),
-                    wall_like: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+                    wall_like: np.ndarray | None = None,
+                    depth: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Raw boundary scans in rows.
 
     layout uint8 (H, W) (1 ceiling, 2 wall, 3 floor, 0 none); layout_unfilled uint8 (H, W) (the
     pre-fill map, for the evidence test; None = no test); fractions float32 (H, W, 5) from
     layout_fractions (None = no sub-pixel refinement); wall_like bool (H, W) from unlabelled_walls
-    (None = unlabelled vertical surfaces are no wall evidence).
+    (None = unlabelled vertical surfaces are no wall evidence); depth float32 (H, W) radial depth
+    (None = no continuity test of the filled pixels at a transition, see _continues).
     Returns y_top, y_bottom float64 (W,): continuous row coordinate of the first ceiling -> wall
     transition top-down and of the first floor -> wall transition bottom-up (NaN = none).
     """
@@ -173,9 +291,17 @@ def scan_boundaries(layout: np.ndarray, layout_unfilled: np.ndarray | None = Non
     fc = None if fractions is None else fractions[..., LAYOUT_CEILING]
     ff = None if fractions is None else fractions[..., LAYOUT_FLOOR]
     wl = None if wall_like is None else np.asarray(wall_like, bool)
-    y_top = _scan_down(lay, unf, fc, LAYOUT_CEILING, LAYOUT_WALL, params, wl)
+    geo = None
+    if depth is not None:
+        _, lat = pixel_lon_lat(h, lay.shape[1])
+        d = np.asarray(depth, np.float64)
+        with np.errstate(invalid="ignore"):
+            d = np.where(np.isfinite(d) & (d > 0) & (d < BLENDER_DEPTH_MISS), d, np.nan)
+        geo = (d * np.cos(lat)[:, None], d * np.sin(lat)[:, None])
+    y_top = _scan_down(lay, unf, fc, LAYOUT_CEILING, LAYOUT_WALL, params, wl, geo)
     y_b = _scan_down(lay[::-1], None if unf is None else unf[::-1], None if ff is None else ff[::-1],
-                     LAYOUT_FLOOR, LAYOUT_WALL, params, None if wl is None else wl[::-1])
+                     LAYOUT_FLOOR, LAYOUT_WALL, params, None if wl is None else wl[::-1],
+                     None if geo is None else (geo[0][::-1], geo[1][::-1]), params.floor_transitions)
     return y_top, h - y_b
 
 
@@ -211,14 +337,15 @@ def reject_outliers(y: np.ndarray, params: EdgeScanParams = EdgeScanParams()) ->
 
 
 def edge_scan(layout: np.ndarray, layout_unfilled: np.ndarray | None = None, fractions: np.ndarray | None = None,
-              params: EdgeScanParams = EdgeScanParams(), wall_like: np.ndarray | None = None) -> dict[str, np.ndarray]:
+              params: EdgeScanParams = EdgeScanParams(), wall_like: np.ndarray | None = None,
+              depth: np.ndarray | None = None) -> dict[str, np.ndarray]:
     """Boundaries of one panorama (inputs as in scan_boundaries).
 
     Returns float32 (W,) arrays of theta (radians from the zenith): boundary_top (filtered, NaN
     where none or rejected), boundary_top_raw, boundary_bottom_raw (NaN where none).
     """
     h = np.asarray(layout).shape[0]
-    y_top, y_bot = scan_boundaries(layout, layout_unfilled, fractions, params, wall_like)
+    y_top, y_bot = scan_boundaries(layout, layout_unfilled, fractions, params, wall_like, depth)
     kept, _ = reject_outliers(y_top, params)
     f32 = lambda y: row_to_theta(y, h).astype(np.float32)  # noqa: E731
     return {"boundary_top": f32(kept), "boundary_top_raw": f32(y_top), "boundary_bottom_raw": f32(y_bot)}
@@ -226,7 +353,7 @@ def edge_scan(layout: np.ndarray, layout_unfilled: np.ndarray | None = None, fra
 
 def run(ctx: TaskContext) -> None:
     """Reads crf.layout / layout_unfilled (V, 4, H, W), render.matte_label / matte_coverage
-    (V, 4, H, W, K), render.normal (V, 4, H, W, 3); writes boundary_top, boundary_top_raw, boundary_bottom_raw float32 (V, 4, W)."""
+    (V, 4, H, W, K), render.normal (V, 4, H, W, 3), render.depth (V, 4, H, W); writes boundary_top, boundary_top_raw, boundary_bottom_raw float32 (V, 4, W)."""
 
     tables = tables_for(ctx)
     layout = ctx.read("layout")
@@ -235,13 +362,15 @@ def run(ctx: TaskContext) -> None:
     ml = ctx.read("matte_label") if ctx.params.subpixel or walls else None
     mc = ctx.read("matte_coverage") if ctx.params.subpixel or walls else None
     normal = ctx.read("normal") if walls else None
+    depth = ctx.read("depth") if ctx.params.continuity_rows > 0 else None
     n, cams, _, w = layout.shape
     out = {k: np.full((n, cams, w), np.nan, np.float32) for k in ("boundary_top", "boundary_top_raw", "boundary_bottom_raw")}
     for i in range(n):
         for c in range(cams):
             frac = layout_fractions(ml[i, c], mc[i, c], tables) if ctx.params.subpixel else None
             wl = unlabelled_walls(ml[i, c], mc[i, c], normal[i, c], ctx.params.max_vertical_nz) if walls else None
-            res = edge_scan(layout[i, c], unfilled[i, c], frac, ctx.params, wl)
+            res = edge_scan(layout[i, c], unfilled[i, c], frac, ctx.params, wl,
+                            None if depth is None else depth[i, c])
             for k, v in res.items():
                 out[k][i, c] = v
             if not np.isfinite(res["boundary_top_raw"]).any():
@@ -252,14 +381,14 @@ def run(ctx: TaskContext) -> None:
 
 STAGE = Stage(
     name="edge_scan",
-    inputs=("layout", "layout_unfilled", "matte_label", "matte_coverage", "normal"),
+    inputs=("layout", "layout_unfilled", "matte_label", "matte_coverage", "normal", "depth"),
     outputs=(
         ArraySpec("boundary_top", "float32", ("W",), fill=np.nan, doc="θ of the ceiling–wall boundary per column (MAD-filtered; NaN = rejected / none)"),
         ArraySpec("boundary_top_raw", "float32", ("W",), fill=np.nan, doc="θ of the raw top-down scan (NaN = no transition)"),
         ArraySpec("boundary_bottom_raw", "float32", ("W",), fill=np.nan, doc="θ of the raw bottom-up floor–wall scan (NaN = no transition)"),
     ),
     params=EdgeScanParams,
-    version="2",
+    version="3",
     run=run,
     doc="per-column boundary scan with sub-pixel matte refinement, neighbour median + local MAD rejection",
 )

@@ -55,6 +55,9 @@ COLUMN_REASONS = {
     WALL_BELOW_FLOOR: "wall seen below the floor line",
     NEAR_FLOOR_STEP: "beside a column on another floor level",
 }
+# bottom_source codes (per column): where a valid floor boundary comes from
+SOURCE_NONE, SOURCE_SEEN, SOURCE_RECONSTRUCTED = 0, 1, 2
+SOURCE_NAMES = {SOURCE_NONE: "none", SOURCE_SEEN: "seen", SOURCE_RECONSTRUCTED: "reconstructed"}
 # level_fit entries (per view, the same in its cameras)
 LEVEL_FIELDS = ("ceiling_top_low_m", "ceiling_top_high_m", "ceiling_level2_m", "ceiling_level2_fraction",
                 "floor_level2_m", "floor_level2_fraction")
@@ -86,9 +89,11 @@ def column_floor_boundary(boundary_top, boundary_bottom_raw, depth, layout_unfil
     (H, W); layout_unfilled uint8 (H, W); normal float32 (H, W, 3) or None; wall_like bool (H, W)
     or None (unlabelled vertical faces, edge_scan.unlabelled_walls); offset_z: the camera's rig z;
     floor_z: the view's floor plane in the scan frame (NaN = none); one_floor_level: the view has
-    no second floor level. Returns (boundary_bottom float64 (W,) NaN where the status is not
-    COLUMN_OK, column_status uint8 (W,), top_height float64 (W,): the ceiling-wall point's height in
-    the scan frame, NaN where unknown)."""
+    no second floor level. Returns (boundary_bottom float64 (W,) the reconstruction, NaN where the
+    status is not COLUMN_OK, column_status uint8 (W,) of the reconstruction, top_height float64 (W,):
+    the ceiling-wall point's height in the scan frame, NaN where unknown, and the seen edge:
+    observed_floor_edge's dict, "ok" also False where the edge is seen through an opening in the
+    wall at the top)."""
     h, w = depth.shape
     top = np.asarray(boundary_top, np.float64)
     raw = np.asarray(boundary_bottom_raw, np.float64) if boundary_bottom_raw is not None else np.full(w, np.nan)
@@ -159,12 +164,114 @@ def column_floor_boundary(boundary_top, boundary_bottom_raw, depth, layout_unfil
                 step |= np.abs(other - zf) > params.level_tol_m
             step |= np.roll(status == WALL_BELOW_FLOOR, sg)
     status[(status == COLUMN_OK) & step] = NEAR_FLOOR_STEP
+    one_plane = ~(far | near | ceiling_below) & np.isfinite(r) & has_top
     status[far | near | ceiling_below] = NOT_ONE_PLANE
     status[~np.isfinite(r)] = NO_WALL_DEPTH
     if not np.isfinite(floor_z):
         status[:] = NO_FLOOR_PLANE
     status[~has_top] = NO_TOP
-    return np.where(status == COLUMN_OK, theta_b, np.nan), status, top_height
+    recon = np.where(status == COLUMN_OK, theta_b, np.nan)
+    observed = observed_floor_edge(y_raw, good, rho, z, wall_any, floor_px, good & (unf == LAYOUT_FLOOR), offset_z,
+                                   params)
+    if not np.isfinite(floor_z):  # the view has no floor plane: no floor boundary at all
+        observed["ok"][:] = False
+    # the wall at the top: its plan line (point, horizontal normal), for the opening test
+    if normal is not None:
+        top_rows = wall_any & below_top & (rows < y_top[None, :] + k)
+        n_top = np.stack([_masked_median(np.asarray(normal, np.float64)[..., i], top_rows) for i in (0, 1)])
+    else:
+        n_top = np.full((2, w), np.nan)
+    observed["ok"] &= ~seen_through_opening(r, n_top, one_plane, observed["r"], params)
+    return recon, status, top_height, observed
+
+
+def observed_floor_edge(y_raw, good, rho, z, wall_any, floor_px, floor_lab, offset_z: float, params) -> dict:
+    """The floor-wall edge where a column shows it (issue 25): per column with a raw floor scan
+    y_raw (rows, NaN = none), the wall plane right above it and the floor plane right below it,
+    each measured away from the mixed pixel at the edge. Checks: the `plane_rows` pixels above
+    are all wall (pre-fill wall or an unlabelled vertical face) on one vertical plane (plan
+    distances within tol of their median r_w), the `plane_rows` pixels below are all floor (normal
+    up) at one height (within level_tol_m / 2 of their median z_f), no pixel of that wall plane
+    lies below z_f by more than level_tol_m / 2 (a floor edge hiding the wall's foot), and the two
+    planes meet (theta = pi/2 + atan((offset_z - z_f) / r_w)) within `observed_max_px` of the raw
+    edge. Returns {"ok" bool (W,), "theta" float64 (W,) the planes' meeting line (NaN where not
+    ok), "r" (W,) r_w, "z" (W,) z_f}. Rig agreement is checked by the caller (all cameras)."""
+    h, w = good.shape
+    k = params.plane_rows
+    rows = np.arange(h)[:, None] + 0.5
+    cols = np.arange(w)
+    with np.errstate(invalid="ignore"):
+        has = np.isfinite(y_raw)
+        above = (rows < y_raw[None, :] - 1.0) & (rows > y_raw[None, :] - 1.0 - k)
+        below = (rows > y_raw[None, :] + 1.0) & (rows < y_raw[None, :] + 1.0 + k)
+        n_above, n_below = above.sum(axis=0), below.sum(axis=0)
+        wall_ok = (wall_any & above).sum(axis=0) == n_above
+        floor_ok = (floor_px & below).sum(axis=0) == n_below
+        r_w = _masked_median(rho, wall_any & above)
+        z_f = _masked_median(z, floor_px & below)
+        tol = params.plane_tol_m + params.plane_tol_rel * r_w
+        wall_one = ~(wall_any & above & (np.abs(rho - r_w[None, :]) > tol[None, :])).any(axis=0)
+        floor_one = ~(floor_px & below & (np.abs(z - z_f[None, :]) > params.level_tol_m / 2)).any(axis=0)
+        in_plane = wall_any & (np.abs(rho - r_w[None, :]) <= tol[None, :]) & (rows < y_raw[None, :])
+        foot_hidden = (in_plane & (z < z_f[None, :] - params.level_tol_m / 2)).any(axis=0)
+        # a step's riser: the wall above the edge runs up into a floor, it is no room wall
+        riser = np.zeros(w, bool)
+        for j in np.flatnonzero(has & wall_ok):
+            v = int(np.floor(y_raw[j] - 1.0))
+            while v >= 0 and in_plane[v, j]:
+                v -= 1
+            # the pixel where the run ends may be mixed (floor by coverage, the riser's normal)
+            riser[j] = v >= 0 and (floor_lab[v, j] or (v >= 1 and floor_px[v - 1, j]))
+        hf = offset_z - z_f
+        ok = (has & (n_above >= 2) & (n_below >= 2) & wall_ok & floor_ok & wall_one & floor_one & ~foot_hidden & ~riser
+              & np.isfinite(r_w) & (r_w > 0) & np.isfinite(hf) & (hf > 0))
+        theta = np.where(ok, np.pi / 2 + np.arctan2(np.where(ok, hf, 1.0), np.where(ok, r_w, 1.0)), np.nan)
+        ok &= np.abs(theta_to_row(theta, h) - y_raw) <= params.observed_max_px
+        # beside a column whose floor at the edge is on another level, or whose wall goes below
+        # its floor: a floor step's edge may hide this column's wall foot by less than a pixel
+        step = np.zeros(w, bool)
+        level_z = np.where(floor_ok & floor_one, z_f, np.nan)
+        for sft in range(1, params.step_columns + 1):
+            for sg in (-sft, sft):
+                step |= np.abs(np.roll(level_z, sg) - level_z) > params.level_tol_m
+                step |= np.roll(foot_hidden & has, sg)
+        ok &= ~step
+    del cols
+    return {"ok": ok, "theta": np.where(ok, theta, np.nan), "r": np.where(ok, r_w, np.nan),
+            "z": np.where(ok, z_f, np.nan)}
+
+
+def seen_through_opening(r_top, n_top, one_plane, r_obs, params) -> np.ndarray:
+    """Columns whose seen floor edge lies behind the wall at their top (r_obs > r_top + tol), where
+    that wall's plane reaches the floor in another column of the camera: the edge is seen through
+    an opening in the room's wall (a doorway), so it is another room's, not this room's floor
+    line. A soffit's or a beam's face never reaches the floor: behind them the seen edge is the
+    room's. r_top, r_obs float (W,) plan distances (NaN = none), n_top float (2, W) the top wall's
+    horizontal normal (x, y), one_plane bool (W,) the wall at the top reaches the floor line.
+    -> bool (W,)."""
+    w = r_top.shape[0]
+    lon, _ = pixel_lon_lat(w // 2, w)
+    hor = np.stack([np.sin(lon), np.cos(lon)])  # (2, W) the columns' horizontal directions
+    with np.errstate(invalid="ignore"):
+        tol = params.plane_tol_m + params.plane_tol_rel * r_top
+        behind = np.isfinite(r_obs) & np.isfinite(r_top) & (r_obs > r_top + tol)
+    out = np.zeros(w, bool)
+    ref = np.flatnonzero(one_plane & np.isfinite(r_top))
+    if not behind.any() or ref.size == 0:
+        return out
+    q = hor[:, ref] * r_top[ref]  # (2, R) plan points of walls that reach the floor
+    with np.errstate(invalid="ignore", divide="ignore"):
+        n_ref = n_top[:, ref] / np.hypot(*n_top[:, ref])
+    for j in np.flatnonzero(behind):
+        n = n_top[:, j]
+        if not np.isfinite(n).all() or np.hypot(*n) < 0.5:
+            out[j] = True  # the top wall's orientation is unknown: cannot rule an opening out
+            continue
+        n = n / np.hypot(*n)
+        p = hor[:, j] * r_top[j]
+        same = (np.abs(n @ (q - p[:, None])) <= tol[j]) & (n @ n_ref >= 0.95)  # the same plane, facing the same way
+        out[j] = bool(same.any())
+    return out
 
 
 def second_level(z: np.ndarray, area: np.ndarray, main: float, tol: float, bin_m: float,

@@ -10,7 +10,15 @@
 - valid_top_fraction / valid_bottom_fraction: fraction of valid columns; layout_usable: both
   fractions at least `min_valid_fraction`.
 - boundary_bottom_valid also needs bottom_boundary.column_status == 0 (every assumption of the
-  column's reconstruction checked, issue 15).
+  column's seen edge or reconstruction checked, issues 15 and 25). With column_status, a floor
+  column does not need a valid top: a seen floor edge stands on its own (a top line lost to a
+  ceiling hole does not veto it); a reconstruction has none without a top (status 1).
+- layout_kind (issue 25, per view, the same in its cameras): which room geometry the view
+  shows, from the same measurements as the view rules, the first that applies: 0 unknown (no
+  floor plane or no valid top boundary), 2 sloped or vaulted ceiling (ceiling not level), 3
+  several ceiling levels, 4 several floor levels, 1 flat single-level. `layout_usable` stays the
+  rule for Manhattan layout training (flat, and enough valid columns); a depth model that uses
+  the boundaries as per-column cues can keep kinds 2-4, whose valid columns are right.
 - bottom_reason: why a view has no valid floor boundary or is not usable for layout (per view,
   the same in its cameras), the first that applies:
   1, 2 the floor plane (too little support, cameras disagree: no floor boundary at all);
@@ -37,6 +45,10 @@ from v360.stages.bottom_boundary import (CEILING_DISAGREE, CEILING_SUPPORT, FLOO
                                          plane_status_text)
 from v360.stages.floor_checks import COLUMN_OK, COLUMN_REASONS
 
+# layout_kind codes (per view)
+KIND_UNKNOWN, KIND_FLAT, KIND_SLOPED, KIND_CEILING_LEVELS, KIND_FLOOR_LEVELS = 0, 1, 2, 3, 4
+LAYOUT_KINDS = {KIND_UNKNOWN: "unknown", KIND_FLAT: "flat single-level", KIND_SLOPED: "sloped or vaulted ceiling",
+                KIND_CEILING_LEVELS: "several ceiling levels", KIND_FLOOR_LEVELS: "several floor levels"}
 # bottom_reason codes beyond bottom_boundary.plane_status (1-4)
 NO_VALID_TOP, CEILING_NOT_LEVEL, CEILING_LEVELS, FLOOR_LEVELS, FEW_VALID_COLUMNS = 5, 6, 7, 8, 9
 REASON_NAMES = {FLOOR_SUPPORT: "floor plane: too little support", FLOOR_DISAGREE: "floor plane: cameras disagree",
@@ -80,9 +92,11 @@ def boundary_validity(boundary_top: np.ndarray, boundary_bottom: np.ndarray,
     b = np.asarray(boundary_bottom, np.float64)
     with np.errstate(invalid="ignore"):
         top = np.isfinite(t) & (t > 0) & (t < np.pi / 2)
-        bot = np.isfinite(b) & (b > np.pi / 2) & (b < np.pi) & top
-    if column_status is not None:
+        bot = np.isfinite(b) & (b > np.pi / 2) & (b < np.pi)
+    if column_status is not None:  # every column checked on its own: a seen floor edge needs no top
         bot &= np.asarray(column_status) == COLUMN_OK
+    else:
+        bot &= top
     ft = np.float32(top.mean()) if top.size else np.float32(0)
     fb = np.float32(bot.mean()) if bot.size else np.float32(0)
     usable = bool(ft >= params.min_valid_fraction and fb >= params.min_valid_fraction and top.any() and bot.any())
@@ -113,6 +127,22 @@ def bottom_reason(plane_status: int, boundary_top_valid: np.ndarray, level_fit: 
     if valid_bottom_fraction is not None and np.min(valid_bottom_fraction) < params.min_valid_fraction:
         return FEW_VALID_COLUMNS
     return 0
+
+
+def layout_kind(plane_status: int, boundary_top_valid: np.ndarray, level_fit: np.ndarray | None,
+                params: ValidityParams = ValidityParams()) -> int:
+    """Per-view layout_kind code (see the module doc); arguments as bottom_reason's."""
+    if plane_status in (FLOOR_SUPPORT, FLOOR_DISAGREE) or not np.asarray(boundary_top_valid).any():
+        return KIND_UNKNOWN
+    if level_fit is not None:
+        f = np.asarray(level_fit, np.float64)
+        if np.isfinite(f[:2]).all() and f[1] - f[0] > params.max_ceiling_range_m:
+            return KIND_SLOPED
+        if np.isfinite(f[2]):
+            return KIND_CEILING_LEVELS
+        if np.isfinite(f[4]):
+            return KIND_FLOOR_LEVELS
+    return KIND_FLAT
 
 
 def bottom_reason_text(code: int, plane_fit: np.ndarray | None = None, level_fit: np.ndarray | None = None,
@@ -167,6 +197,7 @@ def run(ctx: TaskContext) -> None:
         "valid_bottom_fraction": np.zeros((n, cams), np.float32),
         "layout_usable": np.zeros((n, cams), bool),
         "bottom_reason": np.zeros((n, cams), np.uint8),
+        "layout_kind": np.zeros((n, cams), np.uint8),
     }
     for i in range(n):
         for c in range(cams):
@@ -176,6 +207,8 @@ def run(ctx: TaskContext) -> None:
         reason = bottom_reason(int(status[i].max()), out["boundary_top_valid"][i], level[i, 0],
                                out["valid_bottom_fraction"][i], ctx.params)
         out["bottom_reason"][i] = reason
+        out["layout_kind"][i] = layout_kind(int(status[i].max()), out["boundary_top_valid"][i], level[i, 0],
+                                            ctx.params)
         if reason:
             out["layout_usable"][i] = False
     for k, v in out.items():
@@ -188,7 +221,7 @@ STAGE = Stage(
     outputs=(
         ArraySpec("depth_valid", "bool", ("H", "W"), fill=False, doc="depth is a real, in-range measurement"),
         ArraySpec("boundary_top_valid", "bool", ("W",), fill=False, doc="per-column validity of the ceiling–wall boundary"),
-        ArraySpec("boundary_bottom_valid", "bool", ("W",), fill=False, doc="per-column validity of the reconstructed floor–wall boundary"),
+        ArraySpec("boundary_bottom_valid", "bool", ("W",), fill=False, doc="per-column validity of the floor–wall boundary (seen or reconstructed: bottom_boundary.bottom_source)"),
         ArraySpec("valid_top_fraction", "float32", (), fill=0.0, doc="fraction of columns with a valid top boundary"),
         ArraySpec("valid_bottom_fraction", "float32", (), fill=0.0, doc="fraction of columns with a valid bottom boundary"),
         ArraySpec("layout_usable", "bool", (), fill=False, doc="the view is usable for layout supervision: both boundaries valid in at least validity.min_valid_fraction of the columns and no view rule (bottom_reason) applies"),
@@ -196,9 +229,12 @@ STAGE = Stage(
                   doc="per view: why the floor boundary is invalid or the view not usable (0 none, 1-4 "
                       "bottom_boundary.plane_status, 5 no valid top boundary, 6 ceiling not level, 7 two "
                       "ceiling levels, 8 two floor levels, 9 too few valid floor columns); bottom_reason_text"),
+        ArraySpec("layout_kind", "uint8", (), fill=0,
+                  doc="per view: the room geometry it shows (0 unknown, 1 flat single-level, 2 sloped or vaulted "
+                      "ceiling, 3 several ceiling levels, 4 several floor levels); validity.LAYOUT_KINDS"),
     ),
     params=ValidityParams,
-    version="3",
+    version="4",
     run=run,
     doc="depth, boundary and per-view layout validity masks",
 )
