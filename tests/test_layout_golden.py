@@ -18,6 +18,7 @@ from v360.conventions import CAMERAS, theta_to_row
 from v360.conventions import rig_offsets
 from v360.stages.bottom_boundary import view_bottom_boundary
 from v360.stages.crf import CrfParams, normal_layout_class
+from v360.stages.floor_checks import SOURCE_SEEN
 from v360.stages.validity import bottom_reason_text
 
 H = 256
@@ -178,9 +179,15 @@ def test_missing_ceiling_labels_invalidates_boundaries():
     a = render_rig(replace(scene, ceiling_label=-1), scan)
     warnings = run_layout_stages(a)
     assert not a["boundary_top_valid"].any()
-    assert not a["boundary_bottom_valid"].any()
     assert not a["layout_usable"].any()
-    assert np.all(np.isnan(a["boundary_top"])) and np.all(np.isnan(a["boundary_bottom"]))
+    assert np.all(np.isnan(a["boundary_top"]))
+    # issue 25: the floor edge is seen and checked on its own; the lost top does not veto it
+    bv = a["boundary_bottom_valid"]
+    assert np.all(a["bottom_source"][bv] == SOURCE_SEEN) and np.all(np.isnan(a["boundary_bottom"][~bv]))
+    for c, (_, tb) in enumerate(truths(scene, scan)):
+        assert bv[0, c].mean() > 0.9
+        err = np.abs(theta_to_row(a["boundary_bottom"][0, c].astype(np.float64), H) - theta_to_row(tb, H))
+        assert err[bv[0, c]].max() < 0.01
     assert set(np.unique(a["layout"])) <= {1, 2, 3}
     assert any(stage == "edge_scan" for stage, *_ in warnings)
 

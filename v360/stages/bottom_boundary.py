@@ -53,6 +53,7 @@ from v360.stages.floor_checks import (COLUMN_OK, SOURCE_NONE, SOURCE_RECONSTRUCT
 
 # plane_status codes (per view): the first failing test, floor before ceiling
 PLANE_OK, FLOOR_SUPPORT, FLOOR_DISAGREE, CEILING_SUPPORT, CEILING_DISAGREE = 0, 1, 2, 3, 4
+PURE_COVERAGE = 0.98  # matte rank 0 coverage of a pixel one label covers wholly (seen edges are measured on them)
 # plane_fit entries (per camera)
 FIT_FIELDS = ("ceiling_height_m", "floor_depth_m", "ceiling_support", "floor_support", "ceiling_spread_m",
               "floor_spread_m")
@@ -181,13 +182,15 @@ def reconstruct_bottom(boundary_top: np.ndarray, h_ceiling: float, h_floor: floa
 def view_bottom_boundary(boundary_top: np.ndarray, depth: np.ndarray, layout_unfilled: np.ndarray,
                          normal: np.ndarray | None, rig: np.ndarray,
                          params: BottomBoundaryParams = BottomBoundaryParams(),
-                         boundary_bottom_raw: np.ndarray | None = None, wall_like: np.ndarray | None = None
-                         ) -> tuple[np.ndarray, np.ndarray, int, np.ndarray, np.ndarray]:
+                         boundary_bottom_raw: np.ndarray | None = None, wall_like: np.ndarray | None = None,
+                         pure: np.ndarray | None = None
+                         ) -> tuple[np.ndarray, np.ndarray, int, np.ndarray, np.ndarray, np.ndarray]:
     """One view (all its cameras).
 
     boundary_top float32 (C, W), depth float32 (C, H, W), layout_unfilled uint8 (C, H, W), normal
     float32 (C, H, W, 3) or None, rig float64 (C, 3), boundary_bottom_raw float32 (C, W) or None
-    (no raw floor scan), wall_like bool (C, H, W) or None (unlabelled vertical faces).
+    (no raw floor scan), wall_like bool (C, H, W) or None (unlabelled vertical faces), pure bool
+    (C, H, W) or None (every pixel): pixels wholly covered by one label (matte rank 0 coverage).
     Returns (boundary_bottom float32 (C, W), plane_fit float32 (C, 6) with the FIT_FIELDS (a
     plane's heights NaN where it failed), plane_status int: PLANE_OK or the first failure code,
     column_status uint8 (C, W) (floor_checks codes), level_fit float32 (C, 6) (floor_checks.LEVEL_FIELDS,
@@ -225,7 +228,7 @@ def view_bottom_boundary(boundary_top: np.ndarray, depth: np.ndarray, layout_unf
     for c in range(n):
         b, st, th, obs = column_floor_boundary(boundary_top[c], nn(boundary_bottom_raw, c), depth[c],
                                                layout_unfilled[c], nn(normal, c), nn(wall_like, c), float(rig[c, 2]),
-                                               zf_view, not np.isfinite(f2), params)
+                                               zf_view, not np.isfinite(f2), params, nn(pure, c))
         bottom[c], col_status[c], top_h[c] = b, st, th
         seen.append(obs)
     raw_all = (np.full((n, w), np.nan) if boundary_bottom_raw is None
@@ -323,8 +326,10 @@ def run(ctx: TaskContext) -> None:
     for i in range(n):
         wl = np.stack([unlabelled_walls(ml[i, c], mc[i, c], normal[i, c], ctx.params.max_wall_nz)
                        for c in range(cams)])
+        pure = mc[i, :, :, :, 0] >= PURE_COVERAGE
         out[i], fit[i], st, col[i], level[i], source[i] = view_bottom_boundary(top[i], depth[i], unfilled[i],
-                                                                               normal[i], rig, ctx.params, raw[i], wl)
+                                                                               normal[i], rig, ctx.params, raw[i], wl,
+                                                                               pure)
         status[i] = st
         if st in (FLOOR_SUPPORT, FLOOR_DISAGREE):
             ctx.warn(f"bottom_boundary: {plane_status_text(st, fit[i, 0])}; no floor boundary for this view",

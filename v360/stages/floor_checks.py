@@ -84,10 +84,12 @@ def _masked_median(values, mask):
 
 
 def column_floor_boundary(boundary_top, boundary_bottom_raw, depth, layout_unfilled, normal, wall_like,
-                          offset_z: float, floor_z: float, one_floor_level: bool, params):
+                          offset_z: float, floor_z: float, one_floor_level: bool, params, pure=None):
     """One camera. boundary_top, boundary_bottom_raw float (W,) theta (NaN = none); depth float32
     (H, W); layout_unfilled uint8 (H, W); normal float32 (H, W, 3) or None; wall_like bool (H, W)
-    or None (unlabelled vertical faces, edge_scan.unlabelled_walls); offset_z: the camera's rig z;
+    or None (unlabelled vertical faces, edge_scan.unlabelled_walls); pure bool (H, W) or None (all):
+    pixels one label covers wholly (matte rank 0 coverage), the only ones a seen edge is measured
+    on; offset_z: the camera's rig z;
     floor_z: the view's floor plane in the scan frame (NaN = none); one_floor_level: the view has
     no second floor level. Returns (boundary_bottom float64 (W,) the reconstruction, NaN where the
     status is not COLUMN_OK, column_status uint8 (W,) of the reconstruction, top_height float64 (W,):
@@ -172,7 +174,7 @@ def column_floor_boundary(boundary_top, boundary_bottom_raw, depth, layout_unfil
     status[~has_top] = NO_TOP
     recon = np.where(status == COLUMN_OK, theta_b, np.nan)
     observed = observed_floor_edge(y_raw, good, rho, z, wall_any, floor_px, good & (unf == LAYOUT_FLOOR), offset_z,
-                                   params)
+                                   params, pure)
     if not np.isfinite(floor_z):  # the view has no floor plane: no floor boundary at all
         observed["ok"][:] = False
     # the wall at the top: its plan line (point, horizontal normal), for the opening test
@@ -185,7 +187,8 @@ def column_floor_boundary(boundary_top, boundary_bottom_raw, depth, layout_unfil
     return recon, status, top_height, observed
 
 
-def observed_floor_edge(y_raw, good, rho, z, wall_any, floor_px, floor_lab, offset_z: float, params) -> dict:
+def observed_floor_edge(y_raw, good, rho, z, wall_any, floor_px, floor_lab, offset_z: float, params,
+                        pure=None) -> dict:
     """The floor-wall edge where a column shows it (issue 25): per column with a raw floor scan
     y_raw (rows, NaN = none), the wall plane right above it and the floor plane right below it,
     each measured away from the mixed pixel at the edge. Checks: the `plane_rows` pixels above
@@ -205,8 +208,11 @@ def observed_floor_edge(y_raw, good, rho, z, wall_any, floor_px, floor_lab, offs
         above = (rows < y_raw[None, :] - 1.0) & (rows > y_raw[None, :] - 1.0 - k)
         below = (rows > y_raw[None, :] + 1.0) & (rows < y_raw[None, :] + 1.0 + k)
         n_above, n_below = above.sum(axis=0), below.sum(axis=0)
-        wall_ok = (wall_any & above).sum(axis=0) == n_above
-        floor_ok = (floor_px & below).sum(axis=0) == n_below
+        # pure pixels only (one label covers the whole pixel): at an object's side edge the
+        # pixel's label and its depth may belong to different surfaces
+        pure_px = np.ones((h, w), bool) if pure is None else np.asarray(pure, bool)
+        wall_ok = (wall_any & pure_px & above).sum(axis=0) == n_above
+        floor_ok = (floor_px & pure_px & below).sum(axis=0) == n_below
         r_w = _masked_median(rho, wall_any & above)
         z_f = _masked_median(z, floor_px & below)
         tol = params.plane_tol_m + params.plane_tol_rel * r_w
