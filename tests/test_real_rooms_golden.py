@@ -24,22 +24,30 @@ import pytest
 
 from helpers.analytic import run_layout_stages
 from helpers.surface_render import render_rig
-from helpers.visible_recall import room_truth_boundaries as truth_boundaries, visible_recall
+from helpers.visible_recall import room_truth_boundaries as truth_boundaries, thin_near_line, visible_recall
 from v360.conventions import rig_offsets, theta_to_row
 from v360.sources import load_building, synthetic
 from v360.stages.floor_checks import COLUMN_OK, COLUMN_REASONS, NO_TOP, SOURCE_NONE, SOURCE_SEEN
-from v360.stages.validity import CEILING_LEVELS, CEILING_NOT_LEVEL, FLOOR_LEVELS, bottom_reason_text
+from v360.stages.validity import (CEILING_LEVELS, CEILING_NOT_LEVEL, FLOOR_LEVELS, KIND_CEILING_LEVELS, KIND_FLAT,
+                                  KIND_FLOOR_LEVELS, KIND_SLOPED, bottom_reason_text)
 
 H = 128
 ROOMS = ("sloped_x_room", "sloped_y_room", "vaulted_room", "soffit_room", "beam_room", "platform_room",
-         "sunken_room", "two_rooms")
+         "sunken_room", "two_rooms", "stairwell_room", "curtain_rail_room", "pendant_lamp_room")
+THIN_ROOMS = ("stairwell_room", "curtain_rail_room", "pendant_lamp_room")
 # the view rule every view of the room must trigger (None: none required)
 RULE = {"sloped_x_room": CEILING_NOT_LEVEL, "sloped_y_room": CEILING_NOT_LEVEL, "vaulted_room": CEILING_NOT_LEVEL,
         "soffit_room": CEILING_LEVELS, "beam_room": None, "platform_room": FLOOR_LEVELS, "sunken_room": FLOOR_LEVELS,
-        "two_rooms": None}
+        "two_rooms": None, "stairwell_room": CEILING_LEVELS, "curtain_rail_room": None, "pendant_lamp_room": None}
+# the layout_kind of every view of the room (issue 25)
+KIND = {"sloped_x_room": KIND_SLOPED, "sloped_y_room": KIND_SLOPED, "vaulted_room": KIND_SLOPED,
+        "soffit_room": KIND_CEILING_LEVELS, "beam_room": KIND_FLAT, "platform_room": KIND_FLOOR_LEVELS,
+        "sunken_room": KIND_FLOOR_LEVELS, "two_rooms": KIND_FLAT, "stairwell_room": KIND_CEILING_LEVELS,
+        "curtain_rail_room": KIND_FLAT, "pendant_lamp_room": KIND_FLAT}
 # floor coverage (valid columns over all columns) the geometry allows and the stages must reach
 MIN_COVERAGE = {"sloped_x_room": 0.99, "sloped_y_room": 0.99, "vaulted_room": 0.99, "soffit_room": 0.5,
-                "beam_room": 0.5, "platform_room": 0.6, "sunken_room": 0.3, "two_rooms": 0.85}
+                "beam_room": 0.5, "platform_room": 0.6, "sunken_room": 0.3, "two_rooms": 0.85, "stairwell_room": 0.9,
+                "curtain_rail_room": 0.9, "pendant_lamp_room": 0.9}
 REPORT: dict[str, float] = {}
 
 
@@ -70,6 +78,7 @@ def test_boundaries_right_or_invalid_with_reason(room):
         text = bottom_reason_text(code, a["plane_fit"][v, 0], a["level_fit"][v, 0], a["column_status"][v])
         if RULE[name] is not None:
             assert code == RULE[name], (name, v, code, text)
+        assert np.all(a["layout_kind"][v] == KIND[name]), (name, v, a["layout_kind"][v])
         if not a["layout_usable"][v].all():
             assert code and text, (name, v)  # a view left out says why
         else:
@@ -79,7 +88,7 @@ def test_boundaries_right_or_invalid_with_reason(room):
             tv, bv = a["boundary_top_valid"][v, c], a["boundary_bottom_valid"][v, c]
             st = a["column_status"][v, c]
             et, eb = rows_err(a["boundary_top"][v, c], tt), rows_err(a["boundary_bottom"][v, c], tb)
-            assert tv.mean() > 0.95, (name, v, c, tv.mean())
+            assert tv.mean() > (0.85 if name in THIN_ROOMS else 0.95), (name, v, c, tv.mean())
             assert np.isfinite(et[tv]).all() and et[tv].max() <= 2.0, (name, v, c, et[tv].max())
             if bv.any():
                 assert np.isfinite(eb[bv]).all() and eb[bv].max() <= 2.0, (name, v, c, np.nanmax(eb[bv]))
@@ -109,6 +118,29 @@ def test_boundaries_right_or_invalid_with_reason(room):
     # issue 25: a boundary in plain view is valid on at least 90 % of its columns
     assert plain_t and hit_t / plain_t >= 0.9, (name, hit_t / max(plain_t, 1))
     assert plain_b and hit_b / plain_b >= 0.9, (name, hit_b / max(plain_b, 1))
+
+
+@pytest.mark.parametrize("name", THIN_ROOMS)
+def test_thin_objects_never_move_the_top(name):
+    """Issue 25: a handrail, a curtain rod or a pendant lamp under the ceiling line (filled as
+    ceiling by its underside, as wall by its front) hides the line or leaves it where it is: in
+    the columns where the object is seen within 2 rows of the true line, the valid tops are where
+    the room's ceiling meets its wall (within 0.5 px on >= 85 % of them; without the continuity
+    test 32-50 % of them were 0.5-1.7 px off, towards the object), never more than 2 px off."""
+    truth, a, cams, _ = _run(name)
+    errs = []
+    for v in range(len(cams)):
+        for c in range(4):
+            tt, _ = truth_boundaries(truth, cams[v, c], 2 * H)
+            near = thin_near_line(truth, cams[v, c], tt, H)
+            tv = a["boundary_top_valid"][v, c]
+            errs += list(rows_err(a["boundary_top"][v, c], tt)[near & tv])
+    errs = np.asarray(errs)
+    assert errs.size > 30, (name, errs.size)  # the object is seen next to the line
+    REPORT[f"{name} thin-near valid tops"] = float(errs.size)
+    REPORT[f"{name} thin-near tops within 0.5 px"] = float((errs <= 0.5).mean())
+    REPORT[f"{name} thin-near tops max px"] = float(errs.max())
+    assert errs.max() <= 2.0 and (errs <= 0.5).mean() >= 0.85, (name, errs.max(), (errs <= 0.5).mean())
 
 
 def test_reason_texts_carry_the_numbers():

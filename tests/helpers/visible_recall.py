@@ -16,7 +16,7 @@ import numpy as np
 
 from helpers.surface_render import _layout_of_labels, _shade, shell_surfaces, truth_boundaries
 from helpers.analytic import MISS
-from test_render import surface_arrays
+from test_render import cast_surfaces, surface_arrays
 from v360.conventions import lon_lat_to_direction, pixel_lon_lat
 
 THIN_PREFIX = "thin_"
@@ -68,3 +68,24 @@ def visible_recall(truth, cam, valid_top, valid_bottom, height: int):
     rt = float(np.asarray(valid_top)[vt].mean()) if vt.any() else float("nan")
     rb = float(np.asarray(valid_bottom)[vb].mean()) if vb.any() else float("nan")
     return vt, vb, rt, rb
+
+
+def thin_near_line(truth, cam, theta: np.ndarray, height: int, rows: float = 2.0) -> np.ndarray:
+    """bool (W,): a thin object (a `thin_*` surface) is seen within `rows` pixel rows of the truth
+    line theta (W,) of one camera: the columns where it could move the boundary."""
+    thin = [s for s in truth.surfaces if s.name.startswith(THIN_PREFIX)]
+    w = theta.size
+    if not thin:
+        return np.zeros(w, bool)
+    lon, _ = pixel_lon_lat(height, w)
+    full = surface_arrays(truth.surfaces)
+    names = np.array([s.name.startswith(THIN_PREFIX) for s in truth.surfaces])
+    ok = np.isfinite(theta)
+    out = np.zeros(w, bool)
+    for k in np.linspace(-rows, rows, int(8 * rows) + 1):
+        t = np.clip(np.where(ok, theta, 1.0) + k * np.pi / height, 1e-6, np.pi - 1e-6)
+        d = lon_lat_to_direction(lon, np.pi / 2 - t).reshape(-1, 3)
+        with np.errstate(invalid="ignore"):
+            idx, _ = cast_surfaces(full, np.asarray(cam, float), d)
+        out |= ok & (idx >= 0) & names[np.maximum(idx, 0)]
+    return out

@@ -48,8 +48,10 @@ import numpy as np
 from v360.conventions import (BLENDER_DEPTH_MISS, LAYOUT_CEILING, LAYOUT_FLOOR, lon_to_column, pixel_lon_lat,
                               theta_to_row)
 from v360.pipeline.stage import ArraySpec, Params, Stage, TaskContext, param
-from v360.stages.floor_checks import (COLUMN_OK, SOURCE_NONE, SOURCE_RECONSTRUCTED, SOURCE_SEEN,
+from v360.stages.floor_checks import (COLUMN_OK, LEVEL_FIELDS, SOURCE_NONE, SOURCE_RECONSTRUCTED, SOURCE_SEEN,
                                       column_floor_boundary, level_heights, second_level)
+
+N_LEVEL_FIELDS = len(LEVEL_FIELDS)
 
 # plane_status codes (per view): the first failing test, floor before ceiling
 PLANE_OK, FLOOR_SUPPORT, FLOOR_DISAGREE, CEILING_SUPPORT, CEILING_DISAGREE = 0, 1, 2, 3, 4
@@ -193,7 +195,7 @@ def view_bottom_boundary(boundary_top: np.ndarray, depth: np.ndarray, layout_unf
     (C, H, W) or None (every pixel): pixels wholly covered by one label (matte rank 0 coverage).
     Returns (boundary_bottom float32 (C, W), plane_fit float32 (C, 6) with the FIT_FIELDS (a
     plane's heights NaN where it failed), plane_status int: PLANE_OK or the first failure code,
-    column_status uint8 (C, W) (floor_checks codes), level_fit float32 (C, 6) (floor_checks.LEVEL_FIELDS,
+    column_status uint8 (C, W) (floor_checks codes), level_fit float32 (C, 7) (floor_checks.LEVEL_FIELDS,
     the same in every camera), bottom_source uint8 (C, W) (floor_checks.SOURCE_*: seen, reconstructed,
     none)).
     """
@@ -239,13 +241,18 @@ def view_bottom_boundary(boundary_top: np.ndarray, depth: np.ndarray, layout_unf
         source[c] = np.where(ok, SOURCE_SEEN, np.where(col_status[c] == COLUMN_OK, SOURCE_RECONSTRUCTED, SOURCE_NONE))
         bottom[c] = np.where(ok, seen[c]["theta"], bottom[c])
         col_status[c] = np.where(ok, COLUMN_OK, col_status[c])
-    level = np.full(6, np.nan, np.float32)
+    level = np.full(N_LEVEL_FIELDS, np.nan, np.float32)
     th = top_h[np.isfinite(top_h)]
     if th.size and np.isfinite(zf_view):
         level[0], level[1] = np.percentile(th, 5) - zf_view, np.percentile(th, 95) - zf_view
     level[2], level[3] = (c2 - zf_view if np.isfinite(zf_view) else np.nan), c2_share
     level[4], level[5] = f2 - zf_view, f2_share
-    return bottom, fit, status, col_status, np.broadcast_to(level, (n, 6)).copy(), source
+    if th.size and ceiling_ok:  # the share of ceiling-wall points on the ceiling's levels (steps, not slopes)
+        on = np.abs(th - zc) <= params.level_tol_m
+        if np.isfinite(c2):
+            on |= np.abs(th - c2) <= params.level_tol_m
+        level[6] = on.mean()
+    return bottom, fit, status, col_status, np.broadcast_to(level, (n, N_LEVEL_FIELDS)).copy(), source
 
 
 def rig_agreement(seen: list, raw: np.ndarray, rig: np.ndarray, height: int, max_px: float) -> np.ndarray:
@@ -305,7 +312,7 @@ def run(ctx: TaskContext) -> None:
     W), render.depth (V, 4, H, W), render.normal (V, 4, H, W, 3), render.matte_label /
     matte_coverage (V, 4, H, W, K) (unlabelled vertical faces count as wall) and the rig offsets
     (ctx.rig, (4, 3)); writes boundary_bottom float32 (V, 4, W), plane_fit float32 (V, 4, 6),
-    plane_status uint8 (V, 4), column_status uint8 (V, 4, W), level_fit float32 (V, 4, 6), bottom_source
+    plane_status uint8 (V, 4), column_status uint8 (V, 4, W), level_fit float32 (V, 4, 7), bottom_source
     uint8 (V, 4, W)."""
     from v360.stages.edge_scan import unlabelled_walls
 
@@ -321,7 +328,7 @@ def run(ctx: TaskContext) -> None:
     fit = np.full((n, cams, 6), np.nan, np.float32)
     status = np.zeros((n, cams), np.uint8)
     col = np.zeros(top.shape, np.uint8)
-    level = np.full((n, cams, 6), np.nan, np.float32)
+    level = np.full((n, cams, N_LEVEL_FIELDS), np.nan, np.float32)
     source = np.zeros(top.shape, np.uint8)
     for i in range(n):
         wl = np.stack([unlabelled_walls(ml[i, c], mc[i, c], normal[i, c], ctx.params.max_wall_nz)
@@ -359,10 +366,11 @@ STAGE = Stage(
                   doc="per column: 0 floor boundary checked, 1 no top boundary, 2 no floor plane, 3 no wall "
                       "depth, 4 wall not one vertical plane, 5 floor height not shown, 6 raw floor scan "
                       "disagrees, 7 wall below the floor line, 8 beside a column on another floor level"),
-        ArraySpec("level_fit", "float32", (6,), fill=np.nan,
+        ArraySpec("level_fit", "float32", (7,), fill=np.nan,
                   doc="per view: ceiling-wall point heights above the floor (5th, 95th percentile, m), second "
                       "ceiling level above the floor (m, NaN = none) and its pixel share, second floor level "
-                      "relative to the floor (m, NaN = none) and its share"),
+                      "relative to the floor (m, NaN = none) and its share, the share of ceiling-wall points "
+                      "on the ceiling's levels (NaN = no ceiling plane)"),
         ArraySpec("bottom_source", "uint8", ("W",), fill=0,
                   doc="per column: where boundary_bottom comes from: 0 none (invalid), 1 the floor edge seen in "
                       "the column and checked there, 2 reconstructed from the wall under the top boundary (the "

@@ -26,13 +26,15 @@ not count). A transition the CRF fill alone supports (beside an unlabelled
 wall, inside an unlabelled ceiling patch) is no boundary (issue 8).
 
 Continuity (issue 25): a filled pixel only extends a surface its depth continues. The filled
-ceiling (floor) pixels between the run's last pre-fill ceiling (floor) pixel and the transition
-must lie on the line (plan distance, height) traced by the run's last `continuity_rows`
-pre-fill pixels (a flat or sloped ceiling is a line in a column's vertical plane), and the
-filled wall pixels between the transition and the first pre-fill wall pixel at that wall's plan
-distance, within `continuity_tol_m` + `continuity_tol_rel` * depth. A handrail, curtain rail or
-pendant lamp under the ceiling line (filled as ceiling by its downward underside, as wall by
-its front) fails: the column has no boundary rather than one moved onto the object.
+ceiling (floor) pixels after the run's last pre-fill ceiling (floor) pixel must lie on the line
+(plan distance, height) traced by the run's last `continuity_rows` pre-fill pixels (a flat or
+sloped ceiling is a line in a column's vertical plane), and the filled wall pixels before the
+first pre-fill wall pixel at that wall's plan distance, within `continuity_tol_m` +
+`continuity_tol_rel` * depth. What continues neither (a handrail, curtain rail or pendant lamp
+under the ceiling line, filled as ceiling by its downward underside, as wall by its front) is
+"other": a gap of up to `max_gap_rows` rows keeps the boundary at the line where the ceiling
+(floor) line and the wall plane seen either side meet, if it falls inside the gap; a wider gap,
+or a meeting line outside it, leaves the column without a boundary. Never on the object.
 
 Filtering (top only): per column, the median of its valid neighbours in a circular window of
 `median_window` columns (the column itself excluded; NaN neighbours: no transition, no
@@ -87,6 +89,9 @@ class EdgeScanParams(Params):
                                     doc="a filled pixel continues a surface within this plus continuity_tol_rel * "
                                         "its depth (metres)")
     continuity_tol_rel: float = param(0.01, ge=0.0, le=0.5, doc="relative part of the continuity tolerance")
+    max_gap_rows: int = param(2, ge=0, le=16,
+                              doc="rows of filled pixels that continue neither surface (a thin object) a boundary "
+                                  "may bridge, at the line where the surfaces either side meet (0 = none)")
 
     def check(self) -> None:
         if self.median_window % 2 != 1:
@@ -128,68 +133,82 @@ def unlabelled_walls(matte_label: np.ndarray, matte_coverage: np.ndarray, normal
                 & np.isfinite(nz) & (np.abs(nz) <= max_nz) & (np.abs(np.asarray(normal)).sum(-1) > 0))
 
 
-def _continues(layout, unfilled, geo, v, upper, lower, params, wall_like=None, columns=None) -> np.ndarray:
-    """bool (W,): the filled pixels at the transition below row v (W,) continue the surfaces they
-    were filled as (issue 25): the filled `upper` pixels between the last pre-fill `upper` pixel of
-    the run and the transition lie on the line (plan distance, height) that the run's last
-    `continuity_rows` pre-fill pixels trace in the column (a ceiling, flat or sloped, is a line in
-    the column's vertical plane), and the filled `lower` (wall) pixels between the transition and
-    the first pre-fill wall pixel lie at that wall's plan distance (a vertical plane). A handrail,
-    curtain rail or lamp under the ceiling line, filled as ceiling by its downward underside or
-    as wall by its front, continues neither: its column gets no boundary. geo: (rho, z) float64
-    (H, W) plan distance and height relative to the camera (NaN = no depth)."""
+def _continues(layout, unfilled, geo, v, upper, lower, params, wall_like=None, columns=None):
+    """Continuity of the filled pixels at the transition below row v (W,) (issue 25).
+
+    Filled `upper` pixels after the run's last pre-fill `upper` pixel extend it only while they lie
+    on the line (plan distance, height) that its last `continuity_rows` pre-fill pixels trace in
+    the column (a ceiling, flat or sloped, is a line in the column's vertical plane); filled wall
+    pixels before the first pre-fill wall pixel belong to the wall only at its plan distance. What
+    continues neither (a handrail, curtain rail or lamp under the ceiling line, filled as ceiling
+    by its underside or as wall by its front) is "other": a gap. A gap of at most
+    `max_gap_rows` rows keeps the boundary at the line where the two surfaces seen either side
+    meet, if that line falls inside the gap; otherwise the column has no boundary. geo: (rho, z)
+    float64 (H, W) plan distance and height relative to the camera (NaN = no depth).
+    Returns (ok bool (W,), y float64 (W,): the meeting line's row where a gap was bridged, else NaN)."""
     rho, z = geo
     h, w = layout.shape
     ok = np.ones(w, bool)
+    y_out = np.full(w, np.nan)
     m = params.continuity_rows
+    sign = 1.0 if upper == LAYOUT_CEILING else -1.0  # the floor scan runs on the flipped panorama
+    tol_of = lambda d: params.continuity_tol_m + params.continuity_tol_rel * d  # noqa: E731
     for j in (range(w) if columns is None else columns):
         vj = int(v[j])
-        pre_up = unfilled[: vj + 1, j] == upper
-        if not pre_up.any():
+        pre_up = np.flatnonzero(unfilled[: vj + 1, j] == upper)
+        if pre_up.size == 0:
             continue
-        last = int(np.flatnonzero(pre_up)[-1])
-        tol_of = lambda d: params.continuity_tol_m + params.continuity_tol_rel * d  # noqa: E731
-        if last < vj:  # filled upper pixels end the run
-            ref = np.flatnonzero(pre_up[: last + 1])[-m:]
-            ref = ref[np.isfinite(z[ref, j])]
-            if ref.size == 0:
-                ok[j] = False
-                continue
-            rr, zz = rho[ref, j], z[ref, j]
-            fill = np.arange(last + 1, vj + 1)
-            if ref.size >= 3 and np.ptp(rr) > 1e-6:
-                b, a = np.polyfit(rr, zz, 1)
-                pred = a + b * rho[fill, j]
-            else:
-                pred = np.full(fill.size, zz[-1])
-            d = np.hypot(rho[fill, j], z[fill, j])
-            with np.errstate(invalid="ignore"):
-                if not np.all(np.abs(z[fill, j] - pred) <= tol_of(d)):
-                    ok[j] = False
-                    continue
-        if lower != LAYOUT_WALL:
+        last = int(pre_up[-1])
+        ref = pre_up[-m:]
+        ref = ref[np.isfinite(z[ref, j])]
+        if ref.size == 0:
+            ok[j] = last == vj
             continue
+        rr, zz = rho[ref, j], z[ref, j]
+        if ref.size >= 3 and np.ptp(rr) > 1e-6:
+            b, a = np.polyfit(rr, zz, 1)
+        else:
+            b, a = 0.0, float(zz[-1])
+        cont_up = last  # the last row that continues the upper surface
+        for r in range(last + 1, vj + 1):
+            d = np.hypot(rho[r, j], z[r, j])
+            if not (abs(z[r, j] - (a + b * rho[r, j])) <= tol_of(d)):  # NaN fails too
+                break
+            cont_up = r
+        # the first pre-fill wall pixel after the transition, and the wall's plan distance there
         below = np.arange(vj + 1, min(h, vj + 1 + params.local_evidence_rows))
-        if below.size == 0:
-            continue
         pre_lo = unfilled[below, j] == lower
         if wall_like is not None:
             pre_lo |= wall_like[below, j]
-        if not pre_lo.any():
+        if lower != LAYOUT_WALL or not pre_lo.any():
+            ok[j] = cont_up == vj
             continue
         first = int(below[np.flatnonzero(pre_lo)[0]])
-        if first == vj + 1:
-            continue
         refs = np.arange(first, min(h, first + m))
-        refs = refs[(unfilled[refs, j] == lower) & np.isfinite(rho[refs, j])]
+        refs = refs[pre_lo[np.clip(refs - vj - 1, 0, pre_lo.size - 1)] | (unfilled[refs, j] == lower)]
+        refs = refs[np.isfinite(rho[refs, j])]
         if refs.size == 0:
+            ok[j] = cont_up == vj
             continue
         r_w = float(np.median(rho[refs, j]))
-        fill = np.arange(vj + 1, first)
-        with np.errstate(invalid="ignore"):
-            if not np.all(np.abs(rho[fill, j] - r_w) <= tol_of(r_w)):
-                ok[j] = False
-    return ok
+        cont_lo = first  # the first row that continues the wall, going up from `first`
+        for r in range(first - 1, vj, -1):
+            if not (abs(rho[r, j] - r_w) <= tol_of(r_w)):
+                break
+            cont_lo = r
+        gap = cont_lo - cont_up - 1
+        if gap <= 0:
+            continue
+        if gap > params.max_gap_rows:
+            ok[j] = False
+            continue
+        z_meet = a + b * r_w  # the upper surface's line at the wall
+        y_meet = np.arctan2(r_w, sign * z_meet) * h / np.pi if sign * z_meet > 0 else np.nan
+        if np.isfinite(y_meet) and cont_up + 0.5 <= y_meet <= cont_lo + 0.5:
+            y_out[j] = y_meet
+        else:
+            ok[j] = False
+    return ok, y_out
 
 
 def _scan_down(layout: np.ndarray, unfilled: np.ndarray | None, frac: np.ndarray | None,
@@ -208,7 +227,8 @@ def _scan_down(layout: np.ndarray, unfilled: np.ndarray | None, frac: np.ndarray
     any_t = trans.any(axis=0)
     v = np.argmax(trans, axis=0)  # last row of the upper run
     cols = np.arange(w)
-    has = any_t & _judge(layout, unfilled, geo, v, upper, lower, params, wall_like, steps=tries > 1)
+    has, y_gap = _judge(layout, unfilled, geo, v, upper, lower, params, wall_like, steps=tries > 1)
+    has &= any_t
     for _ in range(tries - 1):
         retry = any_t & ~has
         if not retry.any():
@@ -216,8 +236,9 @@ def _scan_down(layout: np.ndarray, unfilled: np.ndarray | None, frac: np.ndarray
         trans[v[retry], cols[retry]] = False
         any_t = trans.any(axis=0)
         v = np.where(retry, np.argmax(trans, axis=0), v)
-        again = any_t & _judge(layout, unfilled, geo, v, upper, lower, params, wall_like, steps=True)
-        has = np.where(retry, again, has)
+        again, y_again = _judge(layout, unfilled, geo, v, upper, lower, params, wall_like, steps=True)
+        has = np.where(retry, again & any_t, has)
+        y_gap = np.where(retry, y_again, y_gap)
     y = (v + 1).astype(np.float64)
     if frac is not None and params.subpixel:
         r = params.refine_half_window
@@ -230,6 +251,7 @@ def _scan_down(layout: np.ndarray, unfilled: np.ndarray | None, frac: np.ndarray
         ys = a + np.clip(f, 0.0, 1.0).sum(axis=0)
         clean &= np.abs(ys - y) <= 1.0
         y = np.where(clean, ys, y)
+    y = np.where(np.isfinite(y_gap), y_gap, y)  # a bridged gap: where the surfaces either side meet
     return np.where(has, y, np.nan)
 
 
@@ -265,9 +287,11 @@ def _judge(layout, unfilled, geo, v, upper, lower, params, wall_like, steps: boo
         after = (rows > v[None, :]) & (layout != lower)
         end = np.where(after.any(axis=0), np.argmax(after, axis=0), h - 1)
         ok &= ~(after.any(axis=0) & (layout[end, cols] == upper))
+    y_gap = np.full(w, np.nan)
     if unfilled is not None and geo is not None and params.continuity_rows > 0:
-        ok &= _continues(layout, unfilled, geo, v, upper, lower, params, wall_like, np.flatnonzero(ok))
-    return ok
+        cont, y_gap = _continues(layout, unfilled, geo, v, upper, lower, params, wall_like, np.flatnonzero(ok))
+        ok &= cont
+    return ok, y_gap
 
 
 def scan_boundaries(layout: np.ndarray, layout_unfilled: np.ndarray | None = None,

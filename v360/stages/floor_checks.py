@@ -60,7 +60,7 @@ SOURCE_NONE, SOURCE_SEEN, SOURCE_RECONSTRUCTED = 0, 1, 2
 SOURCE_NAMES = {SOURCE_NONE: "none", SOURCE_SEEN: "seen", SOURCE_RECONSTRUCTED: "reconstructed"}
 # level_fit entries (per view, the same in its cameras)
 LEVEL_FIELDS = ("ceiling_top_low_m", "ceiling_top_high_m", "ceiling_level2_m", "ceiling_level2_fraction",
-                "floor_level2_m", "floor_level2_fraction")
+                "floor_level2_m", "floor_level2_fraction", "ceiling_top_on_levels")
 
 
 def _pixel_geometry(depth, offset_z):

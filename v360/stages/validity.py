@@ -15,8 +15,10 @@
   ceiling hole does not veto it); a reconstruction has none without a top (status 1).
 - layout_kind (issue 25, per view, the same in its cameras): which room geometry the view
   shows, from the same measurements as the view rules, the first that applies: 0 unknown (no
-  floor plane or no valid top boundary), 2 sloped or vaulted ceiling (ceiling not level), 3
-  several ceiling levels, 4 several floor levels, 1 flat single-level. `layout_usable` stays the
+  floor plane or no valid top boundary), 2 sloped or vaulted ceiling (ceiling not level, its
+  ceiling-wall points not on its levels), 3 several ceiling levels (a second level; or not level
+  with `min_on_levels` of the ceiling-wall points on the two levels: a stairwell), 4 several
+  floor levels, 1 flat single-level. `layout_usable` stays the
   rule for Manhattan layout training (flat, and enough valid columns); a depth model that uses
   the boundaries as per-column cues can keep kinds 2-4, whose valid columns are right.
 - bottom_reason: why a view has no valid floor boundary or is not usable for layout (per view,
@@ -69,6 +71,10 @@ class ValidityParams(Params):
                                        doc="a view whose ceiling-wall points span more than this in height (5th-95th "
                                            "percentile) has a ceiling that is not level (metres)")
 
+    min_on_levels: float = param(0.9, gt=0.0, le=1.0,
+                                 doc="layout_kind: a ceiling that is not level is several levels (not sloped) when "
+                                     "this share of its ceiling-wall points lies on its two levels")
+
     def check(self) -> None:
         if self.max_depth_m <= self.min_depth_m:
             raise ConfigError(f"validity.max_depth_m = {self.max_depth_m}: must exceed min_depth_m = {self.min_depth_m}")
@@ -108,7 +114,7 @@ def bottom_reason(plane_status: int, boundary_top_valid: np.ndarray, level_fit: 
                   valid_bottom_fraction: np.ndarray | None = None,
                   params: ValidityParams = ValidityParams()) -> int:
     """Per-view reason code (see the module doc). plane_status int, boundary_top_valid bool (C, W)
-    of the view's cameras, level_fit float (6,) (bottom_boundary.level_fit, None = no levels),
+    of the view's cameras, level_fit float (7,) (bottom_boundary.level_fit, None = no levels),
     valid_bottom_fraction float (C,) or None."""
     if plane_status in (FLOOR_SUPPORT, FLOOR_DISAGREE):
         return int(plane_status)
@@ -137,7 +143,10 @@ def layout_kind(plane_status: int, boundary_top_valid: np.ndarray, level_fit: np
     if level_fit is not None:
         f = np.asarray(level_fit, np.float64)
         if np.isfinite(f[:2]).all() and f[1] - f[0] > params.max_ceiling_range_m:
-            return KIND_SLOPED
+            # a ceiling that steps (a stairwell, a raised panel) puts its ceiling-wall points on
+            # its levels; a slope or a vault spreads them between
+            stepped = f.size > 6 and np.isfinite(f[2]) and f[6] >= params.min_on_levels
+            return KIND_CEILING_LEVELS if stepped else KIND_SLOPED
         if np.isfinite(f[2]):
             return KIND_CEILING_LEVELS
         if np.isfinite(f[4]):
@@ -147,12 +156,12 @@ def layout_kind(plane_status: int, boundary_top_valid: np.ndarray, level_fit: np
 
 def bottom_reason_text(code: int, plane_fit: np.ndarray | None = None, level_fit: np.ndarray | None = None,
                        column_status: np.ndarray | None = None) -> str:
-    """Words for a bottom_reason code; plane_fit float (6,) and level_fit float (6,) (one camera's
+    """Words for a bottom_reason code; plane_fit float (6,) and level_fit float (7,) (one camera's
     bottom_boundary.plane_fit / level_fit) give the numbers, column_status uint8 (..., W) the
     commonest column reason of code 9. '' for 0."""
     if code == 0:
         return ""
-    f = np.full(6, np.nan) if level_fit is None else np.asarray(level_fit, np.float64)
+    f = np.full(7, np.nan) if level_fit is None else np.asarray(level_fit, np.float64)
     p = np.full(6, np.nan) if plane_fit is None else np.asarray(plane_fit, np.float64)
     floor = p[1] if np.isfinite(p[1]) else float("nan")
     if code == NO_VALID_TOP:
@@ -180,7 +189,7 @@ def bottom_reason_text(code: int, plane_fit: np.ndarray | None = None, level_fit
 
 def run(ctx: TaskContext) -> None:
     """Reads render.depth (V, 4, H, W), edge_scan.boundary_top and bottom_boundary.boundary_bottom
-    (V, 4, W), bottom_boundary.plane_status (V, 4), column_status (V, 4, W), level_fit (V, 4, 6); writes depth_valid bool (V, 4, H, W), boundary_top_valid / boundary_bottom_valid bool
+    (V, 4, W), bottom_boundary.plane_status (V, 4), column_status (V, 4, W), level_fit (V, 4, 7); writes depth_valid bool (V, 4, H, W), boundary_top_valid / boundary_bottom_valid bool
     (V, 4, W), valid_top_fraction / valid_bottom_fraction float32 (V, 4), layout_usable bool (V, 4), bottom_reason uint8 (V, 4)."""
     depth = ctx.read("depth")
     top = ctx.read("boundary_top")

@@ -13,6 +13,18 @@ above a sloped ceiling or below a raised floor are never seen from inside). Surf
 room walls are named so the tests' truth can tell them apart: `soffit_*`, `beam_*` (objects that
 do not reach the floor) and `riser_*` (the vertical faces of a floor step).
 The room seen through a doorway is the existing `two_rooms`.
+
+Thin objects near a boundary (issue 25), each named `thin_*` so the tests' truth leaves them out
+of the room (the boundaries are the room's lines; the objects may hide them, never move them):
+- `stairwell_room`: a 2 x 2 m opening in the 2.7 m ceiling into a stair shaft up to 4.2 m, a
+  handrail (5 x 5 cm, label handrail -> railing) along the shaft's +x wall 8 cm out from it,
+  0.3 m under the shaft's ceiling (seen from below, right under its ceiling line); both scan
+  positions under the opening (from outside its footprint a corner of the opening shows the
+  shaft's wall as a sliver thinner than a pixel, which no column can see);
+- `curtain_rail_room`: a curtain rod (3 x 3 cm, label curtain rod -> curtain) along the +y wall,
+  10 cm out from it, 7 cm under the ceiling;
+- `pendant_lamp_room`: three pendant lamps (30 x 30 x 15 cm shades, label lamp -> lighting, on
+  2 cm cords up to the ceiling) 0.3-0.5 m from three walls, their shades 0.35 m under the ceiling.
 """
 from __future__ import annotations
 
@@ -23,7 +35,10 @@ from .geometry import Box, Mesher, box_faces, outline_edges
 ROOM_LO2, ROOM_HI2 = (0.0, 0.0), (6.0, 5.0)
 WALL_COLORS = {"-y": (200, 190, 175), "+x": (185, 200, 175), "+y": (175, 190, 205), "-x": (205, 180, 195)}
 REAL_ROOMS: tuple[str, ...] = ("sloped_x_room", "sloped_y_room", "vaulted_room", "soffit_room", "beam_room",
-                               "platform_room", "sunken_room")
+                               "platform_room", "sunken_room", "stairwell_room", "curtain_rail_room",
+                               "pendant_lamp_room")
+# Matterport3D raw categories of the thin objects (not generator labels of the other scenes)
+THIN_RAW = {"handrail": "handrail", "curtain rod": "curtain rod", "lamp": "lamp"}
 
 
 def _walls(m: Mesher, z0: float, z1: float) -> list:
@@ -54,7 +69,13 @@ def _panel_box_faces(m: Mesher, prefix: str, lo, hi, labels: dict, color) -> Non
 def build_real_room(name: str, cell: float, label_id, scene_cls, colors: dict):
     """The scene `name` (one of REAL_ROOMS). label_id: generator label -> id; scene_cls: the scenes
     module's Scene; colors: {"wall", "floor", "ceiling"} sRGB."""
-    m = Mesher(cell, label_id)
+    def thin_label_id(label):
+        if label in THIN_RAW:
+            from ..tables import mp3d_category_index_by_raw
+            return mp3d_category_index_by_raw()[THIN_RAW[label]]
+        return label_id(label)
+
+    m = Mesher(cell, thin_label_id)
     (x0, y0), (x1, y1) = ROOM_LO2, ROOM_HI2
     fl, ce = colors["floor"], colors["ceiling"]
     z_floor, z_top = 0.0, 2.7
@@ -104,6 +125,34 @@ def build_real_room(name: str, cell: float, label_id, scene_cls, colors: dict):
         m.panel("riser_+y", "wall", (190, 170, 150), (px0, py1, zs), (px1 - px0, 0.0, 0.0), (0.0, 0.0, h))
         obstacles.append(("sunken", Box(np.array([px0, py0, zs]), np.array([px1, py1, z_floor]))))
         scans = np.array([[1.2, 0.9, 1.5], [3.6, 2.9, 1.1]])  # the second in the pit
+    elif name == "stairwell_room":
+        ox0, ox1, oy0, oy1, z_shaft = 3.5, 5.5, 1.5, 3.5, 4.2
+        for k, (a, b) in enumerate((((x0, y0), (x1, oy0)), ((x0, oy1), (x1, y1)), ((x0, oy0), (ox0, oy1)),
+                                    ((ox1, oy0), (x1, oy1)))):
+            m.ceiling(f"ceiling_{k}", a, b, z_top, ce)
+        m.ceiling("ceiling_shaft", (ox0, oy0), (ox1, oy1), z_shaft, ce)
+        m.floor("floor", (x0, y0), (x1, y1), z_floor, fl)
+        for side, (p, q) in outline_edges((ox0, oy0), (ox1, oy1)).items():  # the shaft's walls face in
+            m.wall(f"shaft_{side}", p, q, z_top, z_shaft, WALL_COLORS[side])
+        rail = (np.array([ox1 - 0.16, oy0 + 0.1, 3.95]), np.array([ox1 - 0.08, oy1 - 0.1, 4.0]))
+        m.box("thin_handrail", "handrail", (120, 90, 60), *rail, skip=())
+        obstacles.append(("handrail", Box(*rail)))
+        scans = np.array([[4.5, 2.5, 1.5], [3.9, 1.9, 1.45]])  # both under the opening
+    elif name == "curtain_rail_room":
+        m.ceiling("ceiling", (x0, y0), (x1, y1), z_top, ce)
+        m.floor("floor", (x0, y0), (x1, y1), z_floor, fl)
+        rod = (np.array([x0 + 0.3, y1 - 0.16, 2.62]), np.array([x1 - 0.3, y1 - 0.04, 2.66]))
+        m.box("thin_curtain_rod", "curtain rod", (90, 90, 90), *rod, skip=())
+        obstacles.append(("curtain rod", Box(*rod)))
+    elif name == "pendant_lamp_room":
+        m.ceiling("ceiling", (x0, y0), (x1, y1), z_top, ce)
+        m.floor("floor", (x0, y0), (x1, y1), z_floor, fl)
+        for k, (cx, cy) in enumerate(((x1 - 0.35, 2.5), (3.0, y1 - 0.3), (x0 + 0.4, 1.2))):
+            shade = (np.array([cx - 0.25, cy - 0.25, 2.5]), np.array([cx + 0.25, cy + 0.25, 2.6]))
+            m.box(f"thin_lamp_{k}", "lamp", (240, 230, 200), *shade, skip=())
+            m.box(f"thin_lamp_{k}_cord", "lamp", (40, 40, 40), (cx - 0.01, cy - 0.01, 2.6), (cx + 0.01, cy + 0.01, z_top),
+                  skip=("+z", "-z"))
+            obstacles.append(("lamp", Box(*shade)))
     else:
         raise ValueError(f"unknown real room {name!r}")
     walls = _walls(m, z_floor, z_top)
