@@ -128,6 +128,23 @@ def test_layout_valid_filter_drops_unusable_views(tmp_path):
     assert ("synthetic/box_room", 1, 2) not in idx and len(idx) == 11
 
 
+def test_layout_kind_filter(tmp_path):
+    """Issue 25: views filter on their layout_kind (codes or names); the metadata carries it."""
+    store = qa_store.make_store(tmp_path / "s.zarr", buildings=(("synthetic", "box_room", 3, None),))
+    kind = np.ones((3, 4), np.uint8)
+    kind[1] = 2  # a sloped-ceiling view
+    kind[2] = 4  # several floor levels
+    store.array("synthetic", "box_room", "layout_kind")[:] = kind
+    ds = open_dataset(store)
+    assert {v for _, v, _ in ds.index(layout_kinds=["flat"])} == {0}
+    assert {v for _, v, _ in ds.index(layout_kinds=("flat", "sloped"))} == {0, 1}
+    assert {v for _, v, _ in ds.index(layout_kinds=4)} == {2} and ds.index(layout_kinds=[3]) == []
+    assert ds.sample("synthetic/box_room", 1, 0)["validity"]["layout_kind"] == 2
+    assert len(list(ds.samples(layout_kinds="sloped"))) == 4
+    with pytest.raises(ReaderError, match="unknown layout kind 'vaulted'"):
+        ds.index(layout_kinds=["vaulted"])
+
+
 def test_splits():
     assert split_of("matterport3d", "17DRP5sb8fy") == "train"
     assert split_of("matterport3d", "2azQ1b91cZZ") == "val"

@@ -27,7 +27,7 @@ from helpers.surface_render import render_rig
 from helpers.visible_recall import room_truth_boundaries as truth_boundaries, thin_near_line, visible_recall
 from v360.conventions import rig_offsets, theta_to_row
 from v360.sources import load_building, synthetic
-from v360.stages.floor_checks import COLUMN_OK, COLUMN_REASONS, NO_TOP, SOURCE_NONE, SOURCE_SEEN
+from v360.stages.floor_checks import COLUMN_OK, COLUMN_REASONS, NO_TOP, SOURCE_NONE, SOURCE_SEEN, SOURCE_SEEN_BEHIND
 from v360.stages.validity import (CEILING_LEVELS, CEILING_NOT_LEVEL, FLOOR_LEVELS, KIND_CEILING_LEVELS, KIND_FLAT,
                                   KIND_FLOOR_LEVELS, KIND_SLOPED, bottom_reason_text)
 
@@ -100,7 +100,9 @@ def test_boundaries_right_or_invalid_with_reason(room):
             src = a["bottom_source"][v, c]
             assert np.all((src != SOURCE_NONE) == bv), (name, v, c)
             valid_cols += int(bv.sum())
-            seen_cols += int((src == SOURCE_SEEN).sum())
+            seen_cols += int(np.isin(src, (SOURCE_SEEN, SOURCE_SEEN_BEHIND)).sum())
+            if name == "soffit_room":  # under the soffit the seen floor line is the wall's behind its face
+                assert (src == SOURCE_SEEN_BEHIND).any()
             total += bv.size
             vt, vb, rt, rb = visible_recall(truth, cams[v, c], tv, bv, H)
             plain_t += int(vt.sum())
@@ -202,3 +204,27 @@ def test_qa_report_counts_what_each_rule_dropped():
             building_id, layout_rules = name, counts
         html = _layout_rules([B], per_building=True)
         assert name in html and "wall not one vertical plane" in html and str(counts[key][1]) in html
+
+
+def test_qa_report_counts_layout_kinds():
+    """Issue 25: the QA report counts, per building, the views of each layout_kind and where their
+    valid floor columns come from (seen at the edge or reconstructed)."""
+    from v360.report.collect import count_layout_kinds
+    from v360.report.pages import _layout_kinds
+    from v360.stages.floor_checks import SOURCE_SEEN, SOURCE_SEEN_BEHIND
+    from v360.stages.validity import LAYOUT_KINDS
+
+    for name in ("sloped_x_room", "soffit_room"):
+        _, a, cams, _ = _run(name)
+        counts: dict = {}
+        for v in range(len(cams)):
+            for c in range(4):
+                count_layout_kinds(counts, int(a["layout_kind"][v, c]), a["bottom_source"][v, c])
+        kind = LAYOUT_KINDS[KIND[name]]
+        assert set(counts) == {kind} and counts[kind][0] == 4 * len(cams)
+        assert counts[kind][1] == int(np.isin(a["bottom_source"], (SOURCE_SEEN, SOURCE_SEEN_BEHIND)).sum()) > 0
+
+        class B:  # what _layout_kinds reads of a BuildingResult
+            building_id, layout_kinds = name, counts
+        html = _layout_kinds([B], per_building=True)
+        assert name in html and kind in html and str(counts[kind][1]) in html

@@ -15,7 +15,8 @@ boundary_top_valid / boundary_bottom_valid bool (W,), depth_valid bool (H, W); p
 building, source, building_id, split, view, scan_name, camera, camera_index, position (scan
 position, float64 (3,)), camera_center (float64 (3,)), rig_offsets (float64 (4, 3)), baseline_m,
 height, width and validity {layout_usable, valid_top_fraction, valid_bottom_fraction,
-depth_valid_fraction}. All positions are in the building's world frame (metres, z up).
+layout_kind (0 unknown, 1 flat, 2 sloped, 3 ceiling levels, 4 floor levels), depth_valid_fraction}.
+`bottom_source` (per column: 0 none, 1 seen, 2 reconstructed) is read with arrays=[...]. All positions are in the building's world frame (metres, z up).
 """
 from __future__ import annotations
 
@@ -39,7 +40,9 @@ __all__ = ["open_dataset", "V360Dataset", "split_of", "pixel_to_direction", "dir
 # The arrays of the output contract (conventions.md), returned by default.
 CONTRACT_ARRAYS: tuple[str, ...] = ("color", "depth", "normal", "semantic", "nyu40", "layout", "boundary_top",
                                     "boundary_bottom", "boundary_top_valid", "boundary_bottom_valid", "depth_valid")
-_VALIDITY = ("layout_usable", "valid_top_fraction", "valid_bottom_fraction")
+_VALIDITY = ("layout_usable", "valid_top_fraction", "valid_bottom_fraction", "layout_kind")
+# layout_kind names (validity.LAYOUT_KINDS) the reader's filter accepts besides the codes
+LAYOUT_KIND_NAMES = {"unknown": 0, "flat": 1, "sloped": 2, "ceiling_levels": 3, "floor_levels": 4}
 _SMALL = 4096  # elements per camera up to which a view's array is read for all its cameras at once
 
 
@@ -99,7 +102,7 @@ def boundary_rows(theta: np.ndarray, height: int, valid: np.ndarray | None = Non
 
 def sample_corners(sample: dict):
     """Wall corners of one sample (v360.layout.corners.wall_corners on its boundaries, validity and
-    normals; with `column_status` in the sample, soffit / beam / opening columns place no wall): a WallCorners with x (continuous column), theta_top, theta_bottom, occlusion, all (N,).
+    normals; with `column_status` / `bottom_source` in the sample, soffit / beam / opening columns place no wall): a WallCorners with x (continuous column), theta_top, theta_bottom, occlusion, all (N,).
     Raises v360.layout.corners.CornerError for views whose walls are not Manhattan."""
     from v360.layout.corners import layout_top_valid, wall_corners
 
@@ -108,7 +111,8 @@ def sample_corners(sample: dict):
     if missing:
         raise ReaderError(f"sample_corners needs the arrays {', '.join(need)}; the sample lacks {', '.join(missing)}")
     return wall_corners(sample["boundary_top"], sample["boundary_bottom"], sample["normal"],
-                        layout_top_valid(sample["boundary_top_valid"], sample.get("column_status")),
+                        layout_top_valid(sample["boundary_top_valid"], sample.get("column_status"),
+                                         sample.get("bottom_source")),
                         sample["boundary_bottom_valid"])
 
 
@@ -271,15 +275,20 @@ class V360Dataset:
                                f"{meta.name}/{name}/{shard_key(a, view)}", e) from None
 
     def samples(self, *, source: str | None = None, split: str | None = None, layout_valid: bool = False,
-                buildings=None, cameras=None, arrays=None, done_only: bool = True) -> Iterator[dict]:
+                buildings=None, cameras=None, arrays=None, done_only: bool = True,
+                layout_kinds=None) -> Iterator[dict]:
         """Iterate samples in store order (building, view, camera), optionally filtered:
         source ("matterport3d", ...), split ("train", "val", "test", "demo"), layout_valid (only
-        panoramas with layout_usable), buildings (names), cameras (names or indices), done_only
+        panoramas with layout_usable: Manhattan layout training), layout_kinds (only views whose
+        layout_kind is one of these codes or names: "flat", "sloped", "ceiling_levels",
+        "floor_levels", "unknown"; a depth model using the boundaries as per-column cues may keep
+        e.g. ("flat", "sloped")), buildings (names), cameras (names or indices), done_only
         (default: only current views, see `sample`). Views left out as unfinished, stale or damaged
         are counted in `self.skipped` {"unfinished" | "stale" | "damaged": [(building, view, why)]};
         a warning names the stale and damaged ones."""
         for name, view, c in self.index(source=source, split=split, layout_valid=layout_valid, buildings=buildings,
-                                        cameras=cameras, arrays=arrays, done_only=done_only):
+                                        cameras=cameras, arrays=arrays, done_only=done_only,
+                                        layout_kinds=layout_kinds):
             try:  # judged again (cached) and checked after the read: a view a build rewrites now is left out
                 s = self.sample(name, view, c, arrays=arrays, done_only=done_only)
             except DamagedDataError:
@@ -292,10 +301,11 @@ class V360Dataset:
     __iter__ = samples
 
     def index(self, *, source=None, split=None, layout_valid=False, buildings=None, cameras=None, arrays=None,
-              done_only=True) -> list[tuple[str, int, int]]:
+              done_only=True, layout_kinds=None) -> list[tuple[str, int, int]]:
         """(building, view, camera index) of every sample the filters select."""
         if split is not None and split not in SPLITS:
             raise ReaderError(f"unknown split {split!r} (splits: {', '.join(SPLITS)})")
+        kinds = None if layout_kinds is None else _layout_kind_codes(layout_kinds)
         wanted = None if buildings is None else {self._name(b) for b in buildings}
         self.skipped = {"unfinished": [], "stale": [], "damaged": []}
         if done_only and wanted is None:
@@ -313,6 +323,8 @@ class V360Dataset:
             need = set(self._array_names(arrs, arrays, meta))
             if layout_valid:
                 need.add("layout_usable")
+            if kinds is not None:
+                need.add("layout_kind")
             done = np.ones(meta.n_views, bool)
             if done_only:
                 for v in range(meta.n_views):
@@ -329,11 +341,20 @@ class V360Dataset:
                 except Exception:  # noqa: BLE001 - a damaged shard: read the current views one by one, named
                     usable = np.stack([np.asarray(self._read(meta, arrs, "layout_usable", v, slice(None)), bool)
                                        if done[v] else np.zeros(arrs["layout_usable"].shape[1:], bool) for v in range(meta.n_views)])
+            kind = None
+            if kinds is not None:
+                if "layout_kind" not in arrs or not done.any():
+                    continue
+                kind = np.stack([np.asarray(self._read(meta, arrs, "layout_kind", v, slice(None)))
+                                 if done[v] else np.zeros(arrs["layout_kind"].shape[1:], np.uint8)
+                                 for v in range(meta.n_views)])
             for v in range(meta.n_views):
                 if not done[v]:
                     continue
                 for c in cams:
                     if usable is not None and not usable[v, c]:
+                        continue
+                    if kind is not None and int(kind[v, c]) not in kinds:
                         continue
                     out.append((name, v, c))
         if self.skipped["stale"] or self.skipped["damaged"]:
@@ -451,7 +472,8 @@ class V360Dataset:
         for name in _VALIDITY:
             if name in present:
                 val = np.asarray(read[name] if name in read else self._read(meta, present, name, view, c)).item()
-                validity[name] = bool(val) if name == "layout_usable" else float(val)
+                validity[name] = (bool(val) if name == "layout_usable" else int(val) if name == "layout_kind"
+                                  else float(val))
         if "depth_valid" in present:
             dv = read["depth_valid"] if "depth_valid" in read else self._read(meta, present, "depth_valid", view, c)
             validity["depth_valid_fraction"] = float(np.mean(np.asarray(dv)))
@@ -462,6 +484,21 @@ class V360Dataset:
             "camera_center": position + meta.rig_offsets[c], "rig_offsets": meta.rig_offsets.copy(),
             "baseline_m": meta.baseline_m, "height": meta.height, "width": meta.width, "validity": validity,
         }
+
+
+def _layout_kind_codes(kinds) -> set[int]:
+    """layout_kinds filter -> set of codes; names as LAYOUT_KIND_NAMES. A bad entry is a ReaderError."""
+    if isinstance(kinds, (str, int)):
+        kinds = (kinds,)
+    out = set()
+    for k in kinds:
+        if isinstance(k, str) and k in LAYOUT_KIND_NAMES:
+            out.add(LAYOUT_KIND_NAMES[k])
+        elif isinstance(k, (int, np.integer)) and not isinstance(k, bool) and int(k) in LAYOUT_KIND_NAMES.values():
+            out.add(int(k))
+        else:
+            raise ReaderError(f"unknown layout kind {k!r} (kinds: {', '.join(LAYOUT_KIND_NAMES)} or their codes 0-4)")
+    return out
 
 
 def open_dataset(store) -> V360Dataset:

@@ -127,7 +127,8 @@ def render_view(cam: np.ndarray, h: int = H) -> dict:
         "plane_fit": np.array([ROOM_HI[2] - cam[2], cam[2] - ROOM_LO[2], 0.6, 0.5, 0.0, 0.0], np.float32),
         "plane_status": np.uint8(0), "bottom_reason": np.uint8(0),
         "column_status": np.where(bottom_valid, 0, 4).astype(np.uint8),
-        "level_fit": np.array([ROOM_HI[2] - ROOM_LO[2]] * 2 + [np.nan, 0.0, np.nan, 0.0], np.float32),
+        "level_fit": np.array([ROOM_HI[2] - ROOM_LO[2]] * 2 + [np.nan, 0.0, np.nan, 0.0, 1.0], np.float32),
+        "bottom_source": np.where(bottom_valid, 1, 0).astype(np.uint8), "layout_kind": np.uint8(1),
     }
 
 

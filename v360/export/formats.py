@@ -228,7 +228,7 @@ class HorizonNet(Format):
     cameras = ("center", "down", "up", "right")
     height = 512
     arrays = ("color", "normal", "boundary_top", "boundary_bottom", "boundary_top_valid", "boundary_bottom_valid",
-              "column_status")
+              "column_status", "bottom_source")
     per_view = False
     layout_only = True
     split_folder = {"train": "train", "val": "valid", "test": "test"}
@@ -239,7 +239,8 @@ class HorizonNet(Format):
         s = samples[cam]
         h, w = int(s["height"]), int(s["width"])
         corners = wall_corners(s["boundary_top"], s["boundary_bottom"], s["normal"],
-                               layout_top_valid(s["boundary_top_valid"], s.get("column_status")),
+                               layout_top_valid(s["boundary_top_valid"], s.get("column_status"),
+                                                s.get("bottom_source")),
                                s["boundary_bottom_valid"])
         stem = f"{meta.source}_{safe_name(meta.building_id)}_{view:04d}_{cam}"
         part = self.split_folder.get(meta.split, meta.split)

@@ -124,17 +124,21 @@ def _runs(labels: np.ndarray) -> list[list[int]]:
     return out
 
 
-def layout_top_valid(top_valid: np.ndarray, column_status: np.ndarray | None) -> np.ndarray:
+def layout_top_valid(top_valid: np.ndarray, column_status: np.ndarray | None,
+                     bottom_source: np.ndarray | None = None) -> np.ndarray:
     """The top boundary columns that may place a wall: boundary_top_valid bool (W,) without the
     columns whose top wall is not the wall at the floor (bottom_boundary.column_status
-    NOT_ONE_PLANE: a soffit's or a beam's face, the wall over an opening), so that a corner always
-    describes a wall that stands on the floor (docs/conventions.md, boundary_top)."""
-    from v360.stages.floor_checks import NOT_ONE_PLANE
+    NOT_ONE_PLANE: a soffit's or a beam's face, the wall over an opening; bottom_source
+    SOURCE_SEEN_BEHIND: the floor line seen on the wall behind such a face), so that a corner
+    always describes a wall that stands on the floor (docs/conventions.md, boundary_top)."""
+    from v360.stages.floor_checks import NOT_ONE_PLANE, SOURCE_SEEN_BEHIND
 
     ok = np.asarray(top_valid, bool)
-    if column_status is None:
-        return ok
-    return ok & (np.asarray(column_status) != NOT_ONE_PLANE)
+    if column_status is not None:
+        ok = ok & (np.asarray(column_status) != NOT_ONE_PLANE)
+    if bottom_source is not None:
+        ok = ok & (np.asarray(bottom_source) != SOURCE_SEEN_BEHIND)
+    return ok
 
 
 def wall_corners(boundary_top: np.ndarray, boundary_bottom: np.ndarray, normal: np.ndarray,

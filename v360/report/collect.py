@@ -43,6 +43,21 @@ def count_layout_rules(counts: dict, bottom_reason: int, column_status: np.ndarr
             counts.setdefault(f"column: {COLUMN_REASONS.get(int(k), int(k))}", [0, 0])[1] += int(n)
 
 
+def count_layout_kinds(counts: dict, layout_kind: int, bottom_source: np.ndarray | None) -> None:
+    """Add one camera to counts {layout kind name: [cameras, floor columns seen, floor columns
+    reconstructed]} (validity.layout_kind, bottom_boundary.bottom_source (W,) or None; issue 25:
+    which rooms a user keeps by filtering on the kind, and where their floor lines come from)."""
+    from v360.stages.floor_checks import SOURCE_RECONSTRUCTED, SOURCE_SEEN, SOURCE_SEEN_BEHIND
+    from v360.stages.validity import LAYOUT_KINDS
+
+    row = counts.setdefault(LAYOUT_KINDS.get(int(layout_kind), str(int(layout_kind))), [0, 0, 0])
+    row[0] += 1
+    if bottom_source is not None:
+        src = np.asarray(bottom_source)
+        row[1] += int(np.isin(src, (SOURCE_SEEN, SOURCE_SEEN_BEHIND)).sum())
+        row[2] += int((src == SOURCE_RECONSTRUCTED).sum())
+
+
 @dataclass
 class CamRecord:
     camera: str
@@ -85,6 +100,7 @@ class BuildingResult:
     facts: dict = field(default_factory=dict)  # "stage.key" -> Counter of values
     # issue 15: layout validity rules -> [views (per camera) they made unusable, columns they invalidated]
     layout_rules: dict = field(default_factory=dict)
+    layout_kinds: dict = field(default_factory=dict)  # count_layout_kinds
     thumbnail: str | None = None
     error: str | None = None
 
@@ -202,7 +218,7 @@ def collect_building(store, registry, params: ReportParams, all_params: dict, so
 _SHARD_ARRAYS = ("color", "depth", "normal", "matte_confidence", "semantic", "layout", "boundary_top",
                  "boundary_bottom", "boundary_bottom_raw", "boundary_top_valid", "boundary_bottom_valid",
                  "depth_valid", "valid_top_fraction", "valid_bottom_fraction", "layout_usable", "bottom_reason",
-                 "plane_fit", "level_fit", "column_status")  # what the report reads of a shard
+                 "plane_fit", "level_fit", "column_status", "layout_kind", "bottom_source")  # what the report reads
 
 
 def _shard_arrays(store, source: str, building_id: str, names: dict, registry, states: dict, k: int,
@@ -238,6 +254,8 @@ def _camera_numbers(get, cr: CamRecord, res: BuildingResult, rule, edges: np.nda
         cr.bottom_reason = bottom_reason_text(int(get("bottom_reason")), get("plane_fit"), get("level_fit"),
                                               get("column_status"))
         count_layout_rules(res.layout_rules, int(get("bottom_reason")), get("column_status"))
+    if get("layout_kind") is not None:
+        count_layout_kinds(res.layout_kinds, int(get("layout_kind")), get("bottom_source"))
     if get("matte_confidence") is not None:
         cr.matte_conf = qa.masked_mean(get("matte_confidence"), depth > 0 if depth is not None else None)
     if depth is not None:

@@ -66,6 +66,7 @@ def build_index(run: RunInfo, blds: list[BuildingResult], params: ReportParams, 
     parts += _failures(run, blds)
     parts += _buildings_table(blds)
     parts.append(_layout_rules(blds, per_building=True))
+    parts.append(_layout_kinds(blds, per_building=True))
     parts.append(_dataset_checks(blds, params, classes))
     parts.append(_params_versions(run, params))
     nav = '<nav><a href="#summary">summary</a><a href="#failures">failures</a><a href="#buildings">buildings</a>' \
@@ -357,6 +358,7 @@ def _building_summary(b: BuildingResult, params: ReportParams, classes: ClassTab
     else:
         parts.append('<p class="ok">No warnings.</p>')
     parts.append(_layout_rules([b], per_building=False))
+    parts.append(_layout_kinds([b], per_building=False))
     # per-view table
     parts.append(f"<h2>Views ({len(b.views)})</h2>")
     per = params.max_views_per_page
@@ -381,6 +383,22 @@ def _building_summary(b: BuildingResult, params: ReportParams, classes: ClassTab
     parts.append('<p class="muted">Means over the four cameras; matte confidence is the mean winner coverage '
                  "over surface pixels, minimum over cameras.</p>")
     return "\n".join(parts)
+
+
+def _layout_kinds(blds: list, per_building: bool) -> str:
+    """Issue 25: per building, the views (cameras) of each layout_kind (what a user keeps by
+    filtering on it) and where their valid floor columns come from (seen or reconstructed)."""
+    rows = []
+    for b in blds:
+        for kind, (cams, seen, recon) in sorted(getattr(b, "layout_kinds", {}).items()):
+            row = [(esc(b.building_id), b.building_id)] if per_building else []
+            rows.append(row + [(esc(kind), kind), (str(cams), cams), (str(seen), seen), (str(recon), recon)])
+    head = '<h2 id="layout-kinds">Layout kinds</h2>'
+    if not rows:
+        return head + '<p>No layout kind recorded.</p>'
+    cols = (["building"] if per_building else []) + ["layout kind", "views (cameras)", "floor columns seen",
+                                                     "floor columns reconstructed"]
+    return head + qa.table(cols, rows)
 
 
 def _layout_rules(blds: list, per_building: bool) -> str:

@@ -36,7 +36,8 @@ clean planes' corner on a rounded fused edge). A failed reconstruction (soffit, 
 boundary under a ceiling hole) does not veto it; an edge seen behind the wall at the top through
 an opening in that wall (a doorway: the wall's plane reaches the floor in another column) is
 another room's and is not taken. The reconstruction stays for columns where the edge is hidden.
-`bottom_source` says which of the two each valid column is.
+`bottom_source` says which of the two each valid column is (3: seen on a wall behind the wall
+at the top, under a soffit or a beam: top and bottom are of different walls).
 """
 from __future__ import annotations
 
@@ -49,7 +50,7 @@ from v360.conventions import (BLENDER_DEPTH_MISS, LAYOUT_CEILING, LAYOUT_FLOOR, 
                               theta_to_row)
 from v360.pipeline.stage import ArraySpec, Params, Stage, TaskContext, param
 from v360.stages.floor_checks import (COLUMN_OK, LEVEL_FIELDS, SOURCE_NONE, SOURCE_RECONSTRUCTED, SOURCE_SEEN,
-                                      column_floor_boundary, level_heights, second_level)
+                                      SOURCE_SEEN_BEHIND, column_floor_boundary, level_heights, second_level)
 
 N_LEVEL_FIELDS = len(LEVEL_FIELDS)
 
@@ -238,7 +239,8 @@ def view_bottom_boundary(boundary_top: np.ndarray, depth: np.ndarray, layout_unf
     agree = rig_agreement(seen, raw_all, rig, depth.shape[1], params.rig_max_px)
     for c in range(n):
         ok = seen[c]["ok"] & agree[c]
-        source[c] = np.where(ok, SOURCE_SEEN, np.where(col_status[c] == COLUMN_OK, SOURCE_RECONSTRUCTED, SOURCE_NONE))
+        source[c] = np.where(ok, np.where(seen[c]["behind"], SOURCE_SEEN_BEHIND, SOURCE_SEEN),
+                             np.where(col_status[c] == COLUMN_OK, SOURCE_RECONSTRUCTED, SOURCE_NONE))
         bottom[c] = np.where(ok, seen[c]["theta"], bottom[c])
         col_status[c] = np.where(ok, COLUMN_OK, col_status[c])
     level = np.full(N_LEVEL_FIELDS, np.nan, np.float32)
@@ -363,7 +365,7 @@ STAGE = Stage(
                   doc="per view: 0 planes ok, 1 floor too little support, 2 floor cameras disagree, "
                       "3 ceiling too little support, 4 ceiling cameras disagree"),
         ArraySpec("column_status", "uint8", ("W",), fill=0,
-                  doc="per column: 0 floor boundary checked, 1 no top boundary, 2 no floor plane, 3 no wall "
+                  doc="per column: 0 floor boundary checked (seen or reconstructed), else the reconstruction's reason: 1 no top boundary, 2 no floor plane, 3 no wall "
                       "depth, 4 wall not one vertical plane, 5 floor height not shown, 6 raw floor scan "
                       "disagrees, 7 wall below the floor line, 8 beside a column on another floor level"),
         ArraySpec("level_fit", "float32", (7,), fill=np.nan,
@@ -374,7 +376,8 @@ STAGE = Stage(
         ArraySpec("bottom_source", "uint8", ("W",), fill=0,
                   doc="per column: where boundary_bottom comes from: 0 none (invalid), 1 the floor edge seen in "
                       "the column and checked there, 2 reconstructed from the wall under the top boundary (the "
-                      "edge hidden)"),
+                      "edge hidden), 3 seen, on a wall behind the wall at the top (a soffit's or a beam's face: "
+                      "the two boundaries are of different walls, corners use neither)"),
     ),
     params=BottomBoundaryParams,
     version="4",

@@ -56,8 +56,9 @@ COLUMN_REASONS = {
     NEAR_FLOOR_STEP: "beside a column on another floor level",
 }
 # bottom_source codes (per column): where a valid floor boundary comes from
-SOURCE_NONE, SOURCE_SEEN, SOURCE_RECONSTRUCTED = 0, 1, 2
-SOURCE_NAMES = {SOURCE_NONE: "none", SOURCE_SEEN: "seen", SOURCE_RECONSTRUCTED: "reconstructed"}
+SOURCE_NONE, SOURCE_SEEN, SOURCE_RECONSTRUCTED, SOURCE_SEEN_BEHIND = 0, 1, 2, 3
+SOURCE_NAMES = {SOURCE_NONE: "none", SOURCE_SEEN: "seen", SOURCE_RECONSTRUCTED: "reconstructed",
+                SOURCE_SEEN_BEHIND: "seen, behind the wall at the top"}
 # level_fit entries (per view, the same in its cameras)
 LEVEL_FIELDS = ("ceiling_top_low_m", "ceiling_top_high_m", "ceiling_level2_m", "ceiling_level2_fraction",
                 "floor_level2_m", "floor_level2_fraction", "ceiling_top_on_levels")
@@ -184,6 +185,8 @@ def column_floor_boundary(boundary_top, boundary_bottom_raw, depth, layout_unfil
     else:
         n_top = np.full((2, w), np.nan)
     observed["ok"] &= ~seen_through_opening(r, n_top, one_plane, observed["r"], params)
+    with np.errstate(invalid="ignore"):  # the seen wall is not the wall at the top (soffit, beam)
+        observed["behind"] = observed["ok"] & np.isfinite(r) & (observed["r"] > r + tol)
     return recon, status, top_height, observed
 
 
