@@ -15,8 +15,7 @@ boundary_top_valid / boundary_bottom_valid bool (W,), depth_valid bool (H, W); p
 building, source, building_id, split, view, scan_name, camera, camera_index, position (scan
 position, float64 (3,)), camera_center (float64 (3,)), rig_offsets (float64 (4, 3)), baseline_m,
 height, width and validity {layout_usable, valid_top_fraction, valid_bottom_fraction,
-layout_kind (0 unknown, 1 flat, 2 sloped, 3 ceiling levels, 4 floor levels), depth_valid_fraction}.
-`bottom_source` (per column: 0 none, 1 seen, 2 reconstructed) is read with arrays=[...]. All positions are in the building's world frame (metres, z up).
+layout_kind (validity.LAYOUT_KINDS), depth_valid_fraction}; `bottom_source` with arrays=[...]. All positions are in the building's world frame (metres, z up).
 """
 from __future__ import annotations
 
@@ -31,6 +30,7 @@ from v360 import conventions
 from v360.conventions import CAMERAS, depth_to_points, direction_to_pixel, theta_to_row
 from v360.errors import DamagedDataError, ReaderError
 from v360.pipeline import state
+from v360.stages.validity import layout_kind_codes
 from v360.splits import S2D3D_FOLD1_TEST, S2D3D_FOLD1_TRAIN, SPLITS, split_of  # noqa: F401
 
 __all__ = ["open_dataset", "V360Dataset", "split_of", "pixel_to_direction", "direction_to_pixel",
@@ -41,8 +41,6 @@ __all__ = ["open_dataset", "V360Dataset", "split_of", "pixel_to_direction", "dir
 CONTRACT_ARRAYS: tuple[str, ...] = ("color", "depth", "normal", "semantic", "nyu40", "layout", "boundary_top",
                                     "boundary_bottom", "boundary_top_valid", "boundary_bottom_valid", "depth_valid")
 _VALIDITY = ("layout_usable", "valid_top_fraction", "valid_bottom_fraction", "layout_kind")
-# layout_kind names (validity.LAYOUT_KINDS) the reader's filter accepts besides the codes
-LAYOUT_KIND_NAMES = {"unknown": 0, "flat": 1, "sloped": 2, "ceiling_levels": 3, "floor_levels": 4}
 _SMALL = 4096  # elements per camera up to which a view's array is read for all its cameras at once
 
 
@@ -279,10 +277,9 @@ class V360Dataset:
                 layout_kinds=None) -> Iterator[dict]:
         """Iterate samples in store order (building, view, camera), optionally filtered:
         source ("matterport3d", ...), split ("train", "val", "test", "demo"), layout_valid (only
-        panoramas with layout_usable: Manhattan layout training), layout_kinds (only views whose
-        layout_kind is one of these codes or names: "flat", "sloped", "ceiling_levels",
-        "floor_levels", "unknown"; a depth model using the boundaries as per-column cues may keep
-        e.g. ("flat", "sloped")), buildings (names), cameras (names or indices), done_only
+        panoramas with layout_usable: Manhattan layout training), layout_kinds (views of these
+        layout_kind codes or names, validity.LAYOUT_KIND_NAMES: e.g. ("flat", "sloped") for
+        per-column boundary cues), buildings (names), cameras (names or indices), done_only
         (default: only current views, see `sample`). Views left out as unfinished, stale or damaged
         are counted in `self.skipped` {"unfinished" | "stale" | "damaged": [(building, view, why)]};
         a warning names the stale and damaged ones."""
@@ -305,7 +302,10 @@ class V360Dataset:
         """(building, view, camera index) of every sample the filters select."""
         if split is not None and split not in SPLITS:
             raise ReaderError(f"unknown split {split!r} (splits: {', '.join(SPLITS)})")
-        kinds = None if layout_kinds is None else _layout_kind_codes(layout_kinds)
+        try:
+            kinds = None if layout_kinds is None else layout_kind_codes(layout_kinds)
+        except ValueError as e:
+            raise ReaderError(str(e)) from None
         wanted = None if buildings is None else {self._name(b) for b in buildings}
         self.skipped = {"unfinished": [], "stale": [], "damaged": []}
         if done_only and wanted is None:
@@ -321,10 +321,7 @@ class V360Dataset:
             cams = [self._camera_index(meta, c) for c in (cameras if cameras is not None else range(len(meta.cameras)))]
             arrs = self._handles(meta)
             need = set(self._array_names(arrs, arrays, meta))
-            if layout_valid:
-                need.add("layout_usable")
-            if kinds is not None:
-                need.add("layout_kind")
+            need |= {n for n, on in (("layout_usable", layout_valid), ("layout_kind", kinds is not None)) if on}
             done = np.ones(meta.n_views, bool)
             if done_only:
                 for v in range(meta.n_views):
@@ -332,37 +329,31 @@ class V360Dataset:
                     if verdict is not None:
                         done[v] = False
                         self.skipped[verdict[0]].append((name, v, verdict[1]))
-            usable = None
-            if layout_valid:
-                if "layout_usable" not in arrs or not done.any():
-                    continue
-                try:
-                    usable = np.asarray(arrs["layout_usable"][:], bool)
-                except Exception:  # noqa: BLE001 - a damaged shard: read the current views one by one, named
-                    usable = np.stack([np.asarray(self._read(meta, arrs, "layout_usable", v, slice(None)), bool)
-                                       if done[v] else np.zeros(arrs["layout_usable"].shape[1:], bool) for v in range(meta.n_views)])
-            kind = None
-            if kinds is not None:
-                if "layout_kind" not in arrs or not done.any():
-                    continue
-                kind = np.stack([np.asarray(self._read(meta, arrs, "layout_kind", v, slice(None)))
-                                 if done[v] else np.zeros(arrs["layout_kind"].shape[1:], np.uint8)
-                                 for v in range(meta.n_views)])
+            if (layout_valid and "layout_usable" not in arrs) or (kinds is not None and "layout_kind" not in arrs) \
+                    or ((layout_valid or kinds is not None) and not done.any()):
+                continue
+            usable = self._view_values(meta, arrs, "layout_usable", done).astype(bool) if layout_valid else None
+            kind = self._view_values(meta, arrs, "layout_kind", done) if kinds is not None else None
             for v in range(meta.n_views):
                 if not done[v]:
                     continue
                 for c in cams:
-                    if usable is not None and not usable[v, c]:
-                        continue
-                    if kind is not None and int(kind[v, c]) not in kinds:
-                        continue
-                    out.append((name, v, c))
+                    if not ((usable is not None and not usable[v, c]) or (kind is not None and kind[v, c] not in kinds)):
+                        out.append((name, v, c))
         if self.skipped["stale"] or self.skipped["damaged"]:
             bad = self.skipped["stale"] + self.skipped["damaged"]
             warnings.warn(f"store {self.location}: {len(self.skipped['stale'])} stale and {len(self.skipped['damaged'])} "
                           f"damaged view(s) left out ({'; '.join(f'{b} view {v}: {why}' for b, v, why in bad[:3])}"
                           f"{' ...' if len(bad) > 3 else ''})", stacklevel=3)
         return out
+
+    def _view_values(self, meta: BuildingMeta, arrs: dict, name: str, done: np.ndarray) -> np.ndarray:
+        """A per-view array (V, C) of a building; a damaged shard: the current views one by one, named."""
+        try:
+            return np.asarray(arrs[name][:])
+        except Exception:  # noqa: BLE001
+            return np.stack([np.asarray(self._read(meta, arrs, name, v, slice(None))) if done[v]
+                             else np.zeros(arrs[name].shape[1:], arrs[name].dtype) for v in range(meta.n_views)])
 
     def torch_dataset(self, **filters) -> "TorchDataset":
         """A torch.utils.data.Dataset over the selected samples (needs PyTorch)."""
@@ -484,21 +475,6 @@ class V360Dataset:
             "camera_center": position + meta.rig_offsets[c], "rig_offsets": meta.rig_offsets.copy(),
             "baseline_m": meta.baseline_m, "height": meta.height, "width": meta.width, "validity": validity,
         }
-
-
-def _layout_kind_codes(kinds) -> set[int]:
-    """layout_kinds filter -> set of codes; names as LAYOUT_KIND_NAMES. A bad entry is a ReaderError."""
-    if isinstance(kinds, (str, int)):
-        kinds = (kinds,)
-    out = set()
-    for k in kinds:
-        if isinstance(k, str) and k in LAYOUT_KIND_NAMES:
-            out.add(LAYOUT_KIND_NAMES[k])
-        elif isinstance(k, (int, np.integer)) and not isinstance(k, bool) and int(k) in LAYOUT_KIND_NAMES.values():
-            out.add(int(k))
-        else:
-            raise ReaderError(f"unknown layout kind {k!r} (kinds: {', '.join(LAYOUT_KIND_NAMES)} or their codes 0-4)")
-    return out
 
 
 def open_dataset(store) -> V360Dataset:

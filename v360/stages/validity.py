@@ -51,6 +51,9 @@ from v360.stages.floor_checks import COLUMN_OK, COLUMN_REASONS
 KIND_UNKNOWN, KIND_FLAT, KIND_SLOPED, KIND_CEILING_LEVELS, KIND_FLOOR_LEVELS = 0, 1, 2, 3, 4
 LAYOUT_KINDS = {KIND_UNKNOWN: "unknown", KIND_FLAT: "flat single-level", KIND_SLOPED: "sloped or vaulted ceiling",
                 KIND_CEILING_LEVELS: "several ceiling levels", KIND_FLOOR_LEVELS: "several floor levels"}
+# layout_kind names a reader's filter accepts besides the codes
+LAYOUT_KIND_NAMES = {"unknown": KIND_UNKNOWN, "flat": KIND_FLAT, "sloped": KIND_SLOPED,
+                     "ceiling_levels": KIND_CEILING_LEVELS, "floor_levels": KIND_FLOOR_LEVELS}
 # bottom_reason codes beyond bottom_boundary.plane_status (1-4)
 NO_VALID_TOP, CEILING_NOT_LEVEL, CEILING_LEVELS, FLOOR_LEVELS, FEW_VALID_COLUMNS = 5, 6, 7, 8, 9
 REASON_NAMES = {FLOOR_SUPPORT: "floor plane: too little support", FLOOR_DISAGREE: "floor plane: cameras disagree",
@@ -152,6 +155,22 @@ def layout_kind(plane_status: int, boundary_top_valid: np.ndarray, level_fit: np
         if np.isfinite(f[4]):
             return KIND_FLOOR_LEVELS
     return KIND_FLAT
+
+
+def layout_kind_codes(kinds) -> set[int]:
+    """A layout_kind filter (a code, a name of LAYOUT_KIND_NAMES, or several) -> set of codes;
+    anything else is a ValueError naming it."""
+    if isinstance(kinds, (str, int, np.integer)):
+        kinds = (kinds,)
+    out = set()
+    for k in kinds:
+        if isinstance(k, str) and k in LAYOUT_KIND_NAMES:
+            out.add(LAYOUT_KIND_NAMES[k])
+        elif isinstance(k, (int, np.integer)) and not isinstance(k, bool) and int(k) in LAYOUT_KINDS:
+            out.add(int(k))
+        else:
+            raise ValueError(f"unknown layout kind {k!r} (kinds: {', '.join(LAYOUT_KIND_NAMES)} or their codes 0-4)")
+    return out
 
 
 def bottom_reason_text(code: int, plane_fit: np.ndarray | None = None, level_fit: np.ndarray | None = None,
