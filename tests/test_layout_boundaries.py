@@ -344,3 +344,29 @@ def test_boundary_validity_and_summary():
     none = boundary_validity(np.full(4, np.nan, np.float32), np.full(4, np.nan, np.float32),
                              ValidityParams(min_valid_fraction=0.0))
     assert not none["layout_usable"] and none["valid_top_fraction"] == 0
+
+
+def test_thin_object_filled_as_ceiling_never_moves_the_top():
+    """Issue 25: a rail 5-15 cm under the ceiling, 10 cm out from the wall, filled as ceiling (its
+    underside faces down), hides the ceiling line. Without depth the top lands on the rail's lower
+    edge; with depth its pixels continue neither the ceiling nor the wall, and the gap is bridged
+    at the line where the ceiling and the wall seen either side meet (exact here), or left NaN
+    when wider than max_gap_rows."""
+    h, w = 128, 8
+    _, lat = pixel_lon_lat(h, w)
+    t = np.tan(lat)
+    depth = np.where(t > 0.5, 1.0 / np.sin(np.maximum(lat, 1e-3)), 2.0 / np.cos(lat))  # ceiling z = 1, wall r = 2
+    lay = np.where(t > 0.5, 1, 2).astype(np.uint8)
+    rail = (1.9 * t > 0.85) & (1.9 * t <= 0.95) & (t <= 0.5)  # its front at r = 1.9, under the ceiling line
+    assert 1 <= rail.sum() <= 2
+    depth = np.where(rail, 1.9 / np.cos(lat), depth)
+    filled = np.where(rail, 1, lay).astype(np.uint8)  # the CRF fills it as ceiling
+    unfilled = np.where(rail, 4, lay).astype(np.uint8)
+    D, L, U = (np.repeat(a[:, None], w, axis=1) for a in (depth, filled, unfilled))
+    truth_y = (np.pi / 2 - np.arctan(0.5)) * h / np.pi
+    moved, _ = scan_boundaries(L, U)  # no depth: no continuity test
+    assert np.all(moved - truth_y > 0.8)  # the rail's lower edge
+    kept, _ = scan_boundaries(L, U, depth=D)
+    np.testing.assert_allclose(kept, truth_y, atol=1e-6)
+    none, _ = scan_boundaries(L, U, params=EdgeScanParams(max_gap_rows=0), depth=D)
+    assert np.all(np.isnan(none))

@@ -185,8 +185,10 @@ def _continues(layout, unfilled, geo, v, upper, lower, params, wall_like=None, c
             continue
         first = int(below[np.flatnonzero(pre_lo)[0]])
         refs = np.arange(first, min(h, first + m))
-        refs = refs[pre_lo[np.clip(refs - vj - 1, 0, pre_lo.size - 1)] | (unfilled[refs, j] == lower)]
-        refs = refs[np.isfinite(rho[refs, j])]
+        is_wall = unfilled[refs, j] == lower
+        if wall_like is not None:
+            is_wall |= wall_like[refs, j]
+        refs = refs[is_wall & np.isfinite(rho[refs, j])]
         if refs.size == 0:
             ok[j] = cont_up == vj
             continue

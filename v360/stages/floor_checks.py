@@ -205,7 +205,6 @@ def observed_floor_edge(y_raw, good, rho, z, wall_any, floor_px, floor_lab, offs
     h, w = good.shape
     k = params.plane_rows
     rows = np.arange(h)[:, None] + 0.5
-    cols = np.arange(w)
     with np.errstate(invalid="ignore"):
         has = np.isfinite(y_raw)
         above = (rows < y_raw[None, :] - 1.0) & (rows > y_raw[None, :] - 1.0 - k)
@@ -245,7 +244,6 @@ def observed_floor_edge(y_raw, good, rho, z, wall_any, floor_px, floor_lab, offs
                 step |= np.abs(np.roll(level_z, sg) - level_z) > params.level_tol_m
                 step |= np.roll(foot_hidden & has, sg)
         ok &= ~step
-    del cols
     return {"ok": ok, "theta": np.where(ok, theta, np.nan), "r": np.where(ok, r_w, np.nan),
             "z": np.where(ok, z_f, np.nan)}
 
