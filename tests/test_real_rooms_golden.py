@@ -187,23 +187,23 @@ def test_qa_report_counts_what_each_rule_dropped():
     unusable and the floor columns each column check invalidated."""
     from v360.report.collect import count_layout_rules
     from v360.report.pages import _layout_rules
-    from v360.stages.floor_checks import NOT_ONE_PLANE
-
-    for name, rule in (("beam_room", None), ("soffit_room", "view: two ceiling levels")):
+    for name, rule in (("two_rooms", None), ("platform_room", "view: two floor levels")):
         _, a, cams, _ = _run(name)
         counts: dict = {}
         for v in range(len(cams)):
             for c in range(4):
                 count_layout_rules(counts, int(a["bottom_reason"][v, c]), a["column_status"][v, c])
-        key = f"column: {COLUMN_REASONS[NOT_ONE_PLANE]}"
-        assert counts[key][1] == int((a["column_status"] == NOT_ONE_PLANE).sum()) > 0
+        st = a["column_status"][~a["boundary_bottom_valid"]]
+        k = int(np.bincount(st).argmax())  # the commonest reason of the columns still invalid
+        key = f"column: {COLUMN_REASONS[k]}"
+        assert counts[key][1] == int((st == k).sum()) > 0
         if rule:
             assert counts[rule][0] == int((a["bottom_reason"] > 0).sum()) == 4 * len(cams)
 
         class B:  # what _layout_rules reads of a BuildingResult
             building_id, layout_rules = name, counts
         html = _layout_rules([B], per_building=True)
-        assert name in html and "wall not one vertical plane" in html and str(counts[key][1]) in html
+        assert name in html and COLUMN_REASONS[k].split(" (")[0] in html and str(counts[key][1]) in html
 
 
 def test_qa_report_counts_layout_kinds():

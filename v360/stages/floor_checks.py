@@ -167,7 +167,6 @@ def column_floor_boundary(boundary_top, boundary_bottom_raw, depth, layout_unfil
                 step |= np.abs(other - zf) > params.level_tol_m
             step |= np.roll(status == WALL_BELOW_FLOOR, sg)
     status[(status == COLUMN_OK) & step] = NEAR_FLOOR_STEP
-    one_plane = ~(far | near | ceiling_below) & np.isfinite(r) & has_top
     status[far | near | ceiling_below] = NOT_ONE_PLANE
     status[~np.isfinite(r)] = NO_WALL_DEPTH
     if not np.isfinite(floor_z):
@@ -184,7 +183,7 @@ def column_floor_boundary(boundary_top, boundary_bottom_raw, depth, layout_unfil
         n_top = np.stack([_masked_median(np.asarray(normal, np.float64)[..., i], top_rows) for i in (0, 1)])
     else:
         n_top = np.full((2, w), np.nan)
-    observed["ok"] &= ~seen_through_opening(r, n_top, one_plane, observed["r"], params)
+    observed["ok"] &= ~seen_through_opening(r, n_top, status == COLUMN_OK, observed["r"], params)
     with np.errstate(invalid="ignore"):  # the seen wall is not the wall at the top (soffit, beam)
         observed["behind"] = observed["ok"] & np.isfinite(r) & (observed["r"] > r + tol)
     return recon, status, top_height, observed
@@ -248,14 +247,15 @@ def observed_floor_edge(y_raw, good, rho, z, wall_any, floor_px, floor_lab, offs
             "z": np.where(ok, z_f, np.nan)}
 
 
-def seen_through_opening(r_top, n_top, one_plane, r_obs, params) -> np.ndarray:
+def seen_through_opening(r_top, n_top, one_plane, r_obs, params, min_columns: int = 3) -> np.ndarray:
     """Columns whose seen floor edge lies behind the wall at their top (r_obs > r_top + tol), where
     that wall's plane reaches the floor in another column of the camera: the edge is seen through
     an opening in the room's wall (a doorway), so it is another room's, not this room's floor
     line. A soffit's or a beam's face never reaches the floor: behind them the seen edge is the
     room's. r_top, r_obs float (W,) plan distances (NaN = none), n_top float (2, W) the top wall's
-    horizontal normal (x, y), one_plane bool (W,) the wall at the top reaches the floor line.
-    -> bool (W,)."""
+    horizontal normal (x, y), one_plane bool (W,) the wall at the top reaches the floor line (a
+    valid reconstruction); that must hold in at least `min_columns` columns of the plane (one
+    mixed column at a soffit's end is no wall). -> bool (W,)."""
     w = r_top.shape[0]
     lon, _ = pixel_lon_lat(w // 2, w)
     hor = np.stack([np.sin(lon), np.cos(lon)])  # (2, W) the columns' horizontal directions
@@ -277,7 +277,7 @@ def seen_through_opening(r_top, n_top, one_plane, r_obs, params) -> np.ndarray:
         n = n / np.hypot(*n)
         p = hor[:, j] * r_top[j]
         same = (np.abs(n @ (q - p[:, None])) <= tol[j]) & (n @ n_ref >= 0.95)  # the same plane, facing the same way
-        out[j] = bool(same.any())
+        out[j] = int(same.sum()) >= min_columns
     return out
 
 
