@@ -23,22 +23,31 @@ import numpy as np
 import pytest
 
 from helpers.analytic import run_layout_stages
-from helpers.surface_render import render_rig, truth_boundaries
+from helpers.surface_render import render_rig
+from helpers.visible_recall import room_truth_boundaries as truth_boundaries, thin_near_line, visible_recall
 from v360.conventions import rig_offsets, theta_to_row
 from v360.sources import load_building, synthetic
-from v360.stages.floor_checks import COLUMN_OK, COLUMN_REASONS, NO_TOP
-from v360.stages.validity import CEILING_LEVELS, CEILING_NOT_LEVEL, FLOOR_LEVELS, bottom_reason_text
+from v360.stages.floor_checks import COLUMN_OK, COLUMN_REASONS, NO_TOP, SOURCE_NONE, SOURCE_SEEN, SOURCE_SEEN_BEHIND
+from v360.stages.validity import (CEILING_LEVELS, CEILING_NOT_LEVEL, FLOOR_LEVELS, KIND_CEILING_LEVELS, KIND_FLAT,
+                                  KIND_FLOOR_LEVELS, KIND_SLOPED, bottom_reason_text)
 
 H = 128
 ROOMS = ("sloped_x_room", "sloped_y_room", "vaulted_room", "soffit_room", "beam_room", "platform_room",
-         "sunken_room", "two_rooms")
+         "sunken_room", "two_rooms", "stairwell_room", "curtain_rail_room", "pendant_lamp_room")
+THIN_ROOMS = ("stairwell_room", "curtain_rail_room", "pendant_lamp_room")
 # the view rule every view of the room must trigger (None: none required)
 RULE = {"sloped_x_room": CEILING_NOT_LEVEL, "sloped_y_room": CEILING_NOT_LEVEL, "vaulted_room": CEILING_NOT_LEVEL,
         "soffit_room": CEILING_LEVELS, "beam_room": None, "platform_room": FLOOR_LEVELS, "sunken_room": FLOOR_LEVELS,
-        "two_rooms": None}
+        "two_rooms": None, "stairwell_room": CEILING_LEVELS, "curtain_rail_room": None, "pendant_lamp_room": None}
+# the layout_kind of every view of the room (issue 25)
+KIND = {"sloped_x_room": KIND_SLOPED, "sloped_y_room": KIND_SLOPED, "vaulted_room": KIND_SLOPED,
+        "soffit_room": KIND_CEILING_LEVELS, "beam_room": KIND_FLAT, "platform_room": KIND_FLOOR_LEVELS,
+        "sunken_room": KIND_FLOOR_LEVELS, "two_rooms": KIND_FLAT, "stairwell_room": KIND_CEILING_LEVELS,
+        "curtain_rail_room": KIND_FLAT, "pendant_lamp_room": KIND_FLAT}
 # floor coverage (valid columns over all columns) the geometry allows and the stages must reach
 MIN_COVERAGE = {"sloped_x_room": 0.99, "sloped_y_room": 0.99, "vaulted_room": 0.99, "soffit_room": 0.5,
-                "beam_room": 0.5, "platform_room": 0.6, "sunken_room": 0.3, "two_rooms": 0.85}
+                "beam_room": 0.5, "platform_room": 0.6, "sunken_room": 0.3, "two_rooms": 0.85, "stairwell_room": 0.9,
+                "curtain_rail_room": 0.9, "pendant_lamp_room": 0.9}
 REPORT: dict[str, float] = {}
 
 
@@ -63,12 +72,13 @@ def rows_err(theta, truth):
 
 def test_boundaries_right_or_invalid_with_reason(room):
     name, truth, a, cams, _ = room
-    valid_cols = total = 0
+    valid_cols = total = seen_cols = plain_t = plain_b = hit_t = hit_b = 0
     for v in range(len(cams)):
         code = int(a["bottom_reason"][v, 0])
         text = bottom_reason_text(code, a["plane_fit"][v, 0], a["level_fit"][v, 0], a["column_status"][v])
         if RULE[name] is not None:
             assert code == RULE[name], (name, v, code, text)
+        assert np.all(a["layout_kind"][v] == KIND[name]), (name, v, a["layout_kind"][v])
         if not a["layout_usable"][v].all():
             assert code and text, (name, v)  # a view left out says why
         else:
@@ -78,22 +88,61 @@ def test_boundaries_right_or_invalid_with_reason(room):
             tv, bv = a["boundary_top_valid"][v, c], a["boundary_bottom_valid"][v, c]
             st = a["column_status"][v, c]
             et, eb = rows_err(a["boundary_top"][v, c], tt), rows_err(a["boundary_bottom"][v, c], tb)
-            assert tv.mean() > 0.95, (name, v, c, tv.mean())
+            assert tv.mean() > (0.85 if name in THIN_ROOMS else 0.95), (name, v, c, tv.mean())
             assert np.isfinite(et[tv]).all() and et[tv].max() <= 2.0, (name, v, c, et[tv].max())
             if bv.any():
                 assert np.isfinite(eb[bv]).all() and eb[bv].max() <= 2.0, (name, v, c, np.nanmax(eb[bv]))
                 REPORT[f"{name} view {v} cam {c} bottom max px"] = float(eb[bv].max())
-            # every invalid column has its reason; every valid one was checked
+            # every invalid column has its reason; every valid one was checked, seen or reconstructed
             assert np.all(st[~bv] != COLUMN_OK) and np.all(st[bv] == COLUMN_OK), (name, v, c)
             assert set(np.unique(st)) <= {COLUMN_OK} | set(COLUMN_REASONS)
-            assert np.all(st[~tv] == NO_TOP)
+            assert np.all(st[~tv & ~bv] == NO_TOP)
+            src = a["bottom_source"][v, c]
+            assert np.all((src != SOURCE_NONE) == bv), (name, v, c)
             valid_cols += int(bv.sum())
+            seen_cols += int(np.isin(src, (SOURCE_SEEN, SOURCE_SEEN_BEHIND)).sum())
+            if name == "soffit_room":  # under the soffit the seen floor line is the wall's behind its face
+                assert (src == SOURCE_SEEN_BEHIND).any()
             total += bv.size
+            vt, vb, rt, rb = visible_recall(truth, cams[v, c], tv, bv, H)
+            plain_t += int(vt.sum())
+            plain_b += int(vb.sum())
+            hit_t += int((tv & vt).sum())
+            hit_b += int((bv & vb).sum())
             for k in np.unique(st[~bv]):
                 REPORT[f"{name} view {v} cam {c} invalid: {COLUMN_REASONS[int(k)]}"] = float((st == k).mean())
     cover = valid_cols / total
     REPORT[f"{name} floor coverage"] = cover
+    REPORT[f"{name} floor seen share of valid"] = seen_cols / max(valid_cols, 1)
+    REPORT[f"{name} recall top (plain view {plain_t})"] = hit_t / max(plain_t, 1)
+    REPORT[f"{name} recall floor (plain view {plain_b})"] = hit_b / max(plain_b, 1)
     assert cover >= MIN_COVERAGE[name], (name, cover)
+    # issue 25: a boundary in plain view is valid on at least 90 % of its columns
+    assert plain_t and hit_t / plain_t >= 0.9, (name, hit_t / max(plain_t, 1))
+    assert plain_b and hit_b / plain_b >= 0.9, (name, hit_b / max(plain_b, 1))
+
+
+@pytest.mark.parametrize("name", THIN_ROOMS)
+def test_thin_objects_never_move_the_top(name):
+    """Issue 25: a handrail, a curtain rod or a pendant lamp under the ceiling line (filled as
+    ceiling by its underside, as wall by its front) hides the line or leaves it where it is: in
+    the columns where the object is seen within 2 rows of the true line, the valid tops are where
+    the room's ceiling meets its wall (within 0.5 px on >= 85 % of them; without the continuity
+    test 32-50 % of them were 0.5-1.7 px off, towards the object), never more than 2 px off."""
+    truth, a, cams, _ = _run(name)
+    errs = []
+    for v in range(len(cams)):
+        for c in range(4):
+            tt, _ = truth_boundaries(truth, cams[v, c], 2 * H)
+            near = thin_near_line(truth, cams[v, c], tt, H)
+            tv = a["boundary_top_valid"][v, c]
+            errs += list(rows_err(a["boundary_top"][v, c], tt)[near & tv])
+    errs = np.asarray(errs)
+    assert errs.size > 30, (name, errs.size)  # the object is seen next to the line
+    REPORT[f"{name} thin-near valid tops"] = float(errs.size)
+    REPORT[f"{name} thin-near tops within 0.5 px"] = float((errs <= 0.5).mean())
+    REPORT[f"{name} thin-near tops max px"] = float(errs.max())
+    assert errs.max() <= 2.0 and (errs <= 0.5).mean() >= 0.85, (name, errs.max(), (errs <= 0.5).mean())
 
 
 def test_reason_texts_carry_the_numbers():
@@ -138,20 +187,44 @@ def test_qa_report_counts_what_each_rule_dropped():
     unusable and the floor columns each column check invalidated."""
     from v360.report.collect import count_layout_rules
     from v360.report.pages import _layout_rules
-    from v360.stages.floor_checks import NOT_ONE_PLANE
-
-    for name, rule in (("beam_room", None), ("soffit_room", "view: two ceiling levels")):
+    for name, rule in (("two_rooms", None), ("platform_room", "view: two floor levels")):
         _, a, cams, _ = _run(name)
         counts: dict = {}
         for v in range(len(cams)):
             for c in range(4):
                 count_layout_rules(counts, int(a["bottom_reason"][v, c]), a["column_status"][v, c])
-        key = f"column: {COLUMN_REASONS[NOT_ONE_PLANE]}"
-        assert counts[key][1] == int((a["column_status"] == NOT_ONE_PLANE).sum()) > 0
+        st = a["column_status"][~a["boundary_bottom_valid"]]
+        k = int(np.bincount(st).argmax())  # the commonest reason of the columns still invalid
+        key = f"column: {COLUMN_REASONS[k]}"
+        assert counts[key][1] == int((st == k).sum()) > 0
         if rule:
             assert counts[rule][0] == int((a["bottom_reason"] > 0).sum()) == 4 * len(cams)
 
         class B:  # what _layout_rules reads of a BuildingResult
             building_id, layout_rules = name, counts
         html = _layout_rules([B], per_building=True)
-        assert name in html and "wall not one vertical plane" in html and str(counts[key][1]) in html
+        assert name in html and COLUMN_REASONS[k].split(" (")[0] in html and str(counts[key][1]) in html
+
+
+def test_qa_report_counts_layout_kinds():
+    """Issue 25: the QA report counts, per building, the views of each layout_kind and where their
+    valid floor columns come from (seen at the edge or reconstructed)."""
+    from v360.report.collect import count_layout_kinds
+    from v360.report.pages import _layout_kinds
+    from v360.stages.floor_checks import SOURCE_SEEN, SOURCE_SEEN_BEHIND
+    from v360.stages.validity import LAYOUT_KINDS
+
+    for name in ("sloped_x_room", "soffit_room"):
+        _, a, cams, _ = _run(name)
+        counts: dict = {}
+        for v in range(len(cams)):
+            for c in range(4):
+                count_layout_kinds(counts, int(a["layout_kind"][v, c]), a["bottom_source"][v, c])
+        kind = LAYOUT_KINDS[KIND[name]]
+        assert set(counts) == {kind} and counts[kind][0] == 4 * len(cams)
+        assert counts[kind][1] == int(np.isin(a["bottom_source"], (SOURCE_SEEN, SOURCE_SEEN_BEHIND)).sum()) > 0
+
+        class B:  # what _layout_kinds reads of a BuildingResult
+            building_id, layout_kinds = name, counts
+        html = _layout_kinds([B], per_building=True)
+        assert name in html and kind in html and str(counts[kind][1]) in html

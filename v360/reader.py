@@ -15,7 +15,7 @@ boundary_top_valid / boundary_bottom_valid bool (W,), depth_valid bool (H, W); p
 building, source, building_id, split, view, scan_name, camera, camera_index, position (scan
 position, float64 (3,)), camera_center (float64 (3,)), rig_offsets (float64 (4, 3)), baseline_m,
 height, width and validity {layout_usable, valid_top_fraction, valid_bottom_fraction,
-depth_valid_fraction}. All positions are in the building's world frame (metres, z up).
+layout_kind (validity.LAYOUT_KINDS), depth_valid_fraction}; `bottom_source` with arrays=[...]. All positions are in the building's world frame (metres, z up).
 """
 from __future__ import annotations
 
@@ -31,6 +31,7 @@ from v360.conventions import CAMERAS, depth_to_points, direction_to_pixel, theta
 from v360.errors import DamagedDataError, ReaderError
 from v360.pipeline import state
 from v360.pipeline.vouched import LastShards, check_vouched
+from v360.stages.validity import layout_kind_codes
 from v360.splits import S2D3D_FOLD1_TEST, S2D3D_FOLD1_TRAIN, SPLITS, split_of  # noqa: F401
 
 __all__ = ["open_dataset", "V360Dataset", "split_of", "pixel_to_direction", "direction_to_pixel",
@@ -40,7 +41,7 @@ __all__ = ["open_dataset", "V360Dataset", "split_of", "pixel_to_direction", "dir
 # The arrays of the output contract (conventions.md), returned by default.
 CONTRACT_ARRAYS: tuple[str, ...] = ("color", "depth", "normal", "semantic", "nyu40", "layout", "boundary_top",
                                     "boundary_bottom", "boundary_top_valid", "boundary_bottom_valid", "depth_valid")
-_VALIDITY = ("layout_usable", "valid_top_fraction", "valid_bottom_fraction")
+_VALIDITY = ("layout_usable", "valid_top_fraction", "valid_bottom_fraction", "layout_kind")
 
 
 # ARRAY_STAGE (which stage writes each array) is derived from the product registry on first use.
@@ -99,7 +100,7 @@ def boundary_rows(theta: np.ndarray, height: int, valid: np.ndarray | None = Non
 
 def sample_corners(sample: dict):
     """Wall corners of one sample (v360.layout.corners.wall_corners on its boundaries, validity and
-    normals; with `column_status` in the sample, soffit / beam / opening columns place no wall): a WallCorners with x (continuous column), theta_top, theta_bottom, occlusion, all (N,).
+    normals; with `column_status` / `bottom_source` in the sample, soffit / beam / opening columns place no wall): a WallCorners with x (continuous column), theta_top, theta_bottom, occlusion, all (N,).
     Raises v360.layout.corners.CornerError for views whose walls are not Manhattan."""
     from v360.layout.corners import layout_top_valid, wall_corners
 
@@ -108,7 +109,8 @@ def sample_corners(sample: dict):
     if missing:
         raise ReaderError(f"sample_corners needs the arrays {', '.join(need)}; the sample lacks {', '.join(missing)}")
     return wall_corners(sample["boundary_top"], sample["boundary_bottom"], sample["normal"],
-                        layout_top_valid(sample["boundary_top_valid"], sample.get("column_status")),
+                        layout_top_valid(sample["boundary_top_valid"], sample.get("column_status"),
+                                         sample.get("bottom_source")),
                         sample["boundary_bottom_valid"])
 
 
@@ -281,15 +283,19 @@ class V360Dataset:
         return ch.markers.get(tid) if ch is not None and ch.state == state.DONE else None
 
     def samples(self, *, source: str | None = None, split: str | None = None, layout_valid: bool = False,
-                buildings=None, cameras=None, arrays=None, done_only: bool = True) -> Iterator[dict]:
+                buildings=None, cameras=None, arrays=None, done_only: bool = True,
+                layout_kinds=None) -> Iterator[dict]:
         """Iterate samples in store order (building, view, camera), optionally filtered:
         source ("matterport3d", ...), split ("train", "val", "test", "demo"), layout_valid (only
-        panoramas with layout_usable), buildings (names), cameras (names or indices), done_only
+        panoramas with layout_usable: Manhattan layout training), layout_kinds (views of these
+        layout_kind codes or names, validity.LAYOUT_KIND_NAMES: e.g. ("flat", "sloped") for
+        per-column boundary cues), buildings (names), cameras (names or indices), done_only
         (default: only current views, see `sample`). Views left out as unfinished, stale or damaged
         are counted in `self.skipped` {"unfinished" | "stale" | "damaged": [(building, view, why)]};
         a warning names the stale and damaged ones."""
         for name, view, c in self.index(source=source, split=split, layout_valid=layout_valid, buildings=buildings,
-                                        cameras=cameras, arrays=arrays, done_only=done_only):
+                                        cameras=cameras, arrays=arrays, done_only=done_only,
+                                        layout_kinds=layout_kinds):
             try:  # judged again (cached) and checked after the read: a view a build rewrites now is left out
                 s = self.sample(name, view, c, arrays=arrays, done_only=done_only)
             except DamagedDataError:
@@ -302,10 +308,14 @@ class V360Dataset:
     __iter__ = samples
 
     def index(self, *, source=None, split=None, layout_valid=False, buildings=None, cameras=None, arrays=None,
-              done_only=True) -> list[tuple[str, int, int]]:
+              done_only=True, layout_kinds=None) -> list[tuple[str, int, int]]:
         """(building, view, camera index) of every sample the filters select."""
         if split is not None and split not in SPLITS:
             raise ReaderError(f"unknown split {split!r} (splits: {', '.join(SPLITS)})")
+        try:
+            kinds = None if layout_kinds is None else layout_kind_codes(layout_kinds)
+        except ValueError as e:
+            raise ReaderError(str(e)) from None
         wanted = None if buildings is None else {self._name(b) for b in buildings}
         self.skipped = {"unfinished": [], "stale": [], "damaged": []}
         if done_only and wanted is None:
@@ -321,8 +331,7 @@ class V360Dataset:
             cams = [self._camera_index(meta, c) for c in (cameras if cameras is not None else range(len(meta.cameras)))]
             arrs = self._handles(meta)
             need = set(self._array_names(arrs, arrays, meta))
-            if layout_valid:
-                need.add("layout_usable")
+            need |= {n for n, on in (("layout_usable", layout_valid), ("layout_kind", kinds is not None)) if on}
             done = np.ones(meta.n_views, bool)
             if (bad := self._bad_array(meta, sorted(need))) is not None:
                 done[:] = False
@@ -333,25 +342,29 @@ class V360Dataset:
                     if verdict is not None:
                         done[v] = False
                         self.skipped[verdict[0]].append((name, v, verdict[1]))
-            usable = None
-            if layout_valid:
-                if "layout_usable" not in arrs or not done.any():
-                    continue
-                usable = np.stack([np.asarray(self._read(meta, arrs, "layout_usable", v, slice(None)), bool)
-                                   if done[v] else np.zeros(arrs["layout_usable"].shape[1:], bool) for v in range(meta.n_views)])
+            if (layout_valid and "layout_usable" not in arrs) or (kinds is not None and "layout_kind" not in arrs) \
+                    or ((layout_valid or kinds is not None) and not done.any()):
+                continue
+            usable = self._view_values(meta, arrs, "layout_usable", done).astype(bool) if layout_valid else None
+            kind = self._view_values(meta, arrs, "layout_kind", done) if kinds is not None else None
             for v in range(meta.n_views):
                 if not done[v]:
                     continue
                 for c in cams:
-                    if usable is not None and not usable[v, c]:
-                        continue
-                    out.append((name, v, c))
+                    if not ((usable is not None and not usable[v, c]) or (kind is not None and kind[v, c] not in kinds)):
+                        out.append((name, v, c))
         if self.skipped["stale"] or self.skipped["damaged"]:
             bad = self.skipped["stale"] + self.skipped["damaged"]
             warnings.warn(f"store {self.location}: {len(self.skipped['stale'])} stale and {len(self.skipped['damaged'])} "
                           f"damaged view(s) left out ({'; '.join(f'{b} view {v}: {why}' for b, v, why in bad[:3])}"
                           f"{' ...' if len(bad) > 3 else ''})", stacklevel=3)
         return out
+
+    def _view_values(self, meta: BuildingMeta, arrs: dict, name: str, done: np.ndarray) -> np.ndarray:
+        """A per-view array (V, C) of a building, the current views read (each checked against its
+        marker), zeros for the others."""
+        return np.stack([np.asarray(self._read(meta, arrs, name, v, slice(None))) if done[v]
+                         else np.zeros(arrs[name].shape[1:], arrs[name].dtype) for v in range(meta.n_views)])
 
     def torch_dataset(self, **filters) -> "TorchDataset":
         """A torch.utils.data.Dataset over the selected samples (needs PyTorch)."""
@@ -477,7 +490,8 @@ class V360Dataset:
         for name in _VALIDITY:
             if name in present:
                 val = np.asarray(read[name] if name in read else self._read(meta, present, name, view, c)).item()
-                validity[name] = bool(val) if name == "layout_usable" else float(val)
+                validity[name] = (bool(val) if name == "layout_usable" else int(val) if name == "layout_kind"
+                                  else float(val))
         if "depth_valid" in present:
             dv = read["depth_valid"] if "depth_valid" in read else self._read(meta, present, "depth_valid", view, c)
             validity["depth_valid_fraction"] = float(np.mean(np.asarray(dv)))
