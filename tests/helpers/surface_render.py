@@ -7,7 +7,7 @@ files sees. `render_rig` returns the render stage's arrays (depth, normal, matte
 ss x ss sub-rays near label edges); `truth_boundaries` finds, per column at its pixel-centre
 longitude, the first ceiling -> wall transition top-down (the top boundary's definition) and the
 floor line of the room wall: the first floor -> wall transition bottom-up in the room shell,
-where soffits and beams are removed, door openings closed and step risers count as floor (the
+where soffits, beams and furniture are removed, door openings closed and step risers count as floor (the
 wall's foot on whatever floor level it stands). Transitions are bracketed on a fine grid and
 bisected to 1e-6 rad.
 """
@@ -82,12 +82,12 @@ def render_rig(truth, height: int, baseline: float = 0.26) -> tuple[dict[str, np
 
 
 def shell_surfaces(truth):
-    """The room shell of a Truth for the floor-line truth: soffits and beams removed, openings
-    closed, risers and door thresholds relabelled floor."""
+    """The room shell of a Truth for the floor-line truth: soffits, beams and furniture (objects
+    other than columns) removed, openings closed, risers and door thresholds relabelled floor."""
     floor_id = truth.category_index["floor"]
     out = []
     for s in truth.surfaces:
-        if s.name.startswith(("soffit_", "beam_")) or s.label == "door":
+        if s.name.startswith(("soffit_", "beam_")) or s.label == "door" or (s.kind == "object" and s.label != "column"):
             continue
         if s.name.startswith("riser_") or s.name == "door_threshold":
             s = replace(s, label_id=floor_id)

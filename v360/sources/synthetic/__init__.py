@@ -23,9 +23,12 @@ s2d3d_box_room (the box_room geometry, markers and scans in the Stanford2D3D for
 golden tests through that adapter), large_room (~1M faces, `generate_large`), scan_like (the
 defects of real scans: rotated, tripod holes, reversed windings, unlabelled wall and ceiling
 patch, furniture bottoms in the floor plane, a view above a table; see scan_like.py), and the rooms of issue 15 (real_rooms.py: sloped_x_room,
-sloped_y_room, vaulted_room, soffit_room, beam_room, platform_room, sunken_room).
+sloped_y_room, vaulted_room, soffit_room, beam_room, platform_room, sunken_room), and the furnished
+`bedroom` (furnished.py). Fused versions of any of them (a simulated scanner's TSDF reconstruction,
+issue 25) come from scanner.py.
 
-Modules: geometry (truth records, mesher), scenes (the scenes and `build_scene`), scan_like, writers.
+Modules: geometry (truth records, mesher), scenes (the scenes and `build_scene`), scan_like, real_rooms,
+furnished, writers, scanner (fused rooms).
 
 `generate(name, out_dir) -> Truth` writes a building and returns its analytic truth; `truth(name)`
 returns the truth without writing. The adapters in this package read the files back, so tests

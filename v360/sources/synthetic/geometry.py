@@ -10,7 +10,7 @@ import numpy as np
 GENERATOR_VERSION = "3"
 BUILDINGS: tuple[str, ...] = ("box_room", "cluttered_room", "l_room", "two_rooms", "s2d3d_office", "s2d3d_box_room",
                                "large_room", "scan_like", "sloped_x_room", "sloped_y_room", "vaulted_room",
-                               "soffit_room", "beam_room", "platform_room", "sunken_room")
+                               "soffit_room", "beam_room", "platform_room", "sunken_room", "bedroom")
 DEMO_BUILDINGS: tuple[str, ...] = ("box_room", "cluttered_room", "l_room", "two_rooms", "s2d3d_office")
 FORMATS = {n: ("stanford2d3d" if n.startswith("s2d3d_") else "matterport3d") for n in BUILDINGS}
 DECAL_OFFSET_M = 0.0015
@@ -20,7 +20,8 @@ TEXTURE_SIZE = 4
 # Generator label -> Matterport3D raw_category (looked up in category_mapping.tsv by name).
 MP3D_RAW = {"wall": "wall", "floor": "floor", "ceiling": "ceiling", "door": "door", "window": "window",
             "picture": "picture", "light": "light", "cabinet": "cabinet", "table": "table", "chair": "chair",
-            "sofa": "couch", "bookshelf": "bookshelf", "column": "column", "beam": "beam", "step": "step"}
+            "sofa": "couch", "bookshelf": "bookshelf", "column": "column", "beam": "beam", "step": "step",
+            "bed": "bed", "nightstand": "nightstand", "wardrobe": "wardrobe"}
 
 
 # --------------------------------------------------------------------------------------------

@@ -14,6 +14,7 @@ from ..building import UNLABELLED
 from ..tables import mp3d_category_index_by_raw, s2d3d_classes
 from .real_rooms import REAL_ROOMS, build_real_room
 from .scan_like import build_scan_like
+from .furnished import build_bedroom
 from .geometry import (BUILDINGS, DEFAULT_CELL_M, GENERATOR_VERSION, MP3D_RAW, Box, Truth, Mesher,
                        outline_edges)
 
@@ -51,6 +52,7 @@ class Scene:
     colour_cell: float | None = None  # textured-OBJ grid cell, when it differs from the PLY's
     arrays: MeshArrays | None = None  # the house PLY's mesh (set by build_scene)
     obj_arrays: MeshArrays | None = None  # the textured OBJ's mesh (set by build_scene; may be `arrays`)
+    vertex_normals: np.ndarray | None = None  # PLY vertex normals (None: each vertex's surface normal)
 
 
 def _mp3d_label_id(label: str | None) -> int:
@@ -232,7 +234,8 @@ SCENES = {"box_room": box_room, "cluttered_room": _cluttered_room, "l_room": _l_
            "s2d3d_office": _s2d3d_office, "s2d3d_box_room": lambda cell: box_room(cell, "stanford2d3d"),
            "large_room": _cluttered_room,
            "scan_like": lambda cell: build_scan_like(cell, _mp3d_label_id, Scene,
-                                                     {"wall": WALL, "floor": FLOOR, "ceiling": CEIL})}
+                                                     {"wall": WALL, "floor": FLOOR, "ceiling": CEIL}),
+           "bedroom": lambda cell: build_bedroom(cell, _mp3d_label_id, Scene, {"wall": WALL, "floor": FLOOR, "ceiling": CEIL})}
 SCENES.update({n: (lambda cell, n=n: build_real_room(n, cell, _mp3d_label_id, Scene,
                                                       {"wall": WALL, "floor": FLOOR, "ceiling": CEIL}))
                 for n in REAL_ROOMS})

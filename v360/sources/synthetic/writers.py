@@ -105,7 +105,7 @@ def _write_mp3d(sc: Scene, truth_: Truth, out_dir: Path, layout: str) -> dict[st
     base = out_dir / sc.name / sc.name if layout == "nested" else out_dir / sc.name
     hs = base / "house_segmentations"
     hs.mkdir(parents=True, exist_ok=True)
-    normals = np.array([s.normal for s in surfaces])[VS]
+    normals = np.array([s.normal for s in surfaces])[VS] if sc.vertex_normals is None else sc.vertex_normals
     vcol = np.array([s.color for s in surfaces], dtype=np.uint8)[VS]
     label_ids = np.array([s.label_id for s in surfaces], dtype=np.int32)
     obj_index = {n: i for i, n in enumerate(sc.mesher.objects)}

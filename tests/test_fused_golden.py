@@ -1,0 +1,205 @@
+"""Golden tests on fused rooms (issue 25): synthetic rooms swept by the scanner simulator
+(v360/sources/synthetic/scanner.py: noisy depth sweeps, TSDF fusion, marching cubes, decimation,
+labels and colours from the nearest clean surface), written in the Matterport3D formats, read
+back through the adapter, rendered with Blender (H = 128, 16 spp) and pushed through the six
+label/layout stages. The truth stays the clean room (helpers/surface_render.truth_boundaries).
+
+Per room, view and rig camera:
+- boundaries: no valid column of either boundary more than 2 px (rows of the 128-row panorama)
+  from the clean room's truth, and every invalid floor column has its reason;
+- depth: at every valid depth pixel the render's depth is the distance to the fused mesh along the
+  pixel-centre ray (Embree on the mesh the adapter read);
+- labels: on edge-free pixels (a 3 x 3 footprint that sees one fused face label) the matte label
+  is the fused mesh's own face label (what a real annotation gives) on >= 99.9 %; the agreement
+  with the clean room's label there is reported beside it (a property of the input);
+- recall: valid columns among those whose truth boundary is in plain view (helpers/plain_view),
+  printed, and asserted against RECALL_MIN (below the issue's 0.9 target until the stage work of
+  issue 25 lands: raise it then).
+
+The fused rooms are cached by the scanner (keyed by its parameters) so only the first run fuses.
+Run with -s to see the figures.
+"""
+from __future__ import annotations
+
+import functools
+
+import numpy as np
+import pytest
+
+from helpers.analytic import run_layout_stages
+from helpers.plain_view import boundary_in_plain_view, recall
+from helpers.surface_render import truth_boundaries
+from test_render import FakeCtx, cast_surfaces, surface_arrays
+from v360 import conventions
+from v360.conventions import CAMERAS, lon_lat_to_direction, theta_to_row
+from v360.render import params as render_params, stage as render_stage
+from v360.sources import load_building
+from v360.sources.synthetic import scanner
+from v360.stages.floor_checks import COLUMN_OK
+
+pytestmark = pytest.mark.blender
+
+H = 128
+SPP = 16
+ROOMS = ("cluttered_room", "l_room", "soffit_room", "platform_room", "bedroom")
+MAX_ERR_PX = 2.0
+LABEL_MIN = 0.999
+# Recall of plain-view boundaries the stages must reach today. Issue 25's target is 0.9 for both;
+# it needs the observed-edge acceptance of the layout stages (branch i25-yield). Raise these to
+# RECALL_TARGET once that is merged.
+RECALL_TARGET = 0.9
+RECALL_MIN = {"top": 0.8, "bottom": 0.2}
+REPORT: dict[str, float] = {}
+
+
+@functools.lru_cache(maxsize=None)
+def _run(room):
+    fused = scanner.ensure_fused(room)
+    params = render_params.RenderParams(height=H, samples=SPP, threads=2)
+    truth = fused.truth
+    ctx = FakeCtx("matterport3d", fused.building_id, str(fused.data_root), truth.scan_xyz, params)
+    render_stage.run(ctx)
+    arrays = dict(ctx.written)
+    warnings = run_layout_stages(arrays, rig=conventions.rig_offsets(params.baseline))
+    cams = conventions.rig_positions(truth.scan_xyz, params.baseline)
+    building = load_building("matterport3d", fused.building_id, fused.data_root)
+    return fused, arrays, cams, building, warnings
+
+
+@pytest.fixture(scope="module", params=ROOMS)
+def room(request):
+    return (request.param, *_run(request.param))
+
+
+def _pixel_dirs(h, du=0.0, dv=0.0):
+    w = 2 * h
+    lon = 2 * np.pi * ((np.arange(w)[None, :] + 0.5 + du) / w - 0.5)
+    lat = np.pi * (0.5 - (np.arange(h)[:, None] + 0.5 + dv) / h)
+    return lon_lat_to_direction(lon, lat).reshape(-1, 3)
+
+
+class MeshCaster:
+    """Embree rays on the fused mesh as the adapter read it: (face index (N,), -1 = none; t (N,))."""
+
+    def __init__(self, mesh):
+        from embreex import rtcore_scene
+        from embreex.mesh_construction import TriangleMesh
+
+        self.scene = rtcore_scene.EmbreeScene()
+        TriangleMesh(self.scene, np.ascontiguousarray(mesh.vertices, np.float32),
+                     np.ascontiguousarray(mesh.faces, np.int32))
+
+    def cast(self, o, d):
+        o = np.broadcast_to(np.asarray(o, np.float32), d.shape).copy()
+        r = self.scene.run(o, np.ascontiguousarray(d, np.float32), output=1)
+        prim = np.asarray(r["primID"], np.int64)
+        return np.where(prim >= 0, prim, -1), np.where(prim >= 0, r["tfar"], 0.0).astype(np.float64)
+
+
+def rows_err(theta, truth):
+    return np.abs(theta_to_row(np.asarray(theta, np.float64), H) - theta_to_row(truth, H))
+
+
+def test_fused_mesh_is_a_scan(room):
+    """What the simulator made: a fused mesh of its own (not the clean triangles), within the face
+    budget, labelled from the clean room, with the sweep's sensor effects counted."""
+    name, fused, a, cams, building, _ = room
+    mesh = building.mesh
+    st = fused.stats
+    assert st["faces"] == len(mesh.faces) <= 400_000 and st["faces"] > 10 * len(fused.truth.surfaces)
+    assert st["positions"] > len(fused.truth.scan_xyz)  # survey positions besides the scans
+    assert st["grazing"] > 0 and st["dropped"] > 0.02 * st["rays"] * 0.5
+    # the textured OBJ and the house PLY are the same triangles: labels go over face to face
+    assert building.attrs["label_transfer"]["max_distance_m"] < 1e-5
+    assert len(np.unique(mesh.face_label)) >= len(fused.truth.category_index) - 1
+    REPORT[f"{name} fused faces"] = float(st["faces"])
+
+
+def test_depth_is_the_fused_surface(room):
+    name, fused, a, cams, building, _ = room
+    mesh = building.mesh
+    caster = MeshCaster(mesh)
+    worst = []
+    for v in range(len(cams)):
+        for c in range(4):
+            _, t = caster.cast(cams[v, c], _pixel_dirs(H))
+            depth = a["depth"][v, c].astype(np.float64).ravel()
+            valid = a["depth_valid"][v, c].ravel()
+            assert valid.mean() > 0.5, (name, v, c, valid.mean())
+            rel = np.abs(depth[valid] / np.where(t[valid] > 0, t[valid], np.nan) - 1.0)
+            bad = ~(rel < 1e-3)  # NaN (Embree hit nothing) counts as bad
+            worst.append(float(bad.mean()))
+            assert bad.mean() <= 1e-3, (name, v, CAMERAS[c], bad.mean())
+            assert np.nanmedian(rel) < 1e-5
+    REPORT[f"{name} depth: worst share of valid pixels off the fused surface"] = max(worst)
+
+
+def test_labels_are_the_fused_faces(room):
+    name, fused, a, cams, building, _ = room
+    mesh = building.mesh
+    caster = MeshCaster(mesh)
+    S = surface_arrays(fused.truth.surfaces)
+    own = []
+    clean = []
+    for v in range(len(cams)):
+        for c in range(4):
+            labs = []
+            for dv in (-0.45, 0.0, 0.45):
+                for du in (-0.45, 0.0, 0.45):
+                    f, _ = caster.cast(cams[v, c], _pixel_dirs(H, du, dv))
+                    labs.append(np.where(f >= 0, mesh.face_label[np.maximum(f, 0)], -(10 ** 6)))
+            labs = np.stack(labs)
+            edge_free = (labs.min(0) == labs.max(0)) & (labs[4] > -(10 ** 6))
+            got = a["source_label"][v, c].ravel()
+            acc = float((got[edge_free] == labs[4][edge_free]).mean())
+            idx, _ = cast_surfaces(S, cams[v, c], _pixel_dirs(H))
+            clean_lab = np.where(idx >= 0, S["label"][np.maximum(idx, 0)], -(10 ** 6))
+            agree = float((got[edge_free] == clean_lab[edge_free]).mean())
+            own.append(acc)
+            clean.append(agree)
+            assert edge_free.mean() > 0.8, (name, v, c, edge_free.mean())
+            assert acc >= LABEL_MIN, (name, v, CAMERAS[c], acc)
+    REPORT[f"{name} labels = fused faces (min over cameras)"] = min(own)
+    REPORT[f"{name} labels = clean room (min over cameras)"] = min(clean)
+
+
+def test_boundaries_right_or_invalid_and_recall(room):
+    name, fused, a, cams, _, _ = room
+    truth = fused.truth
+    err = {"top": 0.0, "bottom": 0.0}
+    valid = {"top": [0, 0], "bottom": [0, 0]}
+    rec = {"top": [0, 0], "bottom": [0, 0]}
+    for v in range(len(cams)):
+        for c in range(4):
+            tt, tb = truth_boundaries(truth, cams[v, c], 2 * H)
+            st = a["column_status"][v, c]
+            for which, th, key in (("top", tt, "boundary_top"), ("bottom", tb, "boundary_bottom")):
+                ok = a[f"{key}_valid"][v, c]
+                e = rows_err(a[key][v, c], th)
+                assert np.isfinite(e[ok]).all(), (name, v, c, which)
+                if ok.any():
+                    err[which] = max(err[which], float(e[ok].max()))
+                    assert e[ok].max() <= MAX_ERR_PX, (name, v, CAMERAS[c], which, float(e[ok].max()))
+                valid[which][0] += int(ok.sum())
+                valid[which][1] += ok.size
+                plain = boundary_in_plain_view(truth, cams[v, c], th, H, which, depth=a["depth"][v, c])
+                got, n = recall(ok, plain)
+                rec[which][0] += got
+                rec[which][1] += n
+            bv = a["boundary_bottom_valid"][v, c]
+            assert np.all(st[~bv] != COLUMN_OK) and np.all(st[bv] == COLUMN_OK), (name, v, c)
+    for which in ("top", "bottom"):
+        r = rec[which][0] / max(rec[which][1], 1)
+        REPORT[f"{name} {which}: worst valid column px"] = err[which]
+        REPORT[f"{name} {which}: valid share"] = valid[which][0] / valid[which][1]
+        REPORT[f"{name} {which}: plain-view share"] = rec[which][1] / valid[which][1]
+        REPORT[f"{name} {which}: recall on plain view"] = r
+        assert rec[which][1] > 0.1 * valid[which][1], (name, which)  # the boundary is in view somewhere
+        assert r >= RECALL_MIN[which], (name, which, r, f"target {RECALL_TARGET}")
+
+
+def test_zz_report(capsys):
+    """Print the measured numbers (run with -s to see them)."""
+    with capsys.disabled():
+        for k, v in REPORT.items():
+            print(f"  fused {k}: {v:.4f}")
