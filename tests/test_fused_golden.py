@@ -6,7 +6,10 @@ label/layout stages. The truth stays the clean room (helpers/surface_render.trut
 
 Per room, view and rig camera:
 - boundaries: no valid column of either boundary more than 2 px (rows of the 128-row panorama)
-  from the clean room's truth, and every invalid floor column has its reason;
+  from the clean room's truth, and every invalid floor column has its reason. A column at a
+  silhouette (e.g. the L-room's column edge: its footprint sees the column and the wall beyond)
+  is scored against the truths across its footprint (+-0.5 px in longitude); how many columns
+  needed that is reported;
 - depth: at every valid depth pixel the render's depth is the distance to the fused mesh along the
   pixel-centre ray (Embree on the mesh the adapter read);
 - labels: on edge-free pixels (a 3 x 3 footprint that sees one fused face label) the matte label
@@ -14,7 +17,10 @@ Per room, view and rig camera:
   with the clean room's label there is reported beside it (a property of the input);
 - recall: valid columns among those whose truth boundary is in plain view (helpers/plain_view),
   printed, and asserted against RECALL_MIN (below the issue's 0.9 target until the stage work of
-  issue 25 lands: raise it then).
+  issue 25 lands: raise it then);
+- the clean twin of each room (its truth surfaces rendered exactly in numpy) gets the same
+  boundary checks and figures, beside the fused room's;
+- fillets: a fused concave corner is rounded by a few mm to a few cm, and flat 10 cm away.
 
 The fused rooms are cached by the scanner (keyed by its parameters) so only the first run fuses.
 Run with -s to see the figures.
@@ -28,12 +34,13 @@ import pytest
 
 from helpers.analytic import run_layout_stages
 from helpers.plain_view import boundary_in_plain_view, recall
-from helpers.surface_render import truth_boundaries
+from helpers.surface_render import render_rig, truth_boundaries
 from test_render import FakeCtx, cast_surfaces, surface_arrays
 from v360 import conventions
 from v360.conventions import CAMERAS, lon_lat_to_direction, theta_to_row
 from v360.render import params as render_params, stage as render_stage
 from v360.sources import load_building
+from v360.sources import synthetic
 from v360.sources.synthetic import scanner
 from v360.stages.floor_checks import COLUMN_OK
 
@@ -163,9 +170,8 @@ def test_labels_are_the_fused_faces(room):
     REPORT[f"{name} labels = clean room (min over cameras)"] = min(clean)
 
 
-def test_boundaries_right_or_invalid_and_recall(room):
-    name, fused, a, cams, _, _ = room
-    truth = fused.truth
+def score_boundaries(name, truth, a, cams):
+    """Assert the error bound and the reasons; record and assert recall. Returns nothing."""
     err = {"top": 0.0, "bottom": 0.0}
     valid = {"top": [0, 0], "bottom": [0, 0]}
     rec = {"top": [0, 0], "bottom": [0, 0]}
@@ -173,10 +179,23 @@ def test_boundaries_right_or_invalid_and_recall(room):
         for c in range(4):
             tt, tb = truth_boundaries(truth, cams[v, c], 2 * H)
             st = a["column_status"][v, c]
-            for which, th, key in (("top", tt, "boundary_top"), ("bottom", tb, "boundary_bottom")):
+            for k, (which, th, key) in enumerate((("top", tt, "boundary_top"), ("bottom", tb, "boundary_bottom"))):
                 ok = a[f"{key}_valid"][v, c]
                 e = rows_err(a[key][v, c], th)
                 assert np.isfinite(e[ok]).all(), (name, v, c, which)
+                if (e[ok] > MAX_ERR_PX).any():
+                    # a column at a silhouette (a column's side edge) has the truth of its whole
+                    # footprint: the distance to the truths within +-0.5 px of its centre longitude
+                    sides = [theta_to_row(truth_boundaries(truth, cams[v, c], 2 * H, lon_offset_px=dx)[k], H)
+                             for dx in (-0.5, 0.5)]
+                    rows = np.stack([theta_to_row(th, H)] + sides)
+                    got = theta_to_row(np.asarray(a[key][v, c], np.float64), H)
+                    lo, hi = np.nanmin(rows, 0), np.nanmax(rows, 0)
+                    fp = np.maximum(np.maximum(lo - got, got - hi), 0.0)
+                    REPORT[f"{name} {which}: columns > {MAX_ERR_PX} px off the centre truth, within the footprint"] = \
+                        REPORT.get(f"{name} {which}: columns > {MAX_ERR_PX} px off the centre truth, within the footprint", 0) \
+                        + float(((e > MAX_ERR_PX) & ok & (fp <= MAX_ERR_PX)).sum())
+                    e = np.where(np.isfinite(fp), np.minimum(e, fp), e)
                 if ok.any():
                     err[which] = max(err[which], float(e[ok].max()))
                     assert e[ok].max() <= MAX_ERR_PX, (name, v, CAMERAS[c], which, float(e[ok].max()))
@@ -196,6 +215,58 @@ def test_boundaries_right_or_invalid_and_recall(room):
         REPORT[f"{name} {which}: recall on plain view"] = r
         assert rec[which][1] > 0.1 * valid[which][1], (name, which)  # the boundary is in view somewhere
         assert r >= RECALL_MIN[which], (name, which, r, f"target {RECALL_TARGET}")
+
+
+def test_boundaries_right_or_invalid_and_recall(room):
+    name, fused, a, cams, _, _ = room
+    score_boundaries(name, fused.truth, a, cams)
+
+
+@pytest.mark.parametrize("name", ROOMS)
+def test_clean_twin(name):
+    """The same figures on the clean room (exact numpy render of its truth surfaces), beside the
+    fused room's."""
+    truth = synthetic.truth(name)
+    a, cams = render_rig(truth, H)
+    run_layout_stages(a, rig=conventions.rig_offsets(0.26))
+    score_boundaries(f"{name} (clean twin)", truth, a, cams)
+
+
+# free corners of the clean rooms: (room, what, point on the corner line, other end, wall normal, floor /
+# ceiling normal), normals into the room
+CORNERS = (("bedroom", "wall / floor", (0.8, 0.0, 0.0), (2.4, 0.0, 0.0), (0, 1, 0), (0, 0, 1)),
+           ("bedroom", "wall / ceiling", (0.8, 0.0, 2.6), (4.0, 0.0, 2.6), (0, 1, 0), (0, 0, -1)),
+           ("cluttered_room", "wall / ceiling", (1.0, -1.0, 2.8), (5.0, -1.0, 2.8), (0, 1, 0), (0, 0, -1)))
+
+
+@pytest.mark.parametrize("corner", CORNERS, ids=lambda c: f"{c[0]} {c[1]}")
+def test_fillet(corner):
+    """A fused concave corner is rounded, as in real scans: along the corner's bisector the fused
+    surface stands a few mm to a few cm in front of the clean corner, and 10 cm from the corner the
+    wall is back on its plane. Measured with Embree on the fused mesh, 40 points along the corner."""
+    room, what, p0, p1, n_wall, n_floor = corner
+    fused = scanner.ensure_fused(room)
+    caster = MeshCaster(load_building("matterport3d", fused.building_id, fused.data_root).mesh)
+    p0, p1, n_wall, n_floor = (np.asarray(x, float) for x in (p0, p1, n_wall, n_floor))
+    line = p0 + np.linspace(0, 1, 40)[:, None] * (p1 - p0)
+    into = -(n_wall + n_floor) / np.sqrt(2)
+    gap = []
+    wall_off = {h: [] for h in (0.01, 0.02, 0.05, 0.10)}
+    for q in line:
+        f, t = caster.cast(q - 0.3 * into, into[None])
+        gap.append(0.3 - t[0] if f[0] >= 0 else np.nan)
+        for h in wall_off:
+            f, t = caster.cast(q + h * n_floor + 0.5 * n_wall, -n_wall[None])
+            wall_off[h].append(0.5 - t[0] if f[0] >= 0 else np.nan)
+    gap = np.array(gap)
+    med = float(np.nanmedian(gap))
+    REPORT[f"fillet {room} {what}: bisector gap median mm"] = med * 1e3
+    for h, vals in wall_off.items():
+        REPORT[f"fillet {room} {what}: wall in front of its plane at {h * 100:g} cm, median mm"] = \
+            float(np.nanmedian(vals)) * 1e3
+    assert np.isfinite(gap).mean() > 0.8, (room, what)  # the corner was scanned
+    assert 0.001 < med < 0.04, (room, what, med)
+    assert abs(np.nanmedian(wall_off[0.10])) < 0.005, (room, what)
 
 
 def test_zz_report(capsys):

@@ -123,14 +123,17 @@ def _first_transition(S, cam, lon, upper: int, lower: int, top_down: bool, sampl
     return np.where(has, (a + b) / 2, np.nan)
 
 
-def truth_boundaries(truth, cam, width: int, samples: int = 320) -> tuple[np.ndarray, np.ndarray]:
-    """(theta_top, theta_floor_line) float64 (W,) of one camera (see the module doc).
+def truth_boundaries(truth, cam, width: int, samples: int = 320,
+                     lon_offset_px: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
+    """(theta_top, theta_floor_line) float64 (W,) of one camera (see the module doc), at the
+    pixel-centre longitudes moved by lon_offset_px columns.
 
     The floor line is where the shell's wall (found at the first floor -> wall transition) stands
     on the floor: its plan distance r from the wall point just above the transition, and the
     floor height at its foot from a vertical cast 1 mm in front of it, so a floor edge that hides
     the foot (a platform's edge seen from above a lower floor) does not count as the foot."""
     lon, _ = pixel_lon_lat(width // 2, width)
+    lon = lon + lon_offset_px * 2 * np.pi / width
     cam = np.asarray(cam, float)
     top = _first_transition(surface_arrays(truth.surfaces), cam, lon, 1, 2, True, samples)
     shell = surface_arrays(shell_surfaces(truth))

@@ -48,7 +48,7 @@ from .geometry import BUILDINGS, GENERATOR_VERSION, Truth
 from .scenes import MeshArrays, Scene, build_scene
 from .writers import write_scene
 
-SCANNER_VERSION = "1"
+SCANNER_VERSION = "2"
 STAMP = "v360_fused.json"
 
 
@@ -167,23 +167,27 @@ def _sensor_rotation(yaw: float, tilt: float) -> np.ndarray:
 
 
 def survey_positions(sc: Scene, p: ScannerParams, rng: np.random.Generator) -> np.ndarray:
-    """Extra sensor positions (world, (M, 3)): per room box `survey_per_room` points in free space
-    (0.4 m inside the box, 0.3 m from every obstacle), 1.2-1.7 m above the floor under them."""
+    """Extra sensor positions (world, (M, 3)): per room box `survey_per_room` points spread along
+    its long axis (one per equal slice, jittered), in free space (0.4 m inside the box, 0.3 m from
+    every obstacle), 1.2-1.7 m above the floor under them."""
     out = []
     frame = sc.frame
     for room in sc.rooms:
-        found, tries = 0, 0
-        while found < p.survey_per_room and tries < 200:
-            tries += 1
-            xy = room.lo[:2] + 0.4 + rng.random(2) * np.maximum(room.hi[:2] - room.lo[:2] - 0.8, 0.0)
-            floor = max([b.hi[2] for _, b in sc.obstacles if (b.lo[:2] <= xy).all() and (xy <= b.hi[:2]).all()
-                         and b.hi[2] < room.lo[2] + 0.5 and b.hi[2] >= room.lo[2]] + [room.lo[2]])
-            q = np.r_[xy, floor + 1.2 + 0.5 * rng.random()]
-            if q[2] > room.hi[2] - 0.4 or any(b.contains(q, 0.3) for _, b in sc.obstacles
-                                              if not (b.hi[2] <= floor + 1e-9)):
-                continue
-            out.append(frame[:3, :3] @ q + frame[:3, 3])
-            found += 1
+        long_ax = int(np.argmax(room.hi[:2] - room.lo[:2]))
+        span = np.maximum(room.hi[:2] - room.lo[:2] - 0.8, 0.0)
+        for k in range(p.survey_per_room):
+            for _ in range(100):
+                f = rng.random(2)
+                f[long_ax] = (k + f[long_ax]) / p.survey_per_room
+                xy = room.lo[:2] + 0.4 + f * span
+                low = [b.hi[2] for _, b in sc.obstacles if (b.lo[:2] <= xy).all() and (xy <= b.hi[:2]).all()
+                       and room.lo[2] <= b.hi[2] < room.lo[2] + 0.5]
+                floor = max(low + [room.lo[2]])
+                q = np.r_[xy, floor + 1.2 + 0.5 * rng.random()]
+                if q[2] <= room.hi[2] - 0.4 and not any(b.contains(q, 0.3) for _, b in sc.obstacles
+                                                        if b.hi[2] > floor + 1e-9):
+                    out.append(frame[:3, :3] @ q + frame[:3, 3])
+                    break
     return np.array(out).reshape(-1, 3)
 
 
