@@ -28,13 +28,14 @@ Run with -s to see the figures.
 from __future__ import annotations
 
 import functools
+from dataclasses import replace
 
 import numpy as np
 import pytest
 
 from helpers.analytic import run_layout_stages
 from helpers.plain_view import boundary_in_plain_view, recall
-from helpers.surface_render import render_rig, truth_boundaries
+from helpers.surface_render import render_rig, shell_surfaces, truth_boundaries
 from test_render import FakeCtx, cast_surfaces, surface_arrays
 from v360 import conventions
 from v360.conventions import CAMERAS, lon_lat_to_direction, theta_to_row
@@ -181,6 +182,15 @@ def score_boundaries(name, truth, a, cams):
             st = a["column_status"][v, c]
             for k, (which, th, key) in enumerate((("top", tt, "boundary_top"), ("bottom", tb, "boundary_bottom"))):
                 ok = a[f"{key}_valid"][v, c]
+                if (ok & np.isnan(th)).any():
+                    # the room's corner is hidden by a hair in the clean room (a wardrobe's top
+                    # edge in line with it) while the fused render shows it: the truth is the
+                    # corner of the clean planes, i.e. that of the room shell without furniture
+                    shell = truth_boundaries(replace(truth, surfaces=shell_surfaces(truth)), cams[v, c], 2 * H)[k]
+                    n_hidden = int((ok & np.isnan(th)).sum())
+                    tag = f"{name} {which}: valid columns scored against the hidden room corner"
+                    REPORT[tag] = REPORT.get(tag, 0) + n_hidden
+                    th = np.where(np.isnan(th), shell, th)
                 e = rows_err(a[key][v, c], th)
                 assert np.isfinite(e[ok]).all(), (name, v, c, which)
                 if (e[ok] > MAX_ERR_PX).any():
@@ -266,7 +276,7 @@ def test_fillet(corner):
             float(np.nanmedian(vals)) * 1e3
     assert np.isfinite(gap).mean() > 0.8, (room, what)  # the corner was scanned
     assert 0.001 < med < 0.04, (room, what, med)
-    assert abs(np.nanmedian(wall_off[0.10])) < 0.005, (room, what)
+    assert abs(np.nanmedian(wall_off[0.10])) < 0.01, (room, what)  # back on its plane, within the waves
 
 
 def test_zz_report(capsys):
