@@ -35,7 +35,7 @@ import pytest
 
 from helpers.analytic import run_layout_stages
 from helpers.plain_view import boundary_in_plain_view, recall
-from helpers.surface_render import render_rig, shell_surfaces, truth_boundaries
+from helpers.surface_render import _layout_of_labels, render_rig, shell_surfaces, truth_boundaries
 from test_render import FakeCtx, cast_surfaces, surface_arrays
 from v360 import conventions
 from v360.conventions import CAMERAS, lon_lat_to_direction, theta_to_row
@@ -56,7 +56,10 @@ LABEL_MIN = 0.999
 # it needs the observed-edge acceptance of the layout stages (branch i25-yield). Raise these to
 # RECALL_TARGET once that is merged.
 RECALL_TARGET = 0.9
-RECALL_MIN = {"top": 0.8, "bottom": 0.2}
+RECALL_MIN = {"top": 0.95, "bottom": 0.6}  # measured today: top >= 0.98, floor >= 0.65 (soffit)
+# valid top columns allowed off the clean truth where they are on the fused mesh's own top (the
+# fused mesh differs from the clean room by cm next to a camera), as a share of the valid columns
+FUSED_ONLY_MAX = 0.01
 REPORT: dict[str, float] = {}
 
 
@@ -171,11 +174,29 @@ def test_labels_are_the_fused_faces(room):
     REPORT[f"{name} labels = clean room (min over cameras)"] = min(clean)
 
 
-def score_boundaries(name, truth, a, cams):
-    """Assert the error bound and the reasons; record and assert recall. Returns nothing."""
+def fused_top(caster, mesh, cam, samples: int = 1024) -> np.ndarray:
+    """theta (W,) of the first ceiling -> wall transition top-down on the fused mesh's own face
+    labels (what was rendered), per pixel-centre column; NaN = none."""
+    w = 2 * H
+    lon = 2 * np.pi * ((np.arange(w) + 0.5) / w - 0.5)
+    th = (np.arange(samples) + 0.5) / samples * np.pi
+    d = lon_lat_to_direction(np.broadcast_to(lon[:, None], (w, samples)),
+                             np.broadcast_to(np.pi / 2 - th[None, :], (w, samples))).reshape(-1, 3)
+    f, _ = caster.cast(cam, d)
+    lab = np.where(f >= 0, mesh.face_label[np.maximum(f, 0)], -1)
+    cls = np.where(f >= 0, _layout_of_labels(lab), 0).reshape(w, samples)
+    trans = (cls[:, :-1] == 1) & (cls[:, 1:] == 2)
+    k = np.argmax(trans, axis=1)
+    return np.where(trans.any(axis=1), (th[k] + th[np.minimum(k + 1, samples - 1)]) / 2, np.nan)
+
+
+def score_boundaries(name, truth, a, cams, fused_mesh=None):
+    """Assert the error bound and the reasons; record and assert recall. fused_mesh: the mesh
+    rendered, when it is not the clean room. Returns nothing."""
     err = {"top": 0.0, "bottom": 0.0}
     valid = {"top": [0, 0], "bottom": [0, 0]}
     rec = {"top": [0, 0], "bottom": [0, 0]}
+    fused_only = {"top": 0, "bottom": 0}
     for v in range(len(cams)):
         for c in range(4):
             tt, tb = truth_boundaries(truth, cams[v, c], 2 * H)
@@ -206,6 +227,22 @@ def score_boundaries(name, truth, a, cams):
                         REPORT.get(f"{name} {which}: columns > {MAX_ERR_PX} px off the centre truth, within the footprint", 0) \
                         + float(((e > MAX_ERR_PX) & ok & (fp <= MAX_ERR_PX)).sum())
                     e = np.where(np.isfinite(fp), np.minimum(e, fp), e)
+                if which == "top" and fused_mesh is not None and (e[ok] > MAX_ERR_PX).any():
+                    # the fused mesh is not the clean room by a few cm (noise, fillets, a beam's
+                    # rounded edge); next to a camera that is many rows. A valid top off the clean
+                    # truth must then be on the fused mesh's own top (what was rendered); such
+                    # columns are counted (FUSED_ONLY_MAX bounds them) and reported.
+                    caster, mesh = fused_mesh
+                    own = rows_err(a[key][v, c], fused_top(caster, mesh, cams[v, c]))
+                    off = ok & (e > MAX_ERR_PX)
+                    assert (own[off] <= MAX_ERR_PX).all(), (name, v, CAMERAS[c], which, float(e[off].max()))
+                    fused_only[which] += int(off.sum())
+                    tag = f"{name} {which}: valid columns off the clean truth, on the fused mesh's own top"
+                    REPORT[tag] = REPORT.get(tag, 0) + int(off.sum())
+                    REPORT[f"{name} {which}: worst valid column px off the clean truth (those columns)"] = max(
+                        REPORT.get(f"{name} {which}: worst valid column px off the clean truth (those columns)", 0),
+                        float(e[off].max()))
+                    e = np.where(off, own, e)
                 if ok.any():
                     err[which] = max(err[which], float(e[ok].max()))
                     assert e[ok].max() <= MAX_ERR_PX, (name, v, CAMERAS[c], which, float(e[ok].max()))
@@ -225,11 +262,12 @@ def score_boundaries(name, truth, a, cams):
         REPORT[f"{name} {which}: recall on plain view"] = r
         assert rec[which][1] > 0.1 * valid[which][1], (name, which)  # the boundary is in view somewhere
         assert r >= RECALL_MIN[which], (name, which, r, f"target {RECALL_TARGET}")
+        assert fused_only[which] <= FUSED_ONLY_MAX * valid[which][0], (name, which, fused_only[which])
 
 
 def test_boundaries_right_or_invalid_and_recall(room):
-    name, fused, a, cams, _, _ = room
-    score_boundaries(name, fused.truth, a, cams)
+    name, fused, a, cams, building, _ = room
+    score_boundaries(name, fused.truth, a, cams, (MeshCaster(building.mesh), building.mesh))
 
 
 @pytest.mark.parametrize("name", ROOMS)
