@@ -88,3 +88,19 @@ def test_bad_parameters_and_rooms_are_refused(tmp_path):
     (tmp_path / FAST.key() / "fused_box_room").mkdir(parents=True)
     with pytest.raises(SourceError, match="not written by v360's scanner"):
         scanner.ensure_fused("box_room", tmp_path, FAST)
+
+
+def test_bedroom_is_written_as_its_truth(tmp_path):
+    """The furnished bedroom (the clean twin of a fused room) reads back through the Matterport3D
+    adapter face by face on its truth surfaces, with their labels (bed, wardrobe, table, sofa, ...)."""
+    from v360.sources import synthetic
+
+    truth = synthetic.generate("bedroom", tmp_path)
+    b = load_building("matterport3d", "bedroom", tmp_path)
+    assert b.warnings == [] and np.array_equal(b.mesh.face_label, truth.face_label)
+    assert {"bed", "wardrobe", "table", "sofa", "nightstand", "picture"} <= set(truth.category_index)
+    centroid = b.mesh.vertices[b.mesh.faces].mean(axis=1)
+    S = truth.surfaces
+    k = truth.face_surface
+    origin, normal = np.array([s.origin for s in S])[k], np.array([s.normal for s in S])[k]
+    assert np.abs(np.sum((centroid - origin) * normal, axis=1)).max() < 1e-5
