@@ -3,6 +3,7 @@ and `v360-export` at a tiny size, with what it costs.
 
     .venv/bin/python bench/rehearsal.py                  # the whole dataset (~27 min on 2 cores)
     .venv/bin/python bench/rehearsal.py --fraction 0.01  # a proportional subset
+    .venv/bin/python bench/rehearsal.py --fraction 0.05 --height 256   # ... at the export's size, exported
     .venv/bin/python bench/rehearsal.py --smoke          # one building, 8 views, 8x16: the form only
 
 Buildings: bench/rehearsal_views.tsv gives the real number of views of each building (source of
@@ -14,7 +15,9 @@ view count, with their real view counts.
 
 The chain runs at --height (default 16: 16x32 panoramas), 1 sample per pixel, 4 views a shard, on
 --workers (default 2) local dask workers; then the QA report (part of v360-build), then one export
-(3d60; only at --height 256 or more, the size the export formats need). Reported: wall time and
+(--export-format, default pano3d, on --workers local workers; only at --height 256, the size
+3D60 and Pano3D need), timed, with its views per second and the whole dataset's projected export
+time (12,213 views at that rate). Reported: wall time and
 the driver's share of it (wall minus the task time on the workers over the worker count), scene
 builds (render shards that built their scene), the CPU sets the render processes were held to
 (render/cpus.py), status / dry-run / report seconds, the report's
@@ -26,6 +29,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import os
 import subprocess
 import sys
 import tempfile
@@ -107,6 +111,7 @@ def main(argv=None) -> int:
     ap.add_argument("--fraction", type=float, default=1.0)
     ap.add_argument("--height", type=int, default=16)
     ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--export-format", default="pano3d", choices=("pano3d", "3d60"))
     ap.add_argument("--work", default=None, help="work folder (default: a temporary one, removed)")
     ap.add_argument("--smoke", action="store_true", help="one building, 8 views, height 8 (the form of the run)")
     args = ap.parse_args(argv)
@@ -137,11 +142,12 @@ def main(argv=None) -> int:
     build_s = run(cli + common + ["--workers", str(args.workers), "--quiet"], "v360-build")
     status_s = run(cli + common + ["--status"], "v360-build --status")
     dry_s = run(cli + common + ["--dry-run"], "v360-build --dry-run")
-    export_s = None  # the export formats fix their size (3d60: 512x256): a tiny rehearsal cannot export
-    if args.height >= 256:
+    export_s = None  # the export formats fix their size (512x256): a tiny rehearsal cannot export
+    if args.height == 256:
         export_s = run([sys.executable, "-c", "import sys; from v360.export.cli import main; sys.exit(main())",
-                        "--store", str(store), "--format", "3d60", "--out", str(work / "export-3d60"),
-                        "--no-progress"], "v360-export")
+                        "--store", str(store), "--format", args.export_format, "--out",
+                        str(work / f"export-{args.export_format}"), "--no-progress", "--workers", str(args.workers)],
+                       "v360-export")
 
     markers = []
     for p in (store / "_v360" / "markers").rglob("*.json"):
@@ -168,13 +174,18 @@ def main(argv=None) -> int:
         "report_bytes": report_bytes, "report_files": report_files,
         "index_bytes": index.stat().st_size if index.exists() else None,
         "store_bytes": store_bytes, "store_files": store_files,
-        "export_3d60_s": None if export_s is None else round(export_s, 1),
+        "export_format": args.export_format, "export_s": None if export_s is None else round(export_s, 1),
+        "export_views_per_s": None if export_s is None else round(views / export_s, 3),
+        "export_whole_dataset_projected_h": None if export_s is None else round(sum(c[2] for c in counts) * export_s / views / 3600, 2),
+        "load_avg": [round(x, 2) for x in os.getloadavg()],
     }
     print(f"{len(picked)} buildings, {views} views, {len(markers)} tasks: build {build_s:.1f} s "
           f"(driver share {figures['driver_share']:.0%}), {scene_builds} scene builds over {len(renders)} render "
           f"shards; status {status_s:.1f} s, dry-run {dry_s:.1f} s, report {figures['report_s']} s "
           f"({report_bytes / 1e6:.1f} MB, index {figures['index_bytes']} B); store {store_bytes / 1e6:.1f} MB in "
-          f"{store_files} files; export " + ("skipped (3d60 needs height 256)" if export_s is None else f"{export_s:.1f} s"))
+          f"{store_files} files; export " + ("skipped (it needs height 256)" if export_s is None else
+                                          f"{args.export_format} {export_s:.1f} s ({views / export_s:.2f} views/s; the "
+                                          f"whole dataset: {figures['export_whole_dataset_projected_h']} h projected)"))
     print(json.dumps(figures))
     if tmp is not None:
         tmp.cleanup()

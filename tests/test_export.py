@@ -21,6 +21,7 @@ import yaml  # noqa: E402
 
 from helpers import export_store as ES  # noqa: E402
 from v360.export.cli import export, main  # noqa: E402
+from v360.export import files as F  # noqa: E402
 from v360.export.files import JOURNAL, MARKER  # noqa: E402
 from v360.layout.corners import WallCorners, corners_to_boundaries  # noqa: E402
 from v360.reader import open_dataset, sample_corners  # noqa: E402
@@ -66,7 +67,7 @@ def _threed60_rows(split_file: Path, class_name: str) -> list[dict]:
 
 def test_3d60_read_back(store256, tmp_path):
     out = tmp_path / "e3d60"
-    assert main(["--store", str(store256), "--format", "3d60", "--out", str(out), "--no-progress"]) == 0
+    assert main(["--store", str(store256), "--format", "3d60", "--out", str(out), "--no-progress", "--workers", "0"]) == 0
     ds = open_dataset(store256)
     index = {r["row"]: r for r in _index(out)}
     n_rows = 0
@@ -102,7 +103,7 @@ def test_3d60_read_back(store256, tmp_path):
 
 def test_3d60_building_id_with_slot_word_never_in_a_path(store256, tmp_path):
     out = tmp_path / "e"
-    assert main(["--store", str(store256), "--format", "3d60", "--out", str(out), "--no-progress",
+    assert main(["--store", str(store256), "--format", "3d60", "--out", str(out), "--no-progress", "--workers", "0",
                  "--buildings", "matterport3d/TbHJrupSAjP"]) == 0
     rows = (out / "3d60_val.txt").read_text().split()
     assert len(rows) == 9 and all("TbHJrupSAjP" not in p and ES.MP_UUIDS[0] in p for p in rows)
@@ -112,7 +113,7 @@ def test_3d60_building_id_with_slot_word_never_in_a_path(store256, tmp_path):
 # ---------------------------------------------------------------------------- Pano3D
 def test_pano3d_read_back(store256, tmp_path):
     out = tmp_path / "ep3d"
-    assert main(["--store", str(store256), "--format", "pano3d", "--out", str(out), "--no-progress"]) == 0
+    assert main(["--store", str(store256), "--format", "pano3d", "--out", str(out), "--no-progress", "--workers", "2"]) == 0
     ds = open_dataset(store256)
     recs = {(r["split"], r["building_dir"], r["name"]): r for r in _index(out)}
     seen = 0
@@ -154,14 +155,14 @@ def test_pano3d_read_back(store256, tmp_path):
 
 def test_pano3d_refuses_an_out_path_with_a_replace_word(store256, tmp_path, capsys):
     out = tmp_path / "center_export"
-    assert main(["--store", str(store256), "--format", "pano3d", "--out", str(out), "--no-progress"]) == 2
+    assert main(["--store", str(store256), "--format", "pano3d", "--out", str(out), "--no-progress", "--workers", "0"]) == 2
     assert "'center'" in capsys.readouterr().err and not out.exists()
 
 
 # ---------------------------------------------------------------------------- HorizonNet
 def test_horizonnet_read_back_and_corners(store512, tmp_path):
     out = tmp_path / "ehn"
-    assert main(["--store", str(store512), "--format", "horizonnet", "--out", str(out), "--no-progress"]) == 0
+    assert main(["--store", str(store512), "--format", "horizonnet", "--out", str(out), "--no-progress", "--workers", "0"]) == 0
     ds = open_dataset(store512)
     recs = _index(out)
     assert len(recs) == len(ds.index(layout_valid=True)) > 0
@@ -193,7 +194,7 @@ def test_horizonnet_read_back_and_corners(store512, tmp_path):
 
 def test_horizonnet_refuses_another_height(store256, tmp_path, capsys):
     out = tmp_path / "h"
-    assert main(["--store", str(store256), "--format", "horizonnet", "--out", str(out), "--no-progress"]) == 2
+    assert main(["--store", str(store256), "--format", "horizonnet", "--out", str(out), "--no-progress", "--workers", "0"]) == 2
     assert "--set render.height=512" in capsys.readouterr().err
     assert not out.exists()
 
@@ -203,7 +204,7 @@ def test_refuses_a_foreign_non_empty_folder(store256, tmp_path, capsys):
     out = tmp_path / "theirs"
     out.mkdir()
     (out / "notes.txt").write_text("mine")
-    assert main(["--store", str(store256), "--format", "3d60", "--out", str(out), "--no-progress"]) == 2
+    assert main(["--store", str(store256), "--format", "3d60", "--out", str(out), "--no-progress", "--workers", "0"]) == 2
     err = capsys.readouterr().err
     assert str(out) in err and "not created by v360-export" in err
     assert sorted(p.name for p in out.iterdir()) == ["notes.txt"]
@@ -211,7 +212,7 @@ def test_refuses_a_foreign_non_empty_folder(store256, tmp_path, capsys):
 
 def test_resume_skips_identical_files_and_never_overwrites_foreign_ones(store256, tmp_path, capsys):
     out = tmp_path / "r"
-    args = ["--store", str(store256), "--format", "3d60", "--out", str(out), "--no-progress",
+    args = ["--store", str(store256), "--format", "3d60", "--out", str(out), "--no-progress", "--workers", "0",
             "--buildings", "synthetic/box_room"]
     assert main(args) == 0
     assert (out / MARKER).is_file() and (out / JOURNAL).is_file()
@@ -238,7 +239,7 @@ def test_resume_skips_identical_files_and_never_overwrites_foreign_ones(store256
     assert str(foreign) in captured.err and "not written by v360-export" in captured.err
     assert foreign.read_bytes() == b"someone else's" and ours.read_bytes() == good
     # another format into the same folder is refused
-    assert main(["--store", str(store256), "--format", "pano3d", "--out", str(out), "--no-progress"]) == 2
+    assert main(["--store", str(store256), "--format", "pano3d", "--out", str(out), "--no-progress", "--workers", "0"]) == 2
 
 
 def test_cli_entry_point_runs_and_summarises(store256, tmp_path):
@@ -259,7 +260,7 @@ def test_cli_entry_point_runs_and_summarises(store256, tmp_path):
 def test_unfinished_views_are_named_and_fail_the_exit_status(tmp_path, capsys):
     store = ES.make_store(tmp_path / "half.zarr", H, buildings=(ES.BUILDINGS[0], ES.BUILDINGS[2]))
     store.delete_marker("validity", "synthetic", "box_room", 0)  # the validity stage never finished
-    args = ["--store", str(tmp_path / "half.zarr"), "--format", "3d60", "--no-progress"]
+    args = ["--store", str(tmp_path / "half.zarr"), "--format", "3d60", "--no-progress", "--workers", "0"]
     assert main(args + ["--out", str(tmp_path / "o")]) == 1  # the finished building is exported, the run fails
     captured = capsys.readouterr()
     assert "synthetic/box_room view 0" in captured.err and "synthetic/box_room view 1" in captured.err
@@ -279,11 +280,122 @@ def test_horizonnet_excludes_views_without_manhattan_corners(tmp_path, capsys):
     normal[0, 0, ..., 1] = np.where(wall, np.sin(lon)[None], normal[0, 0, ..., 1])
     store.write_region("synthetic", "box_room", "normal", range(0, 1), normal)
     out = tmp_path / "h"
-    assert main(["--store", str(tmp_path / "s.zarr"), "--format", "horizonnet", "--out", str(out), "--no-progress"]) == 0
+    assert main(["--store", str(tmp_path / "s.zarr"), "--format", "horizonnet", "--out", str(out), "--no-progress", "--workers", "0"]) == 0
     captured = capsys.readouterr()
     assert "excluded synthetic/box_room 0 center: no Manhattan wall corners" in captured.err
     assert "7 of 8 panoramas exported" in captured.out
     assert len(list((out / "demo" / "label_cor").glob("*.txt"))) == 7
+
+
+def test_workers_default_is_v360_builds():
+    from v360.export.cli import _parser, default_workers
+
+    assert _parser().parse_args(["--store", "s", "--format", "3d60", "--out", "o"]).workers is None
+    assert default_workers() == max(1, min(os.cpu_count() or 1, 8))  # v360-build's default
+
+
+def test_negative_workers_and_a_bad_scheduler_are_refused(store256, tmp_path, capsys):
+    out = tmp_path / "o"
+    assert main(["--store", str(store256), "--format", "3d60", "--out", str(out), "--workers", "-1"]) == 2
+    assert "--workers must be >= 0" in capsys.readouterr().err
+    assert main(["--store", str(store256), "--format", "3d60", "--out", str(out), "--scheduler", "tcp://127.0.0.1:1"]) == 2
+    assert "--scheduler tcp://127.0.0.1:1" in capsys.readouterr().err and not out.exists()
+
+
+def _tree(root: Path) -> dict:
+    """{relative path: bytes} of an export folder, its marker and journal left out (their times differ)."""
+    return {str(p.relative_to(root)): p.read_bytes() for p in root.rglob("*")
+            if p.is_file() and p.name not in (MARKER, JOURNAL)}
+
+
+def _journal_set(root: Path) -> set:
+    return {line for line in (root / JOURNAL).read_text().splitlines() if line}
+
+
+def test_parallel_export_equals_one_process(store256, tmp_path):
+    """--workers 2 (jobs on a local cluster, each writing its own units and part journal) gives the
+    bytes, marker list and journal of --workers 0."""
+    outs = {}
+    for workers in ("0", "2"):
+        out = outs[workers] = tmp_path / f"w{workers}"
+        assert main(["--store", str(store256), "--format", "pano3d", "--out", str(out), "--no-progress",
+                     "--workers", workers]) == 0
+        assert not (out / F.PARTS).exists()  # every part journal folded into the journal
+    assert _tree(outs["0"]) == _tree(outs["2"])
+    assert json.loads((outs["0"] / MARKER).read_text())["files"] == json.loads((outs["2"] / MARKER).read_text())["files"]
+    assert _journal_set(outs["0"]) == _journal_set(outs["2"])
+    files = json.loads((outs["2"] / MARKER).read_text())["files"]
+    splits = sorted(p.name for p in outs["2"].glob("pano3d_*.yaml"))
+    assert splits == ["pano3d_demo.yaml", "pano3d_test.yaml", "pano3d_val.yaml"]
+    assert len(files) == 5 * 4 * 6 + len(splits) + 2  # 5 views x 4 cameras x 6 files, split files, index, sidecar
+    import hashlib
+
+    sha = {json.loads(line)["path"]: json.loads(line)["sha256"] for line in _journal_set(outs["2"])}
+    for rel in files:  # every file listed, with the sha256 of its bytes
+        assert sha[rel] == hashlib.sha256((outs["2"] / rel).read_bytes()).hexdigest()
+
+
+_KILL_AT_WRITE = """
+import os, signal, sys
+import v360.pipeline.ownership as O
+from v360.export.cli import main
+real, n, at = O.replace_atomically, [0], int(sys.argv[1])
+def dying(target, data, *, sync):
+    n[0] += 1
+    if n[0] == at:  # a kill -9 in the middle of this file's write: its temp file is left
+        tmp, f = O.open_new_temp(target)
+        f.write(data[: len(data) // 2]); f.flush()
+        os.kill(os.getpid(), signal.SIGKILL)
+    return real(target, data, sync=sync)
+O.replace_atomically = dying
+sys.exit(main(sys.argv[2:]))
+"""
+
+
+@pytest.mark.parametrize("workers", ["0", "2"])
+def test_killed_export_resumes_writing_only_what_is_missing(store256, tmp_path, workers):
+    """A kill -9 in the middle of an export (workers 0: inside a file's write, deterministically;
+    workers 2: the whole process group, driver and workers, once some files exist), then the same
+    command again: it writes only the files that are not there, keeps the ones that are (same inode),
+    and the folder ends equal to an uninterrupted export's."""
+    import signal
+    import time
+
+    ref = tmp_path / "ref"
+    args = ["--store", str(store256), "--format", "pano3d", "--no-progress", "--workers", workers]
+    assert main(args + ["--out", str(ref)]) == 0
+    total = len(json.loads((ref / MARKER).read_text())["files"])
+    out = tmp_path / "killed"
+    if workers == "0":
+        r = subprocess.run([sys.executable, "-c", _KILL_AT_WRITE, "40"] + args + ["--out", str(out)],
+                           capture_output=True, text=True, timeout=300)
+        assert r.returncode == -signal.SIGKILL, r.stderr[-2000:]
+    else:
+        p = subprocess.Popen([sys.executable, "-m", "v360.export.cli"] + args + ["--out", str(out)],
+                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
+        deadline = time.time() + 240
+        while time.time() < deadline and p.poll() is None and \
+                len([f for f in out.rglob("*.exr") if not f.name.startswith(".")]) < 6:
+            time.sleep(0.02)
+        os.killpg(p.pid, signal.SIGKILL)
+        p.wait()
+        time.sleep(0.5)  # the workers of the killed group are gone
+    present = {str(f.relative_to(out)): f.stat().st_ino for f in out.rglob("*")
+               if f.is_file() and not f.name.startswith(".") and f.name not in (MARKER, JOURNAL)
+               and F.PARTS not in f.parts}
+    assert 0 < len(present) < total, "the kill came before any file or after the last one"
+    assert list((out / F.PARTS).glob("*.jsonl")) or _journal_set(out), "the killed run journalled nothing"
+    r = subprocess.run([sys.executable, "-m", "v360.export.cli"] + args + ["--out", str(out)],
+                       capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert f"({total - len(present)} files written, {len(present)} unchanged)" in r.stdout, r.stdout
+    for rel, ino in present.items():
+        assert (out / rel).stat().st_ino == ino, f"{rel} was written again"
+    assert _tree(out) == _tree(ref)
+    assert json.loads((out / MARKER).read_text())["files"] == json.loads((ref / MARKER).read_text())["files"]
+    assert _journal_set(out) >= _journal_set(ref)  # every file with its sha256 (a name cut by the kill: again)
+    assert not (out / F.PARTS).exists()
+    assert not [f for f in out.rglob(".*.tmp")], "the interrupted write's temp file is left"
 
 
 def test_names_and_collisions(tmp_path, capsys):
@@ -300,7 +412,7 @@ def test_names_and_collisions(tmp_path, capsys):
             ("matterport3d", "bbb", "box", ((3.1, 1.5, 1.4),), ES.MP_UUIDS[:1]))
     ES.make_store(tmp_path / "s.zarr", H, buildings=same)
     out = tmp_path / "o"
-    assert main(["--store", str(tmp_path / "s.zarr"), "--format", "3d60", "--out", str(out), "--no-progress"]) == 1
+    assert main(["--store", str(tmp_path / "s.zarr"), "--format", "3d60", "--out", str(out), "--no-progress", "--workers", "0"]) == 1
     assert "also the name of matterport3d/aaa 0" in capsys.readouterr().err
 
 
@@ -310,7 +422,7 @@ def test_3d60_absolute_paths(store256, tmp_path, capsys):
     if any(w in str(tmp_path).lower() for w in ThreeD60.SLOT_WORDS):
         pytest.skip(f"the temporary folder {tmp_path} itself holds a 3D60 slot word")
     out = tmp_path / "abs"
-    assert main(["--store", str(store256), "--format", "3d60", "--out", str(out), "--no-progress",
+    assert main(["--store", str(store256), "--format", "3d60", "--out", str(out), "--no-progress", "--workers", "0",
                  "--absolute-paths", "--split", "test"]) == 0
     (slots,) = _threed60_rows(out / "3d60_test.txt", "Stanford2D3D")
     assert not _threed60_rows(out / "3d60_test.txt", "Matterport3D")
@@ -318,7 +430,7 @@ def test_3d60_absolute_paths(store256, tmp_path, capsys):
     s = open_dataset(store256).sample("stanford2d3d/area_5a", 0, "up")
     assert np.array_equal(cv2.cvtColor(color, cv2.COLOR_BGR2RGB), s["color"])
     bad = tmp_path / "backup"  # "up" in the folder path would be misread as the Up slot
-    assert main(["--store", str(store256), "--format", "3d60", "--out", str(bad), "--no-progress",
+    assert main(["--store", str(store256), "--format", "3d60", "--out", str(bad), "--no-progress", "--workers", "0",
                  "--absolute-paths"]) == 2
     assert "'up'" in capsys.readouterr().err and not bad.exists()
 

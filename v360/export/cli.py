@@ -11,16 +11,26 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
+import uuid
 import warnings
 from pathlib import Path
 
 from v360.export import files as F
 from v360.fileio import local_path
 from v360.export.formats import FORMATS, INDEX, Format
+from v360.export import jobs as jobs_mod
+from v360.export.jobs import PHASES, ExportJob, JobResult, run_job
 from v360.layout.corners import CornerError
 
 HEIGHT_HINT = "rebuild the store with --set render.height={h} (width {w})"
+MAX_JOB_ATTEMPTS = 3  # a job whose worker died is submitted again, up to this many attempts in all
+
+
+def default_workers() -> int:
+    """The default of --workers, as v360-build's: the number of cores, at most 8."""
+    return max(1, min(os.cpu_count() or 1, 8))
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -36,15 +46,31 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--absolute-paths", action="store_true", help="3d60: absolute paths in the split files "
                    "(default: relative to the export folder)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    g = p.add_mutually_exclusive_group()
+    g.add_argument("--workers", type=int, default=None, help="local dask worker processes (default: number of "
+                   "cores, at most 8; 0 = export in this process)")
+    g.add_argument("--scheduler", default=None, metavar="ADDR", help="export on an existing dask scheduler, e.g. "
+                   "tcp://10.0.0.5:8786 (every worker must see --out at the same path, and the store)")
     return p
 
 
 def main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(argv)
     try:
+        if args.workers is not None and args.workers < 0:
+            raise F.ExportError("--workers must be >= 0")
+        if args.scheduler:
+            from v360.errors import ConfigError
+            from v360.pipeline.connect import check_scheduler
+
+            try:
+                check_scheduler(args.scheduler)  # before the folder is touched
+            except ConfigError as e:
+                raise F.ExportError(str(e)) from None
+        workers = args.workers if args.workers is not None else default_workers()
         summary = export(args.store, args.format, args.out, split=args.split, buildings=args.buildings,
                          layout_valid=args.layout_valid, progress=not args.no_progress,
-                         absolute_paths=args.absolute_paths)
+                         absolute_paths=args.absolute_paths, workers=workers, scheduler=args.scheduler)
     except F.ExportError as e:
         print(f"v360-export: error: {e}", file=sys.stderr)
         return 2
@@ -128,9 +154,13 @@ def _refuse_inside_store(location: str, out: Path) -> None:
 
 
 def export(store, fmt_name: str, out, *, split=None, buildings=None, layout_valid=False, progress=True,
-           absolute_paths=False) -> dict:
-    """Export the selected samples of `store` as `fmt_name` into `out`. Returns a summary dict:
-    selected, exported, unit, counts {written, skipped}, excluded [(unit, reason)], failed [(unit, reason)]."""
+           absolute_paths=False, workers: int = 0, scheduler: str | None = None,
+           exr_compression: str | None = None) -> dict:
+    """Export the selected samples of `store` as `fmt_name` into `out`, in jobs of one shard's views
+    (jobs.py) run in this process (workers=0), on a local cluster of `workers` processes or on the
+    dask `scheduler`. Returns a summary dict: selected, exported, unit, counts {written, skipped},
+    excluded [(unit, reason)], failed [(unit, reason)], unfinished, stale, damaged, jobs, seconds
+    (per phase, summed over jobs). exr_compression: files.EXR_COMPRESSIONS (bench/export.py)."""
     from v360.reader import ReaderError, open_dataset
 
     fmt = FORMATS[fmt_name]
@@ -166,50 +196,142 @@ def export(store, fmt_name: str, out, *, split=None, buildings=None, layout_vali
                             + (f" ({len(left_out['stale'])} views stale)" if left_out["stale"] else "")
                             + (f" ({len(left_out['damaged'])} views damaged)" if left_out["damaged"] else ""))
     folder = F.ExportFolder(out, fmt.name, ds.location)
-    records, failed = [], []
-    seen: dict[str, str] = {}  # file -> the unit that wrote it in this run
+    labels = [" ".join(str(p) for p in unit) for unit in units]
+    failed: list = []  # (index, label, reason)
+    jobs = _jobs(ds, fmt, units, labels, folder, failed, full, exr_compression,
+                 local_path(ds.location) is not None)
+    records: dict[int, dict] = {}
+    excluded_now: list = []
+    seconds = dict.fromkeys(PHASES, 0.0)
     bar = None
     if progress:
         from tqdm import tqdm
 
         bar = tqdm(total=len(units), desc=f"v360-export {fmt.name}", unit="view" if fmt.per_view else "pano",
                    file=sys.stderr, disable=None)
+        bar.update(len(failed))  # units refused before any job (a file name another unit has)
+
+    def done(job: ExportJob, result: JobResult | None, error: str | None) -> None:
+        if result is None:  # the job did not run to its end: every unit not reported fails with its error
+            folder.absorb(job.part, [], [])
+            for index, _unit, label in job.units:
+                failed.append((index, label, error))
+        else:
+            folder.absorb(result.part, result.written, result.skipped)
+            records.update(dict(result.records))
+            excluded_now.extend(result.excluded)
+            failed.extend(result.failed)
+            for k in PHASES:
+                seconds[k] += result.seconds[k]
+        if bar is not None:
+            bar.update(len(job.units))
+
     try:
-        for unit in units:
-            label = " ".join(str(p) for p in unit)
-            try:
-                cams = fmt.cameras if fmt.per_view else (unit[2],)
-                samples = {c: ds.sample(unit[0], unit[1], c, arrays=list(fmt.arrays)) for c in cams}
-                written, rec = fmt.unit_files(ds, unit, samples)
-                clash = [rel for rel, _ in written if seen.get(rel, label) != label]
-                if clash:  # two units would share a file name (e.g. one panorama uuid in two buildings)
-                    raise F.ExportError(f"{folder.root / clash[0]}: also the name of {seen[clash[0]]}; not overwriting it")
-                for rel, data in written:
-                    seen[rel] = label
-                    folder.write(rel, data)
-                meta = ds.building(unit[0])
-                rec.update({"source": meta.source, "building_id": meta.building_id, "view": int(unit[1]),
-                            "scan_name": samples[cams[0]]["scan_name"], "cameras": list(cams)})
-                records.append(rec)
-            except CornerError as e:
-                excluded.append((label, f"no Manhattan wall corners: {e}"))
-            except (F.ExportError, ReaderError, OSError, ValueError) as e:
-                failed.append((label, f"{type(e).__name__}: {e}"))
-            if bar is not None:
-                bar.update(1)
-        if records:
-            for rel, data in fmt.finish_files(records):
+        if workers == 0 and not scheduler:
+            if jobs:  # the jobs read through this process's dataset
+                jobs_mod._DATASET.clear()
+                jobs_mod._DATASET[(jobs[0].run, jobs[0].store)] = ds
+            for job in jobs:
+                try:
+                    done(job, run_job(job), None)
+                except (F.ExportError, ReaderError, OSError, ValueError) as e:
+                    done(job, None, f"{type(e).__name__}: {e}")
+        else:
+            _run_on_dask(jobs, workers, scheduler, folder, done, quiet=not progress)
+        finished = [records[i] for i in sorted(records)]
+        if finished:
+            for rel, data in fmt.finish_files(finished):
                 folder.write(rel, data)
-            index = "".join(json.dumps(r, sort_keys=True) + "\n" for r in records)
+            index = "".join(json.dumps(r, sort_keys=True) + "\n" for r in finished)
             folder.write(INDEX, F.text(index))
-        folder.finish()  # the marker lists every file of the export; the journal is folded into it
+        folder.finish()  # the marker lists every file of the export; the journals are folded into it
     finally:
         if bar is not None:
             bar.close()
         folder.close()  # after an error: the journal keeps what was written, interrupted temps removed
+    excluded += [(label, why) for _, label, why in sorted(excluded_now)]
     return {"selected": len(units), "exported": len(records), "unit": "view" if fmt.per_view else "panorama",
-            "counts": dict(folder.counts), "excluded": excluded, "failed": failed, "unfinished": unfinished,
-            "stale": left_out["stale"], "damaged": left_out["damaged"]}
+            "counts": dict(folder.counts), "excluded": excluded,
+            "failed": [(label, why) for _, label, why in sorted(failed)], "unfinished": unfinished,
+            "stale": left_out["stale"], "damaged": left_out["damaged"], "jobs": len(jobs),
+            "seconds": {k: round(v, 3) for k, v in seconds.items()}}
+
+
+def _jobs(ds, fmt: Format, units, labels, folder, failed: list, out: str, exr_compression, local: bool) -> list:
+    """The export's jobs: the units of one shard of one building each, in unit order. Every file name
+    goes to the first unit that has it; a later unit with one of its names fails here, naming the
+    first (e.g. one panorama uuid in two buildings), and is in no job."""
+    store = str(Path(ds.location).resolve()) if local else ds.location  # the same for every worker
+    run = uuid.uuid4().hex[:12]
+    owner: dict[str, str] = {}
+    groups: dict[tuple, list] = {}
+    for index, (unit, label) in enumerate(zip(units, labels)):
+        meta = ds.building(unit[0])
+        names = fmt.unit_names(meta, unit)
+        clash = [rel for rel in names if owner.get(rel, label) != label]
+        if clash:
+            failed.append((index, label, f"ExportError: {folder.root / clash[0]}: also the name of "
+                                         f"{owner[clash[0]]}; not overwriting it"))
+            continue
+        for rel in names:
+            owner[rel] = label
+        key = (unit[0], int(unit[1]) // max(1, meta.views_per_shard))
+        groups.setdefault(key, []).append((index, unit, label, names))
+    jobs = []
+    for n, ((name, shard), members) in enumerate(groups.items()):
+        owned = frozenset(rel for *_, names in members for rel in names if rel in folder.owned)
+        tag = f"{n:06d}"
+        jobs.append(ExportJob(store=store, fmt=fmt.name, out=str(folder.root.resolve()),
+                              units=tuple((i, u, lab) for i, u, lab, _ in members), owned=owned,
+                              part=folder.new_part(tag), run=run, path_prefix=getattr(fmt, "path_prefix", ""),
+                              exr_compression=exr_compression))
+    return jobs
+
+
+def _run_on_dask(jobs: list, workers: int, scheduler: str | None, folder, done, quiet: bool) -> None:
+    """Run the jobs on a local cluster of `workers` processes or on `scheduler` (runner.dask_client, as
+    v360-build does); `done(job, result, error)` as each ends. A job whose worker died is submitted
+    again (a new part journal) up to MAX_JOB_ATTEMPTS attempts."""
+    from dataclasses import replace
+
+    from distributed import KilledWorker, as_completed
+
+    from v360.pipeline.runner import dask_client
+
+    with dask_client(max(1, workers), scheduler, quiet=quiet) as client:
+        attempts: dict[str, int] = {}
+        job_of: dict[str, ExportJob] = {}
+        futures = as_completed([], with_results=False)
+
+        def submit(job: ExportJob) -> None:
+            fut = client.submit(run_job, job, pure=False, retries=0, key=f"v360-export-{job.run}-{job.part.replace('/', '_')}")
+            job_of[fut.key] = job
+            futures.add(fut)
+
+        for job in jobs:
+            attempts[job.units[0][2]] = 1
+            submit(job)
+        for fut in futures:
+            job = job_of.pop(fut.key)
+            if fut.status == "finished":
+                result = fut.result()
+                fut.release()
+                done(job, result, None)
+                continue
+            try:
+                exc = fut.exception()
+            except Exception as e:  # noqa: BLE001 - cancelled, lost
+                exc = e
+            fut.release()
+            first = job.units[0][2]
+            if isinstance(exc, KilledWorker) and attempts[first] < MAX_JOB_ATTEMPTS:
+                attempts[first] += 1
+                folder.fold_part(job.part)  # what the dead attempt wrote stays v360's
+                # the new attempt finds the files the dead one wrote holding the same bytes: skipped
+                submit(replace(job, part=folder.new_part(job.part.rsplit("/", 1)[-1].split("-", 1)[0])))
+                continue
+            why = "worker died" if isinstance(exc, KilledWorker) else ""
+            done(job, None, f"{type(exc).__name__}: {exc}" + (f" ({why} {attempts[first]} times)" if why else ""))
 
 
 if __name__ == "__main__":  # pragma: no cover

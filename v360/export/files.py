@@ -2,20 +2,30 @@
 
 The exporter writes only into a folder it owns (`ExportFolder`, a pipeline.ownership.OwnedFolder as
 the report folder is): one it created, or an empty one it claimed, marked by `v360-export.json`
-(MARKER, which lists the files it wrote there). Every file it writes is first named in
-`v360-export-files.jsonl` (JOURNAL, append-only, with its sha256; kept), then written to
-a new temp file beside it (unpredictable name, O_EXCL|O_NOFOLLOW: v360/fileio.py) and renamed, so an
-interrupted export leaves no half-written file and every file it wrote is its own to the next run. A
-file that already holds the same bytes is skipped (resuming); a file it did not write is never
-overwritten (ExportError naming it).
+(MARKER, which lists the files it wrote there). Every file it writes is first named in a journal
+(with its sha256), then written to a new temp file beside it (unpredictable name,
+O_EXCL|O_NOFOLLOW: v360/fileio.py) and renamed, so an interrupted export leaves no half-written file
+and every file it wrote is its own to the next run. A file that already holds the same bytes is
+skipped (resuming); a file it did not write is never overwritten (ExportError naming it).
+
+Parallel export (`v360-export --workers N`): the driver owns the folder (claims it, writes MARKER and
+JOURNAL, `v360-export-files.jsonl`, append-only, kept); each export job (a shard's views, on a dask
+worker or in the driver) writes the files of its own units only (the driver gives every file name
+to exactly one unit before any job starts) and journals them in a part journal of its own
+(`PartWriter`: `v360-export-parts/<job>-<random>.jsonl`, one writer per file). The driver folds a
+job's part journal into JOURNAL when the job ends, and at the start of the next run every part
+journal a killed run left, so their names are v360's own either way.
 
 Encoders return the exact bytes of a file, so identical content gives identical bytes (the npz is
-written with fixed zip timestamps for that reason).
+written with fixed zip timestamps for that reason). EXRs are written with EXR_COMPRESSION (see
+bench/README.md, "bench/export.py", for the measured choice).
 """
 from __future__ import annotations
 
 import io
+import json
 import os
+import secrets
 import zipfile
 
 import numpy as np
@@ -25,6 +35,7 @@ from v360.pipeline.ownership import OwnedFolder
 
 MARKER = "v360-export.json"
 JOURNAL = "v360-export-files.jsonl"
+PARTS = "v360-export-parts"  # the part journals of export jobs (folded into JOURNAL by the driver)
 
 
 def _cv2():
@@ -69,43 +80,165 @@ class ExportFolder(OwnedFolder):
     def not_ours(self, rel: str) -> str:
         return f"{self.target(rel)}: exists and was not written by v360-export; not overwriting it"
 
+    def target(self, rel: str):
+        if rel.split("/", 1)[0] == PARTS:
+            raise ValueError(f"{self.WHAT} {self.path}: {rel!r} is not a file name inside it")
+        return super().target(rel)
+
     def write(self, rel: str, data: bytes, *, skip_same: bool = True) -> str:
         """Write `data` to `<root>/<rel>` unless it already holds exactly that. -> "written" / "skipped"."""
         done = super().write(rel, data, skip_same=skip_same)
         self.counts[done] += 1
         return done
 
+    # ---- the part journals of export jobs (module docstring)
+    def begin(self) -> None:
+        super().begin()
+        self.fold_parts()  # a killed run's jobs: their names become the main journal's
+
+    def new_part(self, job: str) -> str:
+        """A new part journal name for one attempt of the job `job` (never reused)."""
+        (self.path / PARTS).mkdir(exist_ok=True)
+        return f"{PARTS}/{job}-{secrets.token_hex(8)}.jsonl"
+
+    def fold_part(self, part: str) -> None:
+        """Append the lines of the part journal `part` to JOURNAL (flushed), take its names as v360's,
+        then remove it. A missing part (its job never started) is nothing."""
+        path = self.path / part
+        try:
+            text = path.read_text(encoding="utf-8")
+        except FileNotFoundError:
+            return
+        lines = [ln for ln in text.splitlines() if ln.startswith("{") and ln.endswith("}")]
+        if lines:
+            self._journal.write("".join(ln + "\n" for ln in lines))
+            self._journal.flush()
+            os.fsync(self._journal.fileno())  # before the part goes: its names must survive a crash
+        from v360.pipeline.ownership import _journal_names
+
+        self.owned |= set(_journal_names("\n".join(lines)))
+        path.unlink(missing_ok=True)
+
+    def fold_parts(self) -> None:
+        folder = self.path / PARTS
+        if folder.is_dir() and not folder.is_symlink():
+            for p in sorted(folder.iterdir()):
+                if p.is_file() and not p.is_symlink() and p.suffix == ".jsonl":
+                    self.fold_part(f"{PARTS}/{p.name}")
+
+    def absorb(self, part: str | None, written: list[str], skipped: list[str]) -> None:
+        """What a job did: its part journal folded, its files counted as this run's."""
+        if part:
+            self.fold_part(part)
+        self.written |= set(written)
+        self.skipped |= set(skipped)
+        self.counts["written"] += len(written)
+        self.counts["skipped"] += len(skipped)
+
     def finish(self) -> None:
+        self.fold_parts()
+        try:
+            (self.path / PARTS).rmdir()
+        except OSError:
+            pass  # absent, or holds something that is not ours: left alone
         super().finish(remove_unwritten=False)
+
+    def close(self) -> None:
+        if self._journal is not None:
+            self.fold_parts()
+        super().close()
+
+
+class PartWriter(ExportFolder):
+    """The writer of one export job (module docstring): writes into the export folder `out` that a
+    driver has claimed for `fmt`, replacing only the files in `owned` (the driver's list of the
+    job's names that are v360's), journalling each file in its own part journal `part`."""
+
+    def __init__(self, out, fmt: str, owned, part: str):  # noqa: D107 - no claim: the driver owns the folder
+        from pathlib import Path
+
+        self.path = self.root = Path(out)
+        self.fmt, self.identity = fmt, {"tool": "v360-export", "format": fmt}
+        self.owned, self.written, self.skipped = set(owned), set(), set()
+        self.counts = {"written": 0, "skipped": 0}
+        self._journal = None
+        m = self.manifest()
+        if m is None or self.refusal(m):
+            raise ExportError(f"export folder {self.path}: no {self.fmt} export marker ({MARKER}) seen from this "
+                              "process; with --scheduler, --out must be on a file system every worker shares, "
+                              "at the same path")
+        self._journal = open(self.path / part, "x", encoding="utf-8")  # one writer: a new name per attempt
+
+    def close(self) -> None:
+        if self._journal is not None:
+            self._journal.close()
+            self._journal = None
+
+    def begin(self) -> None:  # pragma: no cover - the driver's job
+        raise NotImplementedError
+
+    def finish(self) -> None:  # pragma: no cover - the driver's job
+        raise NotImplementedError
 
 
 # ---------------------------------------------------------------------------- encoders
+# The EXR compression of every EXR written (bench/export.py measures all of them: the fastest lossless
+# one whose files stay within 1.5x the size of ZIP, the compression of earlier versions).
+EXR_COMPRESSIONS = ("none", "rle", "zips", "zip", "piz", "pxr24", "b44", "b44a", "dwaa", "dwab")
+LOSSLESS_EXR = ("none", "rle", "zips", "zip", "piz")  # pxr24 rounds float32 to 24 bits; b44 and dwa* are lossy
+EXR_COMPRESSION = "zip"
+_CV2_EXR = {"none": "NO", "rle": "RLE", "zips": "ZIPS", "zip": "ZIP", "piz": "PIZ", "pxr24": "PXR24",
+            "b44": "B44", "b44a": "B44A", "dwaa": "DWAA", "dwab": "DWAB"}
+_CLASS_RGB = np.repeat(np.arange(256, dtype=np.float32)[:, None], 3, axis=1)  # id -> (id, id, id), one gather
+
+
 def png_rgb(color: np.ndarray) -> bytes:
     """uint8 (H, W, 3) RGB -> 8-bit PNG bytes (OpenCV stores BGR; loaders convert back)."""
     cv2 = _cv2()
-    ok, buf = cv2.imencode(".png", np.ascontiguousarray(np.asarray(color, np.uint8)[..., ::-1]))
+    ok, buf = cv2.imencode(".png", cv2.cvtColor(np.asarray(color, np.uint8), cv2.COLOR_RGB2BGR))
     if not ok:
         raise ExportError("OpenCV could not encode a PNG")
     return buf.tobytes()
 
 
-def exr(array: np.ndarray) -> bytes:
+def exr(array: np.ndarray, compression: str | None = None) -> bytes:
     """float32 (H, W) -> 1-channel EXR (channel `Y`), or (H, W, 3) -> 3-channel EXR whose channels
-    OpenCV reads back in the array's order (stored as B, G, R). Full float32, ZIP compression."""
+    OpenCV reads back in the array's order (stored as B, G, R). Full float32; `compression` one of
+    EXR_COMPRESSIONS (default EXR_COMPRESSION)."""
     cv2 = _cv2()
+    name = compression or EXR_COMPRESSION
+    if name not in _CV2_EXR:
+        raise ValueError(f"unknown EXR compression {name!r} (one of {', '.join(EXR_COMPRESSIONS)})")
     a = np.ascontiguousarray(np.asarray(array, np.float32))
-    ok, buf = cv2.imencode(".exr", a, [cv2.IMWRITE_EXR_TYPE, cv2.IMWRITE_EXR_TYPE_FLOAT])
+    ok, buf = cv2.imencode(".exr", a, [cv2.IMWRITE_EXR_TYPE, cv2.IMWRITE_EXR_TYPE_FLOAT,
+                                       cv2.IMWRITE_EXR_COMPRESSION, getattr(cv2, "IMWRITE_EXR_COMPRESSION_" + _CV2_EXR[name])])
     if not ok:
         raise ExportError("OpenCV could not encode an EXR (is OPENCV_IO_ENABLE_OPENEXR=1 set before cv2 is imported?)")
     return buf.tobytes()
 
 
-def class_exr(ids: np.ndarray) -> bytes:
+def class_exr(ids: np.ndarray, compression: str | None = None) -> bytes:
     """uint8 class ids (H, W) -> 3-channel float32 EXR with the id in every channel."""
     ids = np.asarray(ids)
-    if ids.size and int(ids.max()) > 255:
-        raise ExportError(f"class id {int(ids.max())} > 255 cannot be read back as uint8")
-    return exr(np.repeat(ids.astype(np.float32)[..., None], 3, axis=-1))
+    if ids.size and (int(ids.max()) > 255 or int(ids.min()) < 0):
+        raise ExportError(f"class id {int(ids.max()) if int(ids.max()) > 255 else int(ids.min())} outside 0..255 "
+                          "cannot be read back as uint8")
+    return exr(_CLASS_RGB[ids.astype(np.intp, copy=False)], compression)
+
+
+def encode(kind: str, payload, exr_compression: str | None = None) -> bytes:
+    """The bytes of one exported file: kind "png_rgb", "exr", "class_exr", "npz" (a dict) or "text"."""
+    if kind == "png_rgb":
+        return png_rgb(payload)
+    if kind == "exr":
+        return exr(payload, exr_compression)
+    if kind == "class_exr":
+        return class_exr(payload, exr_compression)
+    if kind == "npz":
+        return npz(**payload)
+    if kind == "text":
+        return text(payload)
+    raise ValueError(f"unknown file kind {kind!r}")
 
 
 def npz(**arrays: np.ndarray) -> bytes:

@@ -1,7 +1,10 @@
 """The three export layouts: which v360 arrays go into which file, under which name.
 
-Each format turns one *unit* (3D60 and Pano3D: one view with all its cameras; HorizonNet: one
-panorama) into files `(relative path, bytes)` and, at the end, writes its split files. Names are
+Each format names the files of one *unit* (3D60 and Pano3D: one view with all its cameras;
+HorizonNet: one panorama) from the building's metadata alone (`unit_names`, so the exporter can
+give every name to one unit before any job runs), turns the unit's samples into items
+`(relative path, encoder kind, payload)` (`unit_items`, the conversion; files.encode makes the bytes)
+and, at the end, writes its split files. Names are
 built only from characters the loaders cannot misread (see each class). The mapping of arrays is
 documented in docs/conventions.md ("Export").
 """
@@ -32,6 +35,11 @@ def scan_uuid(source: str, building_id: str, scan_name: str) -> str:
     """The panorama uuid used in names: the scan name when it is one already (Matterport3D), else a
     hex id of (source, building, scan name). Hex digits contain none of the loaders' slot words."""
     return scan_name if _HEX32.fullmatch(scan_name) else hex_id(source, building_id, scan_name)
+
+
+def scan_name_of(meta, view: int) -> str:
+    """A view's scan name as the reader gives it (`sample["scan_name"]`)."""
+    return str(meta.scan_names[view]) if view < len(meta.scan_names) else str(view)
 
 
 def safe_name(name: str, forbidden: tuple[str, ...] = ()) -> str:
@@ -78,7 +86,13 @@ class Format:
     layout_only = False      # export only layout_usable panoramas
     forbidden_in_out: tuple[str, ...] = ()  # words the loader replaces in whole paths
 
-    def unit_files(self, ds, unit, samples: dict) -> tuple[list[tuple[str, bytes]], dict]:
+    def unit_names(self, meta, unit) -> list[str]:
+        """The relative paths of the files of `unit`, from the building's metadata `meta` alone (the
+        same paths, in the same order, as unit_items gives)."""
+        raise NotImplementedError
+
+    def unit_items(self, meta, unit, samples: dict) -> tuple[list[tuple[str, str, object]], dict]:
+        """(items [(relative path, files.encode kind, payload)], the unit's index record)."""
         raise NotImplementedError
 
     def finish_files(self, records: list[dict]) -> list[tuple[str, bytes]]:
@@ -102,21 +116,27 @@ class ThreeD60(Format):
         s2d3d = meta.source == "stanford2d3d" or meta.label_space == "s2d3d_class"
         return "Stanford2D3D" if s2d3d else "Matterport3D"
 
-    def unit_files(self, ds, unit, samples):
-        name, view = unit
-        meta = ds.building(name)
-        s0 = samples[self.cameras[0]]
-        uid = scan_uuid(meta.source, meta.building_id, s0["scan_name"])
-        folder = self.class_folder(meta)
+    KINDS = (("color", "png"), ("depth", "exr"), ("normal", "exr"))
+
+    def _stem(self, meta, view: int, cam: str) -> str:
+        uid = scan_uuid(meta.source, meta.building_id, scan_name_of(meta, view))
+        return f"{self.class_folder(meta)}/{view}_{uid}_{{}}_0_{self.placement[cam]}_0.0"
+
+    def unit_names(self, meta, unit):
+        view = unit[1]
+        return [self._stem(meta, view, cam).format(kind) + "." + ext for cam in self.cameras for kind, ext in self.KINDS]
+
+    def unit_items(self, meta, unit, samples):
+        view = unit[1]
         out, paths = [], {"color": [], "depth": [], "normal": []}
         for cam in self.cameras:
             s = samples[cam]
-            stem = f"{folder}/{view}_{uid}_{{}}_0_{self.placement[cam]}_0.0"
-            items = (("color", "png", F.png_rgb(s["color"])), ("depth", "exr", F.exr(depth_with_inf(s))),
-                     ("normal", "exr", F.exr(s["normal"])))
-            for kind, ext, data in items:
+            stem = self._stem(meta, view, cam)
+            payload = {"color": ("png_rgb", s["color"]), "depth": ("exr", depth_with_inf(s)),
+                       "normal": ("exr", s["normal"])}
+            for kind, ext in self.KINDS:
                 rel = stem.format(kind) + "." + ext
-                out.append((rel, data))
+                out.append((rel, *payload[kind]))
                 paths[kind].append(rel)
         row = paths["color"] + paths["depth"] + paths["normal"]
         return out, {"row": " ".join(self.path_prefix + r for r in row), "split": meta.split, "files": row}
@@ -161,26 +181,32 @@ class Pano3D(Format):
               "boundary_top_valid", "boundary_bottom_valid")
     forbidden_in_out = ("center", "emission", ".png")
 
-    def unit_files(self, ds, unit, samples):
-        name, view = unit
-        meta = ds.building(name)
-        bdir = safe_name(meta.building_id, ("center", "emission", "png"))
-        part = meta.split
+    TYPES = (("emission", "png"), ("depth", "exr"), ("normal_map", "exr"), ("semantic_map", "exr"), ("layout", "exr"),
+             ("layout", "npz"))
+
+    def _bdir(self, meta) -> str:
+        return safe_name(meta.building_id, ("center", "emission", "png"))
+
+    def unit_names(self, meta, unit):
+        view, bdir = unit[1], self._bdir(meta)
+        return [f"{meta.split}/{bdir}/{view}_spherical_1_{kind}_{cam}_0.{ext}" for cam in self.cameras
+                for kind, ext in self.TYPES]
+
+    def unit_items(self, meta, unit, samples):
+        view, bdir = unit[1], self._bdir(meta)
+        names = iter(self.unit_names(meta, unit))
         out = []
         for cam in self.cameras:
             s = samples[cam]
-            stem = f"{part}/{bdir}/{view}_spherical_1_{{}}_{cam}_0"
             h = int(s["height"])
             layout_rows = np.stack([boundary_pixel_rows(s["boundary_top"], s["boundary_top_valid"], h),
                                     boundary_pixel_rows(s["boundary_bottom"], s["boundary_bottom_valid"], h)])
-            out += [(stem.format("emission") + ".png", F.png_rgb(s["color"])),
-                    (stem.format("depth") + ".exr", F.exr(depth_with_inf(s))),
-                    (stem.format("normal_map") + ".exr", F.exr(s["normal"])),
-                    (stem.format("semantic_map") + ".exr", F.class_exr(s["nyu40"])),
-                    (stem.format("layout") + ".exr", F.class_exr(s["layout"])),
-                    (stem.format("layout") + ".npz", F.npz(arr_0=layout_rows))]
+            for kind, payload in (("png_rgb", s["color"]), ("exr", depth_with_inf(s)), ("exr", s["normal"]),
+                                  ("class_exr", s["nyu40"]), ("class_exr", s["layout"]),
+                                  ("npz", {"arr_0": layout_rows})):
+                out.append((next(names), kind, payload))
         center = f"{view}_spherical_1_emission_center_0.png"
-        return out, {"split": part, "building_dir": bdir, "name": center, "files": [r for r, _ in out]}
+        return out, {"split": meta.split, "building_dir": bdir, "name": center, "files": [r for r, _, _ in out]}
 
     def finish_files(self, records):
         out = [(NORMALS_SIDECAR, normals_sidecar(self.name))]
@@ -233,16 +259,22 @@ class HorizonNet(Format):
     layout_only = True
     split_folder = {"train": "train", "val": "valid", "test": "test"}
 
-    def unit_files(self, ds, unit, samples):
-        name, view, cam = unit
-        meta = ds.building(name)
-        s = samples[cam]
+    def _stem_part(self, meta, unit) -> tuple[str, str]:
+        _, view, cam = unit
+        return (f"{meta.source}_{safe_name(meta.building_id)}_{view:04d}_{cam}",
+                self.split_folder.get(meta.split, meta.split))
+
+    def unit_names(self, meta, unit):
+        stem, part = self._stem_part(meta, unit)
+        return [f"{part}/img/{stem}.png", f"{part}/label_cor/{stem}.txt"]
+
+    def unit_items(self, meta, unit, samples):
+        s = samples[unit[2]]
         h, w = int(s["height"]), int(s["width"])
         corners = wall_corners(s["boundary_top"], s["boundary_bottom"], s["normal"],
                                layout_top_valid(s["boundary_top_valid"], s.get("column_status")),
                                s["boundary_bottom_valid"])
-        stem = f"{meta.source}_{safe_name(meta.building_id)}_{view:04d}_{cam}"
-        part = self.split_folder.get(meta.split, meta.split)
+        _, part = self._stem_part(meta, unit)
         # HorizonNet pixel coordinates have pixel centres at integers: x - 0.5, theta * H / pi - 0.5
         hx = (corners.x - 0.5) % w
         first = int(np.argmin(hx))  # the shift can wrap one corner (pair) past x = 0: rotate, keep the cycle
@@ -253,9 +285,9 @@ class HorizonNet(Format):
             lines.append(f"{cor[-1][0]:.4f} {cor[-1][1]:.4f}")
             lines.append(f"{cor[-1][0]:.4f} {cor[-1][2]:.4f}")
         check_round_trip(np.asarray(cor), s, w, h)
-        out = [(f"{part}/img/{stem}.png", F.png_rgb(s["color"])),
-               (f"{part}/label_cor/{stem}.txt", F.text("\n".join(lines) + "\n"))]
-        return out, {"split": part, "files": [r for r, _ in out], "n_corners": len(corners)}
+        img, txt = self.unit_names(meta, unit)
+        out = [(img, "png_rgb", s["color"]), (txt, "text", "\n".join(lines) + "\n")]
+        return out, {"split": part, "files": [img, txt], "n_corners": len(corners)}
 
     def finish_files(self, records):
         return []

@@ -1,0 +1,195 @@
+"""Export benchmark: views per second of `v360-export` in one process and on N local dask workers,
+where the time goes (read, convert, encode, write), the EXR compressions measured, and today's
+export (before issue 28: one process, ZIP EXRs) as the baseline, all in one command.
+
+    .venv/bin/python bench/export.py                     # 24 views at 256 rows, pano3d, 2 workers
+    .venv/bin/python bench/export.py --views 48 --workers 2 --format 3d60
+    .venv/bin/python bench/export.py --store out/360v.zarr   # a built store (height 256)
+    .venv/bin/python bench/export.py --smoke             # 2 views: the form of the run only (a test runs it)
+
+The store is built by `v360-build` (Blender, 1 sample per pixel, 4 views a shard) from a box room in
+the Matterport3D file format with --views scan positions (bench/rehearsal.py's generator), or
+--store names a built one. In one command, each run into a new folder:
+  today     export(workers=0, exr_compression="zip"): one process and the EXR compression of
+            earlier versions (the rest of the code path is this version's);
+  1         export(workers=0): one process, files.EXR_COMPRESSION;
+  N         export(workers=N): N local dask workers, the cluster's start included in the time.
+Each run is repeated --repeat times (fresh folder each), the best kept. The folders of 1 and N
+must be byte-identical (checked: "identical"). Phases are the seconds the jobs spent reading
+(v360.reader), converting (formats.unit_items), encoding (files.encode) and writing, summed over
+jobs (so over N processes for run N). The codec table encodes the first view's depth, normal and
+class (nyu40) arrays with every EXR compression OpenCV writes, and decodes each with OpenCV (what
+the loaders use) to check it is lossless. The last line is JSON with views_per_s_1,
+views_per_s_n, workers, the ratios and every figure, and the load average.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import shutil
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "bench"))
+os.environ.setdefault("OPENCV_IO_ENABLE_OPENEXR", "1")
+
+BUILDING = ("matterport3d", "17DRP5sb8fy")
+
+
+def build(work: Path, views: int) -> Path:
+    import rehearsal
+
+    src = work / "src"
+    if not (src / BUILDING[1]).exists():
+        rehearsal.generate(BUILDING[0], BUILDING[1], views, src)
+    lst = work / "buildings.txt"
+    lst.write_text(f"{BUILDING[0]}/{BUILDING[1]}\n")
+    store = work / "360v.zarr"
+    cmd = [sys.executable, "-c", "import sys; from v360.pipeline.cli import build_main; sys.exit(build_main())",
+           "--buildings", str(lst), "--out", str(store), f"--data-root={BUILDING[0]}={src}", "--workers", "2",
+           "--quiet", "--set", "render.height=256", "--set", "render.samples=1", "--set", "pipeline.views_per_shard=4"]
+    r = subprocess.run(cmd, capture_output=True, text=True)
+    if r.returncode != 0:
+        raise SystemExit(f"v360-build failed ({r.returncode}):\n{r.stderr[-3000:]}")
+    return store
+
+
+def codec_table(store: Path) -> list[dict]:
+    import cv2
+
+    from v360.export import files as F
+    from v360.export.formats import depth_with_inf
+    from v360.reader import open_dataset
+
+    ds = open_dataset(str(store))
+    b = ds.buildings[0]
+    s = ds.sample(b, 0, "center", arrays=["depth", "depth_valid", "normal", "nyu40"])
+    arrays = {"depth": depth_with_inf(s), "normal": np.asarray(s["normal"], np.float32),
+              "class": F._CLASS_RGB[np.asarray(s["nyu40"], np.intp)]}
+    rows = []
+    for name in F.EXR_COMPRESSIONS:
+        row = {"compression": name, "encode_ms": 0.0, "decode_ms": 0.0, "bytes": 0, "lossless": True}
+        for key, a in arrays.items():
+            reps = 5
+            t0 = time.perf_counter()
+            for _ in range(reps):
+                buf = F.exr(a, name)
+            row["encode_ms"] += (time.perf_counter() - t0) / reps * 1e3
+            t0 = time.perf_counter()
+            back = cv2.imdecode(np.frombuffer(buf, np.uint8), cv2.IMREAD_UNCHANGED)
+            row["decode_ms"] += (time.perf_counter() - t0) * 1e3
+            row["bytes"] += len(buf)
+            row[f"{key}_bytes"] = len(buf)
+            same = back is not None and back.shape == a.shape and np.array_equal(back, a)
+            row[f"{key}_lossless"] = bool(same)
+            row["lossless"] = row["lossless"] and bool(same)
+        row["encode_ms"], row["decode_ms"] = round(row["encode_ms"], 2), round(row["decode_ms"], 2)
+        rows.append(row)
+    zip_bytes = next(r["bytes"] for r in rows if r["compression"] == "zip")
+    for r in rows:
+        r["size_over_zip"] = round(r["bytes"] / zip_bytes, 3)
+    return rows
+
+
+def one_run(store: Path, out: Path, fmt: str, workers: int, exr_compression=None) -> dict:
+    from v360.export.cli import export
+
+    if out.exists():
+        shutil.rmtree(out)
+    t0, c0 = time.perf_counter(), time.process_time()
+    summary = export(str(store), fmt, out, progress=False, workers=workers, exr_compression=exr_compression)
+    wall, cpu = time.perf_counter() - t0, time.process_time() - c0
+    if summary["failed"] or summary["unfinished"] or summary["stale"] or summary["damaged"]:
+        raise SystemExit(f"export failed: {summary}")
+    size = sum(p.stat().st_size for p in out.rglob("*") if p.is_file())
+    return {"wall_s": round(wall, 3), "driver_cpu_s": round(cpu, 3), "views": summary["exported"],
+            "views_per_s": round(summary["exported"] / wall, 3), "files": summary["counts"]["written"],
+            "bytes": size, "jobs": summary["jobs"], "phases_s": summary["seconds"]}
+
+
+def best(store, out, fmt, workers, repeat, exr_compression=None) -> dict:
+    runs = [one_run(store, out, fmt, workers, exr_compression) for _ in range(repeat)]
+    top = min(runs, key=lambda r: r["wall_s"])
+    top["all_wall_s"] = [r["wall_s"] for r in runs]
+    return top
+
+
+def same_tree(a: Path, b: Path) -> bool:
+    from v360.export.files import JOURNAL, MARKER
+
+    def files(root):
+        return {str(p.relative_to(root)): p.read_bytes() for p in root.rglob("*")
+                if p.is_file() and p.name not in (MARKER, JOURNAL)}
+
+    fa, fb = files(a), files(b)
+    return fa.keys() == fb.keys() and all(fa[k] == fb[k] for k in fa)
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--store", help="a built store at height 256 (default: build one)")
+    ap.add_argument("--views", type=int, default=24)
+    ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--format", default="pano3d", choices=("pano3d", "3d60"))
+    ap.add_argument("--repeat", type=int, default=2)
+    ap.add_argument("--work", help="work folder (default: a temporary one, removed)")
+    ap.add_argument("--smoke", action="store_true", help="2 views, 1 repeat: the form of the run only")
+    args = ap.parse_args(argv)
+    if args.smoke:
+        args.views, args.repeat, args.store = 2, 1, None
+    tmp = None if args.work else tempfile.TemporaryDirectory(prefix="v360-bench-export-")
+    work = Path(args.work or tmp.name)
+    work.mkdir(parents=True, exist_ok=True)
+    load0 = os.getloadavg()
+    t0 = time.perf_counter()
+    store = Path(args.store) if args.store else build(work, args.views)
+    build_s = time.perf_counter() - t0
+    from v360.export import files as F
+
+    codecs = codec_table(store)
+    today = best(store, work / "e-today", args.format, 0, args.repeat, "zip")
+    one = best(store, work / "e-1", args.format, 0, args.repeat)
+    many = best(store, work / "e-n", args.format, args.workers, args.repeat)
+    identical = same_tree(work / "e-1", work / "e-n")
+    load1 = os.getloadavg()
+    figures = {
+        "smoke": bool(args.smoke), "format": args.format, "views": one["views"], "workers": args.workers,
+        "exr_compression": F.EXR_COMPRESSION, "build_s": round(build_s, 1),
+        "views_per_s_today": today["views_per_s"], "views_per_s_1": one["views_per_s"],
+        "views_per_s_n": many["views_per_s"],
+        "n_over_1": round(many["views_per_s"] / one["views_per_s"], 3),
+        "n_over_today": round(many["views_per_s"] / today["views_per_s"], 3),
+        "one_over_today": round(one["views_per_s"] / today["views_per_s"], 3),
+        "bytes_over_today": round(one["bytes"] / today["bytes"], 3), "identical": identical,
+        "runs": {"today": today, "1": one, "n": many}, "codecs": codecs,
+        "load_avg_start": [round(x, 2) for x in load0], "load_avg_end": [round(x, 2) for x in load1],
+        "cpus": os.cpu_count(),
+    }
+    print(f"store {store}: {one['views']} views, format {args.format}; load average {load0[0]:.2f} -> {load1[0]:.2f}")
+    print("EXR compression (first view: depth + normal + class EXR; OpenCV encode / decode):")
+    for c in codecs:
+        print(f"  {c['compression']:6s} encode {c['encode_ms']:7.1f} ms  decode {c['decode_ms']:6.1f} ms  "
+              f"{c['bytes'] / 1e3:8.1f} kB ({c['size_over_zip']:.2f}x zip)  lossless {c['lossless']}")
+    for name, r in (("today (1 process, zip)", today), (f"1 process ({F.EXR_COMPRESSION})", one),
+                    (f"{args.workers} workers ({F.EXR_COMPRESSION})", many)):
+        ph = ", ".join(f"{k} {v:.2f} s" for k, v in r["phases_s"].items())
+        print(f"  {name:28s} {r['wall_s']:7.2f} s wall  {r['views_per_s']:6.2f} views/s  {r['bytes'] / 1e6:7.1f} MB  "
+              f"phases: {ph}")
+    print(f"  {args.workers} workers / 1 process: {figures['n_over_1']:.2f}x; / today: {figures['n_over_today']:.2f}x; "
+          f"identical output: {identical}")
+    print(json.dumps(figures))
+    if tmp is not None:
+        tmp.cleanup()
+    return 0 if identical else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())
