@@ -461,3 +461,40 @@ def test_horizonnet_labels_round_trip_or_are_left_out_with_reason(tmp_path):
         for rebuilt, name in ((top, "top"), (bottom, "bottom")):
             valid = s[f"boundary_{name}_valid"]
             assert np.abs(rebuilt - s[f"boundary_{name}"])[valid].max() * 512 / np.pi <= 1.0, (rec, name)
+
+
+@pytest.mark.parametrize("compression", ["none", "rle", "zips", "zip"])
+def test_exr_writer_is_read_back_bit_for_bit_by_opencv_and_openexr(compression, tmp_path):
+    """v360's in-memory EXR writer (export/exr.py): every compression it writes decodes, in OpenCV and
+    in OpenEXR, to exactly the array written (inf, NaN, -0.0, denormals, incompressible noise, sizes
+    that leave a short last ZIP block, one line); class EXRs give the ids in every channel."""
+    from v360.export import exr as X
+
+    rng = np.random.default_rng(7)
+    depth = rng.uniform(0.5, 9.0, (37, 21)).astype(np.float32)
+    depth[3, :5] = [np.inf, -np.inf, np.nan, -0.0, np.float32(1e-42)]
+    flat = np.zeros((256, 512, 3), np.float32)
+    flat[100:] = (0.0, 0.0, 1.0)
+    cases = {"depth": depth, "noise": rng.normal(size=(19, 8, 3)).astype(np.float32), "flat": flat,
+             "line": rng.normal(size=(1, 5)).astype(np.float32)}
+    for name, a in cases.items():
+        data = X.encode(a, compression)
+        path = tmp_path / f"{name}.exr"
+        path.write_bytes(data)
+        back = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+        assert back.dtype == np.float32 and back.shape == a.shape, name
+        assert np.array_equal(back.view(np.uint32), a.view(np.uint32)), name  # bit for bit (NaN included)
+        channels = OpenEXR.File(str(path)).channels()
+        if a.ndim == 2:
+            assert list(channels) == ["Y"] and np.array_equal(channels["Y"].pixels.view(np.uint32), a.view(np.uint32))
+        else:
+            (key,) = channels
+            px = channels[key].pixels
+            assert key == "RGB" and np.array_equal(px[..., ::-1].view(np.uint32), a.view(np.uint32)), name
+    ids = (np.arange(37 * 21).reshape(37, 21) % 41).astype(np.uint8)
+    (tmp_path / "c.exr").write_bytes(F.class_exr(ids, compression))
+    assert np.array_equal(cv2.imread(str(tmp_path / "c.exr"))[..., 0], ids)  # the Pano3D loader's read
+    back = cv2.imread(str(tmp_path / "c.exr"), cv2.IMREAD_UNCHANGED)
+    assert all(np.array_equal(back[..., k], ids.astype(np.float32)) for k in range(3))
+    if compression == "zip":
+        assert len(X.encode(flat, "zip")) < flat.nbytes / 50  # it compresses

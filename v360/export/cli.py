@@ -159,8 +159,8 @@ def export(store, fmt_name: str, out, *, split=None, buildings=None, layout_vali
     """Export the selected samples of `store` as `fmt_name` into `out`, in jobs of one shard's views
     (jobs.py) run in this process (workers=0), on a local cluster of `workers` processes or on the
     dask `scheduler`. Returns a summary dict: selected, exported, unit, counts {written, skipped},
-    excluded [(unit, reason)], failed [(unit, reason)], unfinished, stale, damaged, jobs, seconds
-    (per phase, summed over jobs). exr_compression: files.EXR_COMPRESSIONS (bench/export.py)."""
+    excluded [(unit, reason)], failed [(unit, reason)], unfinished, stale, damaged, jobs, seconds and
+    cpu_seconds (wall and CPU per phase, summed over jobs). exr_compression: files.EXR_COMPRESSIONS (bench/export.py)."""
     from v360.reader import ReaderError, open_dataset
 
     fmt = FORMATS[fmt_name]
@@ -202,7 +202,7 @@ def export(store, fmt_name: str, out, *, split=None, buildings=None, layout_vali
                  local_path(ds.location) is not None)
     records: dict[int, dict] = {}
     excluded_now: list = []
-    seconds = dict.fromkeys(PHASES, 0.0)
+    seconds, cpu_seconds = dict.fromkeys(PHASES, 0.0), dict.fromkeys(PHASES, 0.0)
     bar = None
     if progress:
         from tqdm import tqdm
@@ -223,6 +223,7 @@ def export(store, fmt_name: str, out, *, split=None, buildings=None, layout_vali
             failed.extend(result.failed)
             for k in PHASES:
                 seconds[k] += result.seconds[k]
+                cpu_seconds[k] += result.cpu_seconds[k]
         if bar is not None:
             bar.update(len(job.units))
 
@@ -254,7 +255,8 @@ def export(store, fmt_name: str, out, *, split=None, buildings=None, layout_vali
             "counts": dict(folder.counts), "excluded": excluded,
             "failed": [(label, why) for _, label, why in sorted(failed)], "unfinished": unfinished,
             "stale": left_out["stale"], "damaged": left_out["damaged"], "jobs": len(jobs),
-            "seconds": {k: round(v, 3) for k, v in seconds.items()}}
+            "seconds": {k: round(v, 3) for k, v in seconds.items()},
+            "cpu_seconds": {k: round(v, 3) for k, v in cpu_seconds.items()}}
 
 
 def _jobs(ds, fmt: Format, units, labels, folder, failed: list, out: str, exr_compression, local: bool) -> list:

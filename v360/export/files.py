@@ -23,7 +23,6 @@ bench/README.md, "bench/export.py", for the measured choice).
 from __future__ import annotations
 
 import io
-import json
 import os
 import secrets
 import zipfile
@@ -182,13 +181,14 @@ class PartWriter(ExportFolder):
 
 
 # ---------------------------------------------------------------------------- encoders
-# The EXR compression of every EXR written (bench/export.py measures all of them: the fastest lossless
-# one whose files stay within 1.5x the size of ZIP, the compression of earlier versions).
-EXR_COMPRESSIONS = ("none", "rle", "zips", "zip", "piz", "pxr24", "b44", "b44a", "dwaa", "dwab")
-LOSSLESS_EXR = ("none", "rle", "zips", "zip", "piz")  # pxr24 rounds float32 to 24 bits; b44 and dwa* are lossy
+# EXRs: the compression of every EXR written, by v360's own writer (exr.py: NONE, RLE, ZIPS, ZIP, in
+# memory) or, "opencv-<name>", by OpenCV's imencode (every compression OpenCV writes; earlier versions
+# wrote "opencv-zip"). bench/export.py measures them all; the choice, ZIP at zlib level 1 (exr.ZIP_LEVEL),
+# is the fastest lossless one whose files stay within 1.5x the size of earlier versions' (bench/README.md).
 EXR_COMPRESSION = "zip"
-_CV2_EXR = {"none": "NO", "rle": "RLE", "zips": "ZIPS", "zip": "ZIP", "piz": "PIZ", "pxr24": "PXR24",
-            "b44": "B44", "b44a": "B44A", "dwaa": "DWAA", "dwab": "DWAB"}
+OPENCV_EXR = {"none": "NO", "rle": "RLE", "zips": "ZIPS", "zip": "ZIP", "piz": "PIZ", "pxr24": "PXR24",
+              "b44": "B44", "b44a": "B44A", "dwaa": "DWAA", "dwab": "DWAB"}
+EXR_COMPRESSIONS = ("none", "rle", "zips", "zip") + tuple(f"opencv-{k}" for k in OPENCV_EXR)
 _CLASS_RGB = np.repeat(np.arange(256, dtype=np.float32)[:, None], 3, axis=1)  # id -> (id, id, id), one gather
 
 
@@ -205,13 +205,17 @@ def exr(array: np.ndarray, compression: str | None = None) -> bytes:
     """float32 (H, W) -> 1-channel EXR (channel `Y`), or (H, W, 3) -> 3-channel EXR whose channels
     OpenCV reads back in the array's order (stored as B, G, R). Full float32; `compression` one of
     EXR_COMPRESSIONS (default EXR_COMPRESSION)."""
-    cv2 = _cv2()
+    from v360.export import exr as own
+
     name = compression or EXR_COMPRESSION
-    if name not in _CV2_EXR:
+    if name not in EXR_COMPRESSIONS:
         raise ValueError(f"unknown EXR compression {name!r} (one of {', '.join(EXR_COMPRESSIONS)})")
     a = np.ascontiguousarray(np.asarray(array, np.float32))
-    ok, buf = cv2.imencode(".exr", a, [cv2.IMWRITE_EXR_TYPE, cv2.IMWRITE_EXR_TYPE_FLOAT,
-                                       cv2.IMWRITE_EXR_COMPRESSION, getattr(cv2, "IMWRITE_EXR_COMPRESSION_" + _CV2_EXR[name])])
+    if not name.startswith("opencv-"):
+        return own.encode(a, name)
+    cv2 = _cv2()
+    code = getattr(cv2, "IMWRITE_EXR_COMPRESSION_" + OPENCV_EXR[name.removeprefix("opencv-")])
+    ok, buf = cv2.imencode(".exr", a, [cv2.IMWRITE_EXR_TYPE, cv2.IMWRITE_EXR_TYPE_FLOAT, cv2.IMWRITE_EXR_COMPRESSION, code])
     if not ok:
         raise ExportError("OpenCV could not encode an EXR (is OPENCV_IO_ENABLE_OPENEXR=1 set before cv2 is imported?)")
     return buf.tobytes()
@@ -219,11 +223,16 @@ def exr(array: np.ndarray, compression: str | None = None) -> bytes:
 
 def class_exr(ids: np.ndarray, compression: str | None = None) -> bytes:
     """uint8 class ids (H, W) -> 3-channel float32 EXR with the id in every channel."""
+    from v360.export import exr as own
+
     ids = np.asarray(ids)
     if ids.size and (int(ids.max()) > 255 or int(ids.min()) < 0):
         raise ExportError(f"class id {int(ids.max()) if int(ids.max()) > 255 else int(ids.min())} outside 0..255 "
                           "cannot be read back as uint8")
-    return exr(_CLASS_RGB[ids.astype(np.intp, copy=False)], compression)
+    name = compression or EXR_COMPRESSION
+    if name.startswith("opencv-"):
+        return exr(_CLASS_RGB[ids.astype(np.intp, copy=False)], name)
+    return own.encode_class(ids.astype(np.uint8, copy=False), name)
 
 
 def encode(kind: str, payload, exr_compression: str | None = None) -> bytes:

@@ -40,7 +40,8 @@ class JobResult:
     failed: list = field(default_factory=list)     # [(index, label, reason)]
     written: list = field(default_factory=list)
     skipped: list = field(default_factory=list)
-    seconds: dict = field(default_factory=lambda: dict.fromkeys(PHASES, 0.0))
+    seconds: dict = field(default_factory=lambda: dict.fromkeys(PHASES, 0.0))      # wall, per phase
+    cpu_seconds: dict = field(default_factory=lambda: dict.fromkeys(PHASES, 0.0))  # this thread's CPU
 
 
 _DATASET: dict = {}  # (run, store) -> the V360Dataset a worker process keeps for the run's jobs
@@ -70,27 +71,31 @@ def run_job(job: ExportJob) -> JobResult:
 
     fmt = format_of(job.fmt, job.path_prefix)
     result = JobResult(part=job.part)
-    sec = result.seconds
+    sec, cpu = result.seconds, result.cpu_seconds
+    clock = [time.perf_counter(), time.thread_time()]
+
+    def lap(phase: str) -> None:  # the time since the last lap goes to `phase`
+        now = (time.perf_counter(), time.thread_time())
+        sec[phase] += now[0] - clock[0]
+        cpu[phase] += now[1] - clock[1]
+        clock[:] = now
     writer = F.PartWriter(job.out, fmt.name, job.owned, job.part)
     try:
         ds = _dataset(job)
         for index, unit, label in job.units:
             try:
-                t0 = time.perf_counter()
+                clock[:] = (time.perf_counter(), time.thread_time())
                 meta = ds.building(unit[0])
                 cams = fmt.cameras if fmt.per_view else (unit[2],)
                 samples = {c: ds.sample(unit[0], unit[1], c, arrays=list(fmt.arrays)) for c in cams}
-                t1 = time.perf_counter()
-                sec["read"] += t1 - t0
+                lap("read")
                 items, rec = fmt.unit_items(meta, unit, samples)
-                t2 = time.perf_counter()
-                sec["convert"] += t2 - t1
+                lap("convert")
                 files = [(rel, F.encode(kind, payload, job.exr_compression)) for rel, kind, payload in items]
-                t3 = time.perf_counter()
-                sec["encode"] += t3 - t2
+                lap("encode")
                 for rel, data in files:
                     (result.written if writer.write(rel, data) == "written" else result.skipped).append(rel)
-                sec["write"] += time.perf_counter() - t3
+                lap("write")
                 rec.update({"source": meta.source, "building_id": meta.building_id, "view": int(unit[1]),
                             "scan_name": samples[cams[0]]["scan_name"], "cameras": list(cams)})
                 result.records.append((index, rec))
