@@ -10,11 +10,15 @@ export (before issue 28: one process, ZIP EXRs) as the baseline, all in one comm
 The store is built by `v360-build` (Blender, 1 sample per pixel, 4 views a shard) from a box room in
 the Matterport3D file format with --views scan positions (bench/rehearsal.py's generator), or
 --store names a built one. In one command, each run into a new folder:
-  today     export(workers=0, exr_compression="zip"): one process and the EXR compression of
-            earlier versions (the rest of the code path is this version's);
+  today     export(workers=0, exr_compression="opencv-zip"): one process, EXRs by OpenCV's
+            imencode with ZIP as earlier versions wrote them (the rest of the code path is this
+            version's);
   1         export(workers=0): one process, files.EXR_COMPRESSION;
   N         export(workers=N): N local dask workers, the cluster's start included in the time.
-Each run is repeated --repeat times (fresh folder each), the best kept. The folders of 1 and N
+Each run is repeated --repeat times (fresh folder each), the best kept. CPU figures: the job
+thread's CPU per phase (zarr decodes in threads of its own, so "read" CPU is low), and the CPU of
+the processes running the jobs while they ran (cpu_s_per_view): on a loaded machine the better
+measure of cost. The folders of 1 and N
 must be byte-identical (checked: "identical"). Phases are the seconds the jobs spent reading
 (v360.reader), converting (formats.unit_items), encoding (files.encode) and writing, summed over
 jobs (so over N processes for run N). The codec table encodes the first view's depth, normal and
@@ -62,6 +66,25 @@ def build(work: Path, views: int) -> Path:
     return store
 
 
+def _openexr_reads(buf: bytes, a: np.ndarray) -> bool | None:
+    """Whether the OpenEXR package reads `buf` back as `a` bit for bit (None: not installed)."""
+    try:
+        import OpenEXR
+    except ImportError:
+        return None
+    with tempfile.NamedTemporaryFile(suffix=".exr") as f:
+        f.write(buf)
+        f.flush()
+        try:
+            channels = OpenEXR.File(f.name).channels()
+        except Exception:  # noqa: BLE001 - a file it cannot read
+            return False
+    (key,) = channels
+    px = channels[key].pixels
+    px = px[..., ::-1] if key == "RGB" else px
+    return px.shape == a.shape and np.array_equal(px, a)
+
+
 def codec_table(store: Path) -> list[dict]:
     import cv2
 
@@ -73,7 +96,7 @@ def codec_table(store: Path) -> list[dict]:
     b = ds.buildings[0]
     s = ds.sample(b, 0, "center", arrays=["depth", "depth_valid", "normal", "nyu40"])
     arrays = {"depth": depth_with_inf(s), "normal": np.asarray(s["normal"], np.float32),
-              "class": F._CLASS_RGB[np.asarray(s["nyu40"], np.intp)]}
+              "class": np.repeat(np.asarray(s["nyu40"], np.float32)[..., None], 3, axis=-1)}
     rows = []
     for name in F.EXR_COMPRESSIONS:
         row = {"compression": name, "encode_ms": 0.0, "decode_ms": 0.0, "bytes": 0, "lossless": True}
@@ -86,6 +109,8 @@ def codec_table(store: Path) -> list[dict]:
             t0 = time.perf_counter()
             back = cv2.imdecode(np.frombuffer(buf, np.uint8), cv2.IMREAD_UNCHANGED)
             row["decode_ms"] += (time.perf_counter() - t0) * 1e3
+            row["opencv_reads"] = row.get("opencv_reads", True) and back is not None
+            row["openexr_reads"] = row.get("openexr_reads", True) and _openexr_reads(buf, a)
             row["bytes"] += len(buf)
             row[f"{key}_bytes"] = len(buf)
             same = back is not None and back.shape == a.shape and np.array_equal(back, a)
@@ -93,9 +118,9 @@ def codec_table(store: Path) -> list[dict]:
             row["lossless"] = row["lossless"] and bool(same)
         row["encode_ms"], row["decode_ms"] = round(row["encode_ms"], 2), round(row["decode_ms"], 2)
         rows.append(row)
-    zip_bytes = next(r["bytes"] for r in rows if r["compression"] == "zip")
+    zip_bytes = next(r["bytes"] for r in rows if r["compression"] == "opencv-zip")  # earlier versions' EXRs
     for r in rows:
-        r["size_over_zip"] = round(r["bytes"] / zip_bytes, 3)
+        r["size_over_opencv_zip"] = round(r["bytes"] / zip_bytes, 3)
     return rows
 
 
@@ -112,7 +137,9 @@ def one_run(store: Path, out: Path, fmt: str, workers: int, exr_compression=None
     size = sum(p.stat().st_size for p in out.rglob("*") if p.is_file())
     return {"wall_s": round(wall, 3), "driver_cpu_s": round(cpu, 3), "views": summary["exported"],
             "views_per_s": round(summary["exported"] / wall, 3), "files": summary["counts"]["written"],
-            "bytes": size, "jobs": summary["jobs"], "phases_s": summary["seconds"]}
+            "bytes": size, "jobs": summary["jobs"], "phases_s": summary["seconds"],
+            "phases_cpu_s": summary["cpu_seconds"], "job_process_cpu_s": summary["job_process_cpu_s"],
+            "cpu_s_per_view": round(summary["job_process_cpu_s"] / max(1, summary["exported"]), 4)}
 
 
 def best(store, out, fmt, workers, repeat, exr_compression=None) -> dict:
@@ -155,7 +182,7 @@ def main(argv=None) -> int:
     from v360.export import files as F
 
     codecs = codec_table(store)
-    today = best(store, work / "e-today", args.format, 0, args.repeat, "zip")
+    today = best(store, work / "e-today", args.format, 0, args.repeat, "opencv-zip")
     one = best(store, work / "e-1", args.format, 0, args.repeat)
     many = best(store, work / "e-n", args.format, args.workers, args.repeat)
     identical = same_tree(work / "e-1", work / "e-n")
@@ -177,12 +204,13 @@ def main(argv=None) -> int:
     print("EXR compression (first view: depth + normal + class EXR; OpenCV encode / decode):")
     for c in codecs:
         print(f"  {c['compression']:6s} encode {c['encode_ms']:7.1f} ms  decode {c['decode_ms']:6.1f} ms  "
-              f"{c['bytes'] / 1e3:8.1f} kB ({c['size_over_zip']:.2f}x zip)  lossless {c['lossless']}")
-    for name, r in (("today (1 process, zip)", today), (f"1 process ({F.EXR_COMPRESSION})", one),
+              f"{c['bytes'] / 1e3:8.1f} kB ({c['size_over_opencv_zip']:.2f}x opencv-zip)  lossless {c['lossless']}  "
+              f"read by OpenCV {c['opencv_reads']}, OpenEXR {c['openexr_reads']}")
+    for name, r in (("today (1 process, opencv-zip)", today), (f"1 process ({F.EXR_COMPRESSION})", one),
                     (f"{args.workers} workers ({F.EXR_COMPRESSION})", many)):
-        ph = ", ".join(f"{k} {v:.2f} s" for k, v in r["phases_s"].items())
-        print(f"  {name:28s} {r['wall_s']:7.2f} s wall  {r['views_per_s']:6.2f} views/s  {r['bytes'] / 1e6:7.1f} MB  "
-              f"phases: {ph}")
+        ph = ", ".join(f"{k} {v:.2f} s ({r['phases_cpu_s'][k]:.2f} CPU)" for k, v in r["phases_s"].items())
+        print(f"  {name:30s} {r['wall_s']:7.2f} s wall  {r['views_per_s']:6.2f} views/s  {r['bytes'] / 1e6:7.1f} MB  "
+              f"{r['cpu_s_per_view']:.3f} CPU s/view (job processes)  phases: {ph}")
     print(f"  {args.workers} workers / 1 process: {figures['n_over_1']:.2f}x; / today: {figures['n_over_today']:.2f}x; "
           f"identical output: {identical}")
     print(json.dumps(figures))

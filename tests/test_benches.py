@@ -141,7 +141,23 @@ def _check_report_browser(j: dict) -> None:
     assert j["rows"] == 1 and j["index_links"] > 0 and len(j["building_pages"]) == 1
 
 
-CHECKS = {"report_browser": _check_report_browser, "sampling": _check_sampling, "render": _check_render, "fixed_cost": _check_fixed_cost,
+def _check_export(j: dict) -> None:
+    _keys(j, {k: _num for k in ("views_per_s_1", "views_per_s_n", "views_per_s_today", "n_over_1", "n_over_today",
+                                "bytes_over_today")}
+          | {"smoke": bool, "workers": int, "views": int, "identical": bool, "exr_compression": str, "codecs": list,
+             "runs": dict, "load_avg_start": list}, "export")
+    assert j["smoke"] is True and j["workers"] >= 2 and j["views"] == 2
+    assert j["identical"] is True  # N workers wrote the bytes of one process
+    assert set(j["runs"]) == {"today", "1", "n"}
+    for name, r in j["runs"].items():
+        _keys(r, {"wall_s": _num, "views_per_s": _num, "bytes": int, "jobs": int, "phases_s": dict}, name)
+        assert set(r["phases_s"]) == {"read", "convert", "encode", "write"}
+    chosen = next(c for c in j["codecs"] if c["compression"] == j["exr_compression"])
+    assert chosen["lossless"] is True  # whatever the figures, the chosen codec must round-trip
+    assert {c["compression"] for c in j["codecs"]} >= {"zip", "opencv-zip", "opencv-piz", "opencv-dwaa"}
+
+
+CHECKS = {"export": _check_export, "report_browser": _check_report_browser, "sampling": _check_sampling, "render": _check_render, "fixed_cost": _check_fixed_cost,
           "scale": _check_scale, "driver": _check_driver, "rehearsal": _check_rehearsal, "reader": _check_reader}
 
 

@@ -335,6 +335,28 @@ def test_parallel_export_equals_one_process(store256, tmp_path):
         assert sha[rel] == hashlib.sha256((outs["2"] / rel).read_bytes()).hexdigest()
 
 
+@pytest.mark.slow
+def test_export_on_a_dask_scheduler_equals_one_process(store256, tmp_path):
+    """--scheduler: the jobs run in the workers of a separate `dask scheduler` + 2 `dask worker`
+    processes, and the folder equals a --workers 0 export's."""
+    from distributed import Client
+
+    from helpers import cluster
+
+    ref = tmp_path / "ref"
+    args = ["--store", str(store256), "--format", "3d60", "--no-progress"]
+    assert main(args + ["--out", str(ref), "--workers", "0"]) == 0
+    (tmp_path / "c").mkdir()
+    with cluster.dask_cluster(tmp_path / "c", [[], []]) as address:
+        with Client(address, timeout="30s") as c:
+            c.wait_for_workers(2, timeout=60)
+            pids = set(c.run(os.getpid).values())
+        out = tmp_path / "dist"
+        assert main(args + ["--out", str(out), "--scheduler", address]) == 0
+    assert os.getpid() not in pids and len(pids) == 2
+    assert _tree(out) == _tree(ref) and _journal_set(out) == _journal_set(ref)
+
+
 _KILL_AT_WRITE = """
 import os, signal, sys
 import v360.pipeline.ownership as O

@@ -20,8 +20,7 @@ from pathlib import Path
 from v360.export import files as F
 from v360.fileio import local_path
 from v360.export.formats import FORMATS, INDEX, Format
-from v360.export import jobs as jobs_mod
-from v360.export.jobs import PHASES, ExportJob, JobResult, run_job
+from v360.export.jobs import PHASES, ExportJob, JobResult, run_job, use_dataset
 from v360.layout.corners import CornerError
 
 HEIGHT_HINT = "rebuild the store with --set render.height={h} (width {w})"
@@ -160,7 +159,8 @@ def export(store, fmt_name: str, out, *, split=None, buildings=None, layout_vali
     (jobs.py) run in this process (workers=0), on a local cluster of `workers` processes or on the
     dask `scheduler`. Returns a summary dict: selected, exported, unit, counts {written, skipped},
     excluded [(unit, reason)], failed [(unit, reason)], unfinished, stale, damaged, jobs, seconds and
-    cpu_seconds (wall and CPU per phase, summed over jobs). exr_compression: files.EXR_COMPRESSIONS (bench/export.py)."""
+    cpu_seconds (wall and the job thread's CPU per phase, summed over jobs), job_process_cpu_s (the
+    CPU of the processes running the jobs, while they ran). exr_compression: files.EXR_COMPRESSIONS (bench/export.py)."""
     from v360.reader import ReaderError, open_dataset
 
     fmt = FORMATS[fmt_name]
@@ -203,6 +203,7 @@ def export(store, fmt_name: str, out, *, split=None, buildings=None, layout_vali
     records: dict[int, dict] = {}
     excluded_now: list = []
     seconds, cpu_seconds = dict.fromkeys(PHASES, 0.0), dict.fromkeys(PHASES, 0.0)
+    job_cpu = [0.0]
     bar = None
     if progress:
         from tqdm import tqdm
@@ -224,14 +225,14 @@ def export(store, fmt_name: str, out, *, split=None, buildings=None, layout_vali
             for k in PHASES:
                 seconds[k] += result.seconds[k]
                 cpu_seconds[k] += result.cpu_seconds[k]
+            job_cpu[0] += result.process_cpu_s
         if bar is not None:
             bar.update(len(job.units))
 
     try:
         if workers == 0 and not scheduler:
             if jobs:  # the jobs read through this process's dataset
-                jobs_mod._DATASET.clear()
-                jobs_mod._DATASET[(jobs[0].run, jobs[0].store)] = ds
+                use_dataset(jobs[0].run, jobs[0].store, ds)
             for job in jobs:
                 try:
                     done(job, run_job(job), None)
@@ -256,7 +257,7 @@ def export(store, fmt_name: str, out, *, split=None, buildings=None, layout_vali
             "failed": [(label, why) for _, label, why in sorted(failed)], "unfinished": unfinished,
             "stale": left_out["stale"], "damaged": left_out["damaged"], "jobs": len(jobs),
             "seconds": {k: round(v, 3) for k, v in seconds.items()},
-            "cpu_seconds": {k: round(v, 3) for k, v in cpu_seconds.items()}}
+            "cpu_seconds": {k: round(v, 3) for k, v in cpu_seconds.items()}, "job_process_cpu_s": round(job_cpu[0], 3)}
 
 
 def _jobs(ds, fmt: Format, units, labels, folder, failed: list, out: str, exr_compression, local: bool) -> list:

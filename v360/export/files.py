@@ -23,6 +23,7 @@ bench/README.md, "bench/export.py", for the measured choice).
 from __future__ import annotations
 
 import io
+import json
 import os
 import secrets
 import zipfile
@@ -113,9 +114,13 @@ class ExportFolder(OwnedFolder):
             self._journal.write("".join(ln + "\n" for ln in lines))
             self._journal.flush()
             os.fsync(self._journal.fileno())  # before the part goes: its names must survive a crash
-        from v360.pipeline.ownership import _journal_names
-
-        self.owned |= set(_journal_names("\n".join(lines)))
+        for line in lines:
+            try:
+                rel = json.loads(line).get("path")
+            except (ValueError, AttributeError):
+                continue  # a line cut short by a kill names no file that was renamed into place
+            if isinstance(rel, str):
+                self.owned.add(rel)
         path.unlink(missing_ok=True)
 
     def fold_parts(self) -> None:

@@ -42,6 +42,7 @@ class JobResult:
     skipped: list = field(default_factory=list)
     seconds: dict = field(default_factory=lambda: dict.fromkeys(PHASES, 0.0))      # wall, per phase
     cpu_seconds: dict = field(default_factory=lambda: dict.fromkeys(PHASES, 0.0))  # this thread's CPU
+    process_cpu_s: float = 0.0  # the CPU of the whole process while the job ran (zarr's threads included)
 
 
 _DATASET: dict = {}  # (run, store) -> the V360Dataset a worker process keeps for the run's jobs
@@ -57,6 +58,12 @@ def _dataset(job: ExportJob):
             warnings.simplefilter("ignore")  # the driver reports damaged buildings
             _DATASET[key] = open_dataset(job.store)
     return _DATASET[key]
+
+
+def use_dataset(run: str, store: str, ds) -> None:
+    """Let this process's jobs of export run `run` read through the open dataset `ds` (--workers 0)."""
+    _DATASET.clear()
+    _DATASET[(run, store)] = ds
 
 
 def format_of(name: str, path_prefix: str = "") -> Format:
@@ -80,6 +87,7 @@ def run_job(job: ExportJob) -> JobResult:
         cpu[phase] += now[1] - clock[1]
         clock[:] = now
     writer = F.PartWriter(job.out, fmt.name, job.owned, job.part)
+    cpu0 = time.process_time()
     try:
         ds = _dataset(job)
         for index, unit, label in job.units:
@@ -105,4 +113,5 @@ def run_job(job: ExportJob) -> JobResult:
                 result.failed.append((index, label, f"{type(e).__name__}: {e}"))
     finally:
         writer.close()
+        result.process_cpu_s = time.process_time() - cpu0
     return result
