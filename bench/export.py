@@ -29,9 +29,11 @@ views_per_s_n, workers, the ratios and every figure, and the load average.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
 import shutil
+import signal
 import subprocess
 import sys
 import tempfile
@@ -149,6 +151,38 @@ def best(store, out, fmt, workers, repeat, exr_compression=None) -> dict:
     return top
 
 
+@contextlib.contextmanager
+def own_session_cluster(work: Path, workers: int):
+    """A `dask scheduler` and `workers` single-threaded `dask worker`s, each in a session of its own."""
+    sched_file = work / "scheduler.json"
+    sched_file.unlink(missing_ok=True)
+    env = {**os.environ, "DASK_DISTRIBUTED__WORKER__PROFILE__ENABLED": "False"}  # as v360-export's local cluster
+    quiet = dict(stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True, env=env)
+    procs = [subprocess.Popen([sys.executable, "-m", "distributed.cli.dask_scheduler", "--host", "127.0.0.1", "--port",
+                               "0", "--dashboard-address", "127.0.0.1:0", "--scheduler-file", str(sched_file)], **quiet)]
+    try:
+        deadline = time.time() + 120
+        while not sched_file.exists() and time.time() < deadline:
+            time.sleep(0.2)
+        time.sleep(1.0)
+        address = json.loads(sched_file.read_text())["address"]
+        for _ in range(workers):
+            procs.append(subprocess.Popen([sys.executable, "-m", "distributed.cli.dask_worker", address, "--nthreads",
+                                           "1", "--host", "127.0.0.1", "--no-dashboard"], **quiet))
+        from distributed import Client
+
+        with Client(address, timeout="60s") as c:
+            c.wait_for_workers(workers, timeout=180)
+        yield address
+    finally:
+        for p in procs:
+            try:
+                os.killpg(p.pid, signal.SIGKILL)
+            except ProcessLookupError:
+                pass
+            p.wait()
+
+
 def same_tree(a: Path, b: Path) -> bool:
     from v360.export.files import JOURNAL, MARKER
 
@@ -168,6 +202,9 @@ def main(argv=None) -> int:
     ap.add_argument("--format", default="pano3d", choices=("pano3d", "3d60"))
     ap.add_argument("--repeat", type=int, default=2)
     ap.add_argument("--work", help="work folder (default: a temporary one, removed)")
+    ap.add_argument("--own-sessions", action="store_true", help="also run N on a dask scheduler and N workers "
+                    "each started in a session of its own (setsid): under autogroup scheduling each then gets "
+                    "one fair share of the CPUs, as on a quiet machine (run the bench itself under setsid too)")
     ap.add_argument("--smoke", action="store_true", help="2 views, 1 repeat: the form of the run only")
     args = ap.parse_args(argv)
     if args.smoke:
@@ -186,6 +223,26 @@ def main(argv=None) -> int:
     one = best(store, work / "e-1", args.format, 0, args.repeat)
     many = best(store, work / "e-n", args.format, args.workers, args.repeat)
     identical = same_tree(work / "e-1", work / "e-n")
+    sessions = None
+    if args.own_sessions:
+        with own_session_cluster(work, args.workers) as address:
+            from v360.export.cli import export
+
+            t0 = time.perf_counter()
+            runs = []
+            for _ in range(args.repeat):
+                out = work / "e-sessions"
+                if out.exists():
+                    shutil.rmtree(out)
+                t0 = time.perf_counter()
+                summary = export(str(store), args.format, out, progress=False, scheduler=address)
+                runs.append(time.perf_counter() - t0)
+            wall = min(runs)
+            sessions = {"wall_s": round(wall, 3), "all_wall_s": [round(x, 3) for x in runs],
+                        "views_per_s": round(summary["exported"] / wall, 3),
+                        "cpu_s_per_view": round(summary["job_process_cpu_s"] / max(1, summary["exported"]), 4),
+                        "phases_s": summary["seconds"], "identical": same_tree(work / "e-1", out)}
+            identical = identical and sessions["identical"]
     load1 = os.getloadavg()
     figures = {
         "smoke": bool(args.smoke), "format": args.format, "views": one["views"], "workers": args.workers,
@@ -196,7 +253,8 @@ def main(argv=None) -> int:
         "n_over_today": round(many["views_per_s"] / today["views_per_s"], 3),
         "one_over_today": round(one["views_per_s"] / today["views_per_s"], 3),
         "bytes_over_today": round(one["bytes"] / today["bytes"], 3), "identical": identical,
-        "runs": {"today": today, "1": one, "n": many}, "codecs": codecs,
+        "runs": {"today": today, "1": one, "n": many}, "codecs": codecs, "own_sessions": sessions,
+        "own_sessions_n_over_1": None if sessions is None else round(sessions["views_per_s"] / one["views_per_s"], 3),
         "load_avg_start": [round(x, 2) for x in load0], "load_avg_end": [round(x, 2) for x in load1],
         "cpus": os.cpu_count(),
     }
@@ -213,6 +271,10 @@ def main(argv=None) -> int:
               f"{r['cpu_s_per_view']:.3f} CPU s/view (job processes)  phases: {ph}")
     print(f"  {args.workers} workers / 1 process: {figures['n_over_1']:.2f}x; / today: {figures['n_over_today']:.2f}x; "
           f"identical output: {identical}")
+    if sessions is not None:
+        print(f"  {args.workers} workers in sessions of their own (cluster started before): {sessions['wall_s']:.2f} s wall  "
+              f"{sessions['views_per_s']:.2f} views/s ({figures['own_sessions_n_over_1']:.2f}x 1 process)  "
+              f"{sessions['cpu_s_per_view']:.3f} CPU s/view")
     print(json.dumps(figures))
     if tmp is not None:
         tmp.cleanup()

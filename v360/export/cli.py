@@ -301,7 +301,11 @@ def _run_on_dask(jobs: list, workers: int, scheduler: str | None, folder, done, 
 
     from v360.pipeline.runner import dask_client
 
-    with dask_client(max(1, workers), scheduler, quiet=quiet) as client:
+    import dask
+
+    # the workers' statistical profiler samples every thread's stack every 10 ms: CPU the jobs need
+    with dask.config.set({"distributed.worker.profile.enabled": False}), \
+            dask_client(max(1, workers), scheduler, quiet=quiet) as client:
         attempts: dict[str, int] = {}
         job_of: dict[str, ExportJob] = {}
         futures = as_completed([], with_results=False)
