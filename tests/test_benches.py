@@ -124,10 +124,14 @@ def _check_rehearsal(j: dict) -> None:
 
 def _check_reader(j: dict) -> None:
     _keys(j, {k: _num for k in ("reader_samples_per_s", "raw_zarr_samples_per_s", "reader_over_raw",
-                                "reader_median_samples_per_s", "raw_zarr_median_samples_per_s", "build_s")}
-          | {"smoke": bool, "samples_per_pass": int, "checksummed": bool, "v360": str, "reader_s": list}, "reader")
+                                "reader_median_samples_per_s", "raw_zarr_median_samples_per_s", "build_s",
+                                "shuffled_samples_per_s", "files_shuffled_samples_per_s", "files_samples_per_s",
+                                "shuffled_over_files", "export_s", "load_avg_1m")}
+          | {"smoke": bool, "samples_per_pass": int, "checksummed": bool, "v360": str, "reader_s": list,
+             "shuffled_s": list, "files_shuffled_s": list, "torch": bool}, "reader")
     assert j["smoke"] is True and j["samples_per_pass"] == 2 * 4  # box_room: 2 views x 4 cameras
-    assert j["checksummed"] is True and len(j["reader_s"]) == j["passes"] == 1
+    assert j["checksummed"] is True and len(j["reader_s"]) == len(j["shuffled_s"]) == j["passes"] == 1
+    assert j["height"] == 256  # Pano3D files are 512x256 only
 
 
 def _check_report_browser(j: dict) -> None:

@@ -533,12 +533,18 @@ def test_local_path_decides_path_or_url():
 
 
 def test_a_long_lived_reader_never_serves_a_small_array_kept_from_before_a_rebuild(copy):
-    """colsum (W,) is read for all cameras of a view at once and kept for the next camera's sample;
-    a rebuild in between (new markers) drops it: the next camera reads the new values."""
+    """The reader keeps the last shard object of each array it read (depth, colsum (W,)) for the next
+    sample of the same shard; a rebuild in between (new markers) drops it: the next camera reads the
+    new values."""
     store, lst, clean = copy
     ds = open_dataset(str(store))
-    np.testing.assert_array_equal(ds.sample(BUILDING, 0, 0, arrays=["colsum"])["colsum"], clean["colsum"][0, 0])
+    first = ds.sample(BUILDING, 0, 0, arrays=["colsum", "depth"])
+    np.testing.assert_array_equal(first["colsum"], clean["colsum"][0, 0])
+    np.testing.assert_array_equal(first["depth"], clean["depth"][0, 0])
     assert build(store, lst, "--set", "render.scale=2") == 0
-    new = arrays(store)["colsum"]
-    assert not np.array_equal(new[0, 1], clean["colsum"][0, 1])
-    np.testing.assert_array_equal(ds.sample(BUILDING, 0, 1, arrays=["colsum"])["colsum"], new[0, 1])
+    new = arrays(store)
+    assert not np.array_equal(new["colsum"][0, 1], clean["colsum"][0, 1])
+    assert not np.array_equal(new["depth"][0, 1], clean["depth"][0, 1])
+    s = ds.sample(BUILDING, 0, 1, arrays=["colsum", "depth"])
+    np.testing.assert_array_equal(s["colsum"], new["colsum"][0, 1])
+    np.testing.assert_array_equal(s["depth"], new["depth"][0, 1])

@@ -7,7 +7,8 @@ import pytest
 import zarr
 
 from v360.errors import DamagedDataError
-from v360.pipeline.shards import ShardDecodeError, ShardFormat, decode_shard, encode_shard
+from v360.pipeline.shards import (ShardDecodeError, ShardFormat, decode_chunks, decode_shard, encode_shard,
+                                  read_selection)
 from v360.pipeline.store import Store, chunk_compressors
 
 # (dtype, fill, per-camera tail) like the store's arrays: images, per-column, per-camera scalars
@@ -66,6 +67,67 @@ def test_objects_equal_zarrs_both_ways(tmp_path, dtype, fill, tail):
     assert _stored(tmp_path, a, 1) is None
     assert encode_shard(fmt, np.full((4, 4) + tail, fill, dtype)) is None
     assert np.array_equal(decode_shard(fmt, None, 4), a[4:8], equal_nan=True)
+
+
+@pytest.mark.parametrize("dtype,fill,tail", KINDS)
+def test_selections_equal_zarrs_reads(tmp_path, dtype, fill, tail):
+    """read_selection of one view (one camera or all) from a shard object zarr wrote: zarr's own
+    array[view, camera], value for value and in dtype; decode_chunks: each chunk as zarr stores it."""
+    a = _array(tmp_path, dtype, fill, tail)
+    fmt = ShardFormat.of(a)
+    a[:] = _values(np.random.default_rng(4), dtype, a.shape, fill)
+    for view in range(a.shape[0]):
+        data = _stored(tmp_path, a, view // 4)
+        for camera in (0, 1, 2, 3, -1, slice(None)):
+            got, want = read_selection(fmt, data, view % 4, camera), a[view, camera]
+            assert got.dtype == want.dtype and got.shape == want.shape, (view, camera)
+            assert np.array_equal(got, want, equal_nan=True), (view, camera)
+            assert got.flags.writeable
+        chunks = decode_chunks(fmt, data, [(view % 4, c) + (0,) * len(tail) for c in range(4)])
+        for (v, c, *_), values in chunks.items():
+            assert values.shape == fmt.chunk_shape
+            assert np.array_equal(values[0, 0], a[view, c], equal_nan=True)
+    with pytest.raises(ValueError, match="not in a shard's chunk grid"):
+        decode_chunks(fmt, _stored(tmp_path, a, 0), [(4, 0) + (0,) * len(tail)])
+
+
+def test_per_view_arrays_select_like_zarr(tmp_path):
+    """An array without a camera axis (one chunk a view): the second index picks within the chunk."""
+    a = zarr.create_array(str(tmp_path / "a"), shape=(6, 5), dtype="float32", chunks=(1, 5), shards=(4, 5),
+                          fill_value=0.0, compressors=chunk_compressors(), zarr_format=3)
+    a[:] = np.random.default_rng(5).random((6, 5)).astype("float32")
+    fmt = ShardFormat.of(a)
+    for view in range(6):
+        data = _stored(tmp_path, a, view // 4)
+        for camera in (0, 3, slice(None)):
+            assert np.array_equal(read_selection(fmt, data, view % 4, camera), a[view, camera])
+
+
+def test_only_the_wanted_chunks_are_decoded(tmp_path):
+    """A damaged chunk fails the reads that need it and no other (they never decode it); a damaged
+    index fails every read; a shard with no object reads as the fill value."""
+    a = _array(tmp_path, "uint16", 7, (5,))
+    fmt = ShardFormat.of(a)
+    a[:] = _values(np.random.default_rng(6), "uint16", a.shape, 7)
+    blob = bytearray(_stored(tmp_path, a, 0))
+    index = np.frombuffer(bytes(blob[-(16 * 16 + 4):-4]), "<u8").reshape(4, 4, 1, 2)
+    start = int(index[2, 1, 0, 0])
+    blob[start + 1] ^= 0xFF  # view 2, camera 1
+    for view in range(4):
+        for camera in range(4):
+            if (view, camera) == (2, 1):
+                with pytest.raises(ShardDecodeError, match=r"chunk \(2, 1, 0\)"):
+                    read_selection(fmt, bytes(blob), view, camera)
+            else:
+                assert np.array_equal(read_selection(fmt, bytes(blob), view, camera), a[view, camera])
+    with pytest.raises(ShardDecodeError):
+        read_selection(fmt, bytes(blob), 2, slice(None))
+    with pytest.raises(ShardDecodeError):
+        decode_shard(fmt, bytes(blob), 4)
+    blob[-9] ^= 0x01
+    with pytest.raises(ShardDecodeError, match="index checksum"):
+        read_selection(fmt, bytes(blob), 0, 0)
+    assert np.array_equal(read_selection(fmt, None, 1, 2), np.full((5,), 7, "uint16"))
 
 
 def test_zarr_reads_what_it_writes(tmp_path):

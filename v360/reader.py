@@ -30,6 +30,7 @@ from v360 import conventions
 from v360.conventions import CAMERAS, depth_to_points, direction_to_pixel, theta_to_row
 from v360.errors import DamagedDataError, ReaderError
 from v360.pipeline import state
+from v360.pipeline.shards import ShardFormat, read_selection
 from v360.splits import S2D3D_FOLD1_TEST, S2D3D_FOLD1_TRAIN, SPLITS, split_of  # noqa: F401
 
 __all__ = ["open_dataset", "V360Dataset", "split_of", "pixel_to_direction", "direction_to_pixel",
@@ -181,6 +182,8 @@ class V360Dataset:
         self._owner_has_markers: dict = {}  # (building, stage) -> whether it has any marker there
         self._array_cache: dict = {}  # building -> {name: zarr.Array}
         self._small: dict = {}  # array -> ((building, view), its small array for every camera): the last read
+        self._shards: dict = {}  # array -> ((building, shard), the shard object's bytes): the last read
+        self._formats: dict = {}  # (building, array) -> shards.ShardFormat or None (read through zarr)
         self.skipped: dict[str, list] = {"unfinished": [], "stale": [], "damaged": []}  # by the last index()
 
     # ---- what is in the store
@@ -257,6 +260,9 @@ class V360Dataset:
                                    f"zarr.json is missing (damaged); run v360-build --verify, then v360-build")
         a = arrs[name]
         try:
+            fmt = self._format(meta, name, a)
+            if fmt is not None:  # the store's own shard format: only the inner chunks of this view and camera
+                return read_selection(fmt, self._shard_data(meta, name, a, view), view % fmt.shard_shape[0], c)
             if not isinstance(c, int) or not self.files.local or a.size > _SMALL * a.shape[0] * a.shape[1]:
                 return np.asarray(a[view, c])
             # small, local (marker signatures see a rewrite): all cameras of the view in one read, kept
@@ -269,6 +275,28 @@ class V360Dataset:
 
             raise damaged_read(self.location, meta.source, meta.building_id, name, range(view, view + 1),
                                f"{meta.name}/{name}/{shard_key(a, view)}", e) from None
+
+    def _format(self, meta: BuildingMeta, name: str, a):
+        """The array's shards.ShardFormat, None for another codec chain (older stores: read through zarr)."""
+        key = (meta.name, name)
+        if key not in self._formats:
+            self._formats[key] = ShardFormat.of(a)
+        return self._formats[key]
+
+    def _shard_data(self, meta: BuildingMeta, name: str, a, view: int) -> bytes | None:
+        """The whole object of the shard holding `view` (None: not stored, all fill value). The last
+        shard read of each array is kept: in store order the next 4 x views_per_shard - 1 samples read
+        it again. Whole, not a byte range: a file read is cheap beside a decode, and a whole object
+        can be checked as one. Dropped with the building's judgement when its markers change (_forget)."""
+        from v360.pipeline.store import shard_key
+
+        k = view // a.shards[0]
+        hit = self._shards.get(name)
+        if hit is not None and hit[0] == (meta.name, k):
+            return hit[1]
+        data = self.files.read_bytes(f"{meta.source}/{meta.building_id}/{name}/{shard_key(a, view)}")
+        self._shards[name] = ((meta.name, k), data)
+        return data
 
     def samples(self, *, source: str | None = None, split: str | None = None, layout_valid: bool = False,
                 buildings=None, cameras=None, arrays=None, done_only: bool = True) -> Iterator[dict]:
@@ -444,6 +472,7 @@ class V360Dataset:
         self._chains = {t: v for t, v in self._chains.items() if state.parse_task_id(t)[1:3] != mine}
         self._problems = {t: v for t, v in self._problems.items() if state.parse_task_id(t)[1:3] != mine}
         self._small = {a: v for a, v in self._small.items() if v[0][0] != meta.name}
+        self._shards = {a: v for a, v in self._shards.items() if v[0][0] != meta.name}
 
     def _metadata(self, meta: BuildingMeta, present: dict, view: int, c: int, read: dict) -> dict:
         position = meta.scan_xyz[view].copy() if view < len(meta.scan_xyz) else np.full(3, np.nan)

@@ -15,6 +15,10 @@ store encodes and decodes them here, in numpy, in the exact format zarr writes a
   comparison: NaN equals NaN, a 0.0 fill compares bit patterns), and a shard with no stored chunk
   is no object at all.
 
+Reads need not decode a whole shard: `decode_chunks` / `read_selection` decode only the inner chunks
+asked for (the reader's one camera of one view: 1 of a 4-view shard's 16 chunks), from the whole
+object's bytes (fetched whole: a read is cheap, decoding is not, and the whole object can be checked).
+
 `ShardFormat.of(array)` accepts only that codec chain (what `Store.ensure_array` creates); any other
 array (a store made by an older v360, a foreign codec) returns None and goes through zarr. Tests
 check both directions against zarr itself (tests/test_shards.py). No paths or IO here.
@@ -147,40 +151,103 @@ def encode_shard(fmt: ShardFormat, region: np.ndarray) -> bytes | None:
     return b"".join(parts) + raw + _crc(raw)
 
 
+def _index(fmt: ShardFormat, data: bytes) -> np.ndarray:
+    """The shard index of an object, its crc32c checked: (offset, nbytes) per chunk, shape grid + (2,)."""
+    n_index = int(np.prod(fmt.grid)) * 16 + 4
+    if len(data) < n_index:
+        raise ShardDecodeError(f"shard object of {len(data)} bytes is shorter than its index ({n_index} bytes)")
+    raw, crc = data[-n_index:-4], data[-4:]
+    if _crc(raw) != crc:
+        raise ShardDecodeError("shard index checksum does not match")
+    return np.frombuffer(raw, dtype="<u8").reshape(fmt.grid + (2,))
+
+
+def _chunk(fmt: ShardFormat, data: bytes, index: np.ndarray, coords: tuple) -> np.ndarray | None:
+    """The values of one inner chunk (shape fmt.chunk_shape), None when it is not stored (fill value).
+    Checks the index entry's range, the chunk's crc32c, zstd and the decoded length."""
+    start, length = (int(x) for x in index[coords])
+    if start == EMPTY and length == EMPTY:
+        return None
+    limit = len(data) - (index.size * 8 + 4)
+    if length < 4 or start + length > limit:
+        raise ShardDecodeError(f"shard index entry of chunk {coords} ({start}, {length}) is out of range")
+    body, crc = data[start:start + length - 4], data[start + length - 4:start + length]
+    if _crc(body) != crc:
+        raise ShardDecodeError(f"chunk {coords}: stored and computed checksum do not match")
+    try:
+        values = _zstd(fmt.zstd_level, fmt.zstd_checksum).decode(body)
+    except Exception as e:  # noqa: BLE001 - numcodecs raises RuntimeError for bad frames
+        raise ShardDecodeError(f"chunk {coords}: zstd: {e}") from None
+    if len(values) != int(np.prod(fmt.chunk_shape)) * fmt.dtype.itemsize:
+        raise ShardDecodeError(f"chunk {coords}: decoded {len(values)} bytes, expected "
+                               f"{int(np.prod(fmt.chunk_shape)) * fmt.dtype.itemsize}")
+    return np.frombuffer(values, dtype=fmt.dtype).reshape(fmt.chunk_shape)
+
+
 def decode_shard(fmt: ShardFormat, data: bytes | None, n_views: int) -> np.ndarray:
     """The first n_views views of a shard from its object (None: no object, all fill value).
     Raises ShardDecodeError when the object is damaged (a checksum, the index, zstd or a length)."""
     out = np.full((n_views,) + fmt.shard_shape[1:], fmt.fill, dtype=fmt.dtype)
     if data is None:
         return out
-    grid = fmt.grid
-    n_index = int(np.prod(grid)) * 16 + 4
-    if len(data) < n_index:
-        raise ShardDecodeError(f"shard object of {len(data)} bytes is shorter than its index ({n_index} bytes)")
-    raw, crc = data[-n_index:-4], data[-4:]
-    if _crc(raw) != crc:
-        raise ShardDecodeError("shard index checksum does not match")
-    index = np.frombuffer(raw, dtype="<u8").reshape(grid + (2,))
-    zstd, limit = _zstd(fmt.zstd_level, fmt.zstd_checksum), len(data) - n_index
-    chunk_bytes = int(np.prod(fmt.chunk_shape)) * fmt.dtype.itemsize
-    for coords in itertools.product(*(range(n) for n in grid)):
-        start, length = (int(x) for x in index[coords])
+    index = _index(fmt, data)
+    for coords in itertools.product(*(range(n) for n in fmt.grid)):
         lo = [g * c for g, c in zip(coords, fmt.chunk_shape)]
-        if start == EMPTY and length == EMPTY:
-            continue
-        if length < 4 or start + length > limit:
-            raise ShardDecodeError(f"shard index entry of chunk {coords} ({start}, {length}) is out of range")
         if lo[0] >= n_views:
+            _chunk_entry_in_range(fmt, data, index, coords)
             continue
-        body, crc = data[start:start + length - 4], data[start + length - 4:start + length]
-        if _crc(body) != crc:
-            raise ShardDecodeError(f"chunk {coords}: stored and computed checksum do not match")
-        try:
-            values = zstd.decode(body)
-        except Exception as e:  # noqa: BLE001 - numcodecs raises RuntimeError for bad frames
-            raise ShardDecodeError(f"chunk {coords}: zstd: {e}") from None
-        if len(values) != chunk_bytes:
-            raise ShardDecodeError(f"chunk {coords}: decoded {len(values)} bytes, expected {chunk_bytes}")
-        out[tuple(slice(a, a + c) for a, c in zip(lo, fmt.chunk_shape))] = \
-            np.frombuffer(values, dtype=fmt.dtype).reshape(fmt.chunk_shape)
+        values = _chunk(fmt, data, index, coords)
+        if values is not None:
+            out[tuple(slice(a, a + c) for a, c in zip(lo, fmt.chunk_shape))] = values
     return out
+
+
+def _chunk_entry_in_range(fmt: ShardFormat, data: bytes, index: np.ndarray, coords: tuple) -> None:
+    start, length = (int(x) for x in index[coords])
+    if (start, length) != (EMPTY, EMPTY) and (length < 4 or start + length > len(data) - (index.size * 8 + 4)):
+        raise ShardDecodeError(f"shard index entry of chunk {coords} ({start}, {length}) is out of range")
+
+
+def decode_chunks(fmt: ShardFormat, data: bytes | None, wanted) -> dict[tuple, np.ndarray]:
+    """{coords: values} of the inner chunks `wanted` (coordinates in the shard's chunk grid) of a
+    shard object, decoding only those (None: no object, all fill value). A chunk that is not
+    stored is the fill value. The index's crc32c and each wanted chunk's are checked (the others
+    are not read): a damaged one raises ShardDecodeError."""
+    wanted = [tuple(int(i) for i in c) for c in wanted]
+    for coords in wanted:
+        if len(coords) != len(fmt.grid) or not all(0 <= i < n for i, n in zip(coords, fmt.grid)):
+            raise ValueError(f"chunk {coords} is not in a shard's chunk grid {fmt.grid}")
+    index = None if data is None else _index(fmt, data)
+    out = {}
+    for coords in wanted:
+        values = None if index is None else _chunk(fmt, data, index, coords)
+        out[coords] = np.full(fmt.chunk_shape, fmt.fill, dtype=fmt.dtype) if values is None else values
+    return out
+
+
+def read_selection(fmt: ShardFormat, data: bytes | None, view: int, camera=slice(None)) -> np.ndarray:
+    """What zarr's `array[v, camera]` returns, for the view `view` of this shard (0-based within
+    it; camera an index or slice(None), on the array's second axis), decoding only the inner
+    chunks that hold it: one per-view-and-camera chunk for one camera of a v360 array."""
+    if not 0 <= view < fmt.shard_shape[0]:
+        raise ValueError(f"view {view} is not in a shard of {fmt.shard_shape[0]} views")
+    axes = [[view // fmt.chunk_shape[0]]]  # chunk coordinates per axis
+    if len(fmt.grid) > 1:
+        n1 = fmt.shard_shape[1]
+        if isinstance(camera, slice):
+            if camera != slice(None):
+                raise ValueError("camera: an index or slice(None)")
+        elif not -n1 <= int(camera) < n1:
+            raise IndexError(f"camera {camera} out of range for axis of size {n1}")
+        else:
+            camera = int(camera) % n1
+        axes.append(list(range(fmt.grid[1])) if isinstance(camera, slice) else [camera // fmt.chunk_shape[1]])
+        axes += [list(range(n)) for n in fmt.grid[2:]]
+    chunks = decode_chunks(fmt, data, itertools.product(*axes))
+    lo = [a[0] * c for a, c in zip(axes, fmt.chunk_shape)]
+    region = np.empty(tuple(len(a) * c for a, c in zip(axes, fmt.chunk_shape)), dtype=fmt.dtype)
+    for coords, values in chunks.items():
+        region[tuple(slice(i * c - l, (i + 1) * c - l) for i, c, l in zip(coords, fmt.chunk_shape, lo))] = values
+    pick = (view - lo[0],) + (() if len(fmt.grid) == 1 else (slice(None) if isinstance(camera, slice)
+                                                             else camera - lo[1],))
+    return region[pick + (Ellipsis,)]  # Ellipsis: a 0-d array, not a scalar, where nothing is left
