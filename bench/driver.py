@@ -19,17 +19,19 @@ For each size:
   plan        build_plan on the finished store (every task done: every marker read);
   status, dry-run   `v360-build --status` / `--dry-run` on it, in this process;
   the same plan / status / dry-run on a copy of the store in a moto S3 server (skipped, and said
-              so, where moto or s3fs is not installed or --no-s3): first the marker caches as a
-              build on S3 leaves them (marker_cache.remember_markers with the markers' texts, what
-              the driver does at the end of a build; timed as s3_refresh_s), then status, plan and
-              dry-run with the caches current ("warm": one listing and one cache GET a building),
-              then, up to --s3-cold-max tasks, status and plan with the caches deleted ("cold":
-              every marker one GET; moto answers ~50-90 a second, which bounds it).
+              so, where moto or s3fs is not installed or --no-s3): first the building indexes as a
+              build on S3 leaves them (marker_cache.write_building_index with each building's
+              markers' texts, what the driver does as each building's last task settles; timed as
+              s3_index_s), then status and plan with no marker cache ("cold": the first reader
+              after a build, or one with read-only credentials: one listing and one index GET a
+              building), then status, plan and dry-run again ("warm"), then, up to --s3-cold-max
+              tasks, status and plan with the indexes and caches deleted ("noindex": a store from
+              before issue 28, every marker one GET; moto answers ~50-90 a second, which bounds it).
 Then a table, then one JSON line: overhead_ms_per_task (dask path, largest size), growth (per-task
 overhead at the largest size over that at the smallest), plan_s and status_s (largest size, local),
 fused_speedup (unfused wall over fused wall, largest size), the S3 figures (s3_plan_s and s3_status_s
-warm, s3_plan_cold_s and s3_status_cold_s cold; s3_targets_met judges the warm ones, s3_cold_targets_met
-the cold ones), every row, and whether the targets hold (overhead <= 2 ms, growth <= 1.3, plan and
+warm, s3_plan_cold_s and s3_status_cold_s cold, s3_plan_noindex_s and s3_status_noindex_s without index;
+s3_targets_met judges the warm ones, s3_cold_targets_met the cold ones), every row, and whether the targets hold (overhead <= 2 ms, growth <= 1.3, plan and
 status <= 30 s local and <= 120 s on S3, at 25k tasks; the smoke sizes are only checked for form).
 """
 from __future__ import annotations
@@ -56,6 +58,7 @@ VIEWS, PER_SHARD = 40, 4
 TASKS_PER_BUILDING = 7 * math.ceil(VIEWS / PER_SHARD)
 BUCKET = "v360-driver-bench"
 CACHE_DIR = "_v360/marker-cache"  # v360.pipeline.marker_cache.CACHE_DIR (imported late: sys.path first)
+INDEX_DIR = "_v360/building-index"  # v360.pipeline.marker_cache.INDEX_DIR
 
 
 def _building_list(work: Path, tasks: int) -> Path:
@@ -180,18 +183,26 @@ def moto_server(work: Path):
         yield fs
 
 
-def _refresh_caches(loc: str, url: str) -> float:
-    """The marker caches of the S3 copy as a build on S3 leaves them: every marker's text, as its
-    task returned it, through marker_cache.remember_markers (what cli._execute does after a build)."""
+def _write_indexes(loc: str, url: str) -> float:
+    """The building indexes of the S3 copy as a build on S3 leaves them: per building (and the
+    dataset tasks), its markers' texts through marker_cache.write_building_index, as the driver does
+    when the building's last task settles (one index GET and one PUT a building)."""
     from v360.pipeline.files import Files
-    from v360.pipeline.marker_cache import remember_markers
+    from v360.pipeline.marker_cache import _each, marker_prefix, write_building_index
 
     base = Path(loc)
-    texts = {p.relative_to(base).as_posix(): p.read_text(encoding="utf-8")
-             for p in (base / "_v360" / "markers").rglob("*.json") if not p.name.startswith(".")}
+    by: dict[str, dict[str, str]] = {}
+    for p in (base / "_v360" / "markers").rglob("*.json"):
+        if not p.name.startswith("."):
+            rel = p.relative_to(base).as_posix()
+            by.setdefault(marker_prefix(rel), {})[rel] = p.read_text(encoding="utf-8")
+    files = Files(url)
     t0 = time.perf_counter()
-    remember_markers(Files(url), texts)
-    return time.perf_counter() - t0
+    ok = _each(lambda item: write_building_index(files, *item), sorted(by.items()))  # the build writes them
+    elapsed = time.perf_counter() - t0  # one at a time, spread over its run; the bench on a few threads
+    if not all(ok):
+        raise SystemExit("a building index could not be written to moto")
+    return elapsed
 
 
 def measure(tasks: int, work: Path, fs, unfused: bool = True, dask: bool = True, s3_cold_max: int = 10**9) -> dict:
@@ -218,19 +229,25 @@ def measure(tasks: int, work: Path, fs, unfused: bool = True, dask: bool = True,
         t0 = time.perf_counter()
         fs.put(loc, url.removeprefix("s3://"), recursive=True)
         row["s3_upload_s"] = time.perf_counter() - t0
-        cache = f"{url.removeprefix('s3://')}/{CACHE_DIR}"
-        row["s3_refresh_s"] = _refresh_caches(loc, url)
-        row["s3_status_s"] = _cli_seconds(url, lst, "--status")  # the caches as the build left them
-        s3_plan, row["s3_plan_s"] = _plan(url, lst)
+        bucket_root = url.removeprefix("s3://")
+        row["s3_index_s"] = _write_indexes(loc, url)
+        row["s3_status_cold_s"] = _cli_seconds(url, lst, "--status")  # no marker cache: the indexes alone
+        if fs.exists(f"{bucket_root}/{CACHE_DIR}"):
+            fs.rm(f"{bucket_root}/{CACHE_DIR}", recursive=True)
+        s3_plan, row["s3_plan_cold_s"] = _plan(url, lst)
         if any(t.action != "done" for t in s3_plan.tasks.values()):
             raise SystemExit("the store copied to S3 does not read as finished")
+        row["s3_status_s"] = _cli_seconds(url, lst, "--status")  # warm: again, as they are now
+        row["s3_plan_s"] = _plan(url, lst)[1]
         row["s3_dry_run_s"] = _cli_seconds(url, lst, "--dry-run")
-        row["s3_status_cold_s"] = row["s3_plan_cold_s"] = None
-        if row["tasks"] <= s3_cold_max:
-            fs.rm(cache, recursive=True)
-            row["s3_status_cold_s"] = _cli_seconds(url, lst, "--status")  # no cache: every marker read
-            fs.rm(cache, recursive=True)
-            row["s3_plan_cold_s"] = _plan(url, lst)[1]
+        row["s3_status_noindex_s"] = row["s3_plan_noindex_s"] = None
+        if row["tasks"] <= s3_cold_max:  # a store from before the index: every marker one GET
+            for d in (INDEX_DIR, CACHE_DIR):
+                if fs.exists(f"{bucket_root}/{d}"):
+                    fs.rm(f"{bucket_root}/{d}", recursive=True)
+            row["s3_status_noindex_s"] = _cli_seconds(url, lst, "--status")
+            fs.rm(f"{bucket_root}/{CACHE_DIR}", recursive=True)
+            row["s3_plan_noindex_s"] = _plan(url, lst)[1]
     shutil.rmtree(loc, ignore_errors=True)
     return row
 
@@ -242,7 +259,8 @@ def main(argv=None) -> int:
     ap.add_argument("--no-s3", action="store_true", help="skip the moto S3 store")
     ap.add_argument("--no-unfused", action="store_true", help="skip the unfused dask baseline (it is slow at 25k)")
     ap.add_argument("--s3-cold-max", type=int, default=10**9, metavar="N",
-                    help="measure S3 cold (no marker cache) only up to N tasks (moto's GET rate makes it long)")
+                    help="measure S3 without index nor cache (every marker one GET) only up to N tasks "
+                    "(moto's GET rate makes it long)")
     ap.add_argument("--no-dask", action="store_true", help="skip the dask runs (plan, status and S3 figures only; "
                     "the dask figures are then null and no target is met)")
     args = ap.parse_args(argv)
@@ -259,9 +277,10 @@ def main(argv=None) -> int:
     print(f"{'tasks':>7} {'inline ms/t':>11} {'(overhead)':>10} {'dask ms/t':>9} {'(overhead)':>10} "
           f"{'unfused':>7} {'(overhead)':>10} "
           f"{'plan s':>7} {'status s':>8} {'dry-run s':>9} {'S3 plan':>7} {'S3 status':>9} {'S3 dry':>6} "
-          f"{'S3 plan cold':>12} {'S3 status cold':>14}")
+          f"{'S3 plan cold':>12} {'S3 status cold':>14} {'S3 plan noindex':>15} {'S3 status noindex':>17}")
     for r in rows:
-        s3 = [r.get(k) for k in ("s3_plan_s", "s3_status_s", "s3_dry_run_s", "s3_plan_cold_s", "s3_status_cold_s")]
+        s3 = [r.get(k) for k in ("s3_plan_s", "s3_status_s", "s3_dry_run_s", "s3_plan_cold_s", "s3_status_cold_s",
+                                 "s3_plan_noindex_s", "s3_status_noindex_s")]
         print(f"{r['tasks']:>7} {r['inline']['ms_per_task']:>11.2f} {r['inline']['overhead_ms_per_task']:>10.2f} "
               + (f"{r['dask']['ms_per_task']:>9.2f} {r['dask']['overhead_ms_per_task']:>10.2f} " if "dask" in r
                  else f"{'-':>9} {'-':>10} ")
@@ -285,7 +304,8 @@ def main(argv=None) -> int:
         # S3: *_cold_s with no marker cache (every marker read), the others with the caches current
         "s3_plan_s": big.get("s3_plan_s"), "s3_status_s": big.get("s3_status_s"),
         "s3_plan_cold_s": big.get("s3_plan_cold_s"), "s3_status_cold_s": big.get("s3_status_cold_s"),
-        "s3_refresh_s": big.get("s3_refresh_s"),
+        "s3_plan_noindex_s": big.get("s3_plan_noindex_s"), "s3_status_noindex_s": big.get("s3_status_noindex_s"),
+        "s3_index_s": big.get("s3_index_s"),
         "targets_checked": full,
         # the local targets, and the S3 ones only where S3 was measured (None: not measured, not met)
         "targets_met": (full and dask and big["dask"]["overhead_ms_per_task"] <= 2.0 and growth <= 1.3

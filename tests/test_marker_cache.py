@@ -1,7 +1,8 @@
 """The marker cache of object stores (pipeline/marker_cache.py), on a moto S3 server: a snapshot read
 through the cache equals the markers read one by one and GETs no marker the cache holds as listed;
 every change since the cache was written (a marker rewritten, added or deleted, a cache object
-corrupted or edited) is seen; a cache that cannot be written is no error; local stores have none."""
+corrupted or edited) is seen; a cache that cannot be written is no error; local stores have none.
+The building index a build leaves (one object a building) is trusted the same way."""
 from __future__ import annotations
 
 import json
@@ -12,7 +13,7 @@ import pytest
 
 from helpers.moto_s3 import moto_s3
 from v360.pipeline import cli
-from v360.pipeline.marker_cache import CACHE_DIR
+from v360.pipeline.marker_cache import CACHE_DIR, INDEX_DIR, write_building_index
 from v360.pipeline.state import output_problems
 from v360.pipeline.store import Store
 
@@ -71,6 +72,10 @@ def _truth(store) -> dict:
 
 def _cache(s3, root: str, name: str):
     return json.loads(s3.cat_file(f"{root}/{CACHE_DIR}/{name}.json"))
+
+
+def _index(s3, root: str, name: str):
+    return json.loads(s3.cat_file(f"{root}/{INDEX_DIR}/{name}.json"))
 
 
 def _count_marker_gets(monkeypatch, store) -> list:
@@ -204,11 +209,66 @@ def test_build_leaves_every_marker_it_wrote_in_the_cache(s3, tmp_path, monkeypat
     st = Store(f"s3://{root}", create=False)
     truth = _truth(st)
     assert len(truth) == 7 * 3 + 1
-    assert sorted(_cache(s3, root, "synthetic/b0-v8")["files"]) == sorted(r for r in truth if r.startswith(B0 + "/"))
-    assert sorted(_cache(s3, root, "_dataset")["files"]) == ["_v360/markers/_dataset/report.json"]
+    index = _index(s3, root, "synthetic/b0-v8")["markers"]  # the build's building index holds them
+    assert sorted(index) == sorted(r for r in truth if r.startswith(B0 + "/"))
+    assert all(json.loads(e["text"]) == truth[r] and e["key"] == truth[r]["key"] for r, e in index.items())
+    assert sorted(_index(s3, root, "_dataset")["markers"]) == ["_v360/markers/_dataset/report.json"]
+    assert not s3.exists(f"{root}/{CACHE_DIR}")  # nothing left for the end-of-build cache refresh
     gets = _count_marker_gets(monkeypatch, st)
     assert st.marker_snapshot(BUILDINGS).files == truth and gets == []
+    assert not s3.exists(f"{root}/{CACHE_DIR}")  # what the index served is not copied into a cache
     rel = f"{B0}/crf/shard-00001.json"
     changed = {**truth[rel], "key": "changed"}
     s3.pipe_file(f"{root}/{rel}", json.dumps(changed).encode())
     assert st.marker_snapshot(BUILDINGS).files[rel] == changed and gets == [f"{root}/{rel}"]
+
+
+def _write_indexes(st, truth: dict) -> None:
+    by: dict = {}
+    for rel in truth:
+        parts = rel.split("/")
+        by.setdefault("/".join(parts[:3] if parts[2] == "_dataset" else parts[:4]), {})[rel] = \
+            st.files.read_bytes(rel).decode()
+    for prefix, texts in by.items():
+        assert write_building_index(st.files, prefix, texts)
+
+
+@pytest.mark.usefixtures("listing")
+def test_building_index_serves_the_listed_markers_and_nothing_changed_since(store, s3, monkeypatch):
+    """With building indexes and no cache (a fresh reader of a store a build left): one snapshot reads
+    no marker and writes no cache; a marker rewritten, added or deleted since is seen; a torn or
+    foreign index counts as none (read as today); a rewritten building's index keeps its other entries."""
+    st, root = store
+    truth = _truth(st)
+    _write_indexes(st, truth)
+    gets = _count_marker_gets(monkeypatch, st)
+    assert st.marker_snapshot(BUILDINGS).files == truth and gets == []
+    assert not s3.exists(f"{root}/{CACHE_DIR}")
+    rel = f"{B0}/crf/shard-00001.json"
+    changed = {**truth[rel], "key": "rewritten"}
+    s3.pipe_file(f"{root}/{rel}", json.dumps(changed).encode())
+    s3.pipe_file(f"{root}/{B0}/crf/shard-00000.failed.json", b'{"error": "new"}')
+    s3.rm_file(f"{root}/{B0}/matte_labels/shard-00000.json")
+    snap = st.marker_snapshot(BUILDINGS)
+    assert snap.files == _truth(st) and snap.read_marker("crf", "synthetic", "b0-v8", 1) == changed
+    assert snap.read_marker("matte_labels", "synthetic", "b0-v8", 0) is None
+    assert sorted("_v360/markers/" + p.split("/_v360/markers/", 1)[1] for p in gets) == \
+        [f"{B0}/crf/shard-00000.failed.json", rel]
+    # the run that rewrote one marker writes its building's index: the other entries stay
+    assert write_building_index(st.files, B0, {rel: json.dumps(changed)})
+    index = _index(s3, root, "synthetic/b0-v8")["markers"]
+    assert index[rel]["key"] == "rewritten" and len(index) == sum(r.startswith(B0 + "/") for r in truth)
+    s3.pipe_file(f"{root}/{INDEX_DIR}/synthetic/b1-v4.json", b"{torn")
+    s3.rm(f"{root}/{CACHE_DIR}", recursive=True)
+    gets.clear()
+    assert st.marker_snapshot(BUILDINGS).files == _truth(st)
+    assert sorted(gets) and all("/synthetic/b1-v4/" in p or p.endswith("shard-00000.failed.json") for p in gets)
+
+
+def test_store_without_building_index_reads_as_before(store, s3, monkeypatch):
+    """A store from an older v360 (no index, no cache): every marker read once, then cached."""
+    st, root = store
+    truth = _truth(st)
+    gets = _count_marker_gets(monkeypatch, st)
+    assert st.marker_snapshot(BUILDINGS).files == truth and len(gets) == len(truth)
+    assert not s3.exists(f"{root}/{INDEX_DIR}") and s3.exists(f"{root}/{CACHE_DIR}")

@@ -353,12 +353,13 @@ def _execute(args, plan, infos, bad, out: str, store) -> int:
     workers = args.workers if args.workers is not None else max(1, min(os.cpu_count() or 1, 8))
     result = execute_plan(plan, workers=workers, scheduler=args.scheduler, keep_going=args.keep_going,
                           quiet=args.quiet, max_worker_deaths=args.max_worker_deaths)
-    if result.markers:  # object stores: the next plan or --status finds them in the marker cache
-        from .marker_cache import remember_markers
+    if result.markers:  # object stores: the next plan or --status finds them in the building index,
+        from .marker_cache import marker_prefix, remember_markers  # or (where none was written) the cache
         from .state import marker_rel, parse_task_id
 
+        texts = {marker_rel(*parse_task_id(t)): text for t, text in result.markers.items()}
         try:
-            remember_markers(store.files, {marker_rel(*parse_task_id(t)): text for t, text in result.markers.items()})
+            remember_markers(store.files, {r: t for r, t in texts.items() if marker_prefix(r) not in result.indexed})
         except Exception:  # noqa: BLE001 - the cache is a hint: a build that ran is not failed by it
             pass
     return _summary(plan, result, bad, args, out, store)

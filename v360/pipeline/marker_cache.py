@@ -16,6 +16,18 @@ corrupt cache object counts as empty and is rewritten, and a cache that cannot b
 credentials) is left as it is, silently. Local stores and fsspec stores whose listing gives no ETag
 use no cache. Task states are judged from what this returns, in state.py, as before.
 
+The build also leaves one **building index** per building on an object store,
+`_v360/building-index/<source>/<building_id>.json` (`_dataset.json` for the dataset tasks):
+{"version": 1, "markers": {marker path: {"key": its task key, "md5": MD5 of its text, "text": it}}},
+written by the driver when the building's last task of the run settles (`write_building_index`, from
+the texts the tasks returned; entries of markers the run did not rewrite are kept from the previous
+index). It is what the build wrote, not a reader's cache: readers never write it, and a store whose
+marker caches were never written or were deleted (read-only credentials, a fresh reader) still
+plans from one GET a building. It is trusted exactly as the cache: an entry counts only where its
+MD5 equals the listed ETag (and the MD5 of its text). A snapshot takes each listed file from the
+index, else from the cache, else reads it; the cache then holds only what the index does not. A
+store without index objects (an older v360, a local store) is read as before.
+
 The damage check of the same judgement asks the size of every output a done marker records (the
 building's and each array's zarr.json, each shard object): one HEAD each on an object store. There,
 `output_files` answers them from one listing of each building's group instead (ListedSizes).
@@ -32,11 +44,18 @@ from .state import MARKERS, STATE_DIR
 
 CACHE_DIR = f"{STATE_DIR}/marker-cache"
 CACHE_VERSION = 1
+INDEX_DIR = f"{STATE_DIR}/building-index"
+INDEX_VERSION = 1
 
 
 def cache_rel(prefix: str) -> str:
     """The cache object of a marker folder: _v360/markers/<a>/<b> -> _v360/marker-cache/<a>/<b>.json."""
     return f"{CACHE_DIR}/{prefix.strip('/')[len(MARKERS) + 1:]}.json"
+
+
+def index_rel(prefix: str) -> str:
+    """The building index of a marker folder: _v360/markers/<a>/<b> -> _v360/building-index/<a>/<b>.json."""
+    return f"{INDEX_DIR}/{prefix.strip('/')[len(MARKERS) + 1:]}.json"
 
 
 def read_marker_files(files, prefixes: list[str]) -> dict[str, dict | None]:
@@ -49,12 +68,18 @@ def read_marker_files(files, prefixes: list[str]) -> dict[str, dict | None]:
         return files.read_many_json(listed)
     tags = _listed_tags_each(files, prefixes)  # {prefix: {path: ETag or None}}
     cached_prefixes = [p for p, t in tags.items() if any(t.values())]
-    caches = _read_caches(files, cached_prefixes)
+    caches, indexes = _read_caches_and_indexes(files, cached_prefixes)
     texts: dict[str, str | None] = {}  # path -> the text judged, None where unreadable
+    indexed: set[str] = set()  # paths the building index gave as listed
     fetch = []
     for prefix, listed_tags in tags.items():
-        cached = caches.get(prefix) or {}
+        cached, index = caches.get(prefix) or {}, indexes.get(prefix) or {}
         for rel, tag in listed_tags.items():
+            text = (index.get(rel) or {}).get("text")
+            if tag is not None and text is not None and _md5(text) == tag:
+                texts[rel] = text
+                indexed.add(rel)
+                continue
             text = cached.get(rel)
             if tag is not None and text is not None and _md5(text) == tag:
                 texts[rel] = text
@@ -62,9 +87,33 @@ def read_marker_files(files, prefixes: list[str]) -> dict[str, dict | None]:
                 fetch.append(rel)
     texts.update(_read_texts(files, fetch))
     _write_caches(files, {p: {rel: texts[rel] for rel, tag in tags[p].items()  # the files read just as listed
-                              if texts.get(rel) is not None and tag is not None and _md5(texts[rel]) == tag}
+                              if rel not in indexed and texts.get(rel) is not None and tag is not None
+                              and _md5(texts[rel]) == tag}
                           for p in cached_prefixes}, caches)
     return {rel: _parse(text) for rel, text in texts.items()}
+
+
+def write_building_index(files, prefix: str, texts: dict[str, str]) -> bool:
+    """Write the building index of the marker folder `prefix` (see the module docstring) with the
+    marker texts `texts` ({path: text}, as the tasks of a run returned them) over the entries of its
+    previous index (one GET, one PUT; no listing: every reader checks each entry against its own).
+    False where it could not be written (read-only credentials: readers then read as before)."""
+    if files.local:
+        return False
+    old = _read_indexes(files, [prefix]).get(prefix) or {}
+    entries = dict(old)
+    for rel, text in texts.items():
+        if marker_prefix(rel) != prefix:
+            raise ValueError(f"{rel} is not a marker of {prefix}")
+        parsed = _parse(text)
+        entries[rel] = {"key": parsed.get("key") if isinstance(parsed, dict) else None, "md5": _md5(text),
+                        "text": text}
+    try:
+        files.fs.pipe_file(_full(files, index_rel(prefix)), json.dumps(
+            {"version": INDEX_VERSION, "markers": entries}, sort_keys=True).encode())
+    except Exception:  # noqa: BLE001 - the index saves reads; a build that ran is not failed by it
+        return False
+    return True
 
 
 def remember_markers(files, texts: dict[str, str]) -> int:
@@ -245,9 +294,33 @@ def _read_texts(files, rels: list[str]) -> dict[str, str | None]:
     return out
 
 
-def _read_caches(files, prefixes: list[str]) -> dict[str, dict[str, str] | None]:
+def _read_caches_and_indexes(files, prefixes: list[str]) -> tuple[dict, dict]:
+    """(_read_caches, _read_indexes) of `prefixes`, their objects fetched in one concurrent batch."""
+    blobs = files.read_many_bytes([cache_rel(p) for p in prefixes] + [index_rel(p) for p in prefixes])
+    return _read_caches(files, prefixes, blobs), _read_indexes(files, prefixes, blobs)
+
+
+def _read_indexes(files, prefixes: list[str], blobs: dict | None = None) -> dict[str, dict[str, dict] | None]:
+    """{prefix: {path: {"key", "md5", "text"}}} of each building index; None where it is absent,
+    unreadable or not ours; malformed entries are left out."""
+    blobs = files.read_many_bytes([index_rel(p) for p in prefixes]) if blobs is None else blobs
+    out: dict[str, dict[str, dict] | None] = {}
+    for prefix in prefixes:
+        try:
+            saved = json.loads(blobs[index_rel(prefix)].decode("utf-8"))
+        except (KeyError, UnicodeDecodeError, json.JSONDecodeError):
+            out[prefix] = None
+            continue
+        entries = saved.get("markers") if isinstance(saved, dict) and saved.get("version") == INDEX_VERSION else None
+        out[prefix] = None if not isinstance(entries, dict) else {
+            rel: e for rel, e in entries.items()
+            if isinstance(rel, str) and isinstance(e, dict) and isinstance(e.get("text"), str)}
+    return out
+
+
+def _read_caches(files, prefixes: list[str], blobs: dict | None = None) -> dict[str, dict[str, str] | None]:
     """{prefix: {path: text}} of each cache object; None where it is absent, unreadable or not ours."""
-    blobs = files.read_many_bytes([cache_rel(p) for p in prefixes])
+    blobs = files.read_many_bytes([cache_rel(p) for p in prefixes]) if blobs is None else blobs
     out: dict[str, dict[str, str] | None] = {}
     for prefix in prefixes:
         try:
@@ -265,7 +338,7 @@ def _write_caches(files, entries: dict[str, dict[str, str]], old: dict[str, dict
     """Write the cache objects whose entries changed, one PUT each (concurrently); a failure to
     write (e.g. read-only credentials) is no error: the next snapshot reads those files again."""
     blobs = {_full(files, cache_rel(p)): json.dumps({"version": CACHE_VERSION, "files": e}, sort_keys=True).encode()
-             for p, e in entries.items() if e != old.get(p)}
+             for p, e in entries.items() if e != (old.get(p) or {})}  # no empty cache where the index served all
     if not blobs:
         return
     try:

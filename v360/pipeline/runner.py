@@ -33,6 +33,7 @@ class RunResult:
     lost_workers: list[str] = field(default_factory=list)  # dask workers that died during the run
     retried: list[str] = field(default_factory=list)  # task ids rescheduled because their worker died
     markers: dict[str, str] = field(default_factory=dict)  # task id -> its marker's text (object stores)
+    indexed: set[str] = field(default_factory=set)  # marker folders whose building index this run wrote
 
     @property
     def ok(self) -> bool:
@@ -155,6 +156,50 @@ def _task_of_key(key: str, prefix: str) -> str | None:
     return re.sub(r"-retry\d+$", "", key[len(prefix):])
 
 
+class _BuildingIndexes:
+    """Object stores: each building's index (marker_cache.write_building_index) written as soon as the
+    last of its tasks in this run settled (succeeded, failed or skipped), from the marker texts its
+    tasks returned; `flush` writes those due (called where the texts are in `result.markers`)."""
+
+    def __init__(self, todo: dict[str, PlannedTask], result: RunResult):
+        from .marker_cache import marker_prefix
+        from .state import marker_rel, parse_task_id
+
+        self.result, self.files = result, None
+        self.prefix: dict[str, str] = {}  # task id -> its marker folder
+        self.tasks: dict[str, list[str]] = {}  # marker folder -> its task ids
+        self.open: dict[str, int] = {}  # marker folder -> tasks not yet settled
+        self.due: list[str] = []
+        stores = {t.spec.store for t in todo.values()}
+        if len(stores) != 1 or local_path(next(iter(stores))) is not None:
+            return  # local stores have no index
+        from .files import Files
+
+        self.files = Files(next(iter(stores)))
+        for tid in todo:
+            p = self.prefix[tid] = marker_prefix(marker_rel(*parse_task_id(tid)))
+            self.tasks.setdefault(p, []).append(tid)
+            self.open[p] = self.open.get(p, 0) + 1
+
+    def settled(self, tid: str) -> None:
+        p = self.prefix.get(tid)
+        if p is not None:
+            self.open[p] -= 1
+            if self.open[p] == 0:
+                self.due.append(p)
+
+    def flush(self) -> None:
+        from .marker_cache import write_building_index
+        from .state import marker_rel, parse_task_id
+
+        due, self.due = self.due, []
+        for p in due:
+            texts = {marker_rel(*parse_task_id(t)): self.result.markers[t] for t in self.tasks[p]
+                     if t in self.result.markers}
+            if texts and write_building_index(self.files, p, texts):
+                self.result.indexed.add(p)
+
+
 class _Schedule:
     """Which tasks may start, kept up to date in time proportional to a finished task's dependents.
 
@@ -181,6 +226,7 @@ class _Schedule:
         self.settled: set[str] = set()  # succeeded, failed or skipped
         self.open_shard_tasks = len(self.waiting)  # shard tasks not yet settled
         self.next_dataset = 0  # index into self.dataset of the next dataset task to release
+        self.indexes = _BuildingIndexes(todo, result)
 
     def initial(self) -> list[str]:
         """The tasks ready before anything ran, in plan order."""
@@ -195,6 +241,7 @@ class _Schedule:
 
     def _settle(self, tid: str) -> None:
         self.settled.add(tid)
+        self.indexes.settled(tid)
         if tid in self.waiting:
             self.open_shard_tasks -= 1
 
@@ -286,6 +333,8 @@ def _run_inline(todo, result, progress, keep_going) -> None:
             _keep_marker(result, tid, summary)
             progress.finished_task(t.spec.stage, time.time() - t0)
             progress.update(done=1, running=0, last=tid)
+        sched.indexes.flush()
+    sched.indexes.flush()
 
 
 def _workers(client) -> dict[str, dict]:
@@ -500,7 +549,9 @@ def _run_dask(client, todo, result, progress, keep_going, max_worker_deaths: int
             fut.release()
             progress.update(done=done, failed=failed, running=min(slots, in_flight), last=tid)
         release(ready)
+        sched.indexes.flush()
     for tid in todo:
         if tid not in submitted and tid not in sched.settled:
             sched.skip(tid, _STOPPED if stop else "upstream not done")
+    sched.indexes.flush()
     _lost_workers(client, since, run_tag, todo, result, tasks_too=not driver_sees_deaths)
