@@ -272,3 +272,31 @@ def test_store_without_building_index_reads_as_before(store, s3, monkeypatch):
     gets = _count_marker_gets(monkeypatch, st)
     assert st.marker_snapshot(BUILDINGS).files == truth and len(gets) == len(truth)
     assert not s3.exists(f"{root}/{INDEX_DIR}") and s3.exists(f"{root}/{CACHE_DIR}")
+
+
+def test_build_whose_index_cannot_be_written_leaves_the_cache_instead(s3, tmp_path, monkeypatch):
+    """An index PUT the credentials refuse is no error: write_building_index says so, and the build
+    puts those buildings' markers into the marker cache at its end, as before the index."""
+    from v360.pipeline import marker_cache
+    from v360.pipeline.files import Files
+
+    def refused(*a, **k):
+        raise PermissionError("Access Denied")
+
+    files = Files(f"s3://{BUCKET}/refused-probe.zarr")
+    monkeypatch.setattr(files.fs, "pipe_file", refused)
+    assert write_building_index(files, B0, {f"{B0}/crf/shard-00000.json": "{}"}) is False
+    monkeypatch.undo()
+    monkeypatch.setattr(marker_cache, "write_building_index", lambda *a, **k: False)
+    lst = tmp_path / "list.txt"
+    lst.write_text("".join(f"{s}/{b}\n" for s, b in BUILDINGS))
+    root = f"{BUCKET}/built-no-index.zarr"
+    assert cli.build_main(["--buildings", str(lst), "--out", f"s3://{root}", "--workers", "0", "--quiet",
+                           "--registry", CHAIN, "--report", str(tmp_path / "rep"),
+                           "--set", "pipeline.views_per_shard=4"]) == 0
+    st = Store(f"s3://{root}", create=False)
+    truth = _truth(st)
+    assert not s3.exists(f"{root}/{INDEX_DIR}")
+    assert sorted(_cache(s3, root, "synthetic/b0-v8")["files"]) == sorted(r for r in truth if r.startswith(B0 + "/"))
+    gets = _count_marker_gets(monkeypatch, st)
+    assert st.marker_snapshot(BUILDINGS).files == truth and gets == []
