@@ -523,6 +523,22 @@ def test_a_store_without_chunk_checksums_still_reads_and_status_says_so(built, t
     assert "carry no chunk checksums" in capsys.readouterr().out
 
 
+def test_status_of_a_done_checksummed_store_opens_no_array(copy, monkeypatch, capsys):
+    """--status takes "checksummed" from the done markers (each records it per output array): on an
+    object store each array's metadata is a GET, so a finished building is not opened for it."""
+    from v360.pipeline import store as store_mod
+
+    store, lst, _ = copy
+    opened = []
+    real = store_mod.is_checksummed
+    monkeypatch.setattr(store_mod, "is_checksummed", lambda a: opened.append(a) or real(a))
+    assert build(store, lst, "--status") == 0
+    assert opened == [] and "unchecksummed" not in capsys.readouterr().out
+    (store / "_v360/markers/synthetic/t5/render/shard-00000.json").unlink()  # not every task done:
+    assert build(store, lst, "--status") == 0  # its arrays are checked as before
+    assert opened and "unchecksummed" not in capsys.readouterr().out
+
+
 def test_local_path_decides_path_or_url():
     from v360.fileio import local_path
 

@@ -208,7 +208,7 @@ def _run(args, stage: str | None) -> int:
     plan, selected = _plan(args, stage, store, target, registry, config, infos, data_roots, read_only)
     if args.status:
         print_status(plan, registry, verbose=args.verbose)
-        print_unchecksummed(store, infos)
+        print_unchecksummed(store, infos, plan)
         return EXIT_OK
     if args.dry_run:
         print_plan(plan, selected)

@@ -115,15 +115,24 @@ def print_status(plan, registry, verbose: bool = False) -> None:
         print(f"{n_warn} warning(s); --status --verbose prints them")
 
 
-def print_unchecksummed(store, infos) -> None:
-    """--status: name the arrays whose chunks carry no crc32c (stores written before v360 added it)."""
+def print_unchecksummed(store, infos, plan=None) -> None:
+    """--status: name the arrays whose chunks carry no crc32c (stores written before v360 added it).
+    A building whose every task in `plan` is done, with markers recording crc32c on all their
+    outputs, is not opened (its arrays' metadata are one GET each on an object store)."""
+    from .state import unchecksummed_arrays
     from .store import is_checksummed
 
     if not hasattr(store, "root"):
         return
+    vouched: dict[str, bool] = {}  # building -> every task done and its outputs recorded as checksummed
+    for t in (plan.tasks.values() if plan is not None else ()):
+        if t.building is not None:
+            marker = t.state.marker if t.state is not None else None
+            vouched[t.building] = vouched.get(t.building, True) and t.action == "done" and marker is not None \
+                and isinstance(marker.get("outputs"), dict) and not unchecksummed_arrays(marker)
     names = []
     for info in infos:
-        if info.error or not store.has_building(info.source, info.building_id):
+        if info.error or vouched.get(info.name) or not store.has_building(info.source, info.building_id):
             continue
         import warnings
 
