@@ -68,17 +68,23 @@ def read_marker_files(files, prefixes: list[str]) -> dict[str, dict | None]:
         return files.read_many_json(listed)
     tags = _listed_tags_each(files, prefixes)  # {prefix: {path: ETag or None}}
     cached_prefixes = [p for p, t in tags.items() if any(t.values())]
-    caches, indexes = _read_caches_and_indexes(files, cached_prefixes)
+    indexes = _read_indexes(files, cached_prefixes)
     texts: dict[str, str | None] = {}  # path -> the text judged, None where unreadable
     indexed: set[str] = set()  # paths the building index gave as listed
-    fetch = []
     for prefix, listed_tags in tags.items():
-        cached, index = caches.get(prefix) or {}, indexes.get(prefix) or {}
+        index = indexes.get(prefix) or {}
         for rel, tag in listed_tags.items():
             text = (index.get(rel) or {}).get("text")
             if tag is not None and text is not None and _md5(text) == tag:
                 texts[rel] = text
                 indexed.add(rel)
+    # the caches only of folders the index did not cover (after a build: none, and no GET of a cache)
+    caches = _read_caches(files, [p for p in cached_prefixes if any(r not in indexed for r in tags[p])])
+    fetch = []
+    for prefix, listed_tags in tags.items():
+        cached = caches.get(prefix) or {}
+        for rel, tag in listed_tags.items():
+            if rel in indexed:
                 continue
             text = cached.get(rel)
             if tag is not None and text is not None and _md5(text) == tag:
@@ -294,16 +300,10 @@ def _read_texts(files, rels: list[str]) -> dict[str, str | None]:
     return out
 
 
-def _read_caches_and_indexes(files, prefixes: list[str]) -> tuple[dict, dict]:
-    """(_read_caches, _read_indexes) of `prefixes`, their objects fetched in one concurrent batch."""
-    blobs = files.read_many_bytes([cache_rel(p) for p in prefixes] + [index_rel(p) for p in prefixes])
-    return _read_caches(files, prefixes, blobs), _read_indexes(files, prefixes, blobs)
-
-
-def _read_indexes(files, prefixes: list[str], blobs: dict | None = None) -> dict[str, dict[str, dict] | None]:
+def _read_indexes(files, prefixes: list[str]) -> dict[str, dict[str, dict] | None]:
     """{prefix: {path: {"key", "md5", "text"}}} of each building index; None where it is absent,
     unreadable or not ours; malformed entries are left out."""
-    blobs = files.read_many_bytes([index_rel(p) for p in prefixes]) if blobs is None else blobs
+    blobs = files.read_many_bytes([index_rel(p) for p in prefixes])
     out: dict[str, dict[str, dict] | None] = {}
     for prefix in prefixes:
         try:
@@ -318,9 +318,9 @@ def _read_indexes(files, prefixes: list[str], blobs: dict | None = None) -> dict
     return out
 
 
-def _read_caches(files, prefixes: list[str], blobs: dict | None = None) -> dict[str, dict[str, str] | None]:
+def _read_caches(files, prefixes: list[str]) -> dict[str, dict[str, str] | None]:
     """{prefix: {path: text}} of each cache object; None where it is absent, unreadable or not ours."""
-    blobs = files.read_many_bytes([cache_rel(p) for p in prefixes]) if blobs is None else blobs
+    blobs = files.read_many_bytes([cache_rel(p) for p in prefixes])
     out: dict[str, dict[str, str] | None] = {}
     for prefix in prefixes:
         try:
