@@ -522,6 +522,22 @@ def test_a_store_without_chunk_checksums_still_reads_and_status_says_so(built, t
     assert "carry no chunk checksums" in capsys.readouterr().out
 
 
+def test_status_of_a_done_checksummed_store_opens_no_array(copy, monkeypatch, capsys):
+    """--status takes "checksummed" from the done markers (each records it per output array): on an
+    object store each array's metadata is a GET, so a finished building is not opened for it."""
+    from v360.pipeline import store as store_mod
+
+    store, lst, _ = copy
+    opened = []
+    real = store_mod.is_checksummed
+    monkeypatch.setattr(store_mod, "is_checksummed", lambda a: opened.append(a) or real(a))
+    assert build(store, lst, "--status") == 0
+    assert opened == [] and "unchecksummed" not in capsys.readouterr().out
+    (store / "_v360/markers/synthetic/t5/render/shard-00000.json").unlink()  # not every task done:
+    assert build(store, lst, "--status") == 0  # its arrays are checked as before
+    assert opened and "unchecksummed" not in capsys.readouterr().out
+
+
 def test_local_path_decides_path_or_url():
     from v360.fileio import local_path
 
@@ -532,18 +548,15 @@ def test_local_path_decides_path_or_url():
 
 
 def test_a_long_lived_reader_never_serves_a_small_array_kept_from_before_a_rebuild(copy):
-    """colsum (W,) is read for all cameras of a view at once and kept for the next camera's sample;
-    a rebuild in between (new markers) drops it: the next camera reads the new values."""
+    """The reader keeps the last shard object of each array it read (depth, colsum (W,)) for the next
+    sample of the same shard; a rebuild in between (new markers) drops it: the next camera reads the
+    new values."""
     store, lst, clean = copy
     ds = open_dataset(str(store))
-    np.testing.assert_array_equal(ds.sample(BUILDING, 0, 0, arrays=["colsum"])["colsum"], clean["colsum"][0, 0])
+    first = ds.sample(BUILDING, 0, 0, arrays=["colsum", "depth"])
+    np.testing.assert_array_equal(first["colsum"], clean["colsum"][0, 0])
+    np.testing.assert_array_equal(first["depth"], clean["depth"][0, 0])
     assert build(store, lst, "--set", "render.scale=2") == 0
-    new = arrays(store)["colsum"]
-    assert not np.array_equal(new[0, 1], clean["colsum"][0, 1])
-    np.testing.assert_array_equal(ds.sample(BUILDING, 0, 1, arrays=["colsum"])["colsum"], new[0, 1])
-
-
-# ================================================================================================
 # issue 26 (branch i26-marker): every shard read is checked against its marker's digest; one typed
 # marker (state.Marker): a marker that does not parse, validate or belong to its task is damage.
 # Each case states what the reader, --status, --verify and a rebuild do; the rebuilt store equals a clean one.
@@ -814,3 +827,13 @@ def test_i26_the_export_names_a_forged_same_size_shard(export_store, tmp_path, c
     captured = capsys.readouterr()
     assert "area_5b" in captured.err and "crc32c differs" in captured.err, captured.err
     assert "1 of 2 views exported" in captured.out, captured.out
+=======
+    new = arrays(store)
+    assert not np.array_equal(new["colsum"][0, 1], clean["colsum"][0, 1])
+    assert not np.array_equal(new["depth"][0, 1], clean["depth"][0, 1])
+    s = ds.sample(BUILDING, 0, 1, arrays=["colsum", "depth"])
+    np.testing.assert_array_equal(s["colsum"], new["colsum"][0, 1])
+    np.testing.assert_array_equal(s["depth"], new["depth"][0, 1])
+
+
+# =========================================================================================

@@ -26,12 +26,14 @@ from typing import Iterator
 
 import numpy as np
 
-from v360 import conventions
-from v360.conventions import CAMERAS, depth_to_points, direction_to_pixel, theta_to_row
+from v360.conventions import CAMERAS, direction_to_pixel, theta_to_row  # noqa: F401 - re-exported
 from v360.errors import DamagedDataError, ReaderError
 from v360.pipeline import state
+from v360.pipeline.shards import read_selection
 from v360.pipeline.vouched import LastShards, check_vouched
 from v360.stages.validity import layout_kind_codes
+from v360.sample_geometry import (boundary_rows, depth_to_point_cloud, pixel_to_direction,  # noqa: F401
+                                 sample_corners, sample_point_cloud)
 from v360.splits import S2D3D_FOLD1_TEST, S2D3D_FOLD1_TRAIN, SPLITS, split_of  # noqa: F401
 
 __all__ = ["open_dataset", "V360Dataset", "split_of", "pixel_to_direction", "direction_to_pixel",
@@ -57,61 +59,6 @@ def _array_stage() -> dict[str, str]:
     from v360.pipeline.registry import default_registry
 
     return dict(default_registry().array_owner)
-
-
-# ============================================================================ convention helpers
-
-
-@functools.lru_cache(maxsize=8)
-def _directions(height: int, width: int) -> np.ndarray:
-    d = conventions.pixel_directions(height, width)
-    d.setflags(write=False)
-    return d
-
-
-def pixel_to_direction(u, v, height: int, width: int | None = None) -> np.ndarray:
-    """Unit world-frame ray direction(s) float64 (..., 3) of integer pixel column(s) u and row(s) v
-    (pixel centres), per conventions.pixel_directions. Inverse: `direction_to_pixel`."""
-    width = 2 * height if width is None else width
-    return _directions(int(height), int(width))[np.asarray(v, np.intp), np.asarray(u, np.intp)]
-
-
-def depth_to_point_cloud(depth: np.ndarray, camera_center, valid: np.ndarray | None = None,
-                         color: np.ndarray | None = None):
-    """Points float64 (N, 3) in the building frame of the pixels with valid depth (default depth > 0),
-    row-major; with `color` also their colours uint8 (N, 3)."""
-    pts = depth_to_points(np.asarray(depth), np.asarray(camera_center, np.float64))
-    mask = (np.asarray(depth) > 0) & (True if valid is None else np.asarray(valid, bool))
-    return pts[mask] if color is None else (pts[mask], np.asarray(color)[mask])
-
-
-def sample_point_cloud(sample: dict, with_color: bool = False):
-    """The point cloud of one sample (depth_valid pixels, or depth > 0 without the mask)."""
-    return depth_to_point_cloud(sample["depth"], sample["camera_center"], sample.get("depth_valid"),
-                                sample.get("color") if with_color else None)
-
-
-def boundary_rows(theta: np.ndarray, height: int, valid: np.ndarray | None = None) -> np.ndarray:
-    """Boundary theta (W,) -> continuous row coordinate float64 (W,) (0 = top edge of row 0), NaN where
-    invalid; see conventions.theta_to_row."""
-    y = theta_to_row(theta, height)
-    return y if valid is None else np.where(np.asarray(valid, bool), y, np.nan)
-
-
-def sample_corners(sample: dict):
-    """Wall corners of one sample (v360.layout.corners.wall_corners on its boundaries, validity and
-    normals; with `column_status` / `bottom_source` in the sample, soffit / beam / opening columns place no wall): a WallCorners with x (continuous column), theta_top, theta_bottom, occlusion, all (N,).
-    Raises v360.layout.corners.CornerError for views whose walls are not Manhattan."""
-    from v360.layout.corners import layout_top_valid, wall_corners
-
-    need = ("normal", "boundary_top", "boundary_bottom", "boundary_top_valid", "boundary_bottom_valid")
-    missing = [k for k in need if k not in sample]
-    if missing:
-        raise ReaderError(f"sample_corners needs the arrays {', '.join(need)}; the sample lacks {', '.join(missing)}")
-    return wall_corners(sample["boundary_top"], sample["boundary_bottom"], sample["normal"],
-                        layout_top_valid(sample["boundary_top_valid"], sample.get("column_status"),
-                                         sample.get("bottom_source")),
-                        sample["boundary_bottom_valid"])
 
 
 # ============================================================================ the dataset
@@ -175,7 +122,7 @@ class V360Dataset:
         self._problems: dict = {}  # task id -> what is wrong with the outputs its marker vouches for
         self._owner_has_markers: dict = {}  # (building, stage) -> whether it has any marker there
         self._array_cache, self._bad_arrays = {}, {}  # building -> {name: zarr.Array}, {name: why it is damaged}
-        self._last = LastShards(self.files)  # the last decoded shard of each array, checked against its marker
+        self._last = LastShards(self.files)  # the last shard object read of each array, checked against its marker
         self.skipped: dict[str, list] = {"unfinished": [], "stale": [], "damaged": []}  # by the last index()
 
     # ---- what is in the store
@@ -265,12 +212,13 @@ class V360Dataset:
         rel = f"{meta.name}/{name}/{shard_key(a, view)}"
         try:
             vouched = self._vouching_marker(meta, name, view, arrs)
-            shard = self._last.decoded(meta.name, name, rel, a, view, vouched)
-            if shard is None:  # another codec chain (an older store): zarr decodes, after the bytes are checked
-                if vouched is not None:
-                    check_vouched(self.files.read_bytes(rel), rel, name, vouched, None)
-                return np.asarray(a[view, c])
-            return shard[view % a.shards[0]][c].copy()
+            checked = self._last.checked(meta.name, name, rel, a, vouched)
+            if checked is not None:  # the store's own shard format: only the inner chunks of this view and camera
+                fmt, data = checked
+                return read_selection(fmt, data, view % fmt.shard_shape[0], c)
+            if vouched is not None:  # another codec chain (an older store): zarr decodes, after the bytes are checked
+                check_vouched(self.files.read_bytes(rel), rel, name, vouched, None)
+            return np.asarray(a[view, c])
         except Exception as e:  # noqa: BLE001 - digest, checksum, zstd or shard index: name the file
             raise damaged_read(self.location, meta.source, meta.building_id, name, range(view, view + 1), rel,
                                e) from None

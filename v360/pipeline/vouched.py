@@ -7,12 +7,10 @@ or only the chunks a sample needs), and only then decodes them.
 """
 from __future__ import annotations
 
-import numpy as np
-
 from v360.errors import V360Error
 
 from .marker import ShardRecord, shard_mismatch
-from .shards import ShardFormat, content_crc32c, decode_shard
+from .shards import ShardFormat, content_crc32c
 
 
 class ShardMismatchError(V360Error, ValueError):
@@ -34,18 +32,21 @@ def check_vouched(data: bytes | None, rel: str, name: str, marker, fmt: ShardFor
 
 
 class LastShards:
-    """The reader's decoded shards: the last one of each array, for the next sample (in store order the
-    next view's cameras are in it), keyed by what vouches for it: the marker's record of the object (a
-    rewrite records another), else the file's signature (local stores; fsspec: never kept)."""
+    """The reader's checked shard objects: the last one of each array, for the next sample (in store
+    order the next view's cameras are in it), keyed by what vouches for it: the marker's record of the
+    object (a rewrite records another), else the file's signature (local stores; fsspec: never kept).
+    Whole objects, not byte ranges: a file read is cheap beside a decode, and a whole object can be
+    checked as one; the caller decodes only the inner chunks it needs (shards.read_selection)."""
 
     def __init__(self, files):
         self.files = files
         self._formats: dict = {}  # (building, array) -> its ShardFormat (None: read through zarr)
-        self._shards: dict = {}  # array -> ((building, shard path, token), the decoded shard)
+        self._shards: dict = {}  # array -> ((building, shard path, token), the object's checked bytes)
 
-    def decoded(self, building: str, name: str, rel: str, array, view: int, vouched) -> np.ndarray | None:
-        """The decoded shard holding `view` of `array` (object `rel`), its bytes checked against `vouched`
-        (a marker, or None: unchecked); None for an array of another codec chain (zarr decodes it)."""
+    def checked(self, building: str, name: str, rel: str, array, vouched) -> tuple[ShardFormat, bytes | None] | None:
+        """(format, bytes) of shard object `rel` of `array` (bytes None: not stored, all fill value), its
+        bytes checked against `vouched` (a marker, or None: unchecked); None for an array of another codec
+        chain (zarr decodes it)."""
         if (building, name) not in self._formats:
             self._formats[(building, name)] = ShardFormat.of(array)
         fmt = self._formats[(building, name)]
@@ -55,13 +56,12 @@ class LastShards:
         token = ("record", rec) if isinstance(rec, ShardRecord) else ("file", self.files.signature(rel))
         hit = self._shards.get(name)
         if hit is not None and hit[0] == (building, rel, token) and token[1] is not None:
-            return hit[1]
+            return fmt, hit[1]
         data = self.files.read_bytes(rel)
         if vouched is not None:
             check_vouched(data, rel, name, vouched, fmt)
-        decoded = decode_shard(fmt, data, fmt.views_in(view // fmt.shard_shape[0]))
-        self._shards[name] = ((building, rel, token), decoded)
-        return decoded
+        self._shards[name] = ((building, rel, token), data)
+        return fmt, data
 
     def forget(self, building: str) -> None:
         self._shards = {k: v for k, v in self._shards.items() if v[0][0] != building}
