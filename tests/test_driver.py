@@ -16,7 +16,8 @@ from v360.pipeline import cli
 from v360.pipeline.plan import PlannedTask
 from v360.pipeline import tasks
 from v360.pipeline.placement import shard_chain
-from v360.pipeline.runner import RunResult, _Schedule, building_placement
+from v360.pipeline.placement import building_placement
+from v360.pipeline.schedule import Schedule, Submit, TaskErred, TaskFinished
 from v360.pipeline.store import Store
 from v360.pipeline.tasks import TaskSpec
 
@@ -47,35 +48,37 @@ def _chain_todo(buildings=("a", "b"), shards=2) -> dict:
     return todo
 
 
+def _released(instructions) -> list[str]:
+    return [i.tid for i in instructions if isinstance(i, Submit)]
+
+
 def test_schedule_releases_each_dependent_once_and_the_report_last():
     todo = _chain_todo()
-    result = RunResult()
-    s = _Schedule(todo, result)
-    first = s.initial()
+    s = Schedule(todo)
+    first = _released(s.start())
     assert first == [t for t in todo if t.startswith("render/")]
     released = list(first)
     for tid in list(first):
-        released += s.succeed(tid)
+        released += _released(s.handle(TaskFinished(tid)))
     assert sorted(released[len(first):]) == sorted(t for t in todo if t.startswith("double/"))
     doubles = [t for t in todo if t.startswith("double/")]
     for tid in doubles[:-1]:
-        assert s.succeed(tid) == []  # the report waits for every other task
-    assert s.succeed(doubles[-1]) == ["summary"]
+        assert _released(s.handle(TaskFinished(tid))) == []  # the report waits for every other task
+    assert _released(s.handle(TaskFinished(doubles[-1]))) == ["summary"]
     assert len(set(released + ["summary"])) == len(todo)
 
 
 def test_schedule_failure_skips_downstream_and_still_releases_the_report():
     todo = _chain_todo()
-    result = RunResult()
-    s = _Schedule(todo, result)
-    s.initial()
-    assert s.fail("render/synthetic/a/shard-0", "RuntimeError: x") == []
-    assert result.skipped == {"double/synthetic/a/shard-0": "upstream render/synthetic/a/shard-0 failed"}
+    s = Schedule(todo, keep_going=True)
+    s.start()
+    assert _released(s.handle(TaskErred("render/synthetic/a/shard-0", "RuntimeError: x"))) == []
+    assert s.result.skipped == {"double/synthetic/a/shard-0": "upstream render/synthetic/a/shard-0 failed"}
     for tid in ("render/synthetic/a/shard-1", "render/synthetic/b/shard-0", "render/synthetic/b/shard-1"):
-        s.succeed(tid)
+        s.handle(TaskFinished(tid))
     out = []
     for tid in ("double/synthetic/a/shard-1", "double/synthetic/b/shard-0", "double/synthetic/b/shard-1"):
-        out += s.succeed(tid)
+        out += _released(s.handle(TaskFinished(tid)))
     assert out == ["summary"]  # failures included: the report runs over partial results
 
 
