@@ -119,6 +119,67 @@ def test_no_module_over_500_lines(path):
     assert n <= 520, f"{path}: {n} lines (keep modules under ~500 lines)"
 
 
+# --------------------------------------------------------------------------------------------
+# Size budget: no function over 60 lines in v360/
+# --------------------------------------------------------------------------------------------
+FUNCTION_LINES = 60
+
+# The functions over the budget today (issue 27), each to be split when its module is next worked on;
+# remove an entry when it is (a stale entry fails the test too).
+FUNCTION_SIZE_EXCEPTIONS = {
+    "v360/export/cli.py::export",  # the export command's whole flow (export/ is being reworked)
+    "v360/labels/tables.py::build_mp3d_tables",  # one table per block of the mpcat40 / category TSVs
+    "v360/render/scene.py::BlenderScene._build_mesh",  # bpy mesh, materials and Cryptomatte ids in one pass
+    "v360/render/scene.py::BlenderScene._calibrate_centre_offset",  # the panorama-centre calibration render
+    "v360/render/shard.py::render_views",  # a shard's render loop (views x cameras, server protocol)
+    "v360/report/pages.py::_dataset_checks",  # the QA report's dataset table
+    "v360/report/pages.py::_building_summary",  # the QA report's building table
+    "v360/sources/common.py::transfer_face_labels",  # label transfer onto a fused mesh
+    "v360/sources/obj.py::read_obj",  # the OBJ reader's one pass over the lines
+    "v360/sources/ply.py::_parse_header",  # the PLY header grammar
+    "v360/sources/synthetic/real_rooms.py::build_real_room",  # one generator of scan-like rooms
+    "v360/sources/synthetic/writers.py::_write_house",  # the .house writer, record by record
+    "v360/stages/crf.py::fill_layout",  # the CRF stage's pure function (stages/ are being reworked)
+    "v360/stages/floor_checks.py::column_floor_boundary",  # the per-column floor boundary checks
+}
+
+
+def function_sizes(source: str) -> dict[str, int]:
+    """{qualified name (Class.method, outer.inner): lines from `def` to its last line} of every
+    function in `source`."""
+    out: dict[str, int] = {}
+
+    def visit(node: ast.AST, prefix: str) -> None:
+        for child in ast.iter_child_nodes(node):
+            if isinstance(child, (ast.FunctionDef, ast.AsyncFunctionDef, ast.ClassDef)):
+                name = prefix + child.name
+                if not isinstance(child, ast.ClassDef):
+                    out[name] = child.end_lineno - child.lineno + 1
+                visit(child, name + ".")
+            else:
+                visit(child, prefix)
+
+    visit(ast.parse(source), "")
+    return out
+
+
+def test_function_sizes_counts_methods_and_nested_functions():
+    src = "class A:\n    def f(self):\n        def g():\n            pass\n        return g\n\n\ndef h():\n    pass\n"
+    assert function_sizes(src) == {"A.f": 4, "A.f.g": 2, "h": 2}
+
+
+def test_no_function_over_60_lines_in_v360():
+    found = {}
+    for p in sorted(PACKAGE.rglob("*.py")):
+        for name, n in function_sizes(p.read_text(encoding="utf-8")).items():
+            if n > FUNCTION_LINES:
+                found[f"{p.relative_to(ROOT).as_posix()}::{name}"] = n
+    over = {k: n for k, n in found.items() if k not in FUNCTION_SIZE_EXCEPTIONS}
+    assert over == {}, f"functions over {FUNCTION_LINES} lines (split them): {over}"
+    stale = sorted(FUNCTION_SIZE_EXCEPTIONS - set(found))
+    assert stale == [], f"no longer over {FUNCTION_LINES} lines: remove from FUNCTION_SIZE_EXCEPTIONS: {stale}"
+
+
 def test_pyproject_lists_every_package():
     """A package missing from [tool.setuptools] packages is left out of a non-editable install."""
     import tomllib
