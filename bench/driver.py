@@ -14,7 +14,7 @@ For each size:
   dask        a local cluster of 2 worker processes: wall per task, and the driver's overhead =
               (wall - busy time of the workers / 2) / tasks, busy time from dask's task stream
               (every task's compute span on its worker); the runner's default: a shard's post-render
-              tasks fused into one dask task (runner.shard_chain);
+              tasks fused into one dask task (placement.shard_chain);
   unfused     the same with every task its own dask task (the baseline, in the same command);
   plan        build_plan on the finished store (every task done: every marker read);
   status, dry-run   `v360-build --status` / `--dry-run` on it, in this process;

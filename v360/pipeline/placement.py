@@ -1,5 +1,5 @@
 """Where the driver sends tasks: building placement (scene affinity) and chains of a shard's tasks
-fused into one dask task. Pure functions of the plan's tasks (v360/pipeline/runner.py uses them)."""
+fused into one dask task. Pure functions of the plan's tasks (v360/pipeline/schedule.py uses them)."""
 from __future__ import annotations
 
 from .plan import PlannedTask
