@@ -260,9 +260,16 @@ def test_a_lost_worker_while_stopping_fails_or_skips_its_task_but_never_resubmit
 
 def test_a_window_of_one_runs_in_plan_order_like_the_inline_loop():
     todo = _todo(buildings=("a", "b"), shards=2, stages=("render", "matte", "crf"))
+    first = tid("render", "a", 0)
+    assert Schedule(todo, window=1).start() == [Submit(first)]  # one at a time
     sched = Schedule(todo, window=1)
     seen = _run_all(sched)
     assert _submitted(seen) == list(todo)
+    # without keep-going the first failure stops the inline run: nothing after it runs
+    sched = Schedule(todo, window=1)
+    seen = _run_all(sched, lambda t: TaskErred(t, "E: e") if t == tid("render", "a", 1) else TaskFinished(t))
+    assert _submitted(seen) == [first, tid("render", "a", 1)]
+    assert sched.result.succeeded == [first] and len(sched.result.skipped) == len(todo) - 2
     sched = Schedule(todo, window=1, keep_going=True)
     seen = _run_all(sched, lambda t: TaskErred(t, "E: e") if t == tid("matte", "a", 1) else TaskFinished(t))
     assert _submitted(seen) == [t for t in todo if t not in (tid("crf", "a", 1),)]
