@@ -107,8 +107,6 @@ def _sweep_render_temp() -> None:
     procs.sweep_stale()
 
 
-
-
 def _marker_text(summary) -> str | None:
     """The text of a task's marker that execute_task returned (object stores only)."""
     text = summary.get("marker") if isinstance(summary, dict) else None
