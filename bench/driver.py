@@ -188,7 +188,9 @@ def _write_indexes(loc: str, url: str) -> float:
     dataset tasks), its markers' texts through marker_cache.write_building_index, as the driver does
     when the building's last task settles (one index GET and one PUT a building)."""
     from v360.pipeline.files import Files
-    from v360.pipeline.marker_cache import _each, marker_prefix, write_building_index
+    from concurrent.futures import ThreadPoolExecutor
+
+    from v360.pipeline.marker_cache import marker_prefix, write_building_index
 
     base = Path(loc)
     by: dict[str, dict[str, str]] = {}
@@ -198,7 +200,8 @@ def _write_indexes(loc: str, url: str) -> float:
             by.setdefault(marker_prefix(rel), {})[rel] = p.read_text(encoding="utf-8")
     files = Files(url)
     t0 = time.perf_counter()
-    ok = _each(lambda item: write_building_index(files, *item), sorted(by.items()))  # the build writes them
+    with ThreadPoolExecutor(max_workers=8) as pool:  # the build writes them
+        ok = list(pool.map(lambda item: write_building_index(files, *item), sorted(by.items())))
     elapsed = time.perf_counter() - t0  # one at a time, spread over its run; the bench on a few threads
     if not all(ok):
         raise SystemExit("a building index could not be written to moto")

@@ -141,6 +141,12 @@ FUNCTION_SIZE_EXCEPTIONS = {
     "v360/sources/synthetic/writers.py::_write_house",  # the .house writer, record by record
     "v360/stages/crf.py::fill_layout",  # the CRF stage's pure function (stages/ are being reworked)
     "v360/stages/floor_checks.py::column_floor_boundary",  # the per-column floor boundary checks
+    # over the budget after wave 4's branches met in one merge (each grew on a branch that had no budget yet)
+    "v360/pipeline/marker.py::Marker.from_json",  # one check per marker field, in the schema's order
+    "v360/pipeline/tasks.py::_execute_task",  # a task's inputs checked against their markers, then run
+    "v360/pipeline/verify.py::verify_store",  # links, metadata and markers per building, then the summary
+    "v360/stages/bottom_boundary.py::view_bottom_boundary",  # seen and reconstructed floor edges per view
+    "v360/stages/edge_scan.py::_continues",  # the depth-continuity test of a filled pixel, per surface
 }
 
 

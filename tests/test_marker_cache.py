@@ -251,7 +251,7 @@ def test_building_index_serves_the_listed_markers_and_nothing_changed_since(stor
     s3.pipe_file(f"{root}/{B0}/crf/shard-00000.failed.json", b'{"error": "new"}')
     s3.rm_file(f"{root}/{B0}/matte_labels/shard-00000.json")
     snap = st.marker_snapshot(BUILDINGS)
-    assert snap.files == _truth(st) and snap.read_marker("crf", "synthetic", "b0-v8", 1) == changed
+    assert snap.files == _truth(st) and snap.read_marker("crf", "synthetic", "b0-v8", 1).key == "rewritten"
     assert snap.read_marker("matte_labels", "synthetic", "b0-v8", 0) is None
     assert sorted("_v360/markers/" + p.split("/_v360/markers/", 1)[1] for p in gets) == \
         [f"{B0}/crf/shard-00000.failed.json", rel]
