@@ -557,6 +557,15 @@ def test_a_long_lived_reader_never_serves_a_small_array_kept_from_before_a_rebui
     np.testing.assert_array_equal(first["colsum"], clean["colsum"][0, 0])
     np.testing.assert_array_equal(first["depth"], clean["depth"][0, 0])
     assert build(store, lst, "--set", "render.scale=2") == 0
+    new = arrays(store)
+    assert not np.array_equal(new["colsum"][0, 1], clean["colsum"][0, 1])
+    assert not np.array_equal(new["depth"][0, 1], clean["depth"][0, 1])
+    s = ds.sample(BUILDING, 0, 1, arrays=["colsum", "depth"])
+    np.testing.assert_array_equal(s["colsum"], new["colsum"][0, 1])
+    np.testing.assert_array_equal(s["depth"], new["depth"][0, 1])
+
+
+# ================================================================================================
 # issue 26 (branch i26-marker): every shard read is checked against its marker's digest; one typed
 # marker (state.Marker): a marker that does not parse, validate or belong to its task is damage.
 # Each case states what the reader, --status, --verify and a rebuild do; the rebuilt store equals a clean one.
@@ -827,13 +836,3 @@ def test_i26_the_export_names_a_forged_same_size_shard(export_store, tmp_path, c
     captured = capsys.readouterr()
     assert "area_5b" in captured.err and "crc32c differs" in captured.err, captured.err
     assert "1 of 2 views exported" in captured.out, captured.out
-=======
-    new = arrays(store)
-    assert not np.array_equal(new["colsum"][0, 1], clean["colsum"][0, 1])
-    assert not np.array_equal(new["depth"][0, 1], clean["depth"][0, 1])
-    s = ds.sample(BUILDING, 0, 1, arrays=["colsum", "depth"])
-    np.testing.assert_array_equal(s["colsum"], new["colsum"][0, 1])
-    np.testing.assert_array_equal(s["depth"], new["depth"][0, 1])
-
-
-# =========================================================================================
