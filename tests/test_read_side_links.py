@@ -333,7 +333,8 @@ def test_ctrl_c_or_sigterm_during_a_read_side_command_is_one_line_and_its_exit_s
     store, lst, _ = built
     argv = {"verify": ["--verify", "--out", str(store)],
             "status": ["--buildings", str(lst), *_args(store, "--status")],
-            "export": ["--store", str(export_store), "--format", "3d60", "--no-progress", "--out", str(tmp_path / "e")]}
+            "export": ["--store", str(export_store), "--format", "3d60", "--no-progress", "--workers", "0",  # in-process:
+                       "--out", str(tmp_path / "e")]}  # the patched reader is this process's
     p = subprocess.Popen([sys.executable, "-c", _COMMANDS[command], *argv[command]], stdout=subprocess.PIPE,
                          stderr=subprocess.PIPE, env=env_with_tests(), text=True)
     assert p.stdout.readline() == "v360-test: started\n"
