@@ -16,8 +16,10 @@ Per room, view and rig camera:
   is the fused mesh's own face label (what a real annotation gives) on >= 99.9 %; the agreement
   with the clean room's label there is reported beside it (a property of the input);
 - recall: valid columns among those whose truth boundary is in plain view (helpers/plain_view),
-  printed, and asserted against RECALL_MIN (below the issue's 0.9 target until the stage work of
-  issue 25 lands: raise it then);
+  printed, and asserted against the issue's 0.9 target (RECALL_GAPS: a measured gap, named);
+- no exception for the fused mesh: a valid column that follows the fused mesh's own edge but is
+  more than 2 px off the clean truth (the fused L-room's beam 4 cm beside a camera) fails; the
+  stages must mark such a column invalid (edge_scan: boundary_top_status 3, not placeable);
 - the clean twin of each room (its truth surfaces rendered exactly in numpy) gets the same
   boundary checks and figures, beside the fused room's;
 - fillets: a fused concave corner is rounded by a few mm to a few cm, and flat 10 cm away.
@@ -35,7 +37,7 @@ import pytest
 
 from helpers.analytic import run_layout_stages
 from helpers.plain_view import boundary_in_plain_view, recall
-from helpers.surface_render import _layout_of_labels, render_rig, shell_surfaces, truth_boundaries
+from helpers.surface_render import render_rig, shell_surfaces, truth_boundaries
 from test_render import FakeCtx, cast_surfaces, surface_arrays
 from v360 import conventions
 from v360.conventions import CAMERAS, lon_lat_to_direction, theta_to_row
@@ -43,6 +45,7 @@ from v360.render import params as render_params, stage as render_stage
 from v360.sources import load_building
 from v360.sources import synthetic
 from v360.sources.synthetic import scanner
+from v360.stages.edge_scan import TOP_KEPT, TOP_UNPLACEABLE
 from v360.stages.floor_checks import COLUMN_OK
 
 pytestmark = pytest.mark.blender
@@ -52,14 +55,14 @@ SPP = 16
 ROOMS = ("cluttered_room", "l_room", "soffit_room", "platform_room", "bedroom")
 MAX_ERR_PX = 2.0
 LABEL_MIN = 0.999
-# Recall of plain-view boundaries the stages must reach today. Issue 25's target is 0.9 for both;
-# it needs the observed-edge acceptance of the layout stages (branch i25-yield). Raise these to
-# RECALL_TARGET once that is merged.
+# Recall of plain-view boundaries: issue 25's target, on every room and its clean twin, except
+# where RECALL_GAPS names a measured gap.
 RECALL_TARGET = 0.9
-RECALL_MIN = {"top": 0.95, "bottom": 0.6}  # measured today: top >= 0.98, floor >= 0.65 (soffit)
-# valid top columns allowed off the clean truth where they are on the fused mesh's own top (the
-# fused mesh differs from the clean room by cm next to a camera), as a share of the valid columns
-FUSED_ONLY_MAX = 0.01
+# (room, boundary) -> the recall asserted instead of the target, at the measured level (open gaps):
+# - the fused soffit's floor line: 0.880 measured. The declined plain-view columns are under the
+#   soffit, where the fused soffit face and the wall behind it (fillets, waves) fail the seen-edge
+#   checks; the clean twin reaches 1.000.
+RECALL_GAPS = {("soffit_room", "bottom"): 0.87}
 REPORT: dict[str, float] = {}
 
 
@@ -174,29 +177,13 @@ def test_labels_are_the_fused_faces(room):
     REPORT[f"{name} labels = clean room (min over cameras)"] = min(clean)
 
 
-def fused_top(caster, mesh, cam, samples: int = 1024) -> np.ndarray:
-    """theta (W,) of the first ceiling -> wall transition top-down on the fused mesh's own face
-    labels (what was rendered), per pixel-centre column; NaN = none."""
-    w = 2 * H
-    lon = 2 * np.pi * ((np.arange(w) + 0.5) / w - 0.5)
-    th = (np.arange(samples) + 0.5) / samples * np.pi
-    d = lon_lat_to_direction(np.broadcast_to(lon[:, None], (w, samples)),
-                             np.broadcast_to(np.pi / 2 - th[None, :], (w, samples))).reshape(-1, 3)
-    f, _ = caster.cast(cam, d)
-    lab = np.where(f >= 0, mesh.face_label[np.maximum(f, 0)], -1)
-    cls = np.where(f >= 0, _layout_of_labels(lab), 0).reshape(w, samples)
-    trans = (cls[:, :-1] == 1) & (cls[:, 1:] == 2)
-    k = np.argmax(trans, axis=1)
-    return np.where(trans.any(axis=1), (th[k] + th[np.minimum(k + 1, samples - 1)]) / 2, np.nan)
-
-
-def score_boundaries(name, truth, a, cams, fused_mesh=None):
-    """Assert the error bound and the reasons; record and assert recall. fused_mesh: the mesh
-    rendered, when it is not the clean room. Returns nothing."""
+def score_boundaries(name, truth, a, cams, recall_min):
+    """Assert the error bound against the clean truth (no exception for what the fused mesh shows)
+    and the reasons; record and assert recall (recall_min: {"top": r, "bottom": r}). Returns
+    nothing."""
     err = {"top": 0.0, "bottom": 0.0}
     valid = {"top": [0, 0], "bottom": [0, 0]}
     rec = {"top": [0, 0], "bottom": [0, 0]}
-    fused_only = {"top": 0, "bottom": 0}
     for v in range(len(cams)):
         for c in range(4):
             tt, tb = truth_boundaries(truth, cams[v, c], 2 * H)
@@ -227,22 +214,6 @@ def score_boundaries(name, truth, a, cams, fused_mesh=None):
                         REPORT.get(f"{name} {which}: columns > {MAX_ERR_PX} px off the centre truth, within the footprint", 0) \
                         + float(((e > MAX_ERR_PX) & ok & (fp <= MAX_ERR_PX)).sum())
                     e = np.where(np.isfinite(fp), np.minimum(e, fp), e)
-                if which == "top" and fused_mesh is not None and (e[ok] > MAX_ERR_PX).any():
-                    # the fused mesh is not the clean room by a few cm (noise, fillets, a beam's
-                    # rounded edge); next to a camera that is many rows. A valid top off the clean
-                    # truth must then be on the fused mesh's own top (what was rendered); such
-                    # columns are counted (FUSED_ONLY_MAX bounds them) and reported.
-                    caster, mesh = fused_mesh
-                    own = rows_err(a[key][v, c], fused_top(caster, mesh, cams[v, c]))
-                    off = ok & (e > MAX_ERR_PX)
-                    assert (own[off] <= MAX_ERR_PX).all(), (name, v, CAMERAS[c], which, float(e[off].max()))
-                    fused_only[which] += int(off.sum())
-                    tag = f"{name} {which}: valid columns off the clean truth, on the fused mesh's own top"
-                    REPORT[tag] = REPORT.get(tag, 0) + int(off.sum())
-                    REPORT[f"{name} {which}: worst valid column px off the clean truth (those columns)"] = max(
-                        REPORT.get(f"{name} {which}: worst valid column px off the clean truth (those columns)", 0),
-                        float(e[off].max()))
-                    e = np.where(off, own, e)
                 if ok.any():
                     err[which] = max(err[which], float(e[ok].max()))
                     assert e[ok].max() <= MAX_ERR_PX, (name, v, CAMERAS[c], which, float(e[ok].max()))
@@ -252,6 +223,10 @@ def score_boundaries(name, truth, a, cams, fused_mesh=None):
                 got, n = recall(ok, plain)
                 rec[which][0] += got
                 rec[which][1] += n
+            ts = a["boundary_top_status"][v, c]
+            assert np.all(ts[a["boundary_top_valid"][v, c]] == TOP_KEPT), (name, v, c)
+            tag = f"{name} top: columns not placeable (boundary_top_status {TOP_UNPLACEABLE})"
+            REPORT[tag] = REPORT.get(tag, 0) + int((ts == TOP_UNPLACEABLE).sum())
             bv = a["boundary_bottom_valid"][v, c]
             assert np.all(st[~bv] != COLUMN_OK) and np.all(st[bv] == COLUMN_OK), (name, v, c)
     for which in ("top", "bottom"):
@@ -261,13 +236,21 @@ def score_boundaries(name, truth, a, cams, fused_mesh=None):
         REPORT[f"{name} {which}: plain-view share"] = rec[which][1] / valid[which][1]
         REPORT[f"{name} {which}: recall on plain view"] = r
         assert rec[which][1] > 0.1 * valid[which][1], (name, which)  # the boundary is in view somewhere
-        assert r >= RECALL_MIN[which], (name, which, r, f"target {RECALL_TARGET}")
-        assert fused_only[which] <= FUSED_ONLY_MAX * valid[which][0], (name, which, fused_only[which])
+        assert r >= recall_min[which], (name, which, r, f"target {RECALL_TARGET}")
+
+
+def recall_min(room: str, fused: bool) -> dict[str, float]:
+    return {w: RECALL_GAPS.get((room, w), RECALL_TARGET) if fused else RECALL_TARGET for w in ("top", "bottom")}
 
 
 def test_boundaries_right_or_invalid_and_recall(room):
     name, fused, a, cams, building, _ = room
-    score_boundaries(name, fused.truth, a, cams, (MeshCaster(building.mesh), building.mesh))
+    if name == "l_room":
+        # view 1's right camera is 4 cm beside the beam's face: the fused beam's rounded edge and
+        # underside are what its top columns by the seam and at the beam's face see; a centimetre
+        # there is many rows, so those columns must be refused with their reason
+        assert (a["boundary_top_status"][1, 3] == TOP_UNPLACEABLE).sum() >= 20
+    score_boundaries(name, fused.truth, a, cams, recall_min(name, fused=True))
 
 
 @pytest.mark.parametrize("name", ROOMS)
@@ -277,7 +260,7 @@ def test_clean_twin(name):
     truth = synthetic.truth(name)
     a, cams = render_rig(truth, H)
     run_layout_stages(a, rig=conventions.rig_offsets(0.26))
-    score_boundaries(f"{name} (clean twin)", truth, a, cams)
+    score_boundaries(f"{name} (clean twin)", truth, a, cams, recall_min(name, fused=False))
 
 
 # free corners of the clean rooms: (room, what, point on the corner line, other end, wall normal, floor /

@@ -370,3 +370,58 @@ def test_thin_object_filled_as_ceiling_never_moves_the_top():
     np.testing.assert_allclose(kept, truth_y, atol=1e-6)
     none, _ = scan_boundaries(L, U, params=EdgeScanParams(max_gap_rows=0), depth=D)
     assert np.all(np.isnan(none))
+
+
+def _wall_column_panorama(h: int, wall_rho: float, wall_normal, ceiling_z: float = 1.1):
+    """A panorama whose every column sees a ceiling at ceiling_z above the camera down to its corner
+    with a vertical wall at plan distance wall_rho (the wall's pixels carry wall_normal): layout,
+    depth and normals as the render gives them. Returns (layout, depth, normal, y_top)."""
+    w = 2 * h
+    _, lat = pixel_lon_lat(h, w)
+    y_top = h * np.arctan2(wall_rho, ceiling_z) / np.pi
+    rows = np.arange(h)[:, None] + 0.5
+    ceiling = np.broadcast_to(rows < y_top, (h, w))
+    lay = np.where(ceiling, 1, 2).astype(np.uint8)
+    sin_lat = np.sin(lat)[:, None]
+    depth = np.where(ceiling, ceiling_z / np.maximum(sin_lat, 1e-9), wall_rho / np.cos(lat)[:, None])
+    normal = np.zeros((h, w, 3), np.float32)
+    normal[ceiling] = (0, 0, -1)
+    normal[~ceiling] = wall_normal
+    return lay, depth.astype(np.float32), normal, np.full(w, y_top)
+
+
+def test_top_on_a_wall_grazing_past_the_camera_is_not_placeable():
+    """A top boundary is kept only where a wall 1 cm off its plane would move it by at most
+    max_offset_shift_px (edge_scan's placement test): a wall facing the column 2 m away is kept
+    (shift ~0.2 rows), the same wall seen at 3 degrees (a beam's face 4 cm beside the camera), or a
+    face labelled wall that faces down (a beam's underside), is refused with status 3."""
+    from v360.stages.edge_scan import TOP_KEPT, TOP_UNPLACEABLE, top_offset_shift
+
+    h = 64
+    lon, _ = pixel_lon_lat(h, 2 * h)
+    p = EdgeScanParams()
+    for normal, rho, want in (("facing", 2.0, TOP_KEPT), ("grazing", 0.8, TOP_UNPLACEABLE),
+                              ("down", 0.8, TOP_UNPLACEABLE)):
+        cols = {"facing": None, "grazing": 0.05, "down": None}[normal]
+        lay, depth, nrm, y_top = _wall_column_panorama(h, rho, (0.0, 0.0, 0.0))
+        wall = lay == 2
+        if normal == "down":
+            nrm[wall] = (0.0, 0.0, -1.0)
+        else:
+            # per column: the wall's horizontal normal against the column's direction (cos = 1
+            # facing, 0.05 grazing)
+            c = 1.0 if cols is None else cols
+            d = np.stack([np.sin(lon), np.cos(lon)], 1)
+            side = np.stack([d[:, 1], -d[:, 0]], 1)
+            n_h = -(c * d + np.sqrt(1 - c * c) * side)
+            nrm[..., 0] = np.where(wall, n_h[None, :, 0], nrm[..., 0])
+            nrm[..., 1] = np.where(wall, n_h[None, :, 1], nrm[..., 1])
+        shift = top_offset_shift(y_top, lay, depth, nrm, None, p)
+        out = edge_scan(lay, lay, None, p, None, depth, nrm)
+        assert np.all(out["boundary_top_status"] == want), (normal, np.unique(out["boundary_top_status"]))
+        assert np.isfinite(out["boundary_top"]).all() == (want == TOP_KEPT), normal
+        assert np.isfinite(out["boundary_top_raw"]).all(), normal  # the raw scan keeps it
+        if normal == "facing":
+            assert shift.max() < 0.3
+        # without normals there is no placement test
+        assert np.isfinite(edge_scan(lay, lay, None, p, None, depth)["boundary_top"]).all()

@@ -120,6 +120,7 @@ def render_view(cam: np.ndarray, h: int = H) -> dict:
         "semantic": sem, "nyu40": np.vectorize(NYU.get)(kind).astype(np.uint8), "layout": layout,
         "layout_unfilled": layout_unfilled, "boundary_top": top_f, "boundary_top_raw": top + 0.003,
         "boundary_bottom_raw": (bottom - 0.04).astype(np.float32), "boundary_bottom": bottom_f,
+        "boundary_top_status": np.where(top_valid, 0, 2).astype(np.uint8),
         "depth_valid": (depth > 0) & (depth < 100), "boundary_top_valid": top_valid,
         "boundary_bottom_valid": bottom_valid, "valid_top_fraction": np.float32(valid_top),
         "valid_bottom_fraction": np.float32(valid_bottom),

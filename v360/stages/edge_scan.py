@@ -36,6 +36,16 @@ under the ceiling line, filled as ceiling by its downward underside, as wall by 
 (floor) line and the wall plane seen either side meet, if it falls inside the gap; a wider gap,
 or a meeting line outside it, leaves the column without a boundary. Never on the object.
 
+Placement (top only, issue 25): a top boundary must be placeable from its wall. If the wall under
+it (its first `continuity_rows` pre-fill wall pixels) stood `wall_offset_m` off its plane, the
+ceiling-wall corner would move along the column by wall_offset_m / |cos| (cos between the column's
+horizontal direction and the wall's horizontal normal), i.e. by that times cos(theta) sin(theta) /
+rho in theta (rho: the wall's plan distance). Where that is more than `max_offset_shift_px` rows
+(a wall passing a few cm beside the camera, seen at grazing incidence; a face labelled wall that is
+not vertical: a beam's underside, a rounded edge), the column has no top boundary
+(`boundary_top_status` 3): a fused scan is only right to about a centimetre, and there a
+centimetre is many rows.
+
 Filtering (top only): per column, the median of its valid neighbours in a circular window of
 `median_window` columns (the column itself excluded; NaN neighbours: no transition, no
 evidence, are left out) and the MAD of those neighbours around it; the column is rejected if it
@@ -59,6 +69,12 @@ from v360.labels.tables import tables_for
 from v360.pipeline.stage import ArraySpec, ConfigError, Params, Stage, TaskContext, param
 
 MAD_SCALE = 1.4826  # MAD -> standard deviation for Gaussian noise
+# boundary_top_status codes (per column)
+TOP_KEPT, TOP_NONE, TOP_REJECTED, TOP_UNPLACEABLE = 0, 1, 2, 3
+TOP_REASONS = {TOP_KEPT: "kept", TOP_NONE: "no ceiling-wall transition with its evidence and continuity",
+               TOP_REJECTED: "rejected against its neighbours (MAD, or too few to judge)",
+               TOP_UNPLACEABLE: "wall under it not placeable: a wall offset of wall_offset_m moves it too far"}
+MIN_VERTICAL_NH = 0.5  # mean horizontal normal length of a wall that is vertical enough to place a top on
 
 
 @dataclass(frozen=True)
@@ -92,6 +108,12 @@ class EdgeScanParams(Params):
     max_gap_rows: int = param(2, ge=0, le=16,
                               doc="rows of filled pixels that continue neither surface (a thin object) a boundary "
                                   "may bridge, at the line where the surfaces either side meet (0 = none)")
+    wall_offset_m: float = param(0.01, ge=0.0,
+                                 doc="a top boundary is kept only if the wall under it standing this far off its "
+                                     "plane (a fused scan's waves, fillets, rounded edges) moves it by at most "
+                                     "max_offset_shift_px rows (0 = no test)")
+    max_offset_shift_px: float = param(1.0, gt=0.0,
+                                       doc="rows a top boundary may move for a wall wall_offset_m off its plane")
 
     def check(self) -> None:
         if self.median_window % 2 != 1:
@@ -331,6 +353,46 @@ def scan_boundaries(layout: np.ndarray, layout_unfilled: np.ndarray | None = Non
     return y_top, h - y_b
 
 
+def top_offset_shift(y_top: np.ndarray, layout_unfilled: np.ndarray, depth: np.ndarray, normal: np.ndarray,
+                     wall_like: np.ndarray | None, params: EdgeScanParams = EdgeScanParams()) -> np.ndarray:
+    """Rows each top boundary would move if the wall under it stood params.wall_offset_m off its
+    plane (module doc, "Placement"). y_top float64 (W,) rows (NaN = none), layout_unfilled uint8
+    (H, W), depth float32 (H, W) radial, normal float32 (H, W, 3) world, wall_like bool (H, W) or
+    None -> float64 (W,): NaN where there is no top or no wall depth under it (nothing to judge),
+    inf where the wall pixels are not vertical (mean horizontal normal shorter than
+    MIN_VERTICAL_NH)."""
+    h, w = depth.shape
+    lon, lat = pixel_lon_lat(h, w)
+    col_dir = np.stack([np.sin(lon), np.cos(lon)], 1)  # horizontal direction of each column (conventions)
+    d_all = np.asarray(depth, np.float64)
+    n_all = np.asarray(normal, np.float64)
+    m = max(params.continuity_rows, 1)
+    out = np.full(w, np.nan)
+    for j in np.flatnonzero(np.isfinite(y_top)):
+        rows = np.arange(int(np.floor(y_top[j])), min(h, int(np.floor(y_top[j])) + m))
+        rows = rows[rows >= 0]
+        is_wall = layout_unfilled[rows, j] == LAYOUT_WALL
+        if wall_like is not None:
+            is_wall |= wall_like[rows, j]
+        d = d_all[rows, j]
+        with np.errstate(invalid="ignore"):
+            is_wall &= np.isfinite(d) & (d > 0) & (d < BLENDER_DEPTH_MISS) & np.isfinite(n_all[rows, j]).all(-1)
+        if not is_wall.any():
+            continue
+        rows = rows[is_wall]
+        n_h = n_all[rows, j, :2].mean(axis=0)
+        n_len = float(np.hypot(*n_h))
+        if n_len < MIN_VERTICAL_NH:
+            out[j] = np.inf
+            continue
+        cos = abs(float(col_dir[j] @ n_h)) / n_len
+        rho = float(np.median(d_all[rows, j] * np.cos(lat[rows])))
+        th = np.pi * y_top[j] / h
+        shift = abs(np.cos(th) * np.sin(th)) / max(rho, 1e-6) * params.wall_offset_m / max(cos, 1e-9)
+        out[j] = shift * h / np.pi
+    return out
+
+
 def circular_neighbours(x: np.ndarray, window: int) -> np.ndarray:
     """The window - 1 circular neighbours of each column (the column itself left out).
     float64 (W,) -> (window - 1, W)."""
@@ -364,22 +426,37 @@ def reject_outliers(y: np.ndarray, params: EdgeScanParams = EdgeScanParams()) ->
 
 def edge_scan(layout: np.ndarray, layout_unfilled: np.ndarray | None = None, fractions: np.ndarray | None = None,
               params: EdgeScanParams = EdgeScanParams(), wall_like: np.ndarray | None = None,
-              depth: np.ndarray | None = None) -> dict[str, np.ndarray]:
-    """Boundaries of one panorama (inputs as in scan_boundaries).
+              depth: np.ndarray | None = None, normal: np.ndarray | None = None) -> dict[str, np.ndarray]:
+    """Boundaries of one panorama (inputs as in scan_boundaries; normal float32 (H, W, 3) world
+    normals, with depth and layout_unfilled for the placement test, None = no test).
 
     Returns float32 (W,) arrays of theta (radians from the zenith): boundary_top (filtered, NaN
-    where none or rejected), boundary_top_raw, boundary_bottom_raw (NaN where none).
+    where none, rejected or not placeable), boundary_top_raw, boundary_bottom_raw (NaN where
+    none); boundary_top_status uint8 (W,) (TOP_REASONS).
     """
     h = np.asarray(layout).shape[0]
     y_top, y_bot = scan_boundaries(layout, layout_unfilled, fractions, params, wall_like, depth)
-    kept, _ = reject_outliers(y_top, params)
+    status = np.where(np.isfinite(y_top), TOP_KEPT, TOP_NONE).astype(np.uint8)
+    y_placed = y_top
+    if params.wall_offset_m > 0 and normal is not None and depth is not None and layout_unfilled is not None:
+        shift = top_offset_shift(y_top, np.asarray(layout_unfilled), np.asarray(depth), np.asarray(normal),
+                                 None if wall_like is None else np.asarray(wall_like, bool), params)
+        with np.errstate(invalid="ignore"):
+            unplaceable = shift > params.max_offset_shift_px
+        status[unplaceable] = TOP_UNPLACEABLE
+        # an unplaceable column is no neighbour either: its row says nothing about the line
+        y_placed = np.where(unplaceable, np.nan, y_top)
+    kept, rejected = reject_outliers(y_placed, params)
+    status[rejected] = TOP_REJECTED
     f32 = lambda y: row_to_theta(y, h).astype(np.float32)  # noqa: E731
-    return {"boundary_top": f32(kept), "boundary_top_raw": f32(y_top), "boundary_bottom_raw": f32(y_bot)}
+    return {"boundary_top": f32(kept), "boundary_top_raw": f32(y_top), "boundary_bottom_raw": f32(y_bot),
+            "boundary_top_status": status}
 
 
 def run(ctx: TaskContext) -> None:
     """Reads crf.layout / layout_unfilled (V, 4, H, W), render.matte_label / matte_coverage
-    (V, 4, H, W, K), render.normal (V, 4, H, W, 3), render.depth (V, 4, H, W); writes boundary_top, boundary_top_raw, boundary_bottom_raw float32 (V, 4, W)."""
+    (V, 4, H, W, K), render.normal (V, 4, H, W, 3), render.depth (V, 4, H, W); writes boundary_top, boundary_top_raw, boundary_bottom_raw float32 (V, 4, W) and boundary_top_status
+    uint8 (V, 4, W)."""
 
     tables = tables_for(ctx)
     layout = ctx.read("layout")
@@ -387,16 +464,17 @@ def run(ctx: TaskContext) -> None:
     walls = ctx.params.max_vertical_nz > 0
     ml = ctx.read("matte_label") if ctx.params.subpixel or walls else None
     mc = ctx.read("matte_coverage") if ctx.params.subpixel or walls else None
-    normal = ctx.read("normal") if walls else None
+    normal = ctx.read("normal") if walls or ctx.params.wall_offset_m > 0 else None
     depth = ctx.read("depth") if ctx.params.continuity_rows > 0 else None
     n, cams, _, w = layout.shape
     out = {k: np.full((n, cams, w), np.nan, np.float32) for k in ("boundary_top", "boundary_top_raw", "boundary_bottom_raw")}
+    out["boundary_top_status"] = np.full((n, cams, w), TOP_NONE, np.uint8)
     for i in range(n):
         for c in range(cams):
             frac = layout_fractions(ml[i, c], mc[i, c], tables) if ctx.params.subpixel else None
             wl = unlabelled_walls(ml[i, c], mc[i, c], normal[i, c], ctx.params.max_vertical_nz) if walls else None
             res = edge_scan(layout[i, c], unfilled[i, c], frac, ctx.params, wl,
-                            None if depth is None else depth[i, c])
+                            None if depth is None else depth[i, c], None if normal is None else normal[i, c])
             for k, v in res.items():
                 out[k][i, c] = v
             if not np.isfinite(res["boundary_top_raw"]).any():
@@ -412,9 +490,14 @@ STAGE = Stage(
         ArraySpec("boundary_top", "float32", ("W",), fill=np.nan, doc="θ of the ceiling–wall boundary per column (MAD-filtered; NaN = rejected / none)"),
         ArraySpec("boundary_top_raw", "float32", ("W",), fill=np.nan, doc="θ of the raw top-down scan (NaN = no transition)"),
         ArraySpec("boundary_bottom_raw", "float32", ("W",), fill=np.nan, doc="θ of the raw bottom-up floor–wall scan (NaN = no transition)"),
+        ArraySpec("boundary_top_status", "uint8", ("W",), fill=TOP_NONE,
+                  doc="per column: 0 top boundary kept, 1 no ceiling–wall transition with its evidence and continuity, "
+                      "2 rejected against its neighbours (MAD), 3 not placeable: the wall under it wall_offset_m (1 cm) off its "
+                      "plane would move it more than edge_scan.max_offset_shift_px (a wall grazing past the camera, "
+                      "a face labelled wall that is not vertical)"),
     ),
     params=EdgeScanParams,
-    version="3",
+    version="4",
     run=run,
     doc="per-column boundary scan with sub-pixel matte refinement, neighbour median + local MAD rejection",
 )
