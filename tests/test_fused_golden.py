@@ -15,7 +15,7 @@ Per room, view and rig camera:
 - labels: on edge-free pixels (a 3 x 3 footprint that sees one fused face label) the matte label
   is the fused mesh's own face label (what a real annotation gives) on >= 99.9 %; the agreement
   with the clean room's label there is reported beside it (a property of the input);
-- recall: valid columns among those whose truth boundary is in plain view (helpers/plain_view),
+- recall: valid columns among those whose truth boundary is in plain view (helpers/visible_recall),
   printed, and asserted against the issue's 0.9 target (RECALL_GAPS: a measured gap, named);
 - no exception for the fused mesh: a valid column that follows the fused mesh's own edge but is
   more than 2 px off the clean truth (the fused L-room's beam 4 cm beside a camera) fails; the
@@ -36,7 +36,7 @@ import numpy as np
 import pytest
 
 from helpers.analytic import run_layout_stages
-from helpers.plain_view import boundary_in_plain_view, recall
+from helpers.visible_recall import plain_view, recall
 from helpers.surface_render import render_rig, shell_surfaces, truth_boundaries
 from test_render import FakeCtx, cast_surfaces, surface_arrays
 from v360 import conventions
@@ -219,7 +219,8 @@ def score_boundaries(name, truth, a, cams, recall_min):
                     assert e[ok].max() <= MAX_ERR_PX, (name, v, CAMERAS[c], which, float(e[ok].max()))
                 valid[which][0] += int(ok.sum())
                 valid[which][1] += ok.size
-                plain = boundary_in_plain_view(truth, cams[v, c], th, H, which, depth=a["depth"][v, c])
+                plain = plain_view(truth, cams[v, c], th, *((1, 2) if which == "top" else (2, 3)), which == "bottom", H,
+                                   depth=a["depth"][v, c])
                 got, n = recall(ok, plain)
                 rec[which][0] += got
                 rec[which][1] += n

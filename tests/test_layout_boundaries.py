@@ -49,7 +49,8 @@ def test_row_edge_transitions():
     assert yt.tolist() == [4, 4, 5, 3, 4, 4, 4, 4]
     assert yb.tolist() == [12, 11, 12, 12, 13, 12, 12, 12]
     out = edge_scan(lay)
-    assert all(v.dtype == np.float32 and v.shape == (W,) for v in out.values())
+    assert all(v.dtype == np.float32 and v.shape == (W,) for k, v in out.items() if k != "boundary_top_status")
+    assert out["boundary_top_status"].dtype == np.uint8 and out["boundary_top_status"].shape == (W,)
     np.testing.assert_allclose(out["boundary_top_raw"], row_to_theta(yt, H), rtol=1e-6)
     np.testing.assert_allclose(out["boundary_top"], out["boundary_top_raw"])
 

@@ -6,7 +6,10 @@ wall for the top, wall over floor for the floor line) at the distance the refere
 nothing stands in front of it and both surfaces are rendered. The reference is the room without
 its thin objects (surfaces named `thin_*`: handrails, curtain rails, pendant lamps) for the top,
 and the room shell (helpers.surface_render.shell_surfaces: soffits and beams removed, openings
-closed, risers as floor) for the floor line. Recall = valid columns among those in plain view.
+closed, risers as floor) for the floor line. Where a rendered depth is given (a fused room: its
+scan holes are not in view), both pixels must also have been rendered (depth > 0). Recall = valid
+columns among those in plain view. The one recall helper of the golden tests (clean rooms,
+tests/test_real_rooms_golden.py; fused rooms, tests/test_fused_golden.py).
 """
 from __future__ import annotations
 
@@ -39,9 +42,11 @@ def _cast(S, cam, lon, theta):
     return depth, cls
 
 
-def plain_view(truth, cam, theta: np.ndarray, upper: int, lower: int, floor_line: bool, height: int) -> np.ndarray:
+def plain_view(truth, cam, theta: np.ndarray, upper: int, lower: int, floor_line: bool, height: int,
+               depth: np.ndarray | None = None) -> np.ndarray:
     """bool (W,): the truth boundary theta (W,) of one camera is in plain view (module doc).
-    upper / lower: the layout classes above / below it (1 ceiling, 2 wall, 3 floor)."""
+    upper / lower: the layout classes above / below it (1 ceiling, 2 wall, 3 floor); depth: the
+    rendered depth (H, W) of that camera, or None (an exact render: every pixel rendered)."""
     w = theta.size
     lon, _ = pixel_lon_lat(height, w)
     full = surface_arrays(truth.surfaces)
@@ -56,7 +61,15 @@ def plain_view(truth, cam, theta: np.ndarray, upper: int, lower: int, floor_line
         d_ref, _ = _cast(ref, cam, lon, t)
         with np.errstate(invalid="ignore"):
             seen &= (c_full == cls_want) & (d_full > 0) & (np.abs(d_full - d_ref) <= 0.01 + 0.005 * d_ref)
+        if depth is not None:
+            row = np.clip(np.floor(t * height / np.pi).astype(int), 0, height - 1)
+            seen &= np.asarray(depth)[row, np.arange(w)] > 0
     return seen
+
+
+def recall(valid: np.ndarray, plain: np.ndarray) -> tuple[int, int]:
+    """(valid columns in plain view, columns in plain view)."""
+    return int((np.asarray(valid) & plain).sum()), int(plain.sum())
 
 
 def visible_recall(truth, cam, valid_top, valid_bottom, height: int):
