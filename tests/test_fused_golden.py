@@ -58,11 +58,10 @@ LABEL_MIN = 0.999
 # Recall of plain-view boundaries: issue 25's target, on every room and its clean twin, except
 # where RECALL_GAPS names a measured gap.
 RECALL_TARGET = 0.9
-# (room, boundary) -> the recall asserted instead of the target, at the measured level (open gaps):
-# - the fused soffit's floor line: 0.880 measured. The declined plain-view columns are under the
-#   soffit, where the fused soffit face and the wall behind it (fillets, waves) fail the seen-edge
-#   checks; the clean twin reaches 1.000.
-RECALL_GAPS = {("soffit_room", "bottom"): 0.87}
+# (room, boundary) -> the recall asserted instead of the target, at the measured level (open gaps;
+# none today: the fused soffit's floor line, 0.880 while the seen edge's wall needed |normal z| <=
+# 0.1, is 0.967 with bottom_boundary.seen_wall_max_nz)
+RECALL_GAPS: dict[tuple[str, str], float] = {}
 REPORT: dict[str, float] = {}
 
 

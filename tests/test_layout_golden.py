@@ -16,7 +16,7 @@ from helpers.analytic import (MP3D, S2D3D, Box, analytic_boundaries, box_room, f
                       render_rig, rig_cameras, run_layout_stages)
 from v360.conventions import CAMERAS, theta_to_row
 from v360.conventions import rig_offsets
-from v360.stages.bottom_boundary import view_bottom_boundary
+from v360.stages.bottom_boundary import BottomBoundaryParams, view_bottom_boundary
 from v360.stages.crf import CrfParams, normal_layout_class
 from v360.stages.floor_checks import SOURCE_SEEN
 from v360.stages.validity import bottom_reason_text
@@ -190,6 +190,30 @@ def test_missing_ceiling_labels_invalidates_boundaries():
         assert err[bv[0, c]].max() < 0.01
     assert set(np.unique(a["layout"])) <= {1, 2, 3}
     assert any(stage == "edge_scan" for stage, *_ in warnings)
+
+
+def test_seen_floor_edge_on_a_wall_whose_normals_wave():
+    """A fused wall's normals wave (|normal z| up to ~0.4 on walls 3-4 m away) while its depths
+    stay on its plane: the seen floor edge is still taken (its wall is checked as one vertical
+    plane on its depths), exactly. The ceiling is unlabelled so only seen edges can be valid; with
+    the old rule (seen_wall_max_nz = max_wall_nz = 0.1) most of them are refused."""
+    scene, scan = box_room()
+    a = render_rig(replace(scene, ceiling_label=-1), scan)
+    rng = np.random.default_rng(7)
+    n = a["normal"]
+    wall = np.abs(n[..., 2]) < 0.01
+    n[..., 2] = np.where(wall, rng.uniform(-0.3, 0.3, wall.shape), n[..., 2])
+    n /= np.linalg.norm(n, axis=-1, keepdims=True)
+    base = {k: v.copy() for k, v in a.items()}
+    run_layout_stages(a)
+    bv = a["boundary_bottom_valid"]
+    assert np.all(a["bottom_source"][bv] == SOURCE_SEEN)
+    for c, (_, tb) in enumerate(truths(scene, scan)):
+        assert bv[0, c].mean() > 0.9, (CAMERAS[c], bv[0, c].mean())
+        err = np.abs(theta_to_row(a["boundary_bottom"][0, c].astype(np.float64), H) - theta_to_row(tb, H))
+        assert err[bv[0, c]].max() < 0.01
+    run_layout_stages(base, params={"bottom_boundary": BottomBoundaryParams(seen_wall_max_nz=0.1)})
+    assert base["boundary_bottom_valid"].mean() < 0.5 * bv.mean()
 
 
 @pytest.mark.parametrize("kind", ["mesh_hole", "depth_zero", "depth_nan"])

@@ -75,6 +75,10 @@ class BottomBoundaryParams(Params):
     max_disagreement_m: float = param(0.03, gt=0.0,
                                       doc="the cameras' floor (ceiling) heights may differ by at most this (metres)")
     max_wall_nz: float = param(0.1, ge=0.0, lt=1.0, doc="wall pixels need |normal z| at most this (a vertical surface)")
+    seen_wall_max_nz: float = param(0.35, ge=0.0, lt=1.0,
+                                    doc="a seen floor edge's wall pixels need |normal z| at most this: a fused wall's "
+                                        "normals wave (measured up to 0.4 on walls 3-4 m away); that the wall is one "
+                                        "vertical plane is checked on its depths (plane_tol_m)")
     plane_rows: int = param(4, ge=1, le=64,
                             doc="rows below the top boundary (and below the raw floor scan) that measure the wall's "
                                 "distance (the column's floor height)")
@@ -380,7 +384,7 @@ STAGE = Stage(
                       "the two boundaries are of different walls, corners use neither)"),
     ),
     params=BottomBoundaryParams,
-    version="4",
+    version="5",
     run=run,
     doc="floor boundary per column from the wall's depth and the floor height, each assumption checked",
 )

@@ -111,6 +111,9 @@ def column_floor_boundary(boundary_top, boundary_bottom_raw, depth, layout_unfil
         vertical = up = down = np.ones((h, w), bool)
     wall_lab = good & vertical & (unf == LAYOUT_WALL)
     wall_any = wall_lab | (good & vertical & wall_like) if wall_like is not None else wall_lab
+    # the seen edge's wall: normals of a fused wall wave, its depths say whether it is one plane
+    steep = np.abs(nz) <= params.seen_wall_max_nz if normal is not None else vertical
+    wall_seen = good & steep & ((unf == LAYOUT_WALL) | (wall_like if wall_like is not None else False))
     floor_px = good & up & (unf == LAYOUT_FLOOR)
     ceil_px = good & down & (unf == LAYOUT_CEILING)
     rows = np.arange(h)[:, None] + 0.5  # row centres
@@ -173,7 +176,7 @@ def column_floor_boundary(boundary_top, boundary_bottom_raw, depth, layout_unfil
         status[:] = NO_FLOOR_PLANE
     status[~has_top] = NO_TOP
     recon = np.where(status == COLUMN_OK, theta_b, np.nan)
-    observed = observed_floor_edge(y_raw, good, rho, z, wall_any, floor_px, good & (unf == LAYOUT_FLOOR), offset_z,
+    observed = observed_floor_edge(y_raw, good, rho, z, wall_seen, floor_px, good & (unf == LAYOUT_FLOOR), offset_z,
                                    params, pure)
     if not np.isfinite(floor_z):  # the view has no floor plane: no floor boundary at all
         observed["ok"][:] = False
@@ -194,7 +197,8 @@ def observed_floor_edge(y_raw, good, rho, z, wall_any, floor_px, floor_lab, offs
     """The floor-wall edge where a column shows it (issue 25): per column with a raw floor scan
     y_raw (rows, NaN = none), the wall plane right above it and the floor plane right below it,
     each measured away from the mixed pixel at the edge. Checks: the `plane_rows` pixels above
-    are all wall (pre-fill wall or an unlabelled vertical face) on one vertical plane (plan
+    are all wall (wall_any: pre-fill wall or an unlabelled vertical face; column_floor_boundary
+    passes those with |normal z| <= seen_wall_max_nz, a fused wall's normals wave) on one vertical plane (plan
     distances within tol of their median r_w), the `plane_rows` pixels below are all floor (normal
     up) at one height (within level_tol_m / 2 of their median z_f), no pixel of that wall plane
     lies below z_f by more than level_tol_m / 2 (a floor edge hiding the wall's foot), and the two
