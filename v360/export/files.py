@@ -52,6 +52,7 @@ class ExportFolder(OwnedFolder):
 
     MANIFEST, JOURNAL, WHAT, CONTENT = MARKER, JOURNAL, "export folder", "an export"
     KEEP_JOURNAL = True  # v360-export-files.jsonl: every file written, with its sha256 (docs/conventions.md)
+    RESERVED = (PARTS,)  # v360-export-parts/: the jobs' part journals, folded into JOURNAL
     error = ExportError
 
     def __init__(self, out, fmt: str, store: str):
@@ -80,11 +81,6 @@ class ExportFolder(OwnedFolder):
     def not_ours(self, rel: str) -> str:
         return f"{self.target(rel)}: exists and was not written by v360-export; not overwriting it"
 
-    def target(self, rel: str):
-        if rel.split("/", 1)[0] == PARTS:
-            raise ValueError(f"{self.WHAT} {self.path}: {rel!r} is not a file name inside it")
-        return super().target(rel)
-
     def write(self, rel: str, data: bytes, *, skip_same: bool = True) -> str:
         """Write `data` to `<root>/<rel>` unless it already holds exactly that. -> "written" / "skipped"."""
         done = super().write(rel, data, skip_same=skip_same)
@@ -92,9 +88,8 @@ class ExportFolder(OwnedFolder):
         return done
 
     # ---- the part journals of export jobs (module docstring)
-    def begin(self) -> None:
-        super().begin()
-        self.fold_parts()  # a killed run's jobs: their names become the main journal's
+    def fold_side_journals(self) -> None:
+        self.fold_parts()  # the jobs' names (at begin: a killed run's) become the main journal's
 
     def new_part(self, job: str) -> str:
         """A new part journal name for one attempt of the job `job` (never reused)."""
@@ -146,12 +141,6 @@ class ExportFolder(OwnedFolder):
         except OSError:
             pass  # absent, or holds something that is not ours: left alone
         super().finish(remove_unwritten=False)
-
-    def close(self) -> None:
-        if self._journal is not None:
-            self.fold_parts()
-        super().close()
-
 
 class PartWriter(ExportFolder):
     """The writer of one export job (module docstring): writes into the export folder `out` that a

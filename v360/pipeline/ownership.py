@@ -167,6 +167,7 @@ class OwnedFolder:
 
     MANIFEST = ""
     JOURNAL = ""
+    RESERVED: tuple[str, ...] = ()  # top-level names a subtype keeps for its own bookkeeping: never files
     WHAT = "folder"  # how messages name it
     OPTION = "--out"  # the option that chooses it
     CONTENT = "files"  # what it holds ("a report")
@@ -249,12 +250,19 @@ class OwnedFolder:
         self._journal = open(journal, "a", encoding="utf-8")
         if text and not text.endswith("\n"):  # a line cut short by a kill: the next name starts a line
             self._journal.write("\n")
+        self.fold_side_journals()
+
+    def fold_side_journals(self) -> None:
+        """Called with the journal open, at the end of `begin` and before `close` closes it: a subtype
+        takes into the journal the names its own writers recorded beside it (the export's part
+        journals, RESERVED). Nothing by default."""
 
     # ---- writing
     def target(self, rel: str) -> Path:
         """The path of the file `rel` ("/"-separated, inside the folder); ValueError for anything else."""
         parts = rel.split("/")
-        if rel.startswith("/") or any(x in ("", ".", "..") for x in parts) or rel in (self.MANIFEST, self.JOURNAL):
+        if rel.startswith("/") or any(x in ("", ".", "..") for x in parts) or rel in (self.MANIFEST, self.JOURNAL) \
+                or parts[0] in self.RESERVED:
             raise ValueError(f"{self.WHAT} {self.path}: {rel!r} is not a file name inside it")
         return self.path.joinpath(*parts)
 
@@ -321,6 +329,7 @@ class OwnedFolder:
         """After finish a no-op; after an error, close the journal (it keeps the names written) and
         remove the temp files an interrupted write left."""
         if self._journal is not None:
+            self.fold_side_journals()
             self._close_journal()
             if self.path.is_dir():
                 remove_interrupted_temps(self.path, zarr_store=False)
