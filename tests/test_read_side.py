@@ -66,12 +66,17 @@ def built(tmp_path_factory):
     return store, lst, arrays(store)
 
 
-@pytest.fixture
-def copy(built, tmp_path):
+def _copy_of(built, tmp_path):
+    """(a copy of a built store under tmp_path, its building list, its clean arrays)."""
     store, lst, clean = built
     dst = tmp_path / "store.zarr"
     shutil.copytree(store, dst, symlinks=True)
     return dst, lst, clean
+
+
+@pytest.fixture
+def copy(built, tmp_path):
+    return _copy_of(built, tmp_path)
 
 
 def _read_all(store: Path, names=("depth", "twice", "colsum")):
@@ -589,10 +594,7 @@ def built_flat(tmp_path_factory):
 
 @pytest.fixture
 def flat(built_flat, tmp_path):
-    store, lst, clean = built_flat
-    dst = tmp_path / "store.zarr"
-    shutil.copytree(store, dst, symlinks=True)
-    return dst, lst, clean
+    return _copy_of(built_flat, tmp_path)
 
 
 def _flat_build(store: Path, lst: Path, *extra: str) -> int:
