@@ -57,8 +57,8 @@ REGISTRY = "helpers.driver_stages:chain_registry"
 VIEWS, PER_SHARD = 40, 4
 TASKS_PER_BUILDING = 7 * math.ceil(VIEWS / PER_SHARD)
 BUCKET = "v360-driver-bench"
-CACHE_DIR = "_v360/marker-cache"  # v360.pipeline.marker_cache.CACHE_DIR (imported late: sys.path first)
-INDEX_DIR = "_v360/building-index"  # v360.pipeline.marker_cache.INDEX_DIR
+CACHE_DIR = "_v360/marker-cache"  # v360.pipeline.store.marker_cache.CACHE_DIR (imported late: sys.path first)
+INDEX_DIR = "_v360/building-index"  # v360.pipeline.store.marker_cache.INDEX_DIR
 
 
 def _building_list(work: Path, tasks: int) -> Path:
@@ -71,11 +71,11 @@ def _building_list(work: Path, tasks: int) -> Path:
 
 def _plan(store_location: str, lst: Path):
     """(plan, seconds building it) exactly as v360-build plans."""
-    from v360.pipeline.buildings import inspect_buildings, read_building_list
-    from v360.pipeline.config import resolve_config
-    from v360.pipeline.plan import build_plan
-    from v360.pipeline.registry import load_registry
-    from v360.pipeline.store import Store
+    from v360.pipeline.plan.buildings import inspect_buildings, read_building_list
+    from v360.pipeline.plan.config import resolve_config
+    from v360.pipeline.plan.plan import build_plan
+    from v360.framework.registry import load_registry
+    from v360.pipeline.store.store import Store
 
     registry = load_registry(REGISTRY)
     config = resolve_config(registry, [], [f"pipeline.views_per_shard={PER_SHARD}"])
@@ -89,7 +89,7 @@ def _plan(store_location: str, lst: Path):
 
 
 def _cli_seconds(store_location: str, lst: Path, flag: str) -> float:
-    from v360.pipeline import cli
+    from v360.pipeline.cli import build as cli
 
     t0 = time.perf_counter()
     with contextlib.redirect_stdout(io.StringIO()):
@@ -102,11 +102,11 @@ def _cli_seconds(store_location: str, lst: Path, flag: str) -> float:
 
 def _fresh_plan(work: Path, name: str, lst: Path):
     """A new store with every building prepared (as v360-build prepares it), and its plan (all to run)."""
-    from v360.pipeline.buildings import inspect_buildings, read_building_list
-    from v360.pipeline.config import resolve_config
-    from v360.pipeline.plan import prepare_store
-    from v360.pipeline.registry import load_registry
-    from v360.pipeline.store import Store
+    from v360.pipeline.plan.buildings import inspect_buildings, read_building_list
+    from v360.pipeline.plan.config import resolve_config
+    from v360.pipeline.plan.plan import prepare_store
+    from v360.framework.registry import load_registry
+    from v360.pipeline.store.store import Store
 
     loc = str(work / f"{name}.zarr")
     registry = load_registry(REGISTRY)
@@ -118,7 +118,7 @@ def _fresh_plan(work: Path, name: str, lst: Path):
 
 
 def run_inline(plan) -> dict:
-    from v360.pipeline import runner
+    from v360.pipeline.run import runner
 
     inside = [0.0]
     real = runner.execute_task
@@ -147,7 +147,7 @@ def run_inline(plan) -> dict:
 def run_dask(plan, workers: int = 2, fuse: bool = True) -> dict:
     from distributed import get_task_stream
 
-    from v360.pipeline import runner
+    from v360.pipeline.run import runner
 
     todo = {t.id: t for t in plan.to_run()}
     result = runner.RunResult()
@@ -187,10 +187,10 @@ def _write_indexes(loc: str, url: str) -> float:
     """The building indexes of the S3 copy as a build on S3 leaves them: per building (and the
     dataset tasks), its markers' texts through marker_cache.write_building_index, as the driver does
     when the building's last task settles (one index GET and one PUT a building)."""
-    from v360.pipeline.files import Files
+    from v360.pipeline.io.files import Files
     from concurrent.futures import ThreadPoolExecutor
 
-    from v360.pipeline.marker_cache import marker_prefix, write_building_index
+    from v360.pipeline.store.marker_cache import marker_prefix, write_building_index
 
     base = Path(loc)
     by: dict[str, dict[str, str]] = {}

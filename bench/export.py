@@ -59,7 +59,7 @@ def build(work: Path, views: int) -> Path:
     lst = work / "buildings.txt"
     lst.write_text(f"{BUILDING[0]}/{BUILDING[1]}\n")
     store = work / "360v.zarr"
-    cmd = [sys.executable, "-c", "import sys; from v360.pipeline.cli import build_main; sys.exit(build_main())",
+    cmd = [sys.executable, "-c", "import sys; from v360.pipeline.cli.build import build_main; sys.exit(build_main())",
            "--buildings", str(lst), "--out", str(store), f"--data-root={BUILDING[0]}={src}", "--workers", "2",
            "--quiet", "--set", "render.height=256", "--set", "render.samples=1", "--set", "pipeline.views_per_shard=4"]
     r = subprocess.run(cmd, capture_output=True, text=True)

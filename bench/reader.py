@@ -51,7 +51,7 @@ import numpy as np
 def build(store: Path, src: Path, buildings: list[str], height: int) -> float:
     lst = store.parent / "buildings.txt"
     lst.write_text("".join(f"{b}\n" for b in buildings))
-    cmd = [sys.executable, "-c", "import sys; from v360.pipeline.cli import build_main; sys.exit(build_main())",
+    cmd = [sys.executable, "-c", "import sys; from v360.pipeline.cli.build import build_main; sys.exit(build_main())",
            "--buildings", str(lst), "--out", str(store), "--data-root", f"synthetic={src}", "--workers", "0",
            "--quiet", "--set", f"render.height={height}", "--set", "render.samples=1"]
     t0 = time.perf_counter()

@@ -20,7 +20,7 @@ The chain runs at --height (default 16: 16x32 panoramas), 1 sample per pixel, 4 
 time (12,213 views at that rate). Reported: wall time and
 the driver's share of it (wall minus the task time on the workers over the worker count), scene
 builds (render shards that built their scene), the CPU sets the render processes were held to
-(render/cpus.py), status / dry-run / report seconds, the report's
+(framework/cpus.py), status / dry-run / report seconds, the report's
 size and its index page's size, the store's size and file count.
 The last line is JSON with every figure.
 """
@@ -41,7 +41,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from v360.pipeline import state  # noqa: E402 - after the path insert
+from v360.pipeline.state import state  # noqa: E402 - after the path insert
 
 VIEWS_FILE = Path(__file__).with_name("rehearsal_views.tsv")
 
@@ -134,7 +134,7 @@ def main(argv=None) -> int:
     lst = work / "buildings.txt"
     lst.write_text("".join(f"{s}/{b}\n" for s, b, _ in picked))
     store, report = work / "360v.zarr", work / "360v.zarr.report"
-    cli = [sys.executable, "-c", "import sys; from v360.pipeline.cli import build_main; sys.exit(build_main())"]
+    cli = [sys.executable, "-c", "import sys; from v360.pipeline.cli.build import build_main; sys.exit(build_main())"]
     common = ["--buildings", str(lst), "--out", str(store),
               "--set", f"render.height={args.height}", "--set", "render.samples=1",
               "--set", "pipeline.views_per_shard=4"]
@@ -156,7 +156,7 @@ def main(argv=None) -> int:
     renders = [m for m in markers if m.get("stage") == "render"]
     facts = [((m.get("facts") or {}).get("render") or {}) for m in renders]
     scene_builds = sum(1 for f in facts if not f.get("scene_reused"))
-    cpu_sets = sorted({tuple(f["cpus"]) for f in facts if f.get("cpus")})  # render/cpus.py
+    cpu_sets = sorted({tuple(f["cpus"]) for f in facts if f.get("cpus")})  # framework/cpus.py
     task_s = sum(float(m.get("seconds") or 0) for m in markers)
     rep = next((m for m in markers if m.get("stage") == "report"), {})
     store_bytes, store_files = tree_size(store)

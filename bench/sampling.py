@@ -211,8 +211,8 @@ def render_route(b: dict, cams: np.ndarray, params: R.RenderParams) -> tuple[dic
 def reference_key(b: dict, cams: np.ndarray, params: R.RenderParams) -> tuple[str, dict]:
     """(key, what it is made of) of a reference render: everything its arrays depend on."""
     import v360.sources
-    from v360.pipeline.registry import default_registry
-    from v360.pipeline.inputs import input_identity
+    from v360.product import default_registry
+    from v360.pipeline.state.inputs import input_identity
     from v360.sources import synthetic
 
     registry = default_registry()

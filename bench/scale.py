@@ -34,7 +34,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from v360.pipeline import state  # noqa: E402 - after the path insert
+from v360.pipeline.state import state  # noqa: E402 - after the path insert
 
 PAPER_POSITIONS = 12_213
 
@@ -49,7 +49,7 @@ def _markers(store: Path) -> list[dict]:
 
 def run_once(workers: int, args, work: Path) -> dict:
     store = work / f"scale-w{workers}-{int(time.time())}.zarr"
-    cmd = [sys.executable, "-c", "import sys; from v360.pipeline.cli import stage_main; sys.exit(stage_main())",
+    cmd = [sys.executable, "-c", "import sys; from v360.pipeline.cli.build import stage_main; sys.exit(stage_main())",
            "render", "--buildings", str(args.buildings), "--out", str(store), "--workers", str(workers),
            "--data-root", f"synthetic={work / 'src'}", "--quiet",
            "--set", f"render.height={args.height}", "--set", f"render.samples={args.samples}",

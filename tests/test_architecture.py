@@ -6,8 +6,8 @@ from pathlib import Path
 
 import pytest
 
-from v360.pipeline import docs
-from v360.pipeline.registry import default_registry
+from v360 import docs
+from v360.product import default_registry
 
 ROOT = Path(__file__).resolve().parents[1]
 PACKAGE = ROOT / "v360"
@@ -17,7 +17,7 @@ PACKAGE = ROOT / "v360"
 def test_generated_doc_tables_are_the_registry(rel, begin, end, func):
     text = (ROOT / rel).read_text(encoding="utf-8")
     assert docs.table_in(text, begin, end) == getattr(docs, func)(default_registry()), \
-        f"{rel} is out of date: run python -m v360.pipeline.docs"
+        f"{rel} is out of date: run python -m v360.docs"
 
 
 def test_array_table_lists_every_output_with_its_stage():
@@ -102,9 +102,114 @@ def test_cycle_finder_finds_a_cycle():
 
 def test_no_import_cycles_in_v360():
     graph = import_graph()
-    assert "v360.pipeline.state" in graph and graph["v360.pipeline.plan"] >= {"v360.pipeline.state"}
+    assert "v360.pipeline.state.state" in graph and graph["v360.pipeline.plan.plan"] >= {"v360.pipeline.state.state"}
     cycle = find_cycle(graph)
     assert cycle is None, " -> ".join(cycle)
+
+
+# --------------------------------------------------------------------------------------------
+# Package layers: the framework below the product
+# --------------------------------------------------------------------------------------------
+# v360's packages (pipeline's sub-packages each count as one), lowest first. A package imports only
+# packages of lower layers (peers in one layer import none of each other). The stage framework is at
+# the ground floor; the product (which stages exist, and what they are) sits above the framework,
+# and the composition root (v360/product.py) above the stages; the reader, docs and export use the
+# product's registry, so they are above it.
+LAYERS = [
+    ["v360.errors", "v360.conventions", "v360.splits"],  # the contract, in code
+    ["v360.fileio"],  # user files, atomic replace, temp names
+    ["v360.framework"],  # Stage, Params, ArraySpec, Registry, TaskContext; subprocess lifecycle
+    ["v360.labels"],  # label tables
+    ["v360.sources"],  # building adapters (the framework's input formats: no stage)
+    ["v360.pipeline.io"],  # the store's bytes: file API, shard codec, temps of killed runs
+    ["v360.pipeline.state"],  # task state: keys, the marker, evaluate, input fingerprints
+    ["v360.pipeline.ownership"],  # whose location or folder it is (store, report, export)
+    ["v360.pipeline.store"],  # the store: arrays, metadata, marker cache, lock, --verify
+    ["v360.pipeline.plan"],  # building lists, config, the plan
+    ["v360.pipeline.run"],  # executing tasks: schedule, dask and inline loops
+    ["v360.pipeline.cli"],  # v360-build / v360-stage, --status / --dry-run text
+    ["v360.stages"],  # the product's label/layout stages
+    ["v360.layout"],  # wall corners from boundaries (pure)
+    ["v360.sample_geometry"],  # one sample's geometry from its arrays
+    ["v360.render"],  # the render stage (Blender)
+    ["v360.report"],  # the QA report stage
+    ["v360.product"],  # the composition root: the product's registry
+    ["v360.reader"],  # the dataset users' API
+    ["v360.docs", "v360.export"],  # generated docs; v360-export
+]
+FRAMEWORK = {"v360.framework"} | {u for layer in LAYERS for u in layer if u.startswith("v360.pipeline.")}
+PRODUCT = {"v360.stages", "v360.layout", "v360.sample_geometry", "v360.render", "v360.report", "v360.product",
+           "v360.reader", "v360.docs", "v360.export"}
+GROUND = {"v360.framework": {"v360.errors", "v360.conventions"}}  # the stage framework imports only these
+
+
+def package_of(module: str) -> str | None:
+    """The layer unit of a module: v360.<package> (v360.pipeline.<sub-package> inside pipeline);
+    None for the namespace packages v360 and v360.pipeline, which hold no code."""
+    parts = module.split(".")
+    if parts[:2] == ["v360", "pipeline"]:
+        return ".".join(parts[:3]) if len(parts) > 2 else None
+    return ".".join(parts[:2]) if len(parts) > 1 else None
+
+
+def layer_violations(graph: dict[str, set[str]], layers: list[list[str]]) -> list[str]:
+    """Each import of `graph` (module -> modules) from a package to one of its own layer or above."""
+    rank = {u: i for i, layer in enumerate(layers) for u in layer}
+    bad = []
+    for mod, targets in sorted(graph.items()):
+        src = package_of(mod)
+        for t in sorted(targets):
+            dst = package_of(t)
+            if src is None or dst is None or dst == src:
+                continue
+            if src not in rank or dst not in rank:
+                bad.append(f"{mod} -> {t}: package {src if src not in rank else dst} is in no layer")
+            elif rank[dst] >= rank[src]:
+                bad.append(f"{mod} -> {t}: {src} may import only packages below it")
+    return bad
+
+
+def test_layer_checker_finds_an_upward_import():
+    graph = {"v360.a.x": {"v360.b.y"}, "v360.b.y": set(), "v360.c": {"v360.a.x"}}
+    assert layer_violations(graph, [["v360.a"], ["v360.b"], ["v360.c"]]) == [
+        "v360.a.x -> v360.b.y: v360.a may import only packages below it"]
+    assert layer_violations(graph, [["v360.b"], ["v360.a"], ["v360.c"]]) == []
+    assert layer_violations(graph, [["v360.b", "v360.a"], ["v360.c"]]) != []  # peers import none of each other
+    assert layer_violations({"v360.pipeline.p.m": {"v360.pipeline.q"}}, [["v360.pipeline.q"]]) != []  # unlisted
+
+
+def test_no_package_imports_one_above_it():
+    graph = import_graph()
+    listed = {u for layer in LAYERS for u in layer}
+    found = {package_of(m) for m in graph} - {None}
+    assert found == listed, f"packages not in LAYERS: {sorted(found - listed)}; gone: {sorted(listed - found)}"
+    bad = layer_violations(graph, LAYERS)
+    assert bad == [], "imports against the layer order:\n" + "\n".join(bad)
+
+
+def test_the_framework_imports_no_product_package():
+    graph = import_graph()
+    bad = sorted(f"{m} -> {t}" for m, ts in graph.items() if package_of(m) in FRAMEWORK
+                 for t in ts if package_of(t) in PRODUCT)
+    assert bad == [], "the framework imports the product:\n" + "\n".join(bad)
+    for unit, allowed in GROUND.items():
+        out = sorted(f"{m} -> {t}" for m, ts in graph.items() if package_of(m) == unit
+                     for t in ts if package_of(t) not in allowed | {unit, None})
+        assert out == [], f"{unit} imports more than {sorted(allowed)}:\n" + "\n".join(out)
+
+
+def test_no_framework_module_names_a_stage():
+    """What pipeline needs of a stage is a hook on Stage (preflight, describe_plan, describe_store,
+    scope): no module of the framework compares with, or looks up, a product stage's name."""
+    names = set(default_registry().names)
+    bad = []
+    for p in sorted(PACKAGE.rglob("*.py")):
+        if package_of(_module_name(p)) not in FRAMEWORK:
+            continue
+        for node in ast.walk(ast.parse(p.read_text(encoding="utf-8"))):
+            if isinstance(node, ast.Constant) and node.value in names:
+                bad.append(f"{p.relative_to(ROOT)} line {node.lineno}: {node.value!r}")
+    assert bad == [], "\n".join(bad)
 
 
 # Modules another branch is splitting (remove the entry when it lands).
@@ -142,9 +247,9 @@ FUNCTION_SIZE_EXCEPTIONS = {
     "v360/stages/crf.py::fill_layout",  # the CRF stage's pure function (stages/ are being reworked)
     "v360/stages/floor_checks.py::column_floor_boundary",  # the per-column floor boundary checks
     # over the budget after wave 4's branches met in one merge (each grew on a branch that had no budget yet)
-    "v360/pipeline/marker.py::Marker.from_json",  # one check per marker field, in the schema's order
-    "v360/pipeline/tasks.py::_execute_task",  # a task's inputs checked against their markers, then run
-    "v360/pipeline/verify.py::verify_store",  # links, metadata and markers per building, then the summary
+    "v360/pipeline/state/marker.py::Marker.from_json",  # one check per marker field, in the schema's order
+    "v360/pipeline/run/tasks.py::_execute_task",  # a task's inputs checked against their markers, then run
+    "v360/pipeline/store/verify.py::verify_store",  # links, metadata and markers per building, then the summary
     "v360/stages/bottom_boundary.py::view_bottom_boundary",  # seen and reconstructed floor edges per view
     "v360/stages/edge_scan.py::_continues",  # the depth-continuity test of a filled pixel, per surface
 }
@@ -267,7 +372,7 @@ def test_no_private_names_cross_modules_in_v360():
 # bench/ measures internals on purpose; each use of a private v360 name is listed with its reason.
 BENCH_PRIVATE_ALLOWED = {
     # the driver bench times the dask path of the runner without the CLI around it
-    ("bench/driver.py", "v360.pipeline.runner._run_dask"),
+    ("bench/driver.py", "v360.pipeline.run.runner._run_dask"),
 }
 
 
@@ -287,7 +392,7 @@ def test_bench_uses_only_listed_private_names():
 # Not user-facing errors (each with its reason); every other exception class defined in v360/ must
 # derive from v360.errors.V360Error, so the CLI's one handler reports it with its exit status.
 ERROR_ROOT_EXCEPTIONS = {
-    "v360.pipeline.cli._Terminated",  # SIGTERM unwinding the run (a BaseException, like KeyboardInterrupt)
+    "v360.pipeline.cli.build._Terminated",  # SIGTERM unwinding the run (a BaseException, like KeyboardInterrupt)
 }
 
 
@@ -308,6 +413,6 @@ def test_every_v360_error_derives_from_the_root():
     from v360.errors import V360Error
 
     found = exception_classes()
-    assert {"v360.errors.ExportError", "v360.errors.CornerError", "v360.pipeline.cli._Terminated"} <= set(found)
+    assert {"v360.errors.ExportError", "v360.errors.CornerError", "v360.pipeline.cli.build._Terminated"} <= set(found)
     bad = sorted(n for n, c in found.items() if not issubclass(c, V360Error) and n not in ERROR_ROOT_EXCEPTIONS)
     assert bad == [], f"exception classes outside the V360Error root: {bad}"

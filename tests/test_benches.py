@@ -198,7 +198,7 @@ def test_rehearsal_one_percent_end_to_end():
     """bench/rehearsal.py --fraction 0.01: one building of median size (the real view count), the
     whole chain through v360-build on 2 workers, the report, --status and --dry-run, and its figures:
     every task done, scene builds within buildings + workers, each worker's Blender on CPUs of its own
-    (render/cpus.py) where there are 2 CPUs."""
+    (framework/cpus.py) where there are 2 CPUs."""
     sys.path.insert(0, str(ROOT / "bench"))
     try:
         import rehearsal

@@ -20,7 +20,7 @@ from helpers.env import env_with_tests
 
 REG = "helpers.framework_stages:framework_registry"
 BUILDING = "synthetic/t5"
-CODE = "import sys; from v360.pipeline.cli import build_main; sys.exit(build_main())"
+CODE = "import sys; from v360.pipeline.cli.build import build_main; sys.exit(build_main())"
 
 
 def _cmd(lst: Path, store: Path, *extra: str) -> list[str]:

@@ -12,15 +12,15 @@ from pathlib import Path
 
 import pytest
 
-from v360.pipeline import cli
-from v360.pipeline.plan import PlannedTask
-from v360.pipeline import tasks
-from v360.pipeline.placement import shard_chain
-from v360.pipeline.placement import building_placement
-from v360.pipeline.schedule import Schedule, Submit, TaskErred, TaskFinished
-from v360.pipeline.state import BadMarker
-from v360.pipeline.store import Store
-from v360.pipeline.tasks import TaskSpec
+from v360.pipeline.cli import build as cli
+from v360.pipeline.plan.plan import PlannedTask
+from v360.pipeline.run import tasks
+from v360.pipeline.run.placement import shard_chain
+from v360.pipeline.run.placement import building_placement
+from v360.pipeline.run.schedule import Schedule, Submit, TaskErred, TaskFinished
+from v360.pipeline.state.state import BadMarker
+from v360.pipeline.store.store import Store
+from v360.pipeline.plan.plan import TaskSpec
 
 from helpers.env import env_with_tests
 
@@ -32,7 +32,8 @@ CHAIN = "helpers.driver_stages:chain_registry"
 def _task(stage, building, shard, ups=(), views=(0, 1)) -> PlannedTask:
     source, bid = (None, None) if building is None else ("synthetic", building)
     spec = TaskSpec(stage=stage, source=source, building_id=bid, shard=shard, view_start=views[0],
-                    view_stop=views[1], key="k", upstream=(), store="", registry="", params={}, dims={})
+                    view_stop=views[1], key="k", upstream=(), store="", registry="", params={}, dims={},
+                    scope="dataset" if building is None else "shard")
     return PlannedTask(spec=spec, upstream_ids=list(ups), action="run", reason="missing",
                        building=None if building is None else f"synthetic/{building}")
 
@@ -162,7 +163,7 @@ def test_failure_inside_a_fused_chain_on_dask_is_that_task_s_own(tmp_path):
     lst = tmp_path / "list.txt"
     lst.write_text("synthetic/b0-v8\nsynthetic/b1-v8\n")
     store = tmp_path / "store.zarr"
-    cmd = [sys.executable, "-c", "import sys; from v360.pipeline.cli import build_main; sys.exit(build_main())",
+    cmd = [sys.executable, "-c", "import sys; from v360.pipeline.cli.build import build_main; sys.exit(build_main())",
            "--buildings", str(lst), "--out", str(store), "--registry", CHAIN, "--report", str(tmp_path / "report"),
            "--set", "pipeline.views_per_shard=4", "--workers", "2", "--keep-going"]
     r = subprocess.run(cmd, env=env_with_tests(V360_TEST_FAIL="crf:b0-v8"), capture_output=True, text=True, timeout=600)
@@ -180,7 +181,7 @@ def test_failure_inside_a_fused_chain_on_dask_is_that_task_s_own(tmp_path):
 def _build(tmp: Path, buildings: list[str], *extra: str) -> subprocess.CompletedProcess:
     lst = tmp / "list.txt"
     lst.write_text("".join(f"synthetic/{b}\n" for b in buildings))
-    cmd = [sys.executable, "-c", "import sys; from v360.pipeline.cli import build_main; sys.exit(build_main())",
+    cmd = [sys.executable, "-c", "import sys; from v360.pipeline.cli.build import build_main; sys.exit(build_main())",
            "--buildings", str(lst), "--out", str(tmp / "store.zarr"), "--registry", SCENE, "--report",
            str(tmp / "report"), "--set", "pipeline.views_per_shard=1", *extra]
     return subprocess.run(cmd, env=env_with_tests(V360_TEST_DEATHS=str(tmp)), capture_output=True, text=True,
@@ -218,7 +219,7 @@ def test_task_whose_worker_dies_twice_is_resubmitted_then_done(tmp_path):
     assert len((tmp_path / "b0-v2-attempts").read_text().split()) == 3  # two deaths, then done
     assert "2 worker(s) lost during the run" in r.stderr, r.stderr[-3000:]
     assert "1 task(s) retried on other workers: render/synthetic/b0-v2/shard-0" in r.stderr, r.stderr[-3000:]
-    status = subprocess.run([sys.executable, "-c", "import sys; from v360.pipeline.cli import build_main; "
+    status = subprocess.run([sys.executable, "-c", "import sys; from v360.pipeline.cli.build import build_main; "
                              "sys.exit(build_main())", "--buildings", str(tmp_path / "list.txt"), "--out",
                              str(tmp_path / "store.zarr"), "--registry", SCENE, "--set",
                              "pipeline.views_per_shard=1", "--dry-run"], env=env_with_tests(), capture_output=True,

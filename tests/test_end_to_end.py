@@ -20,7 +20,7 @@ SAMPLES = 16
 
 
 def _cli(*args: str, cwd: Path) -> subprocess.CompletedProcess:
-    code = "import sys; from v360.pipeline.cli import build_main, stage_main; sys.exit({}())"
+    code = "import sys; from v360.pipeline.cli.build import build_main, stage_main; sys.exit({}())"
     name, rest = (("stage_main", args[1:]) if args[0] == "stage" else ("build_main", args))
     return subprocess.run([sys.executable, "-c", code.format(name), *rest], cwd=cwd, capture_output=True,
                           text=True, timeout=900)

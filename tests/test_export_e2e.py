@@ -22,7 +22,7 @@ pytestmark = [pytest.mark.slow, pytest.mark.blender]
 def rendered(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("export_e2e")
     (tmp / "list.txt").write_text("synthetic/box_room\n")
-    code = "import sys; from v360.pipeline.cli import build_main; sys.exit(build_main())"
+    code = "import sys; from v360.pipeline.cli.build import build_main; sys.exit(build_main())"
     r = subprocess.run([sys.executable, "-c", code, "--buildings", "list.txt", "--out", "out/360v.zarr",
                         "--set", "render.samples=1", "--workers", "1", "--data-root", f"synthetic={tmp / 'src'}"],
                        cwd=tmp, capture_output=True, text=True, timeout=900)

@@ -20,7 +20,9 @@ import numpy as np
 import pytest
 import zarr
 
-from v360.pipeline import cli, inputs, state
+from v360.pipeline.cli import build as cli
+from v360.pipeline.state import inputs
+from v360.pipeline.state import state
 from v360.sources import synthetic
 from v360.sources.ply import read_house_ply, write_house_ply
 
@@ -212,10 +214,10 @@ def corpus(tmp_path_factory, template):
     out = tmp / "s.zarr"
     common = ["--buildings", str(lst), "--out", str(out), "--data-root", f"matterport3d={root}",
               "--data-root", f"synthetic={syn}", "--keep-going"]
-    r = subprocess.run([sys.executable, "-c", "import sys; from v360.pipeline.cli import build_main; "
+    r = subprocess.run([sys.executable, "-c", "import sys; from v360.pipeline.cli.build import build_main; "
                         "sys.exit(build_main())", *common, "--workers", "0", "--registry", FAULT_REG],
                        env=env_with_tests(), capture_output=True, text=True, timeout=300)
-    st = subprocess.run([sys.executable, "-c", "import sys; from v360.pipeline.cli import build_main; "
+    st = subprocess.run([sys.executable, "-c", "import sys; from v360.pipeline.cli.build import build_main; "
                          "sys.exit(build_main())", *common, "--status", "--registry", FAULT_REG],
                         env=env_with_tests(), capture_output=True, text=True, timeout=300)
     return dict(paths=paths, lines=lines, lst=lst, out=out, syn=syn, rc=r.returncode, err=r.stderr,
@@ -592,7 +594,7 @@ def test_reader_sample_refuses_unfinished_view(tmp_path):
 # One build per store
 # ------------------------------------------------------------------------------------------
 def _build_cmd(lst, out, root, *extra) -> list[str]:
-    return [sys.executable, "-c", "import sys; from v360.pipeline.cli import build_main; sys.exit(build_main())",
+    return [sys.executable, "-c", "import sys; from v360.pipeline.cli.build import build_main; sys.exit(build_main())",
             "--buildings", str(lst), "--out", str(out), "--data-root", f"matterport3d={root}", "--workers", "0",
             "--quiet", "--registry", FAULT_REG, *extra]
 
@@ -656,7 +658,7 @@ def test_second_build_started_apart_refuses_naming_the_holder(tmp_path, two_hous
         second = subprocess.run(_build_cmd(lst, out, root), env=env_with_tests(), capture_output=True, text=True,
                                 timeout=120)
         assert second.returncode == 2 and second.stderr == _refusal_text(out, holder)
-        st = subprocess.run([sys.executable, "-c", "import sys; from v360.pipeline.cli import stage_main; "
+        st = subprocess.run([sys.executable, "-c", "import sys; from v360.pipeline.cli.build import stage_main; "
                              "sys.exit(stage_main())", "double", "--buildings", str(lst), "--out", str(out),
                              "--data-root", f"matterport3d={root}", "--workers", "0", "--registry", FAULT_REG],
                             env=env_with_tests(), capture_output=True, text=True, timeout=120)
@@ -731,7 +733,7 @@ def _killed_writes(store: Path) -> list[Path]:
 
     from zarr.storage._local import _atomic_write
 
-    from v360.pipeline.store import Files
+    from v360.pipeline.store.store import Files
 
     before = set(store.rglob("*"))
     with pytest.raises(_Killed), _atomic_write(store / "matterport3d/h2/noise/c/0/0/0/0", "wb") as f:
@@ -921,14 +923,14 @@ def test_disk_full_names_the_path_leaves_nothing_and_resumes(tmp_path, template,
     }
     assert "QA report:" not in err  # the report was not written
     assert leftovers(small_disk) == []
-    status = subprocess.run([sys.executable, "-c", "import sys; from v360.pipeline.cli import build_main; "
+    status = subprocess.run([sys.executable, "-c", "import sys; from v360.pipeline.cli.build import build_main; "
                              "sys.exit(build_main())", *common, "--out", str(out), "--status", "--registry",
                              FAULT_REG], env=env_with_tests(), capture_output=True, text=True, timeout=120)
     assert status.stdout.splitlines() == [
         "matterport3d/h1", "  render           done 1", "  double           failed 1",
         f"    error: {failed['matterport3d/h1'][1]}", "(dataset)", "  summary          pending 1"], status.stdout
     # the store's atomic JSON write on a completely full disk: the error names the file, no temp is left
-    from v360.pipeline.store import Store
+    from v360.pipeline.store.store import Store
 
     full = _fill(small_disk, "ballast2", leave_pages=0)
     store = Store(str(out), create=False)
@@ -1043,7 +1045,7 @@ def _relabel_every_face(ply: Path) -> None:
 
 
 def test_input_hash_cache_keys_on_size_mtime_and_inode(tmp_path, hash_calls):
-    from v360.pipeline.store import Store
+    from v360.pipeline.store.store import Store
 
     store = Store(str(tmp_path / "s.zarr"))
     f = tmp_path / "in.bin"

@@ -13,18 +13,18 @@ import pytest
 
 from helpers import cluster
 from helpers.env import env_with_tests
-from v360.pipeline import cli
-from v360.pipeline.buildings import BuildingEntry, inspect_buildings
-from v360.pipeline.config import resolve_config
-from v360.pipeline.plan import build_plan
-from v360.pipeline.registry import default_registry
+from v360.pipeline.cli import build as cli
+from v360.pipeline.plan.buildings import BuildingEntry, inspect_buildings
+from v360.pipeline.plan.config import resolve_config
+from v360.pipeline.plan.plan import build_plan
+from v360.product import default_registry
 
 REG = "helpers.framework_stages:device_registry"
 
 
 def _plan_resources(src: Path, *sets: str) -> dict:
     """{stage: {resources of its tasks}} of the product's plan for one synthetic building (no store)."""
-    from v360.pipeline.cli import _NoStore
+    from v360.pipeline.cli.build import _NoStore
 
     reg = default_registry()
     config = resolve_config(reg, [], list(sets))
@@ -69,7 +69,7 @@ def gpu_and_cpu_worker(tmp_path_factory):
 
 
 def _build_cmd(lst: Path, out: Path, *extra: str) -> list[str]:
-    return [sys.executable, "-c", "import sys; from v360.pipeline.cli import build_main; sys.exit(build_main())",
+    return [sys.executable, "-c", "import sys; from v360.pipeline.cli.build import build_main; sys.exit(build_main())",
             "--buildings", str(lst), "--out", str(out), "--registry", REG, "--quiet",
             "--set", "pipeline.views_per_shard=1", *extra]
 

@@ -8,7 +8,7 @@ from hypothesis import strategies as st
 from hypothesis.extra import numpy as hnp
 
 from v360.conventions import pixel_lon_lat, row_to_theta
-from v360.pipeline.stage import ConfigError
+from v360.framework.stage import ConfigError
 from v360.stages.bottom_boundary import (CEILING_SUPPORT, FLOOR_DISAGREE, FLOOR_SUPPORT, PLANE_OK,
                                          BottomBoundaryParams, fit_view_plane, plane_status_text,
                                          reconstruct_bottom, view_bottom_boundary)

@@ -8,7 +8,7 @@ import pytest
 
 from helpers.analytic import StoreContext
 from v360.conventions import pixel_lon_lat
-from v360.pipeline.stage import ConfigError
+from v360.framework.stage import ConfigError
 from v360.stages import crf
 from v360.stages.crf import CrfParams, fill_layout, layout_inputs, normal_layout_class
 from v360.labels import load_label_tables

@@ -8,7 +8,7 @@ import zarr
 from helpers.analytic import analytic_boundaries, rig_cameras
 from helpers.layout_stages import scene_of
 from v360.conventions import theta_to_row
-from v360.pipeline import cli
+from v360.pipeline.cli import build as cli
 
 REG = "helpers.layout_stages:layout_registry"
 

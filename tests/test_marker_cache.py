@@ -1,4 +1,4 @@
-"""The marker cache of object stores (pipeline/marker_cache.py), on a moto S3 server: a snapshot read
+"""The marker cache of object stores (pipeline/store/marker_cache.py), on a moto S3 server: a snapshot read
 through the cache equals the markers read one by one and GETs no marker the cache holds as listed;
 every change since the cache was written (a marker rewritten, added or deleted, a cache object
 corrupted or edited) is seen; a cache that cannot be written is no error; local stores have none.
@@ -12,10 +12,10 @@ import shutil
 import pytest
 
 from helpers.moto_s3 import moto_s3
-from v360.pipeline import cli
-from v360.pipeline.marker_cache import CACHE_DIR, INDEX_DIR, write_building_index
-from v360.pipeline.state import Marker, output_problems
-from v360.pipeline.store import Store
+from v360.pipeline.cli import build as cli
+from v360.pipeline.store.marker_cache import CACHE_DIR, INDEX_DIR, write_building_index
+from v360.pipeline.state.state import Marker, output_problems
+from v360.pipeline.store.store import Store
 
 s3fs = pytest.importorskip("s3fs")
 pytest.importorskip("moto")
@@ -49,7 +49,7 @@ def built(tmp_path_factory):
 def listing(request, monkeypatch):
     """Both ways of listing: one listing per folder, and one of their common parent (what many
     buildings get, marker_cache.LIST_PARENT_OVER)."""
-    from v360.pipeline import marker_cache
+    from v360.pipeline.store import marker_cache
 
     monkeypatch.setattr(marker_cache, "LIST_PARENT_OVER", 8 if request.param == "per-folder" else 0)
     return request.param
@@ -278,8 +278,8 @@ def test_store_without_building_index_reads_as_before(store, s3, monkeypatch):
 def test_build_whose_index_cannot_be_written_leaves_the_cache_instead(s3, tmp_path, monkeypatch):
     """An index PUT the credentials refuse is no error: write_building_index says so, and the build
     puts those buildings' markers into the marker cache at its end, as before the index."""
-    from v360.pipeline import marker_cache
-    from v360.pipeline.files import Files
+    from v360.pipeline.store import marker_cache
+    from v360.pipeline.io.files import Files
 
     def refused(*a, **k):
         raise PermissionError("Access Denied")

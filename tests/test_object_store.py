@@ -99,7 +99,7 @@ def s3_cluster(tmp_path):
 
 
 def _cli(*args: str) -> list[str]:
-    return [sys.executable, "-c", "import sys; from v360.pipeline.cli import build_main; sys.exit(build_main())",
+    return [sys.executable, "-c", "import sys; from v360.pipeline.cli.build import build_main; sys.exit(build_main())",
             *args]
 
 
@@ -129,7 +129,7 @@ def test_cluster_build_into_object_store_equals_local_build(tmp_path, s3_cluster
         np.testing.assert_array_equal(remote[name][:], here[name][:], err_msg=name)
 
     # Markers: one PUT each, after every PUT of the arrays of its stage's shard.
-    from v360.pipeline.registry import default_registry
+    from v360.product import default_registry
 
     owner = default_registry().array_owner  # array -> stage
     puts = re.findall(r'"PUT /' + BUCKET + r'/360v\.zarr/(\S+) HTTP', log.read_text(errors="replace"))

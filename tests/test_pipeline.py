@@ -16,12 +16,12 @@ import numpy as np
 import pytest
 import zarr
 
-from v360.pipeline import cli
-from v360.pipeline.config import parse_set, resolve_config
-from v360.pipeline.keys import canonical_json, task_key
-from v360.pipeline.plan import BuildingListError, read_building_list
-from v360.pipeline.stage import ConfigError
-from v360.pipeline.store import Store, StoreError
+from v360.pipeline.cli import build as cli
+from v360.pipeline.plan.config import parse_set, resolve_config
+from v360.pipeline.state.keys import canonical_json, task_key
+from v360.pipeline.plan.plan import BuildingListError, read_building_list
+from v360.framework.stage import ConfigError
+from v360.pipeline.store.store import Store, StoreError
 
 from helpers import cluster
 from helpers.env import env_with_tests
@@ -103,8 +103,8 @@ def test_product_default_config_lists_every_param_with_its_default():
     import dataclasses
     import tomllib
 
-    from v360.pipeline.config import PipelineParams, default_config_text
-    from v360.pipeline.registry import default_registry
+    from v360.pipeline.plan.config import PipelineParams, default_config_text
+    from v360.product import default_registry
 
     reg = default_registry()
     shipped = tomllib.loads(default_config_text())
@@ -306,7 +306,7 @@ def test_keep_going_skips_only_the_failed_building(tmp_path, capsys):
 
 
 def _cli_cmd(lst, out, *extra):
-    return [sys.executable, "-c", "import sys; from v360.pipeline.cli import build_main; sys.exit(build_main())",
+    return [sys.executable, "-c", "import sys; from v360.pipeline.cli.build import build_main; sys.exit(build_main())",
             "--buildings", str(lst), "--out", str(out), "--registry", REG, *extra]
 
 
@@ -387,7 +387,7 @@ def test_distributed_real_stages_match_local(tmp_path, dask_cluster):
     lst = write_list(tmp_path, "synthetic/box_room")
     small = ["--set", "render.height=64", "--set", "render.samples=4", "--set", "pipeline.views_per_shard=1",
              "--data-root", f"synthetic={tmp_path / 'src'}", "--quiet"]
-    cmd = [sys.executable, "-c", "import sys; from v360.pipeline.cli import build_main; sys.exit(build_main())",
+    cmd = [sys.executable, "-c", "import sys; from v360.pipeline.cli.build import build_main; sys.exit(build_main())",
            "--buildings", str(lst)]
     dist, local = tmp_path / "dist.zarr", tmp_path / "local.zarr"
     address, worker_pids = dask_cluster
@@ -407,7 +407,7 @@ def test_distributed_real_stages_match_local(tmp_path, dask_cluster):
 def test_progress_lines_when_not_a_terminal_and_quiet_silences(tmp_path):
     import io
 
-    from v360.pipeline.runner import Progress
+    from v360.pipeline.run.runner import Progress
 
     buf = io.StringIO()
     p = Progress(3, stream=buf, interval=0.05)
@@ -432,7 +432,7 @@ def test_progress_lines_when_not_a_terminal_and_quiet_silences(tmp_path):
 def test_progress_eta_weights_remaining_tasks_by_their_stage():
     import io
 
-    from v360.pipeline.runner import Progress
+    from v360.pipeline.run.runner import Progress
 
     p = Progress(4, stream=io.StringIO(), stages=["render", "render", "crf", "crf"], slots=1, interval=100)
     p.finished_task("crf", 1.0)

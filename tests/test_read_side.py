@@ -21,8 +21,9 @@ import zarr
 from v360 import fileio
 from helpers.store_files import building_arrays, task_marker
 from v360.errors import DamagedDataError, ReaderError
-from v360.pipeline import cli, state
-from v360.pipeline.store import Store, is_checksummed
+from v360.pipeline.cli import build as cli
+from v360.pipeline.state import state
+from v360.pipeline.store.store import Store, is_checksummed
 from v360.reader import open_dataset
 
 REG = "helpers.framework_stages:framework_registry"
@@ -408,7 +409,7 @@ def test_status_into_a_closed_pipe_and_sigterm_are_messages_not_tracebacks(built
     from helpers.env import env_with_tests
 
     store, lst, _ = built
-    cmd = [sys.executable, "-c", "import sys; from v360.pipeline.cli import build_main; sys.exit(build_main())",
+    cmd = [sys.executable, "-c", "import sys; from v360.pipeline.cli.build import build_main; sys.exit(build_main())",
            "--buildings", str(lst), *_args(store, "--status")]
     p = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, env=env_with_tests())
     p.stdout.close()  # `| head -0`: the reader is gone before anything is written
@@ -417,7 +418,7 @@ def test_status_into_a_closed_pipe_and_sigterm_are_messages_not_tracebacks(built
 
     # SIGTERM during a build (a slow render): a message, exit 143, no traceback
     dst = tmp_path / "s.zarr"
-    cmd = [sys.executable, "-c", "import sys; from v360.pipeline.cli import build_main; sys.exit(build_main())",
+    cmd = [sys.executable, "-c", "import sys; from v360.pipeline.cli.build import build_main; sys.exit(build_main())",
            "--buildings", str(lst), *_args(dst, "--set", "render.delay=20")]
     p = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, env=env_with_tests())
     deadline = time.time() + 60
@@ -508,7 +509,7 @@ def test_a_store_without_chunk_checksums_still_reads_and_status_says_so(built, t
     """Arrays written before v360 added crc32c (simulated: written without it) read as before."""
     from zarr.codecs import ZstdCodec
 
-    from v360.pipeline import store as store_mod
+    from v360.pipeline.store import store as store_mod
 
     _, lst, clean = built
     old = tmp_path / "old.zarr"
@@ -530,7 +531,7 @@ def test_a_store_without_chunk_checksums_still_reads_and_status_says_so(built, t
 def test_status_of_a_done_checksummed_store_opens_no_array(copy, monkeypatch, capsys):
     """--status takes "checksummed" from the done markers (each records it per output array): on an
     object store each array's metadata is a GET, so a finished building is not opened for it."""
-    from v360.pipeline import store as store_mod
+    from v360.pipeline.store import store as store_mod
 
     store, lst, _ = copy
     opened = []
@@ -575,7 +576,7 @@ def test_a_long_lived_reader_never_serves_a_small_array_kept_from_before_a_rebui
 # marker (state.Marker): a marker that does not parse, validate or belong to its task is damage.
 # Each case states what the reader, --status, --verify and a rebuild do; the rebuilt store equals a clean one.
 # ================================================================================================
-from v360.pipeline import shards as shards_mod  # noqa: E402
+from v360.pipeline.io import shards as shards_mod  # noqa: E402
 
 SWAP_BUILDINGS = ("synthetic/t6", "synthetic/t7")
 

@@ -28,8 +28,8 @@ from helpers.env import env_with_tests
 from test_read_side import (BUILDING, REG, _args, _assert_equal, _read_all, build, built, copy,  # noqa: F401
                             export_store, marker, shard_file, verify)
 from v360.errors import DamagedDataError, ReaderError, StoreLinkError
-from v360.pipeline.files import Files
-from v360.pipeline.registry import load_registry
+from v360.pipeline.io.files import Files
+from v360.framework.registry import load_registry
 from v360.reader import open_dataset
 
 
@@ -348,13 +348,13 @@ def test_ctrl_c_or_sigterm_during_a_read_side_command_is_one_line_and_its_exit_s
 
 def test_the_shipped_array_declarations_are_the_registrys(repo_root):
     """The reader checks zarr.json against manifests/arrays.json (it imports no stage); it must say
-    what the product registry declares (`python -m v360.pipeline.docs` rewrites it)."""
-    from v360.pipeline import docs
-    from v360.pipeline.registry import default_registry
-    from v360.pipeline.metadata import registry_declarations, shipped_declarations
+    what the product registry declares (`python -m v360.docs` rewrites it)."""
+    from v360 import docs
+    from v360.product import default_registry
+    from v360.pipeline.store.metadata import registry_declarations, shipped_declarations
 
     text = (repo_root / docs.DECLARATIONS).read_text(encoding="utf-8")
-    assert text == docs.array_declarations(default_registry()), "run python -m v360.pipeline.docs"
+    assert text == docs.array_declarations(default_registry()), "run python -m v360.docs"
     shipped, declared = shipped_declarations(), registry_declarations(default_registry())
     assert [(s, a.name, a.dtype, a.tail, a.per_camera) for s, a in shipped] == \
         [(s, a.name, a.dtype, a.tail, a.per_camera) for s, a in declared]

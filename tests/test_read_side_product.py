@@ -19,7 +19,7 @@ import zarr
 
 from helpers.store_files import building_arrays, task_marker
 from v360.errors import DamagedDataError
-from v360.pipeline import cli
+from v360.pipeline.cli import build as cli
 from v360.reader import open_dataset
 
 pytestmark = [pytest.mark.slow, pytest.mark.blender]

@@ -8,7 +8,7 @@ from pathlib import Path
 
 import pytest
 
-from v360.pipeline import cli
+from v360.pipeline.cli import build as cli
 
 ROOT = Path(__file__).resolve().parents[1]
 

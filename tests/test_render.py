@@ -19,7 +19,7 @@ import numpy as np
 import pytest
 
 from v360 import conventions
-from v360.pipeline.stage import ConfigError
+from v360.framework.stage import ConfigError
 from v360.sources.building import Building, Material, RenderMesh, ScanPositions
 from v360.render import cryptomatte, params as render_params, stage as render_stage, worker
 
@@ -583,6 +583,8 @@ class FakeCtx:
         self.written: dict[str, np.ndarray] = {}
         self.warnings: list[str] = []
         self.facts: dict = {}
+        self.scan_names: list[str] = []
+        self.input_fingerprint = None
 
     def record(self, key, value):
         self.facts[key] = value

@@ -1,4 +1,4 @@
-"""v360.render.cpus: which CPUs a worker's Blender process is held to (why: cpus.py's docstring)."""
+"""v360.framework.cpus: which CPUs a worker's Blender process is held to (why: cpus.py's docstring)."""
 from __future__ import annotations
 
 import json
@@ -8,7 +8,7 @@ import sys
 
 import pytest
 
-from v360.render.cpus import render_cpus
+from v360.framework.cpus import render_cpus
 
 
 def test_blocks_per_worker_slot_do_not_overlap():
@@ -34,7 +34,7 @@ def test_free_when_not_below_the_cpus_or_unknown():
 def test_a_render_process_is_held_only_to_the_pipelines_share(threads, share, slot, held):
     """hold_render_cpus in a fresh process: held to its slot's block when the job's thread count is the
     pipeline's share per worker, else left on every CPU; decided once."""
-    code = ("import json, os; from v360.render.cpus import hold_render_cpus as h; "
+    code = ("import json, os; from v360.framework.cpus import hold_render_cpus as h; "
             f"a = h({threads}); b = h(1); print(json.dumps([a, b, sorted(os.sched_getaffinity(0))]))")
     env = {**os.environ, "V360_THREADS_PER_WORKER": str(share), "V360_WORKER_SLOT": str(slot)}
     out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, check=True)

@@ -94,7 +94,7 @@ def test_cpu_asks_blender_nothing(monkeypatch):
 
 def test_recorded_devices_in_words():
     from helpers.store_files import marker_json
-    from v360.pipeline.state import BadMarker, Marker
+    from v360.pipeline.state.state import BadMarker, Marker
 
     gpu = Marker.from_json(marker_json(facts={"render_device": {"backend": "optix", "names": ["GPU A"]}}))
     cpu = Marker.from_json(marker_json(facts={"render_device": {"backend": "cpu", "names": []}}))
@@ -140,7 +140,7 @@ def test_use_device_enables_exactly_the_chosen_gpus(monkeypatch):
 
 def _build(tmp: Path, capsys, monkeypatch, *args: str) -> tuple[int, str]:
     """v360-build in this process (the failures tested here happen before any worker starts)."""
-    from v360.pipeline.cli import build_main
+    from v360.pipeline.cli.build import build_main
 
     monkeypatch.chdir(tmp)
     capsys.readouterr()
@@ -190,7 +190,7 @@ def test_dry_run_says_the_device_and_that_it_is_not_keyed(tmp_path, capsys, monk
     """auto on a (described) machine with two NVIDIA GPUs: said once, and the dry run names the device."""
     monkeypatch.setattr(devices, "probe_in_subprocess", lambda *a, **k: TWO_NVIDIA)
     (tmp_path / "list.txt").write_text("synthetic/box_room\n")
-    from v360.pipeline.cli import build_main
+    from v360.pipeline.cli.build import build_main
 
     monkeypatch.chdir(tmp_path)
     rc = build_main(["--buildings", "list.txt", "--out", "out/s.zarr", "--data-root", f"synthetic={tmp_path / 'src'}",

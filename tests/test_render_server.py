@@ -11,7 +11,8 @@ import pytest
 
 from v360 import conventions
 from v360.errors import RenderError, SourceError
-from v360.render import params as render_params, procs, server, worker
+from v360.render import params as render_params, server, worker
+from v360.framework import procs
 
 pytestmark = pytest.mark.blender
 

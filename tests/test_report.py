@@ -17,8 +17,9 @@ import pytest
 
 from helpers import qa_store
 from v360.conventions import theta_to_row
-from v360.pipeline import cli, state
-from v360.pipeline.store import Store
+from v360.pipeline.cli import build as cli
+from v360.pipeline.state import state
+from v360.pipeline.store.store import Store
 from v360 import report
 from v360.report import qa
 
@@ -160,7 +161,7 @@ def test_class_table_is_tolerant():
 
 
 def test_params_are_validated():
-    from v360.pipeline.stage import ConfigError
+    from v360.framework.stage import ConfigError
 
     p = report.ReportParams()
     assert (p.near_m, p.near_frac, p.far_m, p.far_frac) == (0.5, 0.05, 8.0, 0.25)
@@ -409,7 +410,7 @@ def test_demo_build_report_in_headless_chromium(chromium_exe, tmp_path):
 
     root = Path(__file__).resolve().parents[1]
     out = tmp_path / "out"
-    cmd = [sys.executable, "-m", "v360.pipeline.cli", "--buildings", str(root / "manifests/demo.txt"),
+    cmd = [sys.executable, "-m", "v360.pipeline.cli.build", "--buildings", str(root / "manifests/demo.txt"),
            "--config", str(root / "manifests/demo_config.toml"), "--out", str(out / "360v.zarr"),
            "--set", "render.height=64", "--set", "render.samples=8", "--workers", "2", "--quiet"]
     r = subprocess.run(cmd, capture_output=True, text=True, timeout=900, cwd=tmp_path)

@@ -1,4 +1,4 @@
-"""The driver's state machine (v360/pipeline/schedule.py) driven by event sequences, with no cluster:
+"""The driver's state machine (v360/pipeline/run/schedule.py) driven by event sequences, with no cluster:
 readiness, chains, worker deaths under max_worker_deaths, keep-going, the dataset task, cancel.
 
 The real-cluster versions of these cases are in tests/test_driver.py and tests/test_worker_death.py."""
@@ -6,11 +6,11 @@ from __future__ import annotations
 
 import pytest
 
-from v360.pipeline.plan import PlannedTask
-from v360.pipeline.schedule import (STOPPED, Cancel, ChainFinished, Finish, Resubmit, Schedule,
+from v360.pipeline.plan.plan import PlannedTask
+from v360.pipeline.run.schedule import (STOPPED, Cancel, ChainFinished, Finish, Resubmit, Schedule,
                                     SkipDownstream, Submit, SubmitChain, Tally, TaskErred, TaskFinished,
                                     WorkerLost)
-from v360.pipeline.tasks import TaskSpec
+from v360.pipeline.plan.plan import TaskSpec
 
 CHAIN = ("render", "matte", "crf", "edge")
 
@@ -18,7 +18,8 @@ CHAIN = ("render", "matte", "crf", "edge")
 def _task(stage, building, shard, ups=()) -> PlannedTask:
     source, bid = (None, None) if building is None else ("synthetic", building)
     spec = TaskSpec(stage=stage, source=source, building_id=bid, shard=shard, view_start=0, view_stop=1,
-                    key="k", upstream=(), store="", registry="", params={}, dims={})
+                    key="k", upstream=(), store="", registry="", params={}, dims={},
+                    scope="dataset" if building is None else "shard")
     return PlannedTask(spec=spec, upstream_ids=list(ups), action="run", reason="missing",
                        building=None if building is None else f"synthetic/{building}")
 

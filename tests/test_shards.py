@@ -1,4 +1,4 @@
-"""v360.pipeline.shards against zarr itself: the objects it writes are zarr's, byte for byte, and
+"""v360.pipeline.io.shards against zarr itself: the objects it writes are zarr's, byte for byte, and
 it reads what zarr writes; damaged objects fail with a clear error; the store uses it."""
 from __future__ import annotations
 
@@ -7,9 +7,9 @@ import pytest
 import zarr
 
 from v360.errors import DamagedDataError
-from v360.pipeline.shards import (ShardDecodeError, ShardFormat, decode_chunks, decode_shard, encode_shard,
+from v360.pipeline.io.shards import (ShardDecodeError, ShardFormat, decode_chunks, decode_shard, encode_shard,
                                   read_selection)
-from v360.pipeline.store import Store, chunk_compressors
+from v360.pipeline.store.store import Store, chunk_compressors
 
 # (dtype, fill, per-camera tail) like the store's arrays: images, per-column, per-camera scalars
 KINDS = [("float32", 0.0, (6, 8)), ("float32", np.nan, (8,)), ("int32", -1, (4, 8, 2)),
@@ -175,7 +175,7 @@ def test_damaged_objects_fail(tmp_path, damage):
 def test_store_regions_use_whole_shards(tmp_path):
     """Store.write_region / read_region: whole shards through shards.py, byte-identical to zarr's
     writes; a region that is not whole shards goes through zarr; damage names the shard file."""
-    from v360.pipeline.stage import ArraySpec
+    from v360.framework.stage import ArraySpec
 
     st = Store(str(tmp_path / "s.zarr"))
     st.ensure_building("synthetic", "b", {"n_views": 10})
@@ -209,7 +209,7 @@ def test_the_content_digest_sees_what_a_whole_object_crc32c_cannot(tmp_path):
     marker's digest (content_crc32c) leaves those CRCs out, and tells them apart."""
     import google_crc32c
 
-    from v360.pipeline.shards import content_crc32c
+    from v360.pipeline.io.shards import content_crc32c
 
     a = _array(tmp_path, "float32", 0.0, (8, 16), n_views=2, per=2)
     fmt = ShardFormat.of(a)

@@ -11,11 +11,12 @@ import re
 import warnings
 from pathlib import Path
 
-from v360.pipeline import cli, state
-from v360.pipeline.config import resolve_config
-from v360.pipeline.plan import build_plan, inspect_buildings, read_building_list
-from v360.pipeline.registry import load_registry
-from v360.pipeline.store import Store
+from v360.pipeline.cli import build as cli
+from v360.pipeline.state import state
+from v360.pipeline.plan.config import resolve_config
+from v360.pipeline.plan.plan import build_plan, inspect_buildings, read_building_list
+from v360.framework.registry import load_registry
+from v360.pipeline.store.store import Store
 from v360.reader import open_dataset
 
 REG = "helpers.framework_stages:state_registry"
@@ -252,8 +253,8 @@ import google_crc32c  # noqa: E402
 import pytest  # noqa: E402
 
 from helpers.store_files import marker_json  # noqa: E402
-from v360.pipeline.files import Unparsable  # noqa: E402
-from v360.pipeline.state import BadMarker, Marker, MarkerError, ShardRecord  # noqa: E402
+from v360.pipeline.io.files import Unparsable  # noqa: E402
+from v360.pipeline.state.state import BadMarker, Marker, MarkerError, ShardRecord  # noqa: E402
 
 
 def test_marker_round_trips_and_keeps_its_json_keys():

@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 import zarr
 
-from v360.render import procs
+from v360.framework import procs
 
 SMALL = ["--set", "render.height=32", "--set", "render.samples=1", "--set", "pipeline.views_per_shard=1"]
 
@@ -55,7 +55,7 @@ def _arrays(store: Path, building: str) -> dict:
 
 
 def _build(tmp: Path, out: Path, *extra: str, env: dict) -> list[str]:
-    return [sys.executable, "-c", "import sys; from v360.pipeline.cli import build_main; sys.exit(build_main())",
+    return [sys.executable, "-c", "import sys; from v360.pipeline.cli.build import build_main; sys.exit(build_main())",
             "--buildings", str(tmp / "list.txt"), "--out", str(out), "--data-root", f"synthetic={tmp / 'src'}",
             "--report", str(tmp / f"report-{out.stem}"), *SMALL, *extra]
 

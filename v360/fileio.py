@@ -40,7 +40,7 @@ def read_user_text(path: str | Path, what: str, error: type[V360Error], hint: st
 
 
 TEMP_SUFFIX = ".tmp"  # temp names: f".{target name}.{32 hex}.tmp"
-TEMP_NAME = re.compile(r"\..+\.[0-9a-f]{32}\.tmp")  # what temp_name gives (pipeline/sweep.py removes them)
+TEMP_NAME = re.compile(r"\..+\.[0-9a-f]{32}\.tmp")  # what temp_name gives (pipeline/io/sweep.py removes them)
 
 
 def temp_name(target: Path) -> Path:

@@ -28,9 +28,9 @@ import numpy as np
 
 from v360.conventions import CAMERAS, direction_to_pixel, theta_to_row  # noqa: F401 - re-exported
 from v360.errors import DamagedDataError, ReaderError
-from v360.pipeline import state
-from v360.pipeline.shards import read_selection
-from v360.pipeline.vouched import LastShards, check_vouched
+from v360.pipeline.state import state
+from v360.pipeline.io.shards import read_selection
+from v360.pipeline.store.vouched import LastShards, check_vouched
 from v360.stages.validity import layout_kind_codes
 from v360.sample_geometry import (boundary_rows, depth_to_point_cloud, pixel_to_direction,  # noqa: F401
                                  sample_corners, sample_point_cloud)
@@ -56,7 +56,7 @@ def __getattr__(name: str):
 @functools.lru_cache(maxsize=1)
 def _array_stage() -> dict[str, str]:
     """{array: the stage writing it}, from the product stage registry (no Blender is started)."""
-    from v360.pipeline.registry import default_registry
+    from v360.product import default_registry
 
     return dict(default_registry().array_owner)
 
@@ -96,8 +96,8 @@ class V360Dataset:
         """registry: whose declarations each array's zarr.json must match (default: the product's)."""
         import zarr
 
-        from v360.pipeline.metadata import root_damage
-        from v360.pipeline.store import SCHEMA_VERSION, Files, Store
+        from v360.pipeline.store.metadata import root_damage
+        from v360.pipeline.store.store import SCHEMA_VERSION, Files, Store
 
         if isinstance(location, Store):
             self.location = location.location
@@ -207,7 +207,7 @@ class V360Dataset:
         if name not in arrs:
             raise DamagedDataError(f"store {self.location}: array {name} of building {meta.name}, view {view}: its "
                                    f"zarr.json is missing (damaged); run v360-build --verify, then v360-build")
-        from v360.pipeline.store import damaged_read, shard_key
+        from v360.pipeline.store.store import damaged_read, shard_key
         a = arrs[name]
         rel = f"{meta.name}/{name}/{shard_key(a, view)}"
         try:
@@ -330,7 +330,7 @@ class V360Dataset:
 
     def _read_buildings(self) -> None:
         """Every building group's BuildingMeta, or why it is damaged (metadata.building_groups)."""
-        from v360.pipeline.metadata import building_groups
+        from v360.pipeline.store.metadata import building_groups
 
         self._meta, self._damaged, missing = building_groups(self.files, self.root, BuildingMeta)
         if missing or self._damaged:
@@ -345,7 +345,7 @@ class V360Dataset:
         """The building's arrays {name: zarr.Array} whose zarr.json is as declared (the registry's, by default
         the product's as shipped), opened once; the others are in _bad_arrays, with why (metadata.array_handles)."""
         if meta.name not in self._array_cache:
-            from v360.pipeline.metadata import array_handles, registry_declarations, shipped_declarations
+            from v360.pipeline.store.metadata import array_handles, registry_declarations, shipped_declarations
 
             declared = shipped_declarations() if self._registry is None else registry_declarations(self._registry)
             self._array_cache[meta.name], self._bad_arrays[meta.name] = array_handles(
@@ -453,7 +453,7 @@ class V360Dataset:
 
 
 def open_dataset(store, registry=None) -> V360Dataset:
-    """Open a v360 store (a path, an fsspec URL, or a v360.pipeline.store.Store) for reading (registry: see V360Dataset)."""
+    """Open a v360 store (a path, an fsspec URL, or a v360.pipeline.store.store.Store) for reading (registry: see V360Dataset)."""
     return V360Dataset(store, registry)
 
 

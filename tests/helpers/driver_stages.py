@@ -17,8 +17,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import ClassVar
 
-from v360.pipeline.registry import Registry
-from v360.pipeline.stage import Params, Stage, param
+from v360.framework.registry import Registry
+from v360.framework.stage import Params, Stage, param
 
 from .framework_stages import FakeSources, GenParams, gen_dims
 

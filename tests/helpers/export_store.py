@@ -12,8 +12,8 @@ import numpy as np
 
 from helpers import analytic as A
 from v360 import conventions
-from v360.pipeline.registry import default_registry
-from v360.pipeline.store import Store
+from v360.product import default_registry
+from v360.pipeline.store.store import Store
 
 # (source, building_id, scene name, scan positions, scan names)
 MP_UUIDS = ("0f3a9c1e5b7d4e2a8c6b1d3f5a7e9c0b", "a1b2c3d4e5f60718293a4b5c6d7e8f90")
@@ -78,8 +78,8 @@ def stage_marker(store: Store, st, source: str, bid: str, n: int):
     own identity, and the shard objects as written (what the reader checks each read against)."""
     import uuid
 
-    from v360.pipeline import state
-    from v360.pipeline.store import is_checksummed
+    from v360.pipeline.state import state
+    from v360.pipeline.store.store import is_checksummed
 
     outputs = {spec.name: state.OutputRecord(tuple(store.shard_records(source, bid, spec.name, range(n))),
                                              is_checksummed(store.array(source, bid, spec.name)))

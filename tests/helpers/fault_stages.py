@@ -23,8 +23,8 @@ from typing import ClassVar
 import numpy as np
 
 from v360 import sources as real_sources
-from v360.pipeline.registry import Registry
-from v360.pipeline.stage import ArraySpec, Params, Stage, param
+from v360.framework.registry import Registry
+from v360.framework.stage import ArraySpec, Params, Stage, param
 
 
 @dataclass(frozen=True)

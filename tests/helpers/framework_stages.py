@@ -14,8 +14,8 @@ from typing import ClassVar
 
 import numpy as np
 
-from v360.pipeline.registry import Registry
-from v360.pipeline.stage import ArraySpec, Params, Stage, param
+from v360.framework.registry import Registry
+from v360.framework.stage import ArraySpec, Params, Stage, param
 from v360.sources.building import ScanPositions
 
 # Buildings: "synthetic/tN" has N scan positions; "synthetic/bad" cannot be read.

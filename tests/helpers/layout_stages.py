@@ -8,8 +8,8 @@ from typing import ClassVar
 import numpy as np
 
 from helpers.analytic import box_room, furniture_room, render
-from v360.pipeline.registry import Registry
-from v360.pipeline.stage import Params, Stage, param
+from v360.framework.registry import Registry
+from v360.framework.stage import Params, Stage, param
 from v360.sources.building import ScanPositions
 from v360.stages import bottom_boundary, crf, edge_scan, label_remap, matte_labels, validity
 from v360.render import stage as product_render

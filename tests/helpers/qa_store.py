@@ -17,10 +17,10 @@ import numpy as np
 
 from v360 import conventions
 from v360.conventions import pixel_directions, pixel_lon_lat
-from v360.pipeline.registry import Registry
-from v360.pipeline.stage import Params
-from v360.pipeline.store import Store
-from v360.pipeline.tasks import software_versions, task_id
+from v360.framework.registry import Registry
+from v360.framework.stage import Params
+from v360.pipeline.store.store import Store
+from v360.pipeline.run.tasks import software_versions, task_id
 from v360.sources.building import ScanPositions
 
 H = 32
@@ -140,7 +140,7 @@ def _not_run(ctx):
 
 def _product_stages():
     """The product's stages (their real params and array specs), with runs that never render."""
-    from v360.pipeline.registry import default_registry
+    from v360.product import default_registry
 
     return [s if s.scope != "shard" else dataclasses.replace(s, run=_not_run) for s in default_registry().stages]
 

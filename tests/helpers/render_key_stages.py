@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from v360.pipeline.registry import Registry
-from v360.pipeline.stage import ArraySpec, Stage
+from v360.framework.registry import Registry
+from v360.framework.stage import ArraySpec, Stage
 from v360.render.params import RenderParams, render_dims
 
 from helpers.framework_stages import DoubleParams, FakeSources, _double

@@ -1,5 +1,5 @@
 """What a finished test store holds, read directly (no reader, no checks): a building's arrays and
-a task's completion marker (layout: v360/pipeline/state.py)."""
+a task's completion marker (layout: v360/pipeline/state/state.py)."""
 from __future__ import annotations
 
 import json
@@ -25,7 +25,7 @@ def marker_json(stage: str = "render", source: str | None = "synthetic", buildin
                 shard: int | None = 0, views=(0, 2), **fields) -> dict:
     """The JSON of a valid completion marker of one task (schema 2, one output array "depth" of one
     shard object), with `fields` replacing top-level keys: what Marker.from_json accepts."""
-    from v360.pipeline.state import MARKER_SCHEMA, task_id
+    from v360.pipeline.state.state import MARKER_SCHEMA, task_id
 
     group = f"{source}/{building_id}"
     out = {

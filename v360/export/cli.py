@@ -70,7 +70,7 @@ def main(argv: list[str] | None = None) -> int:
             raise F.ExportError("--workers must be >= 0")
         if args.scheduler:
             from v360.errors import ConfigError
-            from v360.pipeline.connect import check_scheduler
+            from v360.pipeline.run.connect import check_scheduler
 
             try:
                 check_scheduler(args.scheduler)  # before the folder is touched
@@ -317,7 +317,7 @@ def _run_on_dask(jobs: list, workers: int, scheduler: str | None, folder, done, 
 
     from distributed import KilledWorker, as_completed
 
-    from v360.pipeline.runner import dask_client
+    from v360.pipeline.run.runner import dask_client
 
     import dask
 

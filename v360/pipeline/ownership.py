@@ -18,9 +18,9 @@ from pathlib import Path
 from v360.errors import OwnershipError, V360Error  # noqa: F401 - OwnershipError re-exported
 from v360.fileio import local_path, open_new_temp, replace_atomically
 
-from .files import Files
-from .state import OWNER_FILE, STATE_DIR
-from .sweep import remove_interrupted_temps
+from v360.pipeline.io.files import Files
+from v360.pipeline.state.state import OWNER_FILE, STATE_DIR
+from v360.pipeline.io.sweep import remove_interrupted_temps
 
 ZARR_V2_FILES = (".zgroup", ".zarray", ".zattrs", ".zmetadata")
 # Files v360 itself may leave in a location while another v360 process is creating the store.
@@ -135,7 +135,7 @@ def _create_exclusive(target: Path, data: bytes) -> bool:
         except FileExistsError:
             return False
         except FileNotFoundError:
-            # Our temp file was removed by the run holding the store's lock (pipeline/sweep.py), which
+            # Our temp file was removed by the run holding the store's lock (pipeline/io/sweep.py), which
             # created the target before it locked: the target exists, as with FileExistsError.
             if target.exists():
                 return False
@@ -160,7 +160,7 @@ class OwnedFolder:
     appended to the JOURNAL ({"path", "sha256"} lines) before its file is created, so after a crash
     the next run knows it as its own. `finish` (remove_unwritten: delete the listed files not written
     again, and the folders that became empty) and `close` after an error both remove the temp files
-    an interrupted write left (pipeline/sweep.py, never through a link); `finish` lists the files in
+    an interrupted write left (pipeline/io/sweep.py, never through a link); `finish` lists the files in
     the manifest and drops the journal (unless KEEP_JOURNAL).
     A user's file anywhere in the folder is never touched. Relative names are validated.
     """

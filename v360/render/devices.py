@@ -19,8 +19,9 @@ import sys
 from dataclasses import dataclass
 
 from v360.errors import ConfigError, RenderError
+from v360.framework import procs
+from v360.framework.stage import Preflight
 
-from . import procs
 from .params import GPU_BACKENDS, RenderParams
 
 PROBE_TIMEOUT_S = 300.0  # a first CUDA/OptiX initialisation can take a while
@@ -151,7 +152,7 @@ def recorded_devices(markers) -> dict[str, int]:
     """{device in words: number of render markers} over render markers (pipeline.state.Marker; None
     and anything else are left out); a marker written before devices were recorded counts as "cpu
     (not recorded)"."""
-    from v360.pipeline.state import Marker
+    from v360.pipeline.state.state import Marker
 
     counts: dict[str, int] = {}
     for m in markers:
@@ -168,3 +169,46 @@ def device_words(record: dict) -> str:
     backend = str(record.get("backend", "?"))
     names = [str(n) for n in record.get("names") or ()]
     return backend if backend == "cpu" or not names else f"{backend}: {', '.join(names)}"
+
+
+# ------------------------------------------------------------- the render stage's hooks (Stage)
+
+def preflight(params, remote: bool) -> Preflight | None:
+    """Stage.preflight: render.device against this machine, once per run, before any store work. A
+    named backend Blender finds no device for is a ConfigError (status 2) naming the backends it
+    reports; `auto` says once what it chose. Nothing for "cpu" (or a test stage's params); with
+    --scheduler (remote) only a note: each render process checks on its own machine."""
+    if not isinstance(params, RenderParams) or params.device == "cpu":
+        return None
+    if remote:
+        return Preflight(notes=(f"render.device = {params.device!r} is checked by each render worker of the "
+                                "cluster when it builds its first scene (this machine's devices say nothing "
+                                "about theirs)",))
+    choice = check_at_start(params)
+    return Preflight(result=choice, notes=(choice.note,) if choice.note else ())  # `auto`: what it chose
+
+
+def describe_plan(params, choice: DeviceChoice | None, markers: list) -> list[str]:
+    """Stage.describe_plan (--dry-run): the device the render tasks would use, and what that means
+    for the done renders (`markers`)."""
+    if choice is not None:
+        used = device_words(choice.as_record())
+    else:  # "cpu", or --scheduler (each render worker resolves render.device on its own machine)
+        requested = getattr(params, "device", "cpu")
+        used = "cpu" if requested == "cpu" else f"{requested} (resolved by each render worker)"
+    recorded = recorded_devices(markers)
+    if used == "cpu" and set(recorded) <= {"cpu", NOT_RECORDED}:
+        return []  # the CPU, as every done render (renders before devices were recorded were all CPU)
+    line = f"render device: {used}"
+    if recorded:
+        line += "; done renders were made on " + ", ".join(f"{k} ({n})" for k, n in sorted(recorded.items()))
+    return [line, f"  ({SIGNIFICANCE})"]
+
+
+def describe_store(markers: list) -> list[str]:
+    """Stage.describe_store (--status): the devices the stored renders were made with."""
+    recorded = recorded_devices(markers)
+    if not set(recorded) - {NOT_RECORDED}:  # a store from before devices were recorded: all CPU
+        return []
+    return ["render devices: " + ", ".join(f"{k} ({n} shard{'s' if n != 1 else ''})" for k, n in sorted(recorded.items())),
+            f"  ({SIGNIFICANCE})"]

@@ -8,7 +8,7 @@ from typing import ClassVar
 
 from v360 import conventions
 from v360.errors import ConfigError
-from v360.pipeline.stage import Params, param
+from v360.framework.stage import Params, param
 
 OUTPUT_NAMES = ("color", "depth", "normal", "matte_label", "matte_coverage")
 SAMPLING_ROUTES = ("fixed", "adaptive")  # render.sampling choices (see RenderParams.sampling)

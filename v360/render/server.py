@@ -12,7 +12,7 @@ store; they are removed right after.
 A server is replaced by a fresh process after `render.process_shards` shards, or after a shard
 once its resident memory has grown by more than `render.process_max_growth_mb` since its first
 shard (Blender's memory goes back to the system when the process exits), or after any failure.
-It dies with its parent (v360.render.procs: PR_SET_PDEATHSIG, own process group, watchdog), and
+It dies with its parent (v360.framework.procs: PR_SET_PDEATHSIG, own process group, watchdog), and
 at this process's normal exit (atexit). Results are bit-identical to a fresh process per shard:
 each shard starts from the state of a new scene (shard.render_views), which tests check.
 """
@@ -36,7 +36,7 @@ import numpy as np
 
 from v360.errors import RenderError
 
-from . import procs
+from v360.framework import procs
 from .params import OUTPUT_NAMES, RenderParams
 from .worker import RenderJob, RenderMeta, log_tail, job_error, subprocess_env
 

@@ -34,9 +34,9 @@ import numpy as np
 from v360 import errors
 from v360.errors import RenderError, SourceError
 
-from . import procs
-from .cpus import hold_render_cpus
-from .procs import subprocess_env  # noqa: F401 - the render subprocesses' environment (server uses it)
+from v360.framework import procs
+from v360.framework.cpus import hold_render_cpus
+from v360.framework.procs import subprocess_env  # noqa: F401 - the render subprocesses' environment (server uses it)
 from .params import OUTPUT_NAMES, RenderParams, render_threads
 
 _LOG_TAIL_CHARS = 4000
@@ -275,7 +275,7 @@ def run_job(job: RenderJob, timeout_s: float | None = None) -> tuple[dict[str, n
     """Run one render job in a fresh Blender subprocess; returns (arrays, meta). Arrays are shaped
     (V, 4) + the per-camera shape of OUTPUT_NAMES. Raises the worker's v360 error (SourceError for
     bad inputs), or RenderError with the tail of the subprocess log on any other failure or timeout.
-    The job's files live under this process's render temp folder (v360.render.procs), removed after."""
+    The job's files live under this process's render temp folder (v360.framework.procs), removed after."""
     tmp = str(procs.new_dir("job-"))
     try:
         job_path = os.path.join(tmp, "job.json")

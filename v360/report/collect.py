@@ -1,6 +1,6 @@
 """store -> records: one pass over the store, shard by shard, into plain records (and the PNGs).
 
-Task state comes from v360.pipeline.state (the same judgement as the plan and --status).
+Task state comes from v360.pipeline.state.state (the same judgement as the plan and --status).
 """
 from __future__ import annotations
 
@@ -15,7 +15,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from v360 import conventions
-from v360.pipeline import state
+from v360.pipeline.state import state
 from v360.render.devices import device_words
 from v360.splits import split_of
 from v360.stages.validity import bottom_reason_text

@@ -6,7 +6,7 @@ from typing import ClassVar
 
 from v360 import conventions
 from v360.errors import ConfigError
-from v360.pipeline.stage import Params, param
+from v360.framework.stage import Params, param
 
 from . import qa
 

@@ -5,7 +5,7 @@ collection (read its shards, make its images) is independent of the others'. Eac
 whole buildings and hands back each building's result with its images as bytes; the parent alone
 writes the images, through its ReportFolder, so the folder's manifest and journal stay exact.
 Subprocesses, not multiprocessing: a dask worker process is daemonic and may not start
-multiprocessing children. Each child dies with its parent (render.procs.spawn).
+multiprocessing children. Each child dies with its parent (framework.procs.spawn).
 """
 from __future__ import annotations
 
@@ -56,7 +56,7 @@ def collect_buildings(store, registry, params, all_params: dict, buildings: list
         shares[k].append(i)
         load[k] += max(1, views[buildings[i]])
     results: list[BuildingResult | None] = [None] * len(buildings)
-    from v360.render import procs
+    from v360.framework import procs
 
     with tempfile.TemporaryDirectory(prefix="v360-report-") as tmp:
         running = []
@@ -106,8 +106,8 @@ def _states_of(states: dict | None, building: tuple[str, str]) -> dict | None:
 
 
 def _child(job_file: str, out_file: str) -> int:
-    from v360.pipeline.store import Store
-    from v360.render import procs
+    from v360.pipeline.store.store import Store
+    from v360.framework import procs
 
     procs.start_watchdog()  # exits once the parent is gone (where PR_SET_PDEATHSIG is not there)
 

@@ -32,7 +32,7 @@ from pathlib import Path
 
 from v360.errors import ConfigError
 from v360.pipeline.ownership import ReportFolder
-from v360.pipeline.stage import Stage
+from v360.framework.stage import Stage
 
 from . import qa
 from .classes import load_class_table

@@ -114,7 +114,7 @@ def load_building(source: str, building_id: str, data_root: os.PathLike | str | 
 def input_paths(source: str, building_id: str, data_root: os.PathLike | str | None) -> dict[str, Path]:
     """Every file a building is made from, {name relative to the building folder: path} (the path
     may be absent: the fingerprint says so). The pipeline hashes their bytes into the keys of the
-    tasks that read them (pipeline/state.py input_identity). Lists folders, reads no file contents.
+    tasks that read them (pipeline/state/inputs.py input_identity). Lists folders, reads no file contents.
 
     matterport3d: the .house, the house PLY, every file under matterport_mesh/ (OBJ, MTL, textures).
     stanford2d3d: the pose JSONs, rgb/semantic OBJ and MTL, every file under 3d/rgb_textures/.

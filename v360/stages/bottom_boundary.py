@@ -48,7 +48,7 @@ import numpy as np
 
 from v360.conventions import (BLENDER_DEPTH_MISS, LAYOUT_CEILING, LAYOUT_FLOOR, lon_to_column, pixel_lon_lat,
                               theta_to_row)
-from v360.pipeline.stage import ArraySpec, Params, Stage, TaskContext, param
+from v360.framework.stage import ArraySpec, Params, Stage, TaskContext, param
 from v360.stages.floor_checks import (COLUMN_OK, LEVEL_FIELDS, SOURCE_NONE, SOURCE_RECONSTRUCTED, SOURCE_SEEN,
                                       SOURCE_SEEN_BEHIND, column_floor_boundary, level_heights, second_level)
 

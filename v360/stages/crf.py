@@ -37,7 +37,7 @@ import numpy as np
 
 from v360.conventions import BLENDER_DEPTH_MISS, LAYOUT_NONE, LAYOUT_OTHER
 from v360.labels.tables import semantic_to_layout, tables_for
-from v360.pipeline.stage import ArraySpec, Params, Stage, TaskContext, param
+from v360.framework.stage import ArraySpec, Params, Stage, TaskContext, param
 
 N_LABELS = 4  # CRF labels 0 ceiling, 1 wall, 2 floor, 3 other (= layout id - 1)
 

@@ -66,7 +66,7 @@ import numpy as np
 
 from v360.conventions import BLENDER_DEPTH_MISS, LAYOUT_CEILING, LAYOUT_FLOOR, LAYOUT_WALL, pixel_lon_lat, row_to_theta
 from v360.labels.tables import tables_for
-from v360.pipeline.stage import ArraySpec, ConfigError, Params, Stage, TaskContext, param
+from v360.framework.stage import ArraySpec, ConfigError, Params, Stage, TaskContext, param
 
 MAD_SCALE = 1.4826  # MAD -> standard deviation for Gaussian noise
 # boundary_top_status codes (per column)

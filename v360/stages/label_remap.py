@@ -31,7 +31,7 @@ from typing import ClassVar
 import numpy as np
 
 from v360.labels.tables import remap_labels, tables_for
-from v360.pipeline.stage import ArraySpec, Params, Stage, TaskContext, param
+from v360.framework.stage import ArraySpec, Params, Stage, TaskContext, param
 
 # ----------------------------------------------------------------------------- stage
 @dataclass(frozen=True)

@@ -13,7 +13,7 @@ from typing import ClassVar
 
 import numpy as np
 
-from v360.pipeline.stage import ArraySpec, Params, Stage, TaskContext, param
+from v360.framework.stage import ArraySpec, Params, Stage, TaskContext, param
 
 
 @dataclass(frozen=True)

@@ -42,7 +42,7 @@ from typing import ClassVar
 
 import numpy as np
 
-from v360.pipeline.stage import ArraySpec, ConfigError, Params, Stage, TaskContext, param
+from v360.framework.stage import ArraySpec, ConfigError, Params, Stage, TaskContext, param
 from v360.stages.bottom_boundary import (CEILING_DISAGREE, CEILING_SUPPORT, FLOOR_DISAGREE, FLOOR_SUPPORT,
                                          plane_status_text)
 from v360.stages.floor_checks import COLUMN_OK, COLUMN_REASONS

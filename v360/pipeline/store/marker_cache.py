@@ -39,8 +39,8 @@ import hashlib
 import json
 import posixpath
 
-from .files import Unparsable, is_state_json, parse_state_json
-from .state import MARKERS, STATE_DIR
+from v360.pipeline.io.files import Unparsable, is_state_json, parse_state_json
+from v360.pipeline.state.state import MARKERS, STATE_DIR
 
 CACHE_DIR = f"{STATE_DIR}/marker-cache"
 CACHE_VERSION = 1

@@ -9,8 +9,8 @@ from __future__ import annotations
 
 from v360.errors import V360Error
 
-from .marker import ShardRecord, shard_mismatch
-from .shards import ShardFormat, content_crc32c
+from v360.pipeline.state.marker import ShardRecord, shard_mismatch
+from v360.pipeline.io.shards import ShardFormat, content_crc32c
 
 
 class ShardMismatchError(V360Error, ValueError):

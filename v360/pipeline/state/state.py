@@ -19,7 +19,7 @@ markers alone (`chain_state`: no config): current when every marker it depends o
 its recorded upstream keys and output ids equal those of the upstream markers there now.
 
 The input fingerprint of a source task (the sha256 of every file a building is made from) is one
-replaceable piece, in pipeline/inputs.py: `input_identity`, with its per-file hash cache `InputHashes`.
+replaceable piece, in pipeline/state/inputs.py: `input_identity`, with its per-file hash cache `InputHashes`.
 
 Marker layout (relative to the store root):
     _v360/markers/<source>/<building_id>/<stage>/shard-<k>.json         completion marker
@@ -32,25 +32,32 @@ from __future__ import annotations
 
 import re
 from dataclasses import dataclass, field
+from enum import StrEnum
 from typing import Any
 
 import numpy as np
 
-from .files import link_problems
-from .keys import task_id, task_key
-from .marker import (MARKER_SCHEMA, BadMarker, InputRecord, Marker, MarkerError, OutputRecord,  # noqa: F401
+from v360.pipeline.io.files import STATE_DIR, link_problems
+from v360.pipeline.state.keys import task_id, task_key
+from v360.pipeline.state.marker import (MARKER_SCHEMA, BadMarker, InputRecord, Marker, MarkerError, OutputRecord,  # noqa: F401
                      ShardRecord, load_failure, load_marker, not_its_task, shard_mismatch)
 
-STATE_DIR = "_v360"
 MARKERS = f"{STATE_DIR}/markers"
 OWNER_FILE = f"{STATE_DIR}/owner.json"  # written when v360 creates a store: the location is v360's own
-LOCK_FILE = f"{STATE_DIR}/build.lock"  # flock'ed by the one run writing the store (pipeline/lock.py)
+LOCK_FILE = f"{STATE_DIR}/build.lock"  # flock'ed by the one run writing the store (pipeline/store/lock.py)
 INPUT_HASHES = f"{STATE_DIR}/input-hashes.json"  # InputHashes' cache
 _SHARD_FILE = re.compile(r"shard-(\d+)\.json")
 _FAILURE_FILE = re.compile(r"shard-(\d+)\.failed\.json")
 FAILURE_SUFFIX = ".failed.json"  # a task's failure record: its marker's name with this suffix
 
-DONE, STALE, MISSING, FAILED = "done", "stale", "missing", "failed"
+
+
+class TaskStatus(StrEnum):
+    """What a task is in the store (TaskState.state); a str, so it prints and compares as its word."""
+    DONE, STALE, MISSING, FAILED = "done", "stale", "missing", "failed"
+
+
+DONE, STALE, MISSING, FAILED = TaskStatus.DONE, TaskStatus.STALE, TaskStatus.MISSING, TaskStatus.FAILED
 
 
 # ============================================================================ layout and ids
@@ -180,7 +187,7 @@ class TaskState:
     the records read from the store (None if absent, and for a marker that is damage: unparsable,
     invalid or another task's)."""
 
-    state: str
+    state: TaskStatus
     reason: str = ""
     marker: Marker | None = None
     failure: dict | None = None

@@ -9,23 +9,23 @@ from concurrent.futures import ThreadPoolExecutor
 from contextlib import contextmanager
 from pathlib import Path
 
-from .config import resolve_config
-from .buildings import BuildingEntry, inspect_buildings, parse_data_roots, read_building_list
-from .lock import StoreLock
-from .ownership import ReportFolder, check_location, claim_location, default_report_dir
-from .plan import build_plan, prepare_store
+from v360.pipeline.plan.config import resolve_config
+from v360.pipeline.plan.buildings import BuildingEntry, inspect_buildings, parse_data_roots, read_building_list
+from v360.pipeline.store.lock import StoreLock
+from v360.pipeline.ownership import ReportFolder, check_location, claim_location, default_report_dir
+from v360.pipeline.plan.plan import Action, build_plan, prepare_store
 from v360.errors import V360Error
 from v360.fileio import local_path
 
-from .inputs import InputHashes
-from .registry import DEFAULT_REGISTRY, load_registry
-from .runner import execute_plan
-from .stage import ConfigError
-from .store import Store, StoreError, check_writable
-from .status import (print_metadata_damage, print_plan, print_render_device, print_status, print_unchecksummed,
+from v360.pipeline.state.inputs import InputHashes
+from v360.framework.registry import DEFAULT_REGISTRY, load_registry
+from v360.pipeline.run.runner import execute_plan
+from v360.framework.stage import ConfigError
+from v360.pipeline.store.store import Store, StoreError, check_writable
+from v360.pipeline.cli.status import (print_metadata_damage, print_plan, print_stage_notes, print_status, print_unchecksummed,
                      task_warnings)
-from .sweep import remove_interrupted_temps
-from .connect import check_scheduler
+from v360.pipeline.io.sweep import remove_interrupted_temps
+from v360.pipeline.run.connect import check_scheduler
 
 EXIT_OK, EXIT_FAILED, EXIT_USAGE = 0, 1, 2
 
@@ -90,7 +90,7 @@ def build_main(argv: list[str] | None = None) -> int:
 
 
 def _verify(args) -> int:
-    from .verify import verify_store
+    from v360.pipeline.store.verify import verify_store
 
     try:
         with _sigterm_unwinds():
@@ -232,7 +232,7 @@ def _run(args, stage: str | None) -> int:
         return EXIT_OK
     if args.dry_run:
         print_plan(plan, selected)
-        print_render_device(plan, args.render_device)
+        print_stage_notes(plan, registry, args.preflight)
         if infos and len(bad) == len(infos):
             _err(f"none of the {len(infos)} building(s) can be read; a build would render nothing")
             return EXIT_FAILED
@@ -258,13 +258,13 @@ class _Target:
 
 
 def _check_arguments(args, stage: str | None):
-    """Everything decided before the store is touched: registry, config, render device, data roots,
+    """Everything decided before the store is touched: registry, config, pre-flight checks, data roots,
     the building entries; a bad argument is a ConfigError (status 2)."""
     registry = load_registry(args.registry)
     config = resolve_config(registry, args.config, args.set)
     if stage is not None:
         registry.get(stage)  # unknown stage: error listing the known ones
-    args.render_device = _check_render_device(registry, config, stage, args)  # before any store work
+    args.preflight = _preflight(registry, config, stage, args)  # before any store work
     data_roots = parse_data_roots(args.data_root, registry.sources)
     target = _Target(args.out)
     if args.workers is not None and args.workers < 0:
@@ -300,8 +300,8 @@ def _claim_and_lock(args, registry, stage: str | None, target: _Target) -> Store
     """Check the location is v360's own (the report folder too, where it will be written), claim it,
     take the build lock (held until _main returns) and sweep what an interrupted run left."""
     location = target.location
-    stages = registry.names if stage is None else [stage] + (registry.downstream(stage) if args.downstream else [])
-    if any(registry.get(s).scope == "dataset" for s in stages):  # the report will be written
+    stages = _stages_to_run(registry, stage, args)
+    if any(registry.get(s).per_dataset for s in stages):  # the report will be written
         ReportFolder(_report_dir(args), location).check()  # a folder with a user's files: refused up front
     check_location(location)  # before any write, the probe included (OwnershipError: rc 2)
     check_writable(location)
@@ -367,15 +367,15 @@ def _execute(args, plan, infos, bad, out: str, store) -> int:
     """Run what the plan says to run, then print the summary."""
     to_run = plan.to_run()
     if not args.quiet:
-        n_done = sum(1 for t in plan.tasks.values() if t.action == "done")
+        n_done = sum(1 for t in plan.tasks.values() if t.action == Action.DONE)
         print(f"[v360] {len(infos) - len(bad)} building(s), {len(plan.tasks)} tasks: {len(to_run)} to run, "
               f"{n_done} already done", file=sys.stderr, flush=True)
     workers = args.workers if args.workers is not None else max(1, min(os.cpu_count() or 1, 8))
     result = execute_plan(plan, workers=workers, scheduler=args.scheduler, keep_going=args.keep_going,
                           quiet=args.quiet, max_worker_deaths=args.max_worker_deaths)
     if result.markers:  # object stores: the next plan or --status finds them in the building index,
-        from .marker_cache import marker_prefix, remember_markers  # or (where none was written) the cache
-        from .state import marker_rel, parse_task_id
+        from v360.pipeline.store.marker_cache import marker_prefix, remember_markers  # or (where none was written) the cache
+        from v360.pipeline.state.state import marker_rel, parse_task_id
 
         texts = {marker_rel(*parse_task_id(t)): text for t, text in result.markers.items()}
         try:
@@ -385,29 +385,27 @@ def _execute(args, plan, infos, bad, out: str, store) -> int:
     return _summary(plan, result, bad, args, out, store)
 
 
-def _check_render_device(registry, config, stage: str | None, args):
-    """render.device against this machine, once per run, before any store work: a named backend
-    Blender finds no device for is a ConfigError (status 2) naming the backends it reports; `auto`
-    says once what it chose. Skipped where no render runs (--status, another stage), for "cpu", and
-    with --scheduler (the workers' machines are not this one: each render process checks)."""
-    if "render" not in registry.names or args.status or stage not in (None, "render"):
-        return None
-    from v360.render import devices
-    from v360.render.params import RenderParams
+def _preflight(registry, config, stage: str | None, args) -> dict:
+    """Each stage that will run checks this machine once, before any store work (Stage.preflight:
+    the render checks render.device), and says its notes once; a ConfigError is status 2. Skipped
+    with --status (nothing runs). {stage: what its check found}, for its describe_plan."""
+    if args.status:
+        return {}
+    found = {}
+    for name in _stages_to_run(registry, stage, args):
+        s = registry.get(name)
+        checked = s.preflight(config.params.get(name), bool(args.scheduler)) if s.preflight else None
+        if checked is None:
+            continue
+        for note in checked.notes:
+            print(f"v360: note: {note}", file=sys.stderr, flush=True)
+        found[name] = checked.result
+    return found
 
-    params = config.params.get("render")
-    if not isinstance(params, RenderParams) or params.device == "cpu":  # a test registry's render: no Blender
-        return None
 
-    if args.scheduler:
-        print(f"v360: note: render.device = {params.device!r} is checked by each render worker of the "
-              "cluster when it builds its first scene (this machine's devices say nothing about theirs)",
-              file=sys.stderr, flush=True)
-        return None
-    choice = devices.check_at_start(params)
-    if choice.note:  # `auto`: what it chose, once per run
-        print(f"v360: note: {choice.note}", file=sys.stderr, flush=True)
-    return choice
+def _stages_to_run(registry, stage: str | None, args) -> list[str]:
+    """The stages a run covers: all, or `stage` (with its downstream under --downstream)."""
+    return registry.names if stage is None else [stage] + (registry.downstream(stage) if args.downstream else [])
 
 
 def _summary(plan, result, bad, args, out, store) -> int:
@@ -453,8 +451,8 @@ def _summary(plan, result, bad, args, out, store) -> int:
     if not args.quiet:
         print(f"[v360] store: {out}", file=stream)
         index = os.path.join(_report_dir(args), "index.html")
-        report_tasks = [t for t in plan.tasks.values() if t.spec.source is None]
-        written = all(t.id in result.succeeded or t.action == "done" for t in report_tasks)
+        report_tasks = [t for t in plan.tasks.values() if t.spec.per_dataset]
+        written = all(t.id in result.succeeded or t.action == Action.DONE for t in report_tasks)
         if report_tasks and written and os.path.exists(index):  # never name a report that was not written
             print(f"[v360] QA report: {index}", file=stream)
     stream.flush()

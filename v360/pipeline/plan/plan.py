@@ -6,18 +6,19 @@ decide what is done; the state of each task and its reason are `state.evaluate`'
 from __future__ import annotations
 
 from dataclasses import dataclass
+from enum import StrEnum
 
 import numpy as np
 
 from v360 import conventions
 
-from . import state
-from .buildings import (BuildingEntry, BuildingInfo, BuildingListError, inspect_buildings,  # noqa: F401
+from v360.pipeline.state import state
+from v360.pipeline.plan.buildings import (BuildingEntry, BuildingInfo, BuildingListError, inspect_buildings,  # noqa: F401
                         parse_data_roots, read_building_list)
-from .config import ResolvedConfig
-from .registry import Registry
-from .store import Store
-from .tasks import TaskSpec
+from v360.pipeline.plan.config import ResolvedConfig
+from v360.framework.registry import Registry
+from v360.framework.stage import Scope
+from v360.pipeline.store.store import Store
 
 
 def building_attrs(info: BuildingInfo, dims: dict, views_per_shard: int) -> dict:
@@ -53,11 +54,54 @@ def prepare_store(store: Store, registry: Registry, buildings: list[BuildingInfo
                 store.delete_stage_markers(stage.name, info.source, info.building_id)
 
 
+@dataclass(frozen=True)
+class TaskSpec:
+    """Everything a worker needs to run one task (picklable, small)."""
+
+    stage: str
+    source: str | None
+    building_id: str | None
+    shard: int | None
+    view_start: int
+    view_stop: int
+    key: str
+    upstream: tuple  # ((task_id, key), ...)
+    store: str
+    registry: str
+    params: dict  # stage name -> resolved param dict (every stage; wrappers may read others')
+    dims: dict
+    data_root: str | None = None
+    report_dir: str | None = None
+    buildings: tuple = ()  # dataset-scope: ((source, building_id), ...)
+    unreadable: tuple = ()  # dataset-scope: ((building name, error), ...) of buildings that failed inspection
+    identity: dict | None = None  # the slice of data the key covers (state.Expected.identity), kept in the marker
+    data_roots: tuple = ()  # dataset-scope: ((source, dir), ...) so the report can judge task state
+    views_per_shard: int = 0
+    resources: tuple = ()  # ((dask worker resource, amount), ...) the task needs (Stage.resources)
+    scope: Scope = "shard"  # its stage's (Stage.scope): "dataset" = one task for the whole store, no building
+
+    @property
+    def per_dataset(self) -> bool:
+        return self.scope == "dataset"
+
+    @property
+    def task_id(self) -> str:
+        return state.task_id(self.stage, self.source, self.building_id, self.shard)
+
+
+class Action(StrEnum):
+    """What the plan does with a task; a str, so it prints and compares as its word."""
+
+    DONE = "done"  # nothing: its outputs are current
+    RUN = "run"
+    BLOCKED = "blocked"  # not run: its stage is not selected, or an upstream task is blocked
+
+
 @dataclass
 class PlannedTask:
     spec: TaskSpec
     upstream_ids: list[str]
-    action: str  # "done" | "run" | "blocked"
+    action: Action
     reason: str
     building: str | None
     state: "state.TaskState | None" = None  # the task's state in the store (state.evaluate)
@@ -74,10 +118,10 @@ class Plan:
     config: ResolvedConfig
 
     def to_run(self) -> list[PlannedTask]:
-        return [t for t in self.tasks.values() if t.action == "run"]
+        return [t for t in self.tasks.values() if t.action == Action.RUN]
 
     def blocked(self) -> list[PlannedTask]:
-        return [t for t in self.tasks.values() if t.action == "blocked"]
+        return [t for t in self.tasks.values() if t.action == Action.BLOCKED]
 
 
 def build_plan(registry: Registry, config: ResolvedConfig, buildings: list[BuildingInfo], store: Store,
@@ -102,7 +146,7 @@ def build_plan(registry: Registry, config: ResolvedConfig, buildings: list[Build
     tasks: dict[str, PlannedTask] = {}
     for tid, e in expected.items():
         stage = registry.get(e.stage)
-        b = by_name[f"{e.source}/{e.building_id}"] if e.source is not None else None
+        b = None if stage.per_dataset else by_name[f"{e.source}/{e.building_id}"]
         views = e.views
         up_ids = [u for u, _ in e.upstream]
         ups = [tasks[u] for u in up_ids]
@@ -115,25 +159,25 @@ def build_plan(registry: Registry, config: ResolvedConfig, buildings: list[Build
                         identity=e.identity, data_roots=tuple(sorted((data_roots or {}).items())) if b is None else (),
                         views_per_shard=config.pipeline.views_per_shard,
                         resources=tuple(sorted((stage.resources(all_params[e.stage]) or {}).items()))
-                        if stage.resources else ())
+                        if stage.resources else (), scope=stage.scope)
         st = states[tid]
-        upstream_running = [u for u in ups if u.action in ("run", "blocked")]
+        upstream_running = [u for u in ups if u.action in (Action.RUN, Action.BLOCKED)]
         if st.state == state.DONE:
-            action, reason = "done", "done"
+            action, reason = Action.DONE, "done"
             if stage.name in force:
-                action, reason = "run", "rerun requested"
+                action, reason = Action.RUN, "rerun requested"
             elif upstream_running:
-                action, reason = "run", f"stale: upstream {upstream_running[0].spec.stage} will be recomputed"
+                action, reason = Action.RUN, f"stale: upstream {upstream_running[0].spec.stage} will be recomputed"
         elif st.state == state.STALE:
-            action, reason = "run", f"stale: {st.reason}"
+            action, reason = Action.RUN, f"stale: {st.reason}"
         else:
-            action, reason = "run", st.reason
-        if action == "run" and stage.name not in selected:
-            action = "blocked"
-        elif action == "run" and stage.scope == "shard":
-            blockers = [u for u in ups if u.action == "blocked"]
+            action, reason = Action.RUN, st.reason
+        if action == Action.RUN and stage.name not in selected:
+            action = Action.BLOCKED
+        elif action == Action.RUN and not stage.per_dataset:
+            blockers = [u for u in ups if u.action == Action.BLOCKED]
             if blockers:
-                action, reason = "blocked", f"upstream {blockers[0].id} is not done ({blockers[0].reason})"
+                action, reason = Action.BLOCKED, f"upstream {blockers[0].id} is not done ({blockers[0].reason})"
         tasks[tid] = PlannedTask(spec=spec, upstream_ids=up_ids, action=action, reason=reason,
                                  building=b.name if b else None, state=st)
     return Plan(tasks=tasks, buildings=buildings, config=config)

@@ -9,8 +9,8 @@ import numpy as np
 from v360.errors import BuildingListError, ConfigError, SourceError
 from v360.fileio import read_user_text
 
-from . import state
-from .inputs import InputHashes, input_identity
+from v360.pipeline.state import state
+from v360.pipeline.state.inputs import InputHashes, input_identity
 
 
 @dataclass(frozen=True)

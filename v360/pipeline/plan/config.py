@@ -14,8 +14,8 @@ from typing import ClassVar
 
 from v360.fileio import read_user_text
 
-from .registry import Registry
-from .stage import ConfigError, Params, param
+from v360.framework.registry import Registry
+from v360.framework.stage import ConfigError, Params, param
 
 DEFAULT_CONFIG = "default_config.toml"
 

@@ -1,13 +1,16 @@
-"""The one explicit stage registry: stages in dependency order, nothing registered at import time."""
+"""The registry type: stages in dependency order, validated, nothing registered at import time.
+
+Which stages the product has is decided in one place above everything, v360/product.py; the
+framework names it only by reference (DEFAULT_REGISTRY, loaded by name, as workers load it)."""
 from __future__ import annotations
 
 import dataclasses
 import importlib
 from typing import Iterable
 
-from .stage import ConfigError, Stage
+from v360.framework.stage import ConfigError, Stage
 
-DEFAULT_REGISTRY = "v360.pipeline.registry:default_registry"
+DEFAULT_REGISTRY = "v360.product:default_registry"  # the product's stage chain (v360/product.py)
 
 
 class Registry:
@@ -84,16 +87,6 @@ class Registry:
                 hit.add(s.name)
                 out.append(s.name)
         return out
-
-
-def default_registry() -> Registry:
-    """The product's stage chain: render -> ... -> report."""
-    from v360.render import stage as render
-    from v360.report import stage as report
-    from v360.stages import bottom_boundary, crf, edge_scan, label_remap, matte_labels, validity
-
-    return Registry([render.STAGE, matte_labels.STAGE, label_remap.STAGE, crf.STAGE, edge_scan.STAGE,
-                     bottom_boundary.STAGE, validity.STAGE, report.STAGE])
 
 
 def load_registry(ref: str) -> Registry:

@@ -1,7 +1,7 @@
 """Docs derived from the stage registry: the array table of docs/conventions.md and the stage
 table (reads / writes) of docs/labels-and-layout.md.
 
-    python -m v360.pipeline.docs          # rewrite both tables between their markers, and manifests/arrays.json
+    python -m v360.docs          # rewrite both tables between their markers, and manifests/arrays.json
 
 The array table lists every array a shard stage writes (name, dtype and per-view shape,
 `ArraySpec.doc`, the stage), in registry order; tests/test_architecture.py checks both files.
@@ -11,9 +11,9 @@ from __future__ import annotations
 import sys
 from pathlib import Path
 
-BEGIN = "<!-- array table: generated from the stage registry by `python -m v360.pipeline.docs`; do not edit -->"
+BEGIN = "<!-- array table: generated from the stage registry by `python -m v360.docs`; do not edit -->"
 END = "<!-- end of array table -->"
-STAGES_BEGIN = "<!-- stage table: generated from the stage registry by `python -m v360.pipeline.docs`; do not edit -->"
+STAGES_BEGIN = "<!-- stage table: generated from the stage registry by `python -m v360.docs`; do not edit -->"
 STAGES_END = "<!-- end of stage table -->"
 # where each generated table lives: (file, begin marker, end marker, table function name)
 TABLES = (("docs/conventions.md", BEGIN, END, "array_table"),
@@ -62,7 +62,7 @@ def array_declarations(registry) -> str:
     arrays = [{"name": a.name, "stage": stage.name, "dtype": a.dtype, "tail": list(a.tail), "fill": a.fill,
                "doc": a.doc, "per_camera": a.per_camera}
               for stage in registry.stages if stage.scope == "shard" for a in stage.outputs]
-    note = "generated from the stage registry by `python -m v360.pipeline.docs`; do not edit"
+    note = "generated from the stage registry by `python -m v360.docs`; do not edit"
     return json.dumps({"note": note, "arrays": arrays}, indent=1, default=float) + "\n"
 
 
@@ -86,7 +86,7 @@ def rewrite(path: str | Path, table: str, begin: str = BEGIN, end: str = END) ->
 
 
 def main(argv: list[str] | None = None) -> int:
-    from .registry import default_registry
+    from v360.product import default_registry
 
     root = Path(argv[0]) if argv else Path(".")
     registry = default_registry()

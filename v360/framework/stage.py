@@ -11,7 +11,7 @@ import dataclasses
 import functools
 import typing
 from dataclasses import dataclass, field
-from typing import Any, Callable, ClassVar, Protocol
+from typing import Any, Callable, ClassVar, Literal, Protocol
 
 import numpy as np
 
@@ -169,6 +169,10 @@ class TaskContext(Protocol):
     all_params: dict
     dims: dict
     data_root: str | None  # the building's source data root (--data-root), None = the source default
+    scan_names: list[str]  # every view's scan name, the whole building
+    scan_xyz: np.ndarray  # float64 (V, 3): every view's scan position, the whole building
+    rig: np.ndarray  # float64 (4, 3): the rig's camera offsets
+    input_fingerprint: dict | None  # the building's input files and their hashes (inputs.input_identity; the task key has it)
 
     def record(self, key: str, value: Any) -> None:
         """Keep a JSON-able fact in the completion marker (e.g. the Blender version used)."""
@@ -189,6 +193,19 @@ class TaskContext(Protocol):
         """The building group's attrs (scan positions, rig, source facts)."""
 
 
+Scope = Literal["shard", "dataset"]  # a task per shard of each building, or one task for the whole store
+SCOPES = typing.get_args(Scope)
+
+
+@dataclass(frozen=True)
+class Preflight:
+    """What a stage's pre-flight check found: `notes`, each said once on stderr ("v360: note: ..."),
+    and `result`, handed to its describe_plan (the render: the device it chose)."""
+
+    result: Any = None
+    notes: tuple[str, ...] = ()
+
+
 @dataclass(frozen=True)
 class Stage:
     """One entry of the stage registry (a unit that names its data).
@@ -206,6 +223,13 @@ class Stage:
     dims: params -> {"H", "W", "K", "baseline"}: the stage that fixes the array sizes (the render).
     resources: params -> {dask worker resource: amount} each of its tasks needs (e.g. {"GPU": 1}
       for a GPU render), or None: any worker runs it.
+    Hooks, so the framework never names a stage (each None = nothing to do):
+    preflight: (params, remote) -> Preflight or None: checks this machine once per run, before any
+      store work, for a stage that will run (not with --status); remote: its tasks run on a
+      cluster's workers (--scheduler), whose machines are not this one. A ConfigError is exit 2.
+    describe_plan: (params, preflight result or None, markers of its done tasks) -> lines that
+      --dry-run prints after the plan, where the plan has tasks of this stage.
+    describe_store: (markers of its done tasks) -> lines that --status prints after the table.
     """
 
     name: str
@@ -214,12 +238,22 @@ class Stage:
     params: type[Params] | None = None
     version: str = "1"
     run: Callable[[Any], Any] | None = None
-    scope: str = "shard"
+    scope: Scope = "shard"
     doc: str = ""
     inputs: tuple[str, ...] = ()
     dims: Callable[[Any], dict] | None = None
     resources: Callable[[Any], dict] | None = None
+    preflight: Callable[[Any, bool], Preflight | None] | None = None
+    describe_plan: Callable[[Any, Any, list], list[str]] | None = None
+    describe_store: Callable[[list], list[str]] | None = None
 
     def __post_init__(self) -> None:
         if self.params is None or self.run is None:
             raise TypeError(f"stage {self.name!r}: params and run are required")
+        if self.scope not in SCOPES:
+            raise TypeError(f"stage {self.name!r}: scope {self.scope!r} is none of {', '.join(SCOPES)}")
+
+    @property
+    def per_dataset(self) -> bool:
+        """One task for the whole store (the report), not one per shard of each building."""
+        return self.scope == "dataset"

@@ -18,8 +18,8 @@ from typing import Any
 
 from v360.errors import V360Error
 
-from .files import Unparsable
-from .keys import task_id
+from v360.pipeline.io.files import Unparsable
+from v360.pipeline.state.keys import task_id
 
 
 # ============================================================================ the completion marker, typed

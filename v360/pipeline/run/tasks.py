@@ -1,9 +1,10 @@
-"""Task specs and their execution on a worker (any process that can open the store).
+"""A task's execution on a worker (any process that can open the store); its spec: plan.TaskSpec.
 
 A task = one stage applied to one shard of one building (or, for dataset-scope stages, to the
 whole store). Execution: delete the old marker, run the stage wrapper, then write the marker
 last and atomically. The marker records its upstream tasks' keys and output ids (`inputs`) and, per
-output array, the shard objects written with their size and sha256 (`outputs`, state.check_outputs). Nothing about run state is kept outside the store.
+output array, the shard objects written with their size, sha256 and crc32c (`outputs`, checked by
+state.output_problems and store/vouched.py). Nothing about run state is kept outside the store.
 """
 from __future__ import annotations
 
@@ -20,45 +21,16 @@ from typing import Any
 
 import numpy as np
 
-from .registry import load_registry
-from .stage import Params
+from v360.framework.registry import load_registry
+from v360.framework.stage import Params
 from v360.errors import TaskError
 
-from . import state
-from .inputs import InputHashes
-from .ownership import ReportFolder
-from .state import parse_task_id, task_id  # noqa: F401 - task ids live in state
-from .store import Store, is_checksummed
-
-
-@dataclass(frozen=True)
-class TaskSpec:
-    """Everything a worker needs to run one task (picklable, small)."""
-
-    stage: str
-    source: str | None
-    building_id: str | None
-    shard: int | None
-    view_start: int
-    view_stop: int
-    key: str
-    upstream: tuple  # ((task_id, key), ...)
-    store: str
-    registry: str
-    params: dict  # stage name -> resolved param dict (every stage; wrappers may read others')
-    dims: dict
-    data_root: str | None = None
-    report_dir: str | None = None
-    buildings: tuple = ()  # dataset-scope: ((source, building_id), ...)
-    unreadable: tuple = ()  # dataset-scope: ((building name, error), ...) of buildings that failed inspection
-    identity: dict | None = None  # the slice of data the key covers (state.Expected.identity), kept in the marker
-    data_roots: tuple = ()  # dataset-scope: ((source, dir), ...) so the report can judge task state
-    views_per_shard: int = 0
-    resources: tuple = ()  # ((dask worker resource, amount), ...) the task needs (Stage.resources)
-
-    @property
-    def task_id(self) -> str:
-        return task_id(self.stage, self.source, self.building_id, self.shard)
+from v360.pipeline.state import state
+from v360.pipeline.state.inputs import InputHashes
+from v360.pipeline.ownership import ReportFolder
+from v360.pipeline.state.state import parse_task_id, task_id  # noqa: F401 - task ids live in state
+from v360.pipeline.plan.plan import TaskSpec
+from v360.pipeline.store.store import Store, is_checksummed
 
 
 @lru_cache(maxsize=8)
@@ -118,6 +90,10 @@ class ShardContext:
     def rig(self) -> np.ndarray:
         return np.asarray(self.building_attrs()["rig_offsets"], dtype=np.float64)
 
+    @property
+    def input_fingerprint(self) -> dict | None:
+        return (self.spec.identity or {}).get("input")
+
     def read(self, name: str) -> np.ndarray:
         stage = _registry(self.spec.registry).get(self.spec.stage)
         if name not in stage.inputs:
@@ -172,7 +148,7 @@ class DatasetContext:
     def task_states(self) -> dict:
         """{task id: state.TaskState} of every shard task of this build, judged now (after the tasks
         of this run finished) exactly as the plan and --status judge them."""
-        from .buildings import BuildingEntry, inspect_buildings
+        from v360.pipeline.plan.buildings import BuildingEntry, inspect_buildings
 
         entries = [BuildingEntry(s, b, 0) for s, b in self.buildings]
         infos = inspect_buildings(entries, dict(self.spec.data_roots), self.spec.views_per_shard or 1,
@@ -213,7 +189,7 @@ def _execute_task(spec: TaskSpec) -> dict:
     for up_id, up_key in spec.upstream:
         up = store.read_marker(*parse_task_id(up_id))
         record = state.upstream_record(up, up_key)
-        if record is None and spec.source is not None:
+        if record is None and not spec.per_dataset:
             why = f" ({up.why})" if isinstance(up, state.BadMarker) else ""
             raise TaskError(f"{spec.task_id}: upstream task {up_id} is not done with the expected key{why}")
         # Dataset-scope tasks (the report) also run over partial results and say what is missing.
@@ -224,12 +200,12 @@ def _execute_task(spec: TaskSpec) -> dict:
     # A marker must never vouch for a region this task is about to overwrite.
     store.delete_marker(*loc)
     started = time.time()
-    if spec.source is None:
+    if spec.per_dataset:
         ctx: Any = DatasetContext(spec, store, params, all_params, registry)
     else:
         ctx = ShardContext(spec, store, params, all_params, upstream_markers)
     try:
-        if spec.source is None and spec.report_dir:
+        if spec.per_dataset and spec.report_dir:
             ReportFolder(spec.report_dir, spec.store).claim()  # dataset stages write there: it must be ours
         stage.run(ctx)
     except BaseException as exc:
@@ -245,7 +221,7 @@ def _execute_task(spec: TaskSpec) -> dict:
         raise e from None
     finished = time.time()
     outputs = {}
-    if spec.source is not None:  # what the marker vouches for, read back after the write
+    if not spec.per_dataset:  # what the marker vouches for, read back after the write
         views = range(spec.view_start, spec.view_stop)
         for a in stage.outputs:
             outputs[a.name] = state.OutputRecord(
@@ -272,7 +248,7 @@ def _with_place(e: BaseException, spec: TaskSpec) -> BaseException:
     was writing to, so the error always says where; other errors pass unchanged."""
     if not isinstance(e, OSError) or e.filename is not None or e.errno is None or "(writing " in str(e):
         return e
-    where = spec.report_dir if spec.source is None else f"{spec.store}/{spec.source}/{spec.building_id}"
+    where = spec.report_dir if spec.per_dataset else f"{spec.store}/{spec.source}/{spec.building_id}"
     return OSError(e.errno, f"{e.strerror or e} (task {spec.task_id}, writing under {where})")
 
 

@@ -20,9 +20,9 @@ import zarr
 from v360 import conventions
 from v360.errors import DamagedDataError, StoreLinkError
 
-from . import state
-from .files import Files
-from .stage import ArraySpec
+from v360.pipeline.state import state
+from v360.pipeline.io.files import Files
+from v360.framework.stage import ArraySpec
 
 MAX_VIEWS, MAX_HEIGHT = 1_000_000, 65_536  # a building attribute beyond these is damage, not an allocation
 
@@ -215,7 +215,7 @@ def registry_declarations(registry) -> list[tuple[str, ArraySpec]]:
 @functools.lru_cache(maxsize=1)
 def shipped_declarations() -> tuple[tuple[str, ArraySpec], ...]:
     """The product registry's declarations as shipped in manifests/arrays.json (written by
-    `python -m v360.pipeline.docs`, checked against the registry by tests/test_read_side_links.py):
+    `python -m v360.docs`, checked against the registry by tests/test_read_side_links.py):
     the reader judges arrays without importing the stages (the render's would bring Blender's worker)."""
     import importlib.resources
 

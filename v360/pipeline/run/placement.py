@@ -1,12 +1,12 @@
 """Where the driver sends tasks: building placement (scene affinity) and chains of a shard's tasks
-fused into one dask task. Pure functions of the plan's tasks (v360/pipeline/schedule.py uses them)."""
+fused into one dask task. Pure functions of the plan's tasks (v360/pipeline/run/schedule.py uses them)."""
 from __future__ import annotations
 
-from .plan import PlannedTask
+from v360.pipeline.plan.plan import PlannedTask
 
 
 def is_dataset_task(t: PlannedTask) -> bool:
-    return t.spec.source is None
+    return t.spec.per_dataset
 
 
 def building_placement(todo: dict[str, PlannedTask], slots: dict[str, int],

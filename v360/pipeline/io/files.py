@@ -13,6 +13,8 @@ import numpy as np
 from v360.errors import StoreLinkError
 from v360.fileio import local_path, replace_atomically
 
+STATE_DIR = "_v360"  # v360's own folder in a store, beside zarr's hierarchy (its layout: state/state.py)
+
 
 class Unparsable:
     """A state file that is there but is no JSON (torn, truncated, foreign bytes): read_state_json's

@@ -19,13 +19,13 @@ from contextlib import contextmanager
 
 from v360.fileio import local_path
 
-from .placement import building_placement
-from .plan import Plan
-from .progress import Progress
-from .resources import check_resources, resources_needed
-from .schedule import (Cancel, ChainFinished, Resubmit, RunResult, Schedule, Submit, SubmitChain,  # noqa: F401
+from v360.pipeline.run.placement import building_placement
+from v360.pipeline.plan.plan import Plan
+from v360.pipeline.run.progress import Progress
+from v360.pipeline.run.resources import check_resources, resources_needed
+from v360.pipeline.run.schedule import (Cancel, ChainFinished, Resubmit, RunResult, Schedule, Submit, SubmitChain,  # noqa: F401
                        TaskErred, TaskFinished, Tally, WorkerLost)
-from .tasks import execute_chain, execute_task
+from v360.pipeline.run.tasks import execute_chain, execute_task
 
 
 @contextmanager
@@ -57,7 +57,7 @@ def dask_client(workers: int, scheduler: str | None, quiet: bool = False, resour
         cluster = LocalCluster(n_workers=workers, threads_per_worker=1, processes=True, host="127.0.0.1",
                                dashboard_address="127.0.0.1:0", resources=resources or None,
                                # v360 reports every failure itself, in one line: no "Compute Failed" block
-                               silence_logs=logging.CRITICAL, preload=["v360.pipeline.worker_setup"])
+                               silence_logs=logging.CRITICAL, preload=["v360.pipeline.run.worker_setup"])
     client = Client(cluster)
     try:
         if not quiet:
@@ -102,7 +102,7 @@ def execute_plan(plan: Plan, *, workers: int = 1, scheduler: str | None = None, 
 
 def _sweep_render_temp() -> None:
     """Remove render temp folders of dead processes on this host (a killed worker's, say)."""
-    from v360.render import procs
+    from v360.framework import procs
 
     procs.sweep_stale()
 
@@ -170,8 +170,8 @@ class _BuildingIndexes:
     settled since the last call (IO stays out of the pure schedule)."""
 
     def __init__(self, todo: dict, result: RunResult):
-        from .marker_cache import marker_prefix
-        from .state import marker_rel, parse_task_id
+        from v360.pipeline.store.marker_cache import marker_prefix
+        from v360.pipeline.state.state import marker_rel, parse_task_id
 
         self.result, self.files, self.seen = result, None, (0, 0, 0)
         self.prefix: dict[str, str] = {}  # task id -> its marker folder
@@ -180,7 +180,7 @@ class _BuildingIndexes:
         stores = {t.spec.store for t in todo.values()}
         if len(stores) != 1 or local_path(next(iter(stores))) is not None:
             return  # local stores have no index
-        from .files import Files
+        from v360.pipeline.io.files import Files
 
         self.files = Files(next(iter(stores)))
         for tid in todo:
@@ -192,8 +192,8 @@ class _BuildingIndexes:
         """Write the index of each building whose last task of this run settled since the last call."""
         if self.files is None:
             return
-        from .marker_cache import write_building_index
-        from .state import marker_rel, parse_task_id
+        from v360.pipeline.store.marker_cache import write_building_index
+        from v360.pipeline.state.state import marker_rel, parse_task_id
 
         r, (n_ok, n_failed, n_skipped) = self.result, self.seen
         new = r.succeeded[n_ok:] + list(r.failed)[n_failed:] + list(r.skipped)[n_skipped:]

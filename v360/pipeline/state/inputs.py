@@ -1,7 +1,7 @@
 """The input fingerprint of a source task: the sha256 of every file a building is made from
 (`input_identity`), with its per-file hash cache `InputHashes` (the store's `_v360/input-hashes.json`).
 
-One replaceable piece: the keys of source tasks (pipeline/state.py `expected_tasks`) take what it gives.
+One replaceable piece: the keys of source tasks (pipeline/state/state.py `expected_tasks`) take what it gives.
 """
 from __future__ import annotations
 
@@ -10,7 +10,7 @@ import os
 import stat as stat_mode
 import time
 
-from .state import INPUT_HASHES
+from v360.pipeline.state.state import INPUT_HASHES
 
 
 def input_identity(sources, source: str, building_id: str, data_root: str | None,

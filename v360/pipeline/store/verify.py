@@ -1,7 +1,7 @@
 """`v360-build --verify [--quick]`: check every done task's outputs against what its marker recorded.
 
 Per building: its zarr.json is a group's and each array's is as the registry declares
-(pipeline/metadata.py; a damaged one is named, not marked: the build rewrites it and checks the
+(pipeline/store/metadata.py; a damaged one is named, not marked: the build rewrites it and checks the
 shards under it). Per completion marker file: it parses and validates (state.Marker.from_json) and
 is its task's own (stage, building, shard, views); no path to its outputs goes through a symbolic
 link (named with its target); the building's and each output array's zarr.json exist, each shard
@@ -22,9 +22,9 @@ from collections import defaultdict
 
 from v360.errors import DamagedDataError, StoreLinkError, V360Error
 
-from . import state
-from .metadata import building_fields, group_doc_problem, metadata_problems, registry_declarations
-from .store import Store, is_checksummed
+from v360.pipeline.state import state
+from v360.pipeline.store.metadata import building_fields, group_doc_problem, metadata_problems, registry_declarations
+from v360.pipeline.store.store import Store, is_checksummed
 
 
 def _decode_problems(store: Store, source: str, bid: str, arrays: list[str], views: range,

@@ -189,7 +189,7 @@ def _set_pdeathsig(parent_pid: int) -> None:
 def subprocess_env() -> dict:
     """The environment of a render subprocess: ours, with this checkout first on PYTHONPATH and this
     worker's slot (cpus.py)."""
-    from .cpus import SLOT_ENV, worker_slot
+    from v360.framework.cpus import SLOT_ENV, worker_slot
 
     env = dict(os.environ)
     env[SLOT_ENV] = str(worker_slot())  # which CPUs its Blender may use (cpus.py)

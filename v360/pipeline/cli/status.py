@@ -4,41 +4,34 @@ from __future__ import annotations
 
 from collections import Counter, defaultdict
 
-from . import state
+from v360.pipeline.plan.plan import Action
+from v360.pipeline.state import state
 
 
-def print_render_device(plan, choice) -> None:
-    """--dry-run: the device the render tasks would use, and what that means for done renders."""
-    renders = [t for t in plan.tasks.values() if t.spec.stage == "render"]
-    if not renders:
-        return
-    from v360.render import devices
-
-    if choice is not None:
-        used = devices.device_words(choice.as_record())
-    else:  # "cpu", or --scheduler (each render worker resolves render.device on its own machine)
-        requested = getattr(plan.config.params.get("render"), "device", "cpu")
-        used = "cpu" if requested == "cpu" else f"{requested} (resolved by each render worker)"
-    recorded = devices.recorded_devices(t.state.marker for t in renders if t.state is not None and t.state.has_data)
-    if used == "cpu" and set(recorded) <= {"cpu", devices.NOT_RECORDED}:
-        return  # the CPU, as every done render (renders before devices were recorded were all CPU): nothing to say
-    line = f"render device: {used}"
-    if recorded:
-        line += "; done renders were made on " + ", ".join(f"{k} ({n})" for k, n in sorted(recorded.items()))
-    print(line)
-    print(f"  ({devices.SIGNIFICANCE})")
+def _done_markers(tasks) -> list:
+    return [t.state.marker for t in tasks if t.state is not None and t.state.has_data]
 
 
-def print_recorded_devices(plan) -> None:
-    """--status: the devices the stored renders were made with (the render markers' device fact)."""
-    from v360.render import devices
+def print_stage_notes(plan, registry, checked: dict) -> None:
+    """--dry-run: each stage's own lines about the plan (Stage.describe_plan: the render says the
+    device its tasks would use), for the stages the plan has tasks of. checked: {stage: what its
+    pre-flight check found}."""
+    for s in registry.stages:
+        tasks = [t for t in plan.tasks.values() if t.spec.stage == s.name]
+        if s.describe_plan is None or not tasks:
+            continue
+        for line in s.describe_plan(plan.config.params.get(s.name), checked.get(s.name), _done_markers(tasks)):
+            print(line)
 
-    renders = [t for t in plan.tasks.values() if t.spec.stage == "render" and t.state is not None and t.state.has_data]
-    recorded = devices.recorded_devices(t.state.marker for t in renders)
-    if set(recorded) - {devices.NOT_RECORDED}:  # a store from before devices were recorded: all CPU, nothing to say
-        print("render devices: " + ", ".join(f"{k} ({n} shard{'s' if n != 1 else ''})"
-                                             for k, n in sorted(recorded.items())))
-        print(f"  ({devices.SIGNIFICANCE})")
+
+def print_stage_facts(plan, registry) -> None:
+    """--status: each stage's own lines about what is stored (Stage.describe_store: the render says
+    the devices the stored renders were made with)."""
+    for s in registry.stages:
+        if s.describe_store is None:
+            continue
+        for line in s.describe_store(_done_markers(t for t in plan.tasks.values() if t.spec.stage == s.name)):
+            print(line)
 
 
 def task_warnings(marker) -> list[str]:
@@ -57,7 +50,7 @@ def task_warnings(marker) -> list[str]:
 def task_state(t) -> str:
     """done / stale / failed / pending of a planned task: its state.py state, or stale where the plan
     recomputes a done task (--rerun, or its upstream will be recomputed)."""
-    if t.action == "done":
+    if t.action == Action.DONE:
         return "done"
     if t.state is not None and t.state.state == state.FAILED:
         return "failed"
@@ -110,7 +103,7 @@ def print_status(plan, registry, verbose: bool = False) -> None:
                 print(f"    why: {w}")
             for w in warns.get((b, s), []) if verbose else []:
                 print(f"    warning: {w}")
-    print_recorded_devices(plan)
+    print_stage_facts(plan, registry)
     n_warn = sum(len(v) for v in warns.values())
     if n_warn and not verbose:
         print(f"{n_warn} warning(s); --status --verbose prints them")
@@ -122,8 +115,8 @@ def print_unchecksummed(store, infos, plan=None) -> None:
     outputs, is not opened (its arrays' metadata are one GET each on an object store)."""
     from v360.errors import V360Error
 
-    from .state import Marker, unchecksummed_arrays
-    from .store import is_checksummed
+    from v360.pipeline.state.state import Marker, unchecksummed_arrays
+    from v360.pipeline.store.store import is_checksummed
 
     if not hasattr(store, "root"):
         return
@@ -131,7 +124,7 @@ def print_unchecksummed(store, infos, plan=None) -> None:
     for t in (plan.tasks.values() if plan is not None else ()):
         if t.building is not None:
             marker = t.state.marker if t.state is not None else None
-            vouched[t.building] = vouched.get(t.building, True) and t.action == "done" and marker is not None \
+            vouched[t.building] = vouched.get(t.building, True) and t.action == Action.DONE and marker is not None \
                 and isinstance(marker, Marker) and bool(marker.outputs) and not unchecksummed_arrays(marker)
     names = []
     for info in infos:
@@ -151,11 +144,11 @@ def print_unchecksummed(store, infos, plan=None) -> None:
 
 def print_metadata_damage(store, registry, infos, dims: dict, views_per_shard: int) -> None:
     """--status: each building's zarr.json (and attributes) and each array's, judged against the
-    registry's declarations (pipeline/metadata.py); a build rewrites what is damaged, then checks the
+    registry's declarations (pipeline/store/metadata.py); a build rewrites what is damaged, then checks the
     shards under it. A link on the way is named as it is (the build refuses it)."""
     from v360.errors import DamagedDataError, StoreLinkError
 
-    from .metadata import building_fields, group_doc_problem, metadata_problems, registry_declarations
+    from v360.pipeline.store.metadata import building_fields, group_doc_problem, metadata_problems, registry_declarations
 
     if not hasattr(store, "root"):
         return
@@ -183,13 +176,13 @@ def print_metadata_damage(store, registry, infos, dims: dict, views_per_shard: i
 def print_plan(plan, selected) -> None:
     n_run = 0
     for t in plan.tasks.values():
-        if t.action == "done":
+        if t.action == Action.DONE:
             continue
-        if t.action == "run":
+        if t.action == Action.RUN:
             n_run += 1
             print(f"run   {t.id}: {t.reason}")
         elif selected is not None and t.spec.stage not in selected:
             print(f"stale {t.id}: {t.reason} (not selected)")
         else:
             print(f"block {t.id}: {t.reason}")
-    print(f"{n_run} task(s) to run, {sum(1 for t in plan.tasks.values() if t.action == 'done')} done")
+    print(f"{n_run} task(s) to run, {sum(1 for t in plan.tasks.values() if t.action == Action.DONE)} done")
