@@ -247,9 +247,6 @@ FUNCTION_SIZE_EXCEPTIONS = {
     "v360/stages/crf.py::fill_layout",  # the CRF stage's pure function (stages/ are being reworked)
     "v360/stages/floor_checks.py::column_floor_boundary",  # the per-column floor boundary checks
     # over the budget after wave 4's branches met in one merge (each grew on a branch that had no budget yet)
-    "v360/pipeline/state/marker.py::Marker.from_json",  # one check per marker field, in the schema's order
-    "v360/pipeline/run/tasks.py::_execute_task",  # a task's inputs checked against their markers, then run
-    "v360/pipeline/store/verify.py::verify_store",  # links, metadata and markers per building, then the summary
     "v360/stages/bottom_boundary.py::view_bottom_boundary",  # seen and reconstructed floor edges per view
     "v360/stages/edge_scan.py::_continues",  # the depth-continuity test of a filled pixel, per surface
 }

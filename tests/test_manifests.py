@@ -1,7 +1,7 @@
 """The shipped building lists and splits are consistent and parse through the real list reader."""
 import importlib.resources
 
-from v360.pipeline.plan.plan import read_building_list
+from v360.pipeline.plan import read_building_list
 
 M = importlib.resources.files("v360.manifests")
 

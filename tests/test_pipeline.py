@@ -19,7 +19,7 @@ import zarr
 from v360.pipeline.cli import build as cli
 from v360.pipeline.plan.config import parse_set, resolve_config
 from v360.pipeline.state.keys import canonical_json, task_key
-from v360.pipeline.plan.plan import BuildingListError, read_building_list
+from v360.pipeline.plan import BuildingListError, read_building_list
 from v360.framework.stage import ConfigError
 from v360.pipeline.store.store import Store, StoreError
 

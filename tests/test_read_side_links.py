@@ -313,10 +313,11 @@ def slow(real):
     return f
 """
 _COMMANDS = {
-    "verify": _SLOW + """from v360.pipeline import cli, verify
+    "verify": _SLOW + """from v360.pipeline.cli import build as cli
+from v360.pipeline.store import verify
 verify._decode_problems = slow(verify._decode_problems)
 sys.exit(cli.build_main(sys.argv[1:]))""",
-    "status": _SLOW + """from v360.pipeline import cli
+    "status": _SLOW + """from v360.pipeline.cli import build as cli
 cli.print_status = slow(cli.print_status)
 sys.exit(cli.build_main(sys.argv[1:]))""",
     "export": _SLOW + """from v360 import reader

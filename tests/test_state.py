@@ -14,7 +14,7 @@ from pathlib import Path
 from v360.pipeline.cli import build as cli
 from v360.pipeline.state import state
 from v360.pipeline.plan.config import resolve_config
-from v360.pipeline.plan.plan import build_plan, inspect_buildings, read_building_list
+from v360.pipeline.plan import build_plan, inspect_buildings, read_building_list
 from v360.framework.registry import load_registry
 from v360.pipeline.store.store import Store
 from v360.reader import open_dataset

@@ -172,7 +172,7 @@ def test_own_dir_is_new_private_and_never_a_planted_one(tmp_path, monkeypatch):
 
 def test_render_subprocess_dies_with_its_parent(tmp_path):
     """A process that spawns a child through procs.spawn and is then SIGKILLed: the child dies too."""
-    code = ("import sys, time; from v360.render import procs; "
+    code = ("import sys, time; from v360.framework import procs; "
             "p = procs.spawn([sys.executable, '-c', 'import time; time.sleep(120)']); "
             "print(p.pid, flush=True); time.sleep(120)")
     parent = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, text=True)

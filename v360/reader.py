@@ -33,7 +33,7 @@ from v360.pipeline.io.shards import read_selection
 from v360.pipeline.store.vouched import LastShards, check_vouched
 from v360.stages.validity import layout_kind_codes
 from v360.sample_geometry import (boundary_rows, depth_to_point_cloud, pixel_to_direction,  # noqa: F401
-                                 sample_corners, sample_point_cloud)
+                                  sample_corners, sample_point_cloud)
 from v360.splits import S2D3D_FOLD1_TEST, S2D3D_FOLD1_TRAIN, SPLITS, split_of  # noqa: F401
 
 __all__ = ["open_dataset", "V360Dataset", "split_of", "pixel_to_direction", "direction_to_pixel",

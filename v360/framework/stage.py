@@ -172,7 +172,7 @@ class TaskContext(Protocol):
     scan_names: list[str]  # every view's scan name, the whole building
     scan_xyz: np.ndarray  # float64 (V, 3): every view's scan position, the whole building
     rig: np.ndarray  # float64 (4, 3): the rig's camera offsets
-    input_fingerprint: dict | None  # the building's input files and their hashes (inputs.input_identity; the task key has it)
+    input_fingerprint: dict | None  # its input files' hashes (inputs.input_identity; in the task key)
 
     def record(self, key: str, value: Any) -> None:
         """Keep a JSON-able fact in the completion marker (e.g. the Blender version used)."""

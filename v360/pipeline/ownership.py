@@ -17,10 +17,9 @@ from pathlib import Path
 
 from v360.errors import OwnershipError, V360Error  # noqa: F401 - OwnershipError re-exported
 from v360.fileio import local_path, open_new_temp, replace_atomically
-
 from v360.pipeline.io.files import Files
-from v360.pipeline.state.state import OWNER_FILE, STATE_DIR
 from v360.pipeline.io.sweep import remove_interrupted_temps
+from v360.pipeline.state.state import OWNER_FILE, STATE_DIR
 
 ZARR_V2_FILES = (".zgroup", ".zarray", ".zattrs", ".zmetadata")
 # Files v360 itself may leave in a location while another v360 process is creating the store.

@@ -210,5 +210,5 @@ def describe_store(markers: list) -> list[str]:
     recorded = recorded_devices(markers)
     if not set(recorded) - {NOT_RECORDED}:  # a store from before devices were recorded: all CPU
         return []
-    return ["render devices: " + ", ".join(f"{k} ({n} shard{'s' if n != 1 else ''})" for k, n in sorted(recorded.items())),
-            f"  ({SIGNIFICANCE})"]
+    shards = ", ".join(f"{k} ({n} shard{'s' if n != 1 else ''})" for k, n in sorted(recorded.items()))
+    return [f"render devices: {shards}", f"  ({SIGNIFICANCE})"]

@@ -9,23 +9,22 @@ from concurrent.futures import ThreadPoolExecutor
 from contextlib import contextmanager
 from pathlib import Path
 
-from v360.pipeline.plan.config import resolve_config
-from v360.pipeline.plan.buildings import BuildingEntry, inspect_buildings, parse_data_roots, read_building_list
-from v360.pipeline.store.lock import StoreLock
-from v360.pipeline.ownership import ReportFolder, check_location, claim_location, default_report_dir
-from v360.pipeline.plan.plan import Action, build_plan, prepare_store
 from v360.errors import V360Error
 from v360.fileio import local_path
-
-from v360.pipeline.state.inputs import InputHashes
 from v360.framework.registry import DEFAULT_REGISTRY, load_registry
-from v360.pipeline.run.runner import execute_plan
 from v360.framework.stage import ConfigError
-from v360.pipeline.store.store import Store, StoreError, check_writable
-from v360.pipeline.cli.status import (print_metadata_damage, print_plan, print_stage_notes, print_status, print_unchecksummed,
-                     task_warnings)
+from v360.pipeline.cli.status import (print_metadata_damage, print_plan, print_stage_notes, print_status,
+                                      print_unchecksummed, task_warnings)
 from v360.pipeline.io.sweep import remove_interrupted_temps
+from v360.pipeline.ownership import ReportFolder, check_location, claim_location, default_report_dir
+from v360.pipeline.plan.buildings import BuildingEntry, inspect_buildings, parse_data_roots, read_building_list
+from v360.pipeline.plan.config import resolve_config
+from v360.pipeline.plan.plan import Action, build_plan, prepare_store
 from v360.pipeline.run.connect import check_scheduler
+from v360.pipeline.run.runner import execute_plan
+from v360.pipeline.state.inputs import InputHashes
+from v360.pipeline.store.lock import StoreLock
+from v360.pipeline.store.store import Store, StoreError, check_writable
 
 EXIT_OK, EXIT_FAILED, EXIT_USAGE = 0, 1, 2
 
@@ -374,8 +373,9 @@ def _execute(args, plan, infos, bad, out: str, store) -> int:
     result = execute_plan(plan, workers=workers, scheduler=args.scheduler, keep_going=args.keep_going,
                           quiet=args.quiet, max_worker_deaths=args.max_worker_deaths)
     if result.markers:  # object stores: the next plan or --status finds them in the building index,
-        from v360.pipeline.store.marker_cache import marker_prefix, remember_markers  # or (where none was written) the cache
+        # or (where none was written) the cache
         from v360.pipeline.state.state import marker_rel, parse_task_id
+        from v360.pipeline.store.marker_cache import marker_prefix, remember_markers
 
         texts = {marker_rel(*parse_task_id(t)): text for t, text in result.markers.items()}
         try:

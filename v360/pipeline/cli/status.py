@@ -148,7 +148,8 @@ def print_metadata_damage(store, registry, infos, dims: dict, views_per_shard: i
     shards under it. A link on the way is named as it is (the build refuses it)."""
     from v360.errors import DamagedDataError, StoreLinkError
 
-    from v360.pipeline.store.metadata import building_fields, group_doc_problem, metadata_problems, registry_declarations
+    from v360.pipeline.store.metadata import (building_fields, group_doc_problem, metadata_problems,
+                                              registry_declarations)
 
     if not hasattr(store, "root"):
         return

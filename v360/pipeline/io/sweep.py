@@ -23,7 +23,6 @@ import re
 from pathlib import Path
 
 from v360.fileio import TEMP_NAME  # fileio.temp_name: f".{name}.{32 hex}.tmp"
-
 from v360.pipeline.io.files import STATE_DIR
 
 ZARR_PARTIAL = re.compile(r".+\.[0-9a-f]{32}\.partial")  # zarr.storage._local._atomic_write (zarr 3.1)

@@ -8,7 +8,6 @@ import numpy as np
 
 from v360.errors import BuildingListError, ConfigError, SourceError
 from v360.fileio import read_user_text
-
 from v360.pipeline.state import state
 from v360.pipeline.state.inputs import InputHashes, input_identity
 

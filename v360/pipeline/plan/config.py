@@ -13,7 +13,6 @@ from pathlib import Path
 from typing import ClassVar
 
 from v360.fileio import read_user_text
-
 from v360.framework.registry import Registry
 from v360.framework.stage import ConfigError, Params, param
 

@@ -11,13 +11,11 @@ from enum import StrEnum
 import numpy as np
 
 from v360 import conventions
-
-from v360.pipeline.state import state
-from v360.pipeline.plan.buildings import (BuildingEntry, BuildingInfo, BuildingListError, inspect_buildings,  # noqa: F401
-                        parse_data_roots, read_building_list)
-from v360.pipeline.plan.config import ResolvedConfig
 from v360.framework.registry import Registry
 from v360.framework.stage import Scope
+from v360.pipeline.plan.buildings import BuildingInfo
+from v360.pipeline.plan.config import ResolvedConfig
+from v360.pipeline.state import state
 from v360.pipeline.store.store import Store
 
 
@@ -45,7 +43,7 @@ def prepare_store(store: Store, registry: Registry, buildings: list[BuildingInfo
             continue
         store.ensure_building(info.source, info.building_id, building_attrs(info, dims, views_per_shard))
         for stage in registry.stages:
-            if stage.scope != "shard":
+            if stage.per_dataset:
                 continue
             recreated = [store.ensure_array(info.source, info.building_id, spec, len(info.scan_names),
                                             array_dims, views_per_shard, stage.name, stage.version)

@@ -18,13 +18,12 @@ import uuid
 from contextlib import contextmanager
 
 from v360.fileio import local_path
-
-from v360.pipeline.run.placement import building_placement
 from v360.pipeline.plan.plan import Plan
+from v360.pipeline.run.placement import building_placement
 from v360.pipeline.run.progress import Progress
 from v360.pipeline.run.resources import check_resources, resources_needed
-from v360.pipeline.run.schedule import (Cancel, ChainFinished, Resubmit, RunResult, Schedule, Submit, SubmitChain,  # noqa: F401
-                       TaskErred, TaskFinished, Tally, WorkerLost)
+from v360.pipeline.run.schedule import (Cancel, ChainFinished, Resubmit, RunResult, Schedule, Submit,  # noqa: F401
+                                        SubmitChain, TaskErred, TaskFinished, Tally, WorkerLost)
 from v360.pipeline.run.tasks import execute_chain, execute_task
 
 

@@ -19,8 +19,8 @@ import heapq
 from dataclasses import dataclass, field
 from typing import NamedTuple, Union
 
-from v360.pipeline.run.placement import fusable, is_dataset_task, scene_affine, shard_chain
 from v360.pipeline.plan.plan import PlannedTask
+from v360.pipeline.run.placement import fusable, is_dataset_task, scene_affine, shard_chain
 
 STOPPED = "run stopped after a failure (use --keep-going to continue)"
 NOT_READY = "upstream not done"

@@ -21,15 +21,14 @@ from typing import Any
 
 import numpy as np
 
+from v360.errors import TaskError
 from v360.framework.registry import load_registry
 from v360.framework.stage import Params
-from v360.errors import TaskError
-
+from v360.pipeline.ownership import ReportFolder
+from v360.pipeline.plan.plan import TaskSpec
 from v360.pipeline.state import state
 from v360.pipeline.state.inputs import InputHashes
-from v360.pipeline.ownership import ReportFolder
 from v360.pipeline.state.state import parse_task_id, task_id  # noqa: F401 - task ids live in state
-from v360.pipeline.plan.plan import TaskSpec
 from v360.pipeline.store.store import Store, is_checksummed
 
 
@@ -184,7 +183,36 @@ def _execute_task(spec: TaskSpec) -> dict:
     params = all_params[spec.stage]
     store = _store(spec.store)
     loc = (spec.stage, spec.source, spec.building_id, spec.shard)
+    inputs, upstream_markers = _upstream(spec, store)
 
+    # A marker must never vouch for a region this task is about to overwrite.
+    store.delete_marker(*loc)
+    started = time.time()
+    if spec.per_dataset:
+        ctx: Any = DatasetContext(spec, store, params, all_params, registry)
+    else:
+        ctx = ShardContext(spec, store, params, all_params, upstream_markers)
+    _run_recording_failure(stage, ctx, spec, store, loc)
+    finished = time.time()
+    marker = state.Marker(
+        key=spec.key, task=spec.task_id, stage=stage.name, version=stage.version,
+        params=params.resolved(), significant=params.significant(),
+        identity={**(spec.identity or {}), "source": spec.source, "building_id": spec.building_id,
+                  "shard": spec.shard, "views": [spec.view_start, spec.view_stop]},
+        inputs=inputs, outputs=_output_records(spec, stage, store), output_id=uuid.uuid4().hex,
+        warnings=tuple(ctx.warnings), facts=ctx.facts, started=started, finished=finished,
+        seconds=finished - started, host=socket.gethostname(), pid=os.getpid(), versions=dict(software_versions()))
+    written = store.write_marker(*loc, marker)  # last, atomically: from here the task counts as done
+    store.clear_failure(*loc)
+    # On an object store the driver keeps the marker's text for the building's marker cache
+    # (marker_cache.remember_markers): the first plan or --status after a build reads no marker again.
+    return {"task": spec.task_id, "seconds": finished - started, "warnings": len(ctx.warnings),
+            "marker": None if store.files.local else written.decode("utf-8")}
+
+
+def _upstream(spec: TaskSpec, store: Store) -> tuple[dict, dict]:
+    """({upstream task id: InputRecord}, {upstream task id: its Marker}) of a task about to run: a
+    shard task's upstream tasks must be done with the keys its plan expects (TaskError otherwise)."""
     inputs, upstream_markers = {}, {}
     for up_id, up_key in spec.upstream:
         up = store.read_marker(*parse_task_id(up_id))
@@ -196,14 +224,12 @@ def _execute_task(spec: TaskSpec) -> dict:
         inputs[up_id] = state.InputRecord(**(record or {"key": None, "output_id": None}))
         if record is not None:
             upstream_markers[up_id] = up
+    return inputs, upstream_markers
 
-    # A marker must never vouch for a region this task is about to overwrite.
-    store.delete_marker(*loc)
-    started = time.time()
-    if spec.per_dataset:
-        ctx: Any = DatasetContext(spec, store, params, all_params, registry)
-    else:
-        ctx = ShardContext(spec, store, params, all_params, upstream_markers)
+
+def _run_recording_failure(stage, ctx, spec: TaskSpec, store: Store, loc: tuple) -> None:
+    """Run the stage's wrapper; an error is kept as the task's failure record, then raised (with
+    the task's place in its message where it is an OSError)."""
     try:
         if spec.per_dataset and spec.report_dir:
             ReportFolder(spec.report_dir, spec.store).claim()  # dataset stages write there: it must be ours
@@ -219,28 +245,17 @@ def _execute_task(spec: TaskSpec) -> dict:
         if e is exc:
             raise
         raise e from None
-    finished = time.time()
-    outputs = {}
-    if not spec.per_dataset:  # what the marker vouches for, read back after the write
-        views = range(spec.view_start, spec.view_stop)
-        for a in stage.outputs:
-            outputs[a.name] = state.OutputRecord(
-                tuple(store.shard_records(spec.source, spec.building_id, a.name, views)),
-                is_checksummed(store.array(spec.source, spec.building_id, a.name)))
-    marker = state.Marker(
-        key=spec.key, task=spec.task_id, stage=stage.name, version=stage.version,
-        params=params.resolved(), significant=params.significant(),
-        identity={**(spec.identity or {}), "source": spec.source, "building_id": spec.building_id,
-                  "shard": spec.shard, "views": [spec.view_start, spec.view_stop]},
-        inputs=inputs, outputs=outputs, output_id=uuid.uuid4().hex, warnings=tuple(ctx.warnings), facts=ctx.facts,
-        started=started, finished=finished, seconds=finished - started,
-        host=socket.gethostname(), pid=os.getpid(), versions=dict(software_versions()))
-    written = store.write_marker(*loc, marker)  # last, atomically: from here the task counts as done
-    store.clear_failure(*loc)
-    # On an object store the driver keeps the marker's text for the building's marker cache
-    # (marker_cache.remember_markers): the first plan or --status after a build reads no marker again.
-    return {"task": spec.task_id, "seconds": finished - started, "warnings": len(ctx.warnings),
-            "marker": None if store.files.local else written.decode("utf-8")}
+
+
+def _output_records(spec: TaskSpec, stage, store: Store) -> dict:
+    """{array: OutputRecord} of a shard task's outputs: what the marker vouches for, read back after
+    the write; {} for a dataset task (it writes no arrays)."""
+    if spec.per_dataset:
+        return {}
+    views = range(spec.view_start, spec.view_stop)
+    return {a.name: state.OutputRecord(tuple(store.shard_records(spec.source, spec.building_id, a.name, views)),
+                                       is_checksummed(store.array(spec.source, spec.building_id, a.name)))
+            for a in stage.outputs}
 
 
 def _with_place(e: BaseException, spec: TaskSpec) -> BaseException:

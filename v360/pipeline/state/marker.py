@@ -17,7 +17,6 @@ from dataclasses import dataclass
 from typing import Any
 
 from v360.errors import V360Error
-
 from v360.pipeline.io.files import Unparsable
 from v360.pipeline.state.keys import task_id
 
@@ -141,52 +140,14 @@ class Marker:
         schema = d.get("schema", 1)
         if type(schema) is not int or not 1 <= schema <= MARKER_SCHEMA:
             v.fail("schema", schema, f"a marker schema this v360 reads (1..{MARKER_SCHEMA})")
-        ident = v.obj(v.need(d, "identity"), "identity")
+        ident = _identity(v, d)
         source, bid, shard = ident.get("source"), ident.get("building_id"), ident.get("shard")
-        for name, val in (("identity.source", source), ("identity.building_id", bid)):
-            v.check(val is None or (isinstance(val, str) and val != ""), name, val, "a name or null")
-        v.check(shard is None or (type(shard) is int and shard >= 0), "identity.shard", shard,
-                "a shard number or null")
-        v.check((source is None) == (bid is None) == (shard is None), "identity", ident,
-                "source, building_id and shard all set (a shard task) or all null (a dataset task)")
-        views = v.need(ident, "views", "identity.")
-        v.check(isinstance(views, list) and len(views) == 2 and all(type(x) is int for x in views)
-                and 0 <= views[0] <= views[1], "identity.views", views, "[first view, stop] (integers)")
-        if "scan_names" in ident:
-            v.check(isinstance(ident["scan_names"], list) and all(isinstance(x, str) for x in ident["scan_names"]),
-                    "identity.scan_names", ident["scan_names"], "a list of names")
-        if "scan_xyz" in ident:
-            xyz = ident["scan_xyz"]
-            v.check(isinstance(xyz, list) and all(isinstance(p, list) and len(p) == 3 and all(
-                isinstance(x, _NUMBER) and not isinstance(x, bool) for x in p) for p in xyz),
-                "identity.scan_xyz", xyz, "a list of [x, y, z]")
-        if "dims" in ident:
-            v.check(isinstance(ident["dims"], dict) and all(type(x) is int for x in ident["dims"].values()),
-                    "identity.dims", ident["dims"], "an object of integers")
-        if "buildings" in ident:
-            v.check(isinstance(ident["buildings"], list) and all(isinstance(x, str) for x in ident["buildings"]),
-                    "identity.buildings", ident["buildings"], "a list of building names")
         stage = v.text(d, "stage")
         task = v.text(d, "task")
         v.check(task == task_id(stage, source, bid, shard), "task", task,
                 f"the id of its stage and identity ({task_id(stage, source, bid, shard)})")
-        inputs = {}
-        for up_id, rec in v.obj(v.need(d, "inputs"), "inputs").items():
-            r = v.obj(rec, f"inputs[{up_id!r}]")
-            key, oid = r.get("key"), r.get("output_id")
-            v.check(key is None or isinstance(key, str), f"inputs[{up_id!r}].key", key, "a task key or null")
-            v.check(oid is None or isinstance(oid, str), f"inputs[{up_id!r}].output_id", oid, "an id or null")
-            inputs[up_id] = InputRecord(key, oid)
-        outputs = {}
-        for name, rec in v.obj(d.get("outputs", {}), "outputs").items():
-            r = v.obj(rec, f"outputs[{name!r}]")
-            shards = v.need(r, "shards", f"outputs[{name!r}].")
-            v.check(isinstance(shards, list), f"outputs[{name!r}].shards", shards, "a list")
-            checked = r.get("checksummed", False)
-            v.check(isinstance(checked, bool), f"outputs[{name!r}].checksummed", checked, "true or false")
-            outputs[name] = OutputRecord(tuple(v.shard(s, f"outputs[{name!r}].shards[{i}]", schema,
-                                                       f"{source}/{bid}/{name}/")
-                                               for i, s in enumerate(shards)), checked)
+        inputs = _inputs(v, d)
+        outputs = _outputs(v, d, schema, f"{source}/{bid}/")
         warns = v.need(d, "warnings")
         v.check(isinstance(warns, list) and all(isinstance(w, (dict, str)) for w in warns), "warnings", warns,
                 "a list of warnings")
@@ -200,6 +161,63 @@ class Marker:
                    finished=v.number(d, "finished"), seconds=v.number(d, "seconds"),
                    host=v.text(d, "host", empty=True), pid=pid, versions=v.obj(v.need(d, "versions"), "versions"),
                    schema=schema)
+
+
+def _identity(v: "_Validate", d: dict) -> dict:
+    """The marker's identity, checked field by field (from_json's order)."""
+    ident = v.obj(v.need(d, "identity"), "identity")
+    source, bid, shard = ident.get("source"), ident.get("building_id"), ident.get("shard")
+    for name, val in (("identity.source", source), ("identity.building_id", bid)):
+        v.check(val is None or (isinstance(val, str) and val != ""), name, val, "a name or null")
+    v.check(shard is None or (type(shard) is int and shard >= 0), "identity.shard", shard,
+            "a shard number or null")
+    v.check((source is None) == (bid is None) == (shard is None), "identity", ident,
+            "source, building_id and shard all set (a shard task) or all null (a dataset task)")
+    views = v.need(ident, "views", "identity.")
+    v.check(isinstance(views, list) and len(views) == 2 and all(type(x) is int for x in views)
+            and 0 <= views[0] <= views[1], "identity.views", views, "[first view, stop] (integers)")
+    if "scan_names" in ident:
+        v.check(isinstance(ident["scan_names"], list) and all(isinstance(x, str) for x in ident["scan_names"]),
+                "identity.scan_names", ident["scan_names"], "a list of names")
+    if "scan_xyz" in ident:
+        xyz = ident["scan_xyz"]
+        v.check(isinstance(xyz, list) and all(isinstance(p, list) and len(p) == 3 and all(
+            isinstance(x, _NUMBER) and not isinstance(x, bool) for x in p) for p in xyz),
+            "identity.scan_xyz", xyz, "a list of [x, y, z]")
+    if "dims" in ident:
+        v.check(isinstance(ident["dims"], dict) and all(type(x) is int for x in ident["dims"].values()),
+                "identity.dims", ident["dims"], "an object of integers")
+    if "buildings" in ident:
+        v.check(isinstance(ident["buildings"], list) and all(isinstance(x, str) for x in ident["buildings"]),
+                "identity.buildings", ident["buildings"], "a list of building names")
+    return ident
+
+
+def _inputs(v: "_Validate", d: dict) -> dict:
+    """{upstream task id: InputRecord}, checked."""
+    inputs = {}
+    for up_id, rec in v.obj(v.need(d, "inputs"), "inputs").items():
+        r = v.obj(rec, f"inputs[{up_id!r}]")
+        key, oid = r.get("key"), r.get("output_id")
+        v.check(key is None or isinstance(key, str), f"inputs[{up_id!r}].key", key, "a task key or null")
+        v.check(oid is None or isinstance(oid, str), f"inputs[{up_id!r}].output_id", oid, "an id or null")
+        inputs[up_id] = InputRecord(key, oid)
+    return inputs
+
+
+def _outputs(v: "_Validate", d: dict, schema: int, group: str) -> dict:
+    """{array: OutputRecord}, checked (group: "<source>/<building>/", where its shard paths lie)."""
+    outputs = {}
+    for name, rec in v.obj(d.get("outputs", {}), "outputs").items():
+        r = v.obj(rec, f"outputs[{name!r}]")
+        shards = v.need(r, "shards", f"outputs[{name!r}].")
+        v.check(isinstance(shards, list), f"outputs[{name!r}].shards", shards, "a list")
+        checked = r.get("checksummed", False)
+        v.check(isinstance(checked, bool), f"outputs[{name!r}].checksummed", checked, "true or false")
+        outputs[name] = OutputRecord(tuple(v.shard(s, f"outputs[{name!r}].shards[{i}]", schema,
+                                                   f"{group}{name}/")
+                                           for i, s in enumerate(shards)), checked)
+    return outputs
 
 
 class _Validate:

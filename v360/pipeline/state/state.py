@@ -39,8 +39,9 @@ import numpy as np
 
 from v360.pipeline.io.files import STATE_DIR, link_problems
 from v360.pipeline.state.keys import task_id, task_key
-from v360.pipeline.state.marker import (MARKER_SCHEMA, BadMarker, InputRecord, Marker, MarkerError, OutputRecord,  # noqa: F401
-                     ShardRecord, load_failure, load_marker, not_its_task, shard_mismatch)
+from v360.pipeline.state.marker import (MARKER_SCHEMA, BadMarker, InputRecord, Marker, MarkerError,  # noqa: F401
+                                        OutputRecord, ShardRecord, load_failure, load_marker, not_its_task,
+                                        shard_mismatch)
 
 MARKERS = f"{STATE_DIR}/markers"
 OWNER_FILE = f"{STATE_DIR}/owner.json"  # written when v360 creates a store: the location is v360's own
@@ -152,7 +153,7 @@ def expected_tasks(registry, all_params: dict, buildings: list) -> dict[str, Exp
     out: dict[str, Expected] = {}
     for stage in registry.stages:
         sig = all_params[stage.name].significant()
-        if stage.scope == "shard":
+        if not stage.per_dataset:
             units = [(b, k, r) for b in readable for k, r in enumerate(b.shards)]
         else:
             units = [(None, None, None)]
@@ -334,7 +335,7 @@ def building_states(store, registry, all_params: dict, source: str, building_id:
     """
     out: dict[str, list[TaskState]] = {}
     for stage in registry.stages:
-        if stage.scope != "shard":
+        if stage.per_dataset:
             continue
         cur_params = all_params.get(stage.name)
         sig = cur_params.significant() if cur_params is not None else None

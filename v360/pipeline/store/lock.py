@@ -25,7 +25,6 @@ import time
 
 from v360.errors import StoreLockedError  # noqa: F401 - re-exported
 from v360.fileio import local_path
-
 from v360.pipeline.state.state import LOCK_FILE
 
 def _describe(holder: dict | None) -> str:

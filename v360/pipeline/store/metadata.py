@@ -19,10 +19,9 @@ import zarr
 
 from v360 import conventions
 from v360.errors import DamagedDataError, StoreLinkError
-
-from v360.pipeline.state import state
-from v360.pipeline.io.files import Files
 from v360.framework.stage import ArraySpec
+from v360.pipeline.io.files import Files
+from v360.pipeline.state import state
 
 MAX_VIEWS, MAX_HEIGHT = 1_000_000, 65_536  # a building attribute beyond these is damage, not an allocation
 
@@ -209,7 +208,7 @@ def metadata_problems(files: Files, group: str, declarations, n_views: int, dims
 
 def registry_declarations(registry) -> list[tuple[str, ArraySpec]]:
     """(stage name, ArraySpec) of every array a shard stage of `registry` writes."""
-    return [(stage.name, spec) for stage in registry.stages if stage.scope == "shard" for spec in stage.outputs]
+    return [(stage.name, spec) for stage in registry.stages if not stage.per_dataset for spec in stage.outputs]
 
 
 @functools.lru_cache(maxsize=1)

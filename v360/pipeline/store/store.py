@@ -24,15 +24,14 @@ import zarr
 
 from v360.errors import DamagedDataError, StoreError, StoreLinkError  # noqa: F401 - re-exported
 from v360.fileio import local_path
-
+from v360.framework.stage import ArraySpec
+from v360.pipeline.io.files import Files, json_default  # noqa: F401 - Files re-exported (tests, reader)
+from v360.pipeline.io.shards import ShardFormat, content_crc32c, decode_shard, encode_shard
+from v360.pipeline.ownership import claim_location
 from v360.pipeline.state import state
 from v360.pipeline.store.marker_cache import output_files, read_marker_files
-from v360.pipeline.store.metadata import (array_problem, chunk_compressors, declared_array, group_doc_problem, other_grid,  # noqa: F401
-                       owned_by_v360, root_damage)
-from v360.pipeline.io.files import Files, json_default  # noqa: F401 - Files re-exported (tests, reader)
-from v360.pipeline.ownership import claim_location
-from v360.pipeline.io.shards import ShardFormat, content_crc32c, decode_shard, encode_shard
-from v360.framework.stage import ArraySpec
+from v360.pipeline.store.metadata import (array_problem, chunk_compressors, declared_array,  # noqa: F401
+                                          group_doc_problem, other_grid, owned_by_v360, root_damage)
 from v360.pipeline.store.vouched import ShardMismatchError, check_vouched  # noqa: F401 - re-exported
 
 SCHEMA_VERSION = 1

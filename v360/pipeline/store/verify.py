@@ -21,7 +21,6 @@ import time
 from collections import defaultdict
 
 from v360.errors import DamagedDataError, StoreLinkError, V360Error
-
 from v360.pipeline.state import state
 from v360.pipeline.store.metadata import building_fields, group_doc_problem, metadata_problems, registry_declarations
 from v360.pipeline.store.store import Store, is_checksummed
@@ -96,71 +95,11 @@ def verify_store(location: str, *, quick: bool = False, stream=None, registry=No
     n_checked = n_damaged = n_meta = 0
     unchecksummed: set[str] = set()
     for source, bid in state.buildings_with_markers(files):
-        name = f"{source}/{bid}"
-        damaged: list[tuple[str, int | None, list[str]]] = []
-        try:
-            arrays_of = _stage_arrays(store, source, bid)
-            meta = _metadata_damage(store, registry, source, bid)
-        except StoreLinkError:
-            arrays_of, meta = {}, {}  # the tasks' outputs go through the link: output_problems names it
-        views_of = _shard_views(store, source, bid)
-        try:
-            stages = files.list_dirs(f"{state.MARKERS}/{source}/{bid}")
-        except StoreLinkError as e:
-            stages, damaged = [], [("markers", None, [str(e)])]
-        for stage in stages:
-            try:
-                names = files.list_json(state.stage_marker_dir(stage, source, bid))
-            except StoreLinkError as e:
-                damaged.append((stage, None, [str(e)]))
-                continue
-            for fname in names:
-                shard = state.shard_of_marker_file(fname)
-                if shard is None:
-                    continue
-                try:
-                    marker = store.read_marker(stage, source, bid, shard)
-                except StoreLinkError as e:
-                    damaged.append((stage, shard, [str(e)]))
-                    continue
-                if marker is None:
-                    continue  # gone since the listing (a build replacing it)
-                n_checked += 1
-                tid = state.task_id(stage, source, bid, shard)
-                if isinstance(marker, state.BadMarker) or state.not_its_task(marker, tid, views_of(shard)):
-                    why = marker.why if isinstance(marker, state.BadMarker) else \
-                        state.not_its_task(marker, tid, views_of(shard))
-                    damaged.append((stage, shard, [why]))
-                    _mark_damaged(store, stage, source, bid, shard, marker, [why])
-                    continue
-                problems = state.output_problems(files, marker, quick=quick)
-                arrays = sorted(marker.outputs) or arrays_of.get(stage, [])
-                for a in arrays:
-                    try:
-                        if not is_checksummed(store.array(source, bid, a)):
-                            unchecksummed.add(f"{name}/{a}")
-                    except V360Error:
-                        pass  # its zarr.json is missing or damaged: named above
-                if not problems and not quick:
-                    readable = [a for a in arrays if a not in meta]  # a damaged zarr.json is rewritten, not its shards
-                    problems = _decode_problems(store, source, bid, readable, marker.views, marker)
-                if problems:
-                    damaged.append((stage, shard, problems))
-                    _mark_damaged(store, stage, source, bid, shard, marker, problems)
+        checked, damaged, meta = _verify_building(store, registry, source, bid, quick, unchecksummed)
+        n_checked += checked
         n_damaged += sum(1 for _, shard, _ in damaged if shard is not None)
         n_meta += len(meta) + sum(1 for _, shard, _ in damaged if shard is None)
-        if damaged or meta:
-            print(f"{name}: {len(damaged)} damaged task(s)" + (f", {len(meta)} damaged metadata file(s)" if meta
-                                                             else ""), file=stream)
-            for problem in meta.values():
-                print(f"  metadata: {problem} (v360-build rewrites it from the declaration, then checks the "
-                      "shards under it)", file=stream)
-            for stage, shard, problems in damaged:
-                where = f"{stage} shard {shard}" if shard is not None else stage
-                print(f"  {where}: {problems[0]}"
-                      + (f" (+{len(problems) - 1} more)" if len(problems) > 1 else ""), file=stream)
-        else:
-            print(f"{name}: ok", file=stream)
+        _print_building(f"{source}/{bid}", damaged, meta, stream)
     if not state.buildings_with_markers(files):
         print(f"store {store.location}: no finished task to check", file=stream)
     if unchecksummed:
@@ -175,6 +114,85 @@ def verify_store(location: str, *, quick: bool = False, stream=None, registry=No
              "to into the store)" if n_meta else ""), file=stream)
     stream.flush()
     return n_damaged + n_meta
+
+
+def _verify_building(store: Store, registry, source: str, bid: str, quick: bool, unchecksummed: set) -> tuple:
+    """(markers checked, [(stage, shard or None, problems)] damaged, {array: problem} of its metadata)
+    of one building; each damaged task's marker is replaced by a failure record."""
+    files = store.files
+    damaged: list[tuple[str, int | None, list[str]]] = []
+    try:
+        arrays_of = _stage_arrays(store, source, bid)
+        meta = _metadata_damage(store, registry, source, bid)
+    except StoreLinkError:
+        arrays_of, meta = {}, {}  # the tasks' outputs go through the link: output_problems names it
+    views_of = _shard_views(store, source, bid)
+    try:
+        stages = files.list_dirs(f"{state.MARKERS}/{source}/{bid}")
+    except StoreLinkError as e:
+        stages, damaged = [], [("markers", None, [str(e)])]
+    n_checked = 0
+    for stage in stages:
+        try:
+            names = files.list_json(state.stage_marker_dir(stage, source, bid))
+        except StoreLinkError as e:
+            damaged.append((stage, None, [str(e)]))
+            continue
+        for shard in (state.shard_of_marker_file(fname) for fname in names):
+            if shard is None:
+                continue
+            try:
+                marker = store.read_marker(stage, source, bid, shard)
+            except StoreLinkError as e:
+                damaged.append((stage, shard, [str(e)]))
+                continue
+            if marker is None:
+                continue  # gone since the listing (a build replacing it)
+            n_checked += 1
+            problems = _task_problems(store, stage, source, bid, shard, marker, views_of(shard), quick,
+                                      sorted(marker.outputs) if isinstance(marker, state.Marker) and marker.outputs
+                                      else arrays_of.get(stage, []), meta, unchecksummed)
+            if problems:
+                damaged.append((stage, shard, problems))
+                _mark_damaged(store, stage, source, bid, shard, marker, problems)
+    return n_checked, damaged, meta
+
+
+def _task_problems(store: Store, stage: str, source: str, bid: str, shard: int, marker, views, quick: bool,
+                   arrays: list[str], meta: dict, unchecksummed: set) -> list[str]:
+    """What is wrong with one done task: its marker (no JSON, invalid, another task's), then its shards."""
+    tid = state.task_id(stage, source, bid, shard)
+    if isinstance(marker, state.BadMarker):
+        return [marker.why]
+    other = state.not_its_task(marker, tid, views)
+    if other:
+        return [other]
+    problems = state.output_problems(store.files, marker, quick=quick)
+    for a in arrays:
+        try:
+            if not is_checksummed(store.array(source, bid, a)):
+                unchecksummed.add(f"{source}/{bid}/{a}")
+        except V360Error:
+            pass  # its zarr.json is missing or damaged: named above
+    if not problems and not quick:
+        readable = [a for a in arrays if a not in meta]  # a damaged zarr.json is rewritten, not its shards
+        problems = _decode_problems(store, source, bid, readable, marker.views, marker)
+    return problems
+
+
+def _print_building(name: str, damaged: list, meta: dict, stream) -> None:
+    if not (damaged or meta):
+        print(f"{name}: ok", file=stream)
+        return
+    print(f"{name}: {len(damaged)} damaged task(s)" + (f", {len(meta)} damaged metadata file(s)" if meta
+                                                       else ""), file=stream)
+    for problem in meta.values():
+        print(f"  metadata: {problem} (v360-build rewrites it from the declaration, then checks the "
+              "shards under it)", file=stream)
+    for stage, shard, problems in damaged:
+        where = f"{stage} shard {shard}" if shard is not None else stage
+        print(f"  {where}: {problems[0]}"
+              + (f" (+{len(problems) - 1} more)" if len(problems) > 1 else ""), file=stream)
 
 
 def _mark_damaged(store: Store, stage: str, source: str, bid: str, shard: int, marker, problems: list[str]) -> None:

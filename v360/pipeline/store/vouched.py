@@ -8,9 +8,8 @@ or only the chunks a sample needs), and only then decodes them.
 from __future__ import annotations
 
 from v360.errors import V360Error
-
-from v360.pipeline.state.marker import ShardRecord, shard_mismatch
 from v360.pipeline.io.shards import ShardFormat, content_crc32c
+from v360.pipeline.state.marker import ShardRecord, shard_mismatch
 
 
 class ShardMismatchError(V360Error, ValueError):
