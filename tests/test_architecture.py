@@ -233,12 +233,9 @@ FUNCTION_LINES = 60
 # remove an entry when it is (a stale entry fails the test too).
 FUNCTION_SIZE_EXCEPTIONS = {
     "v360/export/cli.py::export",  # the export command's whole flow (export/ is being reworked)
-    "v360/labels/tables.py::build_mp3d_tables",  # one table per block of the mpcat40 / category TSVs
     "v360/render/scene.py::BlenderScene._build_mesh",  # bpy mesh, materials and Cryptomatte ids in one pass
     "v360/render/scene.py::BlenderScene._calibrate_centre_offset",  # the panorama-centre calibration render
     "v360/render/shard.py::render_views",  # a shard's render loop (views x cameras, server protocol)
-    "v360/report/pages.py::_dataset_checks",  # the QA report's dataset table
-    "v360/report/pages.py::_building_summary",  # the QA report's building table
     "v360/sources/common.py::transfer_face_labels",  # label transfer onto a fused mesh
     "v360/sources/obj.py::read_obj",  # the OBJ reader's one pass over the lines
     "v360/sources/ply.py::_parse_header",  # the PLY header grammar

@@ -179,15 +179,8 @@ def _names(text: str, name: str, id_col: str, name_col: str, expect: range) -> d
     return {i: nm for i, (nm, _) in _id_table(read_tsv(text, name, (id_col, name_col)), id_col, name_col, expect).items()}
 
 
-def build_mp3d_tables(texts: dict[str, str]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Matterport3D LUTs from table texts keyed by file name.
-
-    Returns to_structural uint8 (N,), to_nyu40 uint8 (N,), known bool (N,), indexed by
-    category index + 1 (N = max index + 2). Entry 0 is source label -1 (void).
-    """
-    nyu = _names(texts["nyu40_classes.tsv"], "nyu40_classes.tsv", "nyu40id", "nyu40class", range(41))
-    nyu_names = set(nyu.values())
-    mpcat = _names(texts["mp3d_mpcat40.tsv"], "mp3d_mpcat40.tsv", "mpcat40index", "mpcat40", range(42))
+def _mpcat40_structural(texts: dict[str, str], mpcat: dict) -> dict:
+    """{mpcat40 index: structural class id} from mpcat40_structural.tsv, its names checked against mp3d_mpcat40.tsv."""
     ms_rows = read_tsv(texts["mpcat40_structural.tsv"], "mpcat40_structural.tsv", ("mpcat40index", "mpcat40", "structural"))
     ms = _id_table(ms_rows, "mpcat40index", "mpcat40", range(42))
     mp_to_struct = {}
@@ -195,17 +188,11 @@ def build_mp3d_tables(texts: dict[str, str]) -> tuple[np.ndarray, np.ndarray, np
         if nm != mpcat[i]:
             raise LabelTableError(f"{r.where()}: mpcat40 {i} is {mpcat[i]!r} in mp3d_mpcat40.tsv, not {nm!r}")
         mp_to_struct[i] = _structural_id(r, "structural")
+    return mp_to_struct
 
-    cm_name = "mp3d_category_mapping.tsv"
-    cm_rows = read_tsv(texts[cm_name], cm_name, ("index", "raw_category", "nyu40id", "nyu40class", "mpcat40index", "mpcat40"))
-    cm = _id_table(cm_rows, "index", "raw_category", None)
-    n_max = max(cm)
-    missing = [i for i in range(1, n_max + 1) if i not in cm]
-    if missing or min(cm) < 1:
-        raise LabelTableError(f"{cm_name}: index values must be 1..{n_max}; missing {missing[:10]}"
-                              + (f", found {min(cm)}" if min(cm) < 1 else ""))
 
-    fill_name = "mp3d_nyu40_fill.tsv"
+def _nyu40_fill(texts: dict[str, str], fill_name: str, cm: dict, cm_name: str, nyu: dict) -> dict:
+    """{category index: nyu40 id} of the fill table, for categories the mapping leaves without one."""
     fill = {}
     for r in read_tsv(texts[fill_name], fill_name, ("index", "raw_category", "nyu40id", "nyu40class")):
         i = r.integer("index")
@@ -222,6 +209,31 @@ def build_mp3d_tables(texts: dict[str, str]) -> tuple[np.ndarray, np.ndarray, np
         if n not in nyu or nyu[n] != r.get("nyu40class").strip():
             raise LabelTableError(f"{r.where()}: nyu40 {n} {r.get('nyu40class')!r} does not match nyu40_classes.tsv")
         fill[i] = n
+    return fill
+
+
+def build_mp3d_tables(texts: dict[str, str]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Matterport3D LUTs from table texts keyed by file name.
+
+    Returns to_structural uint8 (N,), to_nyu40 uint8 (N,), known bool (N,), indexed by
+    category index + 1 (N = max index + 2). Entry 0 is source label -1 (void).
+    """
+    nyu = _names(texts["nyu40_classes.tsv"], "nyu40_classes.tsv", "nyu40id", "nyu40class", range(41))
+    nyu_names = set(nyu.values())
+    mpcat = _names(texts["mp3d_mpcat40.tsv"], "mp3d_mpcat40.tsv", "mpcat40index", "mpcat40", range(42))
+    mp_to_struct = _mpcat40_structural(texts, mpcat)
+
+    cm_name = "mp3d_category_mapping.tsv"
+    cm_rows = read_tsv(texts[cm_name], cm_name, ("index", "raw_category", "nyu40id", "nyu40class", "mpcat40index", "mpcat40"))
+    cm = _id_table(cm_rows, "index", "raw_category", None)
+    n_max = max(cm)
+    missing = [i for i in range(1, n_max + 1) if i not in cm]
+    if missing or min(cm) < 1:
+        raise LabelTableError(f"{cm_name}: index values must be 1..{n_max}; missing {missing[:10]}"
+                              + (f", found {min(cm)}" if min(cm) < 1 else ""))
+
+    fill_name = "mp3d_nyu40_fill.tsv"
+    fill = _nyu40_fill(texts, fill_name, cm, cm_name, nyu)
 
     size = n_max + 2
     to_s = np.zeros(size, np.uint8)

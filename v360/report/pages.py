@@ -166,7 +166,17 @@ def _buildings_table(blds: list[BuildingResult]) -> list[str]:
 def _dataset_checks(blds: list[BuildingResult], params: ReportParams, classes: ClassTable) -> str:
     parts = ['<h2 id="checks">Dataset checks</h2>']
     sources = sorted({b.source for b in blds})
-    # class frequency per source
+    parts += _class_frequency(blds, classes, sources)
+    parts += _depth_histograms(blds, params, sources)
+    parts += _layout_validity(blds)
+    parts += _lighting_bias(blds, params)
+    parts += _outlier_views(blds, params)
+    return "\n".join(parts)
+
+
+def _class_frequency(blds: list[BuildingResult], classes: ClassTable, sources: list[str]) -> list[str]:
+    """Structural class frequency per source: one bar chart a source."""
+    parts = []
     parts.append("<h3>Structural class frequency per source</h3>")
     if classes.note:
         parts.append(f'<p class="warn">{esc(classes.note)}</p>')
@@ -183,7 +193,12 @@ def _dataset_checks(blds: list[BuildingResult], params: ReportParams, classes: C
         charts.append(qa.hbar_chart(rows, max(r[1] for r in rows) or 1.0, title=f"{src}: % of pixels",
                                     label_w=150, bar_w=260))
     parts.append('<div class="grid">' + "".join(charts) + "</div>")
-    # depth histogram
+    return parts
+
+
+def _depth_histograms(blds: list[BuildingResult], params: ReportParams, sources: list[str]) -> list[str]:
+    """Depth histogram of the valid pixels, one a source."""
+    parts = []
     parts.append("<h3>Depth histogram (valid pixels)</h3>")
     edges = np.linspace(0.0, params.hist_max_m, params.hist_bins + 1)
     marks = ((params.near_m, f"{params.near_m:g} m", "#b00020"), (params.far_m, f"{params.far_m:g} m", "#b00020"))
@@ -196,7 +211,12 @@ def _dataset_checks(blds: list[BuildingResult], params: ReportParams, classes: C
         else:
             hs.append(f'<p class="muted">{esc(src)}: no valid depth yet</p>')
     parts.append('<div class="grid">' + "".join(hs) + "</div>")
-    # layout validity
+    return parts
+
+
+def _layout_validity(blds: list[BuildingResult]) -> list[str]:
+    """Layout-usable panoramas, overall and per building."""
+    parts = []
     parts.append("<h3>Layout validity rate</h3>")
     tot_u = sum(b.usable_rate()[0] for b in blds)
     tot_n = sum(b.usable_rate()[1] for b in blds)
@@ -208,7 +228,12 @@ def _dataset_checks(blds: list[BuildingResult], params: ReportParams, classes: C
         val = 100.0 * u / n if n else math.nan
         rows.append((b.name, val, "#4a78b0", f"{fmt(val, 1, '%')} ({u}/{n})"))
     parts.append(qa.hbar_chart(rows, 100.0, title="layout-usable panoramas per building (%)"))
-    # lighting bias
+    return parts
+
+
+def _lighting_bias(blds: list[BuildingResult], params: ReportParams) -> list[str]:
+    """Pearson r between CIELAB L* and inverse depth, per building, source and overall."""
+    parts = []
     parts.append("<h3>Lighting-bias check: Pearson r between CIELAB L* and inverse depth</h3>")
     overall = qa.Moments()
     for b in blds:
@@ -224,7 +249,12 @@ def _dataset_checks(blds: list[BuildingResult], params: ReportParams, classes: C
     parts.append(qa.hbar_chart(rows, 1.0, vmin=-1.0, title="r(L*, 1/depth) per building",
                                ref_lines=((PAPER_R_360V, f"paper 360V {PAPER_R_360V}", "#1b7f3b"),
                                           (PAPER_R_LIT, f"lit renders {PAPER_R_LIT}", "#b00020"))))
-    # outliers
+    return parts
+
+
+def _outlier_views(blds: list[BuildingResult], params: ReportParams) -> list[str]:
+    """The views flagged as too near or too far (up to params.max_listed)."""
+    parts = []
     n_flag = sum(len(b.flagged) for b in blds)
     parts.append("<h3>Outlier views</h3>")
     parts.append(f"<p>Rule: more than {100 * params.near_frac:g}% of the pixels nearer than {params.near_m:g} m, "
@@ -244,8 +274,7 @@ def _dataset_checks(blds: list[BuildingResult], params: ReportParams, classes: C
         parts.append(qa.table(["building", "view", "camera", "why"], rows))
         if n_flag > listed:
             parts.append(f'<p class="muted">… and {n_flag - listed} more (see the building pages).</p>')
-    return "\n".join(parts)
-
+    return parts
 
 def _params_versions(run: RunInfo, params: ReportParams) -> str:
     parts = ['<h2 id="params">Parameters and versions</h2>', "<h3>Software versions the data were built with</h3>"]
@@ -305,6 +334,16 @@ def build_building_pages(b: BuildingResult, params: ReportParams, classes: Class
 
 
 def _building_summary(b: BuildingResult, params: ReportParams, classes: ClassTable) -> str:
+    parts = _building_facts(b, params)
+    parts += _failures_and_warnings(b, params)
+    parts.append(_layout_rules([b], per_building=False))
+    parts.append(_layout_kinds([b], per_building=False))
+    parts += _view_rows(b, params)
+    return "\n".join(parts)
+
+
+def _building_facts(b: BuildingResult, params: ReportParams) -> list[str]:
+    """The building's facts table, its lighting-bias verdict and each stage's task states."""
     parts = []
     a = b.attrs
     u, n = b.usable_rate()
@@ -328,7 +367,12 @@ def _building_summary(b: BuildingResult, params: ReportParams, classes: ClassTab
         rows.append([(esc(s), s), (_state_cell(c), c["done"]), (fmt(secs, 1), secs),
                      (esc("; ".join(why)), "; ".join(why))])
     parts.append("<h2>Stages</h2>" + qa.table(["stage", "tasks", "task time (s)", "stale because"], rows))
-    # failures
+    return parts
+
+
+def _failures_and_warnings(b: BuildingResult, params: ReportParams) -> list[str]:
+    """The failed tasks with their errors and tracebacks; the tasks' warnings and the flagged views."""
+    parts = []
     fails = b.failures()
     parts.append(f"<h2>Failures ({len(fails)})</h2>")
     if fails:
@@ -357,9 +401,12 @@ def _building_summary(b: BuildingResult, params: ReportParams, classes: ClassTab
             parts.append(f'<p class="muted">… and {len(warn_rows) - params.max_listed} more.</p>')
     else:
         parts.append('<p class="ok">No warnings.</p>')
-    parts.append(_layout_rules([b], per_building=False))
-    parts.append(_layout_kinds([b], per_building=False))
-    # per-view table
+    return parts
+
+
+def _view_rows(b: BuildingResult, params: ReportParams) -> list[str]:
+    """One row a view: validity, matte confidence, near / far, usable and flagged cameras."""
+    parts = []
     parts.append(f"<h2>Views ({len(b.views)})</h2>")
     per = params.max_views_per_page
     rows = []
@@ -382,8 +429,7 @@ def _building_summary(b: BuildingResult, params: ReportParams, classes: ClassTab
                            "matte conf (min cam)", "near", "far", "usable cams", "flagged cams"], rows))
     parts.append('<p class="muted">Means over the four cameras; matte confidence is the mean winner coverage '
                  "over surface pixels, minimum over cameras.</p>")
-    return "\n".join(parts)
-
+    return parts
 
 def _layout_kinds(blds: list, per_building: bool) -> str:
     """Issue 25: per building, the views (cameras) of each layout_kind (what a user keeps by
