@@ -218,10 +218,12 @@ class _Volume:
         flat = np.ravel_multi_index(tuple(ijk[ok].T), self.shape)
         w = np.broadcast_to(wt[:, None], ok.shape)[ok]
         val = np.clip(sdf[ok] / trunc, -1.0, 1.0)
-        n = len(self.w)
-        self.sdf_w += np.bincount(flat, weights=w * val, minlength=n)
-        self.w += np.bincount(flat, weights=w, minlength=n)
-        np.add(self.n, np.bincount(flat, minlength=n), out=self.n, casting="unsafe")
+        # sums over the voxels this image touched only (not bincounts the size of the volume: those
+        # were ~80 % of a room's fusion time); the same sums in the same order, so the same bytes
+        touched, slot = np.unique(flat, return_inverse=True)
+        self.sdf_w[touched] += np.bincount(slot, weights=w * val, minlength=len(touched))
+        self.w[touched] += np.bincount(slot, weights=w, minlength=len(touched))
+        self.n[touched] += np.bincount(slot, minlength=len(touched)).astype(np.int32)
 
 
 def _sweep(S: dict, vol: _Volume, positions: np.ndarray, p: ScannerParams, rng: np.random.Generator) -> dict:
