@@ -46,6 +46,9 @@ not vertical: a beam's underside, a rounded edge), the column has no top boundar
 (`boundary_top_status` 3): a fused scan is only right to about a centimetre, and there a
 centimetre is many rows.
 
+First line (top only, issue 25): where a scan hole above the transition's ceiling run may hide the
+column's first ceiling -> wall line, the column has no top (status 4; top_checks.first_line_hidden).
+
 Filtering (top only): per column, the median of its valid neighbours in a circular window of
 `median_window` columns (the column itself excluded; NaN neighbours: no transition, no
 evidence, are left out) and the MAD of those neighbours around it; the column is rejected if it
@@ -67,13 +70,15 @@ import numpy as np
 from v360.conventions import BLENDER_DEPTH_MISS, LAYOUT_CEILING, LAYOUT_FLOOR, LAYOUT_WALL, pixel_lon_lat, row_to_theta
 from v360.labels.tables import tables_for
 from v360.pipeline.stage import ArraySpec, ConfigError, Params, Stage, TaskContext, param
+from v360.stages.top_checks import first_line_hidden
 
 MAD_SCALE = 1.4826  # MAD -> standard deviation for Gaussian noise
 # boundary_top_status codes (per column)
-TOP_KEPT, TOP_NONE, TOP_REJECTED, TOP_UNPLACEABLE = 0, 1, 2, 3
+TOP_KEPT, TOP_NONE, TOP_REJECTED, TOP_UNPLACEABLE, TOP_HIDDEN = 0, 1, 2, 3, 4
 TOP_REASONS = {TOP_KEPT: "kept", TOP_NONE: "no ceiling-wall transition with its evidence and continuity",
                TOP_REJECTED: "rejected against its neighbours (MAD, or too few to judge)",
-               TOP_UNPLACEABLE: "wall under it not placeable: a wall offset of wall_offset_m moves it too far"}
+               TOP_UNPLACEABLE: "wall under it not placeable: a wall offset of wall_offset_m moves it too far",
+               TOP_HIDDEN: "not the first line: above it a wall whose top is unseen (a scan hole) may hide one"}
 MIN_VERTICAL_NH = 0.5  # mean horizontal normal length of a wall that is vertical enough to place a top on
 
 
@@ -437,15 +442,18 @@ def edge_scan(layout: np.ndarray, layout_unfilled: np.ndarray | None = None, fra
     h = np.asarray(layout).shape[0]
     y_top, y_bot = scan_boundaries(layout, layout_unfilled, fractions, params, wall_like, depth)
     status = np.where(np.isfinite(y_top), TOP_KEPT, TOP_NONE).astype(np.uint8)
-    y_placed = y_top
+    hidden = first_line_hidden(layout, y_top)
+    status[hidden] = TOP_HIDDEN
+    y_top_seen = np.where(hidden, np.nan, y_top)
+    y_placed = y_top_seen
     if params.wall_offset_m > 0 and normal is not None and depth is not None and layout_unfilled is not None:
-        shift = top_offset_shift(y_top, np.asarray(layout_unfilled), np.asarray(depth), np.asarray(normal),
+        shift = top_offset_shift(y_top_seen, np.asarray(layout_unfilled), np.asarray(depth), np.asarray(normal),
                                  None if wall_like is None else np.asarray(wall_like, bool), params)
         with np.errstate(invalid="ignore"):
             unplaceable = shift > params.max_offset_shift_px
         status[unplaceable] = TOP_UNPLACEABLE
         # an unplaceable column is no neighbour either: its row says nothing about the line
-        y_placed = np.where(unplaceable, np.nan, y_top)
+        y_placed = np.where(unplaceable, np.nan, y_top_seen)
     kept, rejected = reject_outliers(y_placed, params)
     status[rejected] = TOP_REJECTED
     f32 = lambda y: row_to_theta(y, h).astype(np.float32)  # noqa: E731
@@ -494,10 +502,11 @@ STAGE = Stage(
                   doc="per column: 0 top boundary kept, 1 no ceiling–wall transition with its evidence and continuity, "
                       "2 rejected against its neighbours (MAD), 3 not placeable: the wall under it wall_offset_m (1 cm) off its "
                       "plane would move it more than edge_scan.max_offset_shift_px (a wall grazing past the camera, "
-                      "a face labelled wall that is not vertical)"),
+                      "a face labelled wall that is not vertical), 4 not the first line: above it a wall whose top "
+                      "was not rendered (a scan hole) may hide the first ceiling–wall line"),
     ),
     params=EdgeScanParams,
-    version="4",
+    version="5",
     run=run,
     doc="per-column boundary scan with sub-pixel matte refinement, neighbour median + local MAD rejection",
 )
