@@ -426,3 +426,41 @@ def test_top_on_a_wall_grazing_past_the_camera_is_not_placeable():
             assert shift.max() < 0.3
         # without normals there is no placement test
         assert np.isfinite(edge_scan(lay, lay, None, p, None, depth)["boundary_top"]).all()
+
+
+def test_top_not_taken_below_a_hole_that_may_hide_the_first_line():
+    """Issue 25 (the fused stairwell): a column whose shaft ceiling meets its shaft wall in a scan
+    hole (ceiling, unseen rows, wall, then the lower ceiling and the room wall) has no top: the
+    first ceiling-wall line is the top boundary, and it may lie in the hole; the lower line is not
+    taken (status 4). Without the hole the first line is the top; a wall at the zenith row (a
+    beam's underside overhead) is no hidden line."""
+    from v360.stages.edge_scan import TOP_HIDDEN, TOP_KEPT, first_line_hidden
+
+    h, w = 32, 16
+    shaft = np.array([1] * 5 + [2] * 6 + [1] * 8 + [2] * 13, np.uint8)  # first line below row 4
+    holed = shaft.copy()
+    holed[5] = 0  # the shaft's top corner not scanned
+    beam = np.array([2] * 3 + [1] * 12 + [2] * 17, np.uint8)  # beam underside at the zenith
+    for col, want_row, want in ((shaft, 5, TOP_KEPT), (holed, None, TOP_HIDDEN), (beam, 15, TOP_KEPT)):
+        lay = np.repeat(col[:, None], w, axis=1)
+        out = edge_scan(lay, lay, None, EdgeScanParams(min_neighbours=1))
+        assert np.all(out["boundary_top_status"] == want), (want, np.unique(out["boundary_top_status"]))
+        if want_row is None:
+            assert np.isnan(out["boundary_top"]).all()
+            assert np.isfinite(out["boundary_top_raw"]).all()  # the raw scan found the lower line
+            assert first_line_hidden(lay, np.full(w, 19.0)).all()
+        else:
+            np.testing.assert_allclose(out["boundary_top"], row_to_theta(np.full(w, float(want_row)), h), atol=1e-6)
+
+
+def test_pure_pixels_ignore_sub_rays_that_hit_nothing():
+    """Issue 25: a pixel of a far fused wall with pinholes (rank 0 wall covering 0.6-0.95 of it,
+    the rest hitting nothing) is wholly that wall's: pure; two labels in a pixel (an object's side
+    edge) are not; a pixel that sees nothing is not."""
+    from v360.stages.bottom_boundary import pure_pixels
+
+    mc = np.zeros((4, 3), np.float32)
+    mc[0] = (1.0, 0.0, 0.0)
+    mc[1] = (0.6, 0.0, 0.0)  # pinholes
+    mc[2] = (0.9, 0.1, 0.0)  # a second surface
+    assert pure_pixels(mc).tolist() == [True, True, False, False]

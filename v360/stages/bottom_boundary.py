@@ -75,10 +75,11 @@ class BottomBoundaryParams(Params):
     max_disagreement_m: float = param(0.03, gt=0.0,
                                       doc="the cameras' floor (ceiling) heights may differ by at most this (metres)")
     max_wall_nz: float = param(0.1, ge=0.0, lt=1.0, doc="wall pixels need |normal z| at most this (a vertical surface)")
-    seen_wall_max_nz: float = param(0.35, ge=0.0, lt=1.0,
+    seen_wall_max_nz: float = param(0.6, ge=0.0, lt=1.0,
                                     doc="a seen floor edge's wall pixels need |normal z| at most this: a fused wall's "
-                                        "normals wave (measured up to 0.4 on walls 3-4 m away); that the wall is one "
-                                        "vertical plane is checked on its depths (plane_tol_m)")
+                                        "normals wave (measured up to 0.4 on walls 3-4 m away, 0.55 at 4-5 m in the "
+                                        "fused stairwell); that the wall is one vertical plane is checked on its "
+                                        "depths (plane_tol_m)")
     plane_rows: int = param(4, ge=1, le=64,
                             doc="rows below the top boundary (and below the raw floor scan) that measure the wall's "
                                 "distance (the column's floor height)")
@@ -298,6 +299,17 @@ def rig_agreement(seen: list, raw: np.ndarray, rig: np.ndarray, height: int, max
     return out
 
 
+def pure_pixels(matte_coverage: np.ndarray) -> np.ndarray:
+    """bool (..., H, W): pixels wholly covered by one label among what they see: matte rank 0 holds
+    at least PURE_COVERAGE of the pixel's coverage. Sub-pixel rays that hit nothing (a fused
+    mesh's pinholes on a far wall) mix no second surface into the pixel, so they do not count
+    against it (issue 25: the fused stairwell's walls 4-5 m away)."""
+    mc = np.asarray(matte_coverage, np.float64)
+    mc = np.where(np.isfinite(mc) & (mc > 0), mc, 0.0)
+    total = mc.sum(axis=-1)
+    return (total > 0) & (mc[..., 0] >= PURE_COVERAGE * total)
+
+
 def plane_status_text(status: int, plane_fit: np.ndarray) -> str:
     """Why a view's floor boundary is invalid, e.g. 'floor_height: 3% support' or
     'floor_height: cameras disagree by 0.31 m'; '' for PLANE_OK. plane_fit float (6,) (one camera)."""
@@ -339,7 +351,7 @@ def run(ctx: TaskContext) -> None:
     for i in range(n):
         wl = np.stack([unlabelled_walls(ml[i, c], mc[i, c], normal[i, c], ctx.params.max_wall_nz)
                        for c in range(cams)])
-        pure = mc[i, :, :, :, 0] >= PURE_COVERAGE
+        pure = pure_pixels(mc[i])
         out[i], fit[i], st, col[i], level[i], source[i] = view_bottom_boundary(top[i], depth[i], unfilled[i],
                                                                                normal[i], rig, ctx.params, raw[i], wl,
                                                                                pure)
@@ -384,7 +396,7 @@ STAGE = Stage(
                       "the two boundaries are of different walls, corners use neither)"),
     ),
     params=BottomBoundaryParams,
-    version="5",
+    version="6",
     run=run,
     doc="floor boundary per column from the wall's depth and the floor height, each assumption checked",
 )
