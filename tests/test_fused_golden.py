@@ -4,6 +4,10 @@ labels and colours from the nearest clean surface), written in the Matterport3D 
 back through the adapter, rendered with Blender (H = 128, 16 spp) and pushed through the six
 label/layout stages. The truth stays the clean room (helpers/surface_render.truth_boundaries).
 
+Rooms: the original five (ROOMS) and the fused twins of every other room kind (TWINS, issue 25:
+every room kind clean and fused); the truth lines leave thin objects out and take an unlabelled
+room surface as what its normal says (line_truth).
+
 Per room, view and rig camera:
 - boundaries: no valid column of either boundary more than 2 px (rows of the 128-row panorama)
   from the clean room's truth, and every invalid floor column has its reason. A column at a
