@@ -216,6 +216,25 @@ def test_seen_floor_edge_on_a_wall_whose_normals_wave():
     assert base["boundary_bottom_valid"].mean() < 0.5 * bv.mean()
 
 
+def test_ceiling_hole_at_a_wall_does_not_veto_the_seen_floor_line():
+    """Issue 25: a ceiling hole that reaches a wall (nothing meshed there, as where no sensor
+    looked) removes the ceiling-wall line in the columns facing it; the floor line below, which
+    those columns see, stays valid (taken as seen, exact): a top lost to a hole does not by itself
+    veto a floor line that is seen (the reconstruction's reason there, "no top boundary", is not
+    the column's)."""
+    scene, scan = box_room()
+    holes = (Box((4.2, 0.6, 2.799), (5.0, 3.4, 2.801), None), Box((0.0, 0.0, 2.799), (0.9, 4.0, 2.801), None))
+    a = render_rig(replace(scene, patches=holes), scan)
+    run_layout_stages(a)
+    tv, bv = a["boundary_top_valid"][0], a["boundary_bottom_valid"][0]
+    lost = ~tv
+    assert lost.mean() > 0.1  # the holes take the top line off many columns
+    assert bv[lost].all() and np.all(a["bottom_source"][0][lost] == SOURCE_SEEN)
+    for c, (_, tb) in enumerate(truths(scene, scan)):
+        err = np.abs(theta_to_row(a["boundary_bottom"][0, c].astype(np.float64), H) - theta_to_row(tb, H))
+        assert err[lost[c]].max() < 0.01, (CAMERAS[c], err[lost[c]].max())
+
+
 @pytest.mark.parametrize("kind", ["mesh_hole", "depth_zero", "depth_nan"])
 def test_nadir_depth_hole_keeps_bottom(kind):
     """Issue 8: the floor height comes from the whole panorama, so a tripod hole (or a depth hole)

@@ -1,6 +1,7 @@
 """Golden tests on rooms that break the flat Manhattan box (issue 15): sloped ceilings (each
 axis), a vaulted ceiling, a soffit, a beam, a platform, a sunken area, and a room seen through a
-doorway (two_rooms).
+doorway (two_rooms); and the room kinds of issue 25 (room_kinds.py): ceiling holes at the walls, a
+narrow corridor, a pentagon plan (one wall at 45 degrees), kitchen and wardrobe units.
 
 The buildings come from the synthetic generator (v360/sources/synthetic/real_rooms.py), written
 in the Matterport3D formats and read back through the adapter (test_written_files_are_the_truth);
@@ -33,21 +34,28 @@ from v360.stages.validity import (CEILING_LEVELS, CEILING_NOT_LEVEL, FLOOR_LEVEL
 
 H = 128
 ROOMS = ("sloped_x_room", "sloped_y_room", "vaulted_room", "soffit_room", "beam_room", "platform_room",
-         "sunken_room", "two_rooms", "stairwell_room", "curtain_rail_room", "pendant_lamp_room")
+         "sunken_room", "two_rooms", "stairwell_room", "curtain_rail_room", "pendant_lamp_room",
+         *synthetic.room_kinds.ROOM_KINDS)
 THIN_ROOMS = ("stairwell_room", "curtain_rail_room", "pendant_lamp_room")
 # the view rule every view of the room must trigger (None: none required)
 RULE = {"sloped_x_room": CEILING_NOT_LEVEL, "sloped_y_room": CEILING_NOT_LEVEL, "vaulted_room": CEILING_NOT_LEVEL,
         "soffit_room": CEILING_LEVELS, "beam_room": None, "platform_room": FLOOR_LEVELS, "sunken_room": FLOOR_LEVELS,
-        "two_rooms": None, "stairwell_room": CEILING_LEVELS, "curtain_rail_room": None, "pendant_lamp_room": None}
+        "two_rooms": None, "stairwell_room": CEILING_LEVELS, "curtain_rail_room": None, "pendant_lamp_room": None,
+        "ceiling_holes_room": None, "corridor_room": None, "pentagon_room": None, "kitchen_room": None}
 # the layout_kind of every view of the room (issue 25)
 KIND = {"sloped_x_room": KIND_SLOPED, "sloped_y_room": KIND_SLOPED, "vaulted_room": KIND_SLOPED,
         "soffit_room": KIND_CEILING_LEVELS, "beam_room": KIND_FLAT, "platform_room": KIND_FLOOR_LEVELS,
         "sunken_room": KIND_FLOOR_LEVELS, "two_rooms": KIND_FLAT, "stairwell_room": KIND_CEILING_LEVELS,
-        "curtain_rail_room": KIND_FLAT, "pendant_lamp_room": KIND_FLAT}
+        "curtain_rail_room": KIND_FLAT, "pendant_lamp_room": KIND_FLAT, "ceiling_holes_room": KIND_FLAT,
+        "corridor_room": KIND_FLAT, "pentagon_room": KIND_FLAT, "kitchen_room": KIND_FLAT}
 # floor coverage (valid columns over all columns) the geometry allows and the stages must reach
 MIN_COVERAGE = {"sloped_x_room": 0.99, "sloped_y_room": 0.99, "vaulted_room": 0.99, "soffit_room": 0.5,
                 "beam_room": 0.5, "platform_room": 0.6, "sunken_room": 0.3, "two_rooms": 0.85, "stairwell_room": 0.9,
-                "curtain_rail_room": 0.9, "pendant_lamp_room": 0.9}
+                "curtain_rail_room": 0.9, "pendant_lamp_room": 0.9, "ceiling_holes_room": 0.9, "corridor_room": 0.9,
+                "pentagon_room": 0.9, "kitchen_room": 0.55}
+# the share of valid top columns per camera the geometry allows (default 0.95, thin rooms 0.85): a
+# ceiling hole at a wall removes the ceiling-wall line, wall cabinets and tall units hide it
+MIN_TOP = {**{n: 0.85 for n in THIN_ROOMS}, "ceiling_holes_room": 0.5, "kitchen_room": 0.5}
 REPORT: dict[str, float] = {}
 
 
@@ -72,7 +80,8 @@ def rows_err(theta, truth):
 
 def test_boundaries_right_or_invalid_with_reason(room):
     name, truth, a, cams, _ = room
-    valid_cols = total = seen_cols = plain_t = plain_b = hit_t = hit_b = 0
+    valid_cols = total = seen_cols = plain_t = plain_b = hit_t = hit_b = lost_top = hit_lost = 0
+    worst = {"top": 0.0, "floor": 0.0}
     for v in range(len(cams)):
         code = int(a["bottom_reason"][v, 0])
         text = bottom_reason_text(code, a["plane_fit"][v, 0], a["level_fit"][v, 0], a["column_status"][v])
@@ -88,9 +97,11 @@ def test_boundaries_right_or_invalid_with_reason(room):
             tv, bv = a["boundary_top_valid"][v, c], a["boundary_bottom_valid"][v, c]
             st = a["column_status"][v, c]
             et, eb = rows_err(a["boundary_top"][v, c], tt), rows_err(a["boundary_bottom"][v, c], tb)
-            assert tv.mean() > (0.85 if name in THIN_ROOMS else 0.95), (name, v, c, tv.mean())
+            assert tv.mean() > MIN_TOP.get(name, 0.95), (name, v, c, tv.mean())
             assert np.isfinite(et[tv]).all() and et[tv].max() <= 2.0, (name, v, c, et[tv].max())
+            worst["top"] = max(worst["top"], float(et[tv].max(initial=0.0)))
             if bv.any():
+                worst["floor"] = max(worst["floor"], float(np.nanmax(eb[bv])))
                 assert np.isfinite(eb[bv]).all() and eb[bv].max() <= 2.0, (name, v, c, np.nanmax(eb[bv]))
                 REPORT[f"{name} view {v} cam {c} bottom max px"] = float(eb[bv].max())
             # every invalid column has its reason; every valid one was checked, seen or reconstructed
@@ -109,13 +120,21 @@ def test_boundaries_right_or_invalid_with_reason(room):
             plain_b += int(vb.sum())
             hit_t += int((tv & vt).sum())
             hit_b += int((bv & vb).sum())
+            lost_top += int((~tv & vb).sum())  # floor line in plain view under a lost top line
+            hit_lost += int((~tv & vb & bv).sum())
             for k in np.unique(st[~bv]):
                 REPORT[f"{name} view {v} cam {c} invalid: {COLUMN_REASONS[int(k)]}"] = float((st == k).mean())
     cover = valid_cols / total
+    REPORT[f"{name} worst valid top px"], REPORT[f"{name} worst valid floor px"] = worst["top"], worst["floor"]
     REPORT[f"{name} floor coverage"] = cover
     REPORT[f"{name} floor seen share of valid"] = seen_cols / max(valid_cols, 1)
     REPORT[f"{name} recall top (plain view {plain_t})"] = hit_t / max(plain_t, 1)
     REPORT[f"{name} recall floor (plain view {plain_b})"] = hit_b / max(plain_b, 1)
+    if lost_top:
+        REPORT[f"{name} recall floor where the top is lost (plain view {lost_top})"] = hit_lost / lost_top
+    if name == "ceiling_holes_room":
+        # issue 25: a top line lost to a ceiling hole does not by itself veto a floor line that is seen
+        assert lost_top > 100 and hit_lost / lost_top >= 0.9, (lost_top, hit_lost)
     assert cover >= MIN_COVERAGE[name], (name, cover)
     # issue 25: a boundary in plain view is valid on at least 90 % of its columns
     assert plain_t and hit_t / plain_t >= 0.9, (name, hit_t / max(plain_t, 1))
@@ -163,7 +182,7 @@ def test_written_files_are_the_truth(tmp_path):
     truth surfaces sees what a renderer of the files sees."""
     from test_render import surface_arrays
 
-    for name in synthetic.real_rooms.REAL_ROOMS:
+    for name in synthetic.real_rooms.REAL_ROOMS + synthetic.room_kinds.ROOM_KINDS:
         truth = synthetic.generate(name, tmp_path)
         b = load_building("matterport3d", name, tmp_path)
         np.testing.assert_allclose(b.scans.xyz, truth.scan_xyz, atol=1e-6)

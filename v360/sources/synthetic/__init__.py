@@ -24,11 +24,12 @@ golden tests through that adapter), large_room (~1M faces, `generate_large`), sc
 defects of real scans: rotated, tripod holes, reversed windings, unlabelled wall and ceiling
 patch, furniture bottoms in the floor plane, a view above a table; see scan_like.py), and the rooms of issue 15 (real_rooms.py: sloped_x_room,
 sloped_y_room, vaulted_room, soffit_room, beam_room, platform_room, sunken_room), and the furnished
-`bedroom` (furnished.py). Fused versions of any of them (a simulated scanner's TSDF reconstruction,
+`bedroom` (furnished.py), and the room kinds of issue 25 (room_kinds.py: ceiling_holes_room,
+corridor_room, pentagon_room, kitchen_room). Fused versions of any of them (a simulated scanner's TSDF reconstruction,
 issue 25) come from scanner.py.
 
 Modules: geometry (truth records, mesher), scenes (the scenes and `build_scene`), scan_like, real_rooms,
-furnished, writers, scanner (fused rooms).
+furnished, room_kinds, writers, scanner (fused rooms).
 
 `generate(name, out_dir) -> Truth` writes a building and returns its analytic truth; `truth(name)`
 returns the truth without writing. The adapters in this package read the files back, so tests

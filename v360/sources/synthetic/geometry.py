@@ -11,7 +11,8 @@ GENERATOR_VERSION = "3"
 BUILDINGS: tuple[str, ...] = ("box_room", "cluttered_room", "l_room", "two_rooms", "s2d3d_office", "s2d3d_box_room",
                                "large_room", "scan_like", "sloped_x_room", "sloped_y_room", "vaulted_room",
                                "soffit_room", "beam_room", "platform_room", "sunken_room", "stairwell_room",
-                               "curtain_rail_room", "pendant_lamp_room", "bedroom")
+                               "curtain_rail_room", "pendant_lamp_room", "bedroom", "ceiling_holes_room", "corridor_room",
+                               "pentagon_room", "kitchen_room")
 DEMO_BUILDINGS: tuple[str, ...] = ("box_room", "cluttered_room", "l_room", "two_rooms", "s2d3d_office")
 FORMATS = {n: ("stanford2d3d" if n.startswith("s2d3d_") else "matterport3d") for n in BUILDINGS}
 DECAL_OFFSET_M = 0.0015
@@ -22,7 +23,8 @@ TEXTURE_SIZE = 4
 MP3D_RAW = {"wall": "wall", "floor": "floor", "ceiling": "ceiling", "door": "door", "window": "window",
             "picture": "picture", "light": "light", "cabinet": "cabinet", "table": "table", "chair": "chair",
             "sofa": "couch", "bookshelf": "bookshelf", "column": "column", "beam": "beam", "step": "step",
-            "bed": "bed", "nightstand": "nightstand", "wardrobe": "wardrobe"}
+            "bed": "bed", "nightstand": "nightstand", "wardrobe": "wardrobe",
+            "kitchen cabinet": "kitchen cabinet", "countertop": "countertop"}
 
 
 # --------------------------------------------------------------------------------------------

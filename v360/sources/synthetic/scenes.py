@@ -15,6 +15,7 @@ from ..tables import mp3d_category_index_by_raw, s2d3d_classes
 from .real_rooms import REAL_ROOMS, build_real_room
 from .scan_like import build_scan_like
 from .furnished import build_bedroom
+from .room_kinds import ROOM_KINDS, build_room_kind
 from .geometry import (BUILDINGS, DEFAULT_CELL_M, GENERATOR_VERSION, MP3D_RAW, Box, Truth, Mesher,
                        outline_edges)
 
@@ -239,6 +240,9 @@ SCENES = {"box_room": box_room, "cluttered_room": _cluttered_room, "l_room": _l_
 SCENES.update({n: (lambda cell, n=n: build_real_room(n, cell, _mp3d_label_id, Scene,
                                                       {"wall": WALL, "floor": FLOOR, "ceiling": CEIL}))
                 for n in REAL_ROOMS})
+SCENES.update({n: (lambda cell, n=n: build_room_kind(n, cell, _mp3d_label_id, Scene,
+                                                      {"wall": WALL, "floor": FLOOR, "ceiling": CEIL}))
+               for n in ROOM_KINDS})
 
 
 def _hidden_fraction(sc: Scene) -> float:
