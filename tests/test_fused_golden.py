@@ -52,7 +52,10 @@ pytestmark = pytest.mark.blender
 
 H = 128
 SPP = 16
-ROOMS = ("cluttered_room", "l_room", "soffit_room", "platform_room", "bedroom")
+ROOMS = ("cluttered_room", "l_room", "soffit_room", "platform_room", "bedroom",
+         # the room kinds of issue 25 (room_kinds.py)
+         "ceiling_holes_room", "corridor_room", "pentagon_room", "kitchen_room")
+PLAIN_BOXES = ("ceiling_holes_room",)
 MAX_ERR_PX = 2.0
 LABEL_MIN = 0.999
 # Recall of plain-view boundaries: issue 25's target, on every room and its clean twin, except
@@ -121,7 +124,12 @@ def test_fused_mesh_is_a_scan(room):
     st = fused.stats
     assert st["faces"] == len(mesh.faces) <= 400_000 and st["faces"] > 10 * len(fused.truth.surfaces)
     assert st["positions"] > len(fused.truth.scan_xyz)  # survey positions besides the scans
-    assert st["grazing"] > 0 and st["dropped"] > 0.02 * st["rays"] * 0.5
+    # a plain box (ceiling_holes_room: nothing in it) has no grazing return: a surface is met more
+    # obliquely than 78 degrees only tan(78) = 4.7 times as far along it as the sensor stands off
+    # it; its sensors stand 0.86 m or more off the walls (4 m along them: past a corner) and 1.2 m
+    # or more off floor and ceiling (5.6 m along them, past the walls or the 6 m range)
+    assert (st["grazing"] > 0) != (name in PLAIN_BOXES), (name, st["grazing"])
+    assert st["dropped"] > 0.02 * st["rays"] * 0.5
     # the textured OBJ and the house PLY are the same triangles: labels go over face to face
     assert building.attrs["label_transfer"]["max_distance_m"] < 1e-5
     assert len(np.unique(mesh.face_label)) >= len(fused.truth.category_index) - 1
