@@ -5,8 +5,8 @@ with analytic truth (every surface a planar rectangle, so the tests ray-cast the
   (nothing meshed, nothing behind): one along the +x wall (x 5.2-6, y 1.5-3.5), one in the
   (-x, +y) corner (1 x 1 m) and one along the -y wall (x 2-3.5, y 0-0.6). Where a hole meets a
   wall the ceiling-wall line is gone, the floor line below it is in plain view;
-- `corridor_room`: a narrow corridor, 9 x 1.6 x 2.5 m, scanned on its centre line (the side
-  walls 0.67-0.93 m from the rig's cameras, the end walls up to 6.6 m away);
+- `corridor_room`: a narrow corridor, 9 x 1.2 x 2.5 m, scanned on its centre line (the side
+  walls 0.6 m from every rig camera, the end walls 2.5-6.5 m away);
 - `pentagon_room`: a 6 x 5 x 2.7 m plan with its (+x, +y) corner cut by a wall at 45 degrees (from
   (6, 3) to (4, 5)): one wall that is not on the Manhattan axes. The floor and ceiling are the
   6 x 5 rectangles (their part beyond the cut wall is never seen from inside, as the walls'
@@ -73,8 +73,8 @@ def build_room_kind(name: str, cell: float, label_id, scene_cls, colors: dict):
     if name == "ceiling_holes_room":
         _ceiling_with_holes(m, lo2, hi2, z1, ce, ((5.2, 6.0, 1.5, 3.5), (0.0, 1.0, 4.0, 5.0), (2.0, 3.5, 0.0, 0.6)))
     elif name == "corridor_room":
-        z1, hi2 = 2.5, (9.0, 1.6)
-        scans = np.array([[2.5, 0.8, 1.5], [6.0, 0.8, 1.45]])
+        z1, hi2 = 2.5, (9.0, 1.2)
+        scans = np.array([[2.5, 0.6, 1.5], [6.0, 0.6, 1.45]])
         m.ceiling("ceiling", lo2, hi2, z1, ce)
     elif name == "pentagon_room":
         m.ceiling("ceiling", lo2, hi2, z1, ce)
