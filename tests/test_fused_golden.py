@@ -65,6 +65,12 @@ RECALL_TARGET = 0.9
 # none today: the fused soffit's floor line, 0.880 while the seen edge's wall needed |normal z| <=
 # 0.1, is 0.967 with bottom_boundary.seen_wall_max_nz)
 RECALL_GAPS: dict[tuple[str, str], float] = {}
+# the fused ceiling-holes room's floor recall on the plain-view columns whose top a hole took, at the
+# measured level (a gap, below RECALL_TARGET): those columns face the far corner under the corner hole,
+# 4.3-4.6 m from every sensor (range noise sigma ~4 cm), where the fused wall's normals wave past
+# bottom_boundary.seen_wall_max_nz (0.35); the missing top vetoes none of them (0.878; 0.816 before
+# bottom_boundary v6 took pixels with pinholes as pure)
+LOST_TOP_RECALL = 0.87
 REPORT: dict[str, float] = {}
 
 
@@ -269,6 +275,24 @@ def test_clean_twin(name):
     a, cams = render_rig(truth, H)
     run_layout_stages(a, rig=conventions.rig_offsets(0.26))
     score_boundaries(f"{name} (clean twin)", truth, a, cams, recall_min(name, fused=False))
+
+
+def test_ceiling_holes_do_not_veto_the_seen_floor_line():
+    """Issue 25 on the fused room with ceiling holes at its walls: where a hole takes the top line
+    off a column (no valid top) and the floor line is in plain view, the floor line is valid (a
+    top lost to a ceiling hole does not by itself veto a floor line that is seen)."""
+    fused, a, cams, _, _ = _run("ceiling_holes_room")
+    truth = fused.truth
+    lost = hit = 0
+    for v in range(len(cams)):
+        for c in range(4):
+            _, tb = truth_boundaries(truth, cams[v, c], 2 * H)
+            plain = plain_view(truth, cams[v, c], tb, 2, 3, True, H, depth=a["depth"][v, c])
+            gone = plain & ~a["boundary_top_valid"][v, c]
+            lost += int(gone.sum())
+            hit += int((gone & a["boundary_bottom_valid"][v, c]).sum())
+    REPORT[f"ceiling_holes_room floor recall where the top is lost (plain view {lost})"] = hit / max(lost, 1)
+    assert lost > 100 and hit / lost >= LOST_TOP_RECALL, (lost, hit)
 
 
 # free corners of the clean rooms: (room, what, point on the corner line, other end, wall normal, floor /

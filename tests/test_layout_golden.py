@@ -16,7 +16,7 @@ from helpers.analytic import (MP3D, S2D3D, Box, analytic_boundaries, box_room, f
                       render_rig, rig_cameras, run_layout_stages)
 from v360.conventions import CAMERAS, theta_to_row
 from v360.conventions import rig_offsets
-from v360.stages.bottom_boundary import BottomBoundaryParams, view_bottom_boundary
+from v360.stages.bottom_boundary import PURE_COVERAGE, BottomBoundaryParams, pure_pixels, view_bottom_boundary
 from v360.stages.crf import CrfParams, normal_layout_class
 from v360.stages.floor_checks import SOURCE_SEEN
 from v360.stages.validity import bottom_reason_text
@@ -233,6 +233,36 @@ def test_ceiling_hole_at_a_wall_does_not_veto_the_seen_floor_line():
     for c, (_, tb) in enumerate(truths(scene, scan)):
         err = np.abs(theta_to_row(a["boundary_bottom"][0, c].astype(np.float64), H) - theta_to_row(tb, H))
         assert err[lost[c]].max() < 0.01, (CAMERAS[c], err[lost[c]].max())
+
+
+def test_seen_floor_edge_through_pinholes(monkeypatch):
+    """A fused mesh has pinholes: a pixel of a wall or floor whose sub-rays partly hit nothing
+    (matte rank 0 coverage 0.81-0.94, no second label). Such a pixel is still one surface's
+    (bottom_boundary.pure_pixels: rank 0 covers what the pixel hits), so seen floor edges are still
+    taken, exactly; a pixel whose remainder is another label is not pure. With the rule before
+    (rank 0 >= 98 % of the whole pixel) most of those edges were refused."""
+    from v360.stages import bottom_boundary
+
+    mc = np.zeros((3, 6), np.float32)
+    mc[:, 0] = (0.94, 0.94, 0.4)
+    mc[1, 1] = 0.06  # a second label in the pixel
+    assert pure_pixels(mc).tolist() == [True, False, False]
+    scene, scan = box_room()
+    a = render_rig(replace(scene, ceiling_label=-1), scan)  # no top: only seen edges can be valid
+    rng = np.random.default_rng(3)
+    cov = a["matte_coverage"][..., 0]
+    holes = (cov >= 0.999) & (rng.random(cov.shape) < 0.3)
+    cov[holes] = rng.choice([0.81, 0.88, 0.94], size=int(holes.sum()))
+    base = {k: v.copy() for k, v in a.items()}
+    run_layout_stages(a)
+    bv = a["boundary_bottom_valid"]
+    for c, (_, tb) in enumerate(truths(scene, scan)):
+        assert bv[0, c].mean() > 0.9, (CAMERAS[c], bv[0, c].mean())
+        err = np.abs(theta_to_row(a["boundary_bottom"][0, c].astype(np.float64), H) - theta_to_row(tb, H))
+        assert err[bv[0, c]].max() < 0.01
+    monkeypatch.setattr(bottom_boundary, "pure_pixels", lambda m: np.asarray(m)[..., 0] >= PURE_COVERAGE)
+    run_layout_stages(base)
+    assert base["boundary_bottom_valid"].mean() < 0.5 * bv.mean()
 
 
 @pytest.mark.parametrize("kind", ["mesh_hole", "depth_zero", "depth_nan"])

@@ -57,6 +57,16 @@ N_LEVEL_FIELDS = len(LEVEL_FIELDS)
 # plane_status codes (per view): the first failing test, floor before ceiling
 PLANE_OK, FLOOR_SUPPORT, FLOOR_DISAGREE, CEILING_SUPPORT, CEILING_DISAGREE = 0, 1, 2, 3, 4
 PURE_COVERAGE = 0.98  # matte rank 0 coverage of a pixel one label covers wholly (seen edges are measured on them)
+MIN_HIT_COVERAGE = 0.5  # ... of what the pixel hits: a pinhole of a fused mesh (a sub-ray that hits nothing) mixes no
+# second surface into the pixel, so its label and depth stay one surface's; most of the pixel must hit
+
+
+def pure_pixels(matte_coverage: np.ndarray) -> np.ndarray:
+    """matte_coverage float (..., K) -> bool (...): one label covers the pixel wholly, up to the
+    sub-rays that hit nothing (a fused mesh's pinholes), which must be under half the pixel."""
+    mc = np.asarray(matte_coverage, np.float64)
+    hit = mc.sum(axis=-1)
+    return (mc[..., 0] >= PURE_COVERAGE * hit) & (hit >= MIN_HIT_COVERAGE)
 # plane_fit entries (per camera)
 FIT_FIELDS = ("ceiling_height_m", "floor_depth_m", "ceiling_support", "floor_support", "ceiling_spread_m",
               "floor_spread_m")
@@ -197,7 +207,7 @@ def view_bottom_boundary(boundary_top: np.ndarray, depth: np.ndarray, layout_unf
     boundary_top float32 (C, W), depth float32 (C, H, W), layout_unfilled uint8 (C, H, W), normal
     float32 (C, H, W, 3) or None, rig float64 (C, 3), boundary_bottom_raw float32 (C, W) or None
     (no raw floor scan), wall_like bool (C, H, W) or None (unlabelled vertical faces), pure bool
-    (C, H, W) or None (every pixel): pixels wholly covered by one label (matte rank 0 coverage).
+    (C, H, W) or None (every pixel): pixels wholly covered by one label up to pinholes (pure_pixels).
     Returns (boundary_bottom float32 (C, W), plane_fit float32 (C, 6) with the FIT_FIELDS (a
     plane's heights NaN where it failed), plane_status int: PLANE_OK or the first failure code,
     column_status uint8 (C, W) (floor_checks codes), level_fit float32 (C, 7) (floor_checks.LEVEL_FIELDS,
@@ -339,7 +349,7 @@ def run(ctx: TaskContext) -> None:
     for i in range(n):
         wl = np.stack([unlabelled_walls(ml[i, c], mc[i, c], normal[i, c], ctx.params.max_wall_nz)
                        for c in range(cams)])
-        pure = mc[i, :, :, :, 0] >= PURE_COVERAGE
+        pure = pure_pixels(mc[i])
         out[i], fit[i], st, col[i], level[i], source[i] = view_bottom_boundary(top[i], depth[i], unfilled[i],
                                                                                normal[i], rig, ctx.params, raw[i], wl,
                                                                                pure)
@@ -384,7 +394,7 @@ STAGE = Stage(
                       "the two boundaries are of different walls, corners use neither)"),
     ),
     params=BottomBoundaryParams,
-    version="5",
+    version="6",
     run=run,
     doc="floor boundary per column from the wall's depth and the floor height, each assumption checked",
 )

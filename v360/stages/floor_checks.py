@@ -89,7 +89,7 @@ def column_floor_boundary(boundary_top, boundary_bottom_raw, depth, layout_unfil
     """One camera. boundary_top, boundary_bottom_raw float (W,) theta (NaN = none); depth float32
     (H, W); layout_unfilled uint8 (H, W); normal float32 (H, W, 3) or None; wall_like bool (H, W)
     or None (unlabelled vertical faces, edge_scan.unlabelled_walls); pure bool (H, W) or None (all):
-    pixels one label covers wholly (matte rank 0 coverage), the only ones a seen edge is measured
+    pixels one label covers wholly, up to pinholes (bottom_boundary.pure_pixels), the only ones a seen edge is measured
     on; offset_z: the camera's rig z;
     floor_z: the view's floor plane in the scan frame (NaN = none); one_floor_level: the view has
     no second floor level. Returns (boundary_bottom float64 (W,) the reconstruction, NaN where the
@@ -213,7 +213,7 @@ def observed_floor_edge(y_raw, good, rho, z, wall_any, floor_px, floor_lab, offs
         above = (rows < y_raw[None, :] - 1.0) & (rows > y_raw[None, :] - 1.0 - k)
         below = (rows > y_raw[None, :] + 1.0) & (rows < y_raw[None, :] + 1.0 + k)
         n_above, n_below = above.sum(axis=0), below.sum(axis=0)
-        # pure pixels only (one label covers the whole pixel): at an object's side edge the
+        # pure pixels only (one label covers what the pixel hits): at an object's side edge the
         # pixel's label and its depth may belong to different surfaces
         pure_px = np.ones((h, w), bool) if pure is None else np.asarray(pure, bool)
         wall_ok = (wall_any & pure_px & above).sum(axis=0) == n_above
