@@ -56,7 +56,10 @@ pytestmark = pytest.mark.blender
 
 H = 128
 SPP = 16
-ROOMS = ("cluttered_room", "l_room", "soffit_room", "platform_room", "bedroom")
+ROOMS = ("cluttered_room", "l_room", "soffit_room", "platform_room", "bedroom",
+         # the room kinds of issue 25 (room_kinds.py)
+         "ceiling_holes_room", "corridor_room", "pentagon_room", "kitchen_room")
+PLAIN_BOXES = ("ceiling_holes_room",)
 # the fused twins of the other room kinds (issue 25: every room kind clean and fused); same checks
 TWINS = ("stairwell_room", "sloped_x_room", "beam_room", "sunken_room", "two_rooms", "scan_like", "box_room",
          "sloped_y_room", "vaulted_room", "curtain_rail_room", "pendant_lamp_room")
@@ -76,6 +79,10 @@ RECALL_TARGET = 0.9
 # none today: the fused soffit's floor line, 0.880 while the seen edge's wall needed |normal z| <=
 # 0.1, is 0.967 with bottom_boundary.seen_wall_max_nz)
 RECALL_GAPS: dict[tuple[str, str], float] = {}
+# the fused ceiling-holes room's floor recall on the plain-view columns whose top a hole took: the
+# target (0.912 measured; 0.878 while bottom_boundary.seen_wall_max_nz was 0.35: those columns face
+# the far corner under the corner hole, 4.3-4.6 m from every sensor, where the fused wall's normals wave)
+LOST_TOP_RECALL = RECALL_TARGET
 REPORT: dict[str, float] = {}
 
 
@@ -145,7 +152,12 @@ def test_fused_mesh_is_a_scan(room):
     assert st["faces"] == len(mesh.faces) <= 400_000 * len(fused.truth.rooms)
     assert st["faces"] > 10 * len(fused.truth.surfaces)
     assert st["positions"] > len(fused.truth.scan_xyz)  # survey positions besides the scans
-    assert st["grazing"] > 0 and st["dropped"] > 0.02 * st["rays"] * 0.5
+    # a plain box (ceiling_holes_room: nothing in it) has no grazing return: a surface is met more
+    # obliquely than 78 degrees only tan(78) = 4.7 times as far along it as the sensor stands off
+    # it; its sensors stand 0.86 m or more off the walls (4 m along them: past a corner) and 1.2 m
+    # or more off floor and ceiling (5.6 m along them, past the walls or the 6 m range)
+    assert (st["grazing"] > 0) != (name in PLAIN_BOXES), (name, st["grazing"])
+    assert st["dropped"] > 0.02 * st["rays"] * 0.5
     # the textured OBJ and the house PLY are the same triangles: labels go over face to face
     assert building.attrs["label_transfer"]["max_distance_m"] < 1e-5
     assert len(np.unique(mesh.face_label)) >= len(fused.truth.category_index) - 1
@@ -336,6 +348,24 @@ def test_thin_objects_never_move_the_top_fused(name):
         assert near.max() <= MAX_ERR_PX and (near <= 0.5).mean() >= 0.85, (name, near.max(), (near <= 0.5).mean())
     REPORT[f"{name} tops elsewhere p90 px"] = float(np.quantile(far, 0.9))
     REPORT[f"{name} tops elsewhere max px"] = float(far.max())
+
+
+def test_ceiling_holes_do_not_veto_the_seen_floor_line():
+    """Issue 25 on the fused room with ceiling holes at its walls: where a hole takes the top line
+    off a column (no valid top) and the floor line is in plain view, the floor line is valid (a
+    top lost to a ceiling hole does not by itself veto a floor line that is seen)."""
+    fused, a, cams, _, _ = _run("ceiling_holes_room")
+    truth = fused.truth
+    lost = hit = 0
+    for v in range(len(cams)):
+        for c in range(4):
+            _, tb = truth_boundaries(truth, cams[v, c], 2 * H)
+            plain = plain_view(truth, cams[v, c], tb, 2, 3, True, H, depth=a["depth"][v, c])
+            gone = plain & ~a["boundary_top_valid"][v, c]
+            lost += int(gone.sum())
+            hit += int((gone & a["boundary_bottom_valid"][v, c]).sum())
+    REPORT[f"ceiling_holes_room floor recall where the top is lost (plain view {lost})"] = hit / max(lost, 1)
+    assert lost > 100 and hit / lost >= LOST_TOP_RECALL, (lost, hit)
 
 
 # free corners of the clean rooms: (room, what, point on the corner line, other end, wall normal, floor /

@@ -5,6 +5,7 @@ parameters are refused. (tests/test_fused_golden.py renders the full-size fused 
 from __future__ import annotations
 
 import dataclasses
+import json
 
 import cv2
 import numpy as np
@@ -76,6 +77,17 @@ def test_deterministic_and_cached(fused, tmp_path, monkeypatch):
     assert other.key() != FAST.key()
     with pytest.raises(AssertionError, match="fused again"):
         scanner.ensure_fused("box_room", fr.data_root.parent, other)
+
+
+def test_a_room_fused_from_other_geometry_is_refused(fused, monkeypatch):
+    """The stamp records the clean room's digest: when the room's geometry changes (no generator
+    version bump), the cached fused room is refused with its folder named, not served stale."""
+    fr, _ = fused
+    stamp = json.loads((fr.data_root / fr.building_id / scanner.STAMP).read_text())
+    assert stamp["scene_digest"] == scanner.scene_digest(scanner.build_scene("box_room")[0])
+    monkeypatch.setattr(scanner, "scene_digest", lambda sc: "0" * 16)
+    with pytest.raises(SourceError, match="fused_box_room: fused from another version of room 'box_room'"):
+        scanner.ensure_fused("box_room", fr.data_root.parent, FAST)
 
 
 def test_bad_parameters_and_rooms_are_refused(tmp_path):

@@ -57,6 +57,17 @@ N_LEVEL_FIELDS = len(LEVEL_FIELDS)
 # plane_status codes (per view): the first failing test, floor before ceiling
 PLANE_OK, FLOOR_SUPPORT, FLOOR_DISAGREE, CEILING_SUPPORT, CEILING_DISAGREE = 0, 1, 2, 3, 4
 PURE_COVERAGE = 0.98  # matte rank 0 coverage of a pixel one label covers wholly (seen edges are measured on them)
+MIN_HIT_COVERAGE = 0.5  # ... of what the pixel hits: a pinhole of a fused mesh (a sub-ray that hits nothing) mixes no
+# second surface into the pixel, so its label and depth stay one surface's; most of the pixel must hit
+
+
+def pure_pixels(matte_coverage: np.ndarray) -> np.ndarray:
+    """matte_coverage float (..., K) -> bool (...): one label covers the pixel wholly, up to the
+    sub-rays that hit nothing (a fused mesh's pinholes), which must be under half the pixel."""
+    mc = np.asarray(matte_coverage, np.float64)
+    mc = np.where(np.isfinite(mc) & (mc > 0), mc, 0.0)
+    hit = mc.sum(axis=-1)
+    return (mc[..., 0] >= PURE_COVERAGE * hit) & (hit >= MIN_HIT_COVERAGE)
 # plane_fit entries (per camera)
 FIT_FIELDS = ("ceiling_height_m", "floor_depth_m", "ceiling_support", "floor_support", "ceiling_spread_m",
               "floor_spread_m")
@@ -198,7 +209,7 @@ def view_bottom_boundary(boundary_top: np.ndarray, depth: np.ndarray, layout_unf
     boundary_top float32 (C, W), depth float32 (C, H, W), layout_unfilled uint8 (C, H, W), normal
     float32 (C, H, W, 3) or None, rig float64 (C, 3), boundary_bottom_raw float32 (C, W) or None
     (no raw floor scan), wall_like bool (C, H, W) or None (unlabelled vertical faces), pure bool
-    (C, H, W) or None (every pixel): pixels wholly covered by one label (matte rank 0 coverage).
+    (C, H, W) or None (every pixel): pixels wholly covered by one label up to pinholes (pure_pixels).
     Returns (boundary_bottom float32 (C, W), plane_fit float32 (C, 6) with the FIT_FIELDS (a
     plane's heights NaN where it failed), plane_status int: PLANE_OK or the first failure code,
     column_status uint8 (C, W) (floor_checks codes), level_fit float32 (C, 7) (floor_checks.LEVEL_FIELDS,
@@ -298,16 +309,6 @@ def rig_agreement(seen: list, raw: np.ndarray, rig: np.ndarray, height: int, max
         out[c, j] = confirmed & ~contradicted
     return out
 
-
-def pure_pixels(matte_coverage: np.ndarray) -> np.ndarray:
-    """bool (..., H, W): pixels wholly covered by one label among what they see: matte rank 0 holds
-    at least PURE_COVERAGE of the pixel's coverage. Sub-pixel rays that hit nothing (a fused
-    mesh's pinholes on a far wall) mix no second surface into the pixel, so they do not count
-    against it (issue 25: the fused stairwell's walls 4-5 m away)."""
-    mc = np.asarray(matte_coverage, np.float64)
-    mc = np.where(np.isfinite(mc) & (mc > 0), mc, 0.0)
-    total = mc.sum(axis=-1)
-    return (total > 0) & (mc[..., 0] >= PURE_COVERAGE * total)
 
 
 def plane_status_text(status: int, plane_fit: np.ndarray) -> str:
