@@ -321,8 +321,13 @@ def _run_on_dask(jobs: list, workers: int, scheduler: str | None, folder, done, 
 
     import dask
 
-    # the workers' statistical profiler samples every thread's stack every 10 ms: CPU the jobs need
-    with dask.config.set({"distributed.worker.profile.enabled": False}), \
+    # The workers' statistical profiler samples every thread's stack every 10 ms: CPU the jobs need.
+    # dask's nanny starts workers with MALLOC_TRIM_THRESHOLD_ set, which turns off glibc's adaptive
+    # mmap threshold: every numpy temporary over 128 kB is then a fresh mmap whose pages fault in
+    # zeroed, 1.6x the CPU a view of one process (bench/README.md, "bench/export.py"). Export
+    # workers live for one export, so memory given back later costs nothing.
+    with dask.config.set({"distributed.worker.profile.enabled": False,
+                          "distributed.nanny.pre-spawn-environ.MALLOC_TRIM_THRESHOLD_": None}), \
             dask_client(max(1, workers), scheduler, quiet=quiet) as client:
         attempts: dict[str, int] = {}
         job_of: dict[str, ExportJob] = {}
