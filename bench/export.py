@@ -13,18 +13,22 @@ the Matterport3D file format with --views scan positions (bench/rehearsal.py's g
   today     export(workers=0, exr_compression="opencv-zip"): one process, EXRs by OpenCV's
             imencode with ZIP as earlier versions wrote them (the rest of the code path is this
             version's);
-  1         export(workers=0): one process, files.EXR_COMPRESSION;
-  N         export(workers=N): N local dask workers, the cluster's start included in the time.
+  inline    export(workers=0): one process (`--workers 0`), files.EXR_COMPRESSION;
+  1         export(workers=1): one local dask worker (`--workers 1`), what the issue's ratio is to;
+  N         export(workers=N): N local dask workers.
+The dask runs' times include the local cluster's start (cluster_start_s, also reported apart, with
+the rate after it: views_per_s_after_start).
 Each run is repeated --repeat times (fresh folder each), the best kept. CPU figures: the job
 thread's CPU per phase (zarr decodes in threads of its own, so "read" CPU is low), and the CPU of
 the processes running the jobs while they ran (cpu_s_per_view): on a loaded machine the better
 measure of cost. The folders of 1 and N
-must be byte-identical (checked: "identical"). Phases are the seconds the jobs spent reading
+must be byte-identical to inline's (checked: "identical"). Phases are the seconds the jobs spent reading
 (v360.reader), converting (formats.unit_items), encoding (files.encode) and writing, summed over
 jobs (so over N processes for run N). The codec table encodes the first view's depth, normal and
 class (nyu40) arrays with every EXR compression OpenCV writes, and decodes each with OpenCV (what
-the loaders use) to check it is lossless. The last line is JSON with views_per_s_1,
-views_per_s_n, workers, the ratios and every figure, and the load average.
+the loaders use) to check it is lossless. The last line is JSON with views_per_s_1 (one worker),
+views_per_s_n, workers, n_over_1, targets_met (issue 28: N workers >= 3 views/s and >= 1.8x one
+worker), views_per_s_inline, cpu_s_per_view of each run, every figure, and the load average.
 """
 from __future__ import annotations
 
@@ -137,8 +141,11 @@ def one_run(store: Path, out: Path, fmt: str, workers: int, exr_compression=None
     if summary["failed"] or summary["unfinished"] or summary["stale"] or summary["damaged"]:
         raise SystemExit(f"export failed: {summary}")
     size = sum(p.stat().st_size for p in out.rglob("*") if p.is_file())
+    start = summary["cluster_start_s"]
     return {"wall_s": round(wall, 3), "driver_cpu_s": round(cpu, 3), "views": summary["exported"],
-            "views_per_s": round(summary["exported"] / wall, 3), "files": summary["counts"]["written"],
+            "views_per_s": round(summary["exported"] / wall, 3), "cluster_start_s": start,
+            "views_per_s_after_start": None if start is None else round(summary["exported"] / (wall - start), 3),
+            "load_avg_1min": round(os.getloadavg()[0], 2), "files": summary["counts"]["written"],
             "bytes": size, "jobs": summary["jobs"], "phases_s": summary["seconds"],
             "phases_cpu_s": summary["cpu_seconds"], "job_process_cpu_s": summary["job_process_cpu_s"],
             "cpu_s_per_view": round(summary["job_process_cpu_s"] / max(1, summary["exported"]), 4)}
@@ -220,9 +227,10 @@ def main(argv=None) -> int:
 
     codecs = codec_table(store)
     today = best(store, work / "e-today", args.format, 0, args.repeat, "opencv-zip")
-    one = best(store, work / "e-1", args.format, 0, args.repeat)
+    inline = best(store, work / "e-0", args.format, 0, args.repeat)
+    one = best(store, work / "e-1", args.format, 1, args.repeat)  # one worker: what the issue's ratio is to
     many = best(store, work / "e-n", args.format, args.workers, args.repeat)
-    identical = same_tree(work / "e-1", work / "e-n")
+    identical = same_tree(work / "e-0", work / "e-1") and same_tree(work / "e-0", work / "e-n")
     sessions = None
     if args.own_sessions:
         with own_session_cluster(work, args.workers) as address:
@@ -241,20 +249,26 @@ def main(argv=None) -> int:
             sessions = {"wall_s": round(wall, 3), "all_wall_s": [round(x, 3) for x in runs],
                         "views_per_s": round(summary["exported"] / wall, 3),
                         "cpu_s_per_view": round(summary["job_process_cpu_s"] / max(1, summary["exported"]), 4),
-                        "phases_s": summary["seconds"], "identical": same_tree(work / "e-1", out)}
+                        "phases_s": summary["seconds"], "identical": same_tree(work / "e-0", out)}
             identical = identical and sessions["identical"]
     load1 = os.getloadavg()
     figures = {
         "smoke": bool(args.smoke), "format": args.format, "views": one["views"], "workers": args.workers,
         "exr_compression": F.EXR_COMPRESSION, "build_s": round(build_s, 1),
-        "views_per_s_today": today["views_per_s"], "views_per_s_1": one["views_per_s"],
-        "views_per_s_n": many["views_per_s"],
+        "views_per_s_today": today["views_per_s"], "views_per_s_inline": inline["views_per_s"],
+        "views_per_s_1": one["views_per_s"], "views_per_s_n": many["views_per_s"],
         "n_over_1": round(many["views_per_s"] / one["views_per_s"], 3),
+        "n_over_1_after_start": round(many["views_per_s_after_start"] / one["views_per_s_after_start"], 3),
+        "n_over_inline": round(many["views_per_s"] / inline["views_per_s"], 3),
         "n_over_today": round(many["views_per_s"] / today["views_per_s"], 3),
-        "one_over_today": round(one["views_per_s"] / today["views_per_s"], 3),
-        "bytes_over_today": round(one["bytes"] / today["bytes"], 3), "identical": identical,
-        "runs": {"today": today, "1": one, "n": many}, "codecs": codecs, "own_sessions": sessions,
-        "own_sessions_n_over_1": None if sessions is None else round(sessions["views_per_s"] / one["views_per_s"], 3),
+        "inline_over_today": round(inline["views_per_s"] / today["views_per_s"], 3),
+        "cluster_start_s_1": one["cluster_start_s"], "cluster_start_s_n": many["cluster_start_s"],
+        "cpu_s_per_view": {"today": today["cpu_s_per_view"], "inline": inline["cpu_s_per_view"],
+                           "1": one["cpu_s_per_view"], "n": many["cpu_s_per_view"]},
+        "targets_met": many["views_per_s"] >= 3.0 and many["views_per_s"] >= 1.8 * one["views_per_s"],
+        "bytes_over_today": round(inline["bytes"] / today["bytes"], 3), "identical": identical,
+        "runs": {"today": today, "inline": inline, "1": one, "n": many}, "codecs": codecs, "own_sessions": sessions,
+        "own_sessions_n_over_inline": None if sessions is None else round(sessions["views_per_s"] / inline["views_per_s"], 3),
         "load_avg_start": [round(x, 2) for x in load0], "load_avg_end": [round(x, 2) for x in load1],
         "cpus": os.cpu_count(),
     }
@@ -264,16 +278,19 @@ def main(argv=None) -> int:
         print(f"  {c['compression']:6s} encode {c['encode_ms']:7.1f} ms  decode {c['decode_ms']:6.1f} ms  "
               f"{c['bytes'] / 1e3:8.1f} kB ({c['size_over_opencv_zip']:.2f}x opencv-zip)  lossless {c['lossless']}  "
               f"read by OpenCV {c['opencv_reads']}, OpenEXR {c['openexr_reads']}")
-    for name, r in (("today (1 process, opencv-zip)", today), (f"1 process ({F.EXR_COMPRESSION})", one),
-                    (f"{args.workers} workers ({F.EXR_COMPRESSION})", many)):
+    for name, r in (("today (1 process, opencv-zip)", today), (f"1 process ({F.EXR_COMPRESSION})", inline),
+                    (f"1 worker ({F.EXR_COMPRESSION})", one), (f"{args.workers} workers ({F.EXR_COMPRESSION})", many)):
         ph = ", ".join(f"{k} {v:.2f} s ({r['phases_cpu_s'][k]:.2f} CPU)" for k, v in r["phases_s"].items())
-        print(f"  {name:30s} {r['wall_s']:7.2f} s wall  {r['views_per_s']:6.2f} views/s  {r['bytes'] / 1e6:7.1f} MB  "
+        start = "" if r["cluster_start_s"] is None else (f" (cluster start {r['cluster_start_s']:.2f} s; "
+                                                         f"{r['views_per_s_after_start']:.2f} views/s after it)")
+        print(f"  {name:30s} {r['wall_s']:7.2f} s wall  {r['views_per_s']:6.2f} views/s{start}  {r['bytes'] / 1e6:7.1f} MB  "
               f"{r['cpu_s_per_view']:.3f} CPU s/view (job processes)  phases: {ph}")
-    print(f"  {args.workers} workers / 1 process: {figures['n_over_1']:.2f}x; / today: {figures['n_over_today']:.2f}x; "
-          f"identical output: {identical}")
+    print(f"  {args.workers} workers / 1 worker: {figures['n_over_1']:.2f}x ({figures['n_over_1_after_start']:.2f}x after "
+          f"the cluster's start); / 1 process: {figures['n_over_inline']:.2f}x; / today: {figures['n_over_today']:.2f}x; "
+          f"identical output: {identical}; targets (>= 3 views/s, >= 1.8x 1 worker) met: {figures['targets_met']}")
     if sessions is not None:
         print(f"  {args.workers} workers in sessions of their own (cluster started before): {sessions['wall_s']:.2f} s wall  "
-              f"{sessions['views_per_s']:.2f} views/s ({figures['own_sessions_n_over_1']:.2f}x 1 process)  "
+              f"{sessions['views_per_s']:.2f} views/s ({figures['own_sessions_n_over_inline']:.2f}x 1 process)  "
               f"{sessions['cpu_s_per_view']:.3f} CPU s/view")
     print(json.dumps(figures))
     if tmp is not None:

@@ -146,16 +146,19 @@ def _check_report_browser(j: dict) -> None:
 
 
 def _check_export(j: dict) -> None:
-    _keys(j, {k: _num for k in ("views_per_s_1", "views_per_s_n", "views_per_s_today", "n_over_1", "n_over_today",
-                                "bytes_over_today")}
+    _keys(j, {k: _num for k in ("views_per_s_1", "views_per_s_n", "views_per_s_today", "views_per_s_inline",
+                                "n_over_1", "n_over_1_after_start", "n_over_today", "bytes_over_today",
+                                "cluster_start_s_1", "cluster_start_s_n")}
           | {"smoke": bool, "workers": int, "views": int, "identical": bool, "exr_compression": str, "codecs": list,
-             "runs": dict, "load_avg_start": list}, "export")
+             "runs": dict, "load_avg_start": list, "targets_met": bool, "cpu_s_per_view": dict}, "export")
     assert j["smoke"] is True and j["workers"] >= 2 and j["views"] == 2
-    assert j["identical"] is True  # N workers wrote the bytes of one process
-    assert set(j["runs"]) == {"today", "1", "n"}
+    assert j["identical"] is True  # 1 and N workers wrote the bytes of one process
+    assert set(j["runs"]) == {"today", "inline", "1", "n"}
     for name, r in j["runs"].items():
         _keys(r, {"wall_s": _num, "views_per_s": _num, "bytes": int, "jobs": int, "phases_s": dict}, name)
         assert set(r["phases_s"]) == {"read", "convert", "encode", "write"}
+        assert (r["cluster_start_s"] is None) == (name in ("today", "inline"))  # only the dask runs start one
+    assert j["n_over_1"] == round(j["views_per_s_n"] / j["views_per_s_1"], 3)  # the ratio is to one worker
     chosen = next(c for c in j["codecs"] if c["compression"] == j["exr_compression"])
     assert chosen["lossless"] is True  # whatever the figures, the chosen codec must round-trip
     assert {c["compression"] for c in j["codecs"]} >= {"zip", "opencv-zip", "opencv-piz", "opencv-dwaa"}

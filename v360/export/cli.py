@@ -13,6 +13,7 @@ import argparse
 import json
 import os
 import sys
+import time
 import uuid
 import warnings
 from pathlib import Path
@@ -178,7 +179,8 @@ def export(store, fmt_name: str, out, *, split=None, buildings=None, layout_vali
     dask `scheduler`. Returns a summary dict: selected, exported, unit, counts {written, skipped},
     excluded [(unit, reason)], failed [(unit, reason)], unfinished, stale, damaged, jobs, seconds and
     cpu_seconds (wall and the job thread's CPU per phase, summed over jobs), job_process_cpu_s (the
-    CPU of the processes running the jobs, while they ran). exr_compression: files.EXR_COMPRESSIONS (bench/export.py)."""
+    CPU of the processes running the jobs, while they ran), cluster_start_s (seconds until the dask
+    client was connected; None in this process). exr_compression: files.EXR_COMPRESSIONS (bench/export.py)."""
     from v360.reader import ReaderError, open_dataset
 
     fmt = FORMATS[fmt_name]
@@ -249,15 +251,9 @@ def export(store, fmt_name: str, out, *, split=None, buildings=None, layout_vali
 
     try:
         if workers == 0 and not scheduler:
-            if jobs:  # the jobs read through this process's dataset
-                use_dataset(jobs[0].run, jobs[0].store, ds)
-            for job in jobs:
-                try:
-                    done(job, run_job(job), None)
-                except (F.ExportError, ReaderError, OSError, ValueError) as e:
-                    done(job, None, f"{type(e).__name__}: {e}")
+            cluster_start_s = _run_here(jobs, ds, done)
         else:
-            _run_on_dask(jobs, workers, scheduler, folder, done, quiet=not progress)
+            cluster_start_s = _run_on_dask(jobs, workers, scheduler, folder, done, quiet=not progress)
         finished = [records[i] for i in sorted(records)]
         if finished:
             for rel, data in fmt.finish_files(finished):
@@ -275,7 +271,21 @@ def export(store, fmt_name: str, out, *, split=None, buildings=None, layout_vali
             "failed": [(label, why) for _, label, why in sorted(failed)], "unfinished": unfinished,
             "stale": left_out["stale"], "damaged": left_out["damaged"], "jobs": len(jobs),
             "seconds": {k: round(v, 3) for k, v in seconds.items()},
-            "cpu_seconds": {k: round(v, 3) for k, v in cpu_seconds.items()}, "job_process_cpu_s": round(job_cpu[0], 3)}
+            "cpu_seconds": {k: round(v, 3) for k, v in cpu_seconds.items()}, "job_process_cpu_s": round(job_cpu[0], 3),
+            "cluster_start_s": cluster_start_s}
+
+
+def _run_here(jobs: list, ds, done) -> None:
+    """Every job in this process, in order, reading through the export's open dataset `ds`."""
+    from v360.reader import ReaderError
+
+    if jobs:
+        use_dataset(jobs[0].run, jobs[0].store, ds)
+    for job in jobs:
+        try:
+            done(job, run_job(job), None)
+        except (F.ExportError, ReaderError, OSError, ValueError) as e:
+            done(job, None, f"{type(e).__name__}: {e}")
 
 
 def _jobs(ds, fmt: Format, units, labels, folder, failed: list, out: str, exr_compression, local: bool) -> list:
@@ -309,10 +319,11 @@ def _jobs(ds, fmt: Format, units, labels, folder, failed: list, out: str, exr_co
     return jobs
 
 
-def _run_on_dask(jobs: list, workers: int, scheduler: str | None, folder, done, quiet: bool) -> None:
+def _run_on_dask(jobs: list, workers: int, scheduler: str | None, folder, done, quiet: bool) -> float:
     """Run the jobs on a local cluster of `workers` processes or on `scheduler` (runner.dask_client, as
     v360-build does); `done(job, result, error)` as each ends. A job whose worker died is submitted
-    again (a new part journal) up to MAX_JOB_ATTEMPTS attempts."""
+    again (a new part journal) up to MAX_JOB_ATTEMPTS attempts. Returns the seconds until the client
+    was connected (the local cluster's start)."""
     from dataclasses import replace
 
     from distributed import KilledWorker, as_completed
@@ -321,14 +332,12 @@ def _run_on_dask(jobs: list, workers: int, scheduler: str | None, folder, done, 
 
     import dask
 
-    # The workers' statistical profiler samples every thread's stack every 10 ms: CPU the jobs need.
-    # dask's nanny starts workers with MALLOC_TRIM_THRESHOLD_ set, which turns off glibc's adaptive
-    # mmap threshold: every numpy temporary over 128 kB is then a fresh mmap whose pages fault in
-    # zeroed, 1.6x the CPU a view of one process (bench/README.md, "bench/export.py"). Export
-    # workers live for one export, so memory given back later costs nothing.
-    with dask.config.set({"distributed.worker.profile.enabled": False,
-                          "distributed.nanny.pre-spawn-environ.MALLOC_TRIM_THRESHOLD_": None}), \
+    t_start = time.perf_counter()
+    # the workers' statistical profiler samples every thread's stack every 10 ms: CPU the jobs need
+    # (runner.dask_client also starts local workers without dask's MALLOC_TRIM_THRESHOLD_)
+    with dask.config.set({"distributed.worker.profile.enabled": False}), \
             dask_client(max(1, workers), scheduler, quiet=quiet) as client:
+        cluster_start_s = round(time.perf_counter() - t_start, 3)
         attempts: dict[str, int] = {}
         job_of: dict[str, ExportJob] = {}
         futures = as_completed([], with_results=False)
@@ -362,6 +371,7 @@ def _run_on_dask(jobs: list, workers: int, scheduler: str | None, folder, done, 
                 continue
             why = "worker died" if isinstance(exc, KilledWorker) else ""
             done(job, None, f"{type(exc).__name__}: {exc}" + (f" ({why} {attempts[first]} times)" if why else ""))
+    return cluster_start_s
 
 
 if __name__ == "__main__":  # pragma: no cover

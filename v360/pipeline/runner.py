@@ -53,7 +53,11 @@ def dask_client(workers: int, scheduler: str | None, quiet: bool = False, resour
 
     # Every worker death reaches the driver at once as KilledWorker, which counts it against the
     # task's --max-worker-deaths and submits the task again (the scheduler's own count would stay silent).
-    with dask.config.set({"distributed.scheduler.allowed-failures": 0}):
+    # dask's nanny would start the workers with MALLOC_TRIM_THRESHOLD_, which turns off glibc's adaptive
+    # mmap threshold: each numpy temporary over 128 kB becomes a fresh mmap with zeroed page faults
+    # (1.4-1.7x the CPU of the same tasks or export jobs: bench/README.md, "bench/export.py").
+    with dask.config.set({"distributed.scheduler.allowed-failures": 0,
+                          "distributed.nanny.pre-spawn-environ.MALLOC_TRIM_THRESHOLD_": None}):
         cluster = LocalCluster(n_workers=workers, threads_per_worker=1, processes=True, host="127.0.0.1",
                                dashboard_address="127.0.0.1:0", resources=resources or None,
                                # v360 reports every failure itself, in one line: no "Compute Failed" block
