@@ -2,7 +2,7 @@
 where the time goes (read, convert, encode, write), the EXR compressions measured, and today's
 export (before issue 28: one process, ZIP EXRs) as the baseline, all in one command.
 
-    .venv/bin/python bench/export.py                     # 24 views at 256 rows, pano3d, 2 workers
+    .venv/bin/python bench/export.py                     # 96 views at 256 rows, pano3d, 2 workers
     .venv/bin/python bench/export.py --views 48 --workers 2 --format 3d60
     .venv/bin/python bench/export.py --store out/360v.zarr   # a built store (height 256)
     .venv/bin/python bench/export.py --smoke             # 2 views: the form of the run only (a test runs it)
@@ -204,7 +204,8 @@ def same_tree(a: Path, b: Path) -> bool:
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--store", help="a built store at height 256 (default: build one)")
-    ap.add_argument("--views", type=int, default=24)
+    ap.add_argument("--views", type=int, default=96, help="views of the store the bench builds (enough that the "
+                    "cluster's start is not most of the time)")
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--format", default="pano3d", choices=("pano3d", "3d60"))
     ap.add_argument("--repeat", type=int, default=2)
