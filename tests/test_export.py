@@ -521,3 +521,16 @@ def test_exr_writer_is_read_back_bit_for_bit_by_opencv_and_openexr(compression, 
     assert all(np.array_equal(back[..., k], ids.astype(np.float32)) for k in range(3))
     if compression == "zip":
         assert len(X.encode(flat, "zip")) < flat.nbytes / 50  # it compresses
+
+
+def test_local_workers_start_without_dasks_malloc_trim_threshold():
+    """dask's nanny sets MALLOC_TRIM_THRESHOLD_ for its workers, which turns off glibc's adaptive mmap
+    threshold (every large numpy temporary a fresh mmap: ~1.7x the CPU of an export job, bench/README.md);
+    v360's local clusters (export and build alike) start theirs without it, keeping dask's other settings."""
+    from v360.pipeline.runner import dask_client
+
+    with dask_client(1, None, quiet=True) as client:
+        env = next(iter(client.run(lambda: {k: os.environ.get(k) for k in ("MALLOC_TRIM_THRESHOLD_",
+                                                                          "OMP_NUM_THREADS")}).values()))
+    assert env["MALLOC_TRIM_THRESHOLD_"] is None
+    assert env["OMP_NUM_THREADS"] is not None  # only the one variable is dropped
