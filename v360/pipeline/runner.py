@@ -55,7 +55,7 @@ def dask_client(workers: int, scheduler: str | None, quiet: bool = False, resour
     # task's --max-worker-deaths and submits the task again (the scheduler's own count would stay silent).
     # dask's nanny would start the workers with MALLOC_TRIM_THRESHOLD_, which turns off glibc's adaptive
     # mmap threshold: each numpy temporary over 128 kB becomes a fresh mmap with zeroed page faults
-    # (1.4-1.7x the CPU of the same tasks or export jobs: bench/README.md, "bench/export.py").
+    # (1.4-2x the CPU of the same build tasks or export jobs: bench/README.md, "bench/export.py").
     with dask.config.set({"distributed.scheduler.allowed-failures": 0,
                           "distributed.nanny.pre-spawn-environ.MALLOC_TRIM_THRESHOLD_": None}):
         cluster = LocalCluster(n_workers=workers, threads_per_worker=1, processes=True, host="127.0.0.1",
