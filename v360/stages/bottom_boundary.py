@@ -57,6 +57,17 @@ N_LEVEL_FIELDS = len(LEVEL_FIELDS)
 # plane_status codes (per view): the first failing test, floor before ceiling
 PLANE_OK, FLOOR_SUPPORT, FLOOR_DISAGREE, CEILING_SUPPORT, CEILING_DISAGREE = 0, 1, 2, 3, 4
 PURE_COVERAGE = 0.98  # matte rank 0 coverage of a pixel one label covers wholly (seen edges are measured on them)
+MIN_HIT_COVERAGE = 0.5  # ... of what the pixel hits: a pinhole of a fused mesh (a sub-ray that hits nothing) mixes no
+# second surface into the pixel, so its label and depth stay one surface's; most of the pixel must hit
+
+
+def pure_pixels(matte_coverage: np.ndarray) -> np.ndarray:
+    """matte_coverage float (..., K) -> bool (...): one label covers the pixel wholly, up to the
+    sub-rays that hit nothing (a fused mesh's pinholes), which must be under half the pixel."""
+    mc = np.asarray(matte_coverage, np.float64)
+    mc = np.where(np.isfinite(mc) & (mc > 0), mc, 0.0)
+    hit = mc.sum(axis=-1)
+    return (mc[..., 0] >= PURE_COVERAGE * hit) & (hit >= MIN_HIT_COVERAGE)
 # plane_fit entries (per camera)
 FIT_FIELDS = ("ceiling_height_m", "floor_depth_m", "ceiling_support", "floor_support", "ceiling_spread_m",
               "floor_spread_m")
@@ -75,10 +86,11 @@ class BottomBoundaryParams(Params):
     max_disagreement_m: float = param(0.03, gt=0.0,
                                       doc="the cameras' floor (ceiling) heights may differ by at most this (metres)")
     max_wall_nz: float = param(0.1, ge=0.0, lt=1.0, doc="wall pixels need |normal z| at most this (a vertical surface)")
-    seen_wall_max_nz: float = param(0.35, ge=0.0, lt=1.0,
+    seen_wall_max_nz: float = param(0.6, ge=0.0, lt=1.0,
                                     doc="a seen floor edge's wall pixels need |normal z| at most this: a fused wall's "
-                                        "normals wave (measured up to 0.4 on walls 3-4 m away); that the wall is one "
-                                        "vertical plane is checked on its depths (plane_tol_m)")
+                                        "normals wave (measured up to 0.4 on walls 3-4 m away, 0.55 at 4-5 m in the "
+                                        "fused stairwell); that the wall is one vertical plane is checked on its "
+                                        "depths (plane_tol_m)")
     plane_rows: int = param(4, ge=1, le=64,
                             doc="rows below the top boundary (and below the raw floor scan) that measure the wall's "
                                 "distance (the column's floor height)")
@@ -197,7 +209,7 @@ def view_bottom_boundary(boundary_top: np.ndarray, depth: np.ndarray, layout_unf
     boundary_top float32 (C, W), depth float32 (C, H, W), layout_unfilled uint8 (C, H, W), normal
     float32 (C, H, W, 3) or None, rig float64 (C, 3), boundary_bottom_raw float32 (C, W) or None
     (no raw floor scan), wall_like bool (C, H, W) or None (unlabelled vertical faces), pure bool
-    (C, H, W) or None (every pixel): pixels wholly covered by one label (matte rank 0 coverage).
+    (C, H, W) or None (every pixel): pixels wholly covered by one label up to pinholes (pure_pixels).
     Returns (boundary_bottom float32 (C, W), plane_fit float32 (C, 6) with the FIT_FIELDS (a
     plane's heights NaN where it failed), plane_status int: PLANE_OK or the first failure code,
     column_status uint8 (C, W) (floor_checks codes), level_fit float32 (C, 7) (floor_checks.LEVEL_FIELDS,
@@ -298,6 +310,7 @@ def rig_agreement(seen: list, raw: np.ndarray, rig: np.ndarray, height: int, max
     return out
 
 
+
 def plane_status_text(status: int, plane_fit: np.ndarray) -> str:
     """Why a view's floor boundary is invalid, e.g. 'floor_height: 3% support' or
     'floor_height: cameras disagree by 0.31 m'; '' for PLANE_OK. plane_fit float (6,) (one camera)."""
@@ -339,7 +352,7 @@ def run(ctx: TaskContext) -> None:
     for i in range(n):
         wl = np.stack([unlabelled_walls(ml[i, c], mc[i, c], normal[i, c], ctx.params.max_wall_nz)
                        for c in range(cams)])
-        pure = mc[i, :, :, :, 0] >= PURE_COVERAGE
+        pure = pure_pixels(mc[i])
         out[i], fit[i], st, col[i], level[i], source[i] = view_bottom_boundary(top[i], depth[i], unfilled[i],
                                                                                normal[i], rig, ctx.params, raw[i], wl,
                                                                                pure)
@@ -384,7 +397,7 @@ STAGE = Stage(
                       "the two boundaries are of different walls, corners use neither)"),
     ),
     params=BottomBoundaryParams,
-    version="5",
+    version="6",
     run=run,
     doc="floor boundary per column from the wall's depth and the floor height, each assumption checked",
 )

@@ -20,7 +20,9 @@ What a Matterport-style capture does, and what this does (parameters: `ScannerPa
   (scipy cKDTree over points sampled every `label_sample_m` on the clean surfaces; a wall's
   points behind a decal are left out, so the decal wins).
 Seeded (`seed`) and deterministic. Cached: `ensure_fused` writes `<root>/<key>/fused_<room>/`
-once per room and parameter hash; `$XDG_CACHE_HOME/v360/fused` by default.
+once per room and parameter hash; `$XDG_CACHE_HOME/v360/fused` by default. The stamp records the
+clean room's digest (`scene_digest`): a cached room fused from another version of the room's
+geometry is refused with its folder named, never served stale.
 
 scikit-image is needed here only (the `test` extra installs it); the product never imports this
 module. `python -m v360.sources.synthetic.scanner ROOM [--out DIR]` writes one fused room.
@@ -218,10 +220,12 @@ class _Volume:
         flat = np.ravel_multi_index(tuple(ijk[ok].T), self.shape)
         w = np.broadcast_to(wt[:, None], ok.shape)[ok]
         val = np.clip(sdf[ok] / trunc, -1.0, 1.0)
-        n = len(self.w)
-        self.sdf_w += np.bincount(flat, weights=w * val, minlength=n)
-        self.w += np.bincount(flat, weights=w, minlength=n)
-        np.add(self.n, np.bincount(flat, minlength=n), out=self.n, casting="unsafe")
+        # sums over the voxels this image touched only (not bincounts the size of the volume: those
+        # were ~80 % of a room's fusion time); the same sums in the same order, so the same bytes
+        touched, slot = np.unique(flat, return_inverse=True)
+        self.sdf_w[touched] += np.bincount(slot, weights=w * val, minlength=len(touched))
+        self.w[touched] += np.bincount(slot, weights=w, minlength=len(touched))
+        self.n[touched] += np.bincount(slot, minlength=len(touched)).astype(np.int32)
 
 
 def _sweep(S: dict, vol: _Volume, positions: np.ndarray, p: ScannerParams, rng: np.random.Generator) -> dict:
@@ -357,6 +361,7 @@ def fuse_scene(room: str, p: ScannerParams) -> tuple[Scene, Truth, dict]:
     _check_room(room)
     t0 = time.monotonic()
     sc, truth = build_scene(room)
+    digest = scene_digest(sc)
     if sc.format != "matterport3d":
         raise SourceError(f"scanner: {room} is a Stanford2D3D-format room; fused rooms are written as Matterport3D")
     S = _surface_arrays(sc.mesher.surfaces)
@@ -390,13 +395,27 @@ def fuse_scene(room: str, p: ScannerParams) -> tuple[Scene, Truth, dict]:
     uv = np.full((len(verts), 2), 0.5)  # every texture is one flat colour
     sc.arrays = sc.obj_arrays = MeshArrays(verts, uv, faces, surf, vsurf, surf_mat, colors, perm)
     sc.vertex_normals = vnorm
-    stats = {"room": room, "params": dataclasses.asdict(p), "key": p.key(), "positions": len(positions),
+    stats = {"room": room, "params": dataclasses.asdict(p), "key": p.key(), "scene_digest": digest,
+             "positions": len(positions),
              "survey_positions": survey.round(4).tolist(), "voxels": list(vol.shape),
              "voxels_seen": int((vol.n >= p.min_samples).sum()), "faces_marching_cubes": n_mc,
              "faces": len(faces), "vertices": len(verts), "label_distance_max_m": float(dist.max()),
              "label_distance_p99_m": float(np.quantile(dist, 0.99)), **counts,
              "seconds": {"sweep": t_sweep - t0, "mesh": t_mesh - t_sweep, "labels": time.monotonic() - t_mesh}}
     return sc, truth, json.loads(json.dumps(stats))  # as the stamp holds them (lists, not tuples)
+
+
+def scene_digest(sc: Scene) -> str:
+    """Hash of the clean room the sweep sees (its mesh, surface labels and colours, scan positions):
+    a cached fused room swept from another version of the room's geometry is stale."""
+    h = hashlib.sha256()
+    V, _, F, FS = sc.arrays[:4]
+    for a in (V, F, FS, sc.scan_xyz):
+        a = np.ascontiguousarray(a)
+        h.update(f"{a.dtype.str}{a.shape}".encode())
+        h.update(a.tobytes())
+    h.update(json.dumps([[s.label, s.label_id, list(s.color)] for s in sc.mesher.surfaces]).encode())
+    return h.hexdigest()[:16]
 
 
 def fused_id(room: str) -> str:
@@ -427,6 +446,10 @@ def ensure_fused(room: str, root: os.PathLike | str | None = None, p: ScannerPar
     if stamp.is_file():
         stats = json.loads(stamp.read_text())
         sc, truth = build_scene(room)
+        if stats.get("scene_digest") != scene_digest(sc):
+            raise SourceError(f"{final}: fused from another version of room {room!r}'s geometry (scene digest "
+                              f"{stats.get('scene_digest')}, now {scene_digest(sc)}); remove that folder to fuse "
+                              f"the room again")
         truth.name = truth.building_id = fused_id(room)
         return FusedRoom(room, fused_id(room), base, truth, stats)
     if final.exists():
