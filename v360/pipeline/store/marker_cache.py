@@ -299,38 +299,36 @@ def _read_texts(files, rels: list[str]) -> dict:
     return out
 
 
-def _read_indexes(files, prefixes: list[str]) -> dict[str, dict[str, dict] | None]:
-    """{prefix: {path: {"key", "md5", "text"}}} of each building index; None where it is absent,
-    unreadable or not ours; malformed entries are left out."""
-    blobs = files.read_many_bytes([index_rel(p) for p in prefixes])
-    out: dict[str, dict[str, dict] | None] = {}
+def _read_saved(files, prefixes: list[str], rel_of, version: int, field: str) -> dict[str, object]:
+    """{prefix: the `field` of each saved object (building index or cache) of `version`}; None where
+    the object is absent, unreadable or not ours."""
+    blobs = files.read_many_bytes([rel_of(p) for p in prefixes])
+    out: dict[str, object] = {}
     for prefix in prefixes:
         try:
-            saved = json.loads(blobs[index_rel(prefix)].decode("utf-8"))
+            saved = json.loads(blobs[rel_of(prefix)].decode("utf-8"))
         except (KeyError, UnicodeDecodeError, json.JSONDecodeError):
             out[prefix] = None
             continue
-        entries = saved.get("markers") if isinstance(saved, dict) and saved.get("version") == INDEX_VERSION else None
-        out[prefix] = None if not isinstance(entries, dict) else {
-            rel: e for rel, e in entries.items()
-            if isinstance(rel, str) and isinstance(e, dict) and isinstance(e.get("text"), str)}
+        out[prefix] = saved.get(field) if isinstance(saved, dict) and saved.get("version") == version else None
     return out
+
+
+def _read_indexes(files, prefixes: list[str]) -> dict[str, dict[str, dict] | None]:
+    """{prefix: {path: {"key", "md5", "text"}}} of each building index; None where it is absent,
+    unreadable or not ours; malformed entries are left out."""
+    return {prefix: None if not isinstance(entries, dict) else {
+                rel: e for rel, e in entries.items()
+                if isinstance(rel, str) and isinstance(e, dict) and isinstance(e.get("text"), str)}
+            for prefix, entries in _read_saved(files, prefixes, index_rel, INDEX_VERSION, "markers").items()}
 
 
 def _read_caches(files, prefixes: list[str]) -> dict[str, dict[str, str] | None]:
     """{prefix: {path: text}} of each cache object; None where it is absent, unreadable or not ours."""
-    blobs = files.read_many_bytes([cache_rel(p) for p in prefixes])
-    out: dict[str, dict[str, str] | None] = {}
-    for prefix in prefixes:
-        try:
-            saved = json.loads(blobs[cache_rel(prefix)].decode("utf-8"))
-        except (KeyError, UnicodeDecodeError, json.JSONDecodeError):
-            out[prefix] = None
-            continue
-        entries = saved.get("files") if isinstance(saved, dict) and saved.get("version") == CACHE_VERSION else None
-        ok = isinstance(entries, dict) and all(isinstance(k, str) and isinstance(v, str) for k, v in entries.items())
-        out[prefix] = entries if ok else None
-    return out
+    def ok(entries) -> bool:
+        return isinstance(entries, dict) and all(isinstance(k, str) and isinstance(v, str) for k, v in entries.items())
+    return {prefix: entries if ok(entries) else None
+            for prefix, entries in _read_saved(files, prefixes, cache_rel, CACHE_VERSION, "files").items()}
 
 
 def _write_caches(files, entries: dict[str, dict[str, str]], old: dict[str, dict[str, str] | None]) -> None:
