@@ -251,7 +251,8 @@ def export(store, fmt_name: str, out, *, split=None, buildings=None, layout_vali
 
     try:
         if workers == 0 and not scheduler:
-            cluster_start_s = _run_here(jobs, ds, done)
+            cluster_start_s = None  # no cluster: the jobs run in this process
+            _run_here(jobs, ds, done)
         else:
             cluster_start_s = _run_on_dask(jobs, workers, scheduler, folder, done, quiet=not progress)
         finished = [records[i] for i in sorted(records)]

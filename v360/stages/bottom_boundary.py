@@ -60,6 +60,10 @@ PURE_COVERAGE = 0.98  # matte rank 0 coverage of a pixel one label covers wholly
 MIN_HIT_COVERAGE = 0.5  # ... of what the pixel hits: a pinhole of a fused mesh (a sub-ray that hits nothing) mixes no
 # second surface into the pixel, so its label and depth stay one surface's; most of the pixel must hit
 
+# plane_fit entries (per camera)
+FIT_FIELDS = ("ceiling_height_m", "floor_depth_m", "ceiling_support", "floor_support", "ceiling_spread_m",
+              "floor_spread_m")
+
 
 def pure_pixels(matte_coverage: np.ndarray) -> np.ndarray:
     """matte_coverage float (..., K) -> bool (...): one label covers the pixel wholly, up to the
@@ -68,9 +72,6 @@ def pure_pixels(matte_coverage: np.ndarray) -> np.ndarray:
     mc = np.where(np.isfinite(mc) & (mc > 0), mc, 0.0)
     hit = mc.sum(axis=-1)
     return (mc[..., 0] >= PURE_COVERAGE * hit) & (hit >= MIN_HIT_COVERAGE)
-# plane_fit entries (per camera)
-FIT_FIELDS = ("ceiling_height_m", "floor_depth_m", "ceiling_support", "floor_support", "ceiling_spread_m",
-              "floor_spread_m")
 
 
 @dataclass(frozen=True)
@@ -308,7 +309,6 @@ def rig_agreement(seen: list, raw: np.ndarray, rig: np.ndarray, height: int, max
                 contradicted |= seen[c2]["ok"][col] & (np.abs(theta_to_row(seen[c2]["theta"][col], height) - y) > max_px)
         out[c, j] = confirmed & ~contradicted
     return out
-
 
 
 def plane_status_text(status: int, plane_fit: np.ndarray) -> str:

@@ -446,10 +446,10 @@ def ensure_fused(room: str, root: os.PathLike | str | None = None, p: ScannerPar
     if stamp.is_file():
         stats = json.loads(stamp.read_text())
         sc, truth = build_scene(room)
-        if stats.get("scene_digest") != scene_digest(sc):
+        digest = scene_digest(sc)
+        if stats.get("scene_digest") != digest:
             raise SourceError(f"{final}: fused from another version of room {room!r}'s geometry (scene digest "
-                              f"{stats.get('scene_digest')}, now {scene_digest(sc)}); remove that folder to fuse "
-                              f"the room again")
+                              f"{stats.get('scene_digest')}, now {digest}); remove that folder to fuse the room again")
         truth.name = truth.building_id = fused_id(room)
         return FusedRoom(room, fused_id(room), base, truth, stats)
     if final.exists():
