@@ -16,9 +16,12 @@ the Matterport3D file format with --views scan positions (bench/rehearsal.py's g
   inline    export(workers=0): one process (`--workers 0`), files.EXR_COMPRESSION;
   1         export(workers=1): one local dask worker (`--workers 1`), what the issue's ratio is to;
   N         export(workers=N): N local dask workers.
-The dask runs' times include the local cluster's start (cluster_start_s, also reported apart, with
-the rate after it: views_per_s_after_start).
-Each run is repeated --repeat times (fresh folder each), the best kept. CPU figures: the job
+The dask runs' times include the local cluster's start, which runs beside the export's planning
+(cluster_start_s: its seconds until connected; cluster_wait_s: those the export waited for it after
+planning; views_per_s_after_start: the rate without that wait).
+Each run is repeated --repeat times (fresh folder each), the best kept; 1 and N run in turn
+(1, N, 1, N, ...) and the ratio is also taken pair by pair (n_over_1_pairs, n_over_1_median_pair:
+what targets_met judges). CPU figures: the job
 thread's CPU per phase (zarr decodes in threads of its own, so "read" CPU is low), and the CPU of
 the processes running the jobs while they ran (cpu_s_per_view): on a loaded machine the better
 measure of cost. The folders of 1 and N
@@ -27,8 +30,8 @@ must be byte-identical to inline's (checked: "identical"). Phases are the second
 jobs (so over N processes for run N). The codec table encodes the first view's depth, normal and
 class (nyu40) arrays with every EXR compression OpenCV writes, and decodes each with OpenCV (what
 the loaders use) to check it is lossless. The last line is JSON with views_per_s_1 (one worker),
-views_per_s_n, workers, n_over_1, targets_met (issue 28: N workers >= 3 views/s and >= 1.8x one
-worker), views_per_s_inline, cpu_s_per_view of each run, every figure, and the load average.
+views_per_s_n, workers, n_over_1, n_over_1_median_pair, targets_met (issue 28: N workers >= 3 views/s
+and, median over the pairs, >= 1.8x one worker), views_per_s_inline, cpu_s_per_view of each run, every figure, and the load average.
 """
 from __future__ import annotations
 
@@ -141,10 +144,10 @@ def one_run(store: Path, out: Path, fmt: str, workers: int, exr_compression=None
     if summary["failed"] or summary["unfinished"] or summary["stale"] or summary["damaged"]:
         raise SystemExit(f"export failed: {summary}")
     size = sum(p.stat().st_size for p in out.rglob("*") if p.is_file())
-    start = summary["cluster_start_s"]
+    start, wait = summary["cluster_start_s"], summary["cluster_wait_s"]
     return {"wall_s": round(wall, 3), "driver_cpu_s": round(cpu, 3), "views": summary["exported"],
-            "views_per_s": round(summary["exported"] / wall, 3), "cluster_start_s": start,
-            "views_per_s_after_start": None if start is None else round(summary["exported"] / (wall - start), 3),
+            "views_per_s": round(summary["exported"] / wall, 3), "cluster_start_s": start, "cluster_wait_s": wait,
+            "views_per_s_after_start": None if wait is None else round(summary["exported"] / (wall - wait), 3),
             "load_avg_1min": round(os.getloadavg()[0], 2), "files": summary["counts"]["written"],
             "bytes": size, "jobs": summary["jobs"], "phases_s": summary["seconds"],
             "phases_cpu_s": summary["cpu_seconds"], "job_process_cpu_s": summary["job_process_cpu_s"],
@@ -152,10 +155,25 @@ def one_run(store: Path, out: Path, fmt: str, workers: int, exr_compression=None
 
 
 def best(store, out, fmt, workers, repeat, exr_compression=None) -> dict:
-    runs = [one_run(store, out, fmt, workers, exr_compression) for _ in range(repeat)]
-    top = min(runs, key=lambda r: r["wall_s"])
+    return _best([one_run(store, out, fmt, workers, exr_compression) for _ in range(repeat)])
+
+
+def _best(runs: list) -> dict:
+    top = dict(min(runs, key=lambda r: r["wall_s"]))
     top["all_wall_s"] = [r["wall_s"] for r in runs]
     return top
+
+
+def paired(store, work: Path, fmt, workers, repeat) -> tuple[dict, dict, list]:
+    """1 worker and `workers` workers in turn (1, N, 1, N, ...), `repeat` pairs: (best of 1, best of N,
+    the ratio N / 1 of each pair's views/s). Pairing keeps the ratio meaningful when the machine's
+    speed drifts during the bench (other sessions on a shared machine)."""
+    ones, manys = [], []
+    for _ in range(repeat):
+        ones.append(one_run(store, work / "e-1", fmt, 1))
+        manys.append(one_run(store, work / "e-n", fmt, workers))
+    ratios = [round(m["views_per_s"] / o["views_per_s"], 3) for o, m in zip(ones, manys)]
+    return _best(ones), _best(manys), ratios
 
 
 @contextlib.contextmanager
@@ -229,8 +247,8 @@ def main(argv=None) -> int:
     codecs = codec_table(store)
     today = best(store, work / "e-today", args.format, 0, args.repeat, "opencv-zip")
     inline = best(store, work / "e-0", args.format, 0, args.repeat)
-    one = best(store, work / "e-1", args.format, 1, args.repeat)  # one worker: what the issue's ratio is to
-    many = best(store, work / "e-n", args.format, args.workers, args.repeat)
+    # one worker (what the issue's ratio is to) and N workers, in pairs
+    one, many, pair_ratios = paired(store, work, args.format, args.workers, args.repeat)
     identical = same_tree(work / "e-0", work / "e-1") and same_tree(work / "e-0", work / "e-n")
     sessions = None
     if args.own_sessions:
@@ -259,6 +277,7 @@ def main(argv=None) -> int:
         "views_per_s_today": today["views_per_s"], "views_per_s_inline": inline["views_per_s"],
         "views_per_s_1": one["views_per_s"], "views_per_s_n": many["views_per_s"],
         "n_over_1": round(many["views_per_s"] / one["views_per_s"], 3),
+        "n_over_1_pairs": pair_ratios, "n_over_1_median_pair": round(float(np.median(pair_ratios)), 3),
         "n_over_1_after_start": round(many["views_per_s_after_start"] / one["views_per_s_after_start"], 3),
         "n_over_inline": round(many["views_per_s"] / inline["views_per_s"], 3),
         "n_over_today": round(many["views_per_s"] / today["views_per_s"], 3),
@@ -266,7 +285,9 @@ def main(argv=None) -> int:
         "cluster_start_s_1": one["cluster_start_s"], "cluster_start_s_n": many["cluster_start_s"],
         "cpu_s_per_view": {"today": today["cpu_s_per_view"], "inline": inline["cpu_s_per_view"],
                            "1": one["cpu_s_per_view"], "n": many["cpu_s_per_view"]},
-        "targets_met": many["views_per_s"] >= 3.0 and many["views_per_s"] >= 1.8 * one["views_per_s"],
+        # the ratio judged: the median over the pairs (a best-of on each side could pair a lucky N
+        # with an unlucky 1)
+        "targets_met": many["views_per_s"] >= 3.0 and float(np.median(pair_ratios)) >= 1.8,
         "bytes_over_today": round(inline["bytes"] / today["bytes"], 3), "identical": identical,
         "runs": {"today": today, "inline": inline, "1": one, "n": many}, "codecs": codecs, "own_sessions": sessions,
         "own_sessions_n_over_inline": None if sessions is None else round(sessions["views_per_s"] / inline["views_per_s"], 3),
@@ -286,8 +307,9 @@ def main(argv=None) -> int:
                                                          f"{r['views_per_s_after_start']:.2f} views/s after it)")
         print(f"  {name:30s} {r['wall_s']:7.2f} s wall  {r['views_per_s']:6.2f} views/s{start}  {r['bytes'] / 1e6:7.1f} MB  "
               f"{r['cpu_s_per_view']:.3f} CPU s/view (job processes)  phases: {ph}")
-    print(f"  {args.workers} workers / 1 worker: {figures['n_over_1']:.2f}x ({figures['n_over_1_after_start']:.2f}x after "
-          f"the cluster's start); / 1 process: {figures['n_over_inline']:.2f}x; / today: {figures['n_over_today']:.2f}x; "
+    print(f"  {args.workers} workers / 1 worker: {figures['n_over_1']:.2f}x best of each "
+          f"({figures['n_over_1_after_start']:.2f}x after the wait for the cluster); pair by pair "
+          f"{', '.join(f'{x:.2f}x' for x in pair_ratios)} (median {figures['n_over_1_median_pair']:.2f}x); / 1 process: {figures['n_over_inline']:.2f}x; / today: {figures['n_over_today']:.2f}x; "
           f"identical output: {identical}; targets (>= 3 views/s, >= 1.8x 1 worker) met: {figures['targets_met']}")
     if sessions is not None:
         print(f"  {args.workers} workers in sessions of their own (cluster started before): {sessions['wall_s']:.2f} s wall  "

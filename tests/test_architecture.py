@@ -232,7 +232,6 @@ FUNCTION_LINES = 60
 # The functions over the budget today (issue 27), each to be split when its module is next worked on;
 # remove an entry when it is (a stale entry fails the test too).
 FUNCTION_SIZE_EXCEPTIONS = {
-    "v360/export/cli.py::export",  # the export command's whole flow (export/ is being reworked)
     "v360/render/scene.py::BlenderScene._build_mesh",  # bpy mesh, materials and Cryptomatte ids in one pass
     "v360/render/scene.py::BlenderScene._calibrate_centre_offset",  # the panorama-centre calibration render
     "v360/render/shard.py::render_views",  # a shard's render loop (views x cameras, server protocol)

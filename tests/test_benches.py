@@ -148,8 +148,8 @@ def _check_report_browser(j: dict) -> None:
 def _check_export(j: dict) -> None:
     _keys(j, {k: _num for k in ("views_per_s_1", "views_per_s_n", "views_per_s_today", "views_per_s_inline",
                                 "n_over_1", "n_over_1_after_start", "n_over_today", "bytes_over_today",
-                                "cluster_start_s_1", "cluster_start_s_n")}
-          | {"smoke": bool, "workers": int, "views": int, "identical": bool, "exr_compression": str, "codecs": list,
+                                "cluster_start_s_1", "cluster_start_s_n", "n_over_1_median_pair")}
+          | {"n_over_1_pairs": list, "smoke": bool, "workers": int, "views": int, "identical": bool, "exr_compression": str, "codecs": list,
              "runs": dict, "load_avg_start": list, "targets_met": bool, "cpu_s_per_view": dict}, "export")
     assert j["smoke"] is True and j["workers"] >= 2 and j["views"] == 2
     assert j["identical"] is True  # 1 and N workers wrote the bytes of one process
@@ -159,6 +159,8 @@ def _check_export(j: dict) -> None:
         assert set(r["phases_s"]) == {"read", "convert", "encode", "write"}
         assert (r["cluster_start_s"] is None) == (name in ("today", "inline"))  # only the dask runs start one
     assert j["n_over_1"] == round(j["views_per_s_n"] / j["views_per_s_1"], 3)  # the ratio is to one worker
+    assert len(j["n_over_1_pairs"]) == 1 and j["n_over_1_median_pair"] == j["n_over_1_pairs"][0]  # --smoke: one pair
+    assert j["targets_met"] == (j["views_per_s_n"] >= 3 and j["n_over_1_median_pair"] >= 1.8)
     chosen = next(c for c in j["codecs"] if c["compression"] == j["exr_compression"])
     assert chosen["lossless"] is True  # whatever the figures, the chosen codec must round-trip
     assert {c["compression"] for c in j["codecs"]} >= {"zip", "opencv-zip", "opencv-piz", "opencv-dwaa"}

@@ -192,6 +192,23 @@ def test_horizonnet_read_back_and_corners(store512, tmp_path):
         assert len(sample_corners(s)) == n_walls
 
 
+def test_an_export_refused_after_its_cluster_started_leaves_no_cluster(store256, tmp_path, capsys):
+    """--workers 2 starts the local cluster while the export is planned; a refusal found by the
+    planning (the wrong height) still closes it: no worker process and no cluster thread is left."""
+    import threading
+
+    import psutil
+
+    before = {p.pid for p in psutil.Process().children(recursive=True)}
+    out = tmp_path / "h"
+    assert main(["--store", str(store256), "--format", "horizonnet", "--out", str(out), "--no-progress", "--workers", "2"]) == 2
+    assert "--set render.height=512" in capsys.readouterr().err and not out.exists()
+    left = [p for p in psutil.Process().children(recursive=True) if p.pid not in before and p.is_running()
+            and p.status() != psutil.STATUS_ZOMBIE and "resource_tracker" not in " ".join(p.cmdline())]
+    assert left == []
+    assert not [t for t in threading.enumerate() if t.name.startswith("v360-export-cluster")]
+
+
 def test_horizonnet_refuses_another_height(store256, tmp_path, capsys):
     out = tmp_path / "h"
     assert main(["--store", str(store256), "--format", "horizonnet", "--out", str(out), "--no-progress", "--workers", "0"]) == 2
@@ -286,6 +303,22 @@ def test_horizonnet_excludes_views_without_manhattan_corners(tmp_path, capsys):
     assert "excluded synthetic/box_room 0 center: no Manhattan wall corners" in captured.err
     assert "7 of 8 panoramas exported" in captured.out
     assert len(list((out / "demo" / "label_cor").glob("*.txt"))) == 7
+
+
+def test_guided_batches_cut_runs_of_shards_large_first_and_single_shards_last():
+    from v360.export.parallel import guided_batches
+
+    # ten shards of 4 views on 2 slots: each run within ceil(remaining / 4) views, at least one shard
+    # (40 -> 10: 8 views; 32 -> 8: 8; 24 -> 6, 20 -> 5, ...: one shard each)
+    assert guided_batches([4] * 10, 2) == [(0, 2), (2, 4), (4, 5), (5, 6), (6, 7), (7, 8), (8, 9), (9, 10)]
+    # the cap: 159 shards of 4 views (the rehearsal store), runs of at most 32 views, every shard once in order
+    runs = guided_batches([4] * 159, 2, most=32)
+    assert runs[0] == (0, 8) and all(b - a == 1 for a, b in runs[-7:]) and len(runs) == 29  # not 159 tasks
+    assert [a for a, _ in runs[1:]] == [b for _, b in runs[:-1]] and runs[0][0] == 0 and runs[-1][1] == 159
+    assert max(4 * (b - a) for a, b in runs) == 32
+    # a shard larger than the cap is one run of its own; uneven shards still cover everything once
+    assert guided_batches([50, 3, 3], 1, most=32) == [(0, 1), (1, 2), (2, 3)]
+    assert guided_batches([], 2) == []
 
 
 def test_workers_default_is_v360_builds():

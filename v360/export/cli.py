@@ -13,7 +13,6 @@ import argparse
 import json
 import os
 import sys
-import time
 import uuid
 import warnings
 from pathlib import Path
@@ -21,11 +20,10 @@ from pathlib import Path
 from v360.export import files as F
 from v360.fileio import local_path
 from v360.export.formats import FORMATS, INDEX, Format
-from v360.export.jobs import PHASES, ExportJob, JobResult, run_job, use_dataset
-from v360.layout.corners import CornerError
+from v360.export.jobs import PHASES, ExportJob, JobResult
+from v360.export.parallel import ClusterStart, guided_batches, run_here, run_on_dask
 
 HEIGHT_HINT = "rebuild the store with --set render.height={h} (width {w})"
-MAX_JOB_ATTEMPTS = 3  # a job whose worker died is submitted again, up to this many attempts in all
 
 
 def default_workers() -> int:
@@ -174,15 +172,48 @@ def _refuse_inside_store(location: str, out: Path) -> None:
 def export(store, fmt_name: str, out, *, split=None, buildings=None, layout_valid=False, progress=True,
            absolute_paths=False, workers: int = 0, scheduler: str | None = None,
            exr_compression: str | None = None) -> dict:
-    """Export the selected samples of `store` as `fmt_name` into `out`, in jobs of one shard's views
-    (jobs.py) run in this process (workers=0), on a local cluster of `workers` processes or on the
-    dask `scheduler`. Returns a summary dict: selected, exported, unit, counts {written, skipped},
-    excluded [(unit, reason)], failed [(unit, reason)], unfinished, stale, damaged, jobs, seconds and
-    cpu_seconds (wall and the job thread's CPU per phase, summed over jobs), job_process_cpu_s (the
-    CPU of the processes running the jobs, while they ran), cluster_start_s (seconds until the dask
-    client was connected; None in this process). exr_compression: files.EXR_COMPRESSIONS (bench/export.py)."""
-    from v360.reader import ReaderError, open_dataset
+    """Export the selected samples of `store` as `fmt_name` into `out`, in jobs of consecutive shards'
+    views (jobs.py; parallel.guided_batches) run in this process (workers=0), on a local cluster of
+    `workers` processes or on the dask `scheduler` (started while the export is planned). Returns a
+    summary dict: selected, exported, unit, counts {written, skipped}, excluded [(unit, reason)],
+    failed [(unit, reason)], unfinished, stale, damaged, jobs, seconds and cpu_seconds (wall and the
+    job thread's CPU per phase, summed over jobs), job_process_cpu_s (the CPU of the processes
+    running the jobs, while they ran), cluster_start_s (seconds from the cluster's start until the
+    dask client was connected) and cluster_wait_s (of them, the seconds the export waited for it
+    after planning); both None in this process. exr_compression: files.EXR_COMPRESSIONS (bench/export.py)."""
+    fmt, full = _format_for(fmt_name, out, absolute_paths)
+    ds = _open(store)
+    _refuse_inside_store(ds.location, Path(full))
+    run, job_store = uuid.uuid4().hex[:12], _job_store(ds)
+    cluster = None
+    if workers or scheduler:
+        cluster = ClusterStart(workers, scheduler, quiet=not progress, warm=(run, job_store))
+    try:
+        units, excluded, left_out = _selection(ds, fmt, split, buildings, layout_valid)
+        folder = F.ExportFolder(out, fmt.name, ds.location)
+        tally = _Tally(folder, len(units), fmt, progress)
+        try:
+            client = cluster.client() if cluster else None
+            slots = 1 if client is None else max(1, sum(client.nthreads().values()))
+            jobs = _jobs(ds, fmt, units, folder, tally.failed, full, exr_compression, run, job_store, slots)
+            tally.refused()
+            if client is None:
+                run_here(jobs, ds, tally.done)
+            else:
+                run_on_dask(jobs, client, folder, tally.done)
+            _finish(fmt, folder, tally.records)
+        finally:
+            tally.close()
+            folder.close()  # after an error: the journal keeps what was written, interrupted temps removed
+    finally:
+        if cluster is not None:
+            cluster.close()
+    return tally.summary(units, excluded, left_out, len(jobs), cluster)
 
+
+def _format_for(fmt_name: str, out, absolute_paths: bool) -> tuple[Format, str]:
+    """The format (with --absolute-paths applied) and --out's absolute path, refused where the format's
+    loader would misread that path."""
     fmt = FORMATS[fmt_name]
     full = str(Path(out).resolve())
     if absolute_paths:
@@ -193,16 +224,30 @@ def export(store, fmt_name: str, out, *, split=None, buildings=None, layout_vali
         if word in full:
             raise F.ExportError(f"{full}: the {fmt.name} loader replaces {word!r} in whole paths, and this "
                                 f"folder's path contains it; choose another --out")
+    return fmt, full
+
+
+def _open(store):
+    from v360.reader import ReaderError, open_dataset
+
     try:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")  # damaged buildings are reported with the left-out views
-            ds = open_dataset(store)
+            return open_dataset(store)
     except ReaderError as e:
         raise F.ExportError(str(e)) from None
-    _refuse_inside_store(ds.location, Path(full))
+
+
+def _job_store(ds) -> str:
+    """The store's location as every worker opens it (a local store: its absolute path)."""
+    return str(Path(ds.location).resolve()) if local_path(ds.location) is not None else ds.location
+
+
+def _selection(ds, fmt: Format, split, buildings, layout_valid) -> tuple[list, list, dict]:
+    """(units, excluded, left_out): the units to export, the views left out for a missing camera, and
+    the views not current in the store (_left_out); ExportError for a wrong height or an empty selection."""
     units, excluded = _units(ds, fmt, split, buildings, layout_valid)
     left_out = _left_out(ds, fmt, split, buildings)
-    unfinished = left_out["unfinished"]
     for name in sorted({u[0] for u in units}):
         meta = ds.building(name)
         if meta.height != fmt.height or meta.width != 2 * fmt.height:
@@ -212,92 +257,87 @@ def export(store, fmt_name: str, out, *, split=None, buildings=None, layout_vali
     if not units:
         raise F.ExportError(f"store {ds.location}: nothing to export as {fmt.name} with these filters"
                             + (f" ({len(excluded)} views incomplete)" if excluded else "")
-                            + (f" ({len(unfinished)} views not finished in the store)" if unfinished else "")
+                            + (f" ({len(left_out['unfinished'])} views not finished in the store)"
+                               if left_out["unfinished"] else "")
                             + (f" ({len(left_out['stale'])} views stale)" if left_out["stale"] else "")
                             + (f" ({len(left_out['damaged'])} views damaged)" if left_out["damaged"] else ""))
-    folder = F.ExportFolder(out, fmt.name, ds.location)
-    labels = [" ".join(str(p) for p in unit) for unit in units]
-    failed: list = []  # (index, label, reason)
-    jobs = _jobs(ds, fmt, units, labels, folder, failed, full, exr_compression,
-                 local_path(ds.location) is not None)
-    records: dict[int, dict] = {}
-    excluded_now: list = []
-    seconds, cpu_seconds = dict.fromkeys(PHASES, 0.0), dict.fromkeys(PHASES, 0.0)
-    job_cpu = [0.0]
-    bar = None
-    if progress:
-        from tqdm import tqdm
+    return units, excluded, left_out
 
-        bar = tqdm(total=len(units), desc=f"v360-export {fmt.name}", unit="view" if fmt.per_view else "pano",
-                   file=sys.stderr, disable=None)
-        bar.update(len(failed))  # units refused before any job (a file name another unit has)
 
-    def done(job: ExportJob, result: JobResult | None, error: str | None) -> None:
+def _finish(fmt: Format, folder, records: dict) -> None:
+    """The format's files over every exported unit, the export's index, then the folder's marker."""
+    finished = [records[i] for i in sorted(records)]
+    if finished:
+        for rel, data in fmt.finish_files(finished):
+            folder.write(rel, data)
+        index = "".join(json.dumps(r, sort_keys=True) + "\n" for r in finished)
+        folder.write(INDEX, F.text(index))
+    folder.finish()  # the marker lists every file of the export; the journals are folded into it
+
+
+class _Tally:
+    """What the export's jobs did, as they end (`done`), its progress bar, and the summary."""
+
+    def __init__(self, folder, total: int, fmt: Format, progress: bool):
+        self.folder, self.fmt = folder, fmt
+        self.records: dict[int, dict] = {}
+        self.excluded: list = []  # (index, label, reason)
+        self.failed: list = []    # (index, label, reason)
+        self.seconds, self.cpu_seconds = dict.fromkeys(PHASES, 0.0), dict.fromkeys(PHASES, 0.0)
+        self.job_cpu = 0.0
+        self.bar = None
+        if progress:
+            from tqdm import tqdm
+
+            self.bar = tqdm(total=total, desc=f"v360-export {fmt.name}", unit="view" if fmt.per_view else "pano",
+                            file=sys.stderr, disable=None)
+
+    def refused(self) -> None:
+        if self.bar is not None:
+            self.bar.update(len(self.failed))  # units refused before any job (a file name another unit has)
+
+    def done(self, job: ExportJob, result: JobResult | None, error: str | None) -> None:
         if result is None:  # the job did not run to its end: every unit not reported fails with its error
-            folder.absorb(job.part, [], [])
             for index, _unit, label in job.units:
-                failed.append((index, label, error))
+                self.failed.append((index, label, error))
         else:
-            folder.absorb(result.part, result.written, result.skipped)
-            records.update(dict(result.records))
-            excluded_now.extend(result.excluded)
-            failed.extend(result.failed)
+            self.folder.absorb(result.written, result.skipped)
+            self.records.update(dict(result.records))
+            self.excluded.extend(result.excluded)
+            self.failed.extend(result.failed)
             for k in PHASES:
-                seconds[k] += result.seconds[k]
-                cpu_seconds[k] += result.cpu_seconds[k]
-            job_cpu[0] += result.process_cpu_s
-        if bar is not None:
-            bar.update(len(job.units))
+                self.seconds[k] += result.seconds[k]
+                self.cpu_seconds[k] += result.cpu_seconds[k]
+            self.job_cpu += result.process_cpu_s
+        if self.bar is not None:
+            self.bar.update(len(job.units))
 
-    try:
-        if workers == 0 and not scheduler:
-            cluster_start_s = None  # no cluster: the jobs run in this process
-            _run_here(jobs, ds, done)
-        else:
-            cluster_start_s = _run_on_dask(jobs, workers, scheduler, folder, done, quiet=not progress)
-        finished = [records[i] for i in sorted(records)]
-        if finished:
-            for rel, data in fmt.finish_files(finished):
-                folder.write(rel, data)
-            index = "".join(json.dumps(r, sort_keys=True) + "\n" for r in finished)
-            folder.write(INDEX, F.text(index))
-        folder.finish()  # the marker lists every file of the export; the journals are folded into it
-    finally:
-        if bar is not None:
-            bar.close()
-        folder.close()  # after an error: the journal keeps what was written, interrupted temps removed
-    excluded += [(label, why) for _, label, why in sorted(excluded_now)]
-    return {"selected": len(units), "exported": len(records), "unit": "view" if fmt.per_view else "panorama",
-            "counts": dict(folder.counts), "excluded": excluded,
-            "failed": [(label, why) for _, label, why in sorted(failed)], "unfinished": unfinished,
-            "stale": left_out["stale"], "damaged": left_out["damaged"], "jobs": len(jobs),
-            "seconds": {k: round(v, 3) for k, v in seconds.items()},
-            "cpu_seconds": {k: round(v, 3) for k, v in cpu_seconds.items()}, "job_process_cpu_s": round(job_cpu[0], 3),
-            "cluster_start_s": cluster_start_s}
+    def close(self) -> None:
+        if self.bar is not None:
+            self.bar.close()
+
+    def summary(self, units: list, excluded: list, left_out: dict, jobs: int, cluster) -> dict:
+        return {"selected": len(units), "exported": len(self.records), "unit": "view" if self.fmt.per_view else "panorama",
+                "counts": dict(self.folder.counts),
+                "excluded": excluded + [(label, why) for _, label, why in sorted(self.excluded)],
+                "failed": [(label, why) for _, label, why in sorted(self.failed)], "unfinished": left_out["unfinished"],
+                "stale": left_out["stale"], "damaged": left_out["damaged"], "jobs": jobs,
+                "seconds": {k: round(v, 3) for k, v in self.seconds.items()},
+                "cpu_seconds": {k: round(v, 3) for k, v in self.cpu_seconds.items()},
+                "job_process_cpu_s": round(self.job_cpu, 3),
+                "cluster_start_s": None if cluster is None else cluster.start_s,
+                "cluster_wait_s": None if cluster is None else cluster.wait_s}
 
 
-def _run_here(jobs: list, ds, done) -> None:
-    """Every job in this process, in order, reading through the export's open dataset `ds`."""
-    from v360.reader import ReaderError
-
-    if jobs:
-        use_dataset(jobs[0].run, jobs[0].store, ds)
-    for job in jobs:
-        try:
-            done(job, run_job(job), None)
-        except (F.ExportError, ReaderError, OSError, ValueError) as e:
-            done(job, None, f"{type(e).__name__}: {e}")
-
-
-def _jobs(ds, fmt: Format, units, labels, folder, failed: list, out: str, exr_compression, local: bool) -> list:
-    """The export's jobs: the units of one shard of one building each, in unit order. Every file name
-    goes to the first unit that has it; a later unit with one of its names fails here, naming the
-    first (e.g. one panorama uuid in two buildings), and is in no job."""
-    store = str(Path(ds.location).resolve()) if local else ds.location  # the same for every worker
-    run = uuid.uuid4().hex[:12]
+def _jobs(ds, fmt: Format, units, folder, failed: list, out: str, exr_compression, run: str, store: str,
+          slots: int) -> list:
+    """The export's jobs: runs of consecutive shards' units, in unit order (parallel.guided_batches for
+    `slots` job slots). Every file name goes to the first unit that has it; a later unit with one of
+    its names fails here, naming the first (e.g. one panorama uuid in two buildings), and is in no job."""
     owner: dict[str, str] = {}
     groups: dict[tuple, list] = {}
-    for index, (unit, label) in enumerate(zip(units, labels)):
+    for index, unit in enumerate(units):
+        label = " ".join(str(p) for p in unit)
         meta = ds.building(unit[0])
         names = fmt.unit_names(meta, unit)
         clash = [rel for rel in names if owner.get(rel, label) != label]
@@ -309,70 +349,16 @@ def _jobs(ds, fmt: Format, units, labels, folder, failed: list, out: str, exr_co
             owner[rel] = label
         key = (unit[0], int(unit[1]) // max(1, meta.views_per_shard))
         groups.setdefault(key, []).append((index, unit, label, names))
+    shards = list(groups.values())
     jobs = []
-    for n, ((name, shard), members) in enumerate(groups.items()):
+    for n, (a, b) in enumerate(guided_batches([len(m) for m in shards], slots)):
+        members = [m for shard in shards[a:b] for m in shard]
         owned = frozenset(rel for *_, names in members for rel in names if rel in folder.owned)
-        tag = f"{n:06d}"
         jobs.append(ExportJob(store=store, fmt=fmt.name, out=str(folder.root.resolve()),
                               units=tuple((i, u, lab) for i, u, lab, _ in members), owned=owned,
-                              part=folder.new_part(tag), run=run, path_prefix=getattr(fmt, "path_prefix", ""),
+                              part=folder.new_part(f"{n:06d}"), run=run, path_prefix=getattr(fmt, "path_prefix", ""),
                               exr_compression=exr_compression))
     return jobs
-
-
-def _run_on_dask(jobs: list, workers: int, scheduler: str | None, folder, done, quiet: bool) -> float:
-    """Run the jobs on a local cluster of `workers` processes or on `scheduler` (runner.dask_client, as
-    v360-build does); `done(job, result, error)` as each ends. A job whose worker died is submitted
-    again (a new part journal) up to MAX_JOB_ATTEMPTS attempts. Returns the seconds until the client
-    was connected (the local cluster's start)."""
-    from dataclasses import replace
-
-    from distributed import KilledWorker, as_completed
-
-    from v360.pipeline.run.runner import dask_client
-
-    import dask
-
-    t_start = time.perf_counter()
-    # the workers' statistical profiler samples every thread's stack every 10 ms: CPU the jobs need
-    # (runner.dask_client also starts local workers without dask's MALLOC_TRIM_THRESHOLD_)
-    with dask.config.set({"distributed.worker.profile.enabled": False}), \
-            dask_client(max(1, workers), scheduler, quiet=quiet) as client:
-        cluster_start_s = round(time.perf_counter() - t_start, 3)
-        attempts: dict[str, int] = {}
-        job_of: dict[str, ExportJob] = {}
-        futures = as_completed([], with_results=False)
-
-        def submit(job: ExportJob) -> None:
-            fut = client.submit(run_job, job, pure=False, retries=0, key=f"v360-export-{job.run}-{job.part.replace('/', '_')}")
-            job_of[fut.key] = job
-            futures.add(fut)
-
-        for job in jobs:
-            attempts[job.units[0][2]] = 1
-            submit(job)
-        for fut in futures:
-            job = job_of.pop(fut.key)
-            if fut.status == "finished":
-                result = fut.result()
-                fut.release()
-                done(job, result, None)
-                continue
-            try:
-                exc = fut.exception()
-            except Exception as e:  # noqa: BLE001 - cancelled, lost
-                exc = e
-            fut.release()
-            first = job.units[0][2]
-            if isinstance(exc, KilledWorker) and attempts[first] < MAX_JOB_ATTEMPTS:
-                attempts[first] += 1
-                folder.fold_part(job.part)  # what the dead attempt wrote stays v360's
-                # the new attempt finds the files the dead one wrote holding the same bytes: skipped
-                submit(replace(job, part=folder.new_part(job.part.rsplit("/", 1)[-1].split("-", 1)[0])))
-                continue
-            why = "worker died" if isinstance(exc, KilledWorker) else ""
-            done(job, None, f"{type(exc).__name__}: {exc}" + (f" ({why} {attempts[first]} times)" if why else ""))
-    return cluster_start_s
 
 
 if __name__ == "__main__":  # pragma: no cover

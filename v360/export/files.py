@@ -38,7 +38,7 @@ JOURNAL = "v360-export-files.jsonl"
 PARTS = "v360-export-parts"  # the part journals of export jobs (folded into JOURNAL by the driver)
 
 
-def _cv2():
+def opencv():
     os.environ.setdefault("OPENCV_IO_ENABLE_OPENEXR", "1")  # must be set before cv2 is imported
     import cv2
 
@@ -97,18 +97,29 @@ class ExportFolder(OwnedFolder):
         return f"{PARTS}/{job}-{secrets.token_hex(8)}.jsonl"
 
     def fold_part(self, part: str) -> None:
-        """Append the lines of the part journal `part` to JOURNAL (flushed), take its names as v360's,
-        then remove it. A missing part (its job never started) is nothing."""
-        path = self.path / part
-        try:
-            text = path.read_text(encoding="utf-8")
-        except FileNotFoundError:
-            return
-        lines = [ln for ln in text.splitlines() if ln.startswith("{") and ln.endswith("}")]
+        """Append the lines of the part journal `part` to JOURNAL (fsync'ed), take its names as
+        v360's, then remove it. A missing part (its job never started) is nothing."""
+        self._fold([part])
+
+    def fold_parts(self) -> None:
+        """Every part journal in PARTS folded, with one fsync of JOURNAL for all of them."""
+        folder = self.path / PARTS
+        if folder.is_dir() and not folder.is_symlink():
+            self._fold([f"{PARTS}/{p.name}" for p in sorted(folder.iterdir())
+                        if p.is_file() and not p.is_symlink() and p.suffix == ".jsonl"])
+
+    def _fold(self, parts: list[str]) -> None:
+        read = []
+        for part in parts:
+            try:
+                read.append((self.path / part, (self.path / part).read_text(encoding="utf-8")))
+            except FileNotFoundError:
+                continue
+        lines = [ln for _, text in read for ln in text.splitlines() if ln.startswith("{") and ln.endswith("}")]
         if lines:
             self._journal.write("".join(ln + "\n" for ln in lines))
             self._journal.flush()
-            os.fsync(self._journal.fileno())  # before the part goes: its names must survive a crash
+            os.fsync(self._journal.fileno())  # before the parts go: their names must survive a crash
         for line in lines:
             try:
                 rel = json.loads(line).get("path")
@@ -116,19 +127,12 @@ class ExportFolder(OwnedFolder):
                 continue  # a line cut short by a kill names no file that was renamed into place
             if isinstance(rel, str):
                 self.owned.add(rel)
-        path.unlink(missing_ok=True)
+        for path, _ in read:
+            path.unlink(missing_ok=True)
 
-    def fold_parts(self) -> None:
-        folder = self.path / PARTS
-        if folder.is_dir() and not folder.is_symlink():
-            for p in sorted(folder.iterdir()):
-                if p.is_file() and not p.is_symlink() and p.suffix == ".jsonl":
-                    self.fold_part(f"{PARTS}/{p.name}")
-
-    def absorb(self, part: str | None, written: list[str], skipped: list[str]) -> None:
-        """What a job did: its part journal folded, its files counted as this run's."""
-        if part:
-            self.fold_part(part)
+    def absorb(self, written: list[str], skipped: list[str]) -> None:
+        """What a job did: its files counted as this run's. Its part journal stays until `finish`
+        (or the next run's `begin`) folds every part at once: one fsync, not one a job."""
         self.written |= set(written)
         self.skipped |= set(skipped)
         self.counts["written"] += len(written)
@@ -188,7 +192,7 @@ _CLASS_RGB = np.repeat(np.arange(256, dtype=np.float32)[:, None], 3, axis=1)  # 
 
 def png_rgb(color: np.ndarray) -> bytes:
     """uint8 (H, W, 3) RGB -> 8-bit PNG bytes (OpenCV stores BGR; loaders convert back)."""
-    cv2 = _cv2()
+    cv2 = opencv()
     ok, buf = cv2.imencode(".png", cv2.cvtColor(np.asarray(color, np.uint8), cv2.COLOR_RGB2BGR))
     if not ok:
         raise ExportError("OpenCV could not encode a PNG")
@@ -207,7 +211,7 @@ def exr(array: np.ndarray, compression: str | None = None) -> bytes:
     a = np.ascontiguousarray(np.asarray(array, np.float32))
     if not name.startswith("opencv-"):
         return own.encode(a, name)
-    cv2 = _cv2()
+    cv2 = opencv()
     code = getattr(cv2, "IMWRITE_EXR_COMPRESSION_" + OPENCV_EXR[name.removeprefix("opencv-")])
     ok, buf = cv2.imencode(".exr", a, [cv2.IMWRITE_EXR_TYPE, cv2.IMWRITE_EXR_TYPE_FLOAT, cv2.IMWRITE_EXR_COMPRESSION, code])
     if not ok:

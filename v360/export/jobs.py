@@ -49,15 +49,26 @@ _DATASET: dict = {}  # (run, store) -> the V360Dataset a worker process keeps fo
 
 
 def _dataset(job: ExportJob):
+    return _dataset_of(job.run, job.store)
+
+
+def _dataset_of(run: str, store: str):
     from v360.reader import open_dataset
 
-    key = (job.run, job.store)
+    key = (run, store)
     if key not in _DATASET:
         _DATASET.clear()  # one run at a time per process: an earlier run's judgements are dropped
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")  # the driver reports damaged buildings
-            _DATASET[key] = open_dataset(job.store)
+            _DATASET[key] = open_dataset(store)
     return _DATASET[key]
+
+
+def warm(run: str, store: str) -> None:
+    """Import what jobs use and open export run `run`'s dataset in this process (a local worker,
+    while the driver plans): its first job then starts at once. Failures are the jobs' to report."""
+    F.opencv()
+    _dataset_of(run, store)
 
 
 def use_dataset(run: str, store: str, ds) -> None:
