@@ -12,9 +12,10 @@ Parallel export (`v360-export --workers N`): the driver owns the folder (claims 
 JOURNAL, `v360-export-files.jsonl`, append-only, kept); each export job (a shard's views, on a dask
 worker or in the driver) writes the files of its own units only (the driver gives every file name
 to exactly one unit before any job starts) and journals them in a part journal of its own
-(`PartWriter`: `v360-export-parts/<job>-<random>.jsonl`, one writer per file). The driver folds a
-job's part journal into JOURNAL when the job ends, and at the start of the next run every part
-journal a killed run left, so their names are v360's own either way.
+(`PartWriter`: `v360-export-parts/<job>-<random>.jsonl`, one writer per file). The driver folds the
+part journals into JOURNAL at the end of the run (one fsync for all; a part stays on disk until its
+lines are in JOURNAL), and at the start of the next run every part journal a killed run left, so
+their names are v360's own either way.
 
 Encoders return the exact bytes of a file, so identical content gives identical bytes (the npz is
 written with fixed zip timestamps for that reason). EXRs are written with EXR_COMPRESSION (see

@@ -1,5 +1,5 @@
-"""Export jobs: the units of one shard of one building, read, converted, encoded and written by one
-process (a dask worker, or the driver with --workers 0).
+"""Export jobs: the units of a run of consecutive shards (parallel.guided_batches), read, converted,
+encoded and written by one process (a dask worker, or the driver with --workers 0).
 
 A job is pure data (`ExportJob`: where the store and the folder are, its units, which of its file
 names are v360's already, its part journal) and `run_job` returns what it did (`JobResult`): per

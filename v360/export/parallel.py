@@ -67,6 +67,10 @@ class ClusterStart:
         self.start_s: float | None = None  # seconds until the client was connected
         self.wait_s = 0.0                   # of them, the seconds client() waited
         self._warmups: list = []            # the futures of the workers' warm-up tasks (kept until close)
+        if not scheduler:
+            from v360.pipeline.run.runner import local_worker_environment
+
+            local_worker_environment(max(1, workers))  # here, not beside this thread's other work
         self._pool = ThreadPoolExecutor(1, thread_name_prefix="v360-export-cluster")
         self._future = self._pool.submit(self._start, workers, scheduler, quiet, warm)
 
@@ -82,8 +86,8 @@ class ClusterStart:
         client = self._stack.enter_context(dask_client(max(1, workers), scheduler, quiet=quiet))
         self.start_s = round(time.perf_counter() - self._t0, 3)
         if warm_args is not None and not scheduler:
-            # a task on each worker's own job thread, ahead of the jobs (not client.run: that runs in the
-            # worker's event loop thread, and jobs then ran slower on the dataset opened there)
+            # a task on each worker, ahead of the jobs, in the thread the jobs run in (client.run would
+            # run it in the worker's event loop thread)
             self._warmups = [client.submit(warm, *warm_args, workers=[w], allow_other_workers=False, pure=False,
                                            key=f"v360-export-warm-{warm_args[0]}-{i}")
                              for i, w in enumerate(client.scheduler_info()["workers"])]

@@ -27,6 +27,17 @@ from v360.pipeline.run.schedule import (Cancel, ChainFinished, Resubmit, RunResu
 from v360.pipeline.run.tasks import execute_chain, execute_task
 
 
+def local_worker_environment(workers: int) -> None:
+    """The thread counts a local cluster's workers inherit (unless already set): each of `workers`
+    gets an equal share of the cores. Called by dask_client; a caller starting it in another thread
+    calls it first, in its own (the environment is not safe to change beside other threads)."""
+    threads = max(1, (os.cpu_count() or 1) // max(1, workers))
+    # Blender (in render subprocesses) and numpy read this to size their thread pools.
+    os.environ.setdefault("V360_THREADS_PER_WORKER", str(threads))
+    for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+        os.environ.setdefault(var, str(threads))
+
+
 @contextmanager
 def dask_client(workers: int, scheduler: str | None, quiet: bool = False, resources: dict | None = None):
     """A dask Client: connected to `scheduler`, or on a new loopback-only LocalCluster whose
@@ -43,11 +54,7 @@ def dask_client(workers: int, scheduler: str | None, quiet: bool = False, resour
         finally:
             client.close()
         return
-    threads = max(1, (os.cpu_count() or 1) // max(1, workers))
-    # Blender (in render subprocesses) and numpy read this to size their thread pools.
-    os.environ.setdefault("V360_THREADS_PER_WORKER", str(threads))
-    for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
-        os.environ.setdefault(var, str(threads))
+    local_worker_environment(workers)
     import dask
 
     # Every worker death reaches the driver at once as KilledWorker, which counts it against the
