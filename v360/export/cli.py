@@ -195,7 +195,7 @@ def export(store, fmt_name: str, out, *, split=None, buildings=None, layout_vali
         try:
             client = cluster.client() if cluster else None
             slots = 1 if client is None else max(1, sum(client.nthreads().values()))
-            jobs = _jobs(ds, fmt, units, folder, tally.failed, full, exr_compression, run, job_store, slots)
+            jobs = _jobs(ds, fmt, units, folder, tally.failed, exr_compression, run, job_store, slots)
             tally.refused()
             if client is None:
                 run_here(jobs, ds, tally.done)
@@ -329,8 +329,7 @@ class _Tally:
                 "cluster_wait_s": None if cluster is None else cluster.wait_s}
 
 
-def _jobs(ds, fmt: Format, units, folder, failed: list, out: str, exr_compression, run: str, store: str,
-          slots: int) -> list:
+def _jobs(ds, fmt: Format, units, folder, failed: list, exr_compression, run: str, store: str, slots: int) -> list:
     """The export's jobs: runs of consecutive shards' units, in unit order (parallel.guided_batches for
     `slots` job slots). Every file name goes to the first unit that has it; a later unit with one of
     its names fails here, naming the first (e.g. one panorama uuid in two buildings), and is in no job."""

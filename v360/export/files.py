@@ -9,7 +9,7 @@ and every file it wrote is its own to the next run. A file that already holds th
 skipped (resuming); a file it did not write is never overwritten (ExportError naming it).
 
 Parallel export (`v360-export --workers N`): the driver owns the folder (claims it, writes MARKER and
-JOURNAL, `v360-export-files.jsonl`, append-only, kept); each export job (a shard's views, on a dask
+JOURNAL, `v360-export-files.jsonl`, append-only, kept); each export job (a run of shards' views, on a dask
 worker or in the driver) writes the files of its own units only (the driver gives every file name
 to exactly one unit before any job starts) and journals them in a part journal of its own
 (`PartWriter`: `v360-export-parts/<job>-<random>.jsonl`, one writer per file). The driver folds the
@@ -97,23 +97,17 @@ class ExportFolder(OwnedFolder):
         (self.path / PARTS).mkdir(exist_ok=True)
         return f"{PARTS}/{job}-{secrets.token_hex(8)}.jsonl"
 
-    def fold_part(self, part: str) -> None:
-        """Append the lines of the part journal `part` to JOURNAL (fsync'ed), take its names as
-        v360's, then remove it. A missing part (its job never started) is nothing."""
-        self._fold([part])
-
     def fold_parts(self) -> None:
-        """Every part journal in PARTS folded, with one fsync of JOURNAL for all of them."""
+        """Append the lines of every part journal in PARTS to JOURNAL (one fsync for all of them),
+        take their names as v360's, then remove them."""
         folder = self.path / PARTS
-        if folder.is_dir() and not folder.is_symlink():
-            self._fold([f"{PARTS}/{p.name}" for p in sorted(folder.iterdir())
-                        if p.is_file() and not p.is_symlink() and p.suffix == ".jsonl"])
-
-    def _fold(self, parts: list[str]) -> None:
+        if not folder.is_dir() or folder.is_symlink():
+            return
+        parts = [p for p in sorted(folder.iterdir()) if p.is_file() and not p.is_symlink() and p.suffix == ".jsonl"]
         read = []
-        for part in parts:
+        for path in parts:
             try:
-                read.append((self.path / part, (self.path / part).read_text(encoding="utf-8")))
+                read.append((path, path.read_text(encoding="utf-8")))
             except FileNotFoundError:
                 continue
         lines = [ln for _, text in read for ln in text.splitlines() if ln.startswith("{") and ln.endswith("}")]

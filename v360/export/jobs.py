@@ -48,11 +48,7 @@ class JobResult:
 _DATASET: dict = {}  # (run, store) -> the V360Dataset a worker process keeps for the run's jobs
 
 
-def _dataset(job: ExportJob):
-    return _dataset_of(job.run, job.store)
-
-
-def _dataset_of(run: str, store: str):
+def _dataset(run: str, store: str):
     from v360.reader import open_dataset
 
     key = (run, store)
@@ -68,7 +64,7 @@ def warm(run: str, store: str) -> None:
     """Import what jobs use and open export run `run`'s dataset in this process (a local worker,
     while the driver plans): its first job then starts at once. Failures are the jobs' to report."""
     F.opencv()
-    _dataset_of(run, store)
+    _dataset(run, store)
 
 
 def use_dataset(run: str, store: str, ds) -> None:
@@ -100,7 +96,7 @@ def run_job(job: ExportJob) -> JobResult:
     writer = F.PartWriter(job.out, fmt.name, job.owned, job.part)
     cpu0 = time.process_time()
     try:
-        ds = _dataset(job)
+        ds = _dataset(job.run, job.store)
         for index, unit, label in job.units:
             try:
                 clock[:] = (time.perf_counter(), time.thread_time())

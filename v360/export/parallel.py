@@ -140,8 +140,8 @@ def run_on_dask(jobs: list, client, folder, done) -> None:
         first = job.units[0][2]
         if isinstance(exc, KilledWorker) and attempts[first] < MAX_JOB_ATTEMPTS:
             attempts[first] += 1
-            folder.fold_part(job.part)  # what the dead attempt wrote stays v360's
-            # the new attempt finds the files the dead one wrote holding the same bytes: skipped
+            # the new attempt finds the files the dead one wrote holding the same bytes: skipped; the
+            # dead attempt's part journal is folded with the others at the end (its names stay v360's)
             submit(replace(job, part=folder.new_part(job.part.rsplit("/", 1)[-1].split("-", 1)[0])))
             continue
         why = "worker died" if isinstance(exc, KilledWorker) else ""
