@@ -454,6 +454,43 @@ def test_killed_export_resumes_writing_only_what_is_missing(store256, tmp_path, 
     assert not [f for f in out.rglob(".*.tmp")], "the interrupted write's temp file is left"
 
 
+def test_a_job_whose_worker_died_runs_again_and_the_folder_ends_complete(store256, tmp_path, monkeypatch):
+    """A worker dies after its job wrote every file and its part journal, before the result came
+    back (tests/helpers/export_worker_death.py): the job is submitted again, finds the dead
+    attempt's files holding the same bytes (skipped), and the folder ends equal to a --workers 0
+    export's, the dead attempt's files listed in the marker (its part journal folded at the end)."""
+    import contextlib
+
+    import dask
+    from distributed import Client, LocalCluster
+
+    from v360.pipeline.run import runner
+
+    @contextlib.contextmanager
+    def dying_cluster(workers, scheduler, quiet=False, resources=None):  # noqa: ARG001 - dask_client's signature
+        with dask.config.set({"distributed.scheduler.allowed-failures": 0}):  # as runner.dask_client
+            cluster = LocalCluster(n_workers=2, threads_per_worker=1, processes=True, host="127.0.0.1",
+                                   dashboard_address="127.0.0.1:0", preload=["helpers.export_worker_death"])
+        client = Client(cluster)  # not `with`: ClusterStart enters this in its thread, closes it in the caller's
+        try:
+            yield client
+        finally:
+            client.close()
+            cluster.close()
+
+    ref, out = tmp_path / "ref", tmp_path / "out"
+    export(str(store256), "pano3d", ref, workers=0, progress=False)
+    monkeypatch.setenv("V360_TEST_DEATH_DIR", str(tmp_path))
+    monkeypatch.setattr(runner, "dask_client", dying_cluster)
+    summary = export(str(store256), "pano3d", out, workers=2, progress=False)
+    assert (tmp_path / "died").exists(), "no worker died: the test tested nothing"
+    assert summary["failed"] == [] and summary["exported"] == summary["selected"]
+    assert summary["counts"]["skipped"] > 0  # the second attempt found the dead one's files
+    assert _tree(out) == _tree(ref)
+    assert json.loads((out / MARKER).read_text())["files"] == json.loads((ref / MARKER).read_text())["files"]
+    assert _journal_set(out) == _journal_set(ref) and not (out / F.PARTS).exists()
+
+
 def test_names_and_collisions(tmp_path, capsys):
     from v360.export.formats import safe_name, scan_uuid
 
