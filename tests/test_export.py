@@ -468,7 +468,10 @@ def test_a_job_whose_worker_died_runs_again_and_the_folder_ends_complete(store25
 
     @contextlib.contextmanager
     def dying_cluster(workers, scheduler, quiet=False, resources=None):  # noqa: ARG001 - dask_client's signature
-        with dask.config.set({"distributed.scheduler.allowed-failures": 0}):  # as runner.dask_client
+        # runner.dask_client's settings; without the MALLOC one, dask's nanny writes
+        # MALLOC_TRIM_THRESHOLD_ into this process's os.environ, and every later cluster's workers inherit it
+        with dask.config.set({"distributed.scheduler.allowed-failures": 0,
+                              "distributed.nanny.pre-spawn-environ.MALLOC_TRIM_THRESHOLD_": None}):
             cluster = LocalCluster(n_workers=2, threads_per_worker=1, processes=True, host="127.0.0.1",
                                    dashboard_address="127.0.0.1:0", preload=["helpers.export_worker_death"])
         client = Client(cluster)  # not `with`: ClusterStart enters this in its thread, closes it in the caller's
